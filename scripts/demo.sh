@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Set up a virtual environment (CPU build of torch) and run the main job: `gstcn demo`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m venv .venv
+.venv/bin/pip install -q torch==2.13.0 2>&1 | grep -v "is ignored" || true
+.venv/bin/pip install -q -e ".[sim,export]" 2>&1 | grep -v "is ignored" || true
+.venv/bin/gstcn demo "$@"

@@ -1,0 +1,124 @@
+"""Preprocessing as the paper describes: remove physically implausible points, fill gaps by PCHIP.
+
+A point is implausible when it makes an isolated spike:
+  * speed: the steps into AND out of it both exceed ``max_speed`` (or the one step at a track end does), or
+  * acceleration: the second difference of position at that point exceeds ``max_accel`` and is the
+    largest among its neighbours (a single bad point raises the second difference at three points; the
+    middle one is the culprit).
+Detection repeats until nothing more is flagged (at most ``max_passes`` passes).
+Gaps of up to ``max_gap`` seconds inside a track (missing frames, including removed points) are filled
+by cubic Hermite interpolation (scipy.interpolate.PchipInterpolator) on lon and lat separately; longer
+gaps stay missing and show up as masks in the scenes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import PchipInterpolator
+
+from .tracks import FRAME_DT, TRACK_COLUMNS, Tracks
+
+
+@dataclass
+class CleanConfig:
+    max_speed: float = 50.0  # m/s (180 km/h): above this between two points is a jump
+    max_accel: float = 30.0  # m/s^2 on the 10 Hz second difference; raw NGSIM jitter stays below it
+    max_gap: float = 1.0  # s: longest gap filled by interpolation
+    max_passes: int = 3
+
+
+def _flag_implausible(vid: np.ndarray, frame: np.ndarray, xy: np.ndarray, cfg: CleanConfig) -> np.ndarray:
+    n = len(vid)
+    bad = np.zeros(n, bool)
+    if n < 2:
+        return bad
+    same = vid[1:] == vid[:-1]
+    dt = (frame[1:] - frame[:-1]) * FRAME_DT
+    step = np.linalg.norm(xy[1:] - xy[:-1], axis=1)
+    fast = same & (step > cfg.max_speed * np.maximum(dt, FRAME_DT))
+    has_prev = np.r_[False, same]
+    has_next = np.r_[same, False]
+    fast_in = np.r_[False, fast]
+    fast_out = np.r_[fast, False]
+    bad |= fast_in & (fast_out | ~has_next)
+    bad |= fast_out & ~has_prev
+    # acceleration spikes, only where both neighbours are the adjacent frames
+    if n >= 3:
+        cons = same & (frame[1:] - frame[:-1] == 1)
+        mid = np.r_[False, cons[:-1] & cons[1:], False]
+        acc = np.zeros(n)
+        i = np.flatnonzero(mid)
+        acc[i] = np.linalg.norm(xy[i + 1] - 2 * xy[i] + xy[i - 1], axis=1) / FRAME_DT**2
+        prev_acc = np.r_[0.0, acc[:-1]] * has_prev
+        next_acc = np.r_[acc[1:], 0.0] * has_next
+        bad |= (acc > cfg.max_accel) & (acc >= prev_acc) & (acc >= next_acc)
+    return bad
+
+
+def remove_implausible(df: pd.DataFrame, cfg: CleanConfig) -> tuple[pd.DataFrame, int]:
+    removed = 0
+    for _ in range(cfg.max_passes):
+        key = df["recording"].astype("category").cat.codes.to_numpy().astype(np.int64) * (1 << 40) \
+            + df["vehicle_id"].to_numpy(np.int64)
+        bad = _flag_implausible(key, df["frame"].to_numpy(), df[["lon", "lat"]].to_numpy(), cfg)
+        if not bad.any():
+            break
+        removed += int(bad.sum())
+        df = df[~bad].reset_index(drop=True)
+    return df, removed
+
+
+def fill_gaps(df: pd.DataFrame, max_gap_frames: int) -> tuple[pd.DataFrame, int, int]:
+    """Insert PCHIP-interpolated rows for every missing frame inside gaps of <= max_gap_frames.
+
+    Returns (table, filled points, points left missing in longer gaps). Existing rows are never changed.
+    """
+    rec = df["recording"].to_numpy()
+    vid = df["vehicle_id"].to_numpy()
+    frame = df["frame"].to_numpy()
+    same = (vid[1:] == vid[:-1]) & (rec[1:] == rec[:-1])
+    gap = (frame[1:] - frame[:-1]) - 1
+    fillable = same & (gap >= 1) & (gap <= max_gap_frames)
+    unfilled = int(gap[same & (gap > max_gap_frames)].sum())
+    if not fillable.any():
+        return df, 0, unfilled
+    # vehicle boundaries of the tracks that need filling
+    starts = np.flatnonzero(np.r_[True, ~same])
+    ends = np.r_[starts[1:], len(df)]
+    gap_rows = np.flatnonzero(fillable)  # gap between row g and g+1
+    track_of_gap = np.searchsorted(starts, gap_rows, side="right") - 1
+    new = []
+    lon, lat = df["lon"].to_numpy(), df["lat"].to_numpy()
+    for t in np.unique(track_of_gap):
+        s, e = starts[t], ends[t]
+        f = frame[s:e]
+        gi = gap_rows[track_of_gap == t]
+        missing = np.concatenate([np.arange(frame[g] + 1, frame[g + 1]) for g in gi])
+        if e - s >= 2:
+            plon = PchipInterpolator(f, lon[s:e])(missing)
+            plat = PchipInterpolator(f, lat[s:e])(missing)
+        else:  # cannot happen (a gap needs two rows), kept for safety
+            continue
+        # lane, size, class from the last row before each missing frame
+        src = s + np.searchsorted(f, missing, side="right") - 1
+        block = df.iloc[src].copy()
+        block["frame"] = missing
+        block["lon"] = plon
+        block["lat"] = plat
+        new.append(block)
+    filled = pd.concat(new, ignore_index=True)
+    out = pd.concat([df, filled], ignore_index=True)
+    out = out.sort_values(["recording", "vehicle_id", "frame"], kind="stable").reset_index(drop=True)
+    return out[TRACK_COLUMNS], len(filled), unfilled
+
+
+def clean_tracks(tracks: Tracks, cfg: CleanConfig | None = None) -> Tracks:
+    cfg = cfg or CleanConfig()
+    df, removed = remove_implausible(tracks.df, cfg)
+    df, filled, unfilled = fill_gaps(df, int(round(cfg.max_gap / FRAME_DT)))
+    report = dict(tracks.report)
+    report.update({"points_removed_implausible": removed, "points_filled_pchip": filled,
+                   "points_missing_in_long_gaps": unfilled})
+    return Tracks(df, tracks.transforms, tracks.source, report)

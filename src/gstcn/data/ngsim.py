@@ -1,0 +1,191 @@
+"""NGSIM reader for both published layouts (see ../shared/notes/data-formats.md).
+
+1. original text files: whitespace separated, no header, 18 columns, feet
+2. US DOT open-data CSV: header, 25 columns, one ``Location`` column holding all sites, feet
+
+Both become a :class:`~gstcn.data.tracks.Tracks` table in the road frame, metres, vehicle centres.
+Vehicle ids restart per original 15-minute file, so a recording is keyed by
+(Location, Global_Time - 100 ms * Frame_ID): that difference is the start time of the original file.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .tracks import FEET, SourceTransform, Tracks, finalize_tracks
+
+TXT_COLUMNS = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
+               "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
+               "Following", "Space_Headway", "Time_Headway"]
+CSV_EXTRA = ["O_Zone", "D_Zone", "Int_ID", "Section_ID", "Direction", "Movement", "Location"]
+REQUIRED = ["Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", "v_Length", "v_Width", "v_Class",
+            "Lane_ID"]
+
+
+def ngsim_transform() -> SourceTransform:
+    # lon = 0.3048 * Local_Y (front bumper -> centre handled by front_bumper), lat = 0.3048 * Local_X
+    return SourceTransform(np.array([[0.0, FEET], [FEET, 0.0]]), np.zeros(2), front_bumper=True,
+                           units="ft", axes=("Local_X", "Local_Y"))
+
+
+def detect_layout(path: Path) -> str:
+    """Return 'txt' or 'csv' from the first non-empty line; raise ValueError naming the file otherwise."""
+    with open(path, "r", errors="replace") as fh:
+        first = ""
+        for line in fh:
+            if line.strip():
+                first = line.strip()
+                break
+    if not first:
+        raise ValueError(f"{path}: file is empty")
+    if "," in first:
+        header = [h.strip().lower() for h in first.split(",")]
+        if "vehicle_id" in header and "location" in header:
+            return "csv"
+        if "vehicle_id" in header:
+            raise ValueError(f"{path}: CSV header has no 'Location' column; expected the US DOT NGSIM layout "
+                             f"(25 columns incl. Location). Header found: {first[:200]}")
+        raise ValueError(f"{path}: unknown layout: comma-separated but the first line is not an NGSIM header "
+                         f"(no 'Vehicle_ID'): {first[:200]}")
+    fields = first.split()
+    if len(fields) == len(TXT_COLUMNS):
+        try:
+            [float(f) for f in fields]
+        except ValueError:
+            raise ValueError(f"{path}: unknown layout: 18 whitespace-separated fields but not numeric: "
+                             f"{first[:200]}") from None
+        return "txt"
+    raise ValueError(f"{path}: unknown layout: first line has {len(fields)} whitespace-separated fields; the "
+                     f"original NGSIM text layout has {len(TXT_COLUMNS)}, the US DOT CSV has a header row")
+
+
+def _check_numeric(df: pd.DataFrame, cols: list[str], path: Path, first_data_line: int) -> None:
+    """Raise a ValueError naming file, line and column for any non-numeric or missing value."""
+    for c in cols:
+        col = df[c]
+        if not pd.api.types.is_numeric_dtype(col):
+            num = pd.to_numeric(col, errors="coerce")
+            bad = num.isna() & col.notna()
+            if bad.any():
+                i = int(np.flatnonzero(bad.to_numpy())[0])
+                raise ValueError(f"{path}: line {i + first_data_line}: field {c} is not a number: {col.iloc[i]!r}")
+            df[c] = num
+            col = df[c]
+        nan = col.isna().to_numpy()
+        if nan.any():
+            i = int(np.flatnonzero(nan)[0])
+            raise ValueError(f"{path}: line {i + first_data_line}: field {c} is empty or NaN "
+                             f"({int(nan.sum())} such rows in this column)")
+        if not np.isfinite(col.to_numpy(dtype=float)).all():
+            i = int(np.flatnonzero(~np.isfinite(col.to_numpy(dtype=float)))[0])
+            raise ValueError(f"{path}: line {i + first_data_line}: field {c} is not finite: {col.iloc[i]!r}")
+
+
+def _read_txt(path: Path) -> pd.DataFrame:
+    df = pd.read_csv(path, sep=r"\s+", header=None, engine="c", comment=None, skip_blank_lines=True,
+                     names=TXT_COLUMNS, usecols=range(len(TXT_COLUMNS)), low_memory=False)
+    _check_numeric(df, REQUIRED, path, first_data_line=1)
+    df["Location"] = path.stem
+    start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
+    df["recording"] = _recording_names(path.stem, start)
+    return df
+
+
+def _read_csv(path: Path, location: str | None) -> pd.DataFrame:
+    df = pd.read_csv(path, engine="c", low_memory=False)
+    # header spellings differ between releases (v_length / v_Length ...): match case-insensitively
+    canon = {c.lower(): c for c in TXT_COLUMNS + CSV_EXTRA}
+    df.columns = [canon.get(str(c).strip().lower(), str(c).strip()) for c in df.columns]
+    missing = [c for c in REQUIRED + ["Location"] if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+    df["Location"] = df["Location"].astype(str).str.strip().str.lower()
+    if location is not None:
+        locs = sorted(df["Location"].unique())
+        df = df[df["Location"] == location.lower()].reset_index(drop=True)
+        if df.empty:
+            raise ValueError(f"{path}: no rows with Location == {location!r}; locations present: {locs}")
+    _check_numeric(df, REQUIRED, path, first_data_line=2)
+    start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
+    parts = []
+    for loc, idx in df.groupby("Location").indices.items():
+        parts.append(pd.Series(_recording_names(loc, start[idx]), index=idx))
+    df["recording"] = pd.concat(parts).sort_index().to_numpy()
+    return df
+
+
+def _recording_names(prefix: str, start_ms: np.ndarray) -> np.ndarray:
+    """One recording per original file start time (ms since epoch)."""
+    uniq, inv = np.unique(start_ms, return_inverse=True)
+    if len(uniq) == 1:
+        return np.full(len(start_ms), prefix, dtype=object)
+    names = np.array([f"{prefix}@{u}" for u in uniq], dtype=object)
+    return names[inv]
+
+
+def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
+    """Read one NGSIM file of either layout into the road frame (metres, vehicle centres)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: file is empty")
+    layout = detect_layout(path)
+    raw = _read_txt(path) if layout == "txt" else _read_csv(path, location)
+    if raw.empty:
+        raise ValueError(f"{path}: no data rows")
+    tf = ngsim_transform()
+    length_m = raw["v_Length"].to_numpy(float) * FEET
+    road = tf.source_to_road(raw[["Local_X", "Local_Y"]].to_numpy(float), length_m)
+    df = pd.DataFrame({
+        "recording": raw["recording"].to_numpy(),
+        "vehicle_id": raw["Vehicle_ID"].to_numpy(np.int64),
+        "frame": raw["Frame_ID"].to_numpy(np.int64),
+        "lon": road[:, 0], "lat": road[:, 1],
+        "lane": raw["Lane_ID"].to_numpy(np.int64),
+        "length": length_m, "width": raw["v_Width"].to_numpy(float) * FEET,
+        "vclass": raw["v_Class"].to_numpy(np.int64),
+    })
+    report = {"layout": layout, "rows_read": int(len(raw))}
+    df = finalize_tracks(df, str(path), report)
+    transforms = {rec: tf for rec in df["recording"].unique()}
+    return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report)
+
+
+def write_ngsim(tracks_df: pd.DataFrame, path: str | Path, layout: str = "txt", location: str = "us-101",
+                start_ms: int = 1118846980000) -> None:
+    """Write a tracks table (road frame) in an NGSIM layout, feet, front bumper (used by the simulator
+    and by tests). Columns not known are written as 0."""
+    path = Path(path)
+    d = tracks_df
+    n = len(d)
+    tf = ngsim_transform()
+    src = tf.road_to_source(d[["lon", "lat"]].to_numpy(float), d["length"].to_numpy(float))
+    frame = d["frame"].to_numpy(np.int64)
+    out = pd.DataFrame({
+        "Vehicle_ID": d["vehicle_id"].to_numpy(np.int64), "Frame_ID": frame,
+        "Total_Frames": d.groupby("vehicle_id")["frame"].transform("size").to_numpy(np.int64),
+        "Global_Time": start_ms + 100 * frame,
+        "Local_X": src[:, 0], "Local_Y": src[:, 1], "Global_X": np.zeros(n), "Global_Y": np.zeros(n),
+        "v_Length": d["length"].to_numpy(float) / FEET, "v_Width": d["width"].to_numpy(float) / FEET,
+        "v_Class": d["vclass"].to_numpy(np.int64),
+        "v_Vel": d["speed"].to_numpy(float) / FEET if "speed" in d else np.zeros(n),
+        "v_Acc": d["accel"].to_numpy(float) / FEET if "accel" in d else np.zeros(n),
+        "Lane_ID": d["lane"].to_numpy(np.int64), "Preceding": np.zeros(n, np.int64),
+        "Following": np.zeros(n, np.int64), "Space_Headway": np.zeros(n), "Time_Headway": np.zeros(n),
+    })
+    if layout == "txt":
+        buf = io.StringIO()
+        out.to_csv(buf, sep=" ", header=False, index=False, float_format="%.3f")
+        path.write_text(buf.getvalue())
+    elif layout == "csv":
+        for c in CSV_EXTRA[:-1]:
+            out[c] = 0
+        out["Location"] = location
+        out = out.rename(columns={"v_Length": "v_length"})  # the US DOT header spells it so
+        out.to_csv(path, index=False, float_format="%.3f")
+    else:
+        raise ValueError(f"unknown NGSIM layout {layout!r}; use 'txt' or 'csv'")

@@ -1,0 +1,78 @@
+"""sources -> tracks -> clean -> scenes -> splits -> cache, and a summary of what came out."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .clean import CleanConfig, clean_tracks
+from .scenes import SPLITS, SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
+from .sources import load_tracks
+
+
+def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None = None,
+            split_cfg: SplitConfig | None = None, clean_cfg: CleanConfig | None = None,
+            location: str | None = None, clean: bool = True, log=None) -> SceneDataset:
+    log = log or (lambda msg: None)
+    t = time.perf_counter()
+    tracks = load_tracks(paths, location=location)
+    t_read = time.perf_counter() - t
+    log(f"read {len(tracks):,} rows from {tracks.source} in {t_read:.1f} s")
+    if clean:
+        tracks = clean_tracks(tracks, clean_cfg)
+        r = tracks.report
+        log(f"cleaned: removed {r['points_removed_implausible']} implausible points, filled "
+            f"{r['points_filled_pchip']} by PCHIP, {r['points_missing_in_long_gaps']} left missing in long gaps")
+    ds = build_scenes(tracks, scene_cfg)
+    ds = assign_splits(ds, split_cfg)
+    elapsed = time.perf_counter() - t
+    ds.meta["timing"] = {"read_s": t_read, "total_s": elapsed, "rows": len(tracks),
+                         "rows_per_s": len(tracks) / max(elapsed, 1e-9)}
+    ds.meta["clean"] = {"enabled": clean, **(vars(clean_cfg) if clean_cfg else vars(CleanConfig()))}
+    ds.meta["location"] = location
+    log(f"built {len(ds):,} scenes in {elapsed:.1f} s ({len(tracks) / max(elapsed, 1e-9):,.0f} rows/s)")
+    if out is not None:
+        ds.save(out)
+        log(f"wrote {out}")
+    return ds
+
+
+def summarize(ds: SceneDataset) -> dict:
+    """Numbers a user wants to see about a prepared dataset."""
+    cfg = ds.config
+    dt = cfg.step * 0.1
+    # speeds and lane changes from the 5 Hz tracks
+    v = ds.valid
+    nxt_ok = v[:-1] & v[1:]
+    same = np.zeros(len(v) - 1, bool)
+    ends = (ds.trk_off + ds.trk_len - 1)
+    same[:] = True
+    same[ends[:-1]] = False  # the step from one track's last row to the next track's first row
+    ok = nxt_ok & same
+    vel = np.diff(ds.pos, axis=0)[ok] / dt
+    speed = np.linalg.norm(vel, axis=1)
+    lanes = ds.lane.astype(int)
+    lc = ok & (lanes[:-1] > 0) & (lanes[1:] > 0) & (lanes[:-1] != lanes[1:])
+    splits = {s: int((ds.split == i).sum()) for i, s in enumerate(SPLITS)}
+    splits["left_out"] = int((ds.split < 0).sum())
+    n = ds.sc_n
+    return {
+        "source": ds.meta.get("source"),
+        "recordings": len(ds.recordings),
+        "vehicles": int(len(ds.trk_vid)),
+        "samples_5hz": int(v.sum()),
+        "scenes": len(ds),
+        "vehicles_per_scene": {"mean": float(n.mean()), "min": int(n.min()), "median": float(np.median(n)),
+                               "max": int(n.max())},
+        "windows_per_split": splits,
+        "split_method": ds.meta.get("split", {}).get("method"),
+        "speed_mps": {"mean": float(speed.mean()) if len(speed) else 0.0,
+                      "p5": float(np.percentile(speed, 5)) if len(speed) else 0.0,
+                      "p95": float(np.percentile(speed, 95)) if len(speed) else 0.0},
+        "lane_changes": int(lc.sum()),
+        "vehicles_changing_lane": int(len(np.unique(np.searchsorted(ds.trk_off, np.flatnonzero(lc), side="right")))),
+        "history_points": cfg.hist_steps, "future_points": cfg.fut_steps, "hz": cfg.hz,
+        "preprocessing": ds.meta.get("report", {}),
+        "timing": ds.meta.get("timing", {}),
+    }

@@ -1,0 +1,316 @@
+"""Windows and scenes, as the paper builds them, stored compactly.
+
+A scene is (recording, t0, centre vehicle, member vehicles in canonical order):
+  * t0 is the last observed frame; history = the ``hist_steps`` points up to and including t0 at 5 Hz,
+    future = the ``fut_steps`` points after t0 (defaults: 3 s -> 16 points incl. t0, 5 s -> 25 points).
+  * the centre vehicle is observed at every history and future point (so centre RMSE is defined);
+  * members are all vehicles present at t0 within +-``lon_range`` m of the centre longitudinally and in the
+    centre's own lane or one of the ``adjacent_lanes`` lanes on each side (where a lane is unknown, within
+    ``lateral_range`` m laterally). Members may be only partly observed: masks mark missing points.
+  * canonical order (the TDE convolves over neighbouring vehicle indices, so order matters):
+    ``order='lane'``: by lane from left to right, and within a lane from front to rear (default);
+    ``order='longitudinal'``: front to rear regardless of lane. Ties break by vehicle id.
+
+Storage is ragged and compact: the 5 Hz tracks once (positions, lane, validity) and, per scene, only the
+list of member track indices; windows are gathered from the tracks on demand (``gather``).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .tracks import FRAME_DT, SourceTransform, Tracks
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class SceneConfig:
+    hist_seconds: float = 3.0
+    fut_seconds: float = 5.0
+    hz: int = 5
+    stride_seconds: float = 1.0  # between consecutive t0 of one recording
+    lon_range: float = 100.0
+    adjacent_lanes: int = 1
+    lateral_range: float = 5.5  # used only where a lane id is unknown (0)
+    order: str = "lane"
+
+    @property
+    def step(self) -> int:  # raw 10 Hz frames per sample
+        s = round(1.0 / (self.hz * FRAME_DT))
+        if abs(s * self.hz * FRAME_DT - 1.0) > 1e-9:
+            raise ValueError(f"hz={self.hz} does not divide the 10 Hz source rate")
+        return s
+
+    @property
+    def hist_steps(self) -> int:
+        return int(round(self.hist_seconds * self.hz)) + 1
+
+    @property
+    def fut_steps(self) -> int:
+        return int(round(self.fut_seconds * self.hz))
+
+
+@dataclass
+class SplitConfig:
+    method: str = "time"  # 'time' (blocks of time), 'vehicle' (by centre vehicle id) or 'random' (paper)
+    fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)
+    block_seconds: float = 60.0
+    seed: int = 0
+
+
+@dataclass
+class SceneDataset:
+    # 5 Hz tracks, one dense run of samples per (recording, vehicle)
+    trk_rec: np.ndarray
+    trk_vid: np.ndarray
+    trk_start: np.ndarray  # first frame (10 Hz frame number)
+    trk_len: np.ndarray
+    trk_off: np.ndarray
+    trk_length: np.ndarray  # vehicle length, m (to map centres back to front bumpers)
+    pos: np.ndarray  # float64 [R, 2] lon, lat (m)
+    lane: np.ndarray  # int16 [R]
+    valid: np.ndarray  # bool [R]
+    # scenes
+    sc_rec: np.ndarray
+    sc_t0: np.ndarray
+    sc_centre: np.ndarray  # index of the centre inside the member list
+    sc_off: np.ndarray
+    sc_n: np.ndarray
+    members: np.ndarray
+    split: np.ndarray  # int8: 0 train, 1 val, 2 test, -1 left out (straddles a split boundary)
+    recordings: list[str]
+    transforms: dict[str, SourceTransform]
+    config: SceneConfig
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.sc_t0)
+
+    def indices(self, split: str | None) -> np.ndarray:
+        if split is None:
+            return np.flatnonzero(self.split >= 0)
+        return np.flatnonzero(self.split == SPLITS.index(split))
+
+    def gather(self, idx) -> dict[str, np.ndarray]:
+        """Padded arrays for scenes ``idx`` (absolute road-frame positions, metres).
+
+        hist [B, N, Th, 2], fut [B, N, Tf, 2], hist_mask [B, N, Th], fut_mask [B, N, Tf], veh_mask [B, N],
+        centre [B], track [B, N] (-1 padding). Missing points are NaN in hist/fut.
+        """
+        idx = np.atleast_1d(np.asarray(idx, np.int64))
+        cfg = self.config
+        th, tf, step = cfg.hist_steps, cfg.fut_steps, cfg.step
+        ns = self.sc_n[idx]
+        nmax = int(ns.max()) if len(idx) else 0
+        b = len(idx)
+        track = np.full((b, nmax), -1, np.int64)
+        col = np.arange(nmax)
+        veh_mask = col[None, :] < ns[:, None]
+        rows_b, cols_n = np.nonzero(veh_mask)
+        track[rows_b, cols_n] = self.members[self.sc_off[idx][rows_b] + cols_n]
+        rel = np.arange(-(th - 1), tf + 1) * step  # frames relative to t0
+        frames = self.sc_t0[idx][:, None, None] + rel[None, None, :]  # [B,1,T]
+        t = track.clip(min=0)
+        k = (frames - self.trk_start[t][:, :, None]) // step  # sample index inside the track
+        inside = (k >= 0) & (k < self.trk_len[t][:, :, None]) & veh_mask[:, :, None]
+        rows = np.where(inside, self.trk_off[t][:, :, None] + k.clip(min=0), 0)
+        ok = inside & self.valid[rows]
+        xy = np.where(ok[..., None], self.pos[rows], np.nan)
+        return {"hist": xy[:, :, :th], "fut": xy[:, :, th:], "hist_mask": ok[:, :, :th], "fut_mask": ok[:, :, th:],
+                "veh_mask": veh_mask, "centre": self.sc_centre[idx].astype(np.int64), "track": track,
+                "scene": idx}
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> Path:
+        """Write one uncompressed .npz (fast to load); written to a temp file and renamed (atomic)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"recordings": self.recordings, "transforms": {k: v.to_dict() for k, v in self.transforms.items()},
+                "config": asdict(self.config), "meta": self.meta, "format": "gstcn-scenes-1"}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        arrays = {k: getattr(self, k) for k in _ARRAYS}
+        np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SceneDataset":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such prepared dataset (run `gstcn prepare` first)")
+        try:
+            z = np.load(path, allow_pickle=False)
+            meta = json.loads(bytes(z["meta"]).decode())
+        except Exception as exc:
+            raise ValueError(f"{path}: not a gstcn prepared dataset: {exc}") from exc
+        if meta.get("format") != "gstcn-scenes-1":
+            raise ValueError(f"{path}: unknown dataset format {meta.get('format')!r}")
+        return cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
+                   transforms={k: SourceTransform.from_dict(v) for k, v in meta["transforms"].items()},
+                   config=SceneConfig(**meta["config"]), meta=meta["meta"])
+
+    def subset(self, scene_idx: np.ndarray) -> "SceneDataset":
+        """The same tracks with only some scenes (used by experiments and tests)."""
+        scene_idx = np.asarray(scene_idx, np.int64)
+        n = self.sc_n[scene_idx]
+        off = np.r_[0, np.cumsum(n)[:-1]].astype(np.int64)
+        mem = np.concatenate([self.members[o:o + k] for o, k in zip(self.sc_off[scene_idx], n)]) if len(n) \
+            else np.zeros(0, np.int32)
+        kw = {k: getattr(self, k) for k in _ARRAYS}
+        kw.update(sc_rec=self.sc_rec[scene_idx], sc_t0=self.sc_t0[scene_idx], sc_centre=self.sc_centre[scene_idx],
+                  sc_off=off, sc_n=n, members=mem, split=self.split[scene_idx])
+        return SceneDataset(**kw, recordings=self.recordings, transforms=self.transforms, config=self.config,
+                            meta=dict(self.meta))
+
+
+_ARRAYS = ["trk_rec", "trk_vid", "trk_start", "trk_len", "trk_off", "trk_length", "pos", "lane", "valid",
+           "sc_rec", "sc_t0", "sc_centre", "sc_off", "sc_n", "members", "split"]
+
+
+def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int):
+    """5 Hz dense runs per (recording, vehicle). df must be sorted by recording, vehicle, frame."""
+    d = df[df["frame"] % step == 0]
+    rec_code = pd.Categorical(d["recording"], categories=recordings).codes.astype(np.int32)
+    vid = d["vehicle_id"].to_numpy(np.int64)
+    frame = d["frame"].to_numpy(np.int64)
+    new = np.r_[True, (vid[1:] != vid[:-1]) | (rec_code[1:] != rec_code[:-1])]
+    g = np.cumsum(new) - 1
+    first = np.flatnonzero(new)
+    last = np.r_[first[1:], len(d)] - 1
+    start, end = frame[first], frame[last]
+    length = ((end - start) // step + 1).astype(np.int64)
+    off = np.r_[0, np.cumsum(length)[:-1]].astype(np.int64)
+    R = int(length.sum())
+    pos = np.full((R, 2), np.nan)
+    lane = np.zeros(R, np.int16)
+    valid = np.zeros(R, bool)
+    rows = off[g] + (frame - start[g]) // step
+    pos[rows] = d[["lon", "lat"]].to_numpy(float)
+    lane[rows] = d["lane"].to_numpy(np.int16)
+    valid[rows] = True
+    trk = dict(trk_rec=rec_code[first], trk_vid=vid[first], trk_start=start, trk_len=length, trk_off=off,
+               trk_length=d["length"].to_numpy(np.float32)[first])
+    return trk, pos, lane, valid, (rec_code, frame, g, rows)
+
+
+def canonical_order(lane: np.ndarray, lon: np.ndarray, lat: np.ndarray, vid: np.ndarray, order: str) -> np.ndarray:
+    """Permutation putting vehicles in the canonical order (see module docstring)."""
+    if order == "lane":
+        lane_key = np.where(lane > 0, lane, np.floor(lat / 3.66) + 1)
+        return np.lexsort((vid, -lon, lane_key))
+    if order == "longitudinal":
+        return np.lexsort((vid, lat, -lon))
+    raise ValueError(f"unknown vehicle order {order!r}; use 'lane' or 'longitudinal'")
+
+
+def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset:
+    cfg = cfg or SceneConfig()
+    step, th, tf = cfg.step, cfg.hist_steps, cfg.fut_steps
+    recordings = tracks.recordings
+    trk, pos, lane, valid, (rec_code, frame, g, rows) = _dense_tracks(tracks.df, recordings, step)
+    if len(trk["trk_vid"]) == 0:
+        raise ValueError(f"{tracks.source}: no samples at {cfg.hz} Hz")
+    # fully observed window [t0-(th-1)*step, t0+tf*step] <=> valid count over it equals th+tf
+    cum = np.r_[0, np.cumsum(valid)]
+    stride = max(1, int(round(cfg.stride_seconds / FRAME_DT)))
+    stride = int(np.ceil(stride / step) * step)
+    # rows of samples present at each (recording, frame)
+    order = np.lexsort((frame, rec_code))
+    rc_s, fr_s, g_s, row_s = rec_code[order], frame[order], g[order], rows[order]
+    key = rc_s.astype(np.int64) * (1 << 40) + fr_s
+    sc_rec, sc_t0, sc_centre, sc_n, members = [], [], [], [], []
+    want = (key % (1 << 40)) % stride == 0
+    uk, first_idx, counts = np.unique(key[want], return_index=True, return_counts=True)
+    base = np.flatnonzero(want)
+    for k, fi, cnt in zip(uk, first_idx, counts):
+        sel = base[fi:fi + cnt]
+        t0 = int(k % (1 << 40))
+        r = int(k >> 40)
+        tr, rw = g_s[sel], row_s[sel]
+        lon, lat, ln = pos[rw, 0], pos[rw, 1], lane[rw]
+        perm = canonical_order(ln, lon, lat, trk["trk_vid"][tr], cfg.order)
+        tr, rw, lon, lat, ln = tr[perm], rw[perm], lon[perm], lat[perm], ln[perm]
+        # centre candidates: observed at every point of the window
+        lo = rw - (th - 1)
+        hi = rw + tf
+        inside = (t0 - (th - 1) * step >= trk["trk_start"][tr]) & \
+                 (t0 + tf * step <= trk["trk_start"][tr] + (trk["trk_len"][tr] - 1) * step)
+        full = np.zeros(len(tr), bool)
+        full[inside] = (cum[hi[inside] + 1] - cum[lo[inside]]) == th + tf
+        cidx = np.flatnonzero(full)
+        if len(cidx) == 0:
+            continue
+        near = np.abs(lon[None, :] - lon[cidx, None]) <= cfg.lon_range
+        known = (ln[None, :] > 0) & (ln[cidx, None] > 0)
+        lane_ok = np.where(known, np.abs(ln[None, :].astype(int) - ln[cidx, None]) <= cfg.adjacent_lanes,
+                           np.abs(lat[None, :] - lat[cidx, None]) <= cfg.lateral_range)
+        m = near & lane_ok
+        ci, mj = np.nonzero(m)  # row-major: members per centre already in canonical order
+        n_per = m.sum(1)
+        pos_in = np.cumsum(m, axis=1)[np.arange(len(cidx)), cidx] - 1
+        sc_rec.append(np.full(len(cidx), r, np.int32))
+        sc_t0.append(np.full(len(cidx), t0, np.int64))
+        sc_centre.append(pos_in.astype(np.int32))
+        sc_n.append(n_per.astype(np.int32))
+        members.append(tr[mj].astype(np.int32))
+    if not sc_t0:
+        raise ValueError(f"{tracks.source}: no vehicle is observed for a whole window of "
+                         f"{cfg.hist_seconds} s + {cfg.fut_seconds} s; nothing to predict")
+    sc_n_a = np.concatenate(sc_n)
+    ds = SceneDataset(**trk, pos=pos, lane=lane, valid=valid, sc_rec=np.concatenate(sc_rec),
+                      sc_t0=np.concatenate(sc_t0), sc_centre=np.concatenate(sc_centre),
+                      sc_off=np.r_[0, np.cumsum(sc_n_a)[:-1]].astype(np.int64), sc_n=sc_n_a,
+                      members=np.concatenate(members), split=np.zeros(len(sc_n_a), np.int8),
+                      recordings=recordings, transforms=tracks.transforms, config=cfg,
+                      meta={"source": tracks.source, "report": tracks.report})
+    return ds
+
+
+def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneDataset:
+    """Split scenes into train/val/test (in place; returns ds).
+
+    time: each recording is cut into blocks of ``block_seconds``; blocks are shuffled (seeded) and given to
+          the splits by ``fractions``; a window whose span [t0 - history, t0 + future] crosses a block
+          boundary is left out (split -1), so no two windows of different splits share a moment of time.
+    vehicle: by (recording, centre vehicle id), as CS-LSTM does; neighbours may appear in several splits.
+    random: every window independently (the paper's split): overlapping windows leak between splits.
+    """
+    cfg = cfg or SplitConfig()
+    fr = np.asarray(cfg.fractions, float)
+    if fr.shape != (3,) or (fr < 0).any() or fr.sum() <= 0:
+        raise ValueError(f"split fractions must be three non-negative numbers, got {cfg.fractions}")
+    fr = fr / fr.sum()
+    rng = np.random.default_rng(cfg.seed)
+    c = ds.config
+
+    def to_split(keys: np.ndarray) -> np.ndarray:
+        uk, inv = np.unique(keys, return_inverse=True)
+        perm = rng.permutation(len(uk))
+        bounds = np.round(np.cumsum(fr) * len(uk)).astype(int)
+        lab = np.searchsorted(bounds, np.arange(len(uk)), side="right").clip(max=2)
+        out = np.empty(len(uk), np.int8)
+        out[perm] = lab
+        return out[inv]
+
+    if cfg.method == "time":
+        block = max(1, int(round(cfg.block_seconds / FRAME_DT)))
+        start = ds.sc_t0 - (c.hist_steps - 1) * c.step
+        end = ds.sc_t0 + c.fut_steps * c.step
+        b0, b1 = start // block, end // block
+        split = to_split(ds.sc_rec.astype(np.int64) * (1 << 32) + b0)
+        split[b0 != b1] = -1
+    elif cfg.method == "vehicle":
+        centre_track = ds.members[ds.sc_off + ds.sc_centre]
+        split = to_split(ds.trk_rec[centre_track].astype(np.int64) * (1 << 40) + ds.trk_vid[centre_track])
+    elif cfg.method == "random":
+        split = to_split(np.arange(len(ds)))
+    else:
+        raise ValueError(f"unknown split method {cfg.method!r}; use 'time', 'vehicle' or 'random'")
+    ds.split = split.astype(np.int8)
+    ds.meta["split"] = asdict(cfg)
+    return ds

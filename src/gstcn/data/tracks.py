@@ -1,0 +1,107 @@
+"""The one tracks table every source adapter produces, and the transform back to the source.
+
+Road frame (used everywhere after the readers):
+  lon: longitudinal position of the vehicle CENTRE along the direction of travel, metres
+  lat: lateral position, metres, increasing to the RIGHT of the direction of travel
+       (the NGSIM Local_X convention: distance from the left road edge)
+  lane: 1 = leftmost lane, 0 = unknown
+  frame: integer frame at 10 Hz (frame * 0.1 s = time in the recording)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+FEET = 0.3048  # metres per foot
+FRAME_DT = 0.1  # seconds per raw frame (all supported sources are 10 Hz)
+
+TRACK_COLUMNS = ["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width", "vclass"]
+
+
+@dataclass
+class SourceTransform:
+    """Affine map between a source's own coordinates and the road frame.
+
+    road = matrix @ source + offset          (source in source units, road in metres)
+    If ``front_bumper`` is true the source positions are the FRONT bumper (NGSIM Local_Y);
+    the road frame stores centres, so half the vehicle length is added back on the way out.
+    """
+
+    matrix: np.ndarray  # 2x2, source units -> metres, includes rotation / axis swap / flip
+    offset: np.ndarray  # 2, metres
+    front_bumper: bool = False
+    units: str = "m"
+    axes: tuple[str, str] = ("x", "y")  # names of the source's coordinate columns
+
+    def to_dict(self) -> dict:
+        return {
+            "matrix": np.asarray(self.matrix, float).tolist(),
+            "offset": np.asarray(self.offset, float).tolist(),
+            "front_bumper": self.front_bumper,
+            "units": self.units,
+            "axes": list(self.axes),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SourceTransform":
+        return cls(np.asarray(d["matrix"], float), np.asarray(d["offset"], float),
+                   bool(d["front_bumper"]), d["units"], tuple(d["axes"]))
+
+    def source_to_road(self, xy: np.ndarray, length: np.ndarray | float = 0.0) -> np.ndarray:
+        road = np.asarray(xy, float) @ self.matrix.T + self.offset
+        if self.front_bumper:
+            road = road.copy()
+            road[..., 0] -= np.asarray(length, float) / 2.0
+        return road
+
+    def road_to_source(self, road: np.ndarray, length: np.ndarray | float = 0.0) -> np.ndarray:
+        road = np.array(road, float, copy=True)
+        if self.front_bumper:
+            road[..., 0] += np.asarray(length, float) / 2.0
+        inv = np.linalg.inv(self.matrix)
+        return (road - self.offset) @ inv.T
+
+    def cov_to_source(self, cov: np.ndarray) -> np.ndarray:
+        """Covariance matrices [..., 2, 2] in road metres -> source units."""
+        inv = np.linalg.inv(self.matrix)
+        return inv @ np.asarray(cov, float) @ inv.T
+
+
+@dataclass
+class Tracks:
+    """All trajectories of one data set: a DataFrame with TRACK_COLUMNS plus per-recording transforms."""
+
+    df: pd.DataFrame
+    transforms: dict[str, SourceTransform] = field(default_factory=dict)
+    source: str = ""
+    report: dict = field(default_factory=dict)  # what the reader dropped / fixed, for the summary
+
+    def __post_init__(self):
+        missing = [c for c in TRACK_COLUMNS if c not in self.df.columns]
+        if missing:
+            raise ValueError(f"tracks table lacks columns {missing}")
+
+    @property
+    def recordings(self) -> list[str]:
+        return sorted(self.df["recording"].unique().tolist())
+
+    def __len__(self) -> int:
+        return len(self.df)
+
+
+def finalize_tracks(df: pd.DataFrame, name: str, report: dict) -> pd.DataFrame:
+    """Sort, drop exact key duplicates (counted in ``report``) and fix dtypes."""
+    if df.empty:
+        raise ValueError(f"{name}: no trajectory rows left to use")
+    before = len(df)
+    df = df.sort_values(["recording", "vehicle_id", "frame"], kind="stable")
+    dup = df.duplicated(["recording", "vehicle_id", "frame"], keep="first")
+    if dup.any():
+        df = df[~dup]
+    report["duplicate_rows_dropped"] = report.get("duplicate_rows_dropped", 0) + int(before - len(df))
+    df = df.astype({"vehicle_id": np.int64, "frame": np.int64, "lon": np.float64, "lat": np.float64,
+                    "lane": np.int16, "length": np.float32, "width": np.float32, "vclass": np.int8})
+    df["recording"] = df["recording"].astype(str)
+    return df[TRACK_COLUMNS].reset_index(drop=True)

@@ -1,0 +1,144 @@
+"""NGSIM (both layouts) and CommonRoad readers: units, centres, layouts, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gstcn.cli import main
+from gstcn.data.commonroad import read_commonroad
+from gstcn.data.ngsim import TXT_COLUMNS, detect_layout, read_ngsim, write_ngsim
+from gstcn.data.tracks import FEET
+
+from conftest import partial_tracks
+
+
+def _txt_line(vid=1, frame=100, local_x=6.0, local_y=100.0, length=15.0, lane=1, gt0=1118846980000):
+    vals = [vid, frame, 10, gt0 + 100 * frame, local_x, local_y, 0, 0, length, 6.0, 2, 30.0, 0.0, lane, 0, 0, 0, 0]
+    return " ".join(str(v) for v in vals)
+
+
+def test_units_and_centre_correction(tmp_path):
+    p = tmp_path / "t.txt"
+    p.write_text(_txt_line(local_x=6.0, local_y=100.0, length=15.0) + "\n")
+    df = read_ngsim(p).df
+    assert df["lon"].iloc[0] == pytest.approx((100.0 - 7.5) * FEET)  # front bumper -> centre, feet -> m
+    assert df["lat"].iloc[0] == pytest.approx(6.0 * FEET)
+    assert df["length"].iloc[0] == pytest.approx(15.0 * FEET)
+    assert df["lane"].iloc[0] == 1
+
+
+def test_both_layouts_give_the_same_tracks(tmp_path):
+    tr = partial_tracks(10)
+    write_ngsim(tr, tmp_path / "a.txt", layout="txt")
+    write_ngsim(tr, tmp_path / "b.csv", layout="csv", location="us-101")
+    assert detect_layout(tmp_path / "a.txt") == "txt"
+    assert detect_layout(tmp_path / "b.csv") == "csv"
+    a, b = read_ngsim(tmp_path / "a.txt").df, read_ngsim(tmp_path / "b.csv").df
+    assert len(a) == len(b) == len(tr.drop_duplicates(["vehicle_id", "frame"]))
+    np.testing.assert_allclose(a[["lon", "lat"]], b[["lon", "lat"]], atol=1e-3)
+    # the written feet round-trip back to the real metres (3 decimals of a foot)
+    ref = tr.sort_values(["vehicle_id", "frame"]).reset_index(drop=True)
+    np.testing.assert_allclose(a["lon"], ref["lon"], atol=2e-3)
+    np.testing.assert_allclose(a["lat"], ref["lat"], atol=2e-3)
+
+
+def test_csv_sites_unsorted_duplicates_and_restarting_ids(tmp_path):
+    tr = partial_tracks(5)
+    p1, p2 = tmp_path / "r1.csv", tmp_path / "r2.csv"
+    write_ngsim(tr, p1, layout="csv", location="us-101", start_ms=1118846980000)
+    write_ngsim(tr, p2, layout="csv", location="us-101", start_ms=1118848000000)  # same ids, other recording
+    a, b = pd.read_csv(p1), pd.read_csv(p2)
+    other = a.head(50).copy()
+    other["Location"] = "i-80"
+    merged = pd.concat([a, b, a.head(30), other]).sample(frac=1.0, random_state=0)  # unsorted + duplicates
+    merged.to_csv(tmp_path / "all.csv", index=False)
+    t = read_ngsim(tmp_path / "all.csv", location="us-101")
+    assert len(t.recordings) == 2  # vehicle ids restart per original file: kept apart by start time
+    assert t.report["duplicate_rows_dropped"] == 30
+    assert len(t.df) == 2 * len(a)
+    d = t.df
+    assert (d.groupby(["recording", "vehicle_id"])["frame"].diff().dropna() > 0).all()  # sorted
+    assert len(read_ngsim(tmp_path / "all.csv", location="i-80").df) == 50
+
+
+@pytest.mark.parametrize("content,expect", [
+    ("", "empty"),
+    ("1 2 3\n4 5 6\n", "unknown layout"),
+    ("a,b,c\n1,2,3\n", "unknown layout"),
+    ("Vehicle_ID,Frame_ID,Local_X\n1,2,3\n", "Location"),
+])
+def test_bad_layouts(tmp_path, content, expect):
+    p = tmp_path / "bad.txt"
+    p.write_text(content)
+    with pytest.raises(ValueError, match=expect) as e:
+        read_ngsim(p)
+    assert str(p) in str(e.value)
+
+
+def test_missing_column_non_numeric_and_nan(tmp_path):
+    tr = partial_tracks(2)
+    write_ngsim(tr, tmp_path / "ok.csv", layout="csv")
+    df = pd.read_csv(tmp_path / "ok.csv")
+    df.drop(columns=["Lane_ID"]).to_csv(tmp_path / "nolane.csv", index=False)
+    with pytest.raises(ValueError, match=r"missing column.*Lane_ID"):
+        read_ngsim(tmp_path / "nolane.csv")
+    bad = df.astype({"Local_Y": object})
+    bad.loc[7, "Local_Y"] = "12.x"
+    bad.to_csv(tmp_path / "text.csv", index=False)
+    with pytest.raises(ValueError, match=r"line 9: field Local_Y is not a number: '12.x'"):
+        read_ngsim(tmp_path / "text.csv")
+    nan = df.copy()
+    nan.loc[3, "Local_X"] = np.nan
+    nan.to_csv(tmp_path / "nan.csv", index=False)
+    with pytest.raises(ValueError, match=r"line 5: field Local_X is empty or NaN"):
+        read_ngsim(tmp_path / "nan.csv")
+    lines = [_txt_line(frame=f) for f in range(5)]
+    lines[2] = lines[2].replace(" 100.0 ", " nan ")
+    (tmp_path / "nan.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"nan.txt: line 3: field Local_Y is empty or NaN"):
+        read_ngsim(tmp_path / "nan.txt")
+
+
+def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
+    p = tmp_path / "empty.txt"
+    p.write_text("")
+    assert main(["prepare", str(p), "--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "empty.txt: file is empty" in err and "Traceback" not in err
+
+
+def test_txt_has_18_columns():
+    assert len(TXT_COLUMNS) == 18
+
+
+def test_commonroad_rotation_round_trip(commonroad_dir):
+    from commonroad.common.file_reader import CommonRoadFileReader
+
+    f = commonroad_dir / "USA_US101-10_1_T-1.xml"
+    t = read_commonroad(f)
+    tf = t.transforms[f.stem]
+    scen, _ = CommonRoadFileReader(str(f)).open()
+    obs = scen.dynamic_obstacles[3]
+    raw = np.array([s.position for s in [obs.initial_state] + list(obs.prediction.trajectory.state_list)])
+    mine = t.df[t.df["vehicle_id"] == obs.obstacle_id].sort_values("frame")
+    back = tf.road_to_source(mine[["lon", "lat"]].to_numpy())
+    np.testing.assert_allclose(back, raw, atol=1e-9)  # map back to the source coordinates exactly
+    # road frame: vehicles move forward in lon, lanes are numbered left (small lat) to right
+    d = t.df
+    dlon = d.groupby("vehicle_id")["lon"].agg(lambda s: s.iloc[-1] - s.iloc[0])
+    assert (dlon > 0).mean() > 0.95
+    lane_lat = d[d["lane"] > 0].groupby("lane")["lat"].median()
+    assert lane_lat.is_monotonic_increasing
+    # rotation preserves distances
+    p = raw[:2]
+    assert np.linalg.norm(np.diff(tf.source_to_road(p), axis=0)) == pytest.approx(np.linalg.norm(np.diff(p, axis=0)))
+    cov = np.array([[4.0, 1.0], [1.0, 2.0]])
+    np.testing.assert_allclose(np.linalg.eigvalsh(tf.cov_to_source(cov)), np.linalg.eigvalsh(cov))
+
+
+def test_commonroad_bad_file(tmp_path):
+    p = tmp_path / "broken.xml"
+    p.write_text("<commonRoad><oops")
+    with pytest.raises(ValueError, match="broken.xml"):
+        read_commonroad(p)

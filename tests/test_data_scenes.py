@@ -1,0 +1,197 @@
+"""Cleaning, 5 Hz windows, masks, scene membership, canonical order, splits, cache, and each source."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gstcn.cli import main
+from gstcn.data.clean import CleanConfig, clean_tracks, fill_gaps, remove_implausible
+from gstcn.data.ngsim import write_ngsim
+from gstcn.data.prepare import prepare, summarize
+from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
+from gstcn.data.tracks import Tracks
+
+from conftest import partial_tracks, synthetic_tracks
+
+
+def _tracks(df):
+    return Tracks(df.reset_index(drop=True), {}, source="test")
+
+
+def test_spike_is_removed_and_gaps_filled_exactly():
+    df = synthetic_tracks(n_lanes=1, per_lane=1, seconds=6)
+    df.loc[20, "lon"] += 15.0  # a jump of 15 m in one frame
+    gap_frames = [40, 41, 42]
+    df = df[~df["frame"].isin(gap_frames)]
+    long_gap = list(range(46, 60))  # 1.4 s: too long to fill
+    df = df[~df["frame"].isin(long_gap)].reset_index(drop=True)
+    kept = df.drop(index=20)
+    out = clean_tracks(_tracks(df), CleanConfig(max_gap=1.0))
+    r = out.report
+    assert r["points_removed_implausible"] == 1
+    # filled: the removed spike frame + the 3-frame gap; the 14-frame gap stays missing
+    assert r["points_filled_pchip"] == 4
+    assert r["points_missing_in_long_gaps"] == len(long_gap)
+    frames = set(out.df["frame"])
+    assert {20, 40, 41, 42} <= frames and not (set(long_gap) & frames)
+    # existing points untouched, filled points on the straight line (constant speed -> PCHIP exact)
+    merged = kept.merge(out.df, on=["vehicle_id", "frame"], suffixes=("", "_c"))
+    np.testing.assert_array_equal(merged["lon"], merged["lon_c"])
+    f = out.df.set_index("frame")
+    for fr in (20, 40, 41, 42):
+        assert f.loc[fr, "lon"] == pytest.approx(3.0 + 20.0 * fr * 0.1, abs=1e-9)
+
+
+def test_real_ngsim_noise_is_not_mistaken_for_anomalies():
+    df = partial_tracks(20).sort_values(["vehicle_id", "frame"]).reset_index(drop=True)
+    _, removed = remove_implausible(df, CleanConfig())
+    assert removed < 0.002 * len(df)  # raw NGSIM jitter stays below the limits
+
+
+def test_fill_gaps_never_crosses_vehicles():
+    df = synthetic_tracks(n_lanes=1, per_lane=2, seconds=2)
+    df = df[~((df["vehicle_id"] == 1) & (df["frame"] > 15))]  # vehicle 1 ends early: not a gap
+    out, filled, unfilled = fill_gaps(df.reset_index(drop=True), 10)
+    assert filled == 0 and unfilled == 0
+
+
+def test_windows_are_5hz_with_the_right_boundaries_and_masks():
+    df = synthetic_tracks(n_lanes=1, per_lane=3, seconds=12)
+    # vehicle 3 appears only from frame 20 on and disappears after frame 70
+    df = df[~((df["vehicle_id"] == 3) & ((df["frame"] < 20) | (df["frame"] > 70)))]
+    ds = build_scenes(_tracks(df), SceneConfig())
+    cfg = ds.config
+    assert (cfg.hist_steps, cfg.fut_steps, cfg.step) == (16, 25, 2)
+    assert set(ds.sc_t0) == {30, 40, 50, 60, 70}  # t0 - 3 s >= 0 and t0 + 5 s <= 12 s, stride 1 s
+    i = int(np.flatnonzero((ds.sc_t0 == 30) & (ds.sc_n == 3))[0])
+    b = ds.gather([i])
+    ids = ds.trk_vid[b["track"][0]]
+    centre = b["centre"][0]
+    assert b["hist_mask"][0, centre].all() and b["fut_mask"][0, centre].all()
+    # the centre's positions are exactly its raw 10 Hz rows at frames 0, 2, ..., 30 and 32, ..., 80
+    raw = df[df["vehicle_id"] == ids[centre]].set_index("frame")["lon"]
+    np.testing.assert_allclose(b["hist"][0, centre, :, 0], raw.loc[list(range(0, 31, 2))].to_numpy())
+    np.testing.assert_allclose(b["fut"][0, centre, :, 0], raw.loc[list(range(32, 81, 2))].to_numpy())
+    # vehicle 3: history present from frame 20 (sample 10 of 16), future until frame 70 (sample 20 of 25)
+    k = int(np.flatnonzero(ids == 3)[0])
+    np.testing.assert_array_equal(b["hist_mask"][0, k], np.arange(16) >= 10)
+    np.testing.assert_array_equal(b["fut_mask"][0, k], np.arange(1, 26) <= 20)
+    assert np.isnan(b["hist"][0, k, :10]).all() and not np.isnan(b["hist"][0, k, 10:]).any()
+
+
+def test_membership_range_lanes_and_canonical_order():
+    df = synthetic_tracks(n_lanes=5, per_lane=6, seconds=9, gap=30.0)
+    ds = build_scenes(_tracks(df), SceneConfig(lon_range=100.0, adjacent_lanes=1))
+    pos_at = df[df["frame"] == 30].set_index("vehicle_id")
+    for i in range(len(ds)):
+        b = ds.gather([i])
+        ids = ds.trk_vid[b["track"][0][b["veh_mask"][0]]]
+        c = ids[b["centre"][0]]
+        lane_c, lon_c = pos_at.loc[c, "lane"], pos_at.loc[c, "lon"]
+        expect = pos_at[(abs(pos_at["lon"] - lon_c) <= 100) & (abs(pos_at["lane"] - lane_c) <= 1)]
+        assert set(ids) == set(expect.index)
+        m = pos_at.loc[ids]
+        # lane-major, front to rear within a lane
+        assert m["lane"].is_monotonic_increasing
+        for _, g in m.groupby("lane"):
+            assert g["lon"].is_monotonic_decreasing
+    ds2 = build_scenes(_tracks(df), SceneConfig(order="longitudinal"))
+    b = ds2.gather([0])
+    ids = ds2.trk_vid[b["track"][0][b["veh_mask"][0]]]
+    assert pos_at.loc[ids, "lon"].is_monotonic_decreasing
+
+
+def test_single_vehicle_and_coincident_vehicles_are_valid_scenes():
+    one = synthetic_tracks(n_lanes=1, per_lane=1, seconds=8)
+    ds = build_scenes(_tracks(one))
+    assert len(ds) == 1 and ds.sc_n[0] == 1
+    two = synthetic_tracks(n_lanes=1, per_lane=1, seconds=8)
+    twin = two.assign(vehicle_id=2)  # same position at every frame
+    ds = build_scenes(_tracks(pd.concat([two, twin])))
+    assert len(ds) == 2 and (ds.sc_n == 2).all()
+    b = ds.gather([0])
+    np.testing.assert_array_equal(b["hist"][0, 0], b["hist"][0, 1])
+
+
+def test_no_vehicle_long_enough_is_a_clear_error():
+    df = synthetic_tracks(n_lanes=1, per_lane=2, seconds=5)
+    with pytest.raises(ValueError, match="no vehicle is observed for a whole window"):
+        build_scenes(_tracks(df))
+
+
+def _span(ds, i):
+    c = ds.config
+    return ds.sc_rec[i], ds.sc_t0[i] - (c.hist_steps - 1) * c.step, ds.sc_t0[i] + c.fut_steps * c.step
+
+
+def test_time_split_has_no_shared_time_between_splits():
+    df = pd.concat([synthetic_tracks(n_lanes=3, per_lane=3, seconds=200, recording=r) for r in ("r1", "r2")])
+    ds = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", block_seconds=20, seed=3))
+    assert set(np.unique(ds.split)) == {-1, 0, 1, 2}
+    c = ds.config
+    for rec in (0, 1):
+        spans = {s: [] for s in (0, 1, 2)}
+        for i in np.flatnonzero((ds.sc_rec == rec) & (ds.split >= 0)):
+            _, a, b = _span(ds, i)
+            spans[int(ds.split[i])].append((a, b))
+        for s in (0, 1, 2):
+            for t in (0, 1, 2):
+                if s < t:
+                    for a, b in spans[s]:
+                        for a2, b2 in spans[t]:
+                            assert b < a2 or b2 < a  # disjoint time spans
+    # seeded: the same seed gives the same split, another seed another one
+    again = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", block_seconds=20, seed=3))
+    np.testing.assert_array_equal(ds.split, again.split)
+    other = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", block_seconds=20, seed=4))
+    assert (ds.split != other.split).any()
+
+
+def test_vehicle_and_random_splits():
+    df = synthetic_tracks(n_lanes=3, per_lane=5, seconds=30)
+    ds = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="vehicle", seed=0))
+    centre = ds.trk_vid[ds.members[ds.sc_off + ds.sc_centre]]
+    groups = [set(centre[ds.split == s]) for s in (0, 1, 2)]
+    assert not (groups[0] & groups[1]) and not (groups[0] & groups[2]) and not (groups[1] & groups[2])
+    ds = assign_splits(ds, SplitConfig(method="random", seed=0))
+    counts = np.bincount(ds.split, minlength=3) / len(ds)
+    np.testing.assert_allclose(counts, [0.7, 0.1, 0.2], atol=0.01)
+
+
+def test_cache_round_trip(tmp_path):
+    df = synthetic_tracks(n_lanes=3, per_lane=3, seconds=15)
+    ds = assign_splits(build_scenes(_tracks(df)))
+    p = ds.save(tmp_path / "d.npz")
+    back = SceneDataset.load(p)
+    a, b = ds.gather(np.arange(len(ds))), back.gather(np.arange(len(back)))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert back.config == ds.config
+    np.testing.assert_array_equal(back.split, ds.split)
+    with pytest.raises(FileNotFoundError, match="gstcn prepare"):
+        SceneDataset.load(tmp_path / "missing.npz")
+
+
+def test_prepare_real_commonroad(commonroad_dir, tmp_path):
+    ds = prepare([commonroad_dir], tmp_path / "cr.npz")
+    s = summarize(ds)
+    assert s["recordings"] == 18
+    assert 550 <= s["scenes"] <= 620  # ~590 windows (shared/data/README.md)
+    assert s["windows_per_split"]["train"] > s["windows_per_split"]["test"] > 0
+    assert 5 < s["speed_mps"]["mean"] < 30 and s["lane_changes"] > 20
+
+
+@pytest.mark.parametrize("layout", ["txt", "csv"])
+def test_prepare_real_ngsim_in_both_layouts(tmp_path, layout, capsys):
+    tr = partial_tracks(60)
+    p = tmp_path / f"us101.{layout}"
+    write_ngsim(tr, p, layout=layout)
+    out = tmp_path / "d.npz"
+    assert main(["prepare", str(p), "--out", str(out), "--split", "vehicle"]) == 0
+    ds = SceneDataset.load(out)
+    assert len(ds) > 100
+    s = summarize(ds)
+    assert s["vehicles"] == tr["vehicle_id"].nunique()
+    assert main(["summary", str(out)]) == 0
+    assert "vehicles per scene" in capsys.readouterr().out
