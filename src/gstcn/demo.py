@@ -1,0 +1,66 @@
+"""`gstcn demo`: the whole pipeline on simulated traffic, no data needed, minutes on a 2-core CPU."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: float = 6.0) -> dict:
+    from rich.console import Console
+
+    from .cli import _progress_bar
+    from .data.prepare import prepare, summarize
+    from .data.scenes import SplitConfig
+    from .data.simulate import SimConfig, simulate
+    from .evaluation.evaluate import evaluate_all, format_table, write_report
+    from .evaluation.figures import plot_scene
+    from .models.cv import ConstantVelocityKF
+    from .models.gstcn import GSTCNConfig
+    from .training.train import TrainConfig, load_model, train
+
+    con = Console()
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    sim = out / f"sumo-{minutes:g}min-seed{seed}.txt"
+    if not sim.exists():
+        con.rule("1/5 simulate freeway traffic (SUMO)")
+        with _progress_bar("simulating") as bar:
+            task = bar.add_task("sim", total=1.0)
+            info = simulate(sim, SimConfig(minutes=minutes, seed=seed),
+                            progress=lambda s, e: bar.update(task, completed=min(s / e, 1.0)))
+        con.print(info)
+    data = out / "scenes.npz"
+    con.rule("2/5 prepare scenes")
+    # time blocks of 30 s: train / val / test never share a moment of the recording
+    ds = prepare([sim], data, split_cfg=SplitConfig(method="time", block_seconds=30.0, seed=seed),
+                 log=con.print)
+    con.print(summarize(ds)["windows_per_split"])
+    con.rule("3/5 train GSTCN")
+    run = out / "run"
+    resume = (run / "checkpoints" / "last.ckpt").exists()
+    budget = int(train_minutes * 60)
+    best = train(data, run, GSTCNConfig(), TrainConfig(epochs=200, patience=12, seed=seed), resume=resume,
+                 max_time=f"00:00:{budget // 60:02d}:{budget % 60:02d}")
+    con.rule("4/5 evaluate against the constant-velocity Kalman filter")
+    model = load_model(best)
+    rep = evaluate_all({"GSTCN": model, "CV (Kalman)": ConstantVelocityKF()}, ds, "test", k=5, seed=seed)
+    rep["data"] = f"SUMO simulation, {minutes:g} min, seed {seed}"
+    write_report(rep, out / "evaluation")
+    con.print(f"RMSE (m) on {rep['scenes']} test scenes; best-of-5 = per vehicle the sampled trajectory "
+              f"with the lowest ADE")
+    con.print(format_table(rep))
+    con.rule("5/5 figure")
+    test = ds.indices("test")
+    scene = int(test[np.argmax(ds.sc_n[test])])  # the busiest test scene
+    fig = plot_scene(model, ds, scene, out / "scene.png")
+    elapsed = time.perf_counter() - t_all
+    summary = {"simulation": str(sim), "data": str(data), "checkpoint": str(best), "figure": str(fig),
+               "evaluation": str(out / "evaluation.json"), "minutes_total": elapsed / 60}
+    (out / "demo.json").write_text(json.dumps(summary, indent=2))
+    con.print(summary)
+    return summary
+
+

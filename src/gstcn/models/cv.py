@@ -1,0 +1,55 @@
+"""Constant-velocity Kalman filter baseline (the paper's CV), same interface as GSTCN.
+
+State (x, y, vx, vy), white-acceleration process noise with spectral density ``accel_noise`` (m^2/s^3),
+position measurements with standard deviation ``meas_std`` (m). The filter runs over each vehicle's
+observed history points (missing points: predict only) and then predicts the future; the predicted
+position covariance gives sigma_x, sigma_y and rho, so the baseline has an NLL too.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ConstantVelocityKF(nn.Module):
+    def __init__(self, fut_steps: int = 25, dt: float = 0.2, accel_noise: float = 0.5, meas_std: float = 0.3):
+        super().__init__()
+        self.fut_steps, self.dt = fut_steps, dt
+        self.q, self.r = accel_noise, meas_std ** 2
+        F = torch.eye(4, dtype=torch.float64)
+        F[0, 2] = F[1, 3] = dt
+        self.register_buffer("F", F)
+        q1 = torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]], dtype=torch.float64) * accel_noise
+        Q = torch.zeros(4, 4, dtype=torch.float64)
+        Q[0::2, 0::2] = q1
+        Q[1::2, 1::2] = q1
+        self.register_buffer("Q", Q)
+
+    def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        B, N, T, _ = hist.shape
+        z = hist.double()
+        m = (hist_mask & veh_mask.unsqueeze(-1)).double()
+        x = torch.zeros(B, N, 4, dtype=torch.float64, device=hist.device)
+        P = torch.diag(torch.tensor([1e4, 1e4, 1e4, 1e4], dtype=torch.float64, device=hist.device)).expand(B, N, 4, 4)
+        P = P.clone()
+        H = torch.zeros(2, 4, dtype=torch.float64, device=hist.device)
+        H[0, 0] = H[1, 1] = 1
+        R = torch.eye(2, dtype=torch.float64, device=hist.device) * self.r
+        for t in range(T):
+            if t > 0:
+                x = x @ self.F.T
+                P = self.F @ P @ self.F.T + self.Q
+            S = H @ P @ H.T + R
+            K = P @ H.T @ torch.linalg.inv(S)
+            innov = z[:, :, t] - x[..., :2]
+            upd = m[:, :, t, None]
+            x = x + upd * (K @ innov.unsqueeze(-1)).squeeze(-1)
+            P = torch.where(upd[..., None] > 0, (torch.eye(4, dtype=torch.float64, device=hist.device) - K @ H) @ P, P)
+        out = []
+        for _ in range(self.fut_steps):
+            x = x @ self.F.T
+            P = self.F @ P @ self.F.T + self.Q
+            c = P[..., :2, :2]
+            sx, sy = c[..., 0, 0].sqrt(), c[..., 1, 1].sqrt()
+            out.append(torch.stack([x[..., 0], x[..., 1], sx, sy, c[..., 0, 1] / (sx * sy)], -1))
+        return torch.stack(out, dim=2).to(hist.dtype)

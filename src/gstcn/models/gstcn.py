@@ -1,0 +1,151 @@
+"""GSTCN (Sheng et al., IEEE T-ITS), section III and IV-C of ../shared/paper/gstcn-paper.tex.
+
+Shapes (B scenes, N vehicles incl. padding, T history points, F future points, C' = 32 channels):
+  inputs V [B, 2, T, N] -> 1x1 conv embedding [B, C', T, N]
+  -> spatial graph convolution with the normalised weighted adjacency, per time step  [B, C', T, N]
+  -> transpose to [B, T, C', N] -> TDE: 3x3 convolutions with T input channels and F output channels,
+     then F -> F with residual connections (5 layers)  [B, F, C', N]
+  -> per vehicle (shared weights) GRU encoder over the F steps and GRU decoder  [B*N, F, H]
+  -> dropout 0.5, linear to (mu_x, mu_y, sigma_x, sigma_y, rho).
+
+Choices where the paper is silent (README, "Model choices"):
+  * inputs are per-step displacements (metres per 0.2 s) by default (``inputs='displacement'``);
+    ``inputs='position'`` feeds positions relative to the scene origin divided by ``pos_scale``;
+  * the adjacency always uses the absolute positions (metres) at each history step;
+  * the decoder GRU is fed the encoder's output sequence and starts from the encoder's final state;
+  * the means are offsets, in units of ``pos_scale`` metres, from a constant-velocity extrapolation of each
+    vehicle's last 0.4 s (``output='cv_residual'``, default) or from its last position (``output='offset'``);
+    sigma = exp(.) in metres (clamped), rho = tanh(.) scaled into (-1, 1).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class GSTCNConfig:
+    hist_steps: int = 16
+    fut_steps: int = 25
+    channels: int = 32
+    gcn_layers: int = 1
+    tde_layers: int = 5
+    hidden: int = 32
+    dropout: float = 0.5
+    adjacency: str = "reciprocal"  # 'reciprocal' (paper), 'distance', 'ones' (ablation)
+    use_gcn: bool = True
+    use_tde: bool = True
+    use_gru: bool = True
+    inputs: str = "displacement"  # or 'position'
+    output: str = "cv_residual"  # means = constant-velocity extrapolation + learned offset; or 'offset'
+    pos_scale: float = 10.0
+    min_distance: float = 1.0  # m: coincident vehicles get weight 1/min_distance, never inf
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def adjacency(pos: torch.Tensor, valid: torch.Tensor, kind: str = "reciprocal",
+              min_distance: float = 1.0) -> torch.Tensor:
+    """Normalised weighted adjacency per time step, vectorised over the batch.
+
+    pos [B, T, N, 2] (metres), valid [B, T, N] (bool: vehicle present at that step).
+    A_t[i, j] = w(d_ij) for i != j with both present, 0 otherwise; A_hat = A + I on present vehicles;
+    returns Lambda^-1/2 A_hat Lambda^-1/2 (rows/columns of absent or padded vehicles are all zero).
+    """
+    v = valid.to(pos.dtype)
+    d = torch.cdist(pos, pos)  # [B, T, N, N]
+    if kind == "reciprocal":
+        w = 1.0 / d.clamp(min=min_distance)
+    elif kind == "distance":
+        w = d
+    elif kind == "ones":
+        w = torch.ones_like(d)
+    else:
+        raise ValueError(f"unknown adjacency {kind!r}; use 'reciprocal', 'distance' or 'ones'")
+    n = pos.shape[-2]
+    eye = torch.eye(n, dtype=pos.dtype, device=pos.device)
+    pair = v.unsqueeze(-1) * v.unsqueeze(-2)
+    a_hat = w * pair * (1 - eye) + eye * v.unsqueeze(-1)
+    deg = a_hat.sum(-1)
+    inv = torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
+    return inv.unsqueeze(-1) * a_hat * inv.unsqueeze(-2)
+
+
+class GSTCN(nn.Module):
+    def __init__(self, cfg: GSTCNConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or GSTCNConfig()
+        c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
+        self.embed = nn.Conv2d(2, c, kernel_size=1)
+        self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(cfg.gcn_layers)])
+        self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.gcn_layers)])
+        if cfg.use_tde:
+            self.tde = nn.ModuleList([nn.Conv2d(T if i == 0 else F, F, 3, padding=1) for i in range(cfg.tde_layers)])
+            self.tde_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.tde_layers)])
+        else:  # without TDE the past steps are mapped to the future steps by one linear layer over time
+            self.time_map = nn.Linear(T, F)
+        h = cfg.hidden
+        if cfg.use_gru:
+            self.encoder = nn.GRU(c, h, batch_first=True)
+            self.decoder = nn.GRU(h, h, batch_first=True)
+            out_in = h
+        else:
+            out_in = c
+        self.drop = nn.Dropout(cfg.dropout)
+        self.head = nn.Linear(out_in, 5)
+
+    def features(self, hist: torch.Tensor) -> torch.Tensor:
+        """hist [B, N, T, 2] relative to the scene origin -> V [B, 2, T, N]."""
+        if self.cfg.inputs == "displacement":
+            x = torch.diff(hist, dim=2, prepend=hist[:, :, :1])
+        elif self.cfg.inputs == "position":
+            x = hist / self.cfg.pos_scale
+        else:
+            raise ValueError(f"unknown inputs {self.cfg.inputs!r}")
+        return x.permute(0, 3, 2, 1)
+
+    def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        """hist [B, N, T, 2] (m, relative to the scene origin), hist_mask [B, N, T], veh_mask [B, N]
+        -> [B, N, F, 5]: mu_x, mu_y (m, same frame as hist), sigma_x, sigma_y (m), rho."""
+        cfg = self.cfg
+        B, N, T, _ = hist.shape
+        valid = hist_mask & veh_mask.unsqueeze(-1)
+        # padded vehicles are kept at exactly zero after every layer, so that for the TDE's 3x3 kernels
+        # (which mix neighbouring vehicle indices) padding looks like the convolution's own zero border:
+        # a scene gives the same outputs whatever else is padded into its batch
+        keep = veh_mask.to(hist.dtype).view(B, 1, 1, N)
+        x = self.embed(self.features(hist)) * keep  # [B, C, T, N]
+        if cfg.use_gcn:
+            a = adjacency(hist.transpose(1, 2), valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
+            for conv, act in zip(self.gcn, self.gcn_act):
+                x = act(conv(torch.einsum("btnm,bctm->bctn", a, x))) * keep
+        x = x.transpose(1, 2)  # [B, T, C, N]
+        if cfg.use_tde:
+            for i, (conv, act) in enumerate(zip(self.tde, self.tde_act)):
+                y = act(conv(x)) * keep
+                x = y if i == 0 else x + y
+        else:
+            x = self.time_map(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
+        seq = x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
+        if cfg.use_gru:
+            enc, h = self.encoder(seq)
+            seq, _ = self.decoder(enc, h)
+        out = self.head(self.drop(seq)).reshape(B, N, cfg.fut_steps, 5)
+        last = hist[:, :, -1:, :]  # each vehicle's position at t0
+        mu = last + out[..., :2] * cfg.pos_scale
+        if cfg.output == "cv_residual":
+            # velocity from the last 0.4 s (0 for a vehicle seen only at t0: its history is back-filled)
+            v = (hist[:, :, -1:, :] - hist[:, :, -3:-2, :]) / 2.0
+            steps = torch.arange(1, cfg.fut_steps + 1, dtype=hist.dtype, device=hist.device).view(1, 1, -1, 1)
+            mu = mu + v * steps
+        sigma = torch.exp(out[..., 2:4].clamp(-6.0, 6.0))
+        rho = torch.tanh(out[..., 4:5]) * 0.999
+        return torch.cat([mu, sigma, rho], dim=-1)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,184 @@
+"""Training with PyTorch Lightning: presets, atomic checkpoints, resume, run folders, DDP.
+
+A run folder holds everything needed to trace and re-run a result:
+  config.json   model + training config, data path, data summary, package version
+  checkpoints/  last.ckpt (every epoch) and best.ckpt (lowest validation NLL), written atomically
+  metrics.csv   per-epoch train/val loss (Lightning CSVLogger, under logs/)
+Resuming (``resume=True``) continues from checkpoints/last.ckpt with optimizer, scheduler, epoch and
+early-stopping state, so an interrupted run loses at most the epoch in progress.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import lightning as L
+import torch
+from lightning.fabric.plugins import TorchCheckpointIO
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+
+from .. import __version__
+from ..data.batching import scene_loader
+from ..data.scenes import SceneDataset
+from ..models.gstcn import GSTCN, GSTCNConfig, count_parameters
+from .loss import masked_nll
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 60
+    batch_size: int = 32
+    optimizer: str = "adam"  # 'adam' or 'sgd'
+    lr: float = 2e-3
+    lr_step: int = 0  # epochs between lr decays (0: cosine-free constant lr with plateau halving)
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    patience: int = 15  # early stopping on validation NLL (0: off)
+    seed: int = 0
+    num_workers: int = 0
+
+
+PRESETS = {
+    # the paper's recipe (section IV-C): SGD, lr 0.1, x0.1 every 80 epochs, 250 epochs, batch 128
+    "paper": TrainConfig(epochs=250, batch_size=128, optimizer="sgd", lr=0.1, lr_step=80, lr_gamma=0.1,
+                         patience=0),
+    # practical default that converges in minutes on a CPU
+    "default": TrainConfig(),
+    "quick": TrainConfig(epochs=15, batch_size=32, patience=0),
+}
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Write each checkpoint to a temporary file in the same folder, then rename it into place, so a
+    crash mid-write never leaves a truncated checkpoint behind."""
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        torch.save(checkpoint, tmp)
+        os.replace(tmp, path)
+
+
+class GSTCNModule(L.LightningModule):
+    def __init__(self, model_cfg: dict, train_cfg: dict):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = GSTCN(GSTCNConfig(**model_cfg))
+        self.tcfg = TrainConfig(**train_cfg)
+
+    def forward(self, hist, hist_mask, veh_mask):
+        return self.model(hist, hist_mask, veh_mask)
+
+    def _loss(self, batch):
+        params = self.model(batch["hist"], batch["hist_mask"], batch["veh_mask"])
+        return masked_nll(params, batch["fut"], batch["fut_mask"])
+
+    def training_step(self, batch, _):
+        loss = self._loss(batch)
+        self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch["centre"]),
+                 sync_dist=True)
+        return loss
+
+    def validation_step(self, batch, _):
+        loss = self._loss(batch)
+        self.log("val_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch["centre"]),
+                 sync_dist=True)
+
+    def configure_optimizers(self):
+        c = self.tcfg
+        if c.optimizer == "sgd":
+            opt = torch.optim.SGD(self.parameters(), lr=c.lr, momentum=0.9, weight_decay=c.weight_decay)
+        elif c.optimizer == "adam":
+            opt = torch.optim.Adam(self.parameters(), lr=c.lr, weight_decay=c.weight_decay)
+        else:
+            raise ValueError(f"unknown optimizer {c.optimizer!r}")
+        if c.lr_step > 0:
+            sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.lr_step, gamma=c.lr_gamma)
+            return {"optimizer": opt, "lr_scheduler": sched}
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=c.lr_gamma, patience=5)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None = None,
+          train_cfg: TrainConfig | None = None, resume: bool = False, devices="auto", accelerator: str = "auto",
+          strategy: str = "auto", num_nodes: int = 1, progress: bool = True, max_time: str | None = None,
+          train_indices=None, val_indices=None, extra_config: dict | None = None,
+          extra_callbacks: list | None = None) -> Path:
+    """Train GSTCN on a prepared dataset; returns the path of the best checkpoint."""
+    from ..data.prepare import summarize
+
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "checkpoints"
+    last = ckpt_dir / "last.ckpt"
+    cfg_path = run_dir / "config.json"
+    if resume and cfg_path.exists():
+        saved = json.loads(cfg_path.read_text())
+        model_cfg = GSTCNConfig(**saved["model"])
+        train_cfg = TrainConfig(**saved["train"])
+    elif not resume and last.exists():
+        raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
+    ds = SceneDataset.load(data)
+    c = ds.config
+    model_cfg = model_cfg or GSTCNConfig()
+    model_cfg.hist_steps, model_cfg.fut_steps = c.hist_steps, c.fut_steps
+    train_cfg = train_cfg or TrainConfig()
+    tr = ds.indices("train") if train_indices is None else train_indices
+    va = ds.indices("val") if val_indices is None else val_indices
+    if len(tr) == 0:
+        raise ValueError(f"{data}: the train split is empty")
+    if len(va) == 0:
+        raise ValueError(f"{data}: the validation split is empty; prepare with other --fractions or --split")
+    L.seed_everything(train_cfg.seed, workers=True, verbose=False)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    module = GSTCNModule(asdict(model_cfg), asdict(train_cfg))
+    if not (resume and cfg_path.exists()):
+        _write_json_atomic(cfg_path, {
+            "gstcn_version": __version__, "data": str(Path(data).resolve()), "model": asdict(model_cfg),
+            "train": asdict(train_cfg), "parameters": count_parameters(module.model),
+            "data_summary": summarize(ds), **(extra_config or {})})
+    callbacks = [
+        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_nll", mode="min", save_last=True,
+                        save_top_k=1, enable_version_counter=False),
+    ]
+    callbacks += list(extra_callbacks or [])
+    if train_cfg.patience > 0:
+        callbacks.append(EarlyStopping(monitor="val_nll", mode="min", patience=train_cfg.patience))
+    trainer = L.Trainer(
+        default_root_dir=run_dir, max_epochs=train_cfg.epochs, accelerator=accelerator, devices=devices,
+        strategy=strategy, num_nodes=num_nodes, gradient_clip_val=train_cfg.grad_clip or None,
+        callbacks=callbacks, plugins=[AtomicCheckpointIO()], enable_progress_bar=progress,
+        logger=L.pytorch.loggers.CSVLogger(run_dir, name="logs", version=0), log_every_n_steps=1,
+        enable_model_summary=False, deterministic=False, max_time=max_time)
+    train_loader = scene_loader(ds, tr, train_cfg.batch_size, shuffle=True, seed=train_cfg.seed,
+                                num_workers=train_cfg.num_workers)
+    val_loader = scene_loader(ds, va, 256)
+    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.exists() else None)
+    best = ckpt_dir / "best.ckpt"
+    return best if best.exists() else last
+
+
+def load_model(checkpoint: str | Path, map_location="cpu") -> GSTCN:
+    """GSTCN in eval mode from a Lightning checkpoint (or a plain state dict saved by `gstcn export`)."""
+    checkpoint = Path(checkpoint)
+    if not checkpoint.exists():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
+    try:
+        ck = torch.load(checkpoint, map_location=map_location, weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{checkpoint}: not a readable checkpoint: {exc}") from exc
+    if "hyper_parameters" not in ck:
+        raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters)")
+    model = GSTCN(GSTCNConfig(**ck["hyper_parameters"]["model_cfg"]))
+    state = {k[len("model."):]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
+    model.load_state_dict(state)
+    return model.eval()

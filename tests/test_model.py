@@ -1,0 +1,168 @@
+"""GSTCN model, loss, metrics and CV baseline."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import multivariate_normal
+
+from gstcn.evaluation.metrics import MetricAccumulator, best_of_k
+from gstcn.models.cv import ConstantVelocityKF
+from gstcn.models.gstcn import GSTCN, GSTCNConfig, adjacency, count_parameters
+from gstcn.training.loss import bivariate_nll, masked_nll
+
+
+def _pos(B=2, T=4, N=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(B, T, N, 2, generator=g, dtype=torch.float64) * 20
+
+
+@pytest.mark.parametrize("kind", ["reciprocal", "distance", "ones"])
+def test_adjacency_symmetric_normalised_masked(kind):
+    pos = _pos()
+    valid = torch.ones(2, 4, 5, dtype=torch.bool)
+    valid[0, :, 4] = False  # padded vehicle
+    valid[1, 2, 1] = False  # missing at one step
+    a = adjacency(pos, valid, kind)
+    assert torch.isfinite(a).all()
+    assert torch.allclose(a, a.transpose(-1, -2))
+    assert (a[0, :, 4, :] == 0).all() and (a[0, :, :, 4] == 0).all()
+    assert (a[1, 2, 1, :] == 0).all()
+    # symmetric normalisation: largest eigenvalue of D^-1/2 (A + I) D^-1/2 is 1 for non-negative weights
+    ev = torch.linalg.eigvalsh(a[1, 0])
+    assert ev.max() == pytest.approx(1.0, abs=1e-9)
+    if kind == "reciprocal":  # hand check of one entry
+        p = pos[1, 0]
+        w = 1 / torch.cdist(p, p).clamp(min=1.0)
+        w.fill_diagonal_(1.0)
+        d = w.sum(1)
+        assert a[1, 0, 0, 1] == pytest.approx(float(w[0, 1] / torch.sqrt(d[0] * d[1])))
+
+
+def test_coincident_vehicles_give_no_inf_or_nan():
+    pos = torch.zeros(1, 3, 2, 2, dtype=torch.float64)  # two vehicles at the same point
+    a = adjacency(pos, torch.ones(1, 3, 2, dtype=torch.bool))
+    assert torch.isfinite(a).all()
+    assert a[0, 0, 0, 1] == pytest.approx(0.5)  # weight 1/min_distance = 1, degree 2
+    m = GSTCN()
+    out = m(torch.zeros(1, 2, 16, 2), torch.ones(1, 2, 16, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool))
+    assert torch.isfinite(out).all()
+
+
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(use_gcn=False), GSTCNConfig(use_tde=False),
+                                 GSTCNConfig(use_gru=False), GSTCNConfig(inputs="position", output="offset"),
+                                 GSTCNConfig(hidden=64, adjacency="ones")])
+def test_output_shapes_and_valid_covariances(cfg):
+    m = GSTCN(cfg).eval()
+    hist = torch.randn(3, 7, 16, 2) * 10
+    hm = torch.rand(3, 7, 16) > 0.2
+    hm[..., -1] = True
+    vm = torch.ones(3, 7, dtype=torch.bool)
+    vm[0, 5:] = False
+    out = m(hist, hm, vm)
+    assert out.shape == (3, 7, 25, 5)
+    assert (out[..., 2:4] > 0).all() and (out[..., 4].abs() < 1).all()
+    cov_det = out[..., 2] ** 2 * out[..., 3] ** 2 * (1 - out[..., 4] ** 2)
+    assert (cov_det > 0).all()
+
+
+def test_parameter_count_is_reported():
+    assert count_parameters(GSTCN()) == 40220  # the paper reports 48.9K: README, "Model choices"
+
+
+def test_padding_does_not_change_real_vehicles():
+    m = GSTCN().eval()
+    hist = torch.randn(1, 4, 16, 2) * 10
+    hm = torch.ones(1, 4, 16, dtype=torch.bool)
+    a = m(hist, hm, torch.ones(1, 4, dtype=torch.bool))
+    padded = torch.cat([hist, torch.zeros(1, 3, 16, 2)], 1)
+    hm2 = torch.cat([hm, torch.zeros(1, 3, 16, dtype=torch.bool)], 1)
+    vm2 = torch.tensor([[True] * 4 + [False] * 3])
+    b = m(padded, hm2, vm2)
+    assert torch.allclose(a[0], b[0, :4], atol=1e-5)
+
+
+def test_nll_matches_scipy():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        mu = rng.normal(size=2) * 3
+        sx, sy = rng.uniform(0.2, 3, size=2)
+        rho = rng.uniform(-0.95, 0.95)
+        y = rng.normal(size=2) * 3
+        cov = [[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]]
+        ref = -multivariate_normal(mu, cov).logpdf(y)
+        got = bivariate_nll(torch.tensor([*mu, sx, sy, rho], dtype=torch.float64), torch.tensor(y))
+        assert float(got) == pytest.approx(ref, rel=1e-9)
+    # extreme outputs stay finite
+    bad = torch.tensor([0.0, 0.0, 1e-9, 1e-9, 1.0])
+    assert torch.isfinite(bivariate_nll(bad, torch.tensor([1.0, 1.0])))
+
+
+def test_masked_nll_ignores_masked_points():
+    p = torch.tensor([[[0.0, 0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0, 0.0]]])
+    y = torch.tensor([[[0.0, 0.0], [1e6, 1e6]]])
+    m = torch.tensor([[True, False]])
+    assert float(masked_nll(p, y, m)) == pytest.approx(np.log(2 * np.pi))
+
+
+def test_rmse_hand_computed():
+    acc = MetricAccumulator(fut_steps=10, hz=5)  # horizons at steps 5 and 10 (1 s, 2 s)
+    mu = torch.zeros(1, 3, 10, 2)
+    fut = torch.zeros(1, 3, 10, 2)
+    fut[0, 0, :, 0] = 3.0  # vehicle 0 off by 3 m
+    fut[0, 1, :, 1] = 4.0  # vehicle 1 off by 4 m
+    mask = torch.ones(1, 3, 10, dtype=torch.bool)
+    mask[0, 2, 9] = False  # vehicle 2 (error 0) missing at 2 s
+    acc.update(mu, fut, mask, centre=torch.tensor([1]))
+    r = acc.result()
+    assert r["rmse"][0] == pytest.approx(np.sqrt((9 + 16 + 0) / 3))
+    assert r["rmse"][1] == pytest.approx(np.sqrt((9 + 16) / 2))
+    assert r["rmse_centre"] == pytest.approx([4.0, 4.0])
+    assert r["ade"] == pytest.approx((3 * 10 + 4 * 10) / 29)
+    assert r["fde"] == pytest.approx(3.5)
+
+
+def test_best_of_k_picks_the_closest_sample():
+    p = torch.zeros(1, 1, 4, 5, dtype=torch.float64)
+    p[..., 2:4] = 1.0
+    fut = torch.zeros(1, 1, 4, 2, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    best = best_of_k(p, fut, torch.ones(1, 1, 4, dtype=torch.bool), k=50, generator=g)
+    g = torch.Generator().manual_seed(0)
+    from gstcn.evaluation.metrics import sample_trajectories
+    s = sample_trajectories(p, 50, g)
+    ade = ((s - fut) ** 2).sum(-1).sqrt().mean(-1)[:, 0, 0]
+    assert torch.allclose(best[0, 0], s[ade.argmin(), 0, 0])
+
+
+def test_constant_velocity_kf_on_a_straight_line():
+    t = torch.arange(16, dtype=torch.float64) * 0.2
+    hist = torch.stack([10 + 20 * t, 3 - 0.5 * t], -1)[None, None]  # 20 m/s, -0.5 m/s lateral
+    kf = ConstantVelocityKF(fut_steps=25, meas_std=0.01)
+    out = kf(hist, torch.ones(1, 1, 16, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
+    tf = 3.0 + torch.arange(1, 26, dtype=torch.float64) * 0.2
+    np.testing.assert_allclose(out[0, 0, :, 0], 10 + 20 * tf, atol=1e-2)
+    np.testing.assert_allclose(out[0, 0, :, 1], 3 - 0.5 * tf, atol=1e-2)
+    assert (torch.diff(out[0, 0, :, 2]) > 0).all()  # uncertainty grows with the horizon
+
+
+def test_training_steps_reduce_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    m = GSTCN(GSTCNConfig(dropout=0.0))
+    t = torch.arange(41, dtype=torch.float32) * 0.2
+    speed = torch.rand(4, 6, 1) * 20 + 5
+    x = speed * t
+    y = torch.sin(t / 2)[None, None].expand(4, 6, -1) * 0.5 + torch.arange(6)[None, :, None] * 3.66
+    traj = torch.stack([x, y], -1)
+    hist, fut = traj[:, :, :16], traj[:, :, 16:]
+    hm = torch.ones(4, 6, 16, dtype=torch.bool)
+    vm = torch.ones(4, 6, dtype=torch.bool)
+    fm = torch.ones(4, 6, 25, dtype=torch.bool)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    first = float(masked_nll(m(hist, hm, vm), fut, fm))
+    for _ in range(30):
+        loss = masked_nll(m(hist, hm, vm), fut, fm)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < first - 0.5

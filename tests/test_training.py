@@ -1,0 +1,164 @@
+"""Training (Lightning), checkpoints, resume, DDP, evaluation, predictions in source coordinates."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import lightning as L
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from gstcn.cli import main
+from gstcn.data.ngsim import read_ngsim, write_ngsim
+from gstcn.data.prepare import prepare
+from gstcn.data.scenes import SceneDataset, SplitConfig
+from gstcn.evaluation.evaluate import evaluate_all
+from gstcn.models.cv import ConstantVelocityKF
+from gstcn.models.gstcn import GSTCNConfig
+from gstcn.predict import predict_arrays, predict_dataset
+from gstcn.training.train import TrainConfig, load_model, train
+
+from conftest import partial_tracks
+
+
+@pytest.fixture(scope="module")
+def ngsim_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ngsim")
+    raw = d / "us101.txt"
+    write_ngsim(partial_tracks(40), raw, layout="txt")
+    ds = prepare([raw], d / "scenes.npz", split_cfg=SplitConfig(method="vehicle", seed=0))
+    return raw, d / "scenes.npz", ds
+
+
+TINY = TrainConfig(epochs=2, batch_size=16, patience=0)
+
+
+class _Interrupt(L.Callback):
+    def __init__(self, after_epoch):
+        self.after_epoch = after_epoch
+
+    def on_train_epoch_end(self, trainer, module):
+        if trainer.current_epoch == self.after_epoch:
+            raise RuntimeError("simulated crash")
+
+
+def _small_indices(ds, n=40):
+    return ds.indices("train")[:n], ds.indices("val")[:20]
+
+
+def test_save_load_round_trip(ngsim_data, tmp_path):
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    best = train(data, tmp_path / "run", GSTCNConfig(), TINY, progress=False, train_indices=tr, val_indices=va)
+    m = load_model(best)
+    ck = torch.load(best, weights_only=False)
+    from gstcn.training.train import GSTCNModule
+    mod = GSTCNModule(**ck["hyper_parameters"])
+    mod.load_state_dict(ck["state_dict"])
+    mod.eval()
+    x = torch.randn(2, 5, 16, 2) * 10
+    hm, vm = torch.ones(2, 5, 16, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool)
+    assert torch.equal(m(x, hm, vm), mod(x, hm, vm))
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["model"]["adjacency"] == "reciprocal" and cfg["parameters"] == 40220
+    assert cfg["data_summary"]["scenes"] == len(ds)
+    assert (tmp_path / "run" / "logs" / "version_0" / "metrics.csv").exists()
+    assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp*"))  # atomic writes leave no temp files
+
+
+def test_resume_after_an_interrupted_run(ngsim_data, tmp_path):
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    cfg = TrainConfig(epochs=4, batch_size=16, patience=0)
+    run = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
+              extra_callbacks=[_Interrupt(after_epoch=1)])
+    last = run / "checkpoints" / "last.ckpt"
+    ck = torch.load(last, weights_only=False)
+    steps_per_epoch = int(np.ceil(len(tr) / 16))
+    assert ck["epoch"] == 0 and ck["global_step"] == steps_per_epoch  # epoch 0 saved, epoch 1 lost in the crash
+    with pytest.raises(ValueError, match="--resume"):
+        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    ck = torch.load(last, weights_only=False)
+    assert ck["epoch"] == 3 and ck["global_step"] == 4 * steps_per_epoch  # continued, nothing repeated
+
+
+def test_predictions_map_back_to_the_raw_ngsim_file(ngsim_data, tmp_path):
+    raw, data, ds = ngsim_data
+
+    class StandStill(torch.nn.Module):  # mean = position at t0: must reproduce the raw file's numbers
+        def forward(self, hist, hist_mask, veh_mask):
+            mu = hist[:, :, -1:, :].expand(-1, -1, 25, -1)
+            sig = torch.ones_like(mu)
+            return torch.cat([mu, sig, torch.zeros_like(mu[..., :1])], -1)
+
+    pred = predict_dataset(StandStill(), ds, "test")
+    src = pd.read_csv(raw, sep=r"\s+", header=None, usecols=[0, 1, 4, 5], names=["vid", "frame", "x", "y"])
+    first = pred[pred["step"] == 1].merge(src, left_on=["vehicle_id", "t0_frame"], right_on=["vid", "frame"])
+    assert len(first) == (pred["step"] == 1).sum()
+    np.testing.assert_allclose(first["mu_Local_X"], first["x"], atol=2e-3)  # feet, as in the file
+    np.testing.assert_allclose(first["mu_Local_Y"], first["y"], atol=2e-3)  # front bumper, as in the file
+    np.testing.assert_allclose(pred["cov_Local_XLocal_X"], 1 / 0.3048 ** 2)  # 1 m^2 -> ft^2
+    assert set(pred.columns) >= {"scene", "vehicle_id", "frame", "is_centre"}
+    assert (pred.groupby("scene")["is_centre"].sum() == 25).all()
+
+
+def test_in_memory_api_matches_the_dataset_path(ngsim_data):
+    raw, _, ds = ngsim_data
+    model = GSTCNConfig and ConstantVelocityKF()
+    i = int(ds.indices("test")[0])
+    g = ds.gather([i])
+    n = int(g["veh_mask"][0].sum())
+    tf = ds.transforms[ds.recordings[0]]
+    lengths = ds.trk_length[g["track"][0, :n]].astype(float)
+    hist_src = tf.road_to_source(g["hist"][0, :n], lengths[:, None])
+    mu, cov = predict_arrays(model, hist_src, transform=tf, lengths=lengths, centre=int(g["centre"][0]))
+    df = predict_dataset(model, ds.subset([i]), None)
+    ref = df.sort_values(["vehicle_id", "step"])
+    order = np.argsort(ds.trk_vid[g["track"][0, :n]], kind="stable")
+    np.testing.assert_allclose(mu[order].reshape(-1, 2), ref[["mu_Local_X", "mu_Local_Y"]].to_numpy(), atol=1e-6)
+    assert cov.shape == (n, 25, 2, 2)
+
+
+def test_ddp_on_cpu_with_two_processes(ngsim_data, tmp_path):
+    _, data, _ = ngsim_data
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    r = subprocess.run([sys.executable, "-m", "gstcn.cli", "train", "--data", str(data), "--run", str(tmp_path / "ddp"),
+                        "--epochs", "1", "--accelerator", "cpu", "--devices", "2", "--strategy", "ddp"],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "ddp" / "checkpoints" / "last.ckpt").exists()
+    ck = torch.load(tmp_path / "ddp" / "checkpoints" / "last.ckpt", weights_only=False)
+    n_train = int((SceneDataset.load(data).split == 0).sum())
+    assert ck["global_step"] == int(np.ceil(np.ceil(n_train / 2) / 32))  # each process saw half the data
+
+
+def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    best = train(data, tmp_path / "run", GSTCNConfig(), TINY, progress=False, train_indices=tr, val_indices=va)
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "ev")]) == 0
+    out = capsys.readouterr().out
+    assert "CV (Kalman)" in out and "best_of_5" in out
+    rep = json.loads((tmp_path / "ev.json").read_text())
+    assert rep["results"]["GSTCN"]["mean"]["scenes"] == len(ds.indices("test"))
+    assert len(pd.read_csv(tmp_path / "ev.csv")) == 6  # 2 models x (mean, best-of-5 / means only) x (all, centre)
+    assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0
+    p = pd.read_parquet(tmp_path / "p.parquet")
+    assert p["scene"].nunique() == len(ds.indices("test")) and np.isfinite(p["mu_Local_Y"]).all()
+
+
+def test_gstcn_beats_cv_on_real_us101_commonroad(commonroad_dir, tmp_path):
+    """The README's claim: trained on the CommonRoad US-101 train split, better than CV from 2 s on."""
+    data = tmp_path / "cr.npz"
+    ds = prepare([commonroad_dir], data)
+    best = train(data, tmp_path / "run", GSTCNConfig(), TrainConfig(epochs=25, patience=0, seed=0), progress=False)
+    rep = evaluate_all({"gstcn": load_model(best), "cv": ConstantVelocityKF()}, ds, "test", k=0)
+    g, c = rep["results"]["gstcn"]["mean"]["rmse"], rep["results"]["cv"]["mean"]["rmse"]
+    assert all(gi < ci for gi, ci in zip(g[1:], c[1:])), (g, c)
