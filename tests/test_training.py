@@ -87,6 +87,8 @@ def test_resume_after_an_interrupted_run(ngsim_data, tmp_path):
     train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
     ck = torch.load(last, weights_only=False)
     assert ck["epoch"] == 3 and ck["global_step"] == 4 * steps_per_epoch  # continued, nothing repeated
+    assert (run / "logs" / "version_0" / "metrics.csv").exists()  # metrics from before the crash are kept
+    assert (run / "logs" / "version_1" / "metrics.csv").exists()
 
 
 def test_predictions_map_back_to_the_raw_ngsim_file(ngsim_data, tmp_path):
@@ -148,7 +150,7 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
     assert "CV (Kalman)" in out and "best_of_5" in out
     rep = json.loads((tmp_path / "ev.json").read_text())
     assert rep["results"]["GSTCN"]["mean"]["scenes"] == len(ds.indices("test"))
-    assert len(pd.read_csv(tmp_path / "ev.csv")) == 6  # 2 models x (mean, best-of-5 / means only) x (all, centre)
+    assert len(pd.read_csv(tmp_path / "ev.csv")) == 8  # 2 models x (mean, best-of-5) x (all, centre vehicle)
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0
     p = pd.read_parquet(tmp_path / "p.parquet")
     assert p["scene"].nunique() == len(ds.indices("test")) and np.isfinite(p["mu_Local_Y"]).all()

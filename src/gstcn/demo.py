@@ -51,7 +51,7 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     write_report(rep, out / "evaluation")
     con.print(f"RMSE (m) on {rep['scenes']} test scenes; best-of-5 = per vehicle the sampled trajectory "
               f"with the lowest ADE")
-    con.print(format_table(rep))
+    print(format_table(rep), flush=True)
     con.rule("5/5 figure")
     test = ds.indices("test")
     scene = int(test[np.argmax(ds.sc_n[test])])  # the busiest test scene

@@ -157,7 +157,9 @@ def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None =
         default_root_dir=run_dir, max_epochs=train_cfg.epochs, accelerator=accelerator, devices=devices,
         strategy=strategy, num_nodes=num_nodes, gradient_clip_val=train_cfg.grad_clip or None,
         callbacks=callbacks, plugins=[AtomicCheckpointIO()], enable_progress_bar=progress,
-        logger=L.pytorch.loggers.CSVLogger(run_dir, name="logs", version=0), log_every_n_steps=1,
+        # a resumed run logs into the next version folder: the metrics written before the interruption stay
+        logger=L.pytorch.loggers.CSVLogger(run_dir, name="logs", version=len(list((run_dir / "logs").glob("version_*")))
+                                           if (run_dir / "logs").exists() else 0), log_every_n_steps=1,
         enable_model_summary=False, deterministic=False, max_time=max_time)
     train_loader = scene_loader(ds, tr, train_cfg.batch_size, shuffle=True, seed=train_cfg.seed,
                                 num_workers=train_cfg.num_workers)
