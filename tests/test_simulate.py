@@ -48,3 +48,11 @@ def test_prepare_simulated_file(sim_file, tmp_path):
     s = summarize(ds)
     assert s["scenes"] > 200 and s["vehicles_per_scene"]["mean"] > 5
     assert s["preprocessing"]["points_removed_implausible"] == 0  # simulated data has no jumps
+
+
+def test_bench_data_command_runs(sim_file, capsys):
+    import json as _json
+
+    assert main(["bench", "data", str(sim_file), "--copies", "2"]) == 0
+    r = _json.loads(capsys.readouterr().out)
+    assert r["recordings"] == 2 and r["rows"] == 2 * len(read_ngsim(sim_file).df) and r["prepare_rows_per_s"] > 0

@@ -99,6 +99,9 @@ def add_model_args(s) -> None:
 
 
 def register(sub) -> None:
+    from .bench_data import register as register_bench
+
+    register_bench(sub)
     s = sub.add_parser("train", help="train GSTCN on a prepared dataset (Lightning; resumable)")
     s.add_argument("--data", required=True, help="prepared .npz from `gstcn prepare`")
     s.add_argument("--run", required=True, help="run folder (config, checkpoints, metrics)")
