@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from gstcn.cli import main
-from gstcn.data.ngsim import read_ngsim, write_ngsim
+from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare
 from gstcn.data.scenes import SceneDataset, SplitConfig
 from gstcn.evaluation.evaluate import evaluate_all
@@ -113,7 +113,7 @@ def test_predictions_map_back_to_the_raw_ngsim_file(ngsim_data, tmp_path):
 
 def test_in_memory_api_matches_the_dataset_path(ngsim_data):
     raw, _, ds = ngsim_data
-    model = GSTCNConfig and ConstantVelocityKF()
+    model = ConstantVelocityKF()
     i = int(ds.indices("test")[0])
     g = ds.gather([i])
     n = int(g["veh_mask"][0].sum())
