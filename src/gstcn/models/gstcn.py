@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from .common import displacements, to_params
+
 
 @dataclass
 class GSTCNConfig:
@@ -55,23 +57,38 @@ def adjacency(pos: torch.Tensor, valid: torch.Tensor, kind: str = "reciprocal",
     A_t[i, j] = w(d_ij) for i != j with both present, 0 otherwise; A_hat = A + I on present vehicles;
     returns Lambda^-1/2 A_hat Lambda^-1/2 (rows/columns of absent or padded vehicles are all zero).
     """
-    v = valid.to(pos.dtype)
-    d = torch.cdist(pos, pos)  # [B, T, N, N]
+    a_hat = _weights(pos, valid, kind, min_distance)
+    inv = _inv_sqrt_degree(a_hat)
+    return inv.unsqueeze(-1) * a_hat * inv.unsqueeze(-2)
+
+
+def _weights(pos, valid, kind, min_distance):
+    """A_hat = A + I (unnormalised) [B, T, N, N]."""
+    # explicit per-coordinate differences rather than torch.cdist: exact for large N (cdist switches to a
+    # matrix-product form that loses precision), fast, and exportable to ONNX
+    x, y = pos[..., 0], pos[..., 1]
+    dx = x.unsqueeze(-1) - x.unsqueeze(-2)
+    dy = y.unsqueeze(-1) - y.unsqueeze(-2)
+    d2 = dx * dx + dy * dy
     if kind == "reciprocal":
-        w = 1.0 / d.clamp(min=min_distance)
+        w = torch.rsqrt(d2.clamp(min=min_distance * min_distance))  # 1 / max(d, min_distance)
     elif kind == "distance":
-        w = d
+        w = d2.sqrt()
     elif kind == "ones":
-        w = torch.ones_like(d)
+        w = torch.ones_like(d2)
     else:
         raise ValueError(f"unknown adjacency {kind!r}; use 'reciprocal', 'distance' or 'ones'")
+    v = valid.to(pos.dtype)
     n = pos.shape[-2]
-    eye = torch.eye(n, dtype=pos.dtype, device=pos.device)
-    pair = v.unsqueeze(-1) * v.unsqueeze(-2)
-    a_hat = w * pair * (1 - eye) + eye * v.unsqueeze(-1)
+    ar = torch.arange(n, device=pos.device)
+    eye = ar.unsqueeze(-1) == ar.unsqueeze(0)  # (not torch.eye: onnxruntime has no boolean EyeLike)
+    # off-diagonal weights between present vehicles, 1 on the diagonal of present vehicles
+    return w.masked_fill(eye, 1.0) * (v.unsqueeze(-1) * v.unsqueeze(-2))
+
+
+def _inv_sqrt_degree(a_hat):
     deg = a_hat.sum(-1)
-    inv = torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
-    return inv.unsqueeze(-1) * a_hat * inv.unsqueeze(-2)
+    return torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
 
 
 class GSTCN(nn.Module):
@@ -96,11 +113,14 @@ class GSTCN(nn.Module):
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
+        # the GRUs as explicit per-step cells (same weights and results): slower in eager mode, but lets
+        # torch.compile fuse each step's gates into one kernel (see gstcn.deploy.optimize)
+        self.unrolled_gru = False
 
     def features(self, hist: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin -> V [B, 2, T, N]."""
         if self.cfg.inputs == "displacement":
-            x = torch.diff(hist, dim=2, prepend=hist[:, :, :1])
+            x = displacements(hist)
         elif self.cfg.inputs == "position":
             x = hist / self.cfg.pos_scale
         else:
@@ -119,9 +139,13 @@ class GSTCN(nn.Module):
         keep = veh_mask.to(hist.dtype).view(B, 1, 1, N)
         x = self.embed(self.features(hist)) * keep  # [B, C, T, N]
         if cfg.use_gcn:
-            a = adjacency(hist.transpose(1, 2), valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
+            # Lambda^-1/2 A_hat Lambda^-1/2 X computed as inv * (A_hat @ (inv * X)): the normalised
+            # matrix is never materialised
+            a_hat = _weights(hist.transpose(1, 2), valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
+            inv = _inv_sqrt_degree(a_hat).unsqueeze(1)  # [B, 1, T, N]
             for conv, act in zip(self.gcn, self.gcn_act):
-                x = act(conv(torch.einsum("btnm,bctm->bctn", a, x))) * keep
+                ax = torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv
+                x = act(conv(ax)) * keep
         x = x.transpose(1, 2)  # [B, T, C, N]
         if cfg.use_tde:
             for i, (conv, act) in enumerate(zip(self.tde, self.tde_act)):
@@ -132,19 +156,35 @@ class GSTCN(nn.Module):
         # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
         seq = x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
         if cfg.use_gru:
-            enc, h = self.encoder(seq)
-            seq, _ = self.decoder(enc, h)
+            if self.unrolled_gru:
+                enc, h = gru_unrolled(self.encoder, seq)
+                seq, _ = gru_unrolled(self.decoder, enc, h)
+            else:
+                enc, h = self.encoder(seq)
+                seq, _ = self.decoder(enc, h)
         out = self.head(self.drop(seq)).reshape(B, N, cfg.fut_steps, 5)
-        last = hist[:, :, -1:, :]  # each vehicle's position at t0
-        mu = last + out[..., :2] * cfg.pos_scale
-        if cfg.output == "cv_residual":
-            # velocity from the last 0.4 s (0 for a vehicle seen only at t0: its history is back-filled)
-            v = (hist[:, :, -1:, :] - hist[:, :, -3:-2, :]) / 2.0
-            steps = torch.arange(1, cfg.fut_steps + 1, dtype=hist.dtype, device=hist.device).view(1, 1, -1, 1)
-            mu = mu + v * steps
-        sigma = torch.exp(out[..., 2:4].clamp(-6.0, 6.0))
-        rho = torch.tanh(out[..., 4:5]) * 0.999
-        return torch.cat([mu, sigma, rho], dim=-1)
+        return to_params(out, hist, cfg.output, cfg.pos_scale)
+
+
+def gru_unrolled(gru: nn.GRU, x: torch.Tensor, h: torch.Tensor | None = None):
+    """Same as a one-layer batch-first ``nn.GRU`` (PyTorch's gate equations), as explicit steps with the
+    input projections of all steps computed in one matrix product."""
+    B, S, _ = x.shape
+    H = gru.hidden_size
+    gi = torch.nn.functional.linear(x, gru.weight_ih_l0, gru.bias_ih_l0)  # [B, S, 3H]
+    if h is None:
+        h = x.new_zeros(B, H)
+    else:
+        h = h[0]
+    outs = []
+    for t in range(S):
+        gh = torch.nn.functional.linear(h, gru.weight_hh_l0, gru.bias_hh_l0)
+        a = gi[:, t]
+        rz = torch.sigmoid(a[:, :2 * H] + gh[:, :2 * H])
+        n = torch.tanh(a[:, 2 * H:] + rz[:, :H] * gh[:, 2 * H:])
+        h = n + rz[:, H:] * (h - n)
+        outs.append(h)
+    return torch.stack(outs, 1), h.unsqueeze(0)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -22,7 +22,8 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from .. import __version__
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
-from ..models.gstcn import GSTCN, GSTCNConfig, count_parameters
+from ..models.gstcn import count_parameters
+from ..models.registry import build_model
 from .loss import masked_nll
 
 
@@ -64,16 +65,20 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 
 class GSTCNModule(L.LightningModule):
-    def __init__(self, model_cfg: dict, train_cfg: dict):
+    """Lightning module for any learned predictor of ``models/registry.py`` (``arch``; GSTCN by default)."""
+
+    def __init__(self, model_cfg: dict, train_cfg: dict, arch: str = "gstcn"):
         super().__init__()
         self.save_hyperparameters()
-        self.model = GSTCN(GSTCNConfig(**model_cfg))
+        self.model = build_model(arch, model_cfg)
         self.tcfg = TrainConfig(**train_cfg)
 
     def forward(self, hist, hist_mask, veh_mask):
         return self.model(hist, hist_mask, veh_mask)
 
     def _loss(self, batch):
+        if hasattr(self.model, "training_loss"):  # e.g. CS-LSTM-M: NLL under true maneuvers + their CE
+            return self.model.training_loss(batch)
         params = self.model(batch["hist"], batch["hist_mask"], batch["veh_mask"])
         return masked_nll(params, batch["fut"], batch["fut_mask"])
 
@@ -109,12 +114,15 @@ def _write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None = None,
+def train(data: str | Path, run_dir: str | Path, model_cfg=None,
           train_cfg: TrainConfig | None = None, resume: bool = False, devices="auto", accelerator: str = "auto",
           strategy: str = "auto", num_nodes: int = 1, progress: bool = True, max_time: str | None = None,
           train_indices=None, val_indices=None, extra_config: dict | None = None,
-          extra_callbacks: list | None = None) -> Path:
-    """Train GSTCN on a prepared dataset; returns the path of the best checkpoint."""
+          extra_callbacks: list | None = None, arch: str = "gstcn", dataset: SceneDataset | None = None) -> Path:
+    """Train a predictor (GSTCN by default; ``arch`` from models/registry.py, ``model_cfg`` its config) on a
+    prepared dataset (``dataset`` when already loaded); returns the path of the best checkpoint."""
+    from ..models.registry import make_config
+
     from ..data.prepare import summarize
 
     run_dir = Path(run_dir)
@@ -123,13 +131,14 @@ def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None =
     cfg_path = run_dir / "config.json"
     if resume and cfg_path.exists():
         saved = json.loads(cfg_path.read_text())
-        model_cfg = GSTCNConfig(**saved["model"])
+        arch = saved.get("arch", "gstcn")
+        model_cfg = make_config(arch, **saved["model"])
         train_cfg = TrainConfig(**saved["train"])
     elif not resume and last.exists():
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
-    ds = SceneDataset.load(data)
+    ds = dataset if dataset is not None else SceneDataset.load(data)
     c = ds.config
-    model_cfg = model_cfg or GSTCNConfig()
+    model_cfg = model_cfg or make_config(arch)
     model_cfg.hist_steps, model_cfg.fut_steps = c.hist_steps, c.fut_steps
     train_cfg = train_cfg or TrainConfig()
     tr = ds.indices("train") if train_indices is None else train_indices
@@ -140,10 +149,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None =
         raise ValueError(f"{data}: the validation split is empty; prepare with other --fractions or --split")
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
-    module = GSTCNModule(asdict(model_cfg), asdict(train_cfg))
+    module = GSTCNModule(asdict(model_cfg), asdict(train_cfg), arch)
     if not (resume and cfg_path.exists()):
         _write_json_atomic(cfg_path, {
-            "gstcn_version": __version__, "data": str(Path(data).resolve()), "model": asdict(model_cfg),
+            "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "model": asdict(model_cfg),
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
             "data_summary": summarize(ds), **(extra_config or {})})
     callbacks = [
@@ -169,8 +178,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg: GSTCNConfig | None =
     return best if best.exists() else last
 
 
-def load_model(checkpoint: str | Path, map_location="cpu") -> GSTCN:
-    """GSTCN in eval mode from a Lightning checkpoint (or a plain state dict saved by `gstcn export`)."""
+def load_model(checkpoint: str | Path, map_location="cpu"):
+    """The trained predictor (GSTCN or a baseline) in eval mode from a Lightning checkpoint."""
     checkpoint = Path(checkpoint)
     if not checkpoint.exists():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
@@ -180,7 +189,8 @@ def load_model(checkpoint: str | Path, map_location="cpu") -> GSTCN:
         raise ValueError(f"{checkpoint}: not a readable checkpoint: {exc}") from exc
     if "hyper_parameters" not in ck:
         raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters)")
-    model = GSTCN(GSTCNConfig(**ck["hyper_parameters"]["model_cfg"]))
+    hp = ck["hyper_parameters"]
+    model = build_model(hp.get("arch", "gstcn"), hp["model_cfg"])
     state = {k[len("model."):]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
     model.load_state_dict(state)
     return model.eval()

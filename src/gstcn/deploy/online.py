@@ -1,0 +1,165 @@
+"""Online prediction for a live stack: one frame of tracked vehicles in, predictions for all of them out.
+
+    predictor = OnlinePredictor(load_model("best.ckpt"))
+    for t, ids, xy in frames:                       # e.g. 10 Hz from the tracker
+        out = predictor.update(t, ids, xy)          # lanes=..., ego=... optional
+        out.ids, out.mean [n, 25, 2], out.cov [n, 25, 2, 2], out.latency_ms
+
+How the rolling history is kept:
+  * per vehicle, the observations of the last ``history`` seconds (+ ``max_gap``) are stored with their
+    times; any input rate works (5 Hz, 10 Hz, irregular);
+  * at each call the model's 16-point 5 Hz history ending at the call's time is read off by linear
+    interpolation between stored observations. A grid point before a vehicle's first observation, or in
+    a gap longer than ``max_gap`` seconds, is missing (masked; the model's input is filled the same way
+    as in the batch path), so vehicles entering the scene, skipping frames or coming back are handled;
+  * a vehicle absent from the current frame is not predicted; its history is forgotten once it has been
+    absent for more than ``max_gap`` seconds.
+Vehicles are put in the canonical order of ``data/scenes.py`` (by lane, front to rear, when lanes are
+given; front to rear otherwise) and predicted in one pass: the whole frame is one graph. Coordinates are
+the caller's: with ``transform`` (a ``SourceTransform``) positions are mapped onto the road frame the
+model was trained in and the predictions back; without one they are taken to be road-frame metres
+(x along the direction of travel, y to the right).
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..data.batching import _fill_history
+from ..data.scenes import canonical_order
+from ..data.tracks import SourceTransform
+
+
+@dataclass
+class OnlinePrediction:
+    t: float
+    ids: np.ndarray  # [n] in canonical order
+    mean: np.ndarray  # [n, F, 2] caller's coordinates
+    cov: np.ndarray  # [n, F, 2, 2]
+    observed: np.ndarray  # [n, T] which history points were observed (not missing)
+    latency_ms: float  # the whole call: history, batching, model, conversion
+    model_ms: float  # the forward pass alone
+
+    def by_id(self, vid) -> tuple[np.ndarray, np.ndarray]:
+        k = np.flatnonzero(self.ids == vid)
+        if len(k) == 0:
+            raise KeyError(f"vehicle {vid} is not in the frame at t={self.t}")
+        return self.mean[k[0]], self.cov[k[0]]
+
+
+@dataclass
+class _Track:
+    times: deque = field(default_factory=deque)
+    xy: deque = field(default_factory=deque)
+    lane: int = 0
+    length: float = 0.0
+
+
+class OnlinePredictor:
+    def __init__(self, model, hist_steps: int = 16, dt: float = 0.2, max_gap: float = 1.0,
+                 transform: SourceTransform | None = None, order: str | None = None):
+        self.model = model.eval() if hasattr(model, "eval") else model
+        self.hist_steps, self.dt, self.max_gap = hist_steps, dt, max_gap
+        self.transform = transform
+        self.order = order
+        self.tracks: dict = {}
+        self.latencies: list[float] = []
+        self._last_t: float | None = None
+
+    @property
+    def horizon(self) -> float:
+        return (self.hist_steps - 1) * self.dt
+
+    def reset(self) -> None:
+        self.tracks.clear()
+        self._last_t = None
+
+    def update(self, t: float, ids, positions, lanes=None, lengths=None, ego=None) -> OnlinePrediction:
+        """One frame at time ``t`` (s): vehicle ids [n], positions [n, 2] (caller's coordinates), optional
+        lanes [n] (1 = leftmost; 0 unknown), lengths [n] (m, for front-bumper sources) and the ego id whose
+        position is the origin of the model's frame (default: the first vehicle; predictions do not depend
+        on it beyond float rounding)."""
+        start = time.perf_counter()
+        ids = np.asarray(ids)
+        pos = np.asarray(positions, float)
+        n = len(ids)
+        if pos.shape != (n, 2):
+            raise ValueError(f"positions must be [n, 2] for {n} ids, got {pos.shape}")
+        if len(np.unique(ids)) != n:
+            raise ValueError(f"duplicate vehicle ids in the frame at t={t}")
+        if not np.isfinite(pos).all():
+            raise ValueError(f"non-finite position in the frame at t={t} (vehicle {ids[~np.isfinite(pos).all(1)][0]})")
+        if self._last_t is not None and t <= self._last_t:
+            raise ValueError(f"frames must come in increasing time: t={t} after t={self._last_t}")
+        self._last_t = t
+        lens = np.zeros(n) if lengths is None else np.asarray(lengths, float)
+        road = self.transform.source_to_road(pos, lens) if self.transform is not None else pos
+        lane_arr = np.zeros(n, int) if lanes is None else np.asarray(lanes, int)
+        for k, vid in enumerate(ids.tolist()):
+            tr = self.tracks.setdefault(vid, _Track())
+            tr.times.append(t)
+            tr.xy.append(road[k])
+            tr.lane, tr.length = int(lane_arr[k]), float(lens[k])
+        self._forget(t)
+        if n == 0:
+            F = getattr(getattr(self.model, "cfg", None), "fut_steps", 25)
+            return OnlinePrediction(t, ids, np.zeros((0, F, 2)), np.zeros((0, F, 2, 2)),
+                                    np.zeros((0, self.hist_steps), bool), 0.0, 0.0)
+        hist, mask = self._history(t, ids)
+        order = self.order or ("lane" if lanes is not None else "longitudinal")
+        vid_key = np.arange(n) if ids.dtype.kind not in "iu" else ids
+        perm = canonical_order(lane_arr, road[:, 0], road[:, 1], vid_key, order)
+        hist, mask, ids_o, lens_o = hist[perm], mask[perm], ids[perm], lens[perm]
+        centre = 0 if ego is None else int(np.flatnonzero(ids_o == ego)[0])
+        origin = hist[centre, -1].copy()
+        rel = _fill_history(np.where(mask[..., None], hist - origin, np.nan)[None], mask[None])[0]
+        x = (torch.tensor(rel[None], dtype=torch.float32), torch.from_numpy(mask[None]),
+             torch.ones(1, n, dtype=torch.bool))
+        t_model = time.perf_counter()
+        with torch.no_grad():
+            p = self.model(*x)[0].double().numpy()
+        model_ms = (time.perf_counter() - t_model) * 1e3
+        mu = p[..., :2] + origin
+        sx, sy, rho = p[..., 2], p[..., 3], p[..., 4]
+        cov = np.empty(p.shape[:-1] + (2, 2))
+        cov[..., 0, 0], cov[..., 1, 1] = sx * sx, sy * sy
+        cov[..., 0, 1] = cov[..., 1, 0] = rho * sx * sy
+        if self.transform is not None:
+            mu = self.transform.road_to_source(mu, lens_o[:, None])
+            cov = self.transform.cov_to_source(cov)
+        latency = (time.perf_counter() - start) * 1e3
+        self.latencies.append(latency)
+        return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms)
+
+    def _forget(self, t: float) -> None:
+        keep_after = t - self.horizon - self.max_gap - 1e-9
+        for vid in list(self.tracks):
+            tr = self.tracks[vid]
+            if tr.times[-1] < t - self.max_gap - 1e-9:  # absent for too long: a new track if it returns
+                del self.tracks[vid]
+                continue
+            while len(tr.times) > 1 and tr.times[1] <= keep_after:
+                tr.times.popleft()
+                tr.xy.popleft()
+
+    def _history(self, t: float, ids) -> tuple[np.ndarray, np.ndarray]:
+        grid = t + np.arange(-(self.hist_steps - 1), 1) * self.dt
+        hist = np.zeros((len(ids), self.hist_steps, 2))
+        mask = np.zeros((len(ids), self.hist_steps), bool)
+        tol = 1e-6
+        for k, vid in enumerate(ids.tolist()):
+            tr = self.tracks[vid]
+            ts = np.fromiter(tr.times, float, len(tr.times))
+            xy = np.asarray(tr.xy)
+            j = np.searchsorted(ts, grid - tol)  # first observation at or after each grid point
+            jc = np.minimum(j, len(ts) - 1)
+            exact = (j < len(ts)) & (np.abs(ts[jc] - grid) <= tol)
+            inside = (j > 0) & (j < len(ts)) & (ts[jc] - ts[np.maximum(j - 1, 0)] <= self.max_gap + tol)
+            mask[k] = exact | inside
+            hist[k, :, 0] = np.interp(grid, ts, xy[:, 0])
+            hist[k, :, 1] = np.interp(grid, ts, xy[:, 1])
+        return hist, mask

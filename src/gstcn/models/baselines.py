@@ -1,0 +1,215 @@
+"""Trained baselines of the paper's tables, with GSTCN's predictor interface (``models/common.py``).
+
+* V-LSTM (the paper's [Zhao et al. 2019] vanilla LSTM): an LSTM encoder-decoder on the target's own past,
+  no neighbours.
+* CS-LSTM (Deo & Trivedi 2018, "Convolutional social pooling"): per-vehicle LSTM encoder; the encodings of
+  the neighbours are placed on a 13 x 3 grid around the target (13 cells of 15 ft = 4.572 m along the road,
+  3 lanes of 3.66 m: the target's and the two adjacent ones), convolved (3x3 64->64, 3x1 64->16, max-pool
+  2x1) into an 80-d social context, concatenated with the target's own 32-d dynamics and decoded by an
+  LSTM (128) into bivariate Gaussians.
+* CS-LSTM-M: the same with maneuvers, as in its paper: 3 lateral classes (keep lane, left, right) and 2
+  longitudinal ones (normal, braking) are predicted from the context by softmax heads, and the decoder is
+  conditioned on the one-hot maneuvers. Training uses the true maneuvers (labels from the ground-truth
+  future, :func:`maneuver_labels`) plus the cross-entropy of both heads; ``forward`` returns the trajectory
+  of the most probable maneuver pair (how its paper computes RMSE), ``forward_modes`` all six with their
+  probabilities.
+
+Differences from the original code, all so that every vehicle of a scene is predicted in one pass like
+GSTCN (needed for the all-vehicle table and a fair speed comparison): each vehicle's history is encoded
+once from its own displacements (the original encodes neighbours relative to each target, one pass per
+target); neighbours are put in grid cells by their position relative to the target at t0 (lateral cell
+= round(d_lat / 3.66 m)), and two neighbours in one cell are summed; inputs and outputs use the same
+parameterisation as GSTCN (displacement inputs; ``cv_residual`` means, sigma = exp, rho = tanh).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from .common import displacements, to_params
+
+CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
+LANE_WIDTH = 3.66  # m (12 ft)
+
+
+@dataclass
+class VLSTMConfig:
+    hist_steps: int = 16
+    fut_steps: int = 25
+    embedding: int = 32
+    encoder: int = 64
+    decoder: int = 128
+    output: str = "cv_residual"
+    pos_scale: float = 10.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class CSLSTMConfig:
+    hist_steps: int = 16
+    fut_steps: int = 25
+    embedding: int = 32
+    encoder: int = 64
+    dynamics: int = 32
+    decoder: int = 128
+    grid_lon: int = 13
+    grid_lat: int = 3
+    use_maneuvers: bool = False
+    lat_classes: int = 3
+    lon_classes: int = 2
+    brake_ratio: float = 0.8  # braking: mean future speed < 0.8 x mean history speed (CS-LSTM's rule)
+    output: str = "cv_residual"
+    pos_scale: float = 10.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class VLSTM(nn.Module):
+    def __init__(self, cfg: VLSTMConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or VLSTMConfig()
+        self.embed = nn.Linear(2, cfg.embedding)
+        self.act = nn.LeakyReLU(0.1)
+        self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
+        self.decoder = nn.LSTM(cfg.encoder, cfg.decoder, batch_first=True)
+        self.head = nn.Linear(cfg.decoder, 5)
+
+    def forward(self, hist, hist_mask, veh_mask):
+        B, N, T, _ = hist.shape
+        x = self.act(self.embed(displacements(hist))).reshape(B * N, T, -1)
+        _, (h, _) = self.encoder(x)
+        dec, _ = self.decoder(h[-1].unsqueeze(1).expand(-1, self.cfg.fut_steps, -1))
+        out = self.head(dec).reshape(B, N, self.cfg.fut_steps, 5)
+        return to_params(out, hist, self.cfg.output, self.cfg.pos_scale) * veh_mask[..., None, None]
+
+
+def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8,
+                    dt: float = 0.2):
+    """Lateral (0 keep, 1 left, 2 right) and longitudinal (0 normal, 1 braking) classes per vehicle from the
+    ground truth: lateral by the displacement at the last observed future point against half a lane width
+    (lat grows to the right); braking when the mean future speed is below ``brake_ratio`` x the mean
+    history speed. Vehicles without any future point get (keep, normal)."""
+    F = fut.shape[2]
+    steps = torch.arange(F, device=fut.device).expand_as(fut_mask)
+    last = torch.where(fut_mask, steps, torch.full_like(steps, -1)).max(-1).values  # [B, N]
+    has = last >= 0
+    idx = last.clamp(min=0)[..., None, None].expand(-1, -1, 1, 2)
+    end = fut.gather(2, idx)[:, :, 0]  # [B, N, 2]
+    d = end - hist[:, :, -1]
+    lat = torch.zeros_like(last)
+    lat = torch.where(d[..., 1] < -LANE_WIDTH / 2, torch.ones_like(lat), lat)
+    lat = torch.where(d[..., 1] > LANE_WIDTH / 2, torch.full_like(lat, 2), lat)
+    v_fut = d.norm(dim=-1) / ((last + 1).clamp(min=1) * dt)
+    v_hist = (hist[:, :, -1] - hist[:, :, 0]).norm(dim=-1) / ((hist.shape[2] - 1) * dt)
+    lon = (v_fut < brake_ratio * v_hist).long()
+    return torch.where(has, lat, 0), torch.where(has, lon, 0)
+
+
+class CSLSTM(nn.Module):
+    def __init__(self, cfg: CSLSTMConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or CSLSTMConfig()
+        self.embed = nn.Linear(2, cfg.embedding)
+        self.act = nn.LeakyReLU(0.1)
+        self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
+        self.dyn = nn.Linear(cfg.encoder, cfg.dynamics)
+        self.soc_conv = nn.Conv2d(cfg.encoder, cfg.encoder, 3)
+        self.conv_3x1 = nn.Conv2d(cfg.encoder, 16, (3, 1))
+        self.pool = nn.MaxPool2d((2, 1), padding=(1, 0))
+        with torch.no_grad():
+            soc = self._social(torch.zeros(1, cfg.encoder, cfg.grid_lon, cfg.grid_lat)).shape[1]
+        ctx = soc + cfg.dynamics
+        dec_in = ctx + (cfg.lat_classes + cfg.lon_classes if cfg.use_maneuvers else 0)
+        if cfg.use_maneuvers:
+            self.op_lat = nn.Linear(ctx, cfg.lat_classes)
+            self.op_lon = nn.Linear(ctx, cfg.lon_classes)
+        self.decoder = nn.LSTM(dec_in, cfg.decoder, batch_first=True)
+        self.head = nn.Linear(cfg.decoder, 5)
+
+    def _social(self, grid: torch.Tensor) -> torch.Tensor:
+        x = self.act(self.conv_3x1(self.act(self.soc_conv(grid))))
+        return self.pool(x).flatten(1)
+
+    def context(self, hist, hist_mask, veh_mask) -> torch.Tensor:
+        """[B, N, 80 + 32]: social context and own dynamics of every vehicle as a target."""
+        cfg = self.cfg
+        B, N, T, _ = hist.shape
+        x = self.act(self.embed(displacements(hist))).reshape(B * N, T, -1)
+        _, (h, _) = self.encoder(x)
+        enc = h[-1].reshape(B, N, -1) * veh_mask[..., None]  # [B, N, E]
+        # grid cell of neighbour j around target i, by their positions at t0
+        p = hist[:, :, -1]  # [B, N, 2]
+        rel = p.unsqueeze(1) - p.unsqueeze(2)  # [B, i, j, 2] = p_j - p_i
+        half_lon, half_lat = cfg.grid_lon // 2, cfg.grid_lat // 2
+        # the grid's first row is the front (as in CS-LSTM): row = half - round(d_lon / cell)
+        row = half_lon - torch.round(rel[..., 0] / CELL_LON).long()
+        col = half_lat + torch.round(rel[..., 1] / LANE_WIDTH).long()
+        eye = torch.eye(N, dtype=torch.bool, device=hist.device)
+        ok = (veh_mask.unsqueeze(1) & veh_mask.unsqueeze(2) & ~eye & (row >= 0) & (row < cfg.grid_lon)
+              & (col >= 0) & (col < cfg.grid_lat))
+        # only the (scene, target, neighbour) triples that fall inside a grid are touched: memory grows
+        # with the number of neighbours in the grids, not with N^2 x encoding size
+        b, i, j = ok.nonzero(as_tuple=True)
+        cell = row[b, i, j] * cfg.grid_lat + col[b, i, j]
+        E = enc.shape[-1]
+        grid = torch.zeros(B * N * cfg.grid_lon * cfg.grid_lat, E, dtype=hist.dtype, device=hist.device)
+        grid = grid.index_add(0, (b * N + i) * (cfg.grid_lon * cfg.grid_lat) + cell, enc[b, j])
+        grid = grid.reshape(B * N, cfg.grid_lon, cfg.grid_lat, E).permute(0, 3, 1, 2)
+        soc = self._social(grid).reshape(B, N, -1)
+        return torch.cat([soc, self.act(self.dyn(enc))], dim=-1)
+
+    def decode(self, ctx, hist, lat=None, lon=None):
+        cfg = self.cfg
+        B, N, _ = ctx.shape
+        if cfg.use_maneuvers:
+            ctx = torch.cat([ctx, nn.functional.one_hot(lat, cfg.lat_classes).to(ctx.dtype),
+                             nn.functional.one_hot(lon, cfg.lon_classes).to(ctx.dtype)], dim=-1)
+        dec, _ = self.decoder(ctx.reshape(B * N, 1, -1).expand(-1, cfg.fut_steps, -1))
+        out = self.head(dec).reshape(B, N, cfg.fut_steps, 5)
+        return to_params(out, hist, cfg.output, cfg.pos_scale)
+
+    def maneuver_probs(self, ctx):
+        return torch.softmax(self.op_lat(ctx), -1), torch.softmax(self.op_lon(ctx), -1)
+
+    def forward(self, hist, hist_mask, veh_mask):
+        ctx = self.context(hist, hist_mask, veh_mask)
+        if not self.cfg.use_maneuvers:
+            return self.decode(ctx, hist) * veh_mask[..., None, None]
+        p_lat, p_lon = self.maneuver_probs(ctx)
+        return self.decode(ctx, hist, p_lat.argmax(-1), p_lon.argmax(-1)) * veh_mask[..., None, None]
+
+    def forward_modes(self, hist, hist_mask, veh_mask):
+        """All lateral x longitudinal modes: params [M, B, N, F, 5] and probabilities [M, B, N]."""
+        if not self.cfg.use_maneuvers:
+            raise ValueError("forward_modes needs a CS-LSTM with use_maneuvers=True (CS-LSTM-M)")
+        ctx = self.context(hist, hist_mask, veh_mask)
+        p_lat, p_lon = self.maneuver_probs(ctx)
+        params, probs = [], []
+        for i in range(self.cfg.lat_classes):
+            for j in range(self.cfg.lon_classes):
+                lat = torch.full(ctx.shape[:2], i, dtype=torch.long, device=ctx.device)
+                lon = torch.full_like(lat, j)
+                params.append(self.decode(ctx, hist, lat, lon))
+                probs.append(p_lat[..., i] * p_lon[..., j])
+        return torch.stack(params), torch.stack(probs)
+
+    def training_loss(self, batch) -> torch.Tensor:
+        """NLL of the trajectory under the true maneuvers + cross-entropy of the maneuver heads (CS-LSTM-M);
+        plain NLL otherwise."""
+        from ..training.loss import masked_nll
+
+        hist, hm, vm = batch["hist"], batch["hist_mask"], batch["veh_mask"]
+        if not self.cfg.use_maneuvers:
+            return masked_nll(self(hist, hm, vm), batch["fut"], batch["fut_mask"])
+        ctx = self.context(hist, hm, vm)
+        lat, lon = maneuver_labels(hist, batch["fut"], batch["fut_mask"], self.cfg.brake_ratio)
+        nll = masked_nll(self.decode(ctx, hist, lat, lon), batch["fut"], batch["fut_mask"])
+        w = vm.to(ctx.dtype)
+        ce = (nn.functional.cross_entropy(self.op_lat(ctx).flatten(0, 1), lat.flatten(), reduction="none")
+              + nn.functional.cross_entropy(self.op_lon(ctx).flatten(0, 1), lon.flatten(), reduction="none"))
+        return nll + (ce * w.flatten()).sum() / w.sum().clamp(min=1)

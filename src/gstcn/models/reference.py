@@ -1,0 +1,82 @@
+"""An unoptimised, literal forward pass of GSTCN, with the trained model's weights.
+
+It follows the paper's equations one scene, one time step and one vehicle pair at a time, the way the
+graph is built in the reference code of the graph-based peers (a double loop over the nodes of every
+frame), and runs the GRUs one vehicle at a time. It exists for two reasons:
+  * correctness: the vectorised ``GSTCN.forward`` must give the same outputs (tested);
+  * speed: ``gstcn bench infer`` reports every optimised path as a ratio to this one.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .common import to_params
+from .gstcn import GSTCN
+
+
+def reference_adjacency(pos, valid, kind: str = "reciprocal", min_distance: float = 1.0) -> torch.Tensor:
+    """One time step: pos [N, 2], valid [N] -> normalised A_hat [N, N] (double loop, Python floats)."""
+    n = pos.shape[0]
+    p = pos.tolist()
+    ok = valid.tolist()
+    a = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        if not ok[i]:
+            continue
+        a[i][i] = 1.0
+        for j in range(n):
+            if j == i or not ok[j]:
+                continue
+            d = math.hypot(p[i][0] - p[j][0], p[i][1] - p[j][1])
+            if kind == "reciprocal":
+                a[i][j] = 1.0 / max(d, min_distance)
+            elif kind == "distance":
+                a[i][j] = d
+            else:
+                a[i][j] = 1.0
+    deg = [sum(row) for row in a]
+    for i in range(n):
+        for j in range(n):
+            if a[i][j] != 0.0:
+                a[i][j] /= math.sqrt(deg[i] * deg[j])
+    return torch.tensor(a, dtype=pos.dtype)
+
+
+@torch.no_grad()
+def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
+    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout)."""
+    cfg = model.cfg
+    B, N, T, _ = hist.shape
+    outs = []
+    for b in range(B):
+        idx = torch.nonzero(veh_mask[b]).flatten()
+        h = hist[b, idx]  # [n, T, 2]
+        hm = hist_mask[b, idx]
+        keep = torch.zeros(1, 1, 1, N, dtype=hist.dtype)
+        keep[..., idx] = 1
+        x = model.embed(model.features(hist[b:b + 1])) * keep  # [1, C, T, N]
+        if cfg.use_gcn:
+            for conv, act in zip(model.gcn, model.gcn_act):
+                y = torch.zeros_like(x)
+                for t in range(T):
+                    a = reference_adjacency(h[:, t], hm[:, t], cfg.adjacency, cfg.min_distance)
+                    y[0, :, t, idx] = x[0, :, t, idx] @ a.T  # V'_t = A_t V_t, vehicles as columns
+                x = act(conv(y)) * keep
+        x = x.transpose(1, 2)
+        if cfg.use_tde:
+            for i, (conv, act) in enumerate(zip(model.tde, model.tde_act)):
+                y = act(conv(x)) * keep
+                x = y if i == 0 else x + y
+        else:
+            x = model.time_map(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        raw = torch.zeros(1, N, cfg.fut_steps, 5, dtype=hist.dtype)
+        for v in range(N):  # one vehicle at a time through the prediction module
+            seq = x[0, :, :, v].unsqueeze(0)  # [1, F, C]
+            if cfg.use_gru:
+                enc, hh = model.encoder(seq)
+                seq, _ = model.decoder(enc, hh)
+            raw[0, v] = model.head(seq)[0]
+        outs.append(to_params(raw, hist[b:b + 1], cfg.output, cfg.pos_scale)[0])
+    return torch.stack(outs)

@@ -1,0 +1,130 @@
+"""V-LSTM, CS-LSTM, CS-LSTM-M: shapes, the social grid, maneuver labels, a CV case by hand, learning."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gstcn.models.baselines import CSLSTM, CELL_LON, CSLSTMConfig, maneuver_labels
+from gstcn.models.cv import ConstantVelocityKF
+from gstcn.models.gstcn import count_parameters
+from gstcn.models.registry import ARCHS, build_model
+from gstcn.training.loss import masked_nll
+
+
+def _batch(B=3, N=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    v = 10 + 20 * torch.rand(B, N, 1, 1, generator=g)
+    t = torch.arange(-15, 26, dtype=torch.float32).view(1, 1, -1, 1) * 0.2
+    lane = torch.randint(0, 3, (B, N, 1, 1), generator=g).float()
+    start = torch.rand(B, N, 1, 1, generator=g) * 100 - 50
+    x = start + v * t
+    y = lane * 3.66 + 0.02 * torch.randn(B, N, 41, 1, generator=g)
+    traj = torch.cat([x, y], -1)
+    traj = traj - traj[:, :1, 15:16]
+    vm = torch.ones(B, N, dtype=torch.bool)
+    vm[0, 4:] = False
+    hm = torch.ones(B, N, 16, dtype=torch.bool)
+    fm = torch.ones(B, N, 25, dtype=torch.bool) & vm[..., None]
+    return {"hist": traj[:, :, :16], "fut": traj[:, :, 16:], "hist_mask": hm, "fut_mask": fm, "veh_mask": vm}
+
+
+@pytest.mark.parametrize("arch", list(ARCHS))
+def test_shapes_finite_and_padding_independent(arch):
+    torch.manual_seed(0)
+    m = build_model(arch).eval()
+    b = _batch()
+    out = m(b["hist"], b["hist_mask"], b["veh_mask"])
+    assert out.shape == (3, 6, 25, 5)
+    assert torch.isfinite(out).all()
+    assert (out[..., 2:4][b["veh_mask"]] > 0).all() and (out[..., 4].abs() < 1).all()
+    # a scene alone gives the same predictions as inside a padded batch
+    alone = m(b["hist"][:1, :4], b["hist_mask"][:1, :4], b["veh_mask"][:1, :4])
+    assert torch.allclose(alone[0], out[0, :4], atol=1e-5)
+
+
+def test_parameter_counts_are_reported_and_distinct():
+    n = {a: count_parameters(build_model(a)) for a in ARCHS}
+    assert n["gstcn"] == 40_220
+    assert n["gstcn"] < n["vlstm"] < n["cslstm"] < n["cslstm-m"]
+
+
+def test_social_grid_places_a_neighbour_in_the_right_cell():
+    """CS-LSTM: a neighbour 2 cells ahead in the left lane must land in row 6 - 2, column 0 of the 13 x 3
+    grid, and a vehicle outside the grid must not influence the target at all."""
+    torch.manual_seed(0)
+    m = CSLSTM(CSLSTMConfig()).eval()
+    seen = {}
+    m._social = lambda grid: seen.setdefault("g", grid.detach().clone()).flatten(1)[:, :80]
+    hist = torch.zeros(1, 3, 16, 2)
+    hist[0, :, :, 0] = torch.arange(16.0) - 15  # everyone moves 1 m per step
+    hist[0, 1, :, 0] += 2 * CELL_LON
+    hist[0, 1, :, 1] -= 3.66  # left (lat grows to the right)
+    hist[0, 2, :, 0] += 200  # far ahead: outside the grid
+    m.context(hist, torch.ones(1, 3, 16, dtype=torch.bool), torch.ones(1, 3, dtype=torch.bool))
+    g = seen["g"]  # [targets, E, 13, 3]
+    nz = [tuple(ix.tolist()) for ix in torch.nonzero(g[0].abs().sum(0))]
+    assert nz == [(4, 0)]
+    assert g[2].abs().sum() == 0  # the far vehicle has nobody in its grid
+
+
+def test_maneuver_labels():
+    b = _batch(B=1, N=4)
+    fut, hist = b["fut"].clone(), b["hist"]
+    fut[0, 0, :, 1] = hist[0, 0, -1, 1] - torch.linspace(0, 3.66, 25)  # to the left lane
+    fut[0, 1, :, 1] = hist[0, 1, -1, 1] + torch.linspace(0, 3.66, 25)  # to the right lane
+    v = (hist[0, 2, -1, 0] - hist[0, 2, 0, 0]) / 3.0
+    fut[0, 2, :, 0] = hist[0, 2, -1, 0] + 0.5 * v * torch.arange(1, 26) * 0.2  # halves its speed
+    fut[0, 2, :, 1] = hist[0, 2, -1, 1]
+    lat, lon = maneuver_labels(hist, fut, b["fut_mask"])
+    assert lat[0, :3].tolist() == [1, 2, 0]
+    assert lon[0, 2] == 1 and lon[0, 0] == 0 and lon[0, 3] == 0
+
+
+def test_cslstm_m_modes_and_most_probable_mode():
+    torch.manual_seed(0)
+    m = build_model("cslstm-m").eval()
+    b = _batch()
+    params, probs = m.forward_modes(b["hist"], b["hist_mask"], b["veh_mask"])
+    assert params.shape == (6, 3, 6, 25, 5)
+    assert torch.allclose(probs.sum(0), torch.ones(3, 6), atol=1e-5)
+    best = probs.argmax(0)  # [B, N]
+    pick = params.gather(0, best[None, ..., None, None].expand(1, 3, 6, 25, 5))[0]
+    out = m(b["hist"], b["hist_mask"], b["veh_mask"])
+    vm = b["veh_mask"]
+    assert torch.allclose(pick[vm], out[vm], atol=1e-6)
+
+
+def test_cv_kalman_solved_by_hand():
+    """A vehicle at exactly constant velocity, measured without noise: the filter's means are the straight
+    line x_k = x_0 + v k dt (to the filter's convergence), and sigma grows with the horizon."""
+    hist = torch.zeros(1, 1, 16, 2, dtype=torch.float64)
+    hist[0, 0, :, 0] = torch.arange(16) * 0.2 * 25.0  # 25 m/s
+    hist[0, 0, :, 1] = 1.5
+    out = ConstantVelocityKF()(hist, torch.ones(1, 1, 16, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
+    expect_x = hist[0, 0, -1, 0] + 25.0 * 0.2 * torch.arange(1, 26, dtype=torch.float64)
+    assert torch.allclose(out[0, 0, :, 0], expect_x, atol=0.05)
+    assert torch.allclose(out[0, 0, :, 1], torch.full((25,), 1.5, dtype=torch.float64), atol=1e-6)
+    assert (out[0, 0, 1:, 2] > out[0, 0, :-1, 2]).all()
+
+
+@pytest.mark.parametrize("arch", ["vlstm", "cslstm", "cslstm-m"])
+def test_a_few_training_steps_reduce_the_loss(arch):
+    torch.manual_seed(0)
+    m = build_model(arch).train()
+    b = _batch(B=8, N=6, seed=1)
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+
+    def loss():
+        if hasattr(m, "training_loss"):
+            return m.training_loss(b)
+        return masked_nll(m(b["hist"], b["hist_mask"], b["veh_mask"]), b["fut"], b["fut_mask"])
+
+    with torch.no_grad():
+        first = float(loss())
+    for _ in range(30):
+        opt.zero_grad()
+        lo = loss()
+        lo.backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(loss()) < first - 0.3
