@@ -84,7 +84,9 @@ def export_torchscript(model, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     traced = trace(model)
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.jit.save(traced, str(tmp))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated but still the
+        torch.jit.save(traced, str(tmp))                      # format C++ stacks load without Python
     tmp.replace(path)
     return path
 
@@ -123,3 +125,12 @@ def max_mean_difference(reference, other, sizes=(1, 12, 60, 120), batch: int = 2
         b = other(*x)[..., :2]
         worst = max(worst, float((a.double() - b.double()).abs().max()))
     return worst
+
+
+def load_torchscript(path: str | Path):
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such TorchScript file")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.load(str(path)).eval()

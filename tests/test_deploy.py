@@ -1,0 +1,177 @@
+"""Optimised / exported inference paths and the online predictor."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gstcn.data.batching import collate_scenes
+from gstcn.data.scenes import SceneConfig, build_scenes
+from gstcn.data.tracks import SourceTransform, Tracks
+from gstcn.deploy.export import (MEAN_TOLERANCE, OnnxPredictor, example_inputs, export_onnx, export_torchscript,
+                                 load_torchscript,
+                                 max_mean_difference, optimize)
+from gstcn.deploy.online import OnlinePredictor
+from gstcn.models.gstcn import GSTCN, GSTCNConfig
+from gstcn.models.reference import reference_forward
+
+from conftest import synthetic_tracks
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    m = GSTCN().eval()
+    for p in m.parameters():  # larger weights than at init, so that differences would show
+        p.data.mul_(1.5)
+    return m
+
+
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(adjacency="distance", gcn_layers=2),
+                                 GSTCNConfig(use_tde=False, adjacency="ones"), GSTCNConfig(use_gru=False)])
+def test_vectorised_forward_equals_the_literal_reference(cfg):
+    torch.manual_seed(1)
+    m = GSTCN(cfg).double().eval()
+    hist, hm, vm = example_inputs(9, 2, seed=3)
+    hist = hist.double()
+    hm[0, 2, :5] = False  # a vehicle entering during the history
+    vm[1, 6:] = False  # padding
+    with torch.no_grad():
+        assert torch.allclose(m(hist, hm, vm), reference_forward(m, hist, hm, vm), atol=1e-10)
+
+
+def test_torchscript_file_matches_eager(model, tmp_path):
+    path = export_torchscript(model, tmp_path / "gstcn.pt")
+    loaded = load_torchscript(path)
+    assert max_mean_difference(model, loaded) <= MEAN_TOLERANCE
+
+
+def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path):
+    path = export_onnx(model, tmp_path / "gstcn.onnx")
+    ort = OnnxPredictor(path, threads=1)
+    assert max_mean_difference(model, ort, sizes=(1, 5, 37, 120, 240)) <= MEAN_TOLERANCE
+    x = example_inputs(20, 3, seed=5)
+    x[1][1, 3, :6] = False  # missing history points go through the graph's masks in ONNX too
+    with torch.no_grad():
+        e = model(*x)
+    o = ort(*(t.numpy() for t in x))
+    assert torch.allclose(o[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho as well
+
+
+def test_torch_compile_matches_eager(model):
+    comp = optimize(model, "compile")
+    assert max_mean_difference(model, comp, sizes=(7,), batch=1) <= MEAN_TOLERANCE
+
+
+# ---------------------------------------------------------------- online predictor
+
+def _scene_data():
+    df = synthetic_tracks(n_lanes=3, per_lane=4, seconds=12, gap=22.0, speed=20.0)
+    # give vehicles different speeds and a little weave, so the graph and the history matter
+    rng = np.random.default_rng(0)
+    for vid in df["vehicle_id"].unique():
+        sel = df["vehicle_id"] == vid
+        f = df.loc[sel, "frame"].to_numpy()
+        df.loc[sel, "lon"] += rng.uniform(-3, 3) * f * 0.1
+        df.loc[sel, "lat"] += 0.3 * np.sin(f * 0.1 * rng.uniform(0.2, 1.0))
+    late = df["vehicle_id"] == 6  # enters 1.2 s into the first history window
+    df = df[~(late & (df["frame"] < 12))]
+    return build_scenes(Tracks(df.reset_index(drop=True), {}, source="test"), SceneConfig())
+
+
+def _feed_scene(pred, ds, scene, hz=5):
+    """Replay the members of one scene through the online predictor up to its t0."""
+    g = ds.gather([scene])
+    tr = g["track"][0]
+    vids = ds.trk_vid[tr]
+    t0 = int(ds.sc_t0[scene])
+    rows = ds.trk_off[tr] + (t0 - ds.trk_start[tr]) // ds.config.step
+    lanes = ds.lane[rows]
+    out = None
+    for k in range(ds.config.hist_steps):
+        ok = g["hist_mask"][0, :, k]
+        out = pred.update(k * 0.2, vids[ok], g["hist"][0, ok, k], lanes=lanes[ok],
+                          ego=vids[g["centre"][0]])
+    return out, vids
+
+
+def test_online_predictor_gives_the_batch_path_predictions(model):
+    ds = _scene_data()
+    # a scene whose history has the late vehicle entering
+    scene = next(s for s in range(len(ds)) if not ds.gather([s])["hist_mask"].all())
+    out, vids = _feed_scene(OnlinePredictor(model), ds, scene)
+    b = collate_scenes(ds, [scene])
+    with torch.no_grad():
+        p = model(b["hist"], b["hist_mask"], b["veh_mask"])[0].double().numpy()
+    assert list(out.ids) == list(vids)  # same canonical order
+    origin = b["origin"][0].numpy()
+    assert np.abs(out.mean - (p[..., :2] + origin)).max() < 1e-4
+    assert np.allclose(out.cov[..., 0, 0], p[..., 2] ** 2, rtol=1e-5)
+    assert (out.observed == b["hist_mask"][0].numpy()).all()
+    assert out.latency_ms > 0 and out.model_ms > 0
+
+
+def test_online_vehicles_entering_leaving_and_skipping_frames(model):
+    pred = OnlinePredictor(model, max_gap=1.0)
+    x = {1: 0.0, 2: 30.0, 3: -30.0, 4: 60.0}
+    v = {1: 20.0, 2: 25.0, 3: 15.0, 4: 22.0}
+    out = None
+    for k in range(40):  # 10 Hz for 4 s
+        t = k * 0.1
+        ids = [1, 3]
+        if k < 5:
+            ids.append(2)  # leaves after 0.4 s
+        if k >= 25:
+            ids.append(4)  # enters at 2.5 s
+        if k not in (33, 34):
+            ids.append(5)  # skips two frames
+        ids = sorted(ids)
+        xy = [(x.get(i, 90.0) + v.get(i, 18.0) * t, 3.66 * (i % 3)) for i in ids]
+        out = pred.update(t, ids, xy)
+    assert sorted(out.ids.tolist()) == [1, 3, 4, 5]
+    assert 2 not in pred.tracks  # absent for more than max_gap: forgotten
+    m4 = out.observed[out.ids.tolist().index(4)]
+    assert m4.sum() == 8 and m4[-8:].all()  # entered at 2.5 s: grid points 2.5, 2.7, ..., 3.9 s
+    k5 = out.ids.tolist().index(5)
+    assert out.observed[k5].all()  # the skipped frames are bridged
+    mean5, _ = out.by_id(5)
+    assert mean5.shape == (25, 2)
+    # coming back after a longer absence starts a new history
+    out = pred.update(5.5, [1, 2], [(110.0, 0.0), (30 + 25 * 5.5, 3.66)])
+    assert out.observed[out.ids.tolist().index(2)].sum() == 1
+
+
+def test_online_10hz_input_equals_5hz_input(model):
+    def run(step):
+        pred = OnlinePredictor(model)
+        out = None
+        for k in range(0, 31, step):
+            t = round(k * 0.1, 10)
+            out = pred.update(t, [7, 8, 9], [(20 * t, 0.0), (30 + 24 * t, 3.7), (-25 + 21 * t + 0.1 * t * t, 3.5)])
+        return out
+    a, b = run(1), run(2)
+    assert np.abs(a.mean - b.mean).max() < 1e-4
+
+
+def test_online_caller_coordinates_round_trip(model):
+    tf = SourceTransform(matrix=np.array([[0.0, 1.0], [-1.0, 0.0]]), offset=np.array([5.0, -2.0]))
+    road = [[(20 * t, 0.0), (30 + 24 * t, 3.7)] for t in np.arange(16) * 0.2]
+    plain, moved = OnlinePredictor(model), OnlinePredictor(model, transform=tf)
+    for k, r in enumerate(road):
+        r = np.asarray(r)
+        a = plain.update(k * 0.2, [1, 2], r)
+        b = moved.update(k * 0.2, [1, 2], tf.road_to_source(r))
+    assert np.abs(tf.source_to_road(b.mean.reshape(-1, 2)).reshape(b.mean.shape) - a.mean).max() < 1e-6
+
+
+def test_online_rejects_bad_frames(model):
+    pred = OnlinePredictor(model)
+    pred.update(0.0, [1], [(0.0, 0.0)])
+    with pytest.raises(ValueError, match="increasing time"):
+        pred.update(0.0, [1], [(0.0, 0.0)])
+    with pytest.raises(ValueError, match="duplicate"):
+        pred.update(0.2, [1, 1], [(0.0, 0.0), (1.0, 0.0)])
+    with pytest.raises(ValueError, match=r"\[n, 2\]"):
+        pred.update(0.4, [1, 2], [(0.0, 0.0)])
+    with pytest.raises(ValueError, match="non-finite"):
+        pred.update(0.6, [1], [(np.nan, 0.0)])
