@@ -52,3 +52,43 @@ def synthetic_tracks(n_lanes=3, per_lane=4, seconds=12.0, gap=25.0, speed=20.0, 
             vid += 1
     return pd.DataFrame(rows, columns=["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width",
                                        "vclass"])
+
+
+def weaving_tracks(seconds: float = 40.0, n_lanes: int = 3, per_lane: int = 5, seed: int = 0) -> pd.DataFrame:
+    """Synthetic freeway traffic that is not trivially constant: each vehicle has its own speed, a slow
+    speed oscillation and some drift across the lane; 10 Hz, all observed throughout."""
+    rng = np.random.default_rng(seed)
+    df = synthetic_tracks(n_lanes=n_lanes, per_lane=per_lane, seconds=seconds, gap=30.0, speed=0.0)
+    out = []
+    for vid, g in df.groupby("vehicle_id"):
+        g = g.copy()
+        t = g["frame"].to_numpy() * 0.1
+        v0, amp, w = rng.uniform(15, 28), rng.uniform(0, 3), rng.uniform(0.1, 0.4)
+        g["lon"] = g["lon"] + v0 * t + amp / w * np.sin(w * t)
+        g["lat"] = g["lat"] + 0.4 * np.sin(rng.uniform(0.1, 0.5) * t + rng.uniform(0, 6))
+        out.append(g)
+    return pd.concat(out, ignore_index=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """(raw NGSIM text file, prepared .npz, dataset) of synthetic traffic; random split so every split has
+    scenes. Always available (no ../shared needed)."""
+    from gstcn.data.ngsim import write_ngsim
+    from gstcn.data.prepare import prepare
+    from gstcn.data.scenes import SplitConfig
+
+    d = tmp_path_factory.mktemp("tiny")
+    raw = d / "tiny.txt"
+    write_ngsim(weaving_tracks(), raw, layout="txt")
+    ds = prepare([raw], d / "tiny.npz", split_cfg=SplitConfig(method="random", seed=0))
+    return raw, d / "tiny.npz", ds
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tiny_data, tmp_path_factory):
+    from gstcn.training.train import TrainConfig, train
+
+    _, npz, _ = tiny_data
+    return train(npz, tmp_path_factory.mktemp("run") / "run", train_cfg=TrainConfig(epochs=1, batch_size=16,
+                                                                                     patience=0), progress=False)

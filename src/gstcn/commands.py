@@ -99,9 +99,10 @@ def add_model_args(s) -> None:
 
 
 def register(sub) -> None:
-    from .bench_data import register as register_bench
+    from .bench import register as register_bench
 
     register_bench(sub)
+    register_deploy(sub)
     s = sub.add_parser("train", help="train GSTCN on a prepared dataset (Lightning; resumable)")
     s.add_argument("--data", required=True, help="prepared .npz from `gstcn prepare`")
     s.add_argument("--run", required=True, help="run folder (config, checkpoints, metrics)")
@@ -146,3 +147,56 @@ def register(sub) -> None:
     s.set_defaults(fn=cmd_demo)
 
 
+
+
+def cmd_export(a) -> int:
+    from .deploy.export import (MEAN_TOLERANCE, OnnxPredictor, export_onnx, export_torchscript,
+                                load_torchscript, max_mean_difference)
+    from .training.train import load_model
+
+    model = load_model(a.checkpoint)
+    if a.format == "onnx":
+        out = export_onnx(model, a.out)
+        other = OnnxPredictor(out)
+    else:
+        out = export_torchscript(model, a.out)
+        other = load_torchscript(out)
+    diff = max_mean_difference(model, other)
+    ok = diff <= MEAN_TOLERANCE
+    print(f"wrote {out}; largest difference of the means from the eager model on scenes of 1-120 vehicles: "
+          f"{diff:.2e} m ({'within' if ok else 'OUTSIDE'} the {MEAN_TOLERANCE:g} m tolerance)")
+    return 0 if ok else 1
+
+
+def cmd_replay(a) -> int:
+    import json
+
+    from .deploy.export import OnnxPredictor
+    from .deploy.replay import replay
+    from .training.train import load_model
+
+    model = OnnxPredictor(a.onnx) if a.onnx else load_model(a.checkpoint)
+    res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
+                 progress=print if a.verbose else None)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def register_deploy(sub) -> None:
+    s = sub.add_parser("export", help="export a trained model to ONNX or TorchScript, checked against eager")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--format", choices=["onnx", "torchscript"], default="onnx")
+    s.add_argument("--out", required=True, help="e.g. gstcn.onnx or gstcn.pt")
+    s.set_defaults(fn=cmd_export)
+    s = sub.add_parser("replay", help="feed a recorded/simulated file frame by frame to the online predictor")
+    s.add_argument("source", help="NGSIM file, CommonRoad file/folder, or `gstcn simulate` output")
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint")
+    g.add_argument("--onnx", help="run an exported ONNX model with onnxruntime instead")
+    s.add_argument("--recording", help="which recording of the file (default: the first)")
+    s.add_argument("--seconds", type=float, default=30.0)
+    s.add_argument("--start", type=float, help="seconds into the recording")
+    s.add_argument("--hz", type=float, default=10.0, help="frame rate fed to the predictor (10 or 5)")
+    s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
+    s.add_argument("--verbose", action="store_true", help="print every call's latency")
+    s.set_defaults(fn=cmd_replay)

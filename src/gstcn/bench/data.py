@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .data.ngsim import read_ngsim, write_ngsim
+from ..data.ngsim import read_ngsim, write_ngsim
 
 
 def bench_data(source: str | Path, copies: int = 10) -> dict:
@@ -29,7 +29,7 @@ def bench_data(source: str | Path, copies: int = 10) -> dict:
         t = time.perf_counter()
         tracks = read_ngsim(big)
         t_read = time.perf_counter() - t
-        from .data.prepare import prepare
+        from ..data.prepare import prepare
 
         t = time.perf_counter()
         ds = prepare([big], Path(tmp) / "scenes.npz")
@@ -46,9 +46,7 @@ def cmd_bench_data(a) -> int:
     return 0
 
 
-def register(sub) -> None:
-    s = sub.add_parser("bench", help="benchmarks (speed targets are checked here, never by timed tests)")
-    bsub = s.add_subparsers(dest="bench", required=True)
+def add_parser(bsub) -> None:
     b = bsub.add_parser("data", help="rows/s of the NGSIM reader and of `prepare` on a large tiled file")
     b.add_argument("source", help="an NGSIM file to tile, e.g. one from `gstcn simulate`")
     b.add_argument("--copies", type=int, default=10)
