@@ -103,6 +103,7 @@ def register(sub) -> None:
 
     register_bench(sub)
     register_deploy(sub)
+    register_experiment(sub)
     s = sub.add_parser("train", help="train GSTCN on a prepared dataset (Lightning; resumable)")
     s.add_argument("--data", required=True, help="prepared .npz from `gstcn prepare`")
     s.add_argument("--run", required=True, help="run folder (config, checkpoints, metrics)")
@@ -200,3 +201,27 @@ def register_deploy(sub) -> None:
     s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
     s.add_argument("--verbose", action="store_true", help="print every call's latency")
     s.set_defaults(fn=cmd_replay)
+
+
+def cmd_experiment(a) -> int:
+    from .experiments.suite import run_experiment
+
+    run_experiment(a.name, a.data, a.out, a.preset, a.epochs, progress=a.progress)
+    index = Path(a.out) / ("index.md" if a.name == "paper" else f"{a.name}.md")
+    print(index.read_text())
+    print(f"report in {a.out} ({index.name}, CSV and JSON next to it)")
+    return 0
+
+
+def register_experiment(sub) -> None:
+    from .experiments.suite import ALL
+
+    s = sub.add_parser("experiment", help="the paper's experiments (tables + figures into one report folder)")
+    s.add_argument("name", choices=list(ALL), help="one experiment, or `paper` for all of them")
+    s.add_argument("--data", required=True, help="prepared .npz, or a source (NGSIM file, CommonRoad folder, ...)")
+    s.add_argument("--out", required=True, help="report folder (re-running continues where it stopped)")
+    s.add_argument("--preset", choices=["quick", "full"], default="quick",
+                   help="quick: minutes on a CPU; full: the paper's training recipe and seeds (GPU)")
+    s.add_argument("--epochs", type=int, help="override the preset's epochs (e.g. 1 for a smoke test)")
+    s.add_argument("--progress", action="store_true", help="show Lightning's progress bars")
+    s.set_defaults(fn=cmd_experiment)

@@ -27,8 +27,12 @@ def _fill_history(hist: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.nan_to_num(out)
 
 
-def collate_scenes(ds: SceneDataset, idx) -> dict[str, torch.Tensor]:
+def collate_scenes(ds: SceneDataset, idx, transform=None) -> dict[str, torch.Tensor]:
+    """Padded tensors for scenes ``idx``; ``transform(g)`` may alter the gathered absolute arrays first
+    (the robustness experiments delete points or vehicles there)."""
     g = ds.gather(idx)
+    if transform is not None:
+        g = transform(g)
     b = np.arange(len(g["centre"]))
     origin = g["hist"][b, g["centre"], -1]  # centre at t0, always observed
     hist = _fill_history(g["hist"] - origin[:, None, None, :], g["hist_mask"])
@@ -49,9 +53,10 @@ def collate_scenes(ds: SceneDataset, idx) -> dict[str, torch.Tensor]:
 class SceneIndex(Dataset):
     """A torch Dataset over scene indices; batches are gathered in one vectorised call by the collate."""
 
-    def __init__(self, ds: SceneDataset, indices):
+    def __init__(self, ds: SceneDataset, indices, transform=None):
         self.ds = ds
         self.indices = np.asarray(indices, np.int64)
+        self.transform = transform
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -60,12 +65,12 @@ class SceneIndex(Dataset):
         return int(self.indices[i])
 
     def collate(self, items) -> dict[str, torch.Tensor]:
-        return collate_scenes(self.ds, items)
+        return collate_scenes(self.ds, items, self.transform)
 
 
 def scene_loader(ds: SceneDataset, indices, batch_size: int = 32, shuffle: bool = False, seed: int = 0,
-                 num_workers: int = 0) -> DataLoader:
-    si = SceneIndex(ds, indices)
+                 num_workers: int = 0, transform=None) -> DataLoader:
+    si = SceneIndex(ds, indices, transform)
     gen = torch.Generator().manual_seed(seed)
     return DataLoader(si, batch_size=batch_size, shuffle=shuffle, collate_fn=si.collate, generator=gen,
                       num_workers=num_workers)

@@ -13,23 +13,35 @@ from .metrics import MetricAccumulator, best_of_k
 
 
 @torch.no_grad()
-def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128) -> dict:
-    """Deterministic means and best-of-k samples, all vehicles and centre vehicle."""
+def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
+                       transform=None, groups=None) -> dict:
+    """Deterministic means and best-of-k samples, all vehicles and centre vehicle.
+
+    ``transform`` alters the gathered scenes before batching (robustness cases); ``groups(batch)`` may
+    return {name: vehicle mask [B, N]} to get the metrics of subsets of vehicles as well (under
+    ``"groups"``)."""
     if hasattr(model, "eval"):
         model.eval()
     det = MetricAccumulator(ds.config.fut_steps, ds.config.hz)
     bok = MetricAccumulator(ds.config.fut_steps, ds.config.hz)
     gen = torch.Generator().manual_seed(seed)
-    for b in scene_loader(ds, indices, batch_size):
+    sub: dict = {}
+    for b in scene_loader(ds, indices, batch_size, transform=transform):
         p = model(b["hist"], b["hist_mask"], b["veh_mask"]).double()
         fut = b["fut"].double()
         det.update(p[..., :2], fut, b["fut_mask"], b["centre"], p)
         if k > 0:
             s = best_of_k(p, fut, b["fut_mask"], k, gen)
             bok.update(s, fut, b["fut_mask"], b["centre"])
+        if groups is not None:
+            for name, gm in groups(b).items():
+                acc = sub.setdefault(name, MetricAccumulator(ds.config.fut_steps, ds.config.hz))
+                acc.update(p[..., :2], fut, b["fut_mask"] & gm[..., None], b["centre"], p)
     out = {"mean": det.result()}
     if k > 0:
         out[f"best_of_{k}"] = bok.result()
+    if groups is not None:
+        out["groups"] = {name: acc.result() for name, acc in sub.items()}
     return out
 
 

@@ -1,0 +1,108 @@
+"""The paper's imperfect-data cases (section IV-G), as transforms of gathered scenes (``collate_scenes``).
+
+Case I (partially missing): of all vehicle history sequences of the evaluated scenes, exactly
+``round(0.5 x count)`` are chosen at random; from each, ``round(0.2 x observed points)`` observed points
+are deleted at random among its interior points (never its first observed point nor t0, so the gaps are
+filled by interpolation, never extrapolation), and the deleted points are filled by cubic Hermite
+interpolation (scipy's PCHIP) through the remaining points before prediction. Nothing else changes.
+
+Case II (totally missing): from each scene with at least two vehicles one randomly chosen vehicle other
+than the centre one is removed entirely (inputs and evaluation); the other vehicles keep their order.
+
+Both are seeded and do not depend on how scenes are batched: the random choices of a sequence are drawn
+from a generator keyed by (seed, scene, vehicle position).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+
+class CaseOne:
+    def __init__(self, sc_n: np.ndarray, indices, seed: int = 0, sequences: float = 0.5, points: float = 0.2):
+        self.seed, self.points = seed, points
+        indices = np.asarray(indices, np.int64)
+        counts = sc_n[indices]
+        scene = np.repeat(indices, counts)
+        veh = np.concatenate([np.arange(c) for c in counts]) if len(counts) else np.zeros(0, np.int64)
+        total = len(scene)
+        pick = np.random.default_rng([seed, 1]).choice(total, int(round(sequences * total)), replace=False)
+        self.selected = set(zip(scene[pick].tolist(), veh[pick].tolist()))
+        self.total_sequences = total
+        self.removed_points = 0
+        self.observed_points_in_selected = 0
+
+    def __call__(self, g: dict) -> dict:
+        hist, mask = g["hist"].copy(), g["hist_mask"].copy()
+        T = hist.shape[2]
+        tt = np.arange(T, dtype=float)
+        for b, s in enumerate(g["scene"].tolist()):
+            for n in range(int(g["veh_mask"][b].sum())):
+                if (s, n) not in self.selected:
+                    continue
+                obs = np.flatnonzero(mask[b, n])
+                k = int(round(self.points * len(obs)))
+                interior = obs[1:-1]  # never the first observed point nor t0 (always the last)
+                k = min(k, len(interior))
+                self.observed_points_in_selected += len(obs)
+                if k == 0:
+                    continue
+                rng = np.random.default_rng([self.seed, 2, s, n])
+                gone = rng.choice(interior, k, replace=False)
+                keep = np.setdiff1d(obs, gone)
+                f = PchipInterpolator(tt[keep], hist[b, n, keep], axis=0, extrapolate=False)
+                hist[b, n, gone] = f(tt[gone])
+                self.removed_points += k
+        return {**g, "hist": hist, "hist_mask": mask}
+
+
+class CaseTwo:
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self.removed = {}  # scene -> track id removed
+
+    def __call__(self, g: dict) -> dict:
+        g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
+        B, N = g["veh_mask"].shape
+        for b, s in enumerate(g["scene"].tolist()):
+            n = int(g["veh_mask"][b].sum())
+            c = int(g["centre"][b])
+            if n < 2:
+                continue
+            others = [i for i in range(n) if i != c]
+            r = others[int(np.random.default_rng([self.seed, 3, s]).integers(len(others)))]
+            self.removed[s] = int(g["track"][b, r])
+            keep = [i for i in range(N) if i != r] + [r]  # removed vehicle moves to the padding
+            for key in ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track"):
+                g[key][b] = g[key][b, keep]
+            g["veh_mask"][b, N - 1] = False
+            g["hist_mask"][b, N - 1] = False
+            g["fut_mask"][b, N - 1] = False
+            g["hist"][b, N - 1] = np.nan
+            g["fut"][b, N - 1] = np.nan
+            g["track"][b, N - 1] = -1
+            if r < c:
+                g["centre"][b] = c - 1
+        return g
+
+
+class SameVehiclesAsCaseTwo:
+    """Perfect inputs, but evaluated only on the vehicles Case II keeps (so its Delta isolates the missing
+    information, not a change of which vehicles are scored)."""
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def __call__(self, g: dict) -> dict:
+        g = dict(g)
+        fm = g["fut_mask"].copy()
+        for b, s in enumerate(g["scene"].tolist()):
+            n = int(g["veh_mask"][b].sum())
+            c = int(g["centre"][b])
+            if n < 2:
+                continue
+            others = [i for i in range(n) if i != c]
+            r = others[int(np.random.default_rng([self.seed, 3, s]).integers(len(others)))]
+            fm[b, r] = False
+        g["fut_mask"] = fm
+        return g

@@ -1,0 +1,224 @@
+"""What every experiment shares: the report folder, presets, trained-model cache, evaluation, tables.
+
+Report folder layout (``--out``):
+  config.json            preset, data path and summary, package version, machine, command line
+  data.npz               the prepared scenes (when --data was not already a prepared .npz)
+  runs/<model key>/      one training run per model and seed (config, checkpoints, metrics); a model
+                         already trained is reused, an interrupted one resumed, so re-running a command
+                         continues where it stopped
+  <experiment>.md/.csv/.json, <experiment>*.png, index.md (for `paper`)
+"""
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..data.scenes import SceneDataset
+from ..evaluation.evaluate import evaluate_predictor
+from ..models.registry import DISPLAY, make_config
+from ..training.train import TrainConfig, load_model, train
+
+HORIZONS = ["1 s", "2 s", "3 s", "4 s", "5 s"]
+
+
+@dataclass
+class Preset:
+    name: str
+    train: TrainConfig
+    seeds: tuple = (0,)  # GSTCN and the baselines of the main tables
+    ablation_seeds: tuple = (0,)  # every other GSTCN variant
+    layers: tuple = ((1, 3), (1, 5), (2, 5), (1, 7))  # (GCN layers, TDE layers)
+    gru_hidden: tuple = (16, 32, 64, 100, 128)
+    samples: int = 5  # K of best-of-K
+    bench_repeats: int = 20
+
+
+PRESETS = {
+    # minutes on a 2-core CPU with the shared US-101 scenes; two seeds for the main comparison
+    "quick": Preset("quick", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0, 1)),
+    # the paper's training recipe (SGD, lr 0.1 x0.1 every 80 epochs, 250 epochs, batch 128), three seeds,
+    # the whole layer grid: for a GPU and NGSIM
+    "full": Preset("full", TrainConfig(epochs=250, batch_size=128, optimizer="sgd", lr=0.1, lr_step=80,
+                                       lr_gamma=0.1, patience=0), seeds=(0, 1, 2), ablation_seeds=(0, 1, 2),
+                   layers=tuple((a, b) for a in (1, 2, 3) for b in (1, 3, 5, 7)), bench_repeats=50),
+}
+
+
+@dataclass
+class Column:
+    """One measured model in a table: per-seed results of one evaluation condition."""
+    label: str
+    results: list  # evaluate_predictor outputs, one per seed
+    note: str = ""
+
+
+@dataclass
+class Table:
+    name: str
+    title: str
+    columns: list = field(default_factory=list)
+    quoted: dict = field(default_factory=dict)  # label -> 5 numbers (paper)
+    quoted_labels: dict = field(default_factory=dict)
+    text: str = ""
+
+
+def summary_of(results: list, mode: str, who: str) -> dict:
+    key = "rmse" if who == "all" else "rmse_centre"
+    rs = [r[mode] for r in results if mode in r]
+    if not rs:
+        return {}
+    a = np.array([r[key] for r in rs])  # [seeds, 5]
+    avg = a.mean(1)
+    return {"rmse": a.mean(0).tolist(), "std": a.std(0, ddof=1).tolist() if len(rs) > 1 else None,
+            "avg": float(avg.mean()), "avg_std": float(avg.std(ddof=1)) if len(rs) > 1 else None,
+            "seeds": len(rs), "scenes": rs[0]["scenes"],
+            "points_at_5s": rs[0]["vehicle_points_at_5s" if who == "all" else "centre_points_at_5s"]}
+
+
+class Runner:
+    def __init__(self, data: str | Path, out: str | Path, preset: str = "quick", epochs: int | None = None,
+                 progress: bool = False, log=None):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+        p = PRESETS[preset]
+        self.preset = replace(p, train=replace(p.train, epochs=epochs)) if epochs else p
+        self.progress = progress
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        data = Path(data)
+        if data.suffix == ".npz":
+            self.data_path = data
+            self.ds = SceneDataset.load(data)
+        else:
+            from ..data.prepare import prepare
+
+            self.data_path = self.out / "data.npz"
+            if self.data_path.exists():
+                self.ds = SceneDataset.load(self.data_path)
+            else:
+                self.log(f"preparing {data} -> {self.data_path}")
+                self.ds = prepare([data], self.data_path)
+        self.test = self.ds.indices("test")
+        if len(self.test) == 0 or len(self.ds.indices("train")) == 0 or len(self.ds.indices("val")) == 0:
+            raise ValueError(f"{self.data_path}: experiments need non-empty train, val and test splits")
+        self._models: dict = {}
+        self._write_config(data)
+
+    def _write_config(self, data) -> None:
+        from ..bench.infer import machine
+        from ..data.prepare import summarize
+
+        cfg = {"gstcn_version": __version__, "preset": asdict(self.preset), "data": str(Path(data).resolve()),
+               "prepared": str(self.data_path.resolve()), "data_summary": summarize(self.ds),
+               "test_scenes": int(len(self.test)), "machine": machine(), "command": " ".join(sys.argv)}
+        (self.out / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
+
+    # ------------------------------------------------------------------ models
+    @staticmethod
+    def key(arch: str, seed: int, **overrides) -> str:
+        parts = [arch] + [f"{k}={v}" for k, v in sorted(overrides.items())] + [f"s{seed}"]
+        return "-".join(parts)
+
+    def model(self, arch: str, seed: int = 0, **overrides):
+        """Train (or reuse, or resume) one model; returns it in eval mode."""
+        if arch == "cv":
+            from ..models.cv import ConstantVelocityKF
+
+            return ConstantVelocityKF(self.ds.config.fut_steps)
+        key = self.key(arch, seed, **overrides)
+        if key in self._models:
+            return self._models[key]
+        run = self.out / "runs" / key
+        done = run / "done.json"
+        if done.exists():
+            best = Path(json.loads(done.read_text())["best"])
+        else:
+            t = time.perf_counter()
+            self.log(f"training {key} ({self.preset.train.epochs} epochs)")
+            best = train(self.data_path, run, make_config(arch, **overrides), replace(self.preset.train, seed=seed),
+                         resume=(run / "checkpoints" / "last.ckpt").exists(), progress=self.progress, arch=arch,
+                         dataset=self.ds)
+            done.write_text(json.dumps({"best": str(best), "seconds": round(time.perf_counter() - t, 1)}))
+        m = load_model(best)
+        self._models[key] = m
+        return m
+
+    def evaluate(self, model, transform=None, groups=None, k: int | None = None) -> dict:
+        return evaluate_predictor(model, self.ds, self.test, self.preset.samples if k is None else k, seed=0,
+                                  transform=transform, groups=groups)
+
+    def column(self, arch: str, label: str | None = None, seeds=None, transform_factory=None, groups=None,
+               **overrides) -> Column:
+        seeds = (0,) if arch == "cv" else (seeds if seeds is not None else self.preset.ablation_seeds)
+        res = []
+        for s in seeds:
+            tf = transform_factory() if transform_factory else None
+            res.append(self.evaluate(self.model(arch, s, **overrides), tf, groups))
+        return Column(label or DISPLAY.get(arch, arch), res)
+
+    # ------------------------------------------------------------------ output
+    def write(self, t: Table, modes=("mean", None), who: str = "all") -> dict:
+        """Markdown + CSV + JSON of one table; rows are horizons, columns models (then quoted ones)."""
+        bok = f"best_of_{self.preset.samples}"
+        modes = [m if m else bok for m in modes]
+        md = [f"## {t.title}", ""]
+        if t.text:
+            md += [t.text, ""]
+        csv_rows, js = [], {"name": t.name, "title": t.title, "measured": {}, "quoted": t.quoted}
+        for mode in modes:
+            sums = [(c, summary_of(c.results, mode, who)) for c in t.columns]
+            sums = [(c, s) for c, s in sums if s]
+            if not sums:
+                continue
+            head = [c.label for c, _ in sums] + [f"{q} (paper, quoted)" for q in t.quoted]
+            md += [f"**{'deterministic means' if mode == 'mean' else 'best of ' + str(self.preset.samples) + ' samples'}"
+                   f"**, RMSE (m), {'all vehicles' if who == 'all' else 'centre vehicle'}", "",
+                   "| horizon | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+            for h in range(6):
+                cells = []
+                for _, s in sums:
+                    v, sd = (s["rmse"][h], s["std"][h] if s["std"] else None) if h < 5 else (s["avg"], s["avg_std"])
+                    cells.append(f"{v:.2f}" + (f" ± {sd:.2f}" if sd is not None else ""))
+                for q in t.quoted.values():
+                    cells.append(f"{(q[h] if h < 5 else float(np.mean(q))):.2f}")
+                md.append(f"| {HORIZONS[h] if h < 5 else 'average'} | " + " | ".join(cells) + " |")
+            md.append("")
+            for c, s in sums:
+                js["measured"].setdefault(c.label, {})[mode] = s
+                for h in range(5):
+                    csv_rows.append({"experiment": t.name, "model": c.label, "source": "measured", "prediction": mode,
+                                     "vehicles": who, "horizon_s": h + 1, "rmse_m": round(s["rmse"][h], 4),
+                                     "std_m": round(s["std"][h], 4) if s["std"] else "", "seeds": s["seeds"],
+                                     "test_scenes": s["scenes"], "points_at_5s": s["points_at_5s"]})
+        for q, vals in t.quoted.items():
+            for h in range(5):
+                csv_rows.append({"experiment": t.name, "model": q, "source": "paper (quoted)", "prediction": "",
+                                 "vehicles": who, "horizon_s": h + 1, "rmse_m": vals[h], "std_m": "", "seeds": "",
+                                 "test_scenes": "", "points_at_5s": ""})
+        if t.columns:
+            s0 = summary_of(t.columns[0].results, "mean", who)
+            seeds = sorted({summary_of(c.results, "mean", who).get("seeds", 0) for c in t.columns})
+            md.append(f"Measured on {s0.get('scenes')} test scenes ({s0.get('points_at_5s')} "
+                      f"{'vehicle' if who == 'all' else 'centre-vehicle'} points at 5 s) of {self.data_path.name}; "
+                      f"seeds per model: {', '.join(map(str, seeds))} (± is the standard deviation over seeds); "
+                      f"preset {self.preset.name}. Quoted columns are the paper's NGSIM numbers, not measured here.")
+        self._save(t.name, "\n".join(md) + "\n", csv_rows, js)
+        return js
+
+    def _save(self, name: str, md: str, csv_rows: list, js: dict) -> None:
+        (self.out / f"{name}.md").write_text(md)
+        (self.out / f"{name}.json").write_text(json.dumps(js, indent=2, default=float))
+        if csv_rows:
+            cols = list(dict.fromkeys(k for r in csv_rows for k in r))
+            with open(self.out / f"{name}.csv", "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                w.writerows(csv_rows)
