@@ -70,19 +70,29 @@ def weaving_tracks(seconds: float = 40.0, n_lanes: int = 3, per_lane: int = 5, s
     return pd.concat(out, ignore_index=True)
 
 
-@pytest.fixture(scope="session")
-def tiny_data(tmp_path_factory):
-    """(raw NGSIM text file, prepared .npz, dataset) of synthetic traffic; random split so every split has
-    scenes. Always available (no ../shared needed)."""
+def _tiny(tmp_path_factory, seconds):
     from gstcn.data.ngsim import write_ngsim
     from gstcn.data.prepare import prepare
     from gstcn.data.scenes import SplitConfig
 
     d = tmp_path_factory.mktemp("tiny")
     raw = d / "tiny.txt"
-    write_ngsim(weaving_tracks(), raw, layout="txt")
+    write_ngsim(weaving_tracks(seconds=seconds), raw, layout="txt")
     ds = prepare([raw], d / "tiny.npz", split_cfg=SplitConfig(method="random", seed=0))
     return raw, d / "tiny.npz", ds
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory):
+    """(raw NGSIM text file, prepared .npz, dataset) of 40 s of synthetic traffic (15 vehicles); random
+    split so every split has scenes. Always available (no ../shared needed)."""
+    return _tiny(tmp_path_factory, 40.0)
+
+
+@pytest.fixture(scope="session")
+def smallest_data(tmp_path_factory):
+    """The same traffic for 14 s only (about 100 scenes): for tests that train many models."""
+    return _tiny(tmp_path_factory, 14.0)
 
 
 @pytest.fixture(scope="session")

@@ -128,3 +128,19 @@ def test_a_few_training_steps_reduce_the_loss(arch):
         opt.step()
     with torch.no_grad():
         assert float(loss()) < first - 0.3
+
+
+def test_train_and_evaluate_a_baseline_from_the_command_line(smallest_data, tmp_path, capsys):
+    from gstcn.cli import main
+    from gstcn.training.train import load_model
+
+    _, npz, _ = smallest_data
+    assert main(["train", "--model", "cslstm-m", "--data", str(npz), "--run", str(tmp_path / "r"), "--epochs", "1",
+                 "--patience", "0"]) == 0
+    best = tmp_path / "r" / "checkpoints" / "best.ckpt"
+    m = load_model(best)
+    assert type(m).__name__ == "CSLSTM" and m.cfg.use_maneuvers
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "| CS-LSTM-M | mean | all |" in out and "| CV (Kalman) | mean | all |" in out

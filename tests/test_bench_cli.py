@@ -74,3 +74,9 @@ def test_targets_are_judged_on_the_120_vehicle_batch_1_rows():
     t = check_targets({"rows": rows})
     assert t[0]["path"] == "GSTCN onnx" and t[0]["met"] and t[0]["measured_ms_per_scene"] == 5.0
     assert t[1]["measured_ratio"] == 6.0 and not t[1]["met"]
+
+
+def test_bench_profile_breaks_the_forward_down_by_operator(capsys):
+    assert main(["bench", "profile", "--vehicles", "8", "--calls", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "onnxruntime kernels in total" in text and "GRU" in text and "Conv" in text

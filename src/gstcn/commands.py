@@ -26,14 +26,17 @@ def _train_cfg(a):
 
 
 def cmd_train(a) -> int:
-    from .models.gstcn import GSTCN, count_parameters
+    from .models.gstcn import count_parameters
+    from .models.registry import DISPLAY, build_model, make_config
     from .training.train import train
 
-    mcfg = _model_cfg(a)
-    print(f"GSTCN parameters: {count_parameters(GSTCN(mcfg)):,} (the paper reports 48.9K; README explains)",
-          file=sys.stderr)
+    mcfg = _model_cfg(a) if a.model == "gstcn" else make_config(a.model)
+    n = count_parameters(build_model(a.model, mcfg))
+    print(f"{DISPLAY[a.model]} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
+                                                     if a.model == "gstcn" else ""), file=sys.stderr)
     best = train(a.data, a.run, mcfg, _train_cfg(a), resume=a.resume, devices=a.devices,
-                 accelerator=a.accelerator, strategy=a.strategy, num_nodes=a.num_nodes, max_time=a.max_time)
+                 accelerator=a.accelerator, strategy=a.strategy, num_nodes=a.num_nodes, max_time=a.max_time,
+                 arch=a.model)
     print(f"best checkpoint: {best}")
     return 0
 
@@ -42,13 +45,24 @@ def _predictors(checkpoints, with_cv=True):
     from .models.cv import ConstantVelocityKF
     from .training.train import load_model
 
+    from .models.registry import DISPLAY
+
     preds = {}
     for c in checkpoints:
         name = Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
-        preds[f"GSTCN ({name})" if len(checkpoints) > 1 else "GSTCN"] = load_model(c)
+        m = load_model(c)
+        label = DISPLAY[_arch_of(m)]
+        preds[f"{label} ({name})" if len(checkpoints) > 1 else label] = m
     if with_cv:
         preds["CV (Kalman)"] = ConstantVelocityKF()
     return preds
+
+
+def _arch_of(model) -> str:
+    name = type(model).__name__
+    if name == "CSLSTM":
+        return "cslstm-m" if model.cfg.use_maneuvers else "cslstm"
+    return {"GSTCN": "gstcn", "VLSTM": "vlstm"}.get(name, "gstcn")
 
 
 def cmd_evaluate(a) -> int:
@@ -107,6 +121,8 @@ def register(sub) -> None:
     s = sub.add_parser("train", help="train GSTCN on a prepared dataset (Lightning; resumable)")
     s.add_argument("--data", required=True, help="prepared .npz from `gstcn prepare`")
     s.add_argument("--run", required=True, help="run folder (config, checkpoints, metrics)")
+    s.add_argument("--model", choices=["gstcn", "vlstm", "cslstm", "cslstm-m"], default="gstcn",
+                   help="GSTCN or a baseline (the GSTCN options below apply to gstcn only)")
     s.add_argument("--preset", choices=["default", "paper", "quick"], default="default",
                    help="paper: SGD lr 0.1 x0.1/80 epochs, 250 epochs, batch 128; default: Adam, early stopping")
     s.add_argument("--epochs", type=int)
@@ -123,7 +139,7 @@ def register(sub) -> None:
     add_model_args(s)
     s.set_defaults(fn=cmd_train)
 
-    s = sub.add_parser("evaluate", help="RMSE table of GSTCN checkpoints against the CV baseline")
+    s = sub.add_parser("evaluate", help="RMSE table of trained checkpoints (GSTCN or baselines) against CV")
     s.add_argument("--checkpoint", nargs="+", required=True)
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test"])

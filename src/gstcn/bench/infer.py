@@ -358,6 +358,13 @@ def add_parsers(bsub) -> None:
     b.add_argument("--threads", type=int, help="torch / onnxruntime intra-op threads (default: all cores)")
     b.add_argument("--out", help="write the results as JSON")
     b.set_defaults(fn=cmd_bench_infer)
+    b = bsub.add_parser("profile", help="where GSTCN's inference time goes, per operator (eager, onnxruntime)")
+    b.add_argument("--vehicles", type=int, default=120)
+    b.add_argument("--batch", type=int, default=1)
+    b.add_argument("--calls", type=int, default=20)
+    b.add_argument("--threads", type=int)
+    b.add_argument("--out")
+    b.set_defaults(fn=cmd_bench_profile)
     b = bsub.add_parser("train", help="training scenes/s per model against the data loader's scenes/s")
     b.add_argument("--models", nargs="+", default=["gstcn", "vlstm", "cslstm", "cslstm-m"])
     b.add_argument("--batch", type=int, default=32)
@@ -367,3 +374,65 @@ def add_parsers(bsub) -> None:
     b.add_argument("--threads", type=int)
     b.add_argument("--out")
     b.set_defaults(fn=cmd_bench_train)
+
+
+def profile_operators(vehicles: int = 120, batch: int = 1, calls: int = 20, threads: int | None = None) -> dict:
+    """Where the time of one GSTCN forward goes: per operator type, for eager PyTorch (torch.profiler) and
+    onnxruntime (its own profiler), ms per call."""
+    import collections
+    import tempfile
+
+    import onnxruntime as ort
+
+    from ..deploy.export import export_onnx
+    from ..models.gstcn import GSTCN
+
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    m = GSTCN().eval()
+    x = example_inputs(vehicles, batch, seed=vehicles)
+    out = {"vehicles": vehicles, "batch": batch, "calls": calls}
+    with torch.no_grad():
+        for _ in range(3):
+            m(*x)
+        with torch.profiler.profile() as prof:
+            for _ in range(calls):
+                m(*x)
+    ev = sorted(((e.key, e.self_cpu_time_total / 1e3 / calls) for e in prof.key_averages()), key=lambda kv: -kv[1])
+    out["eager_ms"] = {k: round(v, 3) for k, v in ev[:12]}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(m, Path(tmp) / "m.onnx")
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = threads
+        so.enable_profiling = True
+        so.profile_file_prefix = str(Path(tmp) / "ort")
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        feed = {"hist": x[0].numpy(), "hist_mask": x[1].numpy(), "veh_mask": x[2].numpy()}
+        for _ in range(3):
+            sess.run(None, feed)
+        for _ in range(calls):
+            sess.run(None, feed)
+        trace = json.loads(Path(sess.end_profiling()).read_text())
+    per_op = collections.Counter()
+    for e in trace:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            per_op[e["args"].get("op_name", "?")] += e["dur"]
+    n = calls + 3
+    out["onnxruntime_ms"] = {k: round(v / n / 1e3, 3) for k, v in per_op.most_common(12)}
+    out["onnxruntime_total_ms"] = round(sum(per_op.values()) / n / 1e3, 3)
+    return out
+
+
+def cmd_bench_profile(a) -> int:
+    res = profile_operators(a.vehicles, a.batch, a.calls, a.threads)
+    print(f"GSTCN forward, {res['vehicles']} vehicles, batch {res['batch']}, ms per call by operator "
+          f"(self time, top 12):")
+    for name in ("eager_ms", "onnxruntime_ms"):
+        print(f"\n{name[:-3]}:")
+        for k, v in res[name].items():
+            print(f"  {k:40s} {v:8.3f}")
+    print(f"\nonnxruntime kernels in total: {res['onnxruntime_total_ms']} ms per call")
+    _write(res, a.out)
+    return 0

@@ -139,14 +139,15 @@ class Runner:
         run = self.out / "runs" / key
         done = run / "done.json"
         if done.exists():
-            best = Path(json.loads(done.read_text())["best"])
+            # the checkpoint's name, resolved in this run folder (the report folder may have moved)
+            best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
         else:
             t = time.perf_counter()
             self.log(f"training {key} ({self.preset.train.epochs} epochs)")
             best = train(self.data_path, run, make_config(arch, **overrides), replace(self.preset.train, seed=seed),
                          resume=(run / "checkpoints" / "last.ckpt").exists(), progress=self.progress, arch=arch,
                          dataset=self.ds)
-            done.write_text(json.dumps({"best": str(best), "seconds": round(time.perf_counter() - t, 1)}))
+            done.write_text(json.dumps({"best": Path(best).name, "seconds": round(time.perf_counter() - t, 1)}))
         m = load_model(best)
         self._models[key] = m
         return m

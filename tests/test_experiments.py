@@ -1,0 +1,113 @@
+"""The paper's experiments: robustness cases exactly as specified, and every experiment end to end on tiny
+data (quick preset with one epoch)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gstcn.cli import main
+from gstcn.data.batching import collate_scenes
+from gstcn.experiments.corruption import CaseOne, CaseTwo, SameVehiclesAsCaseTwo
+from gstcn.experiments.suite import EXPERIMENTS
+
+
+def test_case_one_removes_the_exact_fraction_and_interpolates_only_there(tiny_data):
+    _, _, ds = tiny_data
+    test = ds.indices("test")
+    c = CaseOne(ds.sc_n, test, seed=3)
+    total = int(ds.sc_n[test].sum())
+    assert c.total_sequences == total and len(c.selected) == round(0.5 * total)
+    g = ds.gather(test)
+    out = c(g)
+    changed = ~np.isclose(out["hist"], g["hist"], atol=0, rtol=0, equal_nan=True).all(-1)  # [B, N, T]
+    for b, s in enumerate(g["scene"].tolist()):
+        for n in range(int(g["veh_mask"][b].sum())):
+            k = int(changed[b, n].sum())
+            if (s, n) in c.selected:
+                obs = int(g["hist_mask"][b, n].sum())
+                assert k == min(round(0.2 * obs), obs - 2)  # exactly 20% of its points (3 of 16)
+                assert not changed[b, n, -1] and not changed[b, n, 0]  # t0 and the first point stay
+            else:
+                assert k == 0
+    assert c.removed_points == int(changed.sum())
+    # the filled points are cubic Hermite interpolations: close to the smooth truth they replace
+    err = np.abs(out["hist"] - g["hist"])[changed]
+    assert err.max() < 0.5
+    # the same choices whatever the batching
+    c2 = CaseOne(ds.sc_n, test, seed=3)
+    half = len(test) // 2
+    parts = [c2(ds.gather(test[:half]))["hist"], c2(ds.gather(test[half:]))["hist"]]
+    n = out["hist"].shape[1]
+    for p, sl in zip(parts, (slice(0, half), slice(half, None))):
+        assert np.allclose(p, out["hist"][sl, :p.shape[1]], equal_nan=True)
+        assert np.isnan(out["hist"][sl, p.shape[1]:n]).all()
+
+
+def test_case_two_removes_one_non_centre_vehicle_per_scene(tiny_data):
+    _, _, ds = tiny_data
+    test = ds.indices("test")[:20]
+    c = CaseTwo(seed=0)
+    b0 = collate_scenes(ds, test)
+    b = collate_scenes(ds, test, c)
+    n0, n1 = b0["veh_mask"].sum(1), b["veh_mask"].sum(1)
+    multi = n0 >= 2
+    assert (n1[multi] == n0[multi] - 1).all() and (n1[~multi] == n0[~multi]).all()
+    for i in range(len(test)):  # the centre vehicle is kept and still the centre
+        assert b["track"][i, b["centre"][i]] == b0["track"][i, b0["centre"][i]]
+        kept = set(b["track"][i][b["veh_mask"][i]].tolist())
+        assert kept == set(b0["track"][i][b0["veh_mask"][i]].tolist()) - {c.removed.get(int(test[i]), -5)}
+    # the comparison set scores exactly the vehicles Case II keeps
+    s = collate_scenes(ds, test, SameVehiclesAsCaseTwo(seed=0))
+    assert int(s["fut_mask"].any(-1).sum()) == int(b["fut_mask"].any(-1).sum())
+
+
+@pytest.fixture(scope="module")
+def report(smallest_data, tmp_path_factory):
+    _, npz, _ = smallest_data
+    out = tmp_path_factory.mktemp("report")
+    assert main(["experiment", "paper", "--data", str(npz), "--out", str(out), "--preset", "quick",
+                 "--epochs", "1"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_every_experiment_writes_its_report(report, name):
+    md = (report / f"{name}.md").read_text()
+    assert md.startswith("## ")
+    js = json.loads((report / f"{name}.json").read_text())
+    if name in ("size-speed", "qualitative"):
+        assert (report / f"{name}.md").stat().st_size > 200
+        return
+    assert (report / f"{name}.csv").exists()
+    measured = js["measured"]
+    assert measured
+    for label, modes in measured.items():
+        m = modes["mean"]
+        assert len(m["rmse"]) == 5 and all(np.isfinite(m["rmse"]))
+        assert m["scenes"] > 0 and m["points_at_5s"] > 0
+    if js["quoted"]:
+        assert "(paper, quoted)" in md
+
+
+def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
+    idx = (report / "index.md").read_text()
+    for name in EXPERIMENTS:
+        assert (report / f"{name}.md").read_text().splitlines()[0] in idx
+    cfg = json.loads((report / "config.json").read_text())
+    assert cfg["preset"]["name"] == "quick" and cfg["preset"]["train"]["epochs"] == 1
+    assert cfg["data_summary"]["scenes"] > cfg["test_scenes"] > 0
+    one = json.loads((report / "one-vehicle.json").read_text())["measured"]
+    assert one["GSTCN-ONE"]["mean"]["seeds"] == 2  # main models repeated over the preset's seeds
+    assert one["GSTCN-ONE"]["mean"]["std"] is not None
+    sp = json.loads((report / "size-speed.json").read_text())
+    assert {r["vehicles"] for r in sp["rows"]} == {120}
+    for png in ("layers.png", "location.png", "qualitative-mild.png", "qualitative-congested.png"):
+        assert (report / png).stat().st_size > 5000
+    # a second run reuses every trained model instead of training again
+    runs = sorted(p.name for p in (report / "runs").iterdir())
+    stamp = {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs}
+    _, npz, _ = smallest_data
+    main(["experiment", "modules", "--data", str(npz), "--out", str(report), "--epochs", "1"])
+    assert {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs} == stamp
