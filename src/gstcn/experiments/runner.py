@@ -116,9 +116,13 @@ class Runner:
         from ..bench.infer import machine
         from ..data.prepare import summarize
 
-        cfg = {"gstcn_version": __version__, "preset": asdict(self.preset), "data": str(Path(data).resolve()),
-               "prepared": str(self.data_path.resolve()), "data_summary": summarize(self.ds),
-               "test_scenes": int(len(self.test)), "machine": machine(), "command": " ".join(sys.argv)}
+        argv = list(sys.argv)
+        if argv and Path(argv[0]).name == "gstcn":
+            argv[0] = "gstcn"
+        cfg = {"gstcn_version": __version__, "preset": asdict(self.preset), "data": str(data),
+               "data_resolved": str(Path(data).resolve()), "prepared": str(self.data_path),
+               "data_summary": summarize(self.ds), "test_scenes": int(len(self.test)), "machine": machine(),
+               "command": " ".join(argv)}
         (self.out / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
 
     # ------------------------------------------------------------------ models
