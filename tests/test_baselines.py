@@ -144,3 +144,20 @@ def test_train_and_evaluate_a_baseline_from_the_command_line(smallest_data, tmp_
     assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0"]) == 0
     out = capsys.readouterr().out
     assert "| CS-LSTM-M | mean | all |" in out and "| CV (Kalman) | mean | all |" in out
+
+
+def test_cslstm_per_target_as_published_equals_the_one_pass_version():
+    """The published protocol (one sample per target, neighbours encoded anew) and the one-pass version
+    that predicts every vehicle of a scene give the same predictions."""
+    from gstcn.bench.infer import PerTarget
+    from gstcn.deploy.export import example_inputs
+
+    torch.manual_seed(0)
+    m = build_model("cslstm").eval()
+    x = example_inputs(40, 2, seed=3)
+    with torch.no_grad():
+        one_pass = m(*x)
+        pt = PerTarget(m)
+        per_target = pt(*pt.prepare(*x))
+    assert per_target.shape == (80, 25, 5)
+    assert torch.allclose(one_pass.reshape(80, 25, 5), per_target, atol=1e-5)
