@@ -146,6 +146,12 @@ class PerTarget:
         return self.model(hist, hist_mask, veh_mask)[:, 0]
 
 
+def _have(*modules) -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
 def _paths(model, backends, baselines, device, threads):
     """(label, kind, callable, parameters) for every path to time."""
     out = []
@@ -156,6 +162,11 @@ def _paths(model, backends, baselines, device, threads):
             out.append(("GSTCN reference (loops)", be, lambda h, hm, vm: reference_forward(gm, h, hm, vm), n_g))
         elif be == "onnx" and device != "cpu":
             continue  # the onnxruntime runner here is the CPU one
+        elif be == "onnx" and not _have("onnxruntime", "onnx"):
+            import sys
+
+            print("skipping the ONNX path: install the export extra (pip install 'gstcn[export]')", file=sys.stderr)
+            continue
         else:
             out.append((f"GSTCN {be}", be, optimize(gm, be, threads=threads), n_g))
     for arch in baselines:

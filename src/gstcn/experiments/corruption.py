@@ -56,6 +56,14 @@ class CaseOne:
         return {**g, "hist": hist, "hist_mask": mask}
 
 
+def removed_vehicle(seed: int, scene: int, n: int, centre: int) -> int | None:
+    """Case II's choice for one scene: a random vehicle other than the centre one (None if alone)."""
+    if n < 2:
+        return None
+    others = [i for i in range(n) if i != centre]
+    return others[int(np.random.default_rng([seed, 3, scene]).integers(len(others)))]
+
+
 class CaseTwo:
     def __init__(self, seed: int = 0):
         self.seed = seed
@@ -65,12 +73,10 @@ class CaseTwo:
         g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
         B, N = g["veh_mask"].shape
         for b, s in enumerate(g["scene"].tolist()):
-            n = int(g["veh_mask"][b].sum())
             c = int(g["centre"][b])
-            if n < 2:
+            r = removed_vehicle(self.seed, s, int(g["veh_mask"][b].sum()), c)
+            if r is None:
                 continue
-            others = [i for i in range(n) if i != c]
-            r = others[int(np.random.default_rng([self.seed, 3, s]).integers(len(others)))]
             self.removed[s] = int(g["track"][b, r])
             keep = [i for i in range(N) if i != r] + [r]  # removed vehicle moves to the padding
             for key in ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track"):
@@ -97,12 +103,8 @@ class SameVehiclesAsCaseTwo:
         g = dict(g)
         fm = g["fut_mask"].copy()
         for b, s in enumerate(g["scene"].tolist()):
-            n = int(g["veh_mask"][b].sum())
-            c = int(g["centre"][b])
-            if n < 2:
-                continue
-            others = [i for i in range(n) if i != c]
-            r = others[int(np.random.default_rng([self.seed, 3, s]).integers(len(others)))]
-            fm[b, r] = False
+            r = removed_vehicle(self.seed, s, int(g["veh_mask"][b].sum()), int(g["centre"][b]))
+            if r is not None:
+                fm[b, r] = False
         g["fut_mask"] = fm
         return g
