@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from itertools import chain
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,7 +55,8 @@ class OnlinePrediction:
 @dataclass
 class _Track:
     times: deque = field(default_factory=deque)
-    xy: deque = field(default_factory=deque)
+    xs: deque = field(default_factory=deque)  # road frame, metres
+    ys: deque = field(default_factory=deque)
     lane: int = 0
     length: float = 0.0
 
@@ -102,7 +104,8 @@ class OnlinePredictor:
         for k, vid in enumerate(ids.tolist()):
             tr = self.tracks.setdefault(vid, _Track())
             tr.times.append(t)
-            tr.xy.append(road[k])
+            tr.xs.append(float(road[k, 0]))
+            tr.ys.append(float(road[k, 1]))
             tr.lane, tr.length = int(lane_arr[k]), float(lens[k])
         self._forget(t)
         if n == 0:
@@ -144,22 +147,36 @@ class OnlinePredictor:
                 continue
             while len(tr.times) > 1 and tr.times[1] <= keep_after:
                 tr.times.popleft()
-                tr.xy.popleft()
+                tr.xs.popleft()
+                tr.ys.popleft()
 
     def _history(self, t: float, ids) -> tuple[np.ndarray, np.ndarray]:
-        grid = t + np.arange(-(self.hist_steps - 1), 1) * self.dt
-        hist = np.zeros((len(ids), self.hist_steps, 2))
-        mask = np.zeros((len(ids), self.hist_steps), bool)
+        """The 5 Hz grid of every current vehicle at once: stored observations padded into [n, L] arrays,
+        then one broadcast search and linear interpolation (no per-vehicle numpy calls)."""
+        grid = t + np.arange(-(self.hist_steps - 1), 1) * self.dt  # [G]
+        trs = [self.tracks[v] for v in ids.tolist()]
+        n = len(trs)
+        lens = np.fromiter((len(tr.times) for tr in trs), np.int64, n)
+        total = int(lens.sum())
+        L = int(lens.max())
+        rows = np.repeat(np.arange(n), lens)
+        cols = np.arange(total) - np.repeat(np.cumsum(lens) - lens, lens)
+        ts = np.full((n, L), np.inf)
+        xy = np.zeros((n, L, 2))
+        ts[rows, cols] = np.fromiter(chain.from_iterable(tr.times for tr in trs), float, total)
+        xy[rows, cols, 0] = np.fromiter(chain.from_iterable(tr.xs for tr in trs), float, total)
+        xy[rows, cols, 1] = np.fromiter(chain.from_iterable(tr.ys for tr in trs), float, total)
         tol = 1e-6
-        for k, vid in enumerate(ids.tolist()):
-            tr = self.tracks[vid]
-            ts = np.fromiter(tr.times, float, len(tr.times))
-            xy = np.asarray(tr.xy)
-            j = np.searchsorted(ts, grid - tol)  # first observation at or after each grid point
-            jc = np.minimum(j, len(ts) - 1)
-            exact = (j < len(ts)) & (np.abs(ts[jc] - grid) <= tol)
-            inside = (j > 0) & (j < len(ts)) & (ts[jc] - ts[np.maximum(j - 1, 0)] <= self.max_gap + tol)
-            mask[k] = exact | inside
-            hist[k, :, 0] = np.interp(grid, ts, xy[:, 0])
-            hist[k, :, 1] = np.interp(grid, ts, xy[:, 1])
+        j = (ts[:, None, :] < grid[None, :, None] - tol).sum(-1)  # [n, G] first observation at/after
+        cnt = lens[:, None]
+        hi = np.minimum(j, cnt - 1)
+        lo = np.maximum(j - 1, 0)
+        r = np.arange(n)[:, None]
+        t_hi, t_lo = ts[r, hi], ts[r, lo]
+        exact = (j < cnt) & (np.abs(t_hi - grid) <= tol)
+        inside = (j > 0) & (j < cnt) & (t_hi - t_lo <= self.max_gap + tol)
+        mask = exact | inside
+        w = np.where(inside & ~exact, (grid - t_lo) / np.where(t_hi > t_lo, t_hi - t_lo, 1.0), 1.0)
+        hist = xy[r, lo] + w[..., None] * (xy[r, hi] - xy[r, lo])
+        hist = np.where(exact[..., None], xy[r, hi], hist)
         return hist, mask
