@@ -113,9 +113,6 @@ class GSTCN(nn.Module):
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
-        # the GRUs as explicit per-step cells (same weights and results): slower in eager mode, but lets
-        # torch.compile fuse each step's gates into one kernel (see gstcn.deploy.optimize)
-        self.unrolled_gru = False
 
     def features(self, hist: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin -> V [B, 2, T, N]."""
@@ -156,35 +153,10 @@ class GSTCN(nn.Module):
         # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
         seq = x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
         if cfg.use_gru:
-            if self.unrolled_gru:
-                enc, h = gru_unrolled(self.encoder, seq)
-                seq, _ = gru_unrolled(self.decoder, enc, h)
-            else:
-                enc, h = self.encoder(seq)
-                seq, _ = self.decoder(enc, h)
+            enc, h = self.encoder(seq)
+            seq, _ = self.decoder(enc, h)
         out = self.head(self.drop(seq)).reshape(B, N, cfg.fut_steps, 5)
         return to_params(out, hist, cfg.output, cfg.pos_scale)
-
-
-def gru_unrolled(gru: nn.GRU, x: torch.Tensor, h: torch.Tensor | None = None):
-    """Same as a one-layer batch-first ``nn.GRU`` (PyTorch's gate equations), as explicit steps with the
-    input projections of all steps computed in one matrix product."""
-    B, S, _ = x.shape
-    H = gru.hidden_size
-    gi = torch.nn.functional.linear(x, gru.weight_ih_l0, gru.bias_ih_l0)  # [B, S, 3H]
-    if h is None:
-        h = x.new_zeros(B, H)
-    else:
-        h = h[0]
-    outs = []
-    for t in range(S):
-        gh = torch.nn.functional.linear(h, gru.weight_hh_l0, gru.bias_hh_l0)
-        a = gi[:, t]
-        rz = torch.sigmoid(a[:, :2 * H] + gh[:, :2 * H])
-        n = torch.tanh(a[:, 2 * H:] + rz[:, :H] * gh[:, 2 * H:])
-        h = n + rz[:, H:] * (h - n)
-        outs.append(h)
-    return torch.stack(outs, 1), h.unsqueeze(0)
 
 
 def count_parameters(model: nn.Module) -> int:
