@@ -51,18 +51,11 @@ def _predictors(checkpoints, with_cv=True):
     for c in checkpoints:
         name = Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
         m = load_model(c)
-        label = DISPLAY[_arch_of(m)]
+        label = DISPLAY[getattr(m, "arch", "gstcn")]
         preds[f"{label} ({name})" if len(checkpoints) > 1 else label] = m
     if with_cv:
         preds["CV (Kalman)"] = ConstantVelocityKF()
     return preds
-
-
-def _arch_of(model) -> str:
-    name = type(model).__name__
-    if name == "CSLSTM":
-        return "cslstm-m" if model.cfg.use_maneuvers else "cslstm"
-    return {"GSTCN": "gstcn", "VLSTM": "vlstm"}.get(name, "gstcn")
 
 
 def cmd_evaluate(a) -> int:

@@ -31,4 +31,6 @@ def build_model(arch: str, cfg=None) -> nn.Module:
         cfg = make_config(arch)
     elif isinstance(cfg, dict):
         cfg = cfg_cls(**cfg)
-    return cls(cfg)
+    model = cls(cfg)
+    model.arch = arch  # the registry name travels with the model (tables, checkpoints name it from here)
+    return model
