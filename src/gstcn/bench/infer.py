@@ -111,17 +111,12 @@ def time_calls(fn, inputs, repeats: int, warmup: int, device: str) -> dict:
             "p75_ms": float(np.percentile(ts, 75)), "min_ms": float(ts.min()), "repeats": len(ts)}
 
 
-def per_target_inputs(hist, hist_mask, veh_mask, cell_lon: float = 15 * 0.3048, lanes: int = 1,
-                      lane_width: float = 3.66):
+def per_target_inputs(model, hist, hist_mask, veh_mask):
     """CS-LSTM's published protocol: one sample per target vehicle, holding the target (first) and the
-    neighbours inside its 13 x 3 grid, each sample encoding its neighbours anew.
-    [B, N, T, 2] -> [B*N, K, T, 2] (+ masks), K = 1 + most neighbours of any target."""
+    neighbours inside its 13 x 3 grid (the model's own ``grid_cells``), each sample encoding its
+    neighbours anew. [B, N, T, 2] -> [B*N, K, T, 2] (+ masks), K = 1 + most neighbours of any target."""
     B, N, T, _ = hist.shape
-    p = hist[:, :, -1]
-    rel = p.unsqueeze(1) - p.unsqueeze(2)  # [B, i, j, 2]
-    eye = torch.eye(N, dtype=torch.bool, device=hist.device)
-    nb = (veh_mask.unsqueeze(1) & veh_mask.unsqueeze(2) & ~eye & (rel[..., 0].abs() <= 6.5 * cell_lon)
-          & (torch.round(rel[..., 1] / lane_width).abs() <= lanes))
+    nb, _, _ = model.grid_cells(hist, veh_mask)
     K = 1 + int(nb.sum(-1).max()) if N > 1 else 1
     order = torch.argsort((~nb).to(torch.int8), dim=-1, stable=True)[..., :K - 1]  # neighbours first
     idx = torch.cat([torch.arange(N, device=hist.device).view(1, N, 1).expand(B, N, 1), order], -1)  # [B, N, K]
@@ -140,7 +135,7 @@ class PerTarget:
         self.model = model
 
     def prepare(self, hist, hist_mask, veh_mask):
-        return per_target_inputs(hist, hist_mask, veh_mask)
+        return per_target_inputs(self.model, hist, hist_mask, veh_mask)
 
     def __call__(self, hist, hist_mask, veh_mask):
         return self.model(hist, hist_mask, veh_mask)[:, 0]

@@ -135,6 +135,21 @@ class CSLSTM(nn.Module):
         x = self.act(self.conv_3x1(self.act(self.soc_conv(grid))))
         return self.pool(x).flatten(1)
 
+    def grid_cells(self, hist, veh_mask):
+        """Grid cell (row, col) [B, i, j] of neighbour j around target i by their positions at t0, and
+        ``ok``: j is another present vehicle inside i's grid."""
+        cfg = self.cfg
+        N = hist.shape[1]
+        p = hist[:, :, -1]  # [B, N, 2]
+        rel = p.unsqueeze(1) - p.unsqueeze(2)  # [B, i, j, 2] = p_j - p_i
+        # the grid's first row is the front (as in CS-LSTM): row = half - round(d_lon / cell)
+        row = cfg.grid_lon // 2 - torch.round(rel[..., 0] / CELL_LON).long()
+        col = cfg.grid_lat // 2 + torch.round(rel[..., 1] / LANE_WIDTH).long()
+        eye = torch.eye(N, dtype=torch.bool, device=hist.device)
+        ok = (veh_mask.unsqueeze(1) & veh_mask.unsqueeze(2) & ~eye & (row >= 0) & (row < cfg.grid_lon)
+              & (col >= 0) & (col < cfg.grid_lat))
+        return ok, row, col
+
     def context(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         """[B, N, 80 + 32]: social context and own dynamics of every vehicle as a target."""
         cfg = self.cfg
@@ -142,16 +157,7 @@ class CSLSTM(nn.Module):
         x = self.act(self.embed(displacements(hist))).reshape(B * N, T, -1)
         _, (h, _) = self.encoder(x)
         enc = h[-1].reshape(B, N, -1) * veh_mask[..., None]  # [B, N, E]
-        # grid cell of neighbour j around target i, by their positions at t0
-        p = hist[:, :, -1]  # [B, N, 2]
-        rel = p.unsqueeze(1) - p.unsqueeze(2)  # [B, i, j, 2] = p_j - p_i
-        half_lon, half_lat = cfg.grid_lon // 2, cfg.grid_lat // 2
-        # the grid's first row is the front (as in CS-LSTM): row = half - round(d_lon / cell)
-        row = half_lon - torch.round(rel[..., 0] / CELL_LON).long()
-        col = half_lat + torch.round(rel[..., 1] / LANE_WIDTH).long()
-        eye = torch.eye(N, dtype=torch.bool, device=hist.device)
-        ok = (veh_mask.unsqueeze(1) & veh_mask.unsqueeze(2) & ~eye & (row >= 0) & (row < cfg.grid_lon)
-              & (col >= 0) & (col < cfg.grid_lat))
+        ok, row, col = self.grid_cells(hist, veh_mask)
         # only the (scene, target, neighbour) triples that fall inside a grid are touched: memory grows
         # with the number of neighbours in the grids, not with N^2 x encoding size
         b, i, j = ok.nonzero(as_tuple=True)
