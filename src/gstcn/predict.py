@@ -12,7 +12,8 @@ from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
 
 
-def _cov(params: np.ndarray) -> np.ndarray:
+def covariance(params: np.ndarray) -> np.ndarray:
+    """[..., 5] Gaussian parameters -> [..., 2, 2] covariance matrices."""
     sx, sy, rho = params[..., 2], params[..., 3], params[..., 4]
     c = np.empty(params.shape[:-1] + (2, 2))
     c[..., 0, 0] = sx * sx
@@ -39,7 +40,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
         prm = p[bi, ni]  # [M, F, 5]
         origin = b["origin"].numpy()[bi]
         road_mu = prm[..., :2] + origin[:, None, :]
-        cov = _cov(prm)
+        cov = covariance(prm)
         scene = b["scene"].numpy()[bi]
         t0 = ds.sc_t0[scene]
         rec = ds.trk_rec[track]
@@ -111,7 +112,7 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     p = model(torch.tensor(rel[None], dtype=torch.float32), torch.tensor(m[None]),
               torch.ones(1, len(h), dtype=torch.bool))[0].double().numpy()
     mu = p[..., :2] + origin
-    cov = _cov(p)
+    cov = covariance(p)
     if transform is not None:
         mu = transform.road_to_source(mu, lengths[:, None])
         cov = transform.cov_to_source(cov)

@@ -33,6 +33,7 @@ import torch
 from ..data.batching import _fill_history
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
+from ..predict import covariance
 
 
 @dataclass
@@ -127,10 +128,7 @@ class OnlinePredictor:
             p = self.model(*x)[0].double().numpy()
         model_ms = (time.perf_counter() - t_model) * 1e3
         mu = p[..., :2] + origin
-        sx, sy, rho = p[..., 2], p[..., 3], p[..., 4]
-        cov = np.empty(p.shape[:-1] + (2, 2))
-        cov[..., 0, 0], cov[..., 1, 1] = sx * sx, sy * sy
-        cov[..., 0, 1] = cov[..., 1, 0] = rho * sx * sy
+        cov = covariance(p)
         if self.transform is not None:
             mu = self.transform.road_to_source(mu, lens_o[:, None])
             cov = self.transform.cov_to_source(cov)
