@@ -124,6 +124,16 @@ class GSTCN(nn.Module):
             raise ValueError(f"unknown inputs {self.cfg.inputs!r}")
         return x.permute(0, 3, 2, 1)
 
+    def temporal(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """Past steps -> future steps: the TDE (3x3 convolutions with residuals) or, without it, one linear
+        layer over time. x [B, T, C, N], keep [B, 1, 1, N] -> [B, F, C, N]."""
+        if not self.cfg.use_tde:
+            return self.time_map(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        for i, (conv, act) in enumerate(zip(self.tde, self.tde_act)):
+            y = act(conv(x)) * keep
+            x = y if i == 0 else x + y
+        return x
+
     def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] (m, relative to the scene origin), hist_mask [B, N, T], veh_mask [B, N]
         -> [B, N, F, 5]: mu_x, mu_y (m, same frame as hist), sigma_x, sigma_y (m), rho."""
@@ -143,13 +153,7 @@ class GSTCN(nn.Module):
             for conv, act in zip(self.gcn, self.gcn_act):
                 ax = torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv
                 x = act(conv(ax)) * keep
-        x = x.transpose(1, 2)  # [B, T, C, N]
-        if cfg.use_tde:
-            for i, (conv, act) in enumerate(zip(self.tde, self.tde_act)):
-                y = act(conv(x)) * keep
-                x = y if i == 0 else x + y
-        else:
-            x = self.time_map(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        x = self.temporal(x.transpose(1, 2), keep)  # [B, T, C, N] -> [B, F, C, N]
         # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
         seq = x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
         if cfg.use_gru:

@@ -64,13 +64,7 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
                     a = reference_adjacency(h[:, t], hm[:, t], cfg.adjacency, cfg.min_distance)
                     y[0, :, t, idx] = x[0, :, t, idx] @ a.T  # V'_t = A_t V_t, vehicles as columns
                 x = act(conv(y)) * keep
-        x = x.transpose(1, 2)
-        if cfg.use_tde:
-            for i, (conv, act) in enumerate(zip(model.tde, model.tde_act)):
-                y = act(conv(x)) * keep
-                x = y if i == 0 else x + y
-        else:
-            x = model.time_map(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        x = model.temporal(x.transpose(1, 2), keep)  # the convolutions have no per-vehicle loop to undo
         raw = torch.zeros(1, N, cfg.fut_steps, 5, dtype=hist.dtype)
         for v in range(N):  # one vehicle at a time through the prediction module
             seq = x[0, :, :, v].unsqueeze(0)  # [1, F, C]
