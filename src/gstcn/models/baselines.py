@@ -69,6 +69,13 @@ class CSLSTMConfig:
         return asdict(self)
 
 
+def encode_histories(embed: nn.Linear, act: nn.Module, encoder: nn.LSTM, hist: torch.Tensor) -> torch.Tensor:
+    """Every vehicle's own displacements -> the LSTM encoder's final hidden state, [B, N, E]."""
+    B, N, T, _ = hist.shape
+    _, (h, _) = encoder(act(embed(displacements(hist))).reshape(B * N, T, -1))
+    return h[-1].reshape(B, N, -1)
+
+
 class VLSTM(nn.Module):
     def __init__(self, cfg: VLSTMConfig | None = None):
         super().__init__()
@@ -80,10 +87,9 @@ class VLSTM(nn.Module):
         self.head = nn.Linear(cfg.decoder, 5)
 
     def forward(self, hist, hist_mask, veh_mask):
-        B, N, T, _ = hist.shape
-        x = self.act(self.embed(displacements(hist))).reshape(B * N, T, -1)
-        _, (h, _) = self.encoder(x)
-        dec, _ = self.decoder(h[-1].unsqueeze(1).expand(-1, self.cfg.fut_steps, -1))
+        B, N = hist.shape[:2]
+        h = encode_histories(self.embed, self.act, self.encoder, hist).reshape(B * N, 1, -1)
+        dec, _ = self.decoder(h.expand(-1, self.cfg.fut_steps, -1))
         out = self.head(dec).reshape(B, N, self.cfg.fut_steps, 5)
         return to_params(out, hist, self.cfg.output, self.cfg.pos_scale) * veh_mask[..., None, None]
 
@@ -153,10 +159,8 @@ class CSLSTM(nn.Module):
     def context(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         """[B, N, 80 + 32]: social context and own dynamics of every vehicle as a target."""
         cfg = self.cfg
-        B, N, T, _ = hist.shape
-        x = self.act(self.embed(displacements(hist))).reshape(B * N, T, -1)
-        _, (h, _) = self.encoder(x)
-        enc = h[-1].reshape(B, N, -1) * veh_mask[..., None]  # [B, N, E]
+        B, N = hist.shape[:2]
+        enc = encode_histories(self.embed, self.act, self.encoder, hist) * veh_mask[..., None]  # [B, N, E]
         ok, row, col = self.grid_cells(hist, veh_mask)
         # only the (scene, target, neighbour) triples that fall inside a grid are touched: memory grows
         # with the number of neighbours in the grids, not with N^2 x encoding size
