@@ -8,7 +8,7 @@ from gstcn.models.baselines import CSLSTM, CELL_LON, CSLSTMConfig, maneuver_labe
 from gstcn.models.cv import ConstantVelocityKF
 from gstcn.models.gstcn import count_parameters
 from gstcn.models.registry import ARCHS, build_model
-from gstcn.training.loss import masked_nll
+from gstcn.training.loss import training_loss
 
 
 def _batch(B=3, N=6, seed=0):
@@ -115,9 +115,7 @@ def test_a_few_training_steps_reduce_the_loss(arch):
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
 
     def loss():
-        if hasattr(m, "training_loss"):
-            return m.training_loss(b)
-        return masked_nll(m(b["hist"], b["hist_mask"], b["veh_mask"]), b["fut"], b["fut_mask"])
+        return training_loss(m, b)
 
     with torch.no_grad():
         first = float(loss())

@@ -263,7 +263,7 @@ def format_infer(res: dict) -> str:
 def bench_train(archs=("gstcn", "vlstm", "cslstm", "cslstm-m"), batch: int = 32, vehicles: int = 15,
                 steps: int = 10, warmup: int = 2, data: str | None = None, threads: int | None = None) -> dict:
     """Training steps per second (scenes/s) per model, and the data loader's scenes/s."""
-    from ..training.loss import masked_nll
+    from ..training.loss import training_loss
 
     if threads:
         torch.set_num_threads(threads)
@@ -279,9 +279,7 @@ def bench_train(archs=("gstcn", "vlstm", "cslstm", "cslstm-m"), batch: int = 32,
 
         def step():
             opt.zero_grad()
-            loss = m.training_loss(b) if hasattr(m, "training_loss") else \
-                masked_nll(m(b["hist"], b["hist_mask"], b["veh_mask"]), b["fut"], b["fut_mask"])
-            loss.backward()
+            training_loss(m, b).backward()
             opt.step()
         for _ in range(warmup):
             step()

@@ -30,3 +30,11 @@ def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -
     nll = bivariate_nll(params, target)
     m = mask.to(nll.dtype)
     return (nll * m).sum() / m.sum().clamp(min=1.0)
+
+
+def training_loss(model, batch: dict) -> torch.Tensor:
+    """The loss a model is trained with on a batch from ``collate_scenes``: its own ``training_loss`` where
+    it has one (CS-LSTM-M: NLL under the true maneuvers + their cross-entropy), the masked NLL otherwise."""
+    if hasattr(model, "training_loss"):
+        return model.training_loss(batch)
+    return masked_nll(model(batch["hist"], batch["hist_mask"], batch["veh_mask"]), batch["fut"], batch["fut_mask"])

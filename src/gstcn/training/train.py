@@ -24,7 +24,7 @@ from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model
-from .loss import masked_nll
+from .loss import training_loss
 
 
 @dataclass
@@ -77,10 +77,7 @@ class GSTCNModule(L.LightningModule):
         return self.model(hist, hist_mask, veh_mask)
 
     def _loss(self, batch):
-        if hasattr(self.model, "training_loss"):  # e.g. CS-LSTM-M: NLL under true maneuvers + their CE
-            return self.model.training_loss(batch)
-        params = self.model(batch["hist"], batch["hist_mask"], batch["veh_mask"])
-        return masked_nll(params, batch["fut"], batch["fut_mask"])
+        return training_loss(self.model, batch)
 
     def training_step(self, batch, _):
         loss = self._loss(batch)
