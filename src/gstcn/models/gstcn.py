@@ -82,8 +82,10 @@ def _weights(pos, valid, kind, min_distance):
     n = pos.shape[-2]
     ar = torch.arange(n, device=pos.device)
     eye = ar.unsqueeze(-1) == ar.unsqueeze(0)  # (not torch.eye: onnxruntime has no boolean EyeLike)
-    # off-diagonal weights between present vehicles, 1 on the diagonal of present vehicles
-    return w.masked_fill(eye, 1.0) * (v.unsqueeze(-1) * v.unsqueeze(-2))
+    # off-diagonal weights between present vehicles, 1 on the diagonal of present vehicles (arithmetic
+    # rather than masked_fill: the same values, and onnxruntime's broadcast Where took 0.2 ms at N = 120)
+    eye = eye.to(pos.dtype)
+    return (w * (1.0 - eye) + eye) * (v.unsqueeze(-1) * v.unsqueeze(-2))
 
 
 def _inv_sqrt_degree(a_hat):
@@ -137,6 +139,14 @@ class GSTCN(nn.Module):
     def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] (m, relative to the scene origin), hist_mask [B, N, T], veh_mask [B, N]
         -> [B, N, F, 5]: mu_x, mu_y (m, same frame as hist), sigma_x, sigma_y (m), rho."""
+        B, N = hist.shape[:2]
+        out = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist))
+        return out.reshape(B, N, self.cfg.fut_steps, 5)
+
+    def scene_stage(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        """Everything that mixes vehicles: embedding, graph convolution, TDE -> per vehicle features
+        [B*N, F, C]. What follows (``vehicle_stage``) treats every vehicle on its own, so the deployed
+        runner can split it across threads (``deploy.export.OnnxPredictor(workers=...)``)."""
         cfg = self.cfg
         B, N, T, _ = hist.shape
         valid = hist_mask & veh_mask.unsqueeze(-1)
@@ -155,12 +165,25 @@ class GSTCN(nn.Module):
                 x = act(conv(ax)) * keep
         x = self.temporal(x.transpose(1, 2), keep)  # [B, T, C, N] -> [B, F, C, N]
         # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
-        seq = x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
-        if cfg.use_gru:
+        return x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
+
+    def vehicle_stage(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
+        """Per vehicle, shared weights: GRU encoder-decoder and output layer. seq [M, F, C] from
+        ``scene_stage``, tail [M, TAIL_STEPS, 2] the vehicles' last history points -> [M, F, 5]."""
+        if self.cfg.use_gru:
             enc, h = self.encoder(seq)
             seq, _ = self.decoder(enc, h)
-        out = self.head(self.drop(seq)).reshape(B, N, cfg.fut_steps, 5)
-        return to_params(out, hist, cfg.output, cfg.pos_scale)
+        out = self.head(self.drop(seq))
+        return to_params(out.unsqueeze(0), tail.unsqueeze(0), self.cfg.output, self.cfg.pos_scale)[0]
+
+
+TAIL_STEPS = 3  # history points per vehicle that the output layer reads (last position, velocity over 0.4 s)
+
+
+def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
+    """hist [B, N, T, 2] -> [B*N, TAIL_STEPS, 2], the input ``GSTCN.vehicle_stage`` needs besides features."""
+    B, N = hist.shape[:2]
+    return hist[:, :, -TAIL_STEPS:].reshape(B * N, TAIL_STEPS, 2)
 
 
 def count_parameters(model: nn.Module) -> int:
