@@ -58,6 +58,51 @@ def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path
     assert torch.allclose(o[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho as well
 
 
+def test_the_two_stages_compose_to_the_forward_pass(model):
+    from gstcn.models.gstcn import vehicle_tail
+
+    hist, hm, vm = example_inputs(9, 2, seed=4)
+    vm[1, 7:] = False
+    with torch.no_grad():
+        feats = model.scene_stage(hist, hm, vm)
+        staged = model.vehicle_stage(feats, vehicle_tail(hist)).reshape(2, 9, 25, 5)
+        # the per-vehicle stage treats vehicles independently: any slicing of them gives the same rows
+        first = model.vehicle_stage(feats[:5], vehicle_tail(hist)[:5])
+        assert torch.equal(staged, model(hist, hm, vm))
+    assert feats.shape == (18, 25, 32)
+    assert torch.allclose(first, staged.reshape(18, 25, 5)[:5], atol=1e-6)
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_onnx_workers_split_the_vehicle_stage_without_changing_outputs(model, tmp_path, workers):
+    import onnx
+
+    path = export_onnx(model, tmp_path / "gstcn.onnx")
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert meta["gstcn.stages"] == "vehicle_features,vehicle_tail->vehicle_params"
+    one, many = OnnxPredictor(path, threads=1), OnnxPredictor(path, workers=workers)
+    for n, b in ((1, 1), (2, 1), (37, 2), (120, 1)):  # fewer vehicles than workers: no empty slice
+        x = example_inputs(n, b, seed=n)
+        x[1][0, 0, :4] = False
+        a, c = one(*x), many(*x)
+        assert c.shape == (b, n, 25, 5)
+        assert torch.allclose(a, c, atol=1e-5)
+        with torch.no_grad():
+            assert float((c[..., :2] - model(*x)[..., :2]).abs().max()) <= MEAN_TOLERANCE
+
+
+def test_onnx_workers_need_a_staged_file(tmp_path):
+    from gstcn.models.registry import build_model
+
+    vlstm = build_model("vlstm").eval()
+    path = export_onnx(vlstm, tmp_path / "vlstm.onnx")  # a baseline: one traced graph, no stages
+    assert max_mean_difference(vlstm, OnnxPredictor(path), sizes=(3, 20)) <= MEAN_TOLERANCE
+    with pytest.raises(ValueError, match="not a staged GSTCN export"):
+        OnnxPredictor(path, workers=2)
+    with pytest.raises(ValueError, match="workers must be at least 1"):
+        OnnxPredictor(path, workers=0)
+
+
 def test_torch_compile_matches_eager(model):
     comp = optimize(model, "compile")
     assert max_mean_difference(model, comp, sizes=(7,), batch=1) <= MEAN_TOLERANCE

@@ -185,7 +185,9 @@ def cmd_replay(a) -> int:
     from .deploy.replay import replay
     from .training.train import load_model
 
-    model = OnnxPredictor(a.onnx) if a.onnx else load_model(a.checkpoint)
+    if a.workers > 1 and not a.onnx:
+        raise SystemExit("--workers splits an ONNX model's per-vehicle stage; give --onnx with it")
+    model = OnnxPredictor(a.onnx, workers=a.workers) if a.onnx else load_model(a.checkpoint)
     res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
                  progress=print if a.verbose else None)
     print(json.dumps(res, indent=2))
@@ -203,6 +205,8 @@ def register_deploy(sub) -> None:
     g = s.add_mutually_exclusive_group(required=True)
     g.add_argument("--checkpoint")
     g.add_argument("--onnx", help="run an exported ONNX model with onnxruntime instead")
+    s.add_argument("--workers", type=int, default=1,
+                   help="with --onnx: threads that share the per-vehicle stage (GRUs), e.g. the core count")
     s.add_argument("--recording", help="which recording of the file (default: the first)")
     s.add_argument("--seconds", type=float, default=30.0)
     s.add_argument("--start", type=float, help="seconds into the recording")

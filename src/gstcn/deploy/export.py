@@ -4,6 +4,7 @@
   torchscript  ``torch.jit.trace`` of it (saved with ``torch.jit.save``; loads without this package)
   compile      ``torch.compile`` (inductor; needs a C++ compiler; compiles per input shape)
   onnx         ONNX file (opset 17, dynamic batch and vehicle axes) run by onnxruntime
+  onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
 
 Every path is checked against eager with :func:`max_mean_difference` (tests and ``gstcn export --check``):
 the means agree to ``MEAN_TOLERANCE`` metres.
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx")
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel")
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 
@@ -40,35 +41,165 @@ def example_inputs(n_vehicles: int = 12, batch: int = 1, hist_steps: int = 16, s
 
 
 def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
+    """One ONNX file with GSTCN's interface (hist, hist_mask, veh_mask -> params [B, N, F, 5]).
+
+    GSTCN is exported as its two stages joined in one graph (``_staged_graph``): the tensors between them
+    keep the names ``vehicle_features`` / ``vehicle_tail`` / ``vehicle_params``, so that
+    ``OnnxPredictor(workers=k)`` can cut the file and run the per-vehicle stage on k threads. Any other
+    predictor (the baselines) is exported as one traced forward pass."""
+    import onnx
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    dyn = {"hist": {0: "scenes", 1: "vehicles"}, "hist_mask": {0: "scenes", 1: "vehicles"},
-           "veh_mask": {0: "scenes", 1: "vehicles"}, "params": {0: "scenes", 1: "vehicles"}}
+    model = model.eval()
+    if hasattr(model, "scene_stage"):
+        proto = _staged_graph(model, opset)
+    else:
+        dyn = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES + ["params"]}
+        proto = _trace_onnx(model, example_inputs(12), INPUT_NAMES, ["params"], dyn, opset)
     tmp = path.with_name(f".{path.name}.tmp")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model.eval(), example_inputs(12), str(tmp), input_names=INPUT_NAMES,
-                          output_names=["params"], dynamic_axes=dyn, opset_version=opset, dynamo=False)
+    onnx.save(proto, str(tmp))
     tmp.replace(path)  # atomic: a half-written model file never sits under the final name
     return path
 
 
+STAGE_OUTPUTS = ["vehicle_features", "vehicle_tail"]  # scene stage -> per-vehicle stage
+VEHICLE_OUTPUT = "vehicle_params"  # [B*N, F, 5], reshaped to params [B, N, F, 5] at the end of the graph
+STAGED_KEY = "gstcn.stages"  # model metadata: present where the file can be cut into its two stages
+
+
+class _SceneStage(torch.nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, hist, hist_mask, veh_mask):
+        from ..models.gstcn import vehicle_tail
+
+        return self.model.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist)
+
+
+class _VehicleStage(torch.nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, features, tail):
+        return self.model.vehicle_stage(features, tail)
+
+
+def _trace_onnx(module, inputs, input_names, output_names, dynamic_axes, opset):
+    import onnx
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f = Path(tmp) / "m.onnx"
+        torch.onnx.export(module.eval(), inputs, str(f), input_names=input_names, output_names=output_names,
+                          dynamic_axes=dynamic_axes, opset_version=opset, dynamo=False)
+        return onnx.load(str(f))
+
+
+def _staged_graph(model, opset: int):
+    """Scene stage and per-vehicle stage traced separately, joined with ``onnx.compose.merge_models``
+    on the named tensors between them, then the reshape of [B*N, F, 5] to [B, N, F, 5]."""
+    import onnx
+    from onnx import TensorProto, compose, helper
+
+    x = example_inputs(12)
+    with torch.no_grad():
+        features, tail = _SceneStage(model)(*x)
+    scene_axes = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES}
+    flat = {name: {0: "scene_vehicles"} for name in STAGE_OUTPUTS + [VEHICLE_OUTPUT]}
+    scene = _trace_onnx(_SceneStage(model), x, INPUT_NAMES, STAGE_OUTPUTS, {**scene_axes, **flat}, opset)
+    vehicle = _trace_onnx(_VehicleStage(model), (features, tail), STAGE_OUTPUTS, [VEHICLE_OUTPUT], flat, opset)
+    model.eval()  # torch.onnx.export restores the wrappers' (training) mode onto the model; undo that
+    joined = compose.merge_models(_prefix_internal(scene, "scene"), _prefix_internal(vehicle, "vehicle"),
+                                  io_map=[(n, n) for n in STAGE_OUTPUTS])
+    g = joined.graph
+    fut = model.cfg.fut_steps
+    g.initializer.append(helper.make_tensor("unflatten/tail_dims", TensorProto.INT64, [2], [fut, 5]))
+    g.node.extend([
+        helper.make_node("Shape", ["hist"], ["unflatten/scene_dims"], start=0, end=2, name="unflatten/Shape"),
+        helper.make_node("Concat", ["unflatten/scene_dims", "unflatten/tail_dims"], ["unflatten/dims"], axis=0,
+                         name="unflatten/Concat"),
+        helper.make_node("Reshape", [VEHICLE_OUTPUT, "unflatten/dims"], ["params"], name="unflatten/Reshape"),
+    ])
+    del g.output[:]
+    g.output.append(helper.make_tensor_value_info("params", TensorProto.FLOAT, ["scenes", "vehicles", fut, 5]))
+    helper.set_model_props(joined, {STAGED_KEY: f"{','.join(STAGE_OUTPUTS)}->{VEHICLE_OUTPUT}"})
+    onnx.checker.check_model(joined)
+    return joined
+
+
+def _prefix_internal(proto, prefix: str):
+    """Prefix every tensor and node name of a graph except its inputs and outputs (the two traced stages
+    both have names like '/Mul_output_0'; merging needs them distinct, the joining names unchanged)."""
+    g = proto.graph
+    boundary = {v.name for v in g.input} | {v.name for v in g.output}
+    produced = {o for n in g.node for o in n.output} | {i.name for i in g.initializer}
+    def named(k):
+        return prefix + (k if k.startswith("/") else "/" + k)
+
+    rename = {k: named(k) for k in produced - boundary if k}
+    for n in g.node:
+        n.name = named(n.name)
+        n.input[:] = [rename.get(i, i) for i in n.input]
+        n.output[:] = [rename.get(o, o) for o in n.output]
+    for init in g.initializer:
+        init.name = rename.get(init.name, init.name)
+    for v in g.value_info:
+        v.name = rename.get(v.name, v.name)
+    return proto
+
+
 class OnnxPredictor:
     """onnxruntime session with the predictor interface: takes torch tensors or numpy arrays, returns a
-    torch tensor [B, N, F, 5]."""
+    torch tensor [B, N, F, 5].
 
-    def __init__(self, path: str | Path, threads: int | None = None):
+    ``workers`` > 1 (GSTCN files): the scene stage runs as one session (``threads`` intra-op threads) and
+    the per-vehicle stage (GRUs and output layer, about 40% of the time at 120 vehicles) on ``workers``
+    slices of the vehicles at once, each a single-threaded session: onnxruntime's GRU kernel uses one
+    thread whatever ``threads`` says. The outputs are the same as ``workers=1`` (vehicles are independent
+    in that stage)."""
+
+    def __init__(self, path: str | Path, threads: int | None = None, workers: int = 1):
+        import onnx
         import onnxruntime as ort
 
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such ONNX model")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = threads
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        self.path = path
+        self.path, self.workers = path, int(workers)
+        if self.workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+
+        def session(proto_or_path, intra, spin=True):
+            so = ort.SessionOptions()
+            if intra:
+                so.intra_op_num_threads = intra
+            if not spin:  # idle pool threads that spin would compete with the worker threads for the cores
+                so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            src = proto_or_path if isinstance(proto_or_path, str) else proto_or_path.SerializeToString()
+            return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+        if self.workers == 1:
+            self.session = session(str(path), threads)
+            # a traced graph drops inputs its model never reads (V-LSTM: hist_mask); feed only the others
+            self.inputs = {i.name for i in self.session.get_inputs()}
+            return
+        proto = onnx.load(str(path))
+        if STAGED_KEY not in {p.key for p in proto.metadata_props}:
+            raise ValueError(f"{path}: not a staged GSTCN export (no '{STAGED_KEY}' metadata), so it cannot "
+                             f"be split across workers; re-export it with `gstcn export` or use workers=1")
+        from concurrent.futures import ThreadPoolExecutor
+        from onnx.utils import Extractor
+
+        cut = Extractor(proto)
+        self.scene = session(cut.extract_model(INPUT_NAMES, STAGE_OUTPUTS), threads, spin=False)
+        # one session run from several threads at once (onnxruntime's Run is thread-safe)
+        self.vehicle = session(cut.extract_model(STAGE_OUTPUTS, [VEHICLE_OUTPUT]), 1, spin=False)
+        self.pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="gstcn-vehicles")
 
     def eval(self):
         return self
@@ -76,7 +207,21 @@ class OnnxPredictor:
     def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         feed = {"hist": np.asarray(hist, dtype=np.float32), "hist_mask": np.asarray(hist_mask, dtype=bool),
                 "veh_mask": np.asarray(veh_mask, dtype=bool)}
-        return torch.from_numpy(self.session.run(None, feed)[0])
+        if self.workers == 1:
+            return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
+        B, N = feed["hist"].shape[:2]
+        features, tail = self.scene.run(None, feed)
+        # never an empty slice: onnxruntime's GRU aborts the process (std::terminate) on a batch of 0
+        n_parts = max(1, min(self.workers, len(features)))
+        cuts = np.linspace(0, len(features), n_parts + 1).round().astype(int)
+
+        def run(k):
+            lo, hi = cuts[k], cuts[k + 1]
+            return self.vehicle.run(None, {STAGE_OUTPUTS[0]: features[lo:hi], STAGE_OUTPUTS[1]: tail[lo:hi]})[0]
+
+        pending = [self.pool.submit(run, k) for k in range(1, n_parts)]
+        out = np.concatenate([run(0)] + [f.result() for f in pending])  # this thread takes the first slice
+        return torch.from_numpy(out.reshape(B, N, *out.shape[1:]))
 
 
 def export_torchscript(model, path: str | Path) -> Path:
@@ -108,10 +253,11 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         return trace(model)
     if backend == "compile":
         return torch.compile(model, dynamic=False)
-    if backend == "onnx":
+    if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"
-        return OnnxPredictor(export_onnx(model, onnx_path), threads)
+        workers = (threads or torch.get_num_threads()) if backend == "onnx-parallel" else 1
+        return OnnxPredictor(export_onnx(model, onnx_path), threads, workers)
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
 
 
