@@ -12,7 +12,7 @@ from gstcn.cli import main
 def test_bench_infer_reports_every_path_and_ratios(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "infer", "--vehicles", "4", "12", "--batch", "1", "2", "--repeats", "2", "--warmup", "1",
-                 "--backends", "reference", "eager", "torchscript", "onnx", "--baselines", "vlstm", "cslstm",
+                 "--backends", "reference", "eager", "torchscript", "onnx", "onnx-parallel", "--baselines", "vlstm", "cslstm",
                  "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| GSTCN onnx | 12 | 1 |" in text
@@ -20,7 +20,8 @@ def test_bench_infer_reports_every_path_and_ratios(tmp_path, capsys):
     res = json.loads(out.read_text())
     rows = res["rows"]
     paths = {r["path"] for r in rows}
-    assert {"GSTCN reference (loops)", "GSTCN eager", "GSTCN torchscript", "GSTCN onnx", "V-LSTM eager",
+    assert {"GSTCN reference (loops)", "GSTCN eager", "GSTCN torchscript", "GSTCN onnx", "GSTCN onnx-parallel",
+            "V-LSTM eager",
             "CS-LSTM eager", "CS-LSTM per target (as published)"} <= paths
     for r in rows:
         assert r["median_ms"] > 0 and r["p25_ms"] <= r["median_ms"] <= r["p75_ms"]
@@ -28,6 +29,23 @@ def test_bench_infer_reports_every_path_and_ratios(tmp_path, capsys):
         assert "speedup_vs_reference" in r  # the reference ran for every vehicle count
     assert not any(r["kind"] in ("reference", "cslstm-per-target") and r["batch"] > 1 for r in rows)
     assert res["machine"]["threads"] >= 1
+
+
+def test_forward_flops_match_a_hand_count_and_bound_the_time():
+    from gstcn.bench.infer import compute_floor, forward_flops
+    from gstcn.models.gstcn import GSTCN
+
+    m = GSTCN().eval()
+    N, T, F, C, H = 30, 16, 25, 32, 32
+    hand = {"embed": 2 * C * T * N, "gcn": C * C * T * N, "outside submodules": T * N * N * C,  # A_hat X
+            "tde": 9 * C * N * (T * F + 4 * F * F), "encoder": N * F * (C * 3 * H + H * 3 * H),
+            "decoder": N * F * 2 * H * 3 * H, "head": N * F * H * 5}  # multiply-adds
+    got = forward_flops(m, N)
+    assert got["per_module"] == {k: 2 * v for k, v in hand.items()}
+    assert got["total"] == 2 * sum(hand.values())
+    fl = compute_floor(m, N)
+    assert fl["matmul_gflops"] > 0 and fl["floor_ms"] == pytest.approx(fl["mflops"] / fl["matmul_gflops"], rel=0.01)
+    assert fl["gru_recurrence_ms"] == pytest.approx(50 * fl["gru_step_ms"], rel=0.01)
 
 
 def test_bench_train_compares_models_with_the_loader(tiny_data, capsys):
@@ -61,7 +79,15 @@ def test_replay_feeds_a_file_through_the_online_predictor(tiny_data, tiny_checkp
     main(["export", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "m.onnx")])
     capsys.readouterr()
     assert main(["replay", str(raw), "--onnx", str(tmp_path / "m.onnx"), "--seconds", "2", "--hz", "5"]) == 0
-    assert json.loads(capsys.readouterr().out)["frames"] == 10
+    one = json.loads(capsys.readouterr().out)
+    assert one["frames"] == 10
+    # its per-vehicle stage on two threads: the same predictions
+    assert main(["replay", str(raw), "--onnx", str(tmp_path / "m.onnx"), "--seconds", "2", "--hz", "5",
+                 "--workers", "2"]) == 0
+    two = json.loads(capsys.readouterr().out)
+    assert two["rmse_m"] == pytest.approx(one["rmse_m"], abs=1e-4)
+    with pytest.raises(SystemExit, match="give --onnx"):
+        main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--workers", "2"])
 
 
 def test_targets_are_judged_on_the_120_vehicle_batch_1_rows():

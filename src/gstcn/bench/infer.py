@@ -29,7 +29,7 @@ from ..models.gstcn import count_parameters
 from ..models.reference import reference_forward
 from ..models.registry import DISPLAY, build_model
 
-GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx")
+GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel")
 BASELINES = ("vlstm", "cslstm", "cslstm-m", "cv")
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO_CSLSTM = 7.0
@@ -155,9 +155,9 @@ def _paths(model, backends, baselines, device, threads):
     for be in backends:
         if be == "reference":
             out.append(("GSTCN reference (loops)", be, lambda h, hm, vm: reference_forward(gm, h, hm, vm), n_g))
-        elif be == "onnx" and device != "cpu":
+        elif be.startswith("onnx") and device != "cpu":
             continue  # the onnxruntime runner here is the CPU one
-        elif be == "onnx" and not _have("onnxruntime", "onnx"):
+        elif be.startswith("onnx") and not _have("onnxruntime", "onnx"):
             import sys
 
             print("skipping the ONNX path: install the export extra (pip install 'gstcn[export]')", file=sys.stderr)
@@ -211,8 +211,67 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
     _ratios(rows)
     res = {"machine": machine(), "device": device, "checkpoint": str(checkpoint) if checkpoint else None,
            "repeats": repeats, "warmup": warmup, "rows": rows}
+    if device == "cpu" and 120 in vehicles and 1 in batches:
+        res["floor"] = compute_floor(model, 120, 1)
     res["targets"] = check_targets(res)
     return res
+
+
+def forward_flops(model, vehicles: int, batch: int = 1) -> dict:
+    """Floating-point operations of one forward pass (multiply-adds x 2), counted by PyTorch's
+    ``FlopCounterMode`` on the eager model: total and per top-level module."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = example_inputs(vehicles, batch, model.cfg.hist_steps)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        model.eval()(*x)
+    counts = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
+    # leaf modules (no counted child), grouped by the model's direct child: 'GSTCN.tde.3' -> 'tde'
+    leaves = [k for k in counts if k.count(".") >= 1 and not any(o.startswith(k + ".") for o in counts)]
+    per_module = {}
+    for k in leaves:
+        top = k.split(".")[1]
+        per_module[top] = per_module.get(top, 0) + counts[k]
+    rest = counter.get_total_flops() - sum(per_module.values())
+    if rest:
+        per_module["outside submodules"] = rest  # products written in forward, e.g. the graph convolution's A X
+    return {"total": counter.get_total_flops(), "per_module": per_module}
+
+
+def matmul_rate(size: int = 1024, repeats: int = 10) -> float:
+    """This machine's fp32 matrix-multiply rate (GFLOP/s, median of ``repeats``) on a large square
+    product with torch's threads: about the best any fp32 kernel here reaches."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(2):
+        a @ b
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t)
+    return 2 * size ** 3 / float(np.median(ts)) / 1e9
+
+
+def compute_floor(model, vehicles: int = 120, batch: int = 1) -> dict:
+    """Lower bounds on one forward pass on this CPU:
+
+    * ``floor_ms``: its FLOPs at the machine's large-matrix rate (no kernel beats that rate here);
+    * ``gru_recurrence_ms``: the GRUs' 2 x F sequential steps, each at least one [B*N, H] x [H, 3H]
+      product, at the measured time of that product (``torch.addmm``), which no thread can start before
+      the previous step ends."""
+    flops = forward_flops(model, vehicles, batch)
+    rate = matmul_rate()
+    cfg = model.cfg
+    out = {"vehicles": vehicles, "batch": batch, "mflops": round(flops["total"] / 1e6, 2),
+           "mflops_per_module": {k: round(v / 1e6, 2) for k, v in flops["per_module"].items()},
+           "matmul_gflops": round(rate, 1), "floor_ms": round(flops["total"] / rate / 1e6, 3)}
+    if getattr(cfg, "use_gru", False):
+        h = torch.randn(batch * vehicles, cfg.hidden)
+        w, b = torch.randn(3 * cfg.hidden, cfg.hidden), torch.randn(3 * cfg.hidden)
+        step = time_calls(lambda: torch.addmm(b, h, w.t()), (), 200, 20, "cpu")["median_ms"]
+        out["gru_step_ms"] = round(step, 4)
+        out["gru_recurrence_ms"] = round(2 * cfg.fut_steps * step, 3)
+    return out
 
 
 def _ratios(rows) -> None:
@@ -257,6 +316,15 @@ def format_infer(res: dict) -> str:
     for t in res.get("targets", []):
         val = t.get("measured_ms_per_scene", t.get("measured_ratio"))
         lines.append(f"\ntarget: {t['target']}: {'met' if t['met'] else 'NOT met'} ({t['path']}: {val})")
+    fl = res.get("floor")
+    if fl:
+        parts = ", ".join(f"{k} {v:g}" for k, v in sorted(fl["mflops_per_module"].items(), key=lambda kv: -kv[1]))
+        lines.append(f"\ncompute floor, {fl['vehicles']} vehicles, batch {fl['batch']}: {fl['mflops']:g} MFLOP per "
+                     f"forward ({parts}) at this machine's {fl['matmul_gflops']:g} GFLOP/s (1024x1024 fp32 matrix "
+                     f"product) = {fl['floor_ms']:g} ms, before any memory traffic")
+        if "gru_recurrence_ms" in fl:
+            lines.append(f"GRU recurrence alone: 2 x 25 sequential [{fl['vehicles'] * fl['batch']} x 32] x [32 x 96] "
+                         f"products at {fl['gru_step_ms']:g} ms each (torch.addmm here) = {fl['gru_recurrence_ms']:g} ms")
     return "\n".join(lines)
 
 
