@@ -173,18 +173,20 @@ class OnnxPredictor:
         if self.workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
 
-        def session(proto_or_path, intra, spin=True):
+        def session(proto_or_path, intra, stop_spinning=False):
             so = ort.SessionOptions()
             if intra:
                 so.intra_op_num_threads = intra
-            if not spin:  # idle pool threads that spin would compete with the worker threads for the cores
-                so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            if stop_spinning:
+                # pool threads that spin on after Run take the cores from the vehicle-stage workers (10.0
+                # instead of 7.9 ms at 120 vehicles here) and from whatever else runs in the stack
+                so.add_session_config_entry("session.force_spinning_stop", "1")
             so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
             src = proto_or_path if isinstance(proto_or_path, str) else proto_or_path.SerializeToString()
             return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
 
         if self.workers == 1:
-            self.session = session(str(path), threads)
+            self.session = session(str(path), threads, stop_spinning=True)
             # a traced graph drops inputs its model never reads (V-LSTM: hist_mask); feed only the others
             self.inputs = {i.name for i in self.session.get_inputs()}
             return
@@ -196,9 +198,9 @@ class OnnxPredictor:
         from onnx.utils import Extractor
 
         cut = Extractor(proto)
-        self.scene = session(cut.extract_model(INPUT_NAMES, STAGE_OUTPUTS), threads, spin=False)
+        self.scene = session(cut.extract_model(INPUT_NAMES, STAGE_OUTPUTS), threads, stop_spinning=True)
         # one session run from several threads at once (onnxruntime's Run is thread-safe)
-        self.vehicle = session(cut.extract_model(STAGE_OUTPUTS, [VEHICLE_OUTPUT]), 1, spin=False)
+        self.vehicle = session(cut.extract_model(STAGE_OUTPUTS, [VEHICLE_OUTPUT]), 1)
         self.pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="gstcn-vehicles")
 
     def eval(self):
