@@ -7,7 +7,9 @@ freeway scenes (``deploy.export.example_inputs``: 6 lanes, +-100 m, 10-30 m/s), 
 (call time / (batch x N)), with ratios to the literal reference forward pass and to the eager model of the
 same run. Memory: the peak resident memory the call adds (CPU; Linux VmHWM after resetting it) or the
 peak allocated CUDA memory. The forward pass has no data-dependent branches, so timings do not depend
-on the weights; an untrained model is used unless a checkpoint is given.
+on the weights; an untrained model is used unless a checkpoint is given. On CPU the run also states a
+compute floor for 120 vehicles (``compute_floor``), so the timings can be read against what the machine
+can do at all.
 
 Training: scenes per second of full training steps (forward, backward, Adam) of each learned model, and
 the scenes per second the data loader (``collate_scenes``) delivers from a prepared dataset, so one sees
