@@ -78,6 +78,7 @@ def test_onnx_workers_split_the_vehicle_stage_without_changing_outputs(model, tm
     import onnx
 
     path = export_onnx(model, tmp_path / "gstcn.onnx")
+    assert not model.training  # exporting leaves the model in eval mode (dropout off)
     meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     assert meta["gstcn.stages"] == "vehicle_features,vehicle_tail->vehicle_params"
     one, many = OnnxPredictor(path, threads=1), OnnxPredictor(path, workers=workers)
@@ -89,6 +90,9 @@ def test_onnx_workers_split_the_vehicle_stage_without_changing_outputs(model, tm
         assert torch.allclose(a, c, atol=1e-5)
         with torch.no_grad():
             assert float((c[..., :2] - model(*x)[..., :2]).abs().max()) <= MEAN_TOLERANCE
+    h, hm, vm = example_inputs(3, 1)
+    with pytest.raises(ValueError, match="no vehicles"):
+        many(h[:, :0], hm[:, :0], vm[:, :0])
 
 
 def test_onnx_workers_need_a_staged_file(tmp_path):

@@ -112,7 +112,6 @@ def _staged_graph(model, opset: int):
     flat = {name: {0: "scene_vehicles"} for name in STAGE_OUTPUTS + [VEHICLE_OUTPUT]}
     scene = _trace_onnx(_SceneStage(model), x, INPUT_NAMES, STAGE_OUTPUTS, {**scene_axes, **flat}, opset)
     vehicle = _trace_onnx(_VehicleStage(model), (features, tail), STAGE_OUTPUTS, [VEHICLE_OUTPUT], flat, opset)
-    model.eval()  # torch.onnx.export restores the wrappers' (training) mode onto the model; undo that
     joined = compose.merge_models(_prefix_internal(scene, "scene"), _prefix_internal(vehicle, "vehicle"),
                                   io_map=[(n, n) for n in STAGE_OUTPUTS])
     g = joined.graph
@@ -137,6 +136,7 @@ def _prefix_internal(proto, prefix: str):
     g = proto.graph
     boundary = {v.name for v in g.input} | {v.name for v in g.output}
     produced = {o for n in g.node for o in n.output} | {i.name for i in g.initializer}
+
     def named(k):
         return prefix + (k if k.startswith("/") else "/" + k)
 
@@ -209,6 +209,9 @@ class OnnxPredictor:
     def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         feed = {"hist": np.asarray(hist, dtype=np.float32), "hist_mask": np.asarray(hist_mask, dtype=bool),
                 "veh_mask": np.asarray(veh_mask, dtype=bool)}
+        if feed["hist"].shape[0] == 0 or feed["hist"].shape[1] == 0:
+            # onnxruntime would fail inside the graph (or abort in its GRU kernel): say so here
+            raise ValueError(f"hist {feed['hist'].shape}: no scenes or no vehicles, nothing to predict")
         if self.workers == 1:
             return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
         B, N = feed["hist"].shape[:2]
