@@ -242,11 +242,14 @@ def export_torchscript(model, path: str | Path) -> Path:
 
 
 def trace(model):
+    dev = next(model.parameters()).device  # example inputs where the model is (a GPU model traces on GPU)
+    x = tuple(t.to(dev) for t in example_inputs(12, 2))
+    check = tuple(t.to(dev) for t in example_inputs(31, 1, seed=1))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # traced on one shape; shapes are read at run time (no Python branches depend on them), and
         # check_inputs verifies a second shape traces to the same graph
-        return torch.jit.trace(model.eval(), example_inputs(12, 2), check_inputs=[example_inputs(31, 1, seed=1)])
+        return torch.jit.trace(model.eval(), x, check_inputs=[check])
 
 
 def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None, threads: int | None = None):
