@@ -244,14 +244,8 @@ def matmul_rate(size: int = 1024, repeats: int = 10) -> float:
     """This machine's fp32 matrix-multiply rate (GFLOP/s, median of ``repeats``) on a large square
     product with torch's threads: about the best any fp32 kernel here reaches."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    for _ in range(2):
-        a @ b
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        ts.append(time.perf_counter() - t)
-    return 2 * size ** 3 / float(np.median(ts)) / 1e9
+    ms = time_calls(lambda: a @ b, (), repeats, 2, "cpu")["median_ms"]
+    return 2 * size ** 3 / ms / 1e6
 
 
 def compute_floor(model, vehicles: int = 120, batch: int = 1) -> dict:
