@@ -45,6 +45,7 @@ def test_forward_flops_match_a_hand_count_and_bound_the_time():
     assert got["total"] == 2 * sum(hand.values())
     fl = compute_floor(m, N)
     assert fl["matmul_gflops"] > 0 and fl["floor_ms"] == pytest.approx(fl["mflops"] / fl["matmul_gflops"], rel=0.01)
+    assert fl["gru_steps"] == 50 and fl["gru_product"] == "[30 x 32] x [32 x 96]"
     assert fl["gru_recurrence_ms"] == pytest.approx(50 * fl["gru_step_ms"], rel=0.01)
 
 

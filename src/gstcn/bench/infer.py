@@ -265,8 +265,10 @@ def compute_floor(model, vehicles: int = 120, batch: int = 1) -> dict:
         h = torch.randn(batch * vehicles, cfg.hidden)
         w, b = torch.randn(3 * cfg.hidden, cfg.hidden), torch.randn(3 * cfg.hidden)
         step = time_calls(lambda: torch.addmm(b, h, w.t()), (), 200, 20, "cpu")["median_ms"]
+        out["gru_steps"] = 2 * cfg.fut_steps  # encoder and decoder, F steps each
+        out["gru_product"] = f"[{batch * vehicles} x {cfg.hidden}] x [{cfg.hidden} x {3 * cfg.hidden}]"
         out["gru_step_ms"] = round(step, 4)
-        out["gru_recurrence_ms"] = round(2 * cfg.fut_steps * step, 3)
+        out["gru_recurrence_ms"] = round(out["gru_steps"] * step, 3)
     return out
 
 
@@ -319,8 +321,8 @@ def format_infer(res: dict) -> str:
                      f"forward ({parts}) at this machine's {fl['matmul_gflops']:g} GFLOP/s (1024x1024 fp32 matrix "
                      f"product) = {fl['floor_ms']:g} ms, before any memory traffic")
         if "gru_recurrence_ms" in fl:
-            lines.append(f"GRU recurrence alone: 2 x 25 sequential [{fl['vehicles'] * fl['batch']} x 32] x [32 x 96] "
-                         f"products at {fl['gru_step_ms']:g} ms each (torch.addmm here) = {fl['gru_recurrence_ms']:g} ms")
+            lines.append(f"GRU recurrence alone: {fl['gru_steps']} sequential {fl['gru_product']} products at "
+                         f"{fl['gru_step_ms']:g} ms each (torch.addmm here) = {fl['gru_recurrence_ms']:g} ms")
     return "\n".join(lines)
 
 
