@@ -3,8 +3,8 @@
     python examples/online_replay.py runs/demo/best.ckpt sim.txt --seconds 20
 
 Each 10 Hz frame gives the tracked vehicles' ids and positions (in the file's own coordinates); the
-predictor keeps their 3 s history and returns 5 s of predicted Gaussians for all of them, with the
-latency of the call. (`gstcn replay` is the same loop as a command.)
+predictor keeps their history (as long as the model's scene spec says: 3 s by default) and returns the
+predicted Gaussians of the model's future (5 s by default) for all of them, with the latency of the call. (`gstcn replay` is the same loop as a command.)
 """
 import argparse
 import time
@@ -13,7 +13,7 @@ import numpy as np
 
 from gstcn.data.sources import load_tracks
 from gstcn.deploy.online import OnlinePredictor
-from gstcn.training.train import load_model
+from gstcn.models.checkpoint import load_model
 
 ap = argparse.ArgumentParser()
 ap.add_argument("checkpoint")
@@ -42,6 +42,6 @@ for f in frames:
         first = out.ids[0]
         mu, cov = out.by_id(first)
         print(f"t={t:5.1f} s  {len(out.ids):3d} vehicles  {out.latency_ms:6.2f} ms  "
-              f"vehicle {first} in 5 s: ({mu[-1, 0]:.1f}, {mu[-1, 1]:.1f}) +- {np.sqrt(cov[-1, 0, 0]):.1f}")
+              f"vehicle {first} in {predictor.spec.fut_seconds:g} s: ({mu[-1, 0]:.1f}, {mu[-1, 1]:.1f}) +- {np.sqrt(cov[-1, 0, 0]):.1f}")
 lat = np.asarray(predictor.latencies)
 print(f"{len(lat)} calls: median {np.median(lat):.2f} ms, 95th percentile {np.percentile(lat, 95):.2f} ms")

@@ -60,7 +60,7 @@ def weaving_tracks(seconds: float = 40.0, n_lanes: int = 3, per_lane: int = 5, s
     rng = np.random.default_rng(seed)
     df = synthetic_tracks(n_lanes=n_lanes, per_lane=per_lane, seconds=seconds, gap=30.0, speed=0.0)
     out = []
-    for vid, g in df.groupby("vehicle_id"):
+    for _, g in df.groupby("vehicle_id"):
         g = g.copy()
         t = g["frame"].to_numpy() * 0.1
         v0, amp, w = rng.uniform(15, 28), rng.uniform(0, 3), rng.uniform(0.1, 0.4)

@@ -4,10 +4,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gstcn.models.baselines import CSLSTM, CELL_LON, CSLSTMConfig, maneuver_labels
+from gstcn.data.batching import SceneBatch
+from gstcn.models.baselines import CELL_LON, CSLSTM, CSLSTMConfig, maneuver_labels
 from gstcn.models.cv import ConstantVelocityKF
 from gstcn.models.gstcn import count_parameters
-from gstcn.models.registry import ARCHS, build_model
+from gstcn.models.registry import REGISTRY, build_model, names
 from gstcn.training.loss import training_loss
 
 
@@ -25,25 +26,59 @@ def _batch(B=3, N=6, seed=0):
     vm[0, 4:] = False
     hm = torch.ones(B, N, 16, dtype=torch.bool)
     fm = torch.ones(B, N, 25, dtype=torch.bool) & vm[..., None]
-    return {"hist": traj[:, :, :16], "fut": traj[:, :, 16:], "hist_mask": hm, "fut_mask": fm, "veh_mask": vm}
+    return SceneBatch(hist=traj[:, :, :16], fut=traj[:, :, 16:], hist_mask=hm, fut_mask=fm, veh_mask=vm,
+                      centre=torch.zeros(B, dtype=torch.long), origin=torch.zeros(B, 2, dtype=torch.float64),
+                      track=torch.zeros(B, N, dtype=torch.long), scene=torch.arange(B))
 
 
-@pytest.mark.parametrize("arch", list(ARCHS))
+@pytest.mark.parametrize("arch", list(REGISTRY))
 def test_shapes_finite_and_padding_independent(arch):
     torch.manual_seed(0)
     m = build_model(arch).eval()
     b = _batch()
-    out = m(b["hist"], b["hist_mask"], b["veh_mask"])
+    out = m(*b.inputs)
     assert out.shape == (3, 6, 25, 5)
     assert torch.isfinite(out).all()
-    assert (out[..., 2:4][b["veh_mask"]] > 0).all() and (out[..., 4].abs() < 1).all()
+    assert (out[..., 2:4][b.veh_mask] > 0).all() and (out[..., 4].abs() < 1).all()
     # a scene alone gives the same predictions as inside a padded batch
-    alone = m(b["hist"][:1, :4], b["hist_mask"][:1, :4], b["veh_mask"][:1, :4])
+    alone = m(b.hist[:1, :4], b.hist_mask[:1, :4], b.veh_mask[:1, :4])
     assert torch.allclose(alone[0], out[0, :4], atol=1e-5)
 
 
+def test_registry_holds_every_predictor_and_is_the_one_list():
+    """CV is a registered predictor like the others; the CLI's --model choices, the experiments' baselines
+    and the bench's baselines are read from the registry."""
+    from gstcn.bench.infer import BASELINES as BENCH_BASELINES
+    from gstcn.cli import build_parser
+    from gstcn.experiments.suite import BASELINES, UNTRAINED
+
+    assert set(REGISTRY) == {"gstcn", "vlstm", "cslstm", "cslstm-m", "cv"}
+    assert names(trained=False) == ["cv"] and list(UNTRAINED) == ["cv"]
+    assert list(BASELINES) == ["vlstm", "cslstm", "cslstm-m"] and set(BENCH_BASELINES) == {*BASELINES, "cv"}
+    train = next(a for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions
+                 if a.dest == "model")
+    assert train.choices == names(trained=True)
+
+
+def test_model_flags_come_from_the_config_fields():
+    from gstcn.cli import build_parser
+    from gstcn.models.gstcn import GSTCNConfig
+    from gstcn.models.registry import config_from_flags
+
+    p = build_parser()
+    base = ["train", "--data", "d.npz", "--run", "r"]
+    a = p.parse_args(base + ["--no-gcn", "--tde-layers", "3", "--adjacency", "ones"])
+    cfg = config_from_flags("gstcn", a)
+    assert (cfg.use_gcn, cfg.tde_layers, cfg.adjacency) == (False, 3, "ones")
+    assert config_from_flags("gstcn", p.parse_args(base)) == GSTCNConfig()  # defaults written once
+    a = p.parse_args(base + ["--model", "vlstm", "--encoder", "16"])
+    assert config_from_flags("vlstm", a).encoder == 16
+    with pytest.raises(ValueError, match=r"--tde-layers \(gstcn\): not an option of model 'vlstm'"):
+        config_from_flags("vlstm", p.parse_args(base + ["--model", "vlstm", "--tde-layers", "3"]))
+
+
 def test_parameter_counts_are_reported_and_distinct():
-    n = {a: count_parameters(build_model(a)) for a in ARCHS}
+    n = {a: count_parameters(build_model(a)) for a in names(trained=True)}
     assert n["gstcn"] == 40_220
     assert n["gstcn"] < n["vlstm"] < n["cslstm"] < n["cslstm-m"]
 
@@ -69,13 +104,13 @@ def test_social_grid_places_a_neighbour_in_the_right_cell():
 
 def test_maneuver_labels():
     b = _batch(B=1, N=4)
-    fut, hist = b["fut"].clone(), b["hist"]
+    fut, hist = b.fut.clone(), b.hist
     fut[0, 0, :, 1] = hist[0, 0, -1, 1] - torch.linspace(0, 3.66, 25)  # to the left lane
     fut[0, 1, :, 1] = hist[0, 1, -1, 1] + torch.linspace(0, 3.66, 25)  # to the right lane
     v = (hist[0, 2, -1, 0] - hist[0, 2, 0, 0]) / 3.0
     fut[0, 2, :, 0] = hist[0, 2, -1, 0] + 0.5 * v * torch.arange(1, 26) * 0.2  # halves its speed
     fut[0, 2, :, 1] = hist[0, 2, -1, 1]
-    lat, lon = maneuver_labels(hist, fut, b["fut_mask"])
+    lat, lon = maneuver_labels(hist, fut, b.fut_mask)
     assert lat[0, :3].tolist() == [1, 2, 0]
     assert lon[0, 2] == 1 and lon[0, 0] == 0 and lon[0, 3] == 0
 
@@ -84,13 +119,13 @@ def test_cslstm_m_modes_and_most_probable_mode():
     torch.manual_seed(0)
     m = build_model("cslstm-m").eval()
     b = _batch()
-    params, probs = m.forward_modes(b["hist"], b["hist_mask"], b["veh_mask"])
+    params, probs = m.forward_modes(*b.inputs)
     assert params.shape == (6, 3, 6, 25, 5)
     assert torch.allclose(probs.sum(0), torch.ones(3, 6), atol=1e-5)
     best = probs.argmax(0)  # [B, N]
     pick = params.gather(0, best[None, ..., None, None].expand(1, 3, 6, 25, 5))[0]
-    out = m(b["hist"], b["hist_mask"], b["veh_mask"])
-    vm = b["veh_mask"]
+    out = m(*b.inputs)
+    vm = b.veh_mask
     assert torch.allclose(pick[vm], out[vm], atol=1e-6)
 
 
@@ -100,7 +135,8 @@ def test_cv_kalman_solved_by_hand():
     hist = torch.zeros(1, 1, 16, 2, dtype=torch.float64)
     hist[0, 0, :, 0] = torch.arange(16) * 0.2 * 25.0  # 25 m/s
     hist[0, 0, :, 1] = 1.5
-    out = ConstantVelocityKF()(hist, torch.ones(1, 1, 16, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
+    kf = ConstantVelocityKF(fut_steps=25, dt=0.2)
+    out = kf(hist, torch.ones(1, 1, 16, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
     expect_x = hist[0, 0, -1, 0] + 25.0 * 0.2 * torch.arange(1, 26, dtype=torch.float64)
     assert torch.allclose(out[0, 0, :, 0], expect_x, atol=0.05)
     assert torch.allclose(out[0, 0, :, 1], torch.full((25,), 1.5, dtype=torch.float64), atol=1e-6)
@@ -130,7 +166,7 @@ def test_a_few_training_steps_reduce_the_loss(arch):
 
 def test_train_and_evaluate_a_baseline_from_the_command_line(smallest_data, tmp_path, capsys):
     from gstcn.cli import main
-    from gstcn.training.train import load_model
+    from gstcn.models.checkpoint import load_model
 
     _, npz, _ = smallest_data
     assert main(["train", "--model", "cslstm-m", "--data", str(npz), "--run", str(tmp_path / "r"), "--epochs", "1",

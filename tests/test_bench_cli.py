@@ -12,7 +12,8 @@ from gstcn.cli import main
 def test_bench_infer_reports_every_path_and_ratios(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "infer", "--vehicles", "4", "12", "--batch", "1", "2", "--repeats", "2", "--warmup", "1",
-                 "--backends", "reference", "eager", "torchscript", "onnx", "onnx-parallel", "--baselines", "vlstm", "cslstm",
+                 "--backends", "reference", "eager", "torchscript", "onnx", "onnx-parallel",
+                 "--baselines", "vlstm", "cslstm",
                  "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| GSTCN onnx | 12 | 1 |" in text

@@ -5,12 +5,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import partial_tracks
 from gstcn.cli import main
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.ngsim import TXT_COLUMNS, detect_layout, read_ngsim, write_ngsim
 from gstcn.data.tracks import FEET
-
-from conftest import partial_tracks
 
 
 def _txt_line(vid=1, frame=100, local_x=6.0, local_y=100.0, length=15.0, lane=1, gt0=1118846980000):

@@ -5,14 +5,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import partial_tracks, synthetic_tracks
 from gstcn.cli import main
 from gstcn.data.clean import CleanConfig, clean_tracks, fill_gaps, remove_implausible
 from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare, summarize
 from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
 from gstcn.data.tracks import Tracks
-
-from conftest import partial_tracks, synthetic_tracks
 
 
 def _tracks(df):
@@ -129,7 +128,6 @@ def test_time_split_has_no_shared_time_between_splits():
     df = pd.concat([synthetic_tracks(n_lanes=3, per_lane=3, seconds=200, recording=r) for r in ("r1", "r2")])
     ds = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", block_seconds=20, seed=3))
     assert set(np.unique(ds.split)) == {-1, 0, 1, 2}
-    c = ds.config
     for rec in (0, 1):
         spans = {s: [] for s in (0, 1, 2)}
         for i in np.flatnonzero((ds.sc_rec == rec) & (ds.split >= 0)):

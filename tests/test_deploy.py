@@ -5,17 +5,23 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import synthetic_tracks
 from gstcn.data.batching import collate_scenes
 from gstcn.data.scenes import SceneConfig, build_scenes
 from gstcn.data.tracks import SourceTransform, Tracks
-from gstcn.deploy.export import (MEAN_TOLERANCE, OnnxPredictor, example_inputs, export_onnx, export_torchscript,
-                                 load_torchscript,
-                                 max_mean_difference, optimize)
+from gstcn.deploy.export import (
+    MEAN_TOLERANCE,
+    OnnxPredictor,
+    example_inputs,
+    export_onnx,
+    export_torchscript,
+    load_torchscript,
+    max_mean_difference,
+    optimize,
+)
 from gstcn.deploy.online import OnlinePredictor
 from gstcn.models.gstcn import GSTCN, GSTCNConfig
 from gstcn.models.reference import reference_forward
-
-from conftest import synthetic_tracks
 
 
 @pytest.fixture(scope="module")
@@ -151,12 +157,12 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     out, vids = _feed_scene(OnlinePredictor(model), ds, scene)
     b = collate_scenes(ds, [scene])
     with torch.no_grad():
-        p = model(b["hist"], b["hist_mask"], b["veh_mask"])[0].double().numpy()
+        p = model(*b.inputs)[0].double().numpy()
     assert list(out.ids) == list(vids)  # same canonical order
-    origin = b["origin"][0].numpy()
+    origin = b.origin[0].numpy()
     assert np.abs(out.mean - (p[..., :2] + origin)).max() < 1e-4
     assert np.allclose(out.cov[..., 0, 0], p[..., 2] ** 2, rtol=1e-5)
-    assert (out.observed == b["hist_mask"][0].numpy()).all()
+    assert (out.observed == b.hist_mask[0].numpy()).all()
     assert out.latency_ms > 0 and out.model_ms > 0
 
 

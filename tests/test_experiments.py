@@ -51,16 +51,16 @@ def test_case_two_removes_one_non_centre_vehicle_per_scene(tiny_data):
     c = CaseTwo(seed=0)
     b0 = collate_scenes(ds, test)
     b = collate_scenes(ds, test, c)
-    n0, n1 = b0["veh_mask"].sum(1), b["veh_mask"].sum(1)
+    n0, n1 = b0.veh_mask.sum(1), b.veh_mask.sum(1)
     multi = n0 >= 2
     assert (n1[multi] == n0[multi] - 1).all() and (n1[~multi] == n0[~multi]).all()
     for i in range(len(test)):  # the centre vehicle is kept and still the centre
-        assert b["track"][i, b["centre"][i]] == b0["track"][i, b0["centre"][i]]
-        kept = set(b["track"][i][b["veh_mask"][i]].tolist())
-        assert kept == set(b0["track"][i][b0["veh_mask"][i]].tolist()) - {c.removed.get(int(test[i]), -5)}
+        assert b.track[i, b.centre[i]] == b0.track[i, b0.centre[i]]
+        kept = set(b.track[i][b.veh_mask[i]].tolist())
+        assert kept == set(b0.track[i][b0.veh_mask[i]].tolist()) - {c.removed.get(int(test[i]), -5)}
     # the comparison set scores exactly the vehicles Case II keeps
     s = collate_scenes(ds, test, SameVehiclesAsCaseTwo(seed=0))
-    assert int(s["fut_mask"].any(-1).sum()) == int(b["fut_mask"].any(-1).sum())
+    assert int(s.fut_mask.any(-1).sum()) == int(b.fut_mask.any(-1).sum())
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +83,10 @@ def test_every_experiment_writes_its_report(report, name):
     assert (report / f"{name}.csv").exists()
     measured = js["measured"]
     assert measured
-    for label, modes in measured.items():
+    for modes in measured.values():
         m = modes["mean"]
         assert len(m["rmse"]) == 5 and all(np.isfinite(m["rmse"]))
-        assert m["scenes"] > 0 and m["points_at_5s"] > 0
+        assert m["scenes"] > 0 and m["points_at_horizon"] > 0
     if js["quoted"]:
         assert "(paper, quoted)" in md
 

@@ -6,10 +6,12 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from gstcn.evaluation.metrics import MetricAccumulator, best_of_k
+from gstcn import gaussian
+from gstcn.evaluation.metrics import TrajectoryMetrics, best_of_k
+from gstcn.gaussian import masked_nll
 from gstcn.models.cv import ConstantVelocityKF
 from gstcn.models.gstcn import GSTCN, GSTCNConfig, adjacency, count_parameters
-from gstcn.training.loss import bivariate_nll, masked_nll
+from gstcn.spec import SceneSpec
 
 
 def _pos(B=2, T=4, N=5, seed=0):
@@ -91,11 +93,11 @@ def test_nll_matches_scipy():
         y = rng.normal(size=2) * 3
         cov = [[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]]
         ref = -multivariate_normal(mu, cov).logpdf(y)
-        got = bivariate_nll(torch.tensor([*mu, sx, sy, rho], dtype=torch.float64), torch.tensor(y))
+        got = gaussian.nll(torch.tensor([*mu, sx, sy, rho], dtype=torch.float64), torch.tensor(y))
         assert float(got) == pytest.approx(ref, rel=1e-9)
     # extreme outputs stay finite
     bad = torch.tensor([0.0, 0.0, 1e-9, 1e-9, 1.0])
-    assert torch.isfinite(bivariate_nll(bad, torch.tensor([1.0, 1.0])))
+    assert torch.isfinite(gaussian.nll(bad, torch.tensor([1.0, 1.0])))
 
 
 def test_masked_nll_ignores_masked_points():
@@ -105,8 +107,57 @@ def test_masked_nll_ignores_masked_points():
     assert float(masked_nll(p, y, m)) == pytest.approx(np.log(2 * np.pi))
 
 
+def test_nll_equals_torch_multivariate_normal_and_the_covariance_is_consistent():
+    g = torch.Generator().manual_seed(1)
+    p = torch.cat([torch.randn(50, 2, generator=g) * 3, torch.rand(50, 2, generator=g) * 3 + 0.1,
+                   torch.rand(50, 1, generator=g) * 1.9 - 0.95], -1).double()
+    y = torch.randn(50, 2, generator=g).double() * 3
+    d = gaussian.distribution(p)
+    assert torch.allclose(gaussian.nll(p, y), -d.log_prob(y), atol=1e-10)
+    L = gaussian.scale_tril(p)
+    assert torch.allclose(L @ L.transpose(-1, -2), gaussian.covariance(p), atol=1e-12)
+    np.testing.assert_allclose(gaussian.covariance(p.numpy()), gaussian.covariance(p).numpy(), atol=1e-12)
+    assert torch.allclose(gaussian.mahalanobis2(p, y), 2 * (gaussian.nll(p, y) - d.entropy() + 1), atol=1e-9)
+
+
+def test_samples_have_the_predicted_mean_and_covariance():
+    p = torch.tensor([[1.0, -2.0, 2.0, 0.5, 0.6]], dtype=torch.float64)
+    s = gaussian.sample(p, 200_000, torch.Generator().manual_seed(0))[:, 0]  # [k, 2]
+    np.testing.assert_allclose(s.mean(0), [1.0, -2.0], atol=0.02)
+    np.testing.assert_allclose(torch.cov(s.T), gaussian.covariance(p)[0], rtol=0.02, atol=0.005)  # ~4 sd
+
+
+def test_coverage_by_hand():
+    """Four points at Mahalanobis radius 0, 1.2, 2 and 3 of a unit Gaussian: the 68% ellipse has radius
+    sqrt(-2 ln 0.32) = 1.51, the 95% one 2.45, so 2 of 4 fall inside the first and 3 of 4 inside the second."""
+    spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=1)
+    m = TrajectoryMetrics(spec)
+    params = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64).expand(1, 4, 1, 5)
+    fut = torch.tensor([[0.0, 0.0], [1.2, 0.0], [0.0, 2.0], [3.0, 0.0]], dtype=torch.float64).view(1, 4, 1, 2)
+    m.update(params[..., :2], fut, torch.ones(1, 4, 1, dtype=torch.bool), torch.tensor([0]), params)
+    r = m.compute()
+    assert r["coverage"]["0.68"] == pytest.approx([0.5]) and r["coverage"]["0.95"] == pytest.approx([0.75])
+
+
+def test_metrics_are_the_same_updated_at_once_or_batch_by_batch():
+    spec = SceneSpec(hz=5.0, hist_steps=3, fut_steps=10)
+    g = torch.Generator().manual_seed(2)
+    mu, fut = torch.randn(6, 4, 10, 2, generator=g), torch.randn(6, 4, 10, 2, generator=g)
+    params = torch.cat([mu, torch.ones(6, 4, 10, 2), torch.zeros(6, 4, 10, 1)], -1)
+    mask = torch.rand(6, 4, 10, generator=g) > 0.3
+    centre = torch.tensor([0, 1, 2, 3, 0, 1])
+    whole, parts = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    whole.update(mu, fut, mask, centre, params)
+    for sl in (slice(0, 2), slice(2, 5), slice(5, 6)):
+        parts.update(mu[sl], fut[sl], mask[sl], centre[sl], params[sl])
+    a, b = whole.compute(), parts.compute()
+    for k in ("rmse", "rmse_centre", "ade", "fde", "nll"):
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-12)
+    assert a["coverage"] == b["coverage"] and a["scenes"] == b["scenes"] == 6
+
+
 def test_rmse_hand_computed():
-    acc = MetricAccumulator(fut_steps=10, hz=5)  # horizons at steps 5 and 10 (1 s, 2 s)
+    acc = TrajectoryMetrics(SceneSpec(hz=5.0, hist_steps=16, fut_steps=10))  # horizons at steps 5 and 10
     mu = torch.zeros(1, 3, 10, 2)
     fut = torch.zeros(1, 3, 10, 2)
     fut[0, 0, :, 0] = 3.0  # vehicle 0 off by 3 m
@@ -114,7 +165,7 @@ def test_rmse_hand_computed():
     mask = torch.ones(1, 3, 10, dtype=torch.bool)
     mask[0, 2, 9] = False  # vehicle 2 (error 0) missing at 2 s
     acc.update(mu, fut, mask, centre=torch.tensor([1]))
-    r = acc.result()
+    r = acc.compute()
     assert r["rmse"][0] == pytest.approx(np.sqrt((9 + 16 + 0) / 3))
     assert r["rmse"][1] == pytest.approx(np.sqrt((9 + 16) / 2))
     assert r["rmse_centre"] == pytest.approx([4.0, 4.0])
@@ -129,8 +180,7 @@ def test_best_of_k_picks_the_closest_sample():
     g = torch.Generator().manual_seed(0)
     best = best_of_k(p, fut, torch.ones(1, 1, 4, dtype=torch.bool), k=50, generator=g)
     g = torch.Generator().manual_seed(0)
-    from gstcn.evaluation.metrics import sample_trajectories
-    s = sample_trajectories(p, 50, g)
+    s = gaussian.sample(p, 50, g)
     ade = ((s - fut) ** 2).sum(-1).sqrt().mean(-1)[:, 0, 0]
     assert torch.allclose(best[0, 0], s[ade.argmin(), 0, 0])
 
@@ -138,7 +188,7 @@ def test_best_of_k_picks_the_closest_sample():
 def test_constant_velocity_kf_on_a_straight_line():
     t = torch.arange(16, dtype=torch.float64) * 0.2
     hist = torch.stack([10 + 20 * t, 3 - 0.5 * t], -1)[None, None]  # 20 m/s, -0.5 m/s lateral
-    kf = ConstantVelocityKF(fut_steps=25, meas_std=0.01)
+    kf = ConstantVelocityKF(fut_steps=25, dt=0.2, meas_std=0.01)
     out = kf(hist, torch.ones(1, 1, 16, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
     tf = 3.0 + torch.arange(1, 26, dtype=torch.float64) * 0.2
     np.testing.assert_allclose(out[0, 0, :, 0], 10 + 20 * tf, atol=1e-2)

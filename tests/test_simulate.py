@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import hashlib
 
-import numpy as np
 import pytest
 
 pytest.importorskip("sumo", reason="the simulator is the optional extra gstcn[sim] (eclipse-sumo)")
 
-from gstcn.cli import main  # noqa: E402
-from gstcn.data.ngsim import read_ngsim  # noqa: E402
-from gstcn.data.prepare import prepare, summarize  # noqa: E402
-from gstcn.data.simulate import SimConfig, simulate  # noqa: E402
+from gstcn.cli import main
+from gstcn.data.ngsim import read_ngsim
+from gstcn.data.prepare import prepare, summarize
+from gstcn.data.simulate import SimConfig, simulate
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +23,7 @@ def sim_file(tmp_path_factory):
 def test_simulation_is_deterministic(sim_file, tmp_path):
     again = tmp_path / "again.txt"
     assert main(["simulate", "--minutes", "1", "--warmup", "1.5", "--seed", "7", "--out", str(again)]) == 0
-    h = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
+    h = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()
     assert h(sim_file) == h(again)
 
 

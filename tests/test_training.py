@@ -12,17 +12,16 @@ import pandas as pd
 import pytest
 import torch
 
+from conftest import partial_tracks
 from gstcn.cli import main
 from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare
 from gstcn.data.scenes import SceneDataset, SplitConfig
 from gstcn.evaluation.evaluate import evaluate_all
-from gstcn.models.cv import ConstantVelocityKF
 from gstcn.models.gstcn import GSTCNConfig
+from gstcn.models.registry import build_model
 from gstcn.predict import predict_arrays, predict_dataset
 from gstcn.training.train import TrainConfig, load_model, train
-
-from conftest import partial_tracks
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +55,8 @@ def test_save_load_round_trip(ngsim_data, tmp_path):
     best = train(data, tmp_path / "run", GSTCNConfig(), TINY, progress=False, train_indices=tr, val_indices=va)
     m = load_model(best)
     ck = torch.load(best, weights_only=False)
-    from gstcn.training.train import GSTCNModule
-    mod = GSTCNModule(**ck["hyper_parameters"])
+    from gstcn.training.train import PredictorModule
+    mod = PredictorModule(**ck["hyper_parameters"])
     mod.load_state_dict(ck["state_dict"])
     mod.eval()
     x = torch.randn(2, 5, 16, 2) * 10
@@ -113,7 +112,7 @@ def test_predictions_map_back_to_the_raw_ngsim_file(ngsim_data, tmp_path):
 
 def test_in_memory_api_matches_the_dataset_path(ngsim_data):
     raw, _, ds = ngsim_data
-    model = ConstantVelocityKF()
+    model = build_model("cv", spec=ds.spec)
     i = int(ds.indices("test")[0])
     g = ds.gather([i])
     n = int(g["veh_mask"][0].sum())
@@ -139,6 +138,9 @@ def test_ddp_on_cpu_with_two_processes(ngsim_data, tmp_path):
     ck = torch.load(tmp_path / "ddp" / "checkpoints" / "last.ckpt", weights_only=False)
     n_train = int((SceneDataset.load(data).split == 0).sum())
     assert ck["global_step"] == int(np.ceil(np.ceil(n_train / 2) / 32))  # each process saw half the data
+    # the validation RMSE (torchmetrics, states summed over both processes) was logged
+    log = pd.read_csv(next((tmp_path / "ddp" / "logs").glob("version_*/metrics.csv")))
+    assert np.isfinite(log["val_rmse_avg"].dropna()).all() and len(log["val_rmse_avg"].dropna()) == 1
 
 
 def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
@@ -161,6 +163,6 @@ def test_gstcn_beats_cv_on_real_us101_commonroad(commonroad_dir, tmp_path):
     data = tmp_path / "cr.npz"
     ds = prepare([commonroad_dir], data)
     best = train(data, tmp_path / "run", GSTCNConfig(), TrainConfig(epochs=25, patience=0, seed=0), progress=False)
-    rep = evaluate_all({"gstcn": load_model(best), "cv": ConstantVelocityKF()}, ds, "test", k=0)
+    rep = evaluate_all({"gstcn": load_model(best), "cv": build_model("cv", spec=ds.spec)}, ds, "test", k=0)
     g, c = rep["results"]["gstcn"]["mean"]["rmse"], rep["results"]["cv"]["mean"]["rmse"]
     assert all(gi < ci for gi, ci in zip(g[1:], c[1:])), (g, c)

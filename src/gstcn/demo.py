@@ -11,15 +11,15 @@ import numpy as np
 def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: float = 6.0) -> dict:
     from rich.console import Console
 
-    from .cli import _progress_bar
+    from .console import progress_bar
     from .data.prepare import prepare, summarize
     from .data.scenes import SplitConfig
     from .data.simulate import SimConfig, simulate
     from .evaluation.evaluate import evaluate_all, format_table, write_report
     from .evaluation.figures import plot_scene
-    from .models.cv import ConstantVelocityKF
-    from .models.gstcn import GSTCNConfig
-    from .training.train import TrainConfig, load_model, train
+    from .models.checkpoint import load_model
+    from .models.registry import build_model, display, make_config
+    from .training.train import TrainConfig, train
 
     con = Console()
     out.mkdir(parents=True, exist_ok=True)
@@ -27,7 +27,7 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     sim = out / f"sumo-{minutes:g}min-seed{seed}.txt"
     if not sim.exists():
         con.rule("1/5 simulate freeway traffic (SUMO)")
-        with _progress_bar("simulating") as bar:
+        with progress_bar("simulating") as bar:
             task = bar.add_task("sim", total=1.0)
             info = simulate(sim, SimConfig(minutes=minutes, seed=seed),
                             progress=lambda s, e: bar.update(task, completed=min(s / e, 1.0)))
@@ -42,11 +42,12 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     run = out / "run"
     resume = (run / "checkpoints" / "last.ckpt").exists()
     budget = int(train_minutes * 60)
-    best = train(data, run, GSTCNConfig(), TrainConfig(epochs=200, patience=12, seed=seed), resume=resume,
+    best = train(data, run, make_config("gstcn"), TrainConfig(epochs=200, patience=12, seed=seed), resume=resume,
                  max_time=f"00:00:{budget // 60:02d}:{budget % 60:02d}")
     con.rule("4/5 evaluate against the constant-velocity Kalman filter")
     model = load_model(best)
-    rep = evaluate_all({"GSTCN": model, "CV (Kalman)": ConstantVelocityKF()}, ds, "test", k=5, seed=seed)
+    rep = evaluate_all({display("gstcn"): model, display("cv"): build_model("cv", spec=ds.spec)}, ds, "test", k=5,
+                       seed=seed)
     rep["data"] = f"SUMO simulation, {minutes:g} min, seed {seed}"
     write_report(rep, out / "evaluation")
     con.print(f"RMSE (m) on {rep['scenes']} test scenes; best-of-5 = per vehicle the sampled trajectory "

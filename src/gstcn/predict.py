@@ -8,18 +8,11 @@ import pandas as pd
 import torch
 
 from .data.batching import scene_loader
+from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
-
-
-def covariance(params: np.ndarray) -> np.ndarray:
-    """[..., 5] Gaussian parameters -> [..., 2, 2] covariance matrices."""
-    sx, sy, rho = params[..., 2], params[..., 3], params[..., 4]
-    c = np.empty(params.shape[:-1] + (2, 2))
-    c[..., 0, 0] = sx * sx
-    c[..., 1, 1] = sy * sy
-    c[..., 0, 1] = c[..., 1, 0] = rho * sx * sy
-    return c
+from .gaussian import covariance
+from .spec import spec_of
 
 
 @torch.no_grad()
@@ -29,37 +22,33 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
     CommonRoad the centre (x, y in metres)."""
     model.eval()
-    cfg = ds.config
+    _check_spec(model, ds)
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
+    step = ds.config.step
     parts = []
     for b in scene_loader(ds, idx, batch_size):
-        p = model(b["hist"], b["hist_mask"], b["veh_mask"]).double().numpy()
-        vm = b["veh_mask"].numpy()
-        bi, ni = np.nonzero(vm)
-        track = b["track"].numpy()[bi, ni]
+        p = model(*b.inputs).double().numpy()
+        bi, ni = np.nonzero(b.veh_mask.numpy())
+        track = b.track.numpy()[bi, ni]
         prm = p[bi, ni]  # [M, F, 5]
-        origin = b["origin"].numpy()[bi]
-        road_mu = prm[..., :2] + origin[:, None, :]
-        cov = covariance(prm)
-        scene = b["scene"].numpy()[bi]
+        origin = b.origin.numpy()[bi]
+        scene = b.scene.numpy()[bi]
         t0 = ds.sc_t0[scene]
         rec = ds.trk_rec[track]
         F = prm.shape[1]
+        steps = np.arange(1, F + 1)
         for r in np.unique(rec):
             sel = rec == r
             name = ds.recordings[r]
             tf = ds.transforms[name]
-            length = ds.trk_length[track[sel]][:, None]
-            mu_src = tf.road_to_source(road_mu[sel], length)
-            cov_src = tf.cov_to_source(cov[sel])
+            mu_src, cov_src = from_model_frame(prm[sel], origin[sel], tf, ds.trk_length[track[sel]])
             m = int(sel.sum())
-            steps = np.arange(1, F + 1)
             parts.append(pd.DataFrame({
                 "scene": np.repeat(scene[sel], F), "recording": name,
                 "vehicle_id": np.repeat(ds.trk_vid[track[sel]], F),
                 "is_centre": np.repeat(ni[sel] == ds.sc_centre[scene[sel]], F),
                 "t0_frame": np.repeat(t0[sel], F), "step": np.tile(steps, m),
-                "frame": (t0[sel][:, None] + steps[None, :] * cfg.step).ravel(),
+                "frame": (t0[sel][:, None] + steps[None, :] * step).ravel(),
                 f"mu_{tf.axes[0]}": mu_src[..., 0].ravel(), f"mu_{tf.axes[1]}": mu_src[..., 1].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[0]}": cov_src[..., 0, 0].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[1]}": cov_src[..., 0, 1].ravel(),
@@ -68,6 +57,15 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     if not parts:
         raise ValueError(f"no scenes in split {split!r}")
     return pd.concat(parts, ignore_index=True)
+
+
+def _check_spec(model, ds: SceneDataset) -> None:
+    """A model reads exactly the history its spec names and writes its future: refuse other scenes."""
+    ms, dsp = spec_of(model), ds.spec
+    if (ms.hz, ms.hist_steps, ms.fut_steps) != (dsp.hz, dsp.hist_steps, dsp.fut_steps):
+        raise ValueError(f"the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
+                         f"points at {ms.hz:g} Hz, this dataset has {dsp.hist_steps} / {dsp.fut_steps} at "
+                         f"{dsp.hz:g} Hz; prepare the data with the model's --history / --future")
 
 
 def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
@@ -90,33 +88,27 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
                    centre: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Predict one scene given in memory.
 
-    history [N, T, 2]: past positions at 5 Hz, the last point at t0 (NaN or ``mask`` False where
-    missing; every vehicle must be observed at t0). With ``transform`` the positions are in the source's
-    coordinates (e.g. NGSIM feet, front bumper, with ``lengths`` in metres) and so are the results;
-    otherwise road frame metres. The vehicles should be in the canonical order (see data.scenes).
-    Returns mean [N, F, 2] and covariance [N, F, 2, 2].
+    history [N, T, 2]: past positions at the model's rate (``spec_of(model)``: T = hist_steps), the last
+    point at t0 (NaN or ``mask`` False where missing; every vehicle must be observed at t0). With
+    ``transform`` the positions are in the source's coordinates (e.g. NGSIM feet, front bumper, with
+    ``lengths`` in metres) and so are the results; otherwise road frame metres. The vehicles should be in
+    the canonical order (see data.scenes). Returns mean [N, F, 2] and covariance [N, F, 2, 2].
     """
     h = np.asarray(history, float)
+    spec = spec_of(model)
     if h.ndim != 3 or h.shape[-1] != 2:
         raise ValueError(f"history must be [N, T, 2], got {h.shape}")
+    if h.shape[1] != spec.hist_steps:
+        raise ValueError(f"history has {h.shape[1]} points; the model reads {spec.hist_steps} "
+                         f"({spec.hist_seconds:g} s at {spec.hz:g} Hz, the last at t0)")
     m = ~np.isnan(h).any(-1) if mask is None else np.asarray(mask, bool) & ~np.isnan(h).any(-1)
     if not m[:, -1].all():
         raise ValueError("every vehicle must be observed at the last history point (t0)")
     lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
-    road = transform.source_to_road(h, lengths[:, None]) if transform is not None else h
-    origin = road[centre, -1].copy()
-    rel = road - origin
-    from .data.batching import _fill_history
-
-    rel = _fill_history(np.where(m[..., None], rel, np.nan)[None], m[None])[0]
-    p = model(torch.tensor(rel[None], dtype=torch.float32), torch.tensor(m[None]),
+    rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])
+    p = model(torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
               torch.ones(1, len(h), dtype=torch.bool))[0].double().numpy()
-    mu = p[..., :2] + origin
-    cov = covariance(p)
-    if transform is not None:
-        mu = transform.road_to_source(mu, lengths[:, None])
-        cov = transform.cov_to_source(cov)
-    return mu, cov
+    return from_model_frame(p, origin[0], transform, lengths)
 
 
-__all__ = ["predict_dataset", "predict_arrays", "write_predictions", "SPLITS"]
+__all__ = ["SPLITS", "covariance", "predict_arrays", "predict_dataset", "write_predictions"]

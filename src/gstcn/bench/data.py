@@ -5,7 +5,6 @@ ids restart per copy, start times differ, as in the real multi-site CSV), so the
 same code paths as the real 11-million-row NGSIM."""
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -39,15 +38,3 @@ def bench_data(source: str | Path, copies: int = 10) -> dict:
            "prepare_s": round(t_prep, 2), "prepare_rows_per_s": round(rows / t_prep),
            "minutes_for_11M_rows": round(11e6 / (rows / t_prep) / 60, 2)}
     return res
-
-
-def cmd_bench_data(a) -> int:
-    print(json.dumps(bench_data(a.source, a.copies), indent=2))
-    return 0
-
-
-def add_parser(bsub) -> None:
-    b = bsub.add_parser("data", help="rows/s of the NGSIM reader and of `prepare` on a large tiled file")
-    b.add_argument("source", help="an NGSIM file to tile, e.g. one from `gstcn simulate`")
-    b.add_argument("--copies", type=int, default=10)
-    b.set_defaults(fn=cmd_bench_data)

@@ -1,116 +1,32 @@
-"""`gstcn bench infer` and `gstcn bench train`.
+"""`gstcn bench infer`: inference time per scene and per vehicle, GSTCN's paths and the baselines side by side.
 
-Inference: for every N (vehicles per scene) and batch size, each path is called on the same synthetic
-freeway scenes (``deploy.export.example_inputs``: 6 lanes, +-100 m, 10-30 m/s), ``warmup`` times untimed
-(this absorbs torch.compile's per-shape compilation) and then ``repeats`` times; the median, the 25th and
-75th percentiles and the minimum of the wall time of one call are reported, per scene and per vehicle
-(call time / (batch x N)), with ratios to the literal reference forward pass and to the eager model of the
-same run. Memory: the peak resident memory the call adds (CPU; Linux VmHWM after resetting it) or the
-peak allocated CUDA memory. The forward pass has no data-dependent branches, so timings do not depend
-on the weights; an untrained model is used unless a checkpoint is given. On CPU the run also states a
-compute floor for 120 vehicles (``compute_floor``), so the timings can be read against what the machine
-can do at all.
-
-Training: scenes per second of full training steps (forward, backward, Adam) of each learned model, and
-the scenes per second the data loader (``collate_scenes``) delivers from a prepared dataset, so one sees
-whether data preparation could ever be the bottleneck.
+For every N (vehicles per scene) and batch size, each path is called on the same synthetic freeway scenes
+(``deploy.export.example_inputs`` for the model's scene spec: 6 lanes, +- the spec's range, 10-30 m/s),
+``warmup`` times untimed (this absorbs torch.compile's per-shape compilation) and then ``repeats`` times;
+the median, the 25th and 75th percentiles and the minimum of the wall time of one call are reported, per
+scene and per vehicle (call time / (batch x N)), with ratios to the literal reference forward pass and to
+the eager model of the same run. Memory: the peak resident memory the call adds (CPU; Linux VmHWM after
+resetting it) or the peak allocated CUDA memory. The forward pass has no data-dependent branches, so
+timings do not depend on the weights; an untrained model is used unless a checkpoint is given. On CPU the
+run also states a compute floor for 120 vehicles (``compute_floor``), so the timings can be read against
+what the machine can do at all.
 """
 from __future__ import annotations
 
-import json
-import platform
-import time
-from pathlib import Path
-
-import numpy as np
 import torch
 
+from ..console import machine
 from ..deploy.export import example_inputs, optimize
-from ..models.cv import ConstantVelocityKF
+from ..models import registry
 from ..models.gstcn import count_parameters
 from ..models.reference import reference_forward
-from ..models.registry import DISPLAY, build_model
+from ..spec import spec_of
+from .common import peak_memory_mb, time_calls
 
 GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel")
-BASELINES = ("vlstm", "cslstm", "cslstm-m", "cv")
+BASELINES = tuple(registry.names(baseline=True))
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO_CSLSTM = 7.0
-
-
-def machine() -> dict:
-    info = {"platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                info["cpu"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
-
-
-def _reset_peak_rss() -> bool:
-    """Give freed heap memory back to the OS (glibc keeps it otherwise, hiding the next call's peak), then
-    reset the kernel's peak-RSS counter (VmHWM)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
-
-
-def _rss_kb(field: str) -> int | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def peak_memory_mb(fn, inputs, device: str) -> float | None:
-    """Extra memory one call needs at its peak (MB)."""
-    with torch.no_grad():
-        if device == "cuda":
-            torch.cuda.synchronize()
-            base = torch.cuda.memory_allocated()
-            torch.cuda.reset_peak_memory_stats()
-            fn(*inputs)
-            torch.cuda.synchronize()
-            return (torch.cuda.max_memory_allocated() - base) / 2 ** 20
-        if not _reset_peak_rss():
-            return None
-        base = _rss_kb("VmRSS")
-        fn(*inputs)
-        peak = _rss_kb("VmHWM")
-        return None if base is None or peak is None else max(0.0, (peak - base) / 1024)
-
-
-def time_calls(fn, inputs, repeats: int, warmup: int, device: str) -> dict:
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    with torch.no_grad():
-        for _ in range(warmup):
-            fn(*inputs)
-        sync()
-        ts = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn(*inputs)
-            sync()
-            ts.append(time.perf_counter() - t)
-    ts = np.asarray(ts) * 1e3
-    return {"median_ms": float(np.median(ts)), "p25_ms": float(np.percentile(ts, 25)),
-            "p75_ms": float(np.percentile(ts, 75)), "min_ms": float(ts.min()), "repeats": len(ts)}
 
 
 def per_target_inputs(model, hist, hist_mask, veh_mask):
@@ -167,10 +83,10 @@ def _paths(model, backends, baselines, device, threads):
         else:
             out.append((f"GSTCN {be}", be, optimize(gm, be, threads=threads), n_g))
     for arch in baselines:
-        m = (ConstantVelocityKF() if arch == "cv" else build_model(arch)).to(device).eval()
-        out.append((f"{DISPLAY[arch]} eager", arch, m, count_parameters(m)))
-        if arch in ("cslstm", "cslstm-m"):
-            out.append((f"{DISPLAY[arch]} per target (as published)", arch + "-per-target", PerTarget(m),
+        m = registry.build_model(arch, spec=spec_of(model)).to(device).eval()
+        out.append((f"{registry.display(arch)} eager", arch, m, count_parameters(m)))
+        if hasattr(m, "grid_cells"):  # a social-grid model (CS-LSTM): also as its code runs it
+            out.append((f"{registry.display(arch)} per target (as published)", arch + "-per-target", PerTarget(m),
                         count_parameters(m)))
     return out
 
@@ -183,19 +99,18 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
     if threads:
         torch.set_num_threads(threads)
     if checkpoint:
-        from ..training.train import load_model
+        from ..models.checkpoint import load_model
 
         model = load_model(checkpoint)
     else:
-        from ..models.gstcn import GSTCN
-
         torch.manual_seed(0)
-        model = GSTCN().eval()
+        model = registry.build_model("gstcn").eval()
+    spec = spec_of(model)
     paths = _paths(model, backends, baselines, device, threads)
     rows = []
     for n in vehicles:
         for b in batches:
-            x = tuple(t.to(device) for t in example_inputs(n, b, model.cfg.hist_steps, seed=n))
+            x = tuple(t.to(device) for t in example_inputs(n, b, spec, seed=n))
             for label, kind, fn, params in paths:
                 slow = kind == "reference" or kind.endswith("-per-target")
                 if slow and b != 1:
@@ -224,7 +139,7 @@ def forward_flops(model, vehicles: int, batch: int = 1) -> dict:
     ``FlopCounterMode`` on the eager model: total and per top-level module."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    x = example_inputs(vehicles, batch, model.cfg.hist_steps)
+    x = example_inputs(vehicles, batch, spec_of(model))
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         model.eval()(*x)
     counts = {name: sum(ops.values()) for name, ops in counter.get_flop_counts().items()}
@@ -326,183 +241,3 @@ def format_infer(res: dict) -> str:
     return "\n".join(lines)
 
 
-def bench_train(archs=("gstcn", "vlstm", "cslstm", "cslstm-m"), batch: int = 32, vehicles: int = 15,
-                steps: int = 10, warmup: int = 2, data: str | None = None, threads: int | None = None) -> dict:
-    """Training steps per second (scenes/s) per model, and the data loader's scenes/s."""
-    from ..training.loss import training_loss
-
-    if threads:
-        torch.set_num_threads(threads)
-    rows = []
-    hist, hm, vm = example_inputs(vehicles, batch, seed=1)
-    full, _, _ = example_inputs(vehicles, batch, 41, seed=1)
-    b = {"hist": full[:, :, :16], "fut": full[:, :, 16:], "hist_mask": hm, "veh_mask": vm,
-         "fut_mask": torch.ones(batch, vehicles, 25, dtype=torch.bool)}
-    for arch in archs:
-        torch.manual_seed(0)
-        m = build_model(arch).train()
-        opt = torch.optim.Adam(m.parameters(), lr=1e-3)
-
-        def step():
-            opt.zero_grad()
-            training_loss(m, b).backward()
-            opt.step()
-        for _ in range(warmup):
-            step()
-        t = time.perf_counter()
-        for _ in range(steps):
-            step()
-        dt = (time.perf_counter() - t) / steps
-        rows.append({"model": DISPLAY[arch], "batch": batch, "vehicles": vehicles, "ms_per_step": dt * 1e3,
-                     "scenes_per_s": batch / dt})
-    loader = None
-    if data:
-        from ..data.batching import collate_scenes
-        from ..data.scenes import SceneDataset
-
-        ds = SceneDataset.load(data)
-        idx = np.random.default_rng(0).permutation(len(ds))
-        n = min(len(ds), 200 * batch)
-        t = time.perf_counter()
-        for k in range(0, n, batch):
-            collate_scenes(ds, idx[k:k + batch])
-        dt = time.perf_counter() - t
-        loader = {"data": str(data), "scenes": n, "scenes_per_s": n / dt,
-                  "mean_vehicles_per_scene": float(ds.sc_n.mean())}
-    return {"machine": machine(), "rows": rows, "loader": loader}
-
-
-def format_train(res: dict) -> str:
-    lines = ["| model | batch x vehicles | ms per step | scenes/s |", "|---|---|---|---|"]
-    for r in res["rows"]:
-        lines.append(f"| {r['model']} | {r['batch']} x {r['vehicles']} | {r['ms_per_step']:.1f} | "
-                     f"{r['scenes_per_s']:.0f} |")
-    ld = res.get("loader")
-    if ld:
-        fastest = max(r["scenes_per_s"] for r in res["rows"])
-        lines.append(f"\ndata loader on {ld['data']} ({ld['mean_vehicles_per_scene']:.1f} vehicles per scene): "
-                     f"{ld['scenes_per_s']:.0f} scenes/s, {ld['scenes_per_s'] / fastest:.1f}x the fastest "
-                     f"training step")
-    return "\n".join(lines)
-
-
-def _write(res: dict, out: str | None) -> None:
-    if out:
-        p = Path(out)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(res, indent=2))
-        print(f"wrote {p}")
-
-
-def cmd_bench_infer(a) -> int:
-    import sys
-
-    res = bench_infer(a.checkpoint, a.vehicles, a.batch, a.repeats, a.warmup, a.backends, a.baselines, a.device,
-                      a.threads, progress=lambda s: print(s, file=sys.stderr, flush=True))
-    m = res["machine"]
-    print(f"inference on {res['device']} ({m.get('gpu', m['cpu'])}, {m['threads']} threads, torch {m['torch']}); "
-          f"{res['repeats']} timed calls after {res['warmup']} warm-up calls")
-    print(format_infer(res))
-    _write(res, a.out)
-    return 0
-
-
-def cmd_bench_train(a) -> int:
-    res = bench_train(a.models, a.batch, a.vehicles, a.steps, data=a.data, threads=a.threads)
-    print(f"training steps on {res['machine']['cpu']} ({res['machine']['threads']} threads)")
-    print(format_train(res))
-    _write(res, a.out)
-    return 0
-
-
-def add_parsers(bsub) -> None:
-    b = bsub.add_parser("infer", help="inference time per scene / vehicle: GSTCN paths and baselines")
-    b.add_argument("--checkpoint", help="a trained model (timing does not depend on the weights)")
-    b.add_argument("--vehicles", type=int, nargs="+", default=[10, 30, 60, 120, 240])
-    b.add_argument("--batch", type=int, nargs="+", default=[1, 16], help="scenes per call (1: the online case)")
-    b.add_argument("--repeats", type=int, default=30)
-    b.add_argument("--warmup", type=int, default=5)
-    b.add_argument("--backends", nargs="+", default=list(GSTCN_BACKENDS), choices=list(GSTCN_BACKENDS))
-    b.add_argument("--baselines", nargs="*", default=["vlstm", "cslstm"], choices=list(BASELINES))
-    b.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    b.add_argument("--threads", type=int, help="torch / onnxruntime intra-op threads (default: all cores)")
-    b.add_argument("--out", help="write the results as JSON")
-    b.set_defaults(fn=cmd_bench_infer)
-    b = bsub.add_parser("profile", help="where GSTCN's inference time goes, per operator (eager, onnxruntime)")
-    b.add_argument("--vehicles", type=int, default=120)
-    b.add_argument("--batch", type=int, default=1)
-    b.add_argument("--calls", type=int, default=20)
-    b.add_argument("--threads", type=int)
-    b.add_argument("--out")
-    b.set_defaults(fn=cmd_bench_profile)
-    b = bsub.add_parser("train", help="training scenes/s per model against the data loader's scenes/s")
-    b.add_argument("--models", nargs="+", default=["gstcn", "vlstm", "cslstm", "cslstm-m"])
-    b.add_argument("--batch", type=int, default=32)
-    b.add_argument("--vehicles", type=int, default=15)
-    b.add_argument("--steps", type=int, default=10)
-    b.add_argument("--data", help="a prepared .npz to time the data loader on")
-    b.add_argument("--threads", type=int)
-    b.add_argument("--out")
-    b.set_defaults(fn=cmd_bench_train)
-
-
-def profile_operators(vehicles: int = 120, batch: int = 1, calls: int = 20, threads: int | None = None) -> dict:
-    """Where the time of one GSTCN forward goes: per operator type, for eager PyTorch (torch.profiler) and
-    onnxruntime (its own profiler), ms per call."""
-    import collections
-    import tempfile
-
-    import onnxruntime as ort
-
-    from ..deploy.export import export_onnx
-    from ..models.gstcn import GSTCN
-
-    if threads:
-        torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    m = GSTCN().eval()
-    x = example_inputs(vehicles, batch, seed=vehicles)
-    out = {"vehicles": vehicles, "batch": batch, "calls": calls}
-    with torch.no_grad():
-        for _ in range(3):
-            m(*x)
-        with torch.profiler.profile() as prof:
-            for _ in range(calls):
-                m(*x)
-    ev = sorted(((e.key, e.self_cpu_time_total / 1e3 / calls) for e in prof.key_averages()), key=lambda kv: -kv[1])
-    out["eager_ms"] = {k: round(v, 3) for k, v in ev[:12]}
-    with tempfile.TemporaryDirectory() as tmp:
-        path = export_onnx(m, Path(tmp) / "m.onnx")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = threads
-        so.enable_profiling = True
-        so.profile_file_prefix = str(Path(tmp) / "ort")
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        feed = {"hist": x[0].numpy(), "hist_mask": x[1].numpy(), "veh_mask": x[2].numpy()}
-        for _ in range(3):
-            sess.run(None, feed)
-        for _ in range(calls):
-            sess.run(None, feed)
-        trace = json.loads(Path(sess.end_profiling()).read_text())
-    per_op = collections.Counter()
-    for e in trace:
-        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
-            per_op[e["args"].get("op_name", "?")] += e["dur"]
-    n = calls + 3
-    out["onnxruntime_ms"] = {k: round(v / n / 1e3, 3) for k, v in per_op.most_common(12)}
-    out["onnxruntime_total_ms"] = round(sum(per_op.values()) / n / 1e3, 3)
-    return out
-
-
-def cmd_bench_profile(a) -> int:
-    res = profile_operators(a.vehicles, a.batch, a.calls, a.threads)
-    print(f"GSTCN forward, {res['vehicles']} vehicles, batch {res['batch']}, ms per call by operator "
-          f"(self time, top 12):")
-    for name in ("eager_ms", "onnxruntime_ms"):
-        print(f"\n{name[:-3]}:")
-        for k, v in res[name].items():
-            print(f"  {k:40s} {v:8.3f}")
-    print(f"\nonnxruntime kernels in total: {res['onnxruntime_total_ms']} ms per call")
-    _write(res, a.out)
-    return 0

@@ -1,53 +1,65 @@
-"""Scenes -> padded torch batches (scenes with different numbers of vehicles: padding + masks).
+"""Scenes -> padded, typed torch batches (scenes with different numbers of vehicles: padding + masks).
 
-Coordinates in a batch are relative to the scene origin: the centre vehicle's position at t0, road frame,
-metres. Missing history points (a vehicle seen only from some point on) are filled with the vehicle's
-first observed position (so its displacement input is 0 there) and flagged in ``hist_mask``; the graph
-gives such points no edges. Missing future points are 0 and flagged in ``fut_mask``.
+A :class:`SceneBatch` is in the model frame (``data/frame.py``: road-frame metres relative to each scene's
+centre vehicle at t0). Missing history points are filled as ``fill_history`` describes and flagged in
+``hist_mask``; missing future points are 0 and flagged in ``fut_mask``.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from .frame import to_model_frame
 from .scenes import SceneDataset
 
 
-def _fill_history(hist: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Back-fill missing history points with the next observed one (t0 is always observed), then
-    forward-fill any inner holes with the previous one."""
-    T = hist.shape[2]
-    idx = np.where(mask, np.arange(T)[None, None, :], T - 1)
-    nxt = np.minimum.accumulate(idx[..., ::-1], axis=-1)[..., ::-1]  # next observed index
-    prv = np.where(mask, np.arange(T)[None, None, :], -1)
-    prv = np.maximum.accumulate(prv, axis=-1)
-    src = np.where(prv >= 0, prv, nxt)
-    out = np.take_along_axis(hist, src[..., None].repeat(2, -1), axis=2)
-    return np.nan_to_num(out)
+@dataclass
+class SceneBatch:
+    """B scenes padded to N vehicles, T history and F future points (model frame, metres)."""
+
+    hist: torch.Tensor  # float32 [B, N, T, 2]
+    hist_mask: torch.Tensor  # bool [B, N, T]: observed
+    fut: torch.Tensor  # float32 [B, N, F, 2]
+    fut_mask: torch.Tensor  # bool [B, N, F]: observed (and a real vehicle)
+    veh_mask: torch.Tensor  # bool [B, N]: a real vehicle, not padding
+    centre: torch.Tensor  # int64 [B]: index of the centre vehicle
+    origin: torch.Tensor  # float64 [B, 2]: the centre vehicle at t0, road frame (metres)
+    track: torch.Tensor  # int64 [B, N]: track index in the dataset (-1 padding)
+    scene: torch.Tensor  # int64 [B]: scene index in the dataset
+
+    def to(self, device) -> SceneBatch:
+        return SceneBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def __len__(self) -> int:
+        return int(self.centre.shape[0])
+
+    @property
+    def inputs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What every predictor's forward takes: (hist, hist_mask, veh_mask)."""
+        return self.hist, self.hist_mask, self.veh_mask
 
 
-def collate_scenes(ds: SceneDataset, idx, transform=None) -> dict[str, torch.Tensor]:
+def collate_scenes(ds: SceneDataset, idx, transform=None) -> SceneBatch:
     """Padded tensors for scenes ``idx``; ``transform(g)`` may alter the gathered absolute arrays first
     (the robustness experiments delete points or vehicles there)."""
     g = ds.gather(idx)
     if transform is not None:
         g = transform(g)
-    b = np.arange(len(g["centre"]))
-    origin = g["hist"][b, g["centre"], -1]  # centre at t0, always observed
-    hist = _fill_history(g["hist"] - origin[:, None, None, :], g["hist_mask"])
-    fut = np.nan_to_num(g["fut"] - origin[:, None, None, :])
-    return {
-        "hist": torch.from_numpy(hist.astype(np.float32)),
-        "hist_mask": torch.from_numpy(g["hist_mask"]),
-        "fut": torch.from_numpy(fut.astype(np.float32)),
-        "fut_mask": torch.from_numpy(g["fut_mask"] & g["veh_mask"][:, :, None]),
-        "veh_mask": torch.from_numpy(g["veh_mask"]),
-        "centre": torch.from_numpy(g["centre"]),
-        "origin": torch.from_numpy(origin.astype(np.float64)),
-        "track": torch.from_numpy(g["track"]),
-        "scene": torch.from_numpy(g["scene"]),
-    }
+    hist, origin, fut = to_model_frame(g["hist"], g["hist_mask"], g["centre"], future=g["fut"])
+    return SceneBatch(
+        hist=torch.from_numpy(hist.astype(np.float32)),
+        hist_mask=torch.from_numpy(g["hist_mask"]),
+        fut=torch.from_numpy(fut.astype(np.float32)),
+        fut_mask=torch.from_numpy(g["fut_mask"] & g["veh_mask"][:, :, None]),
+        veh_mask=torch.from_numpy(g["veh_mask"]),
+        centre=torch.from_numpy(g["centre"]),
+        origin=torch.from_numpy(origin.astype(np.float64)),
+        track=torch.from_numpy(g["track"]),
+        scene=torch.from_numpy(g["scene"]),
+    )
 
 
 class SceneIndex(Dataset):
@@ -64,7 +76,7 @@ class SceneIndex(Dataset):
     def __getitem__(self, i: int) -> int:
         return int(self.indices[i])
 
-    def collate(self, items) -> dict[str, torch.Tensor]:
+    def collate(self, items) -> SceneBatch:
         return collate_scenes(self.ds, items, self.transform)
 
 

@@ -86,8 +86,9 @@ def read_commonroad(path: str | Path) -> Tracks:
     found = scenario.lanelet_network.find_lanelet_by_position([p for p in xy])
     lane = np.array([lane_of.get(ids[0], 0) if len(ids) else 0 for ids in found], dtype=np.int64)
 
-    # road direction: length-weighted median direction of the lanelet centre lines (the mainline dominates;
-    # ramps and lane changers would bias a mean), signed to agree with the vehicles' mean displacement
+    # road direction: the sum of the lanelet centre-line segments oriented with the traffic (a length-weighted
+    # mean direction; isolated ramp lanelets are left out, see _road_direction), signed to agree with the
+    # vehicles' summed displacement
     order = np.lexsort((frame, vid))
     xs, vs = xy[order], vid[order]
     first = np.r_[True, vs[1:] != vs[:-1]]

@@ -41,7 +41,7 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
 def summarize(ds: SceneDataset) -> dict:
     """Numbers a user wants to see about a prepared dataset."""
     cfg = ds.config
-    dt = cfg.step * 0.1
+    dt = ds.spec.dt
     # speeds and lane changes from the 5 Hz tracks
     v = ds.valid
     nxt_ok = v[:-1] & v[1:]

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..spec import DEFAULT_SPEC, SceneSpec
 from .tracks import FRAME_DT, SourceTransform, Tracks
 
 SPLITS = ("train", "val", "test")
@@ -30,11 +31,13 @@ SPLITS = ("train", "val", "test")
 
 @dataclass
 class SceneConfig:
-    hist_seconds: float = 3.0
-    fut_seconds: float = 5.0
-    hz: int = 5
+    """How scenes are cut (``gstcn prepare``); :meth:`spec` is the part a model is bound to."""
+
+    hist_seconds: float = DEFAULT_SPEC.hist_seconds
+    fut_seconds: float = DEFAULT_SPEC.fut_seconds
+    hz: float = DEFAULT_SPEC.hz
     stride_seconds: float = 1.0  # between consecutive t0 of one recording
-    lon_range: float = 100.0
+    lon_range: float = DEFAULT_SPEC.lon_range
     adjacent_lanes: int = 1
     lateral_range: float = 5.5  # used only where a lane id is unknown (0)
     order: str = "lane"
@@ -53,6 +56,9 @@ class SceneConfig:
     @property
     def fut_steps(self) -> int:
         return int(round(self.fut_seconds * self.hz))
+
+    def spec(self) -> SceneSpec:
+        return SceneSpec(hz=self.hz, hist_steps=self.hist_steps, fut_steps=self.fut_steps, lon_range=self.lon_range)
 
 
 @dataclass
@@ -90,6 +96,11 @@ class SceneDataset:
 
     def __len__(self) -> int:
         return len(self.sc_t0)
+
+    @property
+    def spec(self) -> SceneSpec:
+        """The scene contract of these scenes (what a model trained on them reads and writes)."""
+        return self.config.spec()
 
     def indices(self, split: str | None) -> np.ndarray:
         if split is None:
@@ -131,7 +142,8 @@ class SceneDataset:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"recordings": self.recordings, "transforms": {k: v.to_dict() for k, v in self.transforms.items()},
-                "config": asdict(self.config), "meta": self.meta, "format": "gstcn-scenes-1"}
+                "config": asdict(self.config), "spec": self.spec.to_dict(), "meta": self.meta,
+                "format": "gstcn-scenes-1"}
         tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {k: getattr(self, k) for k in _ARRAYS}
         np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
@@ -209,29 +221,36 @@ def canonical_order(lane: np.ndarray, lon: np.ndarray, lat: np.ndarray, vid: np.
 
 
 def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset:
+    """Cut the tracks into scenes (module docstring): one scene per (recording, t0, centre vehicle).
+
+    Steps: resample every track to the scene rate (``_dense_tracks``: one dense run of samples per
+    recording and vehicle); then for each t0 on the stride grid of a recording take the vehicles present at
+    t0, put them in canonical order, pick as centres those observed at every point of the window, and give
+    each centre the members within its longitudinal range and lanes. Only member track indices are stored;
+    ``SceneDataset.gather`` reads the windows from the tracks on demand."""
     cfg = cfg or SceneConfig()
     step, th, tf = cfg.step, cfg.hist_steps, cfg.fut_steps
     recordings = tracks.recordings
-    trk, pos, lane, valid, (rec_code, frame, g, rows) = _dense_tracks(tracks.df, recordings, step)
+    trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(tracks.df, recordings, step)
     if len(trk["trk_vid"]) == 0:
-        raise ValueError(f"{tracks.source}: no samples at {cfg.hz} Hz")
-    # fully observed window [t0-(th-1)*step, t0+tf*step] <=> valid count over it equals th+tf
-    cum = np.r_[0, np.cumsum(valid)]
+        raise ValueError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
+    # a track is observed throughout [t0 - (th-1) step, t0 + tf step] <=> its valid count there is th + tf
+    valid_before = np.r_[0, np.cumsum(valid)]  # valid samples before each row
     stride = max(1, int(round(cfg.stride_seconds / FRAME_DT)))
-    stride = int(np.ceil(stride / step) * step)
-    # rows of samples present at each (recording, frame)
+    stride = int(np.ceil(stride / step) * step)  # a multiple of the sample step, so t0 is always a sample
+    # samples grouped by (recording, frame): who is present at each candidate t0
     order = np.lexsort((frame, rec_code))
-    rc_s, fr_s, g_s, row_s = rec_code[order], frame[order], g[order], rows[order]
-    key = rc_s.astype(np.int64) * (1 << 40) + fr_s
+    rec_s, frame_s, track_s, row_s = rec_code[order], frame[order], track_of_row[order], row_of_sample[order]
+    key = rec_s.astype(np.int64) * (1 << 40) + frame_s  # (recording, frame) in one sortable integer
     sc_rec, sc_t0, sc_centre, sc_n, members = [], [], [], [], []
-    want = (key % (1 << 40)) % stride == 0
-    uk, first_idx, counts = np.unique(key[want], return_index=True, return_counts=True)
-    base = np.flatnonzero(want)
-    for k, fi, cnt in zip(uk, first_idx, counts):
-        sel = base[fi:fi + cnt]
+    on_grid = frame_s % stride == 0
+    keys, first_idx, counts = np.unique(key[on_grid], return_index=True, return_counts=True)
+    grid_rows = np.flatnonzero(on_grid)
+    for k, fi, cnt in zip(keys, first_idx, counts):
+        present = grid_rows[fi:fi + cnt]
         t0 = int(k % (1 << 40))
         r = int(k >> 40)
-        tr, rw = g_s[sel], row_s[sel]
+        tr, rw = track_s[present], row_s[present]
         lon, lat, ln = pos[rw, 0], pos[rw, 1], lane[rw]
         perm = canonical_order(ln, lon, lat, trk["trk_vid"][tr], cfg.order)
         tr, rw, lon, lat, ln = tr[perm], rw[perm], lon[perm], lat[perm], ln[perm]
@@ -241,7 +260,7 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         inside = (t0 - (th - 1) * step >= trk["trk_start"][tr]) & \
                  (t0 + tf * step <= trk["trk_start"][tr] + (trk["trk_len"][tr] - 1) * step)
         full = np.zeros(len(tr), bool)
-        full[inside] = (cum[hi[inside] + 1] - cum[lo[inside]]) == th + tf
+        full[inside] = (valid_before[hi[inside] + 1] - valid_before[lo[inside]]) == th + tf
         cidx = np.flatnonzero(full)
         if len(cidx) == 0:
             continue
@@ -249,10 +268,10 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         known = (ln[None, :] > 0) & (ln[cidx, None] > 0)
         lane_ok = np.where(known, np.abs(ln[None, :].astype(int) - ln[cidx, None]) <= cfg.adjacent_lanes,
                            np.abs(lat[None, :] - lat[cidx, None]) <= cfg.lateral_range)
-        m = near & lane_ok
+        m = near & lane_ok  # [centres, present vehicles]
         ci, mj = np.nonzero(m)  # row-major: members per centre already in canonical order
         n_per = m.sum(1)
-        pos_in = np.cumsum(m, axis=1)[np.arange(len(cidx)), cidx] - 1
+        pos_in = np.cumsum(m, axis=1)[np.arange(len(cidx)), cidx] - 1  # the centre's index among its members
         sc_rec.append(np.full(len(cidx), r, np.int32))
         sc_t0.append(np.full(len(cidx), t0, np.int64))
         sc_centre.append(pos_in.astype(np.int32))

@@ -13,11 +13,7 @@ exactly the same reader as real NGSIM files. The same seed and SUMO version give
 """
 from __future__ import annotations
 
-import csv
-import gzip
-import os
 import re
-import shutil
 import subprocess
 import tempfile
 from dataclasses import dataclass
@@ -98,7 +94,8 @@ def _write_network(d: Path) -> Path:
     (d / "net.con.xml").write_text(cons)
     net = d / "net.net.xml"
     subprocess.run([_bin("netconvert"), "-n", str(d / "net.nod.xml"), "-e", str(d / "net.edg.xml"),
-                    "-x", str(d / "net.con.xml"), "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true",
+                    "-x", str(d / "net.con.xml"), "-o", str(net), "--no-turnarounds", "true",
+                    "--offset.disable-normalization", "true",
                     "--junctions.limit-turn-speed", "-1", "--no-warnings", "true"],
                    check=True, capture_output=True)
     return net

@@ -1,24 +1,67 @@
-"""Pick the adapter for each input path and merge the results into one tracks table."""
+"""The reader registry: pick the adapter for each input path and merge the results into one tracks table.
+
+Adding a source format: write an adapter that returns :class:`~gstcn.data.tracks.Tracks` (road frame,
+metres, 10 Hz frames, a transform back to the source per recording) and add a :class:`Reader` to
+``READERS``; ``gstcn prepare``, ``replay`` and the experiments then read it.
+"""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import pandas as pd
 
-from .commonroad import read_commonroad
-from .ngsim import read_ngsim
 from .tracks import Tracks
 
-NGSIM_SUFFIXES = {".txt", ".csv", ".gz"}
+
+@dataclass(frozen=True)
+class Reader:
+    name: str
+    suffixes: tuple[str, ...]  # file name endings it takes (lower case)
+    read: Callable[..., Tracks]  # read(path, **options) -> Tracks; errors name the file, line and field
+
+    def can_read(self, path: Path) -> bool:
+        # by name only: a file that claims a format gets that reader's precise error if it is not one
+        return path.name.lower().endswith(self.suffixes)
+
+
+def _read_commonroad(path, **_):
+    from .commonroad import read_commonroad
+
+    return read_commonroad(path)
+
+
+def _read_ngsim(path, location: str | None = None, **_):
+    from .ngsim import read_ngsim
+
+    return read_ngsim(path, location=location)
+
+
+READERS: tuple[Reader, ...] = (
+    Reader("commonroad", (".xml",), _read_commonroad),
+    Reader("ngsim", (".txt", ".csv"), _read_ngsim),
+)
+
+
+def reader_for(path: Path) -> Reader:
+    for r in READERS:
+        if r.can_read(path):
+            return r
+    raise ValueError(f"{path}: no reader for this file ({_kinds()})")
+
+
+def _kinds() -> str:
+    return "; ".join(f"{r.name}: {', '.join(r.suffixes)}" for r in READERS)
 
 
 def expand_paths(paths) -> list[Path]:
     out: list[Path] = []
     for p in map(Path, [paths] if isinstance(paths, (str, Path)) else paths):
         if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.suffix.lower() in NGSIM_SUFFIXES | {".xml"})
+            files = sorted(f for f in p.iterdir() if f.is_file() and any(r.can_read(f) for r in READERS))
             if not files:
-                raise ValueError(f"{p}: folder holds no .xml (CommonRoad) or .txt/.csv (NGSIM) files")
+                raise ValueError(f"{p}: folder holds no file a reader takes ({_kinds()})")
             out += files
         elif p.exists():
             out.append(p)
@@ -28,9 +71,7 @@ def expand_paths(paths) -> list[Path]:
 
 
 def read_file(path: Path, location: str | None = None) -> Tracks:
-    if path.suffix.lower() == ".xml":
-        return read_commonroad(path)
-    return read_ngsim(path, location=location)
+    return reader_for(Path(path)).read(Path(path), location=location)
 
 
 def load_tracks(paths, location: str | None = None, progress=None) -> Tracks:

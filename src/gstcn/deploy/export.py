@@ -6,8 +6,10 @@
   onnx         ONNX file (opset 17, dynamic batch and vehicle axes) run by onnxruntime
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
 
-Every path is checked against eager with :func:`max_mean_difference` (tests and ``gstcn export --check``):
-the means agree to ``MEAN_TOLERANCE`` metres.
+Every path is checked against eager with :func:`max_mean_difference` (the tests, and ``gstcn export`` on
+every file it writes): the means agree to ``MEAN_TOLERANCE`` metres. Exported files carry the model's scene
+spec (ONNX metadata ``gstcn.spec``, TorchScript extra file ``gstcn_spec.json``), which the runners here
+expose as ``.spec`` so the online predictor and replay read histories as the model was trained.
 """
 from __future__ import annotations
 
@@ -18,19 +20,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
+
 BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel")
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
+SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
+SPEC_FILE = "gstcn_spec.json"  # the same in a TorchScript file's extra files
 
 
-def example_inputs(n_vehicles: int = 12, batch: int = 1, hist_steps: int = 16, seed: int = 0):
-    """A plausible freeway scene batch: vehicles on 6 lanes within +-100 m, 10-30 m/s, 5 Hz history,
-    relative to the first vehicle at t0 (as batches from ``collate_scenes`` are)."""
+def example_inputs(n_vehicles: int = 12, batch: int = 1, spec: SceneSpec = DEFAULT_SPEC, seed: int = 0,
+                   points: int | None = None):
+    """A plausible freeway scene batch for ``spec``: vehicles on 6 lanes within +- the spec's range,
+    10-30 m/s, relative to the first vehicle at t0 (as batches from ``collate_scenes`` are). ``points``
+    (default: the spec's history) ending at t0 = the last one; hist [B, N, points, 2] and masks."""
+    hist_steps = spec.hist_steps if points is None else points
     g = np.random.default_rng(seed)
     lane = g.integers(0, 6, (batch, n_vehicles))
-    lon0 = g.uniform(-100, 100, (batch, n_vehicles))
+    lon0 = g.uniform(-spec.lon_range, spec.lon_range, (batch, n_vehicles))
     v = g.uniform(10, 30, (batch, n_vehicles))
-    t = np.arange(-(hist_steps - 1), 1) * 0.2
+    t = np.arange(-(hist_steps - 1), 1) * spec.dt
     lon = lon0[..., None] + v[..., None] * t + g.normal(0, 0.05, (batch, n_vehicles, hist_steps))
     lat = (lane[..., None] + 0.5) * 3.66 + g.normal(0, 0.1, (batch, n_vehicles, hist_steps))
     hist = np.stack([lon, lat], -1)
@@ -48,15 +57,19 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
     ``OnnxPredictor(workers=k)`` can cut the file and run the per-vehicle stage on k threads. Any other
     predictor (the baselines) is exported as one traced forward pass."""
     import onnx
+    from onnx import helper
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
+    spec = spec_of(model)
     if hasattr(model, "scene_stage"):
         proto = _staged_graph(model, opset)
     else:
         dyn = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES + ["params"]}
-        proto = _trace_onnx(model, example_inputs(12), INPUT_NAMES, ["params"], dyn, opset)
+        proto = _trace_onnx(model, example_inputs(12, spec=spec), INPUT_NAMES, ["params"], dyn, opset)
+    props = {p.key: p.value for p in proto.metadata_props}
+    helper.set_model_props(proto, {**props, SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")})
     tmp = path.with_name(f".{path.name}.tmp")
     onnx.save(proto, str(tmp))
     tmp.replace(path)  # atomic: a half-written model file never sits under the final name
@@ -105,7 +118,7 @@ def _staged_graph(model, opset: int):
     import onnx
     from onnx import TensorProto, compose, helper
 
-    x = example_inputs(12)
+    x = example_inputs(12, spec=spec_of(model))
     with torch.no_grad():
         features, tail = _SceneStage(model)(*x)
     scene_axes = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES}
@@ -172,6 +185,11 @@ class OnnxPredictor:
         self.path, self.workers = path, int(workers)
         if self.workers < 1:
             raise ValueError(f"workers must be at least 1, got {workers}")
+        meta = onnx.load(str(path), load_external_data=False).metadata_props
+        props = {p.key: p.value for p in meta}
+        # files exported before the spec was stored were all made for the default scenes
+        self.spec = SceneSpec.from_json(props[SPEC_KEY]) if SPEC_KEY in props else DEFAULT_SPEC
+        self.arch = props.get("gstcn.arch", "")
 
         def session(proto_or_path, intra, stop_spinning=False):
             so = ort.SessionOptions()
@@ -195,6 +213,7 @@ class OnnxPredictor:
             raise ValueError(f"{path}: not a staged GSTCN export (no '{STAGED_KEY}' metadata), so it cannot "
                              f"be split across workers; re-export it with `gstcn export` or use workers=1")
         from concurrent.futures import ThreadPoolExecutor
+
         from onnx.utils import Extractor
 
         cut = Extractor(proto)
@@ -236,15 +255,28 @@ def export_torchscript(model, path: str | Path) -> Path:
     tmp = path.with_name(f".{path.name}.tmp")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated but still the
-        torch.jit.save(traced, str(tmp))                      # format C++ stacks load without Python
+        torch.jit.save(traced, str(tmp),                      # format C++ stacks load without Python
+                       _extra_files={SPEC_FILE: spec_of(model).to_json()})
     tmp.replace(path)
     return path
 
 
+class TracedPredictor(torch.nn.Module):
+    """A traced model (TorchScript) with the scene spec it was made for as ``.spec``."""
+
+    def __init__(self, traced, spec: SceneSpec):
+        super().__init__()
+        self.traced, self.spec = traced, spec
+
+    def forward(self, hist, hist_mask, veh_mask):
+        return self.traced(hist, hist_mask, veh_mask)
+
+
 def trace(model):
     dev = next(model.parameters()).device  # example inputs where the model is (a GPU model traces on GPU)
-    x = tuple(t.to(dev) for t in example_inputs(12, 2))
-    check = tuple(t.to(dev) for t in example_inputs(31, 1, seed=1))
+    spec = spec_of(model)
+    x = tuple(t.to(dev) for t in example_inputs(12, 2, spec))
+    check = tuple(t.to(dev) for t in example_inputs(31, 1, spec, seed=1))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         # traced on one shape; shapes are read at run time (no Python branches depend on them), and
@@ -258,7 +290,7 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
     if backend == "eager":
         return model
     if backend == "torchscript":
-        return trace(model)
+        return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
         return torch.compile(model, dynamic=False)
     if backend in ("onnx", "onnx-parallel"):
@@ -273,8 +305,9 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
 def max_mean_difference(reference, other, sizes=(1, 12, 60, 120), batch: int = 2, seed: int = 0) -> float:
     """Largest |mu_other - mu_reference| (m) over scenes of the given sizes."""
     worst = 0.0
+    spec = spec_of(reference)
     for k, n in enumerate(sizes):
-        x = example_inputs(n, batch, seed=seed + k)
+        x = example_inputs(n, batch, spec, seed=seed + k)
         a = reference(*x)[..., :2]
         b = other(*x)[..., :2]
         worst = max(worst, float((a.double() - b.double()).abs().max()))
@@ -285,6 +318,8 @@ def load_torchscript(path: str | Path):
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such TorchScript file")
+    extra = {SPEC_FILE: ""}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        return torch.jit.load(str(path)).eval()
+        traced = torch.jit.load(str(path), _extra_files=extra).eval()
+    return TracedPredictor(traced, SceneSpec.from_json(extra[SPEC_FILE]) if extra[SPEC_FILE] else DEFAULT_SPEC).eval()

@@ -3,12 +3,13 @@
     predictor = OnlinePredictor(load_model("best.ckpt"))
     for t, ids, xy in frames:                       # e.g. 10 Hz from the tracker
         out = predictor.update(t, ids, xy)          # lanes=..., ego=... optional
-        out.ids, out.mean [n, 25, 2], out.cov [n, 25, 2, 2], out.latency_ms
+        out.ids, out.mean [n, F, 2], out.cov [n, F, 2, 2], out.latency_ms
 
 How the rolling history is kept:
   * per vehicle, the observations of the last ``history`` seconds (+ ``max_gap``) are stored with their
     times; any input rate works (5 Hz, 10 Hz, irregular);
-  * at each call the model's 16-point 5 Hz history ending at the call's time is read off by linear
+  * at each call the model's history (its scene spec: ``hist_steps`` points at ``hz``, by default 16 at
+    5 Hz) ending at the call's time is read off by linear
     interpolation between stored observations. A grid point before a vehicle's first observation, or in
     a gap longer than ``max_gap`` seconds, is missing (masked; the model's input is filled the same way
     as in the batch path), so vehicles entering the scene, skipping frames or coming back are handled;
@@ -24,16 +25,16 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from itertools import chain
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 import torch
 
-from ..data.batching import _fill_history
+from ..data.frame import from_model_frame, to_model_frame
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
-from ..predict import covariance
+from ..spec import SceneSpec, spec_of
 
 
 @dataclass
@@ -63,10 +64,13 @@ class _Track:
 
 
 class OnlinePredictor:
-    def __init__(self, model, hist_steps: int = 16, dt: float = 0.2, max_gap: float = 1.0,
+    def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
                  transform: SourceTransform | None = None, order: str | None = None):
+        """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
+        what its checkpoint or exported file says)."""
         self.model = model.eval() if hasattr(model, "eval") else model
-        self.hist_steps, self.dt, self.max_gap = hist_steps, dt, max_gap
+        self.spec = spec or spec_of(model)
+        self.hist_steps, self.dt, self.max_gap = self.spec.hist_steps, self.spec.dt, max_gap
         self.transform = transform
         self.order = order
         self.tracks: dict = {}
@@ -110,7 +114,7 @@ class OnlinePredictor:
             tr.lane, tr.length = int(lane_arr[k]), float(lens[k])
         self._forget(t)
         if n == 0:
-            F = getattr(getattr(self.model, "cfg", None), "fut_steps", 25)
+            F = self.spec.fut_steps
             return OnlinePrediction(t, ids, np.zeros((0, F, 2)), np.zeros((0, F, 2, 2)),
                                     np.zeros((0, self.hist_steps), bool), 0.0, 0.0)
         hist, mask = self._history(t, ids)
@@ -119,19 +123,15 @@ class OnlinePredictor:
         perm = canonical_order(lane_arr, road[:, 0], road[:, 1], vid_key, order)
         hist, mask, ids_o, lens_o = hist[perm], mask[perm], ids[perm], lens[perm]
         centre = 0 if ego is None else int(np.flatnonzero(ids_o == ego)[0])
-        origin = hist[centre, -1].copy()
-        rel = _fill_history(np.where(mask[..., None], hist - origin, np.nan)[None], mask[None])[0]
-        x = (torch.tensor(rel[None], dtype=torch.float32), torch.from_numpy(mask[None]),
+        # the histories are road-frame metres already (converted as they were stored)
+        rel, origin = to_model_frame(hist[None], mask[None], np.array([centre]))
+        x = (torch.tensor(rel, dtype=torch.float32), torch.from_numpy(mask[None]),
              torch.ones(1, n, dtype=torch.bool))
         t_model = time.perf_counter()
         with torch.no_grad():
             p = self.model(*x)[0].double().numpy()
         model_ms = (time.perf_counter() - t_model) * 1e3
-        mu = p[..., :2] + origin
-        cov = covariance(p)
-        if self.transform is not None:
-            mu = self.transform.road_to_source(mu, lens_o[:, None])
-            cov = self.transform.cov_to_source(cov)
+        mu, cov = from_model_frame(p, origin[0], self.transform, lens_o)
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
         return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms)

@@ -12,7 +12,11 @@ import numpy as np
 import pandas as pd
 
 from ..data.sources import load_tracks
+from ..data.tracks import FRAME_DT
+from ..spec import spec_of
 from .online import OnlinePredictor
+
+REPORT_HORIZONS_S = (1.0, 3.0)  # seconds after t0 at which replay scores the predictions (where the future reaches)
 
 
 def replay(model, source, recording: str | None = None, seconds: float = 30.0, hz: float = 10.0,
@@ -23,14 +27,17 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
     if rec not in tracks.recordings:
         raise ValueError(f"{source}: no recording {rec!r}; it has {', '.join(tracks.recordings)}")
     d = df[df["recording"] == rec]
-    step = max(1, int(round(10 / hz)))  # tracks are 10 Hz
+    per_s = int(round(1 / FRAME_DT))  # source frames per second
+    step = max(1, int(round(per_s / hz)))
     frames = np.sort(d["frame"].unique())
-    f0 = frames[0] if start is None else frames[0] + int(start * 10)
-    frames = frames[(frames >= f0) & (frames < f0 + seconds * 10) & ((frames - f0) % step == 0)]
+    f0 = frames[0] if start is None else frames[0] + int(start * per_s)
+    frames = frames[(frames >= f0) & (frames < f0 + seconds * per_s) & ((frames - f0) % step == 0)]
     if len(frames) == 0:
         raise ValueError(f"{source}: recording {rec} has no frames in the requested window")
     tf = tracks.transforms.get(rec)
     pred = OnlinePredictor(model, transform=tf)
+    spec = spec_of(model)
+    horizons = [(h, spec.step_at(h)) for h in REPORT_HORIZONS_S if spec.step_at(h) is not None]
     by_frame = {f: g for f, g in d[d["frame"].isin(frames)].groupby("frame")}
     truth = d.set_index(["vehicle_id", "frame"])[["lon", "lat"]]
     latencies, models_ms, sizes, errs = [], [], [], []
@@ -39,7 +46,7 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
         g = by_frame.get(f)
         if g is None:
             continue
-        t = (f - frames[0]) / 10.0
+        t = (f - frames[0]) * FRAME_DT
         if realtime:
             wait = t_start + t - time.perf_counter()
             if wait > 0:
@@ -51,15 +58,15 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
         latencies.append(out.latency_ms)
         models_ms.append(out.model_ms)
         sizes.append(len(out.ids))
-        # error at +1 s and +3 s for the vehicles whose history is full, in metres (road frame)
+        # error at the report horizons for the vehicles whose history is full, in metres (road frame)
         full = out.observed.all(1)
         for k, vid in enumerate(out.ids):
             if not full[k]:
                 continue
-            for h_s in (1, 3):
-                key = (vid, f + h_s * 10)
+            for h_s, i in horizons:
+                key = (vid, f + int(round(h_s * per_s)))
                 if key in truth.index:
-                    mu = out.mean[k, h_s * 5 - 1]
+                    mu = out.mean[k, i]
                     ln = float(g.loc[g["vehicle_id"] == vid, "length"].iloc[0])
                     mu_road = tf.source_to_road(mu[None], ln)[0] if tf is not None else mu
                     errs.append((h_s, float(np.hypot(*(mu_road - truth.loc[key].to_numpy(float))))))
@@ -72,5 +79,5 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
             "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                            "max": float(lat.max())},
             "model_ms_median": float(np.median(models_ms)),
-            "rmse_m": {f"{h}s": float(np.sqrt((g["error_m"] ** 2).mean())) for h, g in e.groupby("horizon_s")},
+            "rmse_m": {f"{h:g}s": float(np.sqrt((g["error_m"] ** 2).mean())) for h, g in e.groupby("horizon_s")},
             "error_points": len(e)}

@@ -1,15 +1,15 @@
-"""Evaluate predictors (GSTCN, CV Kalman filter, ...) on the same test scenes; tables as text/JSON/CSV."""
+"""Evaluate predictors (GSTCN, the baselines, the CV Kalman filter) on the same test scenes; tables as
+text/JSON/CSV through ``evaluation/tables.py``."""
 from __future__ import annotations
 
-import csv
-import json
 from pathlib import Path
 
 import torch
 
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
-from .metrics import MetricAccumulator, best_of_k
+from . import tables
+from .metrics import TrajectoryMetrics, best_of_k
 
 
 @torch.no_grad()
@@ -22,26 +22,25 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     ``"groups"``)."""
     if hasattr(model, "eval"):
         model.eval()
-    det = MetricAccumulator(ds.config.fut_steps, ds.config.hz)
-    bok = MetricAccumulator(ds.config.fut_steps, ds.config.hz)
+    spec = ds.spec
+    det, bok = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
     for b in scene_loader(ds, indices, batch_size, transform=transform):
-        p = model(b["hist"], b["hist_mask"], b["veh_mask"]).double()
-        fut = b["fut"].double()
-        det.update(p[..., :2], fut, b["fut_mask"], b["centre"], p)
+        p = model(*b.inputs).double()
+        fut = b.fut.double()
+        det.update(p[..., :2], fut, b.fut_mask, b.centre, p)
         if k > 0:
-            s = best_of_k(p, fut, b["fut_mask"], k, gen)
-            bok.update(s, fut, b["fut_mask"], b["centre"])
+            bok.update(best_of_k(p, fut, b.fut_mask, k, gen), fut, b.fut_mask, b.centre)
         if groups is not None:
             for name, gm in groups(b).items():
-                acc = sub.setdefault(name, MetricAccumulator(ds.config.fut_steps, ds.config.hz))
-                acc.update(p[..., :2], fut, b["fut_mask"] & gm[..., None], b["centre"], p)
-    out = {"mean": det.result()}
+                acc = sub.setdefault(name, TrajectoryMetrics(spec))
+                acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p)
+    out = {"mean": det.compute()}
     if k > 0:
-        out[f"best_of_{k}"] = bok.result()
+        out[f"best_of_{k}"] = bok.compute()
     if groups is not None:
-        out["groups"] = {name: acc.result() for name, acc in sub.items()}
+        out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     return out
 
 
@@ -50,10 +49,12 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     res = {name: evaluate_predictor(m, ds, idx, k, seed) for name, m in predictors.items()}
-    return {"split": split, "scenes": int(len(idx)), "k": k, "seed": seed, "results": res}
+    return {"split": split, "scenes": int(len(idx)), "k": k, "seed": seed, "spec": ds.spec.to_dict(),
+            "results": res}
 
 
 def table_rows(report: dict) -> list[dict]:
+    """One row per model / prediction mode / vehicle set, one column per horizon."""
     rows = []
     for name, r in report["results"].items():
         for mode, m in r.items():
@@ -71,24 +72,10 @@ def table_rows(report: dict) -> list[dict]:
 
 def format_table(report: dict) -> str:
     """Markdown table: one row per model / prediction mode / vehicle set."""
-    rows = table_rows(report)
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for r in rows:
-        lines.append("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
-    return "\n".join(lines)
+    return tables.markdown(table_rows(report))
 
 
 def write_report(report: dict, out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    js = out.with_suffix(".json")
-    js.write_text(json.dumps(report, indent=2))
-    cs = out.with_suffix(".csv")
-    rows = table_rows(report)
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    with open(cs, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols)
-        w.writeheader()
-        w.writerows(rows)
-    return js, cs
+    return tables.write_json(out.with_suffix(".json"), report), tables.write_csv(out.with_suffix(".csv"),
+                                                                                 table_rows(report))

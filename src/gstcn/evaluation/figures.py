@@ -8,6 +8,7 @@ import torch
 
 from ..data.batching import collate_scenes
 from ..data.scenes import SceneDataset
+from ..gaussian import density
 
 
 @torch.no_grad()
@@ -18,27 +19,21 @@ def plot_scene(model, ds: SceneDataset, scene: int, out: str | Path, title: str 
     import matplotlib.pyplot as plt
 
     b = collate_scenes(ds, [scene])
-    p = model.eval()(b["hist"], b["hist_mask"], b["veh_mask"])[0].double().numpy()
-    hist, fut = b["hist"][0].numpy(), b["fut"][0].numpy()
-    hm, fm = b["hist_mask"][0].numpy(), b["fut_mask"][0].numpy()
+    p = model.eval()(*b.inputs)[0].double().numpy()
+    hist, fut = b.hist[0].numpy(), b.fut[0].numpy()
+    hm, fm = b.hist_mask[0].numpy(), b.fut_mask[0].numpy()
     lo = np.nanmin(np.r_[hist[hm], fut[fm], p[..., :2].reshape(-1, 2)], axis=0) - 5
     hi = np.nanmax(np.r_[hist[hm], fut[fm], p[..., :2].reshape(-1, 2)], axis=0) + 5
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 600), np.linspace(lo[1], hi[1], 160))
-    dens = np.zeros_like(gx)
-    for n in range(p.shape[0]):
-        for t in range(p.shape[1]):
-            mx, my, sx, sy, r = p[n, t]
-            dx, dy = (gx - mx) / sx, (gy - my) / sy
-            z = (dx * dx + dy * dy - 2 * r * dx * dy) / (1 - r * r)
-            dens += np.exp(-z / 2) / (2 * np.pi * sx * sy * np.sqrt(1 - r * r))
+    dens = density(p[b.veh_mask[0].numpy()], gx, gy)
     fig, ax = plt.subplots(figsize=(14, 4))
     ax.imshow(np.log1p(dens * 50), extent=(lo[0], hi[0], lo[1], hi[1]), origin="lower", aspect="auto",
               cmap="Blues")
-    origin = b["origin"][0].numpy()
+    origin = b.origin[0].numpy()
     for k in range(int(np.floor((lo[1] + origin[1]) / 3.66)), int(np.ceil((hi[1] + origin[1]) / 3.66)) + 1):
         ax.axhline(k * 3.66 - origin[1], color="0.6", lw=0.8, ls=(0, (8, 8)))  # 12 ft lane lines
     for n in range(hist.shape[0]):
-        c = "C3" if n == int(b["centre"][0]) else "k"
+        c = "C3" if n == int(b.centre[0]) else "k"
         ax.plot(hist[n, hm[n], 0], hist[n, hm[n], 1], ls="--", color=c, lw=1.2)
         ax.plot(fut[n, fm[n], 0], fut[n, fm[n], 1], ls="-", color=c, lw=1.2)
     ax.set_xlim(lo[0], hi[0])

@@ -1,85 +1,170 @@
-"""The one place where errors are computed; every command, experiment and benchmark uses these.
+"""The one place where errors are computed; every command, experiment, benchmark and the validation loop
+uses these.
 
-RMSE_t = sqrt( sum over valid vehicles n of ||mu_t^n - y_t^n||^2 / number of valid vehicles at t )
-(the paper's formula, pooled over all test scenes), reported at 1..5 s = future points 5, 10, ..., 25 at
-5 Hz, and their average. ADE: mean Euclidean error over all valid future points; FDE: Euclidean error at
-the last future point, over vehicles observed there. Best-of-K: K trajectories are sampled from the
-predicted Gaussians (each point from its own bivariate normal), and for every vehicle the one sample with
-the lowest ADE over its valid points is kept, the same sample at every horizon.
+Each metric is a ``torchmetrics.Metric`` whose states are sums (``dist_reduce_fx="sum"``), so it is exact
+when updated batch by batch and correct under DDP (states are summed over processes before ``compute``).
+  * RMSE_t = sqrt( sum over valid vehicles n of ||mu_t^n - y_t^n||^2 / number of valid vehicles at t ), the
+    paper's formula pooled over all scenes, reported at the whole seconds of the future (``SceneSpec.
+    horizon_steps``: points 5, 10, ..., 25 at 5 Hz) and their average; for all vehicles and the centre one.
+  * ADE: mean Euclidean error over all valid future points; FDE: at the last future point, over the
+    vehicles observed there.
+  * NLL: mean bivariate Gaussian negative log-likelihood over the valid points (``gaussian.nll``).
+  * Coverage: per horizon, the fraction of true positions inside the predicted ellipse holding 68% / 95%
+    of the probability (a calibrated model gives 0.68 / 0.95).
+Best-of-K (:func:`best_of_k`): K trajectories are sampled from the predicted Gaussians (each point from
+its own bivariate normal), and for every vehicle the one with the lowest ADE over its valid points is
+kept, the same sample at every horizon.
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
+from torch import nn
+from torchmetrics import Metric
 
-from ..training.loss import bivariate_nll
+from .. import gaussian
+from ..spec import SceneSpec
+
+COVERAGE_LEVELS = (0.68, 0.95)
 
 
-class MetricAccumulator:
-    """Accumulate squared errors per horizon over batches; all vehicles and the centre vehicle."""
+def _f64(*shape) -> torch.Tensor:
+    return torch.zeros(*shape, dtype=torch.float64)
 
-    def __init__(self, fut_steps: int, hz: int = 5):
-        self.hz = hz
-        self.horizons = [s for s in range(hz, fut_steps + 1, hz)]
-        self.se = np.zeros(fut_steps)
-        self.n = np.zeros(fut_steps)
-        self.se_c = np.zeros(fut_steps)
-        self.n_c = np.zeros(fut_steps)
-        self.ade_sum = self.ade_n = 0.0
-        self.fde_sum = self.fde_n = 0.0
-        self.nll_sum = self.nll_n = 0.0
+
+class PointRMSE(Metric):
+    """RMSE per future point [F] (pooled over every vehicle given in ``mask``)."""
+
+    full_state_update = False
+
+    def __init__(self, fut_steps: int):
+        super().__init__()
+        self.add_state("se", _f64(fut_steps), dist_reduce_fx="sum")
+        self.add_state("n", _f64(fut_steps), dist_reduce_fx="sum")
+
+    def update(self, mu: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor) -> None:
+        """mu, fut [..., F, 2]; mask [..., F]."""
+        m = mask.to(torch.float64)
+        err2 = ((mu.double() - fut.double()) ** 2).sum(-1) * m
+        self.se += err2.reshape(-1, err2.shape[-1]).sum(0)
+        self.n += m.reshape(-1, m.shape[-1]).sum(0)
+
+    def compute(self) -> torch.Tensor:
+        return torch.where(self.n > 0, (self.se / self.n.clamp(min=1)).sqrt(), torch.full_like(self.se, float("nan")))
+
+
+class ADE(Metric):
+    full_state_update = False
+
+    def __init__(self):
+        super().__init__()
+        self.add_state("total", _f64(()), dist_reduce_fx="sum")
+        self.add_state("n", _f64(()), dist_reduce_fx="sum")
+
+    def update(self, mu, fut, mask) -> None:
+        m = mask.to(torch.float64)
+        self.total += (((mu.double() - fut.double()) ** 2).sum(-1).sqrt() * m).sum()
+        self.n += m.sum()
+
+    def compute(self) -> torch.Tensor:
+        return self.total / self.n.clamp(min=1)
+
+
+class FDE(ADE):
+    def update(self, mu, fut, mask) -> None:
+        super().update(mu[..., -1:, :], fut[..., -1:, :], mask[..., -1:])
+
+
+class NLL(ADE):
+    def update(self, params, fut, mask) -> None:
+        m = mask.to(torch.float64)
+        self.total += (gaussian.nll(params.double(), fut.double()) * m).sum()
+        self.n += m.sum()
+
+    def compute(self) -> torch.Tensor:
+        return self.total / self.n if self.n > 0 else torch.tensor(float("nan"), dtype=torch.float64)
+
+
+class Coverage(Metric):
+    """Fraction of valid true positions inside the predicted ``level`` ellipse, per future point [L, F]."""
+
+    full_state_update = False
+
+    def __init__(self, fut_steps: int, levels=COVERAGE_LEVELS):
+        super().__init__()
+        self.levels = tuple(levels)
+        self.register_buffer("radius2", torch.tensor([gaussian.ellipse_radius2(p) for p in self.levels],
+                                                     dtype=torch.float64), persistent=False)
+        self.add_state("inside", _f64(len(self.levels), fut_steps), dist_reduce_fx="sum")
+        self.add_state("n", _f64(fut_steps), dist_reduce_fx="sum")
+
+    def update(self, params, fut, mask) -> None:
+        m = mask.to(torch.float64)
+        d2 = gaussian.mahalanobis2(params.double(), fut.double())  # [..., F]
+        hit = (d2.unsqueeze(0) <= self.radius2.view(-1, *([1] * d2.dim()))).to(torch.float64) * m
+        self.inside += hit.reshape(len(self.levels), -1, d2.shape[-1]).sum(1)
+        self.n += m.reshape(-1, m.shape[-1]).sum(0)
+
+    def compute(self) -> torch.Tensor:
+        return self.inside / self.n.clamp(min=1)
+
+
+class TrajectoryMetrics(nn.Module):
+    """All metrics of one kind of prediction (means, or best-of-K samples) for scenes of one spec."""
+
+    def __init__(self, spec: SceneSpec, levels=COVERAGE_LEVELS):
+        super().__init__()
+        self.spec = spec
+        F = spec.fut_steps
+        self.rmse, self.rmse_centre = PointRMSE(F), PointRMSE(F)
+        self.ade, self.fde, self.nll = ADE(), FDE(), NLL()
+        self.coverage = Coverage(F, levels)
         self.scenes = 0
+        self.has_params = False
 
-    def update(self, mu: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, centre: torch.Tensor,
-               params: torch.Tensor | None = None) -> None:
-        """mu [B, N, F, 2], fut [B, N, F, 2], mask [B, N, F] (valid future points), centre [B]."""
-        err2 = ((mu.double() - fut.double()) ** 2).sum(-1)
-        m = mask.double()
-        self.se += (err2 * m).sum((0, 1)).cpu().numpy()
-        self.n += m.sum((0, 1)).cpu().numpy()
-        b = torch.arange(mu.shape[0])
-        ec, mc = err2[b, centre], m[b, centre]
-        self.se_c += (ec * mc).sum(0).cpu().numpy()
-        self.n_c += mc.sum(0).cpu().numpy()
-        e = err2.sqrt()
-        self.ade_sum += float((e * m).sum())
-        self.ade_n += float(m.sum())
-        self.fde_sum += float((e[..., -1] * m[..., -1]).sum())
-        self.fde_n += float(m[..., -1].sum())
+    def update(self, mu, fut, mask, centre, params=None) -> None:
+        """mu [B, N, F, 2] (predicted means or samples), fut [B, N, F, 2], mask [B, N, F] (valid future
+        points), centre [B]; ``params`` [B, N, F, 5] for NLL and coverage."""
+        b = torch.arange(mu.shape[0], device=mu.device)
+        self.rmse.update(mu, fut, mask)
+        self.rmse_centre.update(mu[b, centre], fut[b, centre], mask[b, centre])
+        self.ade.update(mu, fut, mask)
+        self.fde.update(mu, fut, mask)
         if params is not None:
-            nll = bivariate_nll(params.double(), fut.double())
-            self.nll_sum += float((nll * m).sum())
-            self.nll_n += float(m.sum())
-        self.scenes += mu.shape[0]
+            self.nll.update(params, fut, mask)
+            self.coverage.update(params, fut, mask)
+            self.has_params = True
+        self.scenes += int(mu.shape[0])
 
-    def result(self) -> dict:
-        def rmse(se, n):
-            return [float(np.sqrt(se[s - 1] / n[s - 1])) if n[s - 1] > 0 else float("nan") for s in self.horizons]
-        r_all, r_c = rmse(self.se, self.n), rmse(self.se_c, self.n_c)
-        return {
-            "rmse": r_all, "rmse_avg": float(np.mean(r_all)),
-            "rmse_centre": r_c, "rmse_centre_avg": float(np.mean(r_c)),
-            "ade": self.ade_sum / max(self.ade_n, 1), "fde": self.fde_sum / max(self.fde_n, 1),
-            "nll": self.nll_sum / self.nll_n if self.nll_n else float("nan"),
-            "horizons_s": [s / self.hz for s in self.horizons],
-            "scenes": self.scenes, "vehicle_points_at_5s": int(self.n[self.horizons[-1] - 1]) if self.horizons else 0,
-            "centre_points_at_5s": int(self.n_c[self.horizons[-1] - 1]) if self.horizons else 0,
+    def reset(self) -> None:
+        for m in self.children():
+            m.reset()
+        self.scenes, self.has_params = 0, False
+
+    def compute(self) -> dict:
+        idx = [s - 1 for s in self.spec.horizon_steps]
+        # (torchmetrics squeezes a one-element result to a scalar: reshape keeps one value per point)
+        r_all = self.rmse.compute().reshape(-1)[idx].tolist()
+        r_c = self.rmse_centre.compute().reshape(-1)[idx].tolist()
+        last = idx[-1] if idx else None
+        out = {
+            "rmse": r_all, "rmse_avg": float(torch.tensor(r_all).mean()) if idx else float("nan"),
+            "rmse_centre": r_c, "rmse_centre_avg": float(torch.tensor(r_c).mean()) if idx else float("nan"),
+            "ade": float(self.ade.compute()), "fde": float(self.fde.compute()),
+            "nll": float(self.nll.compute()) if self.has_params else float("nan"),
+            "horizons_s": self.spec.horizons_s, "scenes": self.scenes,
+            "vehicle_points_at_horizon": int(self.rmse.n[last]) if last is not None else 0,
+            "centre_points_at_horizon": int(self.rmse_centre.n[last]) if last is not None else 0,
         }
-
-
-def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """k samples per point from the bivariate normals: params [..., 5] -> [k, ..., 2]."""
-    mu, sx, sy, rho = params[..., :2], params[..., 2], params[..., 3], params[..., 4]
-    z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
-    x = mu[..., 0] + sx * z[..., 0]
-    y = mu[..., 1] + sy * (rho * z[..., 0] + torch.sqrt((1 - rho * rho).clamp(min=0)) * z[..., 1])
-    return torch.stack([x, y], dim=-1)
+        if self.has_params:
+            cov = self.coverage.compute().reshape(len(self.coverage.levels), -1)
+            out["coverage"] = {f"{p:g}": cov[i, idx].tolist() for i, p in enumerate(self.coverage.levels)}
+        return out
 
 
 def best_of_k(params: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, k: int = 5,
               generator: torch.Generator | None = None) -> torch.Tensor:
     """The per-vehicle best of k sampled trajectories (lowest ADE over valid points): [B, N, F, 2]."""
-    s = sample_trajectories(params, k, generator)  # [k, B, N, F, 2]
+    s = gaussian.sample(params, k, generator)  # [k, B, N, F, 2]
     e = ((s - fut.unsqueeze(0)) ** 2).sum(-1).sqrt()
     m = mask.unsqueeze(0).to(e.dtype)
     ade = (e * m).sum(-1) / m.sum(-1).clamp(min=1)  # [k, B, N]

@@ -10,7 +10,6 @@ Report folder layout (``--out``):
 """
 from __future__ import annotations
 
-import csv
 import json
 import sys
 import time
@@ -21,11 +20,19 @@ import numpy as np
 
 from .. import __version__
 from ..data.scenes import SceneDataset
+from ..evaluation import tables
 from ..evaluation.evaluate import evaluate_predictor
-from ..models.registry import DISPLAY, make_config
-from ..training.train import TrainConfig, load_model, train
+from ..models import registry
+from ..models.checkpoint import load_model
+from ..spec import DEFAULT_SPEC
+from ..training.train import TrainConfig, train
 
-HORIZONS = ["1 s", "2 s", "3 s", "4 s", "5 s"]
+
+def horizon_labels(spec=DEFAULT_SPEC) -> list[str]:
+    return [f"{h:g} s" for h in spec.horizons_s]
+
+
+HORIZONS = horizon_labels()  # the paper's 1..5 s (its quoted numbers are given at these)
 
 
 @dataclass
@@ -79,7 +86,7 @@ def summary_of(results: list, mode: str, who: str) -> dict:
     return {"rmse": a.mean(0).tolist(), "std": a.std(0, ddof=1).tolist() if len(rs) > 1 else None,
             "avg": float(avg.mean()), "avg_std": float(avg.std(ddof=1)) if len(rs) > 1 else None,
             "seeds": len(rs), "scenes": rs[0]["scenes"],
-            "points_at_5s": rs[0]["vehicle_points_at_5s" if who == "all" else "centre_points_at_5s"]}
+            "points_at_horizon": rs[0]["vehicle_points_at_horizon" if who == "all" else "centre_points_at_horizon"]}
 
 
 class Runner:
@@ -109,11 +116,13 @@ class Runner:
         self.test = self.ds.indices("test")
         if len(self.test) == 0 or len(self.ds.indices("train")) == 0 or len(self.ds.indices("val")) == 0:
             raise ValueError(f"{self.data_path}: experiments need non-empty train, val and test splits")
+        self.spec = self.ds.spec
+        self.horizons = horizon_labels(self.spec)
         self._models: dict = {}
         self._write_config(data)
 
     def _write_config(self, data) -> None:
-        from ..bench.infer import machine
+        from ..console import machine
         from ..data.prepare import summarize
 
         argv = list(sys.argv)
@@ -122,8 +131,8 @@ class Runner:
         cfg = {"gstcn_version": __version__, "preset": asdict(self.preset), "data": str(data),
                "data_resolved": str(Path(data).resolve()), "prepared": str(self.data_path),
                "data_summary": summarize(self.ds), "test_scenes": int(len(self.test)), "machine": machine(),
-               "command": " ".join(argv)}
-        (self.out / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
+               "spec": self.spec.to_dict(), "command": " ".join(argv)}
+        tables.write_text(self.out / "config.json", json.dumps(cfg, indent=2, default=str))
 
     # ------------------------------------------------------------------ models
     @staticmethod
@@ -132,11 +141,9 @@ class Runner:
         return "-".join(parts)
 
     def model(self, arch: str, seed: int = 0, **overrides):
-        """Train (or reuse, or resume) one model; returns it in eval mode."""
-        if arch == "cv":
-            from ..models.cv import ConstantVelocityKF
-
-            return ConstantVelocityKF(self.ds.config.fut_steps)
+        """Train (or reuse, or resume) one model; returns it in eval mode (untrained ones, CV, as they are)."""
+        if not registry.entry(arch).trained:
+            return registry.build_model(arch, registry.make_config(arch, **overrides), self.spec)
         key = self.key(arch, seed, **overrides)
         if key in self._models:
             return self._models[key]
@@ -148,7 +155,8 @@ class Runner:
         else:
             t = time.perf_counter()
             self.log(f"training {key} ({self.preset.train.epochs} epochs)")
-            best = train(self.data_path, run, make_config(arch, **overrides), replace(self.preset.train, seed=seed),
+            best = train(self.data_path, run, registry.make_config(arch, **overrides),
+                         replace(self.preset.train, seed=seed),
                          resume=(run / "checkpoints" / "last.ckpt").exists(), progress=self.progress, arch=arch,
                          dataset=self.ds)
             done.write_text(json.dumps({"best": Path(best).name, "seconds": round(time.perf_counter() - t, 1)}))
@@ -162,68 +170,70 @@ class Runner:
 
     def column(self, arch: str, label: str | None = None, seeds=None, transform_factory=None, groups=None,
                **overrides) -> Column:
-        seeds = (0,) if arch == "cv" else (seeds if seeds is not None else self.preset.ablation_seeds)
+        untrained = not registry.entry(arch).trained  # deterministic: one "seed" is all there is
+        seeds = (0,) if untrained else (seeds if seeds is not None else self.preset.ablation_seeds)
         res = []
         for s in seeds:
             tf = transform_factory() if transform_factory else None
             res.append(self.evaluate(self.model(arch, s, **overrides), tf, groups))
-        return Column(label or DISPLAY.get(arch, arch), res)
+        return Column(label or registry.display(arch), res)
 
     # ------------------------------------------------------------------ output
     def write(self, t: Table, modes=("mean", None), who: str = "all") -> dict:
-        """Markdown + CSV + JSON of one table; rows are horizons, columns models (then quoted ones)."""
+        """Markdown + CSV + JSON of one table (``evaluation/tables.py``); rows are horizons, columns models
+        (then the paper's quoted ones, where the horizons are the paper's)."""
         bok = f"best_of_{self.preset.samples}"
         modes = [m if m else bok for m in modes]
+        hl = self.horizons
+        quoted = t.quoted if hl == HORIZONS else {}
         md = [f"## {t.title}", ""]
         if t.text:
             md += [t.text, ""]
-        csv_rows, js = [], {"name": t.name, "title": t.title, "measured": {}, "quoted": t.quoted}
+        csv_rows, js = [], {"name": t.name, "title": t.title, "measured": {}, "quoted": quoted}
         for mode in modes:
-            sums = [(c, summary_of(c.results, mode, who)) for c in t.columns]
-            sums = [(c, s) for c, s in sums if s]
+            sums = [(c, s) for c, s in ((c, summary_of(c.results, mode, who)) for c in t.columns) if s]
             if not sums:
                 continue
-            head = [c.label for c, _ in sums] + [f"{q} (paper, quoted)" for q in t.quoted]
-            md += [f"**{'deterministic means' if mode == 'mean' else 'best of ' + str(self.preset.samples) + ' samples'}"
-                   f"**, RMSE (m), {'all vehicles' if who == 'all' else 'centre vehicle'}", "",
-                   "| horizon | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
-            for h in range(6):
-                cells = []
-                for _, s in sums:
-                    v, sd = (s["rmse"][h], s["std"][h] if s["std"] else None) if h < 5 else (s["avg"], s["avg_std"])
-                    cells.append(f"{v:.2f}" + (f" ± {sd:.2f}" if sd is not None else ""))
-                for q in t.quoted.values():
-                    cells.append(f"{(q[h] if h < 5 else float(np.mean(q))):.2f}")
-                md.append(f"| {HORIZONS[h] if h < 5 else 'average'} | " + " | ".join(cells) + " |")
-            md.append("")
+            kind = "deterministic means" if mode == "mean" else f"best of {self.preset.samples} samples"
+            md += [f"**{kind}**, RMSE (m), {'all vehicles' if who == 'all' else 'centre vehicle'}", ""]
+            rows = []
+            for h in range(len(hl) + 1):
+                row = {"horizon": hl[h] if h < len(hl) else "average"}
+                for c, s in sums:
+                    if h < len(hl):
+                        v, sd = s["rmse"][h], s["std"][h] if s["std"] else None
+                    else:
+                        v, sd = s["avg"], s["avg_std"]
+                    row[c.label] = f"{v:.2f}" + (f" ± {sd:.2f}" if sd is not None else "")
+                for q, vals in quoted.items():
+                    row[f"{q} (paper, quoted)"] = f"{(vals[h] if h < len(hl) else float(np.mean(vals))):.2f}"
+                rows.append(row)
+            md += [tables.markdown(rows), ""]
             for c, s in sums:
                 js["measured"].setdefault(c.label, {})[mode] = s
-                for h in range(5):
+                for h, hs in enumerate(self.spec.horizons_s):
                     csv_rows.append({"experiment": t.name, "model": c.label, "source": "measured", "prediction": mode,
-                                     "vehicles": who, "horizon_s": h + 1, "rmse_m": round(s["rmse"][h], 4),
+                                     "vehicles": who, "horizon_s": hs, "rmse_m": round(s["rmse"][h], 4),
                                      "std_m": round(s["std"][h], 4) if s["std"] else "", "seeds": s["seeds"],
-                                     "test_scenes": s["scenes"], "points_at_5s": s["points_at_5s"]})
-        for q, vals in t.quoted.items():
-            for h in range(5):
+                                     "test_scenes": s["scenes"], "points_at_last_horizon": s["points_at_horizon"]})
+        for q, vals in quoted.items():
+            for h, hs in enumerate(self.spec.horizons_s):
                 csv_rows.append({"experiment": t.name, "model": q, "source": "paper (quoted)", "prediction": "",
-                                 "vehicles": who, "horizon_s": h + 1, "rmse_m": vals[h], "std_m": "", "seeds": "",
-                                 "test_scenes": "", "points_at_5s": ""})
+                                 "vehicles": who, "horizon_s": hs, "rmse_m": vals[h], "std_m": "", "seeds": "",
+                                 "test_scenes": "", "points_at_last_horizon": ""})
         if t.columns:
             s0 = summary_of(t.columns[0].results, "mean", who)
             seeds = sorted({summary_of(c.results, "mean", who).get("seeds", 0) for c in t.columns})
-            md.append(f"Measured on {s0.get('scenes')} test scenes ({s0.get('points_at_5s')} "
-                      f"{'vehicle' if who == 'all' else 'centre-vehicle'} points at 5 s) of {self.data_path.name}; "
-                      f"seeds per model: {', '.join(map(str, seeds))} (± is the standard deviation over seeds); "
-                      f"preset {self.preset.name}. Quoted columns are the paper's NGSIM numbers, not measured here.")
+            md.append(f"Measured on {s0.get('scenes')} test scenes ({s0.get('points_at_horizon')} "
+                      f"{'vehicle' if who == 'all' else 'centre-vehicle'} points at {hl[-1]}) of "
+                      f"{self.data_path.name}; seeds per model: {', '.join(map(str, seeds))} (± is the standard "
+                      f"deviation over seeds); preset {self.preset.name}. Quoted columns are the paper's NGSIM "
+                      f"numbers, not measured here.")
         self._save(t.name, "\n".join(md) + "\n", csv_rows, js)
         return js
 
     def _save(self, name: str, md: str, csv_rows: list, js: dict) -> None:
-        (self.out / f"{name}.md").write_text(md)
-        (self.out / f"{name}.json").write_text(json.dumps(js, indent=2, default=float))
+        tables.write_text(self.out / f"{name}.md", md)
+        tables.write_json(self.out / f"{name}.json", js)
         if csv_rows:
-            cols = list(dict.fromkeys(k for r in csv_rows for k in r))
-            with open(self.out / f"{name}.csv", "w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=cols)
-                w.writeheader()
-                w.writerows(csv_rows)
+            tables.write_csv(self.out / f"{name}.csv", csv_rows)

@@ -8,19 +8,20 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import torch
 
+from ..models import registry
 from . import quoted
 from .corruption import CaseOne, CaseTwo, SameVehiclesAsCaseTwo
-from .runner import HORIZONS, Column, Runner, Table, summary_of
+from .runner import Column, Runner, Table, summary_of
 
-BASELINES = ("vlstm", "cslstm", "cslstm-m")
+BASELINES = tuple(registry.names(trained=True, baseline=True))  # V-LSTM, CS-LSTM, CS-LSTM-M
+UNTRAINED = tuple(registry.names(trained=False))  # CV
 
 
 def _main_columns(r: Runner) -> list[Column]:
     cols = [r.column("gstcn", "GSTCN", seeds=r.preset.seeds)]
     cols += [r.column(a, seeds=r.preset.seeds) for a in BASELINES]
-    cols.append(r.column("cv"))
+    cols += [r.column(a) for a in UNTRAINED]
     return cols
 
 
@@ -47,12 +48,13 @@ def size_speed(r: Runner) -> dict:
     from ..bench.infer import bench_infer
 
     res = bench_infer(vehicles=(120,), batches=(1,), repeats=r.preset.bench_repeats, warmup=3,
-                      backends=("reference", "eager", "onnx"), baselines=BASELINES + ("cv",), device="cpu")
+                      backends=("reference", "eager", "onnx"), baselines=BASELINES + UNTRAINED, device="cpu")
     rows = res["rows"]
     g = min((x for x in rows if x["path"].startswith("GSTCN") and x["kind"] != "reference"),
             key=lambda x: x["ms_per_vehicle"])
     md = ["## Model size and inference time per vehicle, 120 vehicles in one scene, batch 1", "",
-          "| model | parameters | ms per vehicle (median) | ms per scene | x GSTCN (best path) |", "|---|---|---|---|---|"]
+          "| model | parameters | ms per vehicle (median) | ms per scene | x GSTCN (best path) |",
+          "|---|---|---|---|---|"]
     for x in rows:
         md.append(f"| {x['path']} | {x['parameters']:,} | {x['ms_per_vehicle']:.4f} | {x['median_ms']:.2f} | "
                   f"{x['ms_per_vehicle'] / g['ms_per_vehicle']:.1f} |")
@@ -107,24 +109,28 @@ def gru_hidden(r: Runner) -> dict:
                    who="all")
 
 
-def _location_groups(b: dict) -> dict:
+def _location_groups(lon_range: float):
     """Front / middle / rear by the longitudinal offset from the centre vehicle at t0, in thirds of the
-    scene's +-100 m range."""
-    x = b["hist"][:, :, -1, 0]
-    vm = b["veh_mask"]
-    third = 100.0 / 3
-    return {"front": vm & (x > third), "middle": vm & (x.abs() <= third), "rear": vm & (x < -third)}
+    scene's +- ``lon_range`` m."""
+    third = lon_range / 3
+
+    def groups(b) -> dict:
+        x, vm = b.hist[:, :, -1, 0], b.veh_mask
+        return {"front": vm & (x > third), "middle": vm & (x.abs() <= third), "rear": vm & (x < -third)}
+    return groups
 
 
 def location(r: Runner) -> dict:
-    col = r.column("gstcn", "GSTCN", seeds=r.preset.seeds, groups=_location_groups)
+    third = r.spec.lon_range / 3
+    col = r.column("gstcn", "GSTCN", seeds=r.preset.seeds, groups=_location_groups(r.spec.lon_range))
     cols = []
     for g in ("front", "middle", "rear"):
         res = [{"mean": x["groups"][g]} for x in col.results]
         cols.append(Column(g, res))
     js = r.write(Table("location", "Vehicles in the front, middle and rear of the scene (paper: figure)", cols,
-                       text="Front / rear: more than 33.3 m ahead of / behind the centre vehicle at t0; middle: "
-                            "within 33.3 m (thirds of the +-100 m scene). The paper shows a figure without numbers."),
+                       text=f"Front / rear: more than {third:.1f} m ahead of / behind the centre vehicle at t0; "
+                            f"middle: within {third:.1f} m (thirds of the +-{r.spec.lon_range:g} m scene). "
+                            "The paper shows a figure without numbers."),
                  modes=("mean",), who="all")
     _line_figure(r, "location.png", [(c.label, summary_of(c.results, "mean", "all")) for c in cols],
                  "RMSE by location in the scene, deterministic means")
@@ -166,13 +172,15 @@ def qualitative(r: Runner) -> dict:
     g = ds.gather(test)
     hm = g["hist_mask"]
     disp = np.where(hm[:, :, 1:] & hm[:, :, :-1], np.abs(np.diff(g["hist"][..., 0], axis=2)), np.nan)
-    speed = np.nanmean(disp, axis=(1, 2)) / (ds.config.step * 0.1)
+    dt = ds.spec.dt
+    speed = np.nanmean(disp, axis=(1, 2)) / dt
     n = ds.sc_n[test]
     picks = {"mild": int(test[np.nanargmax(np.where(n <= np.median(n), speed, -np.inf))]),
              "moderate": int(test[np.nanargmin(np.abs(speed - np.nanmedian(speed)))]),
              "congested": int(test[np.nanargmin(speed)])}
     md = ["## Predicted distributions in mild, moderate and congested traffic (paper: figure + appendix table)", "",
-          "Past trajectories dashed, ground truth solid, predicted density (all vehicles, all 25 steps) as colour, "
+          f"Past trajectories dashed, ground truth solid, predicted density (all vehicles, all {ds.spec.fut_steps} "
+          "steps) as colour, "
           "lane lines dashed grey, metres relative to the centre vehicle (red) at t0. Scenes chosen from the test "
           "split by mean speed: mild = fastest of the scenes with at most the median number of vehicles, "
           "congested = slowest, moderate = closest to the median speed.", ""]
@@ -182,9 +190,9 @@ def qualitative(r: Runner) -> dict:
                          title=f"{name} traffic: test scene {s}, {int(ds.sc_n[s])} vehicles")
         md.append(f"![{name}]({fig.name})")
         b = collate_scenes(ds, [s])
-        h = b["hist"][0].numpy()
-        m = b["hist_mask"][0].numpy()
-        tr = b["track"][0].numpy()
+        h = b.hist[0].numpy()
+        m = b.hist_mask[0].numpy()
+        tr = b.track[0].numpy()
         t0 = int(ds.sc_t0[s])
         lanes = ds.lane[ds.trk_off[tr] + (t0 - ds.trk_start[tr]) // ds.config.step]
         rank = {}
@@ -192,16 +200,17 @@ def qualitative(r: Runner) -> dict:
         for k in range(h.shape[0]):
             rank[lanes[k]] = rank.get(lanes[k], 0) + 1
             row = {"vehicle": f"Lane {lanes[k]}-{rank[lanes[k]]}", "id": int(ds.trk_vid[tr[k]])}
-            for ts in (1, 2, 3):  # seconds into the 3 s history: points 5, 10, 15
-                i = ts * 5
-                ok = m[k, i] and m[k, i - 1]
-                v = (h[k, i] - h[k, i - 1]) / (ds.config.step * 0.1) if ok else (np.nan, np.nan)
+            for ts in (1, 2, 3):  # seconds into the history (points 5, 10, 15 at 5 Hz), as the paper's table
+                i = int(round(ts * ds.spec.hz))
+                ok = i < h.shape[1] and m[k, i] and m[k, i - 1]
+                v = (h[k, i] - h[k, i - 1]) / dt if ok else (np.nan, np.nan)
                 row[f"v_h@{ts}s"], row[f"v_v@{ts}s"] = round(float(v[0]), 2), round(float(v[1]), 2)
             rows.append(row)
         speeds[name] = {"scene": s, "vehicles": rows}
         md += ["", f"Speeds in the {name} scene (m/s; v_h along the road, v_v lateral, + = to the right), at 1, 2 "
                    f"and 3 s of the history:", "",
-               "| vehicle | id | v_h 1 s | v_v 1 s | v_h 2 s | v_v 2 s | v_h 3 s | v_v 3 s |", "|---|---|---|---|---|---|---|---|"]
+               "| vehicle | id | v_h 1 s | v_v 1 s | v_h 2 s | v_v 2 s | v_h 3 s | v_v 3 s |",
+               "|---|---|---|---|---|---|---|---|"]
         for row in rows:
             md.append(f"| {row['vehicle']} | {row['id']} | " + " | ".join(
                 f"{row[f'{c}@{ts}s']}" for ts in (1, 2, 3) for c in ("v_h", "v_v")) + " |")
@@ -221,8 +230,8 @@ def _line_figure(r: Runner, name: str, series, title: str) -> None:
     for label, s in series:
         if not s:
             continue
-        ax.errorbar(range(1, 6), s["rmse"], yerr=s["std"], marker="o", capsize=3, label=label)
-    ax.set_xticks(range(1, 6), HORIZONS)
+        ax.errorbar(range(1, len(s["rmse"]) + 1), s["rmse"], yerr=s["std"], marker="o", capsize=3, label=label)
+    ax.set_xticks(range(1, len(r.horizons) + 1), r.horizons)
     ax.set_xlabel("prediction horizon")
     ax.set_ylabel("RMSE (m)")
     ax.set_title(title, fontsize=9)
@@ -251,7 +260,8 @@ def paper(r: Runner) -> dict:
              f"Data: `{cfg['data']}` ({s.get('scenes')} scenes; test split: {cfg['test_scenes']} scenes). "
              f"Preset: {r.preset.name} ({r.preset.train.epochs} epochs, {r.preset.train.optimizer}, batch "
              f"{r.preset.train.batch_size}; seeds {list(r.preset.seeds)} for the main models, "
-             f"{list(r.preset.ablation_seeds)} for the variants). Machine: {cfg['machine'].get('gpu', cfg['machine']['cpu'])}, "
+             f"{list(r.preset.ablation_seeds)} for the variants). "
+             f"Machine: {cfg['machine'].get('gpu', cfg['machine']['cpu'])}, "
              f"torch {cfg['machine']['torch']}. gstcn {cfg['gstcn_version']}. Command: `{cfg['command']}`.", "",
              "Every measured number is computed by this package on the same test scenes; columns marked "
              "'paper, quoted' are the paper's NGSIM numbers. Config and data summary: config.json.", ""]

@@ -28,21 +28,26 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .common import displacements, to_params
+from ..gaussian import masked_nll
+from .common import displacements, option, spec_field, to_params
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
 LANE_WIDTH = 3.66  # m (12 ft)
 
 
+_OUTPUT_CHOICES = ("cv_residual", "offset")
+
+
 @dataclass
 class VLSTMConfig:
-    hist_steps: int = 16
-    fut_steps: int = 25
-    embedding: int = 32
-    encoder: int = 64
-    decoder: int = 128
-    output: str = "cv_residual"
-    pos_scale: float = 10.0
+    hist_steps: int = spec_field("hist_steps")
+    fut_steps: int = spec_field("fut_steps")
+    embedding: int = option(32, "size of the input embedding (V-LSTM, CS-LSTM)")
+    encoder: int = option(64, "LSTM encoder units (V-LSTM, CS-LSTM)")
+    decoder: int = option(128, "LSTM decoder units (V-LSTM, CS-LSTM)")
+    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
+                         "position", choices=_OUTPUT_CHOICES)
+    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -50,20 +55,22 @@ class VLSTMConfig:
 
 @dataclass
 class CSLSTMConfig:
-    hist_steps: int = 16
-    fut_steps: int = 25
-    embedding: int = 32
-    encoder: int = 64
-    dynamics: int = 32
-    decoder: int = 128
-    grid_lon: int = 13
-    grid_lat: int = 3
-    use_maneuvers: bool = False
-    lat_classes: int = 3
-    lon_classes: int = 2
-    brake_ratio: float = 0.8  # braking: mean future speed < 0.8 x mean history speed (CS-LSTM's rule)
-    output: str = "cv_residual"
-    pos_scale: float = 10.0
+    hist_steps: int = spec_field("hist_steps")
+    fut_steps: int = spec_field("fut_steps")
+    embedding: int = option(32, "size of the input embedding (V-LSTM, CS-LSTM)")
+    encoder: int = option(64, "LSTM encoder units (V-LSTM, CS-LSTM)")
+    dynamics: int = option(32, "CS-LSTM: size of the target's own dynamics encoding")
+    decoder: int = option(128, "LSTM decoder units (V-LSTM, CS-LSTM)")
+    grid_lon: int = option(13, "CS-LSTM: social grid cells along the road (15 ft each)")
+    grid_lat: int = option(3, "CS-LSTM: social grid cells across the road (lanes)")
+    use_maneuvers: bool = option(False, "CS-LSTM-M's maneuver classes (the cslstm-m model sets this)",
+                                 flag="maneuvers")
+    lat_classes: int = option(3, "CS-LSTM-M: lateral maneuver classes (keep, left, right)")
+    lon_classes: int = option(2, "CS-LSTM-M: longitudinal maneuver classes (normal, braking)")
+    brake_ratio: float = option(0.8, "CS-LSTM-M: braking = mean future speed below this x mean history speed")
+    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
+                         "position", choices=_OUTPUT_CHOICES)
+    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -94,8 +101,7 @@ class VLSTM(nn.Module):
         return to_params(out, hist, self.cfg.output, self.cfg.pos_scale) * veh_mask[..., None, None]
 
 
-def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8,
-                    dt: float = 0.2):
+def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8):
     """Lateral (0 keep, 1 left, 2 right) and longitudinal (0 normal, 1 braking) classes per vehicle from the
     ground truth: lateral by the displacement at the last observed future point against half a lane width
     (lat grows to the right); braking when the mean future speed is below ``brake_ratio`` x the mean
@@ -110,8 +116,9 @@ def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tenso
     lat = torch.zeros_like(last)
     lat = torch.where(d[..., 1] < -LANE_WIDTH / 2, torch.ones_like(lat), lat)
     lat = torch.where(d[..., 1] > LANE_WIDTH / 2, torch.full_like(lat, 2), lat)
-    v_fut = d.norm(dim=-1) / ((last + 1).clamp(min=1) * dt)
-    v_hist = (hist[:, :, -1] - hist[:, :, 0]).norm(dim=-1) / ((hist.shape[2] - 1) * dt)
+    # speeds in metres per step: only their ratio matters, so the rate does not
+    v_fut = d.norm(dim=-1) / (last + 1).clamp(min=1)
+    v_hist = (hist[:, :, -1] - hist[:, :, 0]).norm(dim=-1) / (hist.shape[2] - 1)
     lon = (v_fut < brake_ratio * v_hist).long()
     return torch.where(has, lat, 0), torch.where(has, lon, 0)
 
@@ -211,14 +218,12 @@ class CSLSTM(nn.Module):
     def training_loss(self, batch) -> torch.Tensor:
         """NLL of the trajectory under the true maneuvers + cross-entropy of the maneuver heads (CS-LSTM-M);
         plain NLL otherwise."""
-        from ..training.loss import masked_nll
-
-        hist, hm, vm = batch["hist"], batch["hist_mask"], batch["veh_mask"]
+        hist, hm, vm = batch.inputs
         if not self.cfg.use_maneuvers:
-            return masked_nll(self(hist, hm, vm), batch["fut"], batch["fut_mask"])
+            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask)
         ctx = self.context(hist, hm, vm)
-        lat, lon = maneuver_labels(hist, batch["fut"], batch["fut_mask"], self.cfg.brake_ratio)
-        nll = masked_nll(self.decode(ctx, hist, lat, lon), batch["fut"], batch["fut_mask"])
+        lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio)
+        nll = masked_nll(self.decode(ctx, hist, lat, lon), batch.fut, batch.fut_mask)
         w = vm.to(ctx.dtype)
         ce = (nn.functional.cross_entropy(self.op_lat(ctx).flatten(0, 1), lat.flatten(), reduction="none")
               + nn.functional.cross_entropy(self.op_lon(ctx).flatten(0, 1), lon.flatten(), reduction="none"))

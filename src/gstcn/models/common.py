@@ -5,11 +5,26 @@ veh_mask [B, N] and return [B, N, F, 5] = mu_x, mu_y (metres, same frame), sigma
 """
 from __future__ import annotations
 
+from dataclasses import field
+
 import torch
+
+from ..spec import DEFAULT_SPEC
+
+
+def option(default, help: str, choices=None, flag: str | None = None):
+    """A model-config field that is also a command-line flag (``models/registry.py`` generates the flags
+    from these, so a default is written once). ``flag`` renames the flag (``use_gcn`` -> ``--gcn/--no-gcn``)."""
+    return field(default=default, metadata={"help": help, "choices": choices, "flag": flag})
+
+
+def spec_field(name: str):
+    """A config field that comes from the data's scene spec (set by training, never a flag)."""
+    return field(default=getattr(DEFAULT_SPEC, name), metadata={"spec": name})
 
 
 def displacements(hist: torch.Tensor) -> torch.Tensor:
-    """Per-step displacement (m per 0.2 s); 0 at the first point and wherever history was back-filled."""
+    """Per-step displacement (metres per history step); 0 at the first point and wherever history was back-filled."""
     # slicing rather than torch.diff: same values, and it exports to ONNX
     return hist - torch.cat([hist[:, :, :1], hist[:, :, :-1]], dim=2)
 

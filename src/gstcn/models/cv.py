@@ -7,15 +7,34 @@ position covariance gives sigma_x, sigma_y and rho, so the baseline has an NLL t
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass, replace
+
 import torch
 from torch import nn
 
+from .common import option, spec_field
+
+
+@dataclass
+class CVConfig:
+    fut_steps: int = spec_field("fut_steps")
+    dt: float = spec_field("dt")  # s between points, from the scene spec's rate
+    accel_noise: float = option(0.5, "CV Kalman filter: white-acceleration noise density (m^2/s^3)")
+    meas_std: float = option(0.3, "CV Kalman filter: position measurement noise (m)")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
 
 class ConstantVelocityKF(nn.Module):
-    def __init__(self, fut_steps: int = 25, dt: float = 0.2, accel_noise: float = 0.5, meas_std: float = 0.3):
+    """Not trained; ``build_model("cv", spec=...)`` sets its horizon and step from a scene spec."""
+
+    def __init__(self, cfg: CVConfig | None = None, **overrides):
         super().__init__()
-        self.fut_steps, self.dt = fut_steps, dt
-        self.q, self.r = accel_noise, meas_std ** 2
+        self.cfg = cfg = replace(cfg or CVConfig(), **overrides)
+        self.fut_steps, self.dt = cfg.fut_steps, cfg.dt
+        dt, accel_noise = cfg.dt, cfg.accel_noise
+        self.q, self.r = accel_noise, cfg.meas_std ** 2
         F = torch.eye(4, dtype=torch.float64)
         F[0, 2] = F[1, 3] = dt
         self.register_buffer("F", F)

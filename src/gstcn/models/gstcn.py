@@ -9,7 +9,7 @@ Shapes (B scenes, N vehicles incl. padding, T history points, F future points, C
   -> dropout 0.5, linear to (mu_x, mu_y, sigma_x, sigma_y, rho).
 
 Choices where the paper is silent (README, "Model choices"):
-  * inputs are per-step displacements (metres per 0.2 s) by default (``inputs='displacement'``);
+  * inputs are per-step displacements (metres per history step) by default (``inputs='displacement'``);
     ``inputs='position'`` feeds positions relative to the scene origin divided by ``pos_scale``;
   * the adjacency always uses the absolute positions (metres) at each history step;
   * the decoder GRU is fed the encoder's output sequence and starts from the encoder's final state;
@@ -24,26 +24,29 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .common import displacements, to_params
+from .common import displacements, option, spec_field, to_params
 
 
 @dataclass
 class GSTCNConfig:
-    hist_steps: int = 16
-    fut_steps: int = 25
-    channels: int = 32
-    gcn_layers: int = 1
-    tde_layers: int = 5
-    hidden: int = 32
-    dropout: float = 0.5
-    adjacency: str = "reciprocal"  # 'reciprocal' (paper), 'distance', 'ones' (ablation)
-    use_gcn: bool = True
-    use_tde: bool = True
-    use_gru: bool = True
-    inputs: str = "displacement"  # or 'position'
-    output: str = "cv_residual"  # means = constant-velocity extrapolation + learned offset; or 'offset'
-    pos_scale: float = 10.0
-    min_distance: float = 1.0  # m: coincident vehicles get weight 1/min_distance, never inf
+    hist_steps: int = spec_field("hist_steps")
+    fut_steps: int = spec_field("fut_steps")
+    channels: int = option(32, "channels of the embedding, graph convolution and TDE")
+    gcn_layers: int = option(1, "graph convolution layers")
+    tde_layers: int = option(5, "TDE convolution layers")
+    hidden: int = option(32, "GRU hidden units")
+    dropout: float = option(0.5, "dropout before the output layer")
+    adjacency: str = option("reciprocal", "edge weights: reciprocal distance (paper), distance or ones (ablation)",
+                            choices=("reciprocal", "distance", "ones"))
+    use_gcn: bool = option(True, "the graph convolution (--no-gcn: ablation)", flag="gcn")
+    use_tde: bool = option(True, "the temporal dependency extractor (--no-tde: ablation)", flag="tde")
+    use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
+    inputs: str = option("displacement", "per-step displacements or positions relative to the scene origin",
+                         choices=("displacement", "position"))
+    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
+                         "position", choices=("cv_residual", "offset"))
+    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
+    min_distance: float = option(1.0, "m: coincident vehicles get edge weight 1/min_distance, never inf")
 
     def to_dict(self) -> dict:
         return asdict(self)

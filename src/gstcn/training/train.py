@@ -2,8 +2,10 @@
 
 A run folder holds everything needed to trace and re-run a result:
   config.json   model + training config, data path, data summary, package version
-  checkpoints/  last.ckpt (every epoch) and best.ckpt (lowest validation NLL), written atomically
-  metrics.csv   per-epoch train/val loss (Lightning CSVLogger, under logs/)
+  checkpoints/  last.ckpt and best.ckpt (lowest validation NLL), written atomically; each holds the
+                model's registry name, config and scene spec (``models/checkpoint.py`` reads them)
+  metrics.csv   per-epoch train/val NLL and validation RMSE per horizon, ADE, FDE (Lightning CSVLogger,
+                under logs/)
 Resuming (``resume=True``) continues from checkpoints/last.ckpt with optimizer, scheduler, epoch and
 early-stopping state, so an interrupted run loses at most the epoch in progress.
 """
@@ -11,7 +13,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import lightning as L
@@ -22,9 +24,12 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from .. import __version__
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
+from ..evaluation.metrics import TrajectoryMetrics
+from ..gaussian import masked_nll
+from ..models.checkpoint import load_model
 from ..models.gstcn import count_parameters
-from ..models.registry import build_model
-from .loss import training_loss
+from ..models.registry import build_model, make_config, with_spec
+from ..spec import SceneSpec
 
 
 @dataclass
@@ -64,31 +69,49 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         os.replace(tmp, path)
 
 
-class GSTCNModule(L.LightningModule):
-    """Lightning module for any learned predictor of ``models/registry.py`` (``arch``; GSTCN by default)."""
+class PredictorModule(L.LightningModule):
+    """Lightning module around any predictor of ``models/registry.py`` (``arch``; GSTCN by default): the
+    training and validation steps, the optimizer and the validation metrics (RMSE per horizon, ADE, FDE
+    as torchmetrics, so they are exact over batches and processes)."""
 
-    def __init__(self, model_cfg: dict, train_cfg: dict, arch: str = "gstcn"):
+    def __init__(self, model_cfg: dict, train_cfg: dict, arch: str = "gstcn", spec: dict | None = None):
         super().__init__()
-        self.save_hyperparameters()
-        self.model = build_model(arch, model_cfg)
+        self.save_hyperparameters()  # arch, model config and spec go into every checkpoint
+        self.spec = SceneSpec.from_dict(spec) if spec else SceneSpec(hist_steps=model_cfg["hist_steps"],
+                                                                   fut_steps=model_cfg["fut_steps"])
+        self.model = build_model(arch, model_cfg, self.spec)
         self.tcfg = TrainConfig(**train_cfg)
+        self.val_metrics = TrajectoryMetrics(self.spec)
 
     def forward(self, hist, hist_mask, veh_mask):
         return self.model(hist, hist_mask, veh_mask)
 
-    def _loss(self, batch):
-        return training_loss(self.model, batch)
+    def _loss_and_params(self, batch):
+        if hasattr(self.model, "training_loss"):  # its own loss (CS-LSTM-M); the metrics read its forward
+            return self.model.training_loss(batch), None
+        params = self.model(*batch.inputs)
+        return masked_nll(params, batch.fut, batch.fut_mask), params
 
     def training_step(self, batch, _):
-        loss = self._loss(batch)
-        self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch["centre"]),
+        loss, _ = self._loss_and_params(batch)
+        self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
         return loss
 
     def validation_step(self, batch, _):
-        loss = self._loss(batch)
-        self.log("val_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch["centre"]),
+        loss, params = self._loss_and_params(batch)
+        self.log("val_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
+        if params is None:
+            params = self.model(*batch.inputs)
+        self.val_metrics.update(params[..., :2].detach(), batch.fut, batch.fut_mask, batch.centre)
+
+    def on_validation_epoch_end(self):
+        r = self.val_metrics.compute()  # torchmetrics sums the states over processes first
+        logged = {f"val_rmse_{h:g}s": v for h, v in zip(r["horizons_s"], r["rmse"])}
+        logged.update(val_rmse_avg=r["rmse_avg"], val_ade=r["ade"], val_fde=r["fde"])
+        self.log_dict({k: float(v) for k, v in logged.items()}, prog_bar=False)
+        self.val_metrics.reset()
 
     def configure_optimizers(self):
         c = self.tcfg
@@ -117,9 +140,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
           train_indices=None, val_indices=None, extra_config: dict | None = None,
           extra_callbacks: list | None = None, arch: str = "gstcn", dataset: SceneDataset | None = None) -> Path:
     """Train a predictor (GSTCN by default; ``arch`` from models/registry.py, ``model_cfg`` its config) on a
-    prepared dataset (``dataset`` when already loaded); returns the path of the best checkpoint."""
-    from ..models.registry import make_config
-
+    prepared dataset (``dataset`` when already loaded); returns the path of the best checkpoint. The
+    dataset's scene spec sets the model's history and future lengths and travels with every checkpoint."""
     from ..data.prepare import summarize
 
     run_dir = Path(run_dir)
@@ -134,9 +156,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     elif not resume and last.exists():
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
     ds = dataset if dataset is not None else SceneDataset.load(data)
-    c = ds.config
-    model_cfg = model_cfg or make_config(arch)
-    model_cfg.hist_steps, model_cfg.fut_steps = c.hist_steps, c.fut_steps
+    spec = ds.spec
+    model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
     tr = ds.indices("train") if train_indices is None else train_indices
     va = ds.indices("val") if val_indices is None else val_indices
@@ -146,10 +167,11 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ValueError(f"{data}: the validation split is empty; prepare with other --fractions or --split")
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
-    module = GSTCNModule(asdict(model_cfg), asdict(train_cfg), arch)
+    module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
     if not (resume and cfg_path.exists()):
         _write_json_atomic(cfg_path, {
-            "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "model": asdict(model_cfg),
+            "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "spec": spec.to_dict(),
+            "model": asdict(model_cfg),
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
             "data_summary": summarize(ds), **(extra_config or {})})
     callbacks = [
@@ -175,19 +197,4 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     return best if best.exists() else last
 
 
-def load_model(checkpoint: str | Path, map_location="cpu"):
-    """The trained predictor (GSTCN or a baseline) in eval mode from a Lightning checkpoint."""
-    checkpoint = Path(checkpoint)
-    if not checkpoint.exists():
-        raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
-    try:
-        ck = torch.load(checkpoint, map_location=map_location, weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{checkpoint}: not a readable checkpoint: {exc}") from exc
-    if "hyper_parameters" not in ck:
-        raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters)")
-    hp = ck["hyper_parameters"]
-    model = build_model(hp.get("arch", "gstcn"), hp["model_cfg"])
-    state = {k[len("model."):]: v for k, v in ck["state_dict"].items() if k.startswith("model.")}
-    model.load_state_dict(state)
-    return model.eval()
+__all__ = ["PRESETS", "PredictorModule", "TrainConfig", "load_model", "train"]  # load_model: models/checkpoint.py

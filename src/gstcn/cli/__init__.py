@@ -1,0 +1,35 @@
+"""`gstcn <verb>`: thin argument parsing over library functions (which the tests call too).
+
+One module per group of verbs; each has ``register(sub)`` that adds its parsers:
+  data        simulate, prepare, summary
+  model       train, evaluate, predict, demo
+  deploy      export, replay
+  experiment  experiment (the paper's section IV)
+  bench       bench data | infer | profile | train
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import bench, data, deploy, experiment, model
+
+GROUPS = (data, model, deploy, experiment, bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gstcn", description="GSTCN vehicle trajectory prediction")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for group in GROUPS:
+        group.register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args) or 0
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"gstcn {args.cmd}: error: {exc}", file=sys.stderr)
+        return 2
+

@@ -1,0 +1,66 @@
+"""Deployment verbs: export, replay."""
+from __future__ import annotations
+
+import json
+
+
+def cmd_export(a) -> int:
+    from ..deploy.export import (
+        MEAN_TOLERANCE,
+        OnnxPredictor,
+        export_onnx,
+        export_torchscript,
+        load_torchscript,
+        max_mean_difference,
+    )
+    from ..models.checkpoint import load_model
+
+    model = load_model(a.checkpoint)
+    if a.format == "onnx":
+        out = export_onnx(model, a.out)
+        other = OnnxPredictor(out)
+    else:
+        out = export_torchscript(model, a.out)
+        other = load_torchscript(out)
+    diff = max_mean_difference(model, other)
+    ok = diff <= MEAN_TOLERANCE
+    print(f"wrote {out} ({model.spec.hist_steps} history / {model.spec.fut_steps} future points at "
+          f"{model.spec.hz:g} Hz); largest difference of the means from the eager model on scenes of 1-120 "
+          f"vehicles: {diff:.2e} m ({'within' if ok else 'OUTSIDE'} the {MEAN_TOLERANCE:g} m tolerance)")
+    return 0 if ok else 1
+
+
+def cmd_replay(a) -> int:
+    from ..deploy.export import OnnxPredictor
+    from ..deploy.replay import replay
+    from ..models.checkpoint import load_model
+
+    if a.workers > 1 and not a.onnx:
+        raise SystemExit("--workers splits an ONNX model's per-vehicle stage; give --onnx with it")
+    model = OnnxPredictor(a.onnx, workers=a.workers) if a.onnx else load_model(a.checkpoint)
+    res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
+                 progress=print if a.verbose else None)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+def register(sub) -> None:
+    s = sub.add_parser("export", help="export a trained model to ONNX or TorchScript, checked against eager")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--format", choices=["onnx", "torchscript"], default="onnx")
+    s.add_argument("--out", required=True, help="e.g. gstcn.onnx or gstcn.pt")
+    s.set_defaults(fn=cmd_export)
+    s = sub.add_parser("replay", help="feed a recorded/simulated file frame by frame to the online predictor")
+    s.add_argument("source", help="NGSIM file, CommonRoad file/folder, or `gstcn simulate` output")
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--checkpoint")
+    g.add_argument("--onnx", help="run an exported ONNX model with onnxruntime instead")
+    s.add_argument("--workers", type=int, default=1,
+                   help="with --onnx: threads that share the per-vehicle stage (GRUs), e.g. the core count")
+    s.add_argument("--recording", help="which recording of the file (default: the first)")
+    s.add_argument("--seconds", type=float, default=30.0)
+    s.add_argument("--start", type=float, help="seconds into the recording")
+    s.add_argument("--hz", type=float, default=10.0, help="frame rate fed to the predictor (10 or 5)")
+    s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
+    s.add_argument("--verbose", action="store_true", help="print every call's latency")
+    s.set_defaults(fn=cmd_replay)

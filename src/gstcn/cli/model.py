@@ -1,0 +1,133 @@
+"""Model verbs: train, evaluate, predict, demo. Model names and their flags come from the registry."""
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from ..models import registry
+from ..training.train import PRESETS
+
+
+def train_config(a):
+    cfg = replace(PRESETS[a.preset])
+    for k in ("epochs", "batch_size", "lr", "seed", "patience"):
+        v = getattr(a, k)
+        if v is not None:
+            setattr(cfg, k, v)
+    return cfg
+
+
+def cmd_train(a) -> int:
+    from ..models.gstcn import count_parameters
+    from ..training.train import train
+
+    mcfg = registry.config_from_flags(a.model, a)
+    n = count_parameters(registry.build_model(a.model, mcfg))
+    print(f"{registry.display(a.model)} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
+                                                              if a.model == "gstcn" else ""), file=sys.stderr)
+    best = train(a.data, a.run, mcfg, train_config(a), resume=a.resume, devices=a.devices,
+                 accelerator=a.accelerator, strategy=a.strategy, num_nodes=a.num_nodes, max_time=a.max_time,
+                 arch=a.model)
+    print(f"best checkpoint: {best}")
+    return 0
+
+
+def predictors(checkpoints, spec, untrained=("cv",)) -> dict:
+    """{table label: predictor}: the trained checkpoints, then the untrained registry models (CV) built
+    for the data's scene spec."""
+    from ..models.checkpoint import load_model
+
+    preds = {}
+    for c in checkpoints:
+        name = Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
+        m = load_model(c)
+        label = registry.display(getattr(m, "arch", "gstcn"))
+        preds[f"{label} ({name})" if len(checkpoints) > 1 else label] = m
+    for arch in untrained:
+        preds[registry.display(arch)] = registry.build_model(arch, spec=spec)
+    return preds
+
+
+def cmd_evaluate(a) -> int:
+    from ..data.scenes import SceneDataset
+    from ..evaluation.evaluate import evaluate_all, format_table, write_report
+
+    ds = SceneDataset.load(a.data)
+    untrained = () if a.no_cv else tuple(registry.names(trained=False))
+    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed)
+    rep["data"] = str(a.data)
+    print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
+          f"sampled trajectory with the lowest ADE")
+    print(format_table(rep))
+    if a.out:
+        js, cs = write_report(rep, a.out)
+        print(f"wrote {js} and {cs}")
+    return 0
+
+
+def cmd_predict(a) -> int:
+    from ..data.scenes import SceneDataset
+    from ..models.checkpoint import load_model
+    from ..predict import predict_dataset, write_predictions
+
+    ds = SceneDataset.load(a.data)
+    df = predict_dataset(load_model(a.checkpoint), ds, a.split)
+    out = write_predictions(df, a.out)
+    print(f"wrote {len(df):,} predicted points ({df['scene'].nunique()} scenes) to {out}")
+    return 0
+
+
+def cmd_demo(a) -> int:
+    from ..demo import run_demo
+
+    run_demo(Path(a.out), minutes=a.minutes, seed=a.seed, train_minutes=a.train_minutes)
+    return 0
+
+
+def register(sub) -> None:
+    s = sub.add_parser("train", help="train GSTCN or a baseline on a prepared dataset (Lightning; resumable)")
+    s.add_argument("--data", required=True, help="prepared .npz from `gstcn prepare`")
+    s.add_argument("--run", required=True, help="run folder (config, checkpoints, metrics)")
+    trained = registry.names(trained=True)
+    s.add_argument("--model", choices=trained, default="gstcn",
+                   help="; ".join(f"{n}: {registry.entry(n).about}" for n in trained))
+    s.add_argument("--preset", choices=list(PRESETS), default="default",
+                   help="paper: SGD lr 0.1 x0.1/80 epochs, 250 epochs, batch 128; default: Adam, early stopping")
+    s.add_argument("--epochs", type=int)
+    s.add_argument("--batch-size", type=int)
+    s.add_argument("--lr", type=float)
+    s.add_argument("--seed", type=int)
+    s.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: off)")
+    s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")
+    s.add_argument("--devices", default="auto", help="e.g. 1, 2, auto")
+    s.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")
+    s.add_argument("--strategy", default="auto", help="e.g. ddp for multi-GPU / multi-process data parallel")
+    s.add_argument("--num-nodes", type=int, default=1)
+    s.add_argument("--max-time", help="stop after DD:HH:MM:SS (a checkpoint is kept)")
+    registry.add_model_flags(s, trained)
+    s.set_defaults(fn=cmd_train)
+
+    s = sub.add_parser("evaluate", help="RMSE table of trained checkpoints (GSTCN or baselines) against CV")
+    s.add_argument("--checkpoint", nargs="+", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--split", default="test", choices=["train", "val", "test"])
+    s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
+    s.add_argument("--seed", type=int, default=0, help="sampling seed")
+    s.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
+    s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
+    s.set_defaults(fn=cmd_evaluate)
+
+    s = sub.add_parser("predict", help="predictions in the source coordinates, as CSV or Parquet")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
+    s.add_argument("--out", required=True, help=".csv or .parquet")
+    s.set_defaults(fn=cmd_predict)
+
+    s = sub.add_parser("demo", help="simulate, prepare, train, evaluate against CV, plot: the main job")
+    s.add_argument("--out", default="demo-output", help="folder for everything the demo writes")
+    s.add_argument("--minutes", type=float, default=6.0, help="simulated minutes recorded")
+    s.add_argument("--train-minutes", type=float, default=6.0, help="training time budget")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=cmd_demo)

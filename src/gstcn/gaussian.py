@@ -1,0 +1,105 @@
+"""The bivariate Gaussian every predictor outputs: params [..., 5] = mu_x, mu_y, sigma_x, sigma_y, rho.
+
+The one place its maths lives: covariance and Cholesky factor, negative log-likelihood (the training loss
+and the metric), squared Mahalanobis distance (ellipse coverage), sampling, and the density on a grid for
+figures. ``distribution`` gives the same Gaussian as a ``torch.distributions.MultivariateNormal`` for
+anything else (entropy, log_prob of other shapes); the functions here are written out because they need
+the clamping that keeps the loss finite for any network output, a seeded generator for sampling (the
+distribution's ``sample`` takes none) and numpy inputs for predict and the figures.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+LOG_2PI = math.log(2 * math.pi)
+MIN_SIGMA = 1e-4  # m
+MIN_ONE_MINUS_RHO2 = 1e-6
+
+
+def covariance(params):
+    """[..., 5] -> [..., 2, 2] covariance matrices (numpy arrays or torch tensors, same type out)."""
+    sx, sy, rho = params[..., 2], params[..., 3], params[..., 4]
+    if isinstance(params, torch.Tensor):
+        c = torch.empty(params.shape[:-1] + (2, 2), dtype=params.dtype, device=params.device)
+    else:
+        params = np.asarray(params, float)
+        sx, sy, rho = params[..., 2], params[..., 3], params[..., 4]
+        c = np.empty(params.shape[:-1] + (2, 2))
+    c[..., 0, 0] = sx * sx
+    c[..., 1, 1] = sy * sy
+    c[..., 0, 1] = rho * sx * sy
+    c[..., 1, 0] = rho * sx * sy
+    return c
+
+
+def scale_tril(params: torch.Tensor) -> torch.Tensor:
+    """[..., 5] -> lower Cholesky factor L [..., 2, 2] of the covariance (L L^T = covariance)."""
+    sx, sy, rho = params[..., 2], params[..., 3], params[..., 4]
+    L = torch.zeros(params.shape[:-1] + (2, 2), dtype=params.dtype, device=params.device)
+    L[..., 0, 0] = sx
+    L[..., 1, 0] = rho * sy
+    L[..., 1, 1] = sy * torch.sqrt((1 - rho * rho).clamp(min=0))
+    return L
+
+
+def distribution(params: torch.Tensor) -> torch.distributions.MultivariateNormal:
+    return torch.distributions.MultivariateNormal(params[..., :2], scale_tril=scale_tril(params))
+
+
+def nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-point negative log-likelihood of ``target`` [..., 2].
+
+    -log N = log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2) + z / (2 (1 - rho^2)),
+    z = (dx/sx)^2 + (dy/sy)^2 - 2 rho (dx/sx)(dy/sy). Sigmas and 1 - rho^2 are clamped away from 0 so the
+    loss is finite for any network output."""
+    mx, my, sx, sy, rho = params.unbind(-1)
+    sx = sx.clamp(min=MIN_SIGMA)
+    sy = sy.clamp(min=MIN_SIGMA)
+    one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
+    nx = (target[..., 0] - mx) / sx
+    ny = (target[..., 1] - my) / sy
+    z = nx * nx + ny * ny - 2 * rho * nx * ny
+    return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + z / (2 * one_m)
+
+
+def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean NLL over the points where ``mask`` is true (the paper sums; the mean only rescales the learning
+    rate and keeps batches with different numbers of vehicles comparable)."""
+    per_point = nll(params, target)
+    m = mask.to(per_point.dtype)
+    return (per_point * m).sum() / m.sum().clamp(min=1.0)
+
+
+def mahalanobis2(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Squared Mahalanobis distance of ``target`` from the Gaussian, per point (the z / (1 - rho^2) above)."""
+    mx, my, sx, sy, rho = params.unbind(-1)
+    nx = (target[..., 0] - mx) / sx.clamp(min=MIN_SIGMA)
+    ny = (target[..., 1] - my) / sy.clamp(min=MIN_SIGMA)
+    one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
+    return (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
+
+
+def ellipse_radius2(level: float) -> float:
+    """Squared Mahalanobis radius of the ellipse holding probability ``level`` of a 2-D Gaussian
+    (the chi-square quantile with 2 degrees of freedom: -2 ln(1 - level))."""
+    return -2.0 * math.log(1.0 - level)
+
+
+def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """k draws per point, each point from its own bivariate normal: [..., 5] -> [k, ..., 2]."""
+    z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
+    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+
+
+def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Sum of the Gaussians' densities [..., 5] (flattened) on grid points gx, gy (same shape)."""
+    p = np.asarray(params, float).reshape(-1, 5)
+    dens = np.zeros_like(gx, dtype=float)
+    for mx, my, sx, sy, r in p:
+        dx, dy = (gx - mx) / sx, (gy - my) / sy
+        z = (dx * dx + dy * dy - 2 * r * dx * dy) / (1 - r * r)
+        dens += np.exp(-z / 2) / (2 * np.pi * sx * sy * np.sqrt(1 - r * r))
+    return dens

@@ -1,0 +1,52 @@
+"""Open a trained model without the training stack: a live stack that loads a checkpoint imports torch and
+this package's models, never Lightning.
+
+A checkpoint (written by ``training/train.py`` through Lightning) holds ``hyper_parameters`` = {arch,
+model_cfg, spec, ...} and the weights under ``state_dict`` with the prefix ``model.``. It is read with
+``torch.load(weights_only=True)``: plain containers and tensors only, so opening a file runs no pickled code.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..spec import SceneSpec
+from .registry import build_model
+
+STATE_PREFIX = "model."  # the Lightning module keeps the predictor as its attribute ``model``
+
+
+def read_checkpoint(checkpoint: str | Path, map_location="cpu") -> dict:
+    checkpoint = Path(checkpoint)
+    if not checkpoint.exists():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
+    try:
+        ck = torch.load(checkpoint, map_location=map_location, weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{checkpoint}: not a readable checkpoint: {exc}") from exc
+    if not isinstance(ck, dict) or "hyper_parameters" not in ck or "state_dict" not in ck:
+        raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters / state_dict)")
+    return ck
+
+
+def spec_from_hparams(hp: dict) -> SceneSpec:
+    """The checkpoint's scene spec; checkpoints from before the spec existed imply one from the model config
+    (their history and future lengths, at the default rate, which was then the only one)."""
+    if hp.get("spec"):
+        return SceneSpec.from_dict(hp["spec"])
+    cfg = hp.get("model_cfg") or {}
+    return SceneSpec(**{k: cfg[k] for k in ("hist_steps", "fut_steps") if k in cfg})
+
+
+def load_model(checkpoint: str | Path, map_location="cpu"):
+    """The trained predictor (GSTCN or a baseline) in eval mode, with ``.arch`` and ``.spec``."""
+    ck = read_checkpoint(checkpoint, map_location)
+    hp = ck["hyper_parameters"]
+    model = build_model(hp.get("arch", "gstcn"), dict(hp["model_cfg"]), spec_from_hparams(hp))
+    state = {k[len(STATE_PREFIX):]: v for k, v in ck["state_dict"].items() if k.startswith(STATE_PREFIX)}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        raise ValueError(f"{checkpoint}: weights do not fit the model its config describes: {exc}") from exc
+    return model.eval()

@@ -1,0 +1,192 @@
+"""The contracts every part relies on: the scene spec travels from `prepare` through training into every
+checkpoint and exported file and is read back everywhere; inference needs no training stack; no import
+cycles inside the package."""
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from conftest import weaving_tracks
+from gstcn.cli import main
+from gstcn.data.ngsim import write_ngsim
+from gstcn.data.scenes import SceneDataset
+from gstcn.spec import SceneSpec, spec_of
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "gstcn"
+
+
+@pytest.fixture(scope="module")
+def short_spec_run(tmp_path_factory):
+    """`gstcn prepare --history 2 --future 4` on 40 s of synthetic traffic, then one epoch of training."""
+    d = tmp_path_factory.mktemp("spec")
+    raw = d / "traffic.txt"
+    write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
+    assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--history", "2", "--future", "4",
+                 "--split", "random"]) == 0
+    assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "1", "--patience", "0",
+                 "--batch-size", "16"]) == 0
+    return d, raw, d / "s.npz", d / "run" / "checkpoints" / "best.ckpt"
+
+
+SHORT = SceneSpec(hz=5.0, hist_steps=11, fut_steps=20)
+
+
+def test_prepare_writes_the_spec_and_training_stores_it(short_spec_run):
+    d, _, npz, best = short_spec_run
+    assert SceneDataset.load(npz).spec == SHORT
+    assert SceneSpec.from_dict(json.loads((d / "run" / "config.json").read_text())["spec"]) == SHORT
+    ck = torch.load(best, weights_only=True)
+    assert SceneSpec.from_dict(ck["hyper_parameters"]["spec"]) == SHORT
+    from gstcn.models.checkpoint import load_model
+
+    m = load_model(best)
+    assert m.spec == SHORT and (m.cfg.hist_steps, m.cfg.fut_steps) == (11, 20)
+    # the validation loop logged the field's metric per horizon of this spec, not only the loss
+    log = pd.read_csv(next((d / "run" / "logs").glob("version_*/metrics.csv")))
+    assert {"val_rmse_1s", "val_rmse_4s", "val_rmse_avg", "val_ade", "val_fde"} <= set(log.columns)
+    assert "val_rmse_5s" not in log.columns and np.isfinite(log["val_rmse_avg"].dropna()).all()
+
+
+def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
+    d, _, npz, best = short_spec_run
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ev")]) == 0
+    rep = json.loads((d / "ev.json").read_text())
+    for name in ("GSTCN", "CV (Kalman)"):
+        assert rep["results"][name]["mean"]["horizons_s"] == [1.0, 2.0, 3.0, 4.0]
+    cols = pd.read_csv(d / "ev.csv").columns
+    assert "rmse_4s" in cols and "rmse_5s" not in cols
+    assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "p.csv")]) == 0
+    p = pd.read_csv(d / "p.csv")
+    assert p["step"].max() == 20 and (p.groupby(["scene", "vehicle_id"]).size() == 20).all()
+    assert (p["frame"] - p["t0_frame"]).max() == 40  # 4 s of 10 Hz frames
+
+
+def test_replay_export_and_online_follow_the_spec(short_spec_run, capsys):
+    from gstcn.deploy.export import OnnxPredictor, load_torchscript
+    from gstcn.deploy.online import OnlinePredictor
+    from gstcn.models.checkpoint import load_model
+
+    d, raw, _, best = short_spec_run
+    capsys.readouterr()
+    assert main(["replay", str(raw), "--checkpoint", str(best), "--seconds", "5"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["rmse_m"]) == {"1s", "3s"} and res["error_points"] > 0
+    assert main(["export", "--checkpoint", str(best), "--out", str(d / "m.onnx")]) == 0
+    assert main(["export", "--checkpoint", str(best), "--format", "torchscript", "--out", str(d / "m.pt")]) == 0
+    assert "11 history / 20 future points at 5 Hz" in capsys.readouterr().out
+    model = load_model(best)
+    onnx_model, ts_model = OnnxPredictor(d / "m.onnx"), load_torchscript(d / "m.pt")
+    assert onnx_model.spec == ts_model.spec == SHORT
+    outs = []
+    for m in (model, onnx_model, ts_model):
+        pred = OnlinePredictor(m)
+        assert pred.spec == SHORT
+        for k in range(11):
+            t = k * 0.2
+            out = pred.update(t, [1, 2, 3], [(20 * t, 1.8), (30 + 22 * t, 5.5), (-20 + 25 * t, 1.9)])
+        assert out.mean.shape == (3, 20, 2) and out.observed.shape == (3, 11) and out.observed.all()
+        outs.append(out.mean)
+    assert np.abs(outs[1] - outs[0]).max() < 1e-4 and np.abs(outs[2] - outs[0]).max() < 1e-4
+    capsys.readouterr()
+    assert main(["bench", "infer", "--checkpoint", str(best), "--vehicles", "5", "--batch", "1", "--repeats", "1",
+                 "--warmup", "0", "--backends", "eager", "--baselines", "cv"]) == 0
+    assert "| CV (Kalman) eager | 5 | 1 |" in capsys.readouterr().out
+
+
+def test_a_model_refuses_scenes_of_another_spec(short_spec_run, tiny_data):
+    from gstcn.models.checkpoint import load_model
+    from gstcn.predict import predict_arrays, predict_dataset
+
+    _, _, _, best = short_spec_run
+    m = load_model(best)
+    _, _, default_ds = tiny_data
+    with pytest.raises(ValueError, match="11 history / 20 future points at 5 Hz"):
+        predict_dataset(m, default_ds)
+    with pytest.raises(ValueError, match="the model reads 11"):
+        predict_arrays(m, np.zeros((2, 16, 2)))
+
+
+def test_the_cv_filter_takes_its_horizon_and_step_from_the_spec():
+    from gstcn.models.registry import build_model
+
+    spec = SceneSpec(hz=10.0, hist_steps=21, fut_steps=30)
+    cv = build_model("cv", spec=spec)
+    t = torch.arange(21, dtype=torch.float64) * 0.1
+    hist = torch.stack([25 * t, torch.zeros_like(t)], -1)[None, None]
+    out = cv(hist, torch.ones(1, 1, 21, dtype=torch.bool), torch.ones(1, 1, dtype=torch.bool))
+    assert out.shape == (1, 1, 30, 5)
+    np.testing.assert_allclose(out[0, 0, :, 0], 25 * (2.0 + 0.1 * torch.arange(1, 31)), atol=0.05)
+    assert spec_of(cv) == spec
+
+
+def test_specs_are_validated():
+    with pytest.raises(ValueError, match="at least 3 history points"):
+        SceneSpec(hist_steps=2)
+    with pytest.raises(ValueError, match="not the ones this version"):
+        SceneSpec.from_dict({**SceneSpec().to_dict(), "frame": "something-else"})
+    assert SceneSpec().horizons_s == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert SceneSpec(hz=10.0, fut_steps=25).horizons_s == [1.0, 2.0]
+    assert SceneSpec.from_seconds(2, 4) == SHORT
+
+
+def test_opening_a_checkpoint_and_predicting_online_import_no_training_stack(short_spec_run):
+    _, _, _, best = short_spec_run
+    code = ("import sys; from gstcn.models.checkpoint import load_model; from gstcn.deploy.online import "
+            "OnlinePredictor; m = load_model(sys.argv[1]); p = OnlinePredictor(m); p.update(0.0, [1], [(0.0, 0.0)]); "
+            "bad = [k for k in sys.modules if k.split('.')[0] in ('lightning', 'pytorch_lightning')]; "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code, str(best)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def _imports(path: Path) -> set[str]:
+    """gstcn modules imported anywhere in a file (module level or inside functions)."""
+    mod = ".".join(path.relative_to(SRC.parent).with_suffix("").parts)
+    pkg = mod.rsplit(".", 1)[0] if path.name != "__init__.py" else mod.removesuffix(".__init__")
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg.split(".")
+                base = base[:len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            names = [target] + [f"{target}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        out |= {n for n in names if n.startswith("gstcn")}
+    return out
+
+
+def test_the_package_has_no_import_cycles():
+    files = {".".join(p.relative_to(SRC.parent).with_suffix("").parts).removesuffix(".__init__"): p
+             for p in SRC.rglob("*.py")}
+    graph = {m: {t for t in _imports(p) if t in files and t != m} for m, p in files.items()}
+    # a package's __init__ listing its submodules is not a cycle with them
+    graph = {m: {t for t in ts if not (m.startswith(t + ".") and files[t].name == "__init__.py")}
+             for m, ts in graph.items()}
+    state: dict = {}
+
+    def visit(m, stack):
+        state[m] = 1
+        for t in graph[m]:
+            if state.get(t) == 1:
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(t):] + [t]))
+            if t not in state:
+                visit(t, stack + [t])
+        state[m] = 2
+    for m in graph:
+        if m not in state:
+            visit(m, [m])
