@@ -47,7 +47,11 @@ def print_summary(s: dict) -> None:
     t.add_column("what")
     t.add_column("value", justify="right")
     vps = s["vehicles_per_scene"]
-    rows = [("recordings", s["recordings"]), ("vehicles", s["vehicles"]), ("5 Hz samples", s["samples_5hz"]),
+    g = s.get("recording_groups", {})
+    rows = [("recordings", s["recordings"]),
+            ("recording groups (recordings sharing vehicle-moments; linked pairs)",
+             f"{g.get('groups')} ({g.get('recordings_sharing_moments')}; {g.get('linked_pairs')})"),
+            ("vehicles", s["vehicles"]), ("5 Hz samples", s["samples_5hz"]),
             ("scenes (windows)", s["scenes"]),
             ("vehicles per scene (mean / min / median / max)",
              f"{vps['mean']:.1f} / {vps['min']} / {vps['median']:.0f} / {vps['max']}"),

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .clean import CleanConfig, clean_tracks
+from .overlap import find_links, group_recordings
 from .scenes import SPLITS, SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
 from .sources import load_tracks
 
@@ -19,12 +20,19 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
     tracks = load_tracks(paths, location=location)
     t_read = time.perf_counter() - t
     log(f"read {len(tracks):,} rows from {tracks.source} in {t_read:.1f} s")
+    links = find_links(tracks)  # recordings that hold the same vehicle-moments, before anything alters them
+    groups = group_recordings(tracks.recordings, links)
+    if links:
+        log(f"{len(links)} pairs of recordings hold the same vehicle-moments: {len(tracks.recordings)} recordings "
+            f"in {len({g for g, _ in groups.values()})} groups (a group goes to one split)")
     if clean:
         tracks = clean_tracks(tracks, clean_cfg)
         r = tracks.report
         log(f"cleaned: removed {r['points_removed_implausible']} implausible points, filled "
             f"{r['points_filled_pchip']} by PCHIP, {r['points_missing_in_long_gaps']} left missing in long gaps")
     ds = build_scenes(tracks, scene_cfg)
+    ds.meta["groups"] = {"links": [ln.to_dict() for ln in links],
+                         "recording_group": {r: list(v) for r, v in groups.items()}}
     ds = assign_splits(ds, split_cfg)
     elapsed = time.perf_counter() - t
     ds.meta["timing"] = {"read_s": t_read, "total_s": elapsed, "rows": len(tracks),
@@ -57,9 +65,13 @@ def summarize(ds: SceneDataset) -> dict:
     splits = {s: int((ds.split == i).sum()) for i, s in enumerate(SPLITS)}
     splits["left_out"] = int((ds.split < 0).sum())
     n = ds.sc_n
+    group, _ = ds.recording_groups()
+    sizes = np.bincount(group) if len(group) else np.zeros(0, int)
     return {
         "source": ds.meta.get("source"),
         "recordings": len(ds.recordings),
+        "recording_groups": {"groups": int(len(sizes)), "recordings_sharing_moments": int(sizes[sizes > 1].sum()),
+                             "linked_pairs": len(ds.meta.get("groups", {}).get("links", []))},
         "vehicles": int(len(ds.trk_vid)),
         "samples_5hz": int(v.sum()),
         "scenes": len(ds),

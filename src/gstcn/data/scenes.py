@@ -93,6 +93,8 @@ class SceneDataset:
     transforms: dict[str, SourceTransform]
     config: SceneConfig
     meta: dict = field(default_factory=dict)
+    # vehicle split only: each track's split; a member's future is ground truth only in its own split
+    trk_split: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.sc_t0)
@@ -101,6 +103,17 @@ class SceneDataset:
     def spec(self) -> SceneSpec:
         """The scene contract of these scenes (what a model trained on them reads and writes)."""
         return self.config.spec()
+
+    def recording_groups(self) -> tuple[np.ndarray, np.ndarray]:
+        """(group index, frame offset onto the group's time axis) per recording index: recordings that
+        hold the same vehicle-moments share a group (``data/overlap.py``); datasets prepared before groups
+        existed have one group per recording."""
+        groups = self.meta.get("groups", {}).get("recording_group", {})
+        g = np.array([groups.get(r, (-1, 0))[0] for r in self.recordings], np.int64)
+        off = np.array([groups.get(r, (-1, 0))[1] for r in self.recordings], np.int64)
+        lone = g < 0
+        g[lone] = (g.max() + 1 if (~lone).any() else 0) + np.arange(int(lone.sum()))
+        return g, off
 
     def indices(self, split: str | None) -> np.ndarray:
         if split is None:
@@ -131,6 +144,9 @@ class SceneDataset:
         inside = (k >= 0) & (k < self.trk_len[t][:, :, None]) & veh_mask[:, :, None]
         rows = np.where(inside, self.trk_off[t][:, :, None] + k.clip(min=0), 0)
         ok = inside & self.valid[rows]
+        if self.trk_split is not None:  # vehicle split: other splits' vehicles are inputs, not ground truth
+            own = (self.trk_split[t] == self.split[idx][:, None]) | ~veh_mask
+            ok[:, :, th:] &= own[:, :, None]
         xy = np.where(ok[..., None], self.pos[rows], np.nan)
         return {"hist": xy[:, :, :th], "fut": xy[:, :, th:], "hist_mask": ok[:, :, :th], "fut_mask": ok[:, :, th:],
                 "veh_mask": veh_mask, "centre": self.sc_centre[idx].astype(np.int64), "track": track,
@@ -146,6 +162,8 @@ class SceneDataset:
                 "format": "gstcn-scenes-1"}
         tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {k: getattr(self, k) for k in _ARRAYS}
+        if self.trk_split is not None:
+            arrays["trk_split"] = self.trk_split
         np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
         tmp.replace(path)
         return path
@@ -164,7 +182,8 @@ class SceneDataset:
             raise ValueError(f"{path}: unknown dataset format {meta.get('format')!r}")
         return cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
                    transforms={k: SourceTransform.from_dict(v) for k, v in meta["transforms"].items()},
-                   config=SceneConfig(**meta["config"]), meta=meta["meta"])
+                   config=SceneConfig(**meta["config"]), meta=meta["meta"],
+                   trk_split=z["trk_split"] if "trk_split" in z.files else None)
 
     def subset(self, scene_idx: np.ndarray) -> "SceneDataset":
         """The same tracks with only some scenes (used by experiments and tests)."""
@@ -177,7 +196,7 @@ class SceneDataset:
         kw.update(sc_rec=self.sc_rec[scene_idx], sc_t0=self.sc_t0[scene_idx], sc_centre=self.sc_centre[scene_idx],
                   sc_off=off, sc_n=n, members=mem, split=self.split[scene_idx])
         return SceneDataset(**kw, recordings=self.recordings, transforms=self.transforms, config=self.config,
-                            meta=dict(self.meta))
+                            meta=dict(self.meta), trk_split=self.trk_split)
 
 
 _ARRAYS = ["trk_rec", "trk_vid", "trk_start", "trk_len", "trk_off", "trk_length", "pos", "lane", "valid",
@@ -293,10 +312,14 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
 def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneDataset:
     """Split scenes into train/val/test (in place; returns ds).
 
-    time: each recording is cut into blocks of ``block_seconds``; blocks are shuffled (seeded) and given to
-          the splits by ``fractions``; a window whose span [t0 - history, t0 + future] crosses a block
-          boundary is left out (split -1), so no two windows of different splits share a moment of time.
-    vehicle: by (recording, centre vehicle id), as CS-LSTM does; neighbours may appear in several splits.
+    Recordings that hold the same vehicle-moments (``recording_groups``) are one group with one time axis,
+    so what is said of a recording below holds for a group of them.
+    time: each group is cut into blocks of ``block_seconds`` of its time axis; blocks are shuffled (seeded)
+          and given to the splits by ``fractions``; a window whose span [t0 - history, t0 + future] crosses
+          a block boundary is left out (split -1), so no two windows of different splits share a moment.
+    vehicle: by (group, vehicle id), as CS-LSTM splits by vehicle; a scene takes its centre's split, and a
+          member of another split stays an input but its future is not ground truth there (``trk_split``),
+          so no (vehicle, time) of the ground truth is in two splits.
     random: every window independently (the paper's split): overlapping windows leak between splits.
     """
     cfg = cfg or SplitConfig()
@@ -310,22 +333,32 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     def to_split(keys: np.ndarray) -> np.ndarray:
         uk, inv = np.unique(keys, return_inverse=True)
         perm = rng.permutation(len(uk))
-        bounds = np.round(np.cumsum(fr) * len(uk)).astype(int)
+        counts = np.diff(np.r_[0, np.round(np.cumsum(fr) * len(uk)).astype(int)])
+        # with few keys (a handful of recording groups) rounding can leave a split empty: every split with a
+        # non-zero fraction gets at least one key, taken from the largest (no change when keys are many)
+        for k in np.flatnonzero((fr > 0) & (counts == 0)):
+            if counts.max() > 1:
+                counts[np.argmax(counts)] -= 1
+                counts[k] += 1
+        bounds = np.cumsum(counts)
         lab = np.searchsorted(bounds, np.arange(len(uk)), side="right").clip(max=2)
         out = np.empty(len(uk), np.int8)
         out[perm] = lab
         return out[inv]
 
+    group, offset = ds.recording_groups()
+    ds.trk_split = None
     if cfg.method == "time":
         block = max(1, int(round(cfg.block_seconds / FRAME_DT)))
-        start = ds.sc_t0 - (c.hist_steps - 1) * c.step
-        end = ds.sc_t0 + c.fut_steps * c.step
+        start = ds.sc_t0 + offset[ds.sc_rec] - (c.hist_steps - 1) * c.step  # on the group's time axis
+        end = ds.sc_t0 + offset[ds.sc_rec] + c.fut_steps * c.step
         b0, b1 = start // block, end // block
-        split = to_split(ds.sc_rec.astype(np.int64) * (1 << 32) + b0)
+        split = to_split(group[ds.sc_rec] * (1 << 32) + b0)
         split[b0 != b1] = -1
     elif cfg.method == "vehicle":
-        centre_track = ds.members[ds.sc_off + ds.sc_centre]
-        split = to_split(ds.trk_rec[centre_track].astype(np.int64) * (1 << 40) + ds.trk_vid[centre_track])
+        trk_split = to_split(group[ds.trk_rec] * (1 << 40) + ds.trk_vid)
+        ds.trk_split = trk_split.astype(np.int8)
+        split = trk_split[ds.members[ds.sc_off + ds.sc_centre]]
     elif cfg.method == "random":
         split = to_split(np.arange(len(ds)))
     else:

@@ -1,0 +1,159 @@
+"""Recordings that hold the same vehicle-moments: find them, and group them so a split cannot leak.
+
+Several input files can hold the same vehicles at the same moments (the CommonRoad NGSIM US-101 scenes are
+crops of one recording that overlap for seconds, each in its own local frame and with its own time origin;
+or the same NGSIM file given twice). Treating each file as its own block of time then puts the same
+vehicle-moments into train and test.
+
+A **link** between recordings A and B is a time offset d (10 Hz frames, frame_A = frame_B + d) and a
+translation T of the source coordinates (source_A = source_B + T) under which at least ``min_vehicles``
+vehicles with the same id move identically: ``min_run`` or more of their 10 Hz steps are equal to
+``tol`` metres. (Steps, not positions, are compared, so any translation is found; frames that differ by a
+rotation are not linked.) Candidate matches come from one hash join on (vehicle id, quantised step), so the
+search costs about as much as reading the rows. Linked recordings form a **group** with one time axis
+(each recording's frames shifted by its offset); ``data/scenes.assign_splits`` cuts groups, not files,
+into time blocks, and keys the vehicle split by (group, vehicle id).
+
+Two linked files that hold the same vehicle at the same moment at different positions contradict each
+other: that is an error naming both files, the vehicle and the frame.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+from .tracks import Tracks
+
+
+@dataclass
+class Link:
+    a: str  # recording names
+    b: str
+    frame_offset: int  # frame in a = frame in b + frame_offset (10 Hz frames)
+    translation: tuple[float, float]  # source coordinates of a = those of b + translation
+    vehicles: int  # vehicles that move identically in both
+    steps: int  # identical steps found
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _steps(tracks: Tracks, tol: float, min_step: float) -> pd.DataFrame:
+    """Per recording, vehicle and frame: the source-frame position and the step from the previous frame,
+    quantised to ``tol`` (rows with a step shorter than ``min_step`` are dropped: standing vehicles would
+    match everywhere)."""
+    parts = []
+    for rec, g in tracks.df.groupby("recording", sort=False):
+        tf = tracks.transforms.get(rec)
+        road = g[["lon", "lat"]].to_numpy(float)
+        xy = tf.road_to_source(road, g["length"].to_numpy(float)) if tf is not None else road
+        if tf is not None and tf.units == "ft":
+            xy = xy * 0.3048
+        vid, frame = g["vehicle_id"].to_numpy(), g["frame"].to_numpy()
+        cont = (vid[1:] == vid[:-1]) & (frame[1:] - frame[:-1] == 1)
+        step = (xy[1:] - xy[:-1])[cont]
+        keep = np.hypot(step[:, 0], step[:, 1]) >= min_step
+        idx = np.flatnonzero(cont)[keep] + 1
+        parts.append(pd.DataFrame({
+            "rec": rec, "vid": vid[idx], "frame": frame[idx], "x": xy[idx, 0], "y": xy[idx, 1],
+            "qx": np.round(step[keep, 0] / tol).astype(np.int64),
+            "qy": np.round(step[keep, 1] / tol).astype(np.int64)}))
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+
+def find_links(tracks: Tracks, min_run: int = 10, min_vehicles: int = 2, tol: float = 1e-6,
+               min_step: float = 0.05) -> list[Link]:
+    """Links between the recordings of ``tracks`` (see the module docstring)."""
+    if len(tracks.recordings) < 2:
+        return []
+    s = _steps(tracks, tol, min_step)
+    if s.empty:
+        return []
+    m = s.merge(s, on=["vid", "qx", "qy"], suffixes=("_a", "_b"))
+    m = m[m["rec_a"] < m["rec_b"]]
+    if m.empty:
+        return []
+    m = m.assign(d=m["frame_a"] - m["frame_b"],
+                 tx=np.round((m["x_a"] - m["x_b"]) / (100 * tol)).astype(np.int64),
+                 ty=np.round((m["y_a"] - m["y_b"]) / (100 * tol)).astype(np.int64))
+    per_vehicle = m.groupby(["rec_a", "rec_b", "d", "tx", "ty", "vid"], sort=False).size()
+    per_vehicle = per_vehicle[per_vehicle >= min_run].reset_index(name="n")
+    if per_vehicle.empty:
+        return []
+    cand = per_vehicle.groupby(["rec_a", "rec_b", "d", "tx", "ty"], sort=False).agg(
+        vehicles=("vid", "nunique"), steps=("n", "sum")).reset_index()
+    cand = cand[cand["vehicles"] >= min_vehicles]
+    links = []
+    for (a, b), g in cand.groupby(["rec_a", "rec_b"], sort=True):
+        best = g.sort_values(["vehicles", "steps"], ascending=False).iloc[0]
+        sel = m[(m["rec_a"] == a) & (m["rec_b"] == b) & (m["d"] == best["d"]) & (m["tx"] == best["tx"])
+                & (m["ty"] == best["ty"])]
+        t = (float((sel["x_a"] - sel["x_b"]).median()), float((sel["y_a"] - sel["y_b"]).median()))
+        links.append(Link(a, b, int(best["d"]), t, int(best["vehicles"]), int(best["steps"])))
+    _check_agreement(tracks, links, tol_m=max(1e-3, 1000 * tol))
+    return links
+
+
+def _check_agreement(tracks: Tracks, links: list[Link], tol_m: float) -> None:
+    """Linked recordings must agree wherever both hold a vehicle at the same moment."""
+    df = tracks.df
+    for ln in links:
+        pa, pb = df[df["recording"] == ln.a], df[df["recording"] == ln.b]
+        both = pa.merge(pb.assign(frame=pb["frame"] + ln.frame_offset), on=["vehicle_id", "frame"],
+                        suffixes=("_a", "_b"))
+        if both.empty:
+            continue
+        src = {}
+        for side, rec in (("a", ln.a), ("b", ln.b)):
+            tf = tracks.transforms.get(rec)
+            road = both[[f"lon_{side}", f"lat_{side}"]].to_numpy(float)
+            xy = tf.road_to_source(road, both[f"length_{side}"].to_numpy(float)) if tf is not None else road
+            src[side] = xy * (0.3048 if tf is not None and tf.units == "ft" else 1.0)
+        gap = np.hypot(*(src["a"] - src["b"] - np.asarray(ln.translation)).T)
+        if (gap > tol_m).any():
+            i = int(np.argmax(gap))
+            r = both.iloc[i]
+            raise ValueError(
+                f"{ln.a} and {ln.b} hold the same moments (offset {ln.frame_offset} frames, shown by "
+                f"{ln.vehicles} vehicles) but disagree on vehicle {int(r['vehicle_id'])} at frame "
+                f"{int(r['frame'])} of {ln.a}: positions {gap[i]:.3f} m apart ({int((gap > tol_m).sum())} such "
+                f"points); two files claim the same vehicle at the same time with different states")
+
+
+def group_recordings(recordings: list[str], links: list[Link]) -> dict[str, tuple[int, int]]:
+    """{recording: (group index, frame offset onto the group's time axis)}; unlinked recordings are groups
+    of one with offset 0, and the earliest-starting offset of a group is 0. Offsets that contradict each
+    other around a cycle of links are an error."""
+    adj: dict[str, list[tuple[str, int]]] = {r: [] for r in recordings}
+    for ln in links:
+        adj[ln.a].append((ln.b, -ln.frame_offset))  # frame_b = frame_a - d
+        adj[ln.b].append((ln.a, ln.frame_offset))
+    out: dict[str, tuple[int, int]] = {}
+    group = 0
+    for root in recordings:  # sorted, so group numbers and offsets do not depend on the link order
+        if root in out:
+            continue
+        out[root] = (group, 0)
+        stack = [root]
+        while stack:
+            r = stack.pop()
+            base = out[r][1]
+            for other, delta in adj[r]:
+                # group time = frame + offset; frame_other = frame_r + delta -> offset_other = offset_r - delta
+                off = base - delta
+                if other in out:
+                    if out[other][1] != off:
+                        raise ValueError(f"recordings {r} and {other}: their links give contradicting time "
+                                         f"offsets ({out[other][1]} and {off} frames)")
+                    continue
+                out[other] = (group, off)
+                stack.append(other)
+        # the smallest offset of a group is 0: a recording alone keeps its own frames (and time blocks)
+        members = [r for r, (g, _) in out.items() if g == group]
+        low = min(out[r][1] for r in members)
+        for r in members:
+            out[r] = (group, out[r][1] - low)
+        group += 1
+    return out

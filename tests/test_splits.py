@@ -1,0 +1,104 @@
+"""Leak-free splits over recordings that overlap in time (the shared CommonRoad US-101 scenes)."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import synthetic_tracks
+from gstcn.data.overlap import Link, find_links, group_recordings
+from gstcn.data.prepare import prepare, summarize
+from gstcn.data.scenes import SPLITS, SplitConfig, assign_splits
+from gstcn.data.tracks import SourceTransform, Tracks
+
+# pairs listed in ../shared/data/README.md (file numbers) that are both in the folder (file 7 is not)
+OVERLAPPING = {(4, 18), (4, 27), (13, 24), (14, 24), (15, 28), (18, 27), (21, 22), (25, 28)}
+
+
+def _num(rec: str) -> int:
+    return int(rec.split("-")[1].split("_")[0])
+
+
+@pytest.fixture(scope="module")
+def us101(commonroad_dir):
+    return prepare([commonroad_dir], split_cfg=SplitConfig(method="time", seed=0))
+
+
+def test_the_listed_overlapping_files_are_found_and_no_others(us101):
+    links = [Link(**d) for d in us101.meta["groups"]["links"]]
+    assert {tuple(sorted((_num(ln.a), _num(ln.b)))) for ln in links} == OVERLAPPING
+    by = {tuple(sorted((_num(ln.a), _num(ln.b)))): ln for ln in links}
+    assert by[(18, 27)].vehicles == 29 and by[(14, 24)].vehicles == 27  # the README's counts
+    # offsets agree around the triangle 4-18-27: (18 - 27) + (27 - 4) = (18 - 4)
+    assert by[(18, 27)].frame_offset + by[(4, 27)].frame_offset == by[(4, 18)].frame_offset
+    s = summarize(us101)["recording_groups"]
+    assert s == {"groups": 11, "recordings_sharing_moments": 11, "linked_pairs": 8}
+
+
+def _moments(ds, split: int, future_only: bool) -> set:
+    """(group, vehicle id, moment on the group's time axis) of every valid point of the split's scenes."""
+    group, offset = ds.recording_groups()
+    idx = ds.indices(SPLITS[split])
+    g = ds.gather(idx)
+    c = ds.config
+    rel = np.arange(-(c.hist_steps - 1), c.fut_steps + 1) * c.step
+    frames = ds.sc_t0[idx][:, None, None] + rel[None, None, :] + offset[ds.sc_rec[idx]][:, None, None]
+    ok = np.concatenate([g["hist_mask"] & (not future_only), g["fut_mask"]], axis=2)
+    b, n, t = np.nonzero(ok)
+    tr = g["track"][b, n]
+    return set(zip(group[ds.trk_rec[tr]].tolist(), ds.trk_vid[tr].tolist(), frames[b, 0, t].tolist()))
+
+
+@pytest.mark.parametrize("method", ["time", "vehicle"])
+def test_no_vehicle_moment_of_the_ground_truth_is_in_two_splits(us101, method):
+    ds = assign_splits(us101.subset(np.arange(len(us101))), SplitConfig(method=method, seed=0))
+    future_only = method == "vehicle"  # the vehicle split shares neighbours' histories as inputs, by design
+    sets = [_moments(ds, k, future_only) for k in range(3)]
+    assert all(len(s) > 0 for s in sets)
+    assert not (sets[0] & sets[1]) and not (sets[0] & sets[2]) and not (sets[1] & sets[2])
+
+
+def test_splitting_files_as_time_blocks_would_leak(us101):
+    """The same check on the split made without the groups (one block per file, as before) fails: the test
+    above has teeth."""
+    ds = us101.subset(np.arange(len(us101)))
+    real = ds.meta["groups"]
+    ds.meta = {**ds.meta, "groups": {}}
+    for seed in range(5):
+        assign_splits(ds, SplitConfig(method="time", seed=seed))
+        ds.meta["groups"] = real  # score the moments on the true time axes
+        sets = [_moments(ds, k, False) for k in range(3)]
+        ds.meta["groups"] = {}
+        if (sets[0] & sets[2]) or (sets[0] & sets[1]) or (sets[1] & sets[2]):
+            return
+    pytest.fail("no seed of the per-file split shared a vehicle-moment between splits")
+
+
+def _tracks(df, transforms=None):
+    df = df.assign(frame=df["frame"].astype(np.int64))
+    return Tracks(df.reset_index(drop=True), transforms or {}, source="test")
+
+
+def test_two_files_that_disagree_on_a_shared_moment_are_an_error():
+    a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
+    b = a.assign(recording="b")
+    b.loc[(b["vehicle_id"] == 2) & (b["frame"] == 50), "lon"] += 3.0  # vehicle 2 elsewhere at one moment
+    tf = SourceTransform(np.eye(2), np.zeros(2))
+    tr = _tracks(pd.concat([a, b]), {"a": tf, "b": tf})
+    with pytest.raises(ValueError, match=r"a and b hold the same moments .* disagree on vehicle 2 at frame 50"):
+        find_links(tr, min_step=0.0)
+
+
+def test_shifted_copies_are_linked_with_their_offset_and_grouped():
+    a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
+    a["lon"] += 0.3 * np.sin(a["frame"] * 0.37 + a["vehicle_id"])  # not constant speed: steps differ
+    b = a[a["frame"] >= 20].assign(recording="b", frame=lambda d: d["frame"] - 20, lat=lambda d: d["lat"] + 5)
+    other = a.assign(recording="c", vehicle_id=a["vehicle_id"] + 100)
+    tf = SourceTransform(np.eye(2), np.zeros(2))
+    tr = _tracks(pd.concat([a, b, other]), {r: tf for r in "abc"})
+    links = find_links(tr)
+    assert len(links) == 1
+    ln = links[0]
+    assert (ln.a, ln.b, ln.frame_offset) == ("a", "b", 20) and ln.vehicles == 6
+    np.testing.assert_allclose(ln.translation, (0.0, -5.0), atol=1e-6)
+    assert group_recordings(["a", "b", "c"], links) == {"a": (0, 0), "b": (0, 20), "c": (1, 0)}
