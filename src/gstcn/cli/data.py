@@ -31,7 +31,8 @@ def scene_config(a) -> SceneConfig:
 def cmd_prepare(a) -> int:
     from ..data.prepare import prepare, summarize
 
-    split = SplitConfig(method=a.split, fractions=tuple(a.fractions), block_seconds=a.block, seed=a.seed)
+    split = SplitConfig(method=a.split, fractions=tuple(a.fractions), block_seconds=a.block, seed=a.seed,
+                        test_sites=tuple(a.test_sites or ()))
     clean = CleanConfig(max_speed=a.max_speed, max_accel=a.max_accel, max_gap=a.max_gap)
     ds = prepare(a.inputs, a.out, scene_config(a), split, clean, location=a.location, clean=not a.no_clean,
                  log=lambda m: print(m, file=sys.stderr))
@@ -61,6 +62,8 @@ def print_summary(s: dict) -> None:
              f"{s['speed_mps']['mean']:.1f}, {s['speed_mps']['p5']:.1f}, {s['speed_mps']['p95']:.1f}"),
             ("lane changes (vehicles changing lane)", f"{s['lane_changes']} ({s['vehicles_changing_lane']})"),
             ("history / future points at Hz", f"{s['history_points']} / {s['future_points']} at {s['hz']:g}")]
+    for site, n in s.get("scenes_per_site", {}).items():
+        rows.append((f"site {site}: scenes train / val / test", f"{n['train']} / {n['val']} / {n['test']}"))
     for k, v in s["preprocessing"].items():
         rows.append((f"preprocessing: {k}", v))
     for k, v in rows:
@@ -109,6 +112,9 @@ def register(sub) -> None:
     s.add_argument("--fractions", type=float, nargs=3, default=list(_SPLIT.fractions), help="train val test")
     s.add_argument("--block", type=float, default=_SPLIT.block_seconds, help="time-block length in s for --split time")
     s.add_argument("--seed", type=int, default=_SPLIT.seed, help="split seed")
+    s.add_argument("--test-sites", nargs="+", metavar="SITE",
+                   help="hold these sites out whole as the test split (cross-site evaluation; `gstcn summary` "
+                        "lists the sites, e.g. USA_US101, C-DEU_MONAEast); the rest is split into train and val")
     s.add_argument("--no-clean", action="store_true", help="skip implausible-point removal and PCHIP filling")
     s.add_argument("--max-speed", type=float, default=_CLEAN.max_speed, help="m/s, jump detection")
     s.add_argument("--max-accel", type=float, default=_CLEAN.max_accel, help="m/s^2, spike detection at 10 Hz")

@@ -55,7 +55,7 @@ def cmd_evaluate(a) -> int:
 
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
-    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed)
+    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed, a.by_site)
     rep["data"] = str(a.data)
     print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
           f"sampled trajectory with the lowest ADE")
@@ -115,6 +115,7 @@ def register(sub) -> None:
     s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
     s.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
+    s.add_argument("--by-site", action="store_true", help="also one table per site of the split (rows with a site)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

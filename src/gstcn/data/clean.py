@@ -6,13 +6,14 @@ A point is implausible when it makes an isolated spike:
     largest among its neighbours (a single bad point raises the second difference at three points; the
     middle one is the culprit).
 Detection repeats until nothing more is flagged (at most ``max_passes`` passes).
-Gaps of up to ``max_gap`` seconds inside a track (missing frames, including removed points) are filled
+Gaps of up to ``max_gap`` seconds inside a track (missing samples, including removed points) are filled
 by cubic Hermite interpolation (scipy.interpolate.PchipInterpolator) on lon and lat separately; longer
-gaps stay missing and show up as masks in the scenes.
+gaps stay missing and show up as masks in the scenes. "Missing" is at the recording's own sampling
+(``native_step``: 1 frame for 10 Hz NGSIM, 2 for MONA's 5 Hz), so a 5 Hz source is not filled up to 10 Hz.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -29,8 +30,22 @@ class CleanConfig:
     max_passes: int = 3
 
 
-def _flag_implausible(vid: np.ndarray, frame: np.ndarray, xy: np.ndarray, cfg: CleanConfig) -> np.ndarray:
+def native_step(rec: np.ndarray, vid: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Per row: its recording's sampling in frames (the most common step between a vehicle's rows)."""
+    out = np.ones(len(rec), np.int64)
+    same = (vid[1:] == vid[:-1]) & (rec[1:] == rec[:-1])
+    d = frame[1:] - frame[:-1]
+    for r in np.unique(rec):
+        sel = same & (rec[1:] == r) & (d > 0)
+        if sel.any():
+            out[rec == r] = int(np.bincount(d[sel]).argmax())
+    return out
+
+
+def _flag_implausible(vid: np.ndarray, frame: np.ndarray, xy: np.ndarray, cfg: CleanConfig,
+                      step: np.ndarray | None = None) -> np.ndarray:
     n = len(vid)
+    step_f = np.ones(n, np.int64) if step is None else step
     bad = np.zeros(n, bool)
     if n < 2:
         return bad
@@ -44,13 +59,13 @@ def _flag_implausible(vid: np.ndarray, frame: np.ndarray, xy: np.ndarray, cfg: C
     fast_out = np.r_[fast, False]
     bad |= fast_in & (fast_out | ~has_next)
     bad |= fast_out & ~has_prev
-    # acceleration spikes, only where both neighbours are the adjacent frames
+    # acceleration spikes, only where both neighbours are the adjacent samples
     if n >= 3:
-        cons = same & (frame[1:] - frame[:-1] == 1)
+        cons = same & (frame[1:] - frame[:-1] == step_f[1:])
         mid = np.r_[False, cons[:-1] & cons[1:], False]
         acc = np.zeros(n)
         i = np.flatnonzero(mid)
-        acc[i] = np.linalg.norm(xy[i + 1] - 2 * xy[i] + xy[i - 1], axis=1) / FRAME_DT**2
+        acc[i] = np.linalg.norm(xy[i + 1] - 2 * xy[i] + xy[i - 1], axis=1) / (step_f[i] * FRAME_DT) ** 2
         prev_acc = np.r_[0.0, acc[:-1]] * has_prev
         next_acc = np.r_[acc[1:], 0.0] * has_next
         bad |= (acc > cfg.max_accel) & (acc >= prev_acc) & (acc >= next_acc)
@@ -60,9 +75,11 @@ def _flag_implausible(vid: np.ndarray, frame: np.ndarray, xy: np.ndarray, cfg: C
 def remove_implausible(df: pd.DataFrame, cfg: CleanConfig) -> tuple[pd.DataFrame, int]:
     removed = 0
     for _ in range(cfg.max_passes):
-        key = df["recording"].astype("category").cat.codes.to_numpy().astype(np.int64) * (1 << 40) \
-            + df["vehicle_id"].to_numpy(np.int64)
-        bad = _flag_implausible(key, df["frame"].to_numpy(), df[["lon", "lat"]].to_numpy(), cfg)
+        rec = df["recording"].astype("category").cat.codes.to_numpy().astype(np.int64)
+        key = rec * (1 << 40) + df["vehicle_id"].to_numpy(np.int64)
+        frame = df["frame"].to_numpy()
+        step = native_step(rec, key, frame)
+        bad = _flag_implausible(key, frame, df[["lon", "lat"]].to_numpy(), cfg, step)
         if not bad.any():
             break
         removed += int(bad.sum())
@@ -71,17 +88,20 @@ def remove_implausible(df: pd.DataFrame, cfg: CleanConfig) -> tuple[pd.DataFrame
 
 
 def fill_gaps(df: pd.DataFrame, max_gap_frames: int) -> tuple[pd.DataFrame, int, int]:
-    """Insert PCHIP-interpolated rows for every missing frame inside gaps of <= max_gap_frames.
+    """Insert PCHIP-interpolated rows for every missing sample (at the recording's own sampling) inside
+    gaps of <= max_gap_frames.
 
     Returns (table, filled points, points left missing in longer gaps). Existing rows are never changed.
     """
     rec = df["recording"].to_numpy()
     vid = df["vehicle_id"].to_numpy()
     frame = df["frame"].to_numpy()
+    native = native_step(pd.Categorical(rec).codes.astype(np.int64), vid, frame)[1:]
     same = (vid[1:] == vid[:-1]) & (rec[1:] == rec[:-1])
-    gap = (frame[1:] - frame[:-1]) - 1
-    fillable = same & (gap >= 1) & (gap <= max_gap_frames)
-    unfilled = int(gap[same & (gap > max_gap_frames)].sum())
+    span = frame[1:] - frame[:-1]
+    gap = span // native - 1  # missing samples between two rows
+    fillable = same & (gap >= 1) & (span - native <= max_gap_frames)
+    unfilled = int(gap[same & (gap >= 1) & (span - native > max_gap_frames)].sum())
     if not fillable.any():
         return df, 0, unfilled
     # vehicle boundaries of the tracks that need filling
@@ -95,7 +115,7 @@ def fill_gaps(df: pd.DataFrame, max_gap_frames: int) -> tuple[pd.DataFrame, int,
         s, e = starts[t], ends[t]
         f = frame[s:e]
         gi = gap_rows[track_of_gap == t]
-        missing = np.concatenate([np.arange(frame[g] + 1, frame[g + 1]) for g in gi])
+        missing = np.concatenate([np.arange(frame[g] + native[g], frame[g + 1], native[g]) for g in gi])
         if e - s >= 2:
             plon = PchipInterpolator(f, lon[s:e])(missing)
             plat = PchipInterpolator(f, lat[s:e])(missing)
@@ -121,4 +141,4 @@ def clean_tracks(tracks: Tracks, cfg: CleanConfig | None = None) -> Tracks:
     report = dict(tracks.report)
     report.update({"points_removed_implausible": removed, "points_filled_pchip": filled,
                    "points_missing_in_long_gaps": unfilled})
-    return Tracks(df, tracks.transforms, tracks.source, report)
+    return replace(tracks, df=df, report=report)

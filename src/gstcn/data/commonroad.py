@@ -1,18 +1,34 @@
-"""CommonRoad scenario adapter (commonroad-io).
+"""CommonRoad scenario adapter (commonroad-io): NGSIM US-101 scenes, MONA (Munich), any CommonRoad file.
 
 CommonRoad positions are vehicle centres in metres, in a local frame that is generally rotated against
-the road. Each scenario becomes one recording; its road frame is found from the vehicles' own mean
-direction of travel (lon) and the right-hand normal (lat), with lat = 0 on the leftmost lane boundary.
-Lane numbers come from the lanelet network: 1 + the number of same-direction left neighbours.
+the road. Per file:
+  * **Rate**: any time step is brought to the tracks' 10 Hz frames by ``tracks.to_frame_grid`` (0.1 s and
+    MONA's 0.2 s exactly, 25 Hz by interpolation; slower than 2 Hz is refused).
+  * **Directions of travel**: lanelets are joined into carriageways through same-direction adjacency and
+    successor / predecessor links; carriageways whose centre lines run against the largest one are the
+    other direction of travel. Each direction of a file with both (MONA) is its own recording
+    (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
+    carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
+  * **Road frame** per recording: lon along the direction's mean lane direction (a rigid rotation), lat to
+    its right, lat = 0 on the leftmost lane boundary; lanes from the lanelet network (1 + same-direction
+    left neighbours; isolated ramp lanelets are the lane right of the rightmost).
+  * **Consecutive files of one recording** (MONA's ``<site>-<n>_<a>_T-<b>``: global steps ending at b, vehicle
+    ids persisting) are named alike and shifted onto the global time steps, and ``load_tracks`` joins them
+    into one recording.
+  * **Site**: the benchmark id's location (``USA_US101``, ``C-DEU_MONAEast``).
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .tracks import SourceTransform, Tracks, finalize_tracks
+from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
+
+_NAME = re.compile(r"^(?P<site>.+?)-(?P<config>\d+)_(?P<a>\d+)_T-(?P<b>\d+)$")
+_VCLASS = {"motorcycle": 1, "bicycle": 1, "truck": 3, "bus": 3}  # NGSIM v_Class: 1 motorcycle, 2 auto, 3 truck
 
 
 def _lane_numbers(lanelet_network) -> dict[int, int]:
@@ -33,13 +49,12 @@ def _lane_numbers(lanelet_network) -> dict[int, int]:
     return lanes
 
 
-def _road_direction(lanelet_network, disp: np.ndarray) -> tuple[float, float]:
+def _road_direction(lanelets: list, disp: np.ndarray) -> tuple[float, float]:
     """Chord direction of the lanes: length-weighted mean of the lanelet centre-line segments, each
     oriented with the traffic. Isolated lanelets (ramps, no left/right neighbour) are left out so that
     they do not tilt the frame. A rigid rotation cannot straighten a curved road: on the curved US-101
     scenes lat drifts by a few metres over 200 m; lanes come from the lanelets, not from lat."""
-    lls = [ll for ll in lanelet_network.lanelets if ll.adj_left is not None or ll.adj_right is not None] \
-        or list(lanelet_network.lanelets)
+    lls = [ll for ll in lanelets if ll.adj_left is not None or ll.adj_right is not None] or list(lanelets)
     segs = np.concatenate([np.diff(ll.center_vertices, axis=0) for ll in lls]) if lls else np.zeros((0, 2))
     if len(segs):
         segs = np.where(((segs @ disp) < 0)[:, None], -segs, segs)
@@ -48,8 +63,51 @@ def _road_direction(lanelet_network, disp: np.ndarray) -> tuple[float, float]:
     return float(u[0]), float(u[1])
 
 
+def _directions(lanelet_network) -> dict[int, int]:
+    """{lanelet id: 0 (along the largest carriageway) or 1 (against it)}."""
+    by_id = {ll.lanelet_id: ll for ll in lanelet_network.lanelets}
+    parent = {k: k for k in by_id}
+
+    def root(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    def join(a, b):
+        if a in by_id and b in by_id:
+            parent[root(a)] = root(b)
+    for ll in by_id.values():
+        if ll.adj_left is not None and ll.adj_left_same_direction:
+            join(ll.lanelet_id, ll.adj_left)
+        if ll.adj_right is not None and ll.adj_right_same_direction:
+            join(ll.lanelet_id, ll.adj_right)
+        for k in list(ll.successor) + list(ll.predecessor):
+            join(ll.lanelet_id, k)
+    comps: dict[int, list[int]] = {}
+    for k in sorted(by_id):
+        comps.setdefault(root(k), []).append(k)
+    chord = {c: sum(np.diff(by_id[k].center_vertices, axis=0).sum(0) for k in ks) for c, ks in comps.items()}
+    length = {c: sum(np.linalg.norm(np.diff(by_id[k].center_vertices, axis=0), axis=1).sum() for k in ks)
+              for c, ks in comps.items()}
+    main = max(comps, key=lambda c: (length[c], -min(comps[c])))
+    return {k: int(np.dot(chord[c], chord[main]) < 0) for c, ks in comps.items() for k in ks}
+
+
+def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
+    """(recording name, site, step offset): MONA-style consecutive files move onto the global steps."""
+    m = _NAME.match(path.stem)
+    if not m:
+        return path.stem, path.stem, 0
+    a, b, last = int(m["a"]), int(m["b"]), int(steps.max())
+    offset = b - last
+    if b > a and offset in (a - 1, a):  # the name is a range of global steps that this file's steps fill
+        return f"{m['site']}-{m['config']}", m["site"], offset
+    return path.stem, m["site"], 0
+
+
 def read_commonroad(path: str | Path) -> Tracks:
-    """Read one CommonRoad XML scenario file."""
+    """Read one CommonRoad XML scenario file (see the module docstring)."""
     from commonroad.common.file_reader import CommonRoadFileReader
 
     path = Path(path)
@@ -61,9 +119,9 @@ def read_commonroad(path: str | Path) -> Tracks:
         scenario, _ = CommonRoadFileReader(str(path)).open()
     except Exception as exc:  # commonroad raises many kinds; name the file
         raise ValueError(f"{path}: not a readable CommonRoad scenario: {exc}") from exc
-    dt = float(scenario.dt)
-    if abs(dt - 0.1) > 1e-6:
-        raise ValueError(f"{path}: time step {dt} s; only 10 Hz (0.1 s) scenarios are supported")
+    net = scenario.lanelet_network
+    if not net.lanelets:
+        raise ValueError(f"{path}: the scenario has no lanelets; the road frame and lanes come from them")
     rows = []
     for obs in scenario.dynamic_obstacles:
         states = [obs.initial_state]
@@ -72,23 +130,73 @@ def read_commonroad(path: str | Path) -> Tracks:
         shape = obs.obstacle_shape
         length = float(getattr(shape, "length", 4.5))
         width = float(getattr(shape, "width", 1.8))
-        vclass = 3 if "truck" in str(obs.obstacle_type).lower() or "bus" in str(obs.obstacle_type).lower() else 2
+        kind = str(obs.obstacle_type).split(".")[-1].lower()
+        vclass = _VCLASS.get(kind, 2)
         for s in states:
             rows.append((obs.obstacle_id, int(s.time_step), float(s.position[0]), float(s.position[1]),
                          length, width, vclass))
     if not rows:
         raise ValueError(f"{path}: scenario has no dynamic obstacles with trajectories")
     arr = np.array(rows, dtype=float)
-    vid, frame, xy = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64), arr[:, 2:4]
+    step = arr[:, 1].astype(np.int64)
+    base, site, offset = _global_steps(path, step)
+    vid, frame, xy, src = to_frame_grid(arr[:, 0].astype(np.int64), step + offset, float(scenario.dt),
+                                        arr[:, 2:4], str(path))
+    attrs = arr[src, 4:7]
 
-    # lanes by lanelet membership of every point (batched query)
-    lane_of = _lane_numbers(scenario.lanelet_network)
-    found = scenario.lanelet_network.find_lanelet_by_position([p for p in xy])
+    # lanes and directions by lanelet membership of every point (one batched query)
+    lane_of = _lane_numbers(net)
+    direction_of = _directions(net)
+    found = net.find_lanelet_by_position([p for p in xy])
     lane = np.array([lane_of.get(ids[0], 0) if len(ids) else 0 for ids in found], dtype=np.int64)
+    point_dir = np.array([direction_of[ids[0]] if len(ids) else -1 for ids in found])
+    directions = sorted(set(direction_of.values()))
+    vehicle_dir = _vehicle_directions(vid, frame, xy, point_dir, net, direction_of)
 
-    # road direction: the sum of the lanelet centre-line segments oriented with the traffic (a length-weighted
-    # mean direction; isolated ramp lanelets are left out, see _road_direction), signed to agree with the
-    # vehicles' summed displacement
+    parts, transforms, sites = [], {}, {}
+    for d in directions:
+        sel = vehicle_dir == d
+        if not sel.any():
+            continue
+        rec = base if len(directions) == 1 else f"{base}#{d}"
+        lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
+        tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
+        road = tf.source_to_road(xy[sel])
+        parts.append(pd.DataFrame({"recording": rec, "vehicle_id": vid[sel], "frame": frame[sel], "lon": road[:, 0],
+                                   "lat": road[:, 1], "lane": lane[sel], "length": attrs[sel, 0],
+                                   "width": attrs[sel, 1], "vclass": attrs[sel, 2].astype(np.int64)}))
+        transforms[rec], sites[rec] = tf, site
+    df = pd.concat(parts, ignore_index=True)
+    report = {"layout": "commonroad", "rows_read": int(len(arr)), "points_outside_lanelets": int((lane == 0).sum()),
+              "source_time_step_s": float(scenario.dt)}
+    df = finalize_tracks(df, str(path), report)
+    return Tracks(df, transforms, source=f"commonroad:{path}", report=report, sites=sites,
+                  stitchable=base != path.stem)
+
+
+def _vehicle_directions(vid, frame, xy, point_dir, net, direction_of) -> np.ndarray:
+    """Per point: the direction of its vehicle (the carriageway of most of its points; a vehicle never on a
+    lanelet takes the direction whose lanes its displacement follows best)."""
+    out = np.zeros(len(vid), np.int64)
+    dirs = sorted(set(direction_of.values()))
+    if len(dirs) == 1:
+        return out + dirs[0]
+    chord = {d: sum(np.diff(ll.center_vertices, axis=0).sum(0) for ll in net.lanelets
+                    if direction_of[ll.lanelet_id] == d) for d in dirs}
+    for v in np.unique(vid):
+        sel = np.flatnonzero(vid == v)
+        counts = np.bincount(point_dir[sel][point_dir[sel] >= 0], minlength=len(dirs))
+        if counts.sum():
+            out[sel] = int(np.argmax(counts))
+        else:
+            o = sel[np.argsort(frame[sel])]
+            disp = xy[o[-1]] - xy[o[0]]
+            out[sel] = max(dirs, key=lambda d: float(np.dot(disp, chord[d])))
+    return out
+
+
+def _frame_for(lanelets, vid, frame, xy, path) -> SourceTransform:
+    """Rigid road frame of one direction: lon along its lanes, lat to the right, 0 on the leftmost boundary."""
     order = np.lexsort((frame, vid))
     xs, vs = xy[order], vid[order]
     first = np.r_[True, vs[1:] != vs[:-1]]
@@ -96,18 +204,8 @@ def read_commonroad(path: str | Path) -> Tracks:
     disp = (xs[last] - xs[first]).sum(axis=0)
     if np.linalg.norm(disp) < 1e-6:
         raise ValueError(f"{path}: vehicles do not move; cannot determine the direction of travel")
-    c, s = _road_direction(scenario.lanelet_network, disp)
+    c, s = _road_direction(lanelets, disp)
     matrix = np.array([[c, s], [s, -c]])  # lon along travel, lat to the right
-    bounds = np.concatenate([ll.left_vertices for ll in scenario.lanelet_network.lanelets]
-                            + [ll.right_vertices for ll in scenario.lanelet_network.lanelets]) \
-        if scenario.lanelet_network.lanelets else xy
+    bounds = np.concatenate([ll.left_vertices for ll in lanelets] + [ll.right_vertices for ll in lanelets])
     lat_min = (bounds @ matrix.T)[:, 1].min()
-    offset = np.array([0.0, -lat_min])
-    tf = SourceTransform(matrix, offset, front_bumper=False, units="m", axes=("x", "y"))
-    road = tf.source_to_road(xy)
-    rec = path.stem
-    df = pd.DataFrame({"recording": rec, "vehicle_id": vid, "frame": frame, "lon": road[:, 0], "lat": road[:, 1],
-                       "lane": lane, "length": arr[:, 4], "width": arr[:, 5], "vclass": arr[:, 6].astype(np.int64)})
-    report = {"layout": "commonroad", "rows_read": int(len(df)), "points_outside_lanelets": int((lane == 0).sum())}
-    df = finalize_tracks(df, str(path), report)
-    return Tracks(df, {rec: tf}, source=f"commonroad:{path}", report=report)
+    return SourceTransform(matrix, np.array([0.0, -lat_min]), front_bumper=False, units="m", axes=("x", "y"))

@@ -152,7 +152,10 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     report = {"layout": layout, "rows_read": int(len(raw))}
     df = finalize_tracks(df, str(path), report)
     transforms = {rec: tf for rec in df["recording"].unique()}
-    return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report)
+    # the site is the Location (US DOT CSV) or the file name (text files are one site each); recordings are
+    # named "<site>" or "<site>@<start time>"
+    sites = {rec: str(rec).split("@", 1)[0] for rec in transforms}
+    return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report, sites=sites)
 
 
 def write_ngsim(tracks_df: pd.DataFrame, path: str | Path, layout: str = "txt", location: str = "us-101",

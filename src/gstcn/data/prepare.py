@@ -33,6 +33,7 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
     ds = build_scenes(tracks, scene_cfg)
     ds.meta["groups"] = {"links": [ln.to_dict() for ln in links],
                          "recording_group": {r: list(v) for r, v in groups.items()}}
+    ds.meta["sites"] = {r: tracks.sites.get(r, r) for r in ds.recordings}
     ds = assign_splits(ds, split_cfg)
     elapsed = time.perf_counter() - t
     ds.meta["timing"] = {"read_s": t_read, "total_s": elapsed, "rows": len(tracks),
@@ -66,6 +67,7 @@ def summarize(ds: SceneDataset) -> dict:
     splits["left_out"] = int((ds.split < 0).sum())
     n = ds.sc_n
     group, _ = ds.recording_groups()
+    sites = ds.scene_sites()
     sizes = np.bincount(group) if len(group) else np.zeros(0, int)
     return {
         "source": ds.meta.get("source"),
@@ -78,6 +80,8 @@ def summarize(ds: SceneDataset) -> dict:
         "vehicles_per_scene": {"mean": float(n.mean()), "min": int(n.min()), "median": float(np.median(n)),
                                "max": int(n.max())},
         "windows_per_split": splits,
+        "scenes_per_site": {site: {k: int(((sites == site) & (ds.split == i)).sum()) for i, k in enumerate(SPLITS)}
+                            for site in sorted(set(sites.tolist()))},
         "split_method": ds.meta.get("split", {}).get("method"),
         "speed_mps": {"mean": float(speed.mean()) if len(speed) else 0.0,
                       "p5": float(np.percentile(speed, 5)) if len(speed) else 0.0,

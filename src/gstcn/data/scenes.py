@@ -67,6 +67,7 @@ class SplitConfig:
     fractions: tuple[float, float, float] = (0.7, 0.1, 0.2)
     block_seconds: float = 60.0
     seed: int = 0
+    test_sites: tuple[str, ...] = ()  # sites held out whole for testing (cross-site evaluation)
 
 
 @dataclass
@@ -103,6 +104,16 @@ class SceneDataset:
     def spec(self) -> SceneSpec:
         """The scene contract of these scenes (what a model trained on them reads and writes)."""
         return self.config.spec()
+
+    def scene_sites(self) -> np.ndarray:
+        """The site (road section) of every scene: its recording's, as the reader named it."""
+        sites = self.meta.get("sites", {})
+        per_rec = np.array([sites.get(r, r) for r in self.recordings], dtype=object)
+        return per_rec[self.sc_rec] if len(per_rec) else np.zeros(0, dtype=object)
+
+    def site_indices(self, site: str, split: str | None = None) -> np.ndarray:
+        idx = self.indices(split)
+        return idx[self.scene_sites()[idx] == site]
 
     def recording_groups(self) -> tuple[np.ndarray, np.ndarray]:
         """(group index, frame offset onto the group's time axis) per recording index: recordings that
@@ -321,11 +332,22 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
           member of another split stays an input but its future is not ground truth there (``trk_split``),
           so no (vehicle, time) of the ground truth is in two splits.
     random: every window independently (the paper's split): overlapping windows leak between splits.
+    test_sites: every scene of these sites is test; the others are split as above into train and val only
+          (their test fraction is left out), so a model is tested on a site it never saw.
     """
     cfg = cfg or SplitConfig()
     fr = np.asarray(cfg.fractions, float)
     if fr.shape != (3,) or (fr < 0).any() or fr.sum() <= 0:
         raise ValueError(f"split fractions must be three non-negative numbers, got {cfg.fractions}")
+    held = np.isin(ds.scene_sites(), list(cfg.test_sites)) if cfg.test_sites else np.zeros(len(ds), bool)
+    if cfg.test_sites:
+        unknown = set(cfg.test_sites) - set(ds.scene_sites().tolist())
+        if unknown:
+            raise ValueError(f"test sites {sorted(unknown)} are not in the data; its sites are "
+                             f"{sorted(set(ds.scene_sites().tolist()))}")
+        if held.all():
+            raise ValueError(f"every scene is at the test sites {list(cfg.test_sites)}; nothing is left to train on")
+        fr = np.array([fr[0], fr[1], 0.0])
     fr = fr / fr.sum()
     rng = np.random.default_rng(cfg.seed)
     c = ds.config
@@ -347,22 +369,26 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         return out[inv]
 
     group, offset = ds.recording_groups()
+    rec_site = np.array([ds.meta.get("sites", {}).get(r, r) for r in ds.recordings], dtype=object)
+    held_trk = np.isin(rec_site[ds.trk_rec], list(cfg.test_sites))
     ds.trk_split = None
+    split = np.full(len(ds), 2, np.int8)  # held-out sites stay test
     if cfg.method == "time":
         block = max(1, int(round(cfg.block_seconds / FRAME_DT)))
         start = ds.sc_t0 + offset[ds.sc_rec] - (c.hist_steps - 1) * c.step  # on the group's time axis
         end = ds.sc_t0 + offset[ds.sc_rec] + c.fut_steps * c.step
         b0, b1 = start // block, end // block
-        split = to_split(group[ds.sc_rec] * (1 << 32) + b0)
-        split[b0 != b1] = -1
+        split[~held] = to_split((group[ds.sc_rec] * (1 << 32) + b0)[~held])
+        split[(b0 != b1) & ~held] = -1
     elif cfg.method == "vehicle":
-        trk_split = to_split(group[ds.trk_rec] * (1 << 40) + ds.trk_vid)
-        ds.trk_split = trk_split.astype(np.int8)
-        split = trk_split[ds.members[ds.sc_off + ds.sc_centre]]
+        trk_split = np.full(len(ds.trk_rec), 2, np.int8)
+        trk_split[~held_trk] = to_split((group[ds.trk_rec] * (1 << 40) + ds.trk_vid)[~held_trk])
+        ds.trk_split = trk_split
+        split = trk_split[ds.members[ds.sc_off + ds.sc_centre]].copy()
     elif cfg.method == "random":
-        split = to_split(np.arange(len(ds)))
+        split[~held] = to_split(np.arange(len(ds))[~held])
     else:
         raise ValueError(f"unknown split method {cfg.method!r}; use 'time', 'vehicle' or 'random'")
-    ds.split = split.astype(np.int8)
+    ds.split = split
     ds.meta["split"] = asdict(cfg)
     return ds

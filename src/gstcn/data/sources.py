@@ -75,7 +75,11 @@ def read_file(path: Path, location: str | None = None) -> Tracks:
 
 
 def load_tracks(paths, location: str | None = None, progress=None) -> Tracks:
-    """Read every file (CommonRoad .xml or NGSIM .txt/.csv, folders expanded) into one Tracks."""
+    """Read every file (folders expanded) into one Tracks.
+
+    Parts with the same recording name are joined into one recording where their reader says they are
+    consecutive pieces of it (``Tracks.stitchable``: MONA's files) and their transforms agree; otherwise
+    (e.g. two copies of one NGSIM file) they are kept apart under names prefixed by their file."""
     files = expand_paths(paths)
     parts = []
     for f in files:
@@ -84,21 +88,41 @@ def load_tracks(paths, location: str | None = None, progress=None) -> Tracks:
             progress(f)
     if len(parts) == 1:
         return parts[0]
-    frames, transforms, report = [], {}, {"files": len(parts)}
+    frames, transforms, sites, report = [], {}, {}, {"files": len(parts)}
+    stitched: set[str] = set()
     for t in parts:
         df = t.df
         clash = set(df["recording"].unique()) & set(transforms)
-        if clash:  # same recording name from two files (e.g. two copies of one NGSIM file): keep apart
+        joinable = t.stitchable and all(_same_transform(transforms[r], t.transforms[r]) for r in clash)
+        if clash and joinable:
+            stitched |= clash
+        elif clash:  # same recording name from two files (e.g. two copies of one NGSIM file): keep apart
             src = Path(t.source.split(":", 1)[1]).stem
             df = df.assign(recording=src + "/" + df["recording"])
             t.transforms = {src + "/" + k: v for k, v in t.transforms.items()}
+            t.sites = {src + "/" + k: v for k, v in t.sites.items()}
         frames.append(df)
-        transforms.update(t.transforms)
+        for k, v in t.transforms.items():
+            transforms.setdefault(k, v)
+        for k, v in t.sites.items():
+            sites.setdefault(k, v)
         for k, v in t.report.items():
-            if isinstance(v, (int, float)):
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and not k.endswith("_s"):
                 report[k] = report.get(k, 0) + v
             else:
                 report.setdefault(k, v)
-    return Tracks(pd.concat(frames, ignore_index=True), transforms,
-                  source=";".join(sorted({t.source.split(":", 1)[0] for t in parts})) + f" ({len(parts)} files)",
-                  report=report)
+    report["recordings_joined_from_consecutive_files"] = len(stitched)
+    df = pd.concat(frames, ignore_index=True)
+    if stitched:  # the joined pieces must not hold one vehicle twice at one frame
+        from .tracks import finalize_tracks
+
+        df = finalize_tracks(df, "joined recordings", report)
+    return Tracks(df, transforms, source=";".join(sorted({t.source.split(":", 1)[0] for t in parts}))
+                  + f" ({len(parts)} files)", report=report, sites=sites)
+
+
+def _same_transform(a, b) -> bool:
+    import numpy as np
+
+    return (np.allclose(a.matrix, b.matrix, atol=1e-9) and np.allclose(a.offset, b.offset, atol=1e-6)
+            and a.front_bumper == b.front_bumper and a.units == b.units)

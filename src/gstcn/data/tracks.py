@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 FEET = 0.3048  # metres per foot
-FRAME_DT = 0.1  # seconds per raw frame (all supported sources are 10 Hz)
+FRAME_DT = 0.1  # seconds per frame of the tracks table: every source is brought to this 10 Hz grid
 
 TRACK_COLUMNS = ["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width", "vclass"]
 
@@ -77,6 +77,10 @@ class Tracks:
     transforms: dict[str, SourceTransform] = field(default_factory=dict)
     source: str = ""
     report: dict = field(default_factory=dict)  # what the reader dropped / fixed, for the summary
+    sites: dict[str, str] = field(default_factory=dict)  # recording -> site (road section) it was recorded at
+    # the reader's word that parts with the same recording name (consecutive files of one recording) are
+    # pieces of one recording to be joined, not different recordings that happen to share a name
+    stitchable: bool = False
 
     def __post_init__(self):
         missing = [c for c in TRACK_COLUMNS if c not in self.df.columns]
@@ -105,3 +109,44 @@ def finalize_tracks(df: pd.DataFrame, name: str, report: dict) -> pd.DataFrame:
                     "lane": np.int16, "length": np.float32, "width": np.float32, "vclass": np.int8})
     df["recording"] = df["recording"].astype(str)
     return df[TRACK_COLUMNS].reset_index(drop=True)
+
+
+def to_frame_grid(vid: np.ndarray, step: np.ndarray, dt: float, xy: np.ndarray, name: str):
+    """The one place a source's sampling is brought to the tracks' 10 Hz frames.
+
+    vid [R], step [R] (the source's integer time steps of ``dt`` seconds), xy [R, 2] -> (vid, frame, xy,
+    source row of each output row). A step that is a whole number of frames (0.1, 0.2 s: NGSIM, MONA's
+    5 Hz) maps exactly (frame = step x dt / 0.1); a finer rate that divides 0.1 s (20, 50 Hz) keeps the
+    samples on the grid; any other rate (25 Hz highD-style, 0.04 s) is interpolated linearly onto the
+    10 Hz frames inside each vehicle's span. Sources slower than 2 Hz are refused: they cannot feed the
+    scenes' 5 Hz without inventing motion."""
+    if not (dt > 0) or not np.isfinite(dt):
+        raise ValueError(f"{name}: time step {dt} s is not a positive number")
+    if dt > 0.5 + 1e-9:
+        raise ValueError(f"{name}: time step {dt} s ({1 / dt:g} Hz) is too coarse to resample to 5 Hz scenes; "
+                         f"sources need at least 2 Hz")
+    ratio = dt / FRAME_DT
+    if abs(ratio - round(ratio)) < 1e-9:
+        return vid, step.astype(np.int64) * int(round(ratio)), xy, np.arange(len(vid))
+    inv = FRAME_DT / dt
+    if abs(inv - round(inv)) < 1e-9:
+        k = int(round(inv))
+        keep = np.flatnonzero(step % k == 0)
+        return vid[keep], (step[keep] // k).astype(np.int64), xy[keep], keep
+    order = np.lexsort((step, vid))
+    vid, step, xy = vid[order], step[order], xy[order]
+    out_v, out_f, out_xy, out_src = [], [], [], []
+    starts = np.flatnonzero(np.r_[True, vid[1:] != vid[:-1]])
+    for s0, s1 in zip(starts, np.r_[starts[1:], len(vid)]):
+        t = step[s0:s1] * dt
+        frames = np.arange(np.ceil(t[0] / FRAME_DT - 1e-9), np.floor(t[-1] / FRAME_DT + 1e-9) + 1).astype(np.int64)
+        if len(frames) == 0:
+            continue
+        tf = frames * FRAME_DT
+        out_v.append(np.full(len(frames), vid[s0]))
+        out_f.append(frames)
+        out_xy.append(np.stack([np.interp(tf, t, xy[s0:s1, 0]), np.interp(tf, t, xy[s0:s1, 1])], -1))
+        out_src.append(order[s0 + np.searchsorted(t, tf - 1e-9).clip(max=s1 - s0 - 1)])
+    if not out_v:
+        raise ValueError(f"{name}: no vehicle spans a whole 0.1 s at time step {dt} s")
+    return np.concatenate(out_v), np.concatenate(out_f), np.concatenate(out_xy), np.concatenate(out_src)

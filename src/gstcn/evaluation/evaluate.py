@@ -44,22 +44,40 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     return out
 
 
-def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0) -> dict:
+def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
+                 by_site: bool = False) -> dict:
+    """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
+    (``report["sites"][site]`` has the same layout as the report)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     res = {name: evaluate_predictor(m, ds, idx, k, seed) for name, m in predictors.items()}
-    return {"split": split, "scenes": int(len(idx)), "k": k, "seed": seed, "spec": ds.spec.to_dict(),
-            "results": res}
+    out = {"split": split, "scenes": int(len(idx)), "k": k, "seed": seed, "spec": ds.spec.to_dict(), "results": res}
+    if by_site:
+        out["sites"] = {}
+        for site in sorted(set(ds.scene_sites()[idx].tolist())):
+            sidx = ds.site_indices(site, split)
+            out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "seed": seed,
+                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed)
+                                              for name, m in predictors.items()}}
+    return out
 
 
 def table_rows(report: dict) -> list[dict]:
-    """One row per model / prediction mode / vehicle set, one column per horizon."""
+    """One row per (site,) model / prediction mode / vehicle set, one column per horizon."""
+    rows = []
+    parts = [("all", report)] + ([(site, r) for site, r in report["sites"].items()] if "sites" in report else [])
+    for site, rep in parts:
+        rows += _rows(rep, site if "sites" in report else None)
+    return rows
+
+
+def _rows(report: dict, site: str | None) -> list[dict]:
     rows = []
     for name, r in report["results"].items():
         for mode, m in r.items():
             for who, key in (("all", "rmse"), ("centre", "rmse_centre")):
-                row = {"model": name, "prediction": mode, "vehicles": who}
+                row = ({"site": site} if site else {}) | {"model": name, "prediction": mode, "vehicles": who}
                 for h, v in zip(m["horizons_s"], m[key]):
                     row[f"rmse_{h:g}s"] = round(v, 3)
                 row["rmse_avg"] = round(m[key + "_avg"], 3)

@@ -1,0 +1,124 @@
+"""CommonRoad at other rates and with both directions of travel: MONA (Munich), and the rate in one place."""
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from conftest import COMMONROAD_DIR, SHARED_DATA, need
+from gstcn.data.commonroad import read_commonroad
+from gstcn.data.prepare import prepare, summarize
+from gstcn.data.scenes import SceneConfig, SplitConfig, build_scenes
+from gstcn.data.sources import load_tracks
+from gstcn.data.tracks import to_frame_grid
+
+MONA_EAST = SHARED_DATA / "mona-munich-commonroad" / "east"
+US101_FILE = COMMONROAD_DIR / "USA_US101-13_1_T-1.xml"
+
+
+@pytest.fixture(scope="module")
+def east():
+    return load_tracks([need(MONA_EAST)])
+
+
+def test_consecutive_mona_files_join_into_one_recording_per_direction(east):
+    assert east.recordings == ["C-DEU_MONAEast-2#0", "C-DEU_MONAEast-2#1"]
+    assert east.report["files"] == 30 and east.report["duplicate_rows_dropped"] == 0
+    assert set(east.sites.values()) == {"C-DEU_MONAEast"}
+    df = east.df
+    assert not df.duplicated(["recording", "vehicle_id", "frame"]).any()
+    # native 5 Hz on the 10 Hz frame grid, global steps 0..2399 of the 8-minute recording, no gaps inside a
+    # vehicle's track, also where it crosses from one file into the next (every 80 steps)
+    assert df["frame"].min() == 0 and df["frame"].max() == 2 * 2399
+    steps = df.groupby(["recording", "vehicle_id"])["frame"].diff().dropna()
+    assert (steps == 2).all()
+    crossing = df.groupby(["recording", "vehicle_id"])["frame"].agg(["min", "max"])
+    assert ((crossing["min"] // 160) != (crossing["max"] // 160)).sum() > 100
+    assert {1, 2, 3} <= set(df["vclass"].unique())  # motorcycles, cars, trucks and buses
+
+
+def test_each_direction_travels_along_its_own_road_frame(east):
+    for rec, g in east.df.groupby("recording"):
+        first = g.sort_values("frame").groupby("vehicle_id").first()
+        last = g.sort_values("frame").groupby("vehicle_id").last()
+        moved = (last["lon"] - first["lon"])[(last["frame"] - first["frame"]) >= 20]  # seen for 2 s or more
+        assert (moved > 0).mean() > 0.97, rec  # lon grows in the direction of travel of this carriageway
+
+
+def test_scenes_hold_one_direction_only(east):
+    ds = build_scenes(east, SceneConfig())
+    g = ds.gather(np.arange(0, len(ds), 7))
+    rec_of_members = np.where(g["veh_mask"], ds.trk_rec[g["track"].clip(min=0)], -1)
+    scene_rec = ds.sc_rec[np.arange(0, len(ds), 7)]
+    assert ((rec_of_members == scene_rec[:, None]) | ~g["veh_mask"]).all()
+    assert len(ds) > 5000 and set(ds.sc_rec.tolist()) == {0, 1}
+
+
+def _at_5hz(src, dst):
+    """The same CommonRoad file at 5 Hz: every second state, timeStepSize 0.2."""
+    tree = ET.parse(src)
+    root = tree.getroot()
+    root.set("timeStepSize", "0.2")
+    for obs in root.iter("dynamicObstacle"):
+        traj = obs.find("trajectory")
+        for st in list(traj):
+            t = int(st.find("time/exact").text)
+            if t % 2:
+                traj.remove(st)
+            else:
+                st.find("time/exact").text = str(t // 2)
+    tree.write(dst)
+
+
+def test_5hz_input_gives_the_same_windows_as_the_same_data_at_10hz(tmp_path):
+    _at_5hz(need(US101_FILE), tmp_path / "USA_US101-13_1_T-1.xml")
+    a, b = read_commonroad(US101_FILE), read_commonroad(tmp_path / "USA_US101-13_1_T-1.xml")
+    assert b.report["source_time_step_s"] == 0.2
+    da, db = build_scenes(a, SceneConfig()), build_scenes(b, SceneConfig())
+    assert len(da) == len(db) > 0
+    np.testing.assert_array_equal(da.sc_t0, db.sc_t0)
+    ga, gb = da.gather(np.arange(len(da))), db.gather(np.arange(len(db)))
+    for k in ("hist_mask", "fut_mask", "veh_mask"):
+        np.testing.assert_array_equal(ga[k], gb[k])
+    np.testing.assert_allclose(np.nan_to_num(ga["hist"]), np.nan_to_num(gb["hist"]), atol=1e-9)
+    np.testing.assert_allclose(np.nan_to_num(ga["fut"]), np.nan_to_num(gb["fut"]), atol=1e-9)
+
+
+def test_rates_are_brought_to_the_10hz_frames_in_one_place():
+    vid = np.zeros(26, np.int64)
+    t = np.arange(26)  # 25 Hz steps over 1 s, moving 20 m/s
+    v, f, xy, _ = to_frame_grid(vid, t, 0.04, np.stack([20 * t * 0.04, np.zeros(26)], -1), "x")
+    np.testing.assert_array_equal(f, np.arange(11))
+    np.testing.assert_allclose(xy[:, 0], 2.0 * np.arange(11), atol=1e-9)
+    _, f, _, keep = to_frame_grid(vid[:21], np.arange(21), 0.05, np.zeros((21, 2)), "x")  # 20 Hz: every other
+    np.testing.assert_array_equal(f, np.arange(11))
+    with pytest.raises(ValueError, match="too coarse"):
+        to_frame_grid(vid, t, 1.0, np.zeros((26, 2)), "slow.xml")
+
+
+def test_bad_commonroad_rates_and_roads_are_clear_errors(tmp_path):
+    tree = ET.parse(need(US101_FILE))
+    tree.getroot().set("timeStepSize", "1.0")
+    tree.write(tmp_path / "slow.xml")
+    with pytest.raises(ValueError, match=r"slow.xml: time step 1.0 s .* too coarse"):
+        read_commonroad(tmp_path / "slow.xml")
+    tree = ET.parse(US101_FILE)
+    root = tree.getroot()
+    for ll in list(root.iter("lanelet")):
+        root.remove(ll)
+    tree.write(tmp_path / "noroad.xml")
+    with pytest.raises(ValueError, match="noroad.xml: the scenario has no lanelets"):
+        read_commonroad(tmp_path / "noroad.xml")
+
+
+def test_a_site_can_be_held_out_whole_for_testing(tmp_path):
+    need(MONA_EAST)
+    ds = prepare([COMMONROAD_DIR, sorted(MONA_EAST.glob("*.xml"))[0]],
+                 split_cfg=SplitConfig(test_sites=("C-DEU_MONAEast",)))
+    per_site = summarize(ds)["scenes_per_site"]
+    assert per_site["C-DEU_MONAEast"]["train"] == per_site["C-DEU_MONAEast"]["val"] == 0
+    assert per_site["C-DEU_MONAEast"]["test"] > 0
+    assert per_site["USA_US101"]["test"] == 0 and per_site["USA_US101"]["train"] > per_site["USA_US101"]["val"] > 0
+    with pytest.raises(ValueError, match="not in the data"):
+        prepare([US101_FILE], split_cfg=SplitConfig(test_sites=("nowhere",)))
