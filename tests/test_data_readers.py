@@ -111,11 +111,12 @@ def test_txt_has_18_columns():
     assert len(TXT_COLUMNS) == 18
 
 
-def test_commonroad_rotation_round_trip(commonroad_dir):
+@pytest.mark.parametrize("road_frame", ["rigid", "frenet"])
+def test_commonroad_round_trip(commonroad_dir, road_frame):
     from commonroad.common.file_reader import CommonRoadFileReader
 
     f = commonroad_dir / "USA_US101-10_1_T-1.xml"
-    t = read_commonroad(f)
+    t = read_commonroad(f, road_frame=road_frame)
     tf = t.transforms[f.stem]
     scen, _ = CommonRoadFileReader(str(f)).open()
     obs = scen.dynamic_obstacles[3]
@@ -128,7 +129,11 @@ def test_commonroad_rotation_round_trip(commonroad_dir):
     dlon = d.groupby("vehicle_id")["lon"].agg(lambda s: s.iloc[-1] - s.iloc[0])
     assert (dlon > 0).mean() > 0.95
     lane_lat = d[d["lane"] > 0].groupby("lane")["lat"].median()
-    assert lane_lat.is_monotonic_increasing
+    # lanes with left/right neighbours go left to right (lane 7, the isolated ramp lanelet upstream of
+    # lane 6, lies at lane 6's lat along the lanes)
+    assert lane_lat.loc[1:6].is_monotonic_increasing
+    if road_frame != "rigid":
+        return  # the lane-aligned frame: tests/test_frenet.py
     # rotation preserves distances
     p = raw[:2]
     assert np.linalg.norm(np.diff(tf.source_to_road(p), axis=0)) == pytest.approx(np.linalg.norm(np.diff(p, axis=0)))

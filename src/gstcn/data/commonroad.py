@@ -9,9 +9,12 @@ the road. Per file:
     other direction of travel. Each direction of a file with both (MONA) is its own recording
     (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
     carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
-  * **Road frame** per recording: lon along the direction's mean lane direction (a rigid rotation), lat to
-    its right, lat = 0 on the leftmost lane boundary; lanes from the lanelet network (1 + same-direction
-    left neighbours; isolated ramp lanelets are the lane right of the rightmost).
+  * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the left
+    edge of the direction's lanes, lat = signed offset to its right (``data/frenet.py``: lane-aligned on
+    curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean lane direction
+    (lat drifts on curves: metres over 200 m on US-101). Both have lat = 0 on the leftmost lane boundary.
+    Lanes come from the lanelet network (1 + same-direction left neighbours; isolated ramp lanelets are the
+    lane right of the rightmost).
   * **Consecutive files of one recording** (MONA's ``<site>-<n>_<a>_T-<b>``: global steps ending at b, vehicle
     ids persisting) are named alike and shifted onto the global time steps, and ``load_tracks`` joins them
     into one recording.
@@ -25,7 +28,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .frenet import FrenetTransform, reference_line
 from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
+
+ROAD_FRAMES = ("frenet", "rigid")
 
 _NAME = re.compile(r"^(?P<site>.+?)-(?P<config>\d+)_(?P<a>\d+)_T-(?P<b>\d+)$")
 _VCLASS = {"motorcycle": 1, "bicycle": 1, "truck": 3, "bus": 3}  # NGSIM v_Class: 1 motorcycle, 2 auto, 3 truck
@@ -106,8 +112,10 @@ def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
     return path.stem, m["site"], 0
 
 
-def read_commonroad(path: str | Path) -> Tracks:
+def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
     """Read one CommonRoad XML scenario file (see the module docstring)."""
+    if road_frame not in ROAD_FRAMES:
+        raise ValueError(f"unknown road frame {road_frame!r}; use {' or '.join(ROAD_FRAMES)}")
     from commonroad.common.file_reader import CommonRoadFileReader
 
     path = Path(path)
@@ -161,6 +169,8 @@ def read_commonroad(path: str | Path) -> Tracks:
         rec = base if len(directions) == 1 else f"{base}#{d}"
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
         tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
+        if road_frame == "frenet":
+            tf = FrenetTransform(reference_line(_left_edges(lls), tf.matrix[0]))
         road = tf.source_to_road(xy[sel])
         parts.append(pd.DataFrame({"recording": rec, "vehicle_id": vid[sel], "frame": frame[sel], "lon": road[:, 0],
                                    "lat": road[:, 1], "lane": lane[sel], "length": attrs[sel, 0],
@@ -172,6 +182,15 @@ def read_commonroad(path: str | Path) -> Tracks:
     df = finalize_tracks(df, str(path), report)
     return Tracks(df, transforms, source=f"commonroad:{path}", report=report, sites=sites,
                   stitchable=base != path.stem)
+
+
+def _left_edges(lanelets) -> list:
+    """Left bounds of the leftmost lanelets of a direction (no same-direction left neighbour), without the
+    isolated ramp lanelets where there are others: where the road ends raggedly the edge would jump to
+    whatever lane reaches furthest."""
+    left = [ll for ll in lanelets if ll.adj_left is None or not ll.adj_left_same_direction]
+    chained = [ll for ll in left if ll.adj_left is not None or ll.adj_right is not None]
+    return [ll.left_vertices for ll in (chained or left or lanelets)]
 
 
 def _vehicle_directions(vid, frame, xy, point_dir, net, direction_of) -> np.ndarray:

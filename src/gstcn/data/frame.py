@@ -65,6 +65,7 @@ def from_model_frame(params: np.ndarray, origin: np.ndarray, transform: SourceTr
     cov = covariance(p)
     if transform is not None:
         ln = np.zeros(p.shape[:-2]) if lengths is None else np.asarray(lengths, float)
-        mu = transform.road_to_source(mu, np.broadcast_to(ln, p.shape[:-2])[..., None])
-        cov = transform.cov_to_source(cov)
+        road_mu = mu
+        mu = transform.road_to_source(road_mu, np.broadcast_to(ln, p.shape[:-2])[..., None])
+        cov = transform.cov_to_source(cov, road=road_mu)  # (a Frenet frame's Jacobian depends on the mean)
     return mu, cov

@@ -14,10 +14,10 @@ from .sources import load_tracks
 
 def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None = None,
             split_cfg: SplitConfig | None = None, clean_cfg: CleanConfig | None = None,
-            location: str | None = None, clean: bool = True, log=None) -> SceneDataset:
+            location: str | None = None, clean: bool = True, log=None, road_frame: str = "frenet") -> SceneDataset:
     log = log or (lambda msg: None)
     t = time.perf_counter()
-    tracks = load_tracks(paths, location=location)
+    tracks = load_tracks(paths, location=location, road_frame=road_frame)
     t_read = time.perf_counter() - t
     log(f"read {len(tracks):,} rows from {tracks.source} in {t_read:.1f} s")
     links = find_links(tracks)  # recordings that hold the same vehicle-moments, before anything alters them
@@ -40,6 +40,7 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
                          "rows_per_s": len(tracks) / max(elapsed, 1e-9)}
     ds.meta["clean"] = {"enabled": clean, **(vars(clean_cfg) if clean_cfg else vars(CleanConfig()))}
     ds.meta["location"] = location
+    ds.meta["road_frame"] = road_frame
     log(f"built {len(ds):,} scenes in {elapsed:.1f} s ({len(tracks) / max(elapsed, 1e-9):,.0f} rows/s)")
     if out is not None:
         ds.save(out)

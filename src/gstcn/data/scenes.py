@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from ..spec import DEFAULT_SPEC, SceneSpec
-from .tracks import FRAME_DT, SourceTransform, Tracks
+from .tracks import FRAME_DT, SourceTransform, Tracks, transform_from_dict
 
 SPLITS = ("train", "val", "test")
 
@@ -192,7 +192,7 @@ class SceneDataset:
         if meta.get("format") != "gstcn-scenes-1":
             raise ValueError(f"{path}: unknown dataset format {meta.get('format')!r}")
         return cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
-                   transforms={k: SourceTransform.from_dict(v) for k, v in meta["transforms"].items()},
+                   transforms={k: transform_from_dict(v) for k, v in meta["transforms"].items()},
                    config=SceneConfig(**meta["config"]), meta=meta["meta"],
                    trk_split=z["trk_split"] if "trk_split" in z.files else None)
 

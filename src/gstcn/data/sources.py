@@ -26,10 +26,10 @@ class Reader:
         return path.name.lower().endswith(self.suffixes)
 
 
-def _read_commonroad(path, **_):
+def _read_commonroad(path, road_frame: str = "frenet", **_):
     from .commonroad import read_commonroad
 
-    return read_commonroad(path)
+    return read_commonroad(path, road_frame=road_frame)
 
 
 def _read_ngsim(path, location: str | None = None, **_):
@@ -70,20 +70,22 @@ def expand_paths(paths) -> list[Path]:
     return out
 
 
-def read_file(path: Path, location: str | None = None) -> Tracks:
-    return reader_for(Path(path)).read(Path(path), location=location)
+def read_file(path: Path, location: str | None = None, road_frame: str = "frenet") -> Tracks:
+    return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame)
 
 
-def load_tracks(paths, location: str | None = None, progress=None) -> Tracks:
+def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = "frenet") -> Tracks:
     """Read every file (folders expanded) into one Tracks.
 
-    Parts with the same recording name are joined into one recording where their reader says they are
-    consecutive pieces of it (``Tracks.stitchable``: MONA's files) and their transforms agree; otherwise
-    (e.g. two copies of one NGSIM file) they are kept apart under names prefixed by their file."""
+    ``road_frame`` (frenet or rigid) is for readers of sources with lane geometry (CommonRoad); NGSIM files
+    are straight by construction (Local_X / Local_Y) and keep their own frame. Parts with the same recording
+    name are joined into one recording where their reader says they are consecutive pieces of it
+    (``Tracks.stitchable``: MONA's files) and their transforms agree; otherwise (e.g. two copies of one
+    NGSIM file) they are kept apart under names prefixed by their file."""
     files = expand_paths(paths)
     parts = []
     for f in files:
-        parts.append(read_file(f, location))
+        parts.append(read_file(f, location, road_frame))
         if progress:
             progress(f)
     if len(parts) == 1:
@@ -122,7 +124,4 @@ def load_tracks(paths, location: str | None = None, progress=None) -> Tracks:
 
 
 def _same_transform(a, b) -> bool:
-    import numpy as np
-
-    return (np.allclose(a.matrix, b.matrix, atol=1e-9) and np.allclose(a.offset, b.offset, atol=1e-6)
-            and a.front_bumper == b.front_bumper and a.units == b.units)
+    return a.same_as(b)

@@ -34,9 +34,15 @@ class SourceTransform:
     front_bumper: bool = False
     units: str = "m"
     axes: tuple[str, str] = ("x", "y")  # names of the source's coordinate columns
+    kind = "rigid"  # (a class attribute: the other kind is data/frenet.FrenetTransform)
+
+    def same_as(self, other) -> bool:
+        return isinstance(other, SourceTransform) and np.allclose(self.matrix, other.matrix, atol=1e-9) and \
+            np.allclose(self.offset, other.offset, atol=1e-6) and self.front_bumper == other.front_bumper and \
+            self.units == other.units
 
     def to_dict(self) -> dict:
-        return {
+        return {"kind": self.kind,
             "matrix": np.asarray(self.matrix, float).tolist(),
             "offset": np.asarray(self.offset, float).tolist(),
             "front_bumper": self.front_bumper,
@@ -63,10 +69,20 @@ class SourceTransform:
         inv = np.linalg.inv(self.matrix)
         return (road - self.offset) @ inv.T
 
-    def cov_to_source(self, cov: np.ndarray) -> np.ndarray:
-        """Covariance matrices [..., 2, 2] in road metres -> source units."""
+    def cov_to_source(self, cov: np.ndarray, road: np.ndarray | None = None) -> np.ndarray:
+        """Covariance matrices [..., 2, 2] in road metres -> source units (``road``, the means, is not needed:
+        the map is linear)."""
         inv = np.linalg.inv(self.matrix)
         return inv @ np.asarray(cov, float) @ inv.T
+
+
+def transform_from_dict(d: dict):
+    """A stored road frame: rigid (``SourceTransform``) or lane-aligned (``frenet.FrenetTransform``)."""
+    if d.get("kind", "rigid") == "frenet":
+        from .frenet import FrenetTransform
+
+        return FrenetTransform.from_dict(d)
+    return SourceTransform.from_dict(d)
 
 
 @dataclass

@@ -1,0 +1,74 @@
+"""The lane-aligned (Frenet) road frame: exact round trips on real curved and straight roads, lanes that
+keep their lat along the road, covariances through the local Jacobian, persistence."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import COMMONROAD_DIR, SHARED_DATA, need
+from gstcn.data.commonroad import read_commonroad
+from gstcn.data.frenet import FrenetTransform
+from gstcn.data.tracks import SourceTransform, transform_from_dict
+
+MONA_FILE = SHARED_DATA / "mona-munich-commonroad" / "east" / "C-DEU_MONAEast-2_1_T-79.xml"
+US101_FILE = COMMONROAD_DIR / "USA_US101-13_1_T-1.xml"
+
+
+@pytest.mark.parametrize("path", [MONA_FILE, US101_FILE], ids=["mona-east", "us101"])
+def test_round_trip_to_the_source_coordinates_on_real_files(path):
+    t = read_commonroad(need(path))
+    for rec, tf in t.transforms.items():
+        assert isinstance(tf, FrenetTransform)
+        road = t.df[t.df["recording"] == rec][["lon", "lat"]].to_numpy()
+        src = tf.road_to_source(road)
+        np.testing.assert_allclose(tf.source_to_road(src), road, atol=1e-6)
+        # and from the source side: every lanelet vertex of the file
+        np.testing.assert_allclose(tf.road_to_source(tf.source_to_road(src)), src, atol=1e-6)
+
+
+def _lat_range_of_lane_keepers(tracks) -> float:
+    df = tracks.df
+    g = df.groupby(["recording", "vehicle_id"])
+    keep = (g["lane"].transform("nunique") == 1) & (g["lon"].transform(lambda x: x.max() - x.min()) > 80)
+    d = df[keep & (df["lane"] > 0)]
+    return float(d.groupby(["recording", "vehicle_id"])["lat"].agg(lambda x: x.max() - x.min()).median())
+
+
+def test_vehicles_that_keep_their_lane_keep_their_lat_on_a_curved_road():
+    """MONA-East bends: in the rigid frame a vehicle that stays in its lane drifts about 10 m in lat over
+    its track; along the lanes it stays within about half a metre (lane changes excluded)."""
+    rigid, frenet = read_commonroad(need(MONA_FILE), road_frame="rigid"), read_commonroad(MONA_FILE)
+    r, f = _lat_range_of_lane_keepers(rigid), _lat_range_of_lane_keepers(frenet)
+    assert r > 5.0 and f < 1.0, (r, f)
+    lanes = frenet.df[frenet.df["lane"].between(1, 3)].groupby(["recording", "lane"])["lat"].median()
+    for rec in frenet.recordings:  # lane 1 is leftmost: lat grows to the right, one lane width apart
+        lat = lanes[rec].to_numpy()
+        assert (np.diff(lat) > 2.0).all() and lat[0] < 3.0, lanes[rec]
+
+
+def test_a_straight_reference_is_a_rotation_and_covariances_follow_the_jacobian():
+    knots = np.stack([np.linspace(0, 100, 21) * 0.6, -np.linspace(0, 100, 21) * 0.8], -1)  # straight, rotated
+    f = FrenetTransform(knots)
+    rigid = SourceTransform(np.array([[0.6, -0.8], [-0.8, -0.6]]), np.zeros(2))
+    pts = np.array([[10.0, -30.0], [50.0, -20.0], [-5.0, 2.0], [90.0, -140.0]])  # incl. beyond the ends
+    np.testing.assert_allclose(f.source_to_road(pts), rigid.source_to_road(pts), atol=1e-9)
+    cov = np.array([[4.0, 1.0], [1.0, 2.0]])
+    np.testing.assert_allclose(f.cov_to_source(cov, road=f.source_to_road(pts[:1]))[0], rigid.cov_to_source(cov),
+                               atol=1e-6)
+    # on a circle of radius 200 m, at lat = 0 the Jacobian is a rotation: the variances' sum is kept
+    a = np.linspace(0, 1.0, 41)
+    arc = FrenetTransform(np.stack([200 * np.sin(a), 200 * np.cos(a)], -1))
+    c = arc.cov_to_source(cov, road=np.array([100.0, 0.0]))
+    assert np.trace(c) == pytest.approx(np.trace(cov), rel=1e-4)  # lon = knot chords, 3e-5 shorter than the arc
+    with pytest.raises(ValueError, match="give road="):
+        arc.cov_to_source(cov)
+
+
+def test_the_frame_is_stored_and_read_back(tmp_path):
+    t = read_commonroad(need(US101_FILE))
+    tf = next(iter(t.transforms.values()))
+    back = transform_from_dict(tf.to_dict())
+    assert isinstance(back, FrenetTransform) and back.same_as(tf)
+    pts = np.array([[0.0, 0.0], [50.0, -40.0]])
+    np.testing.assert_allclose(back.source_to_road(pts), tf.source_to_road(pts), atol=1e-12)
+    assert isinstance(transform_from_dict(SourceTransform(np.eye(2), np.zeros(2)).to_dict()), SourceTransform)
