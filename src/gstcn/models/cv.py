@@ -48,7 +48,12 @@ class ConstantVelocityKF(nn.Module):
         B, N, T, _ = hist.shape
         z = hist.double()
         m = (hist_mask & veh_mask.unsqueeze(-1)).double()
+        # the state starts at each vehicle's first observed position, standing still with a large variance:
+        # started at the origin, a vehicle seen only at t0 had its unobserved history read as motion from
+        # the origin (tens of m/s in the wrong direction for vehicles entering the scene)
+        first = torch.argmax(m, dim=-1)  # first observed point (0 where none is)
         x = torch.zeros(B, N, 4, dtype=torch.float64, device=hist.device)
+        x[..., :2] = z.gather(2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
         P = torch.diag(torch.tensor([1e4, 1e4, 1e4, 1e4], dtype=torch.float64, device=hist.device)).expand(B, N, 4, 4)
         P = P.clone()
         H = torch.zeros(2, 4, dtype=torch.float64, device=hist.device)
