@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .frenet import FrenetTransform, reference_line
+from .frenet import lane_frame
 from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
 
 ROAD_FRAMES = ("frenet", "rigid")
@@ -170,7 +170,7 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
         tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
         if road_frame == "frenet":
-            tf = FrenetTransform(reference_line(_left_edges(lls), tf.matrix[0]))
+            tf = lane_frame(lls, _left_edges(lls))
         road = tf.source_to_road(xy[sel])
         parts.append(pd.DataFrame({"recording": rec, "vehicle_id": vid[sel], "frame": frame[sel], "lon": road[:, 0],
                                    "lat": road[:, 1], "lane": lane[sel], "length": attrs[sel, 0],

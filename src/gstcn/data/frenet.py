@@ -1,13 +1,14 @@
 """A lane-aligned road frame for curved roads (Frenet): lon = arc length along the road, lat = signed
 offset to its right, exactly invertible back to the source coordinates.
 
-The reference line of one direction of travel is the left edge of its leftmost lanes (the lane-1
-lanelets' left bounds), so lat = 0 on the leftmost lane boundary as in the rigid frame and NGSIM's
-Local_X. It is built from the lanelets alone: their left-bound points are ordered along the direction's
-chord, the leftmost point kept every ``BIN`` metres, smoothed over ``SMOOTH`` metres and interpolated by a
-cubic spline through knots every ``KNOT`` metres (parameter = arc length of the knot polyline, so lon is
-metres along the road up to the spline's tiny deviation from its chords). Beyond the ends the line goes
-on straight along the end tangents.
+The reference line of one direction of travel is the centre line of its longest lane (``lane_frame``:
+the longest chain of lanelets that follow each other, straightest at forks), interpolated by a cubic
+spline through knots every ``KNOT`` metres (parameter = arc length of the knot polyline, so lon is metres
+along the road up to the spline's tiny deviation from its chords). Beyond the ends the line goes on
+straight along the end tangents. lat is shifted (``lat_offset``) so that the leftmost lane boundary's
+smallest offset is 0, as in the rigid frame and NGSIM's Local_X. Tried and dropped: the left edge of the
+leftmost lanes (it jumps where lanes branch off: constant-velocity errors on MONA-East tripled) and the
+median of all lane centres (smooth but drifts 2.7 m against the lanes where lanes are added).
 
 source -> road: the foot point on the line by Newton's method from the nearest of dense samples (unique
 while |lat| is below the radius of curvature, hundreds of metres on freeways and MONA's ring road);
@@ -18,8 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-BIN = 2.0  # m: resolution of the left-edge polyline along the road
-SMOOTH = 10.0  # m: moving-average window that removes lanelet kinks
 KNOT = 5.0  # m between spline knots
 
 
@@ -27,7 +26,7 @@ class FrenetTransform:
     kind = "frenet"
 
     def __init__(self, knots: np.ndarray, front_bumper: bool = False, units: str = "m",
-                 axes: tuple[str, str] = ("x", "y")):
+                 axes: tuple[str, str] = ("x", "y"), lat_offset: float = 0.0):
         from scipy.interpolate import CubicSpline
         from scipy.spatial import cKDTree
 
@@ -35,6 +34,7 @@ class FrenetTransform:
         if self.knots.ndim != 2 or self.knots.shape[1] != 2 or len(self.knots) < 2:
             raise ValueError(f"a Frenet reference line needs at least 2 knots [k, 2], got {self.knots.shape}")
         self.front_bumper, self.units, self.axes = front_bumper, units, tuple(axes)
+        self.lat_offset = float(lat_offset)  # road lat = offset from the reference line + lat_offset
         seg = np.linalg.norm(np.diff(self.knots, axis=0), axis=1)
         if (seg <= 0).any():
             raise ValueError("Frenet reference line: two consecutive knots coincide")
@@ -84,7 +84,7 @@ class FrenetTransform:
             u = u - step
             if np.abs(step).max(initial=0.0) < 1e-11:
                 break
-        lat = ((flat - self._eval(u, 0)) * self._normal(u)).sum(-1)
+        lat = ((flat - self._eval(u, 0)) * self._normal(u)).sum(-1) + self.lat_offset
         road = np.stack([u, lat], -1).reshape(p.shape)
         if self.front_bumper:
             road[..., 0] -= np.asarray(length, float) / 2.0
@@ -94,7 +94,7 @@ class FrenetTransform:
         r = np.array(road, float, copy=True)
         if self.front_bumper:
             r[..., 0] += np.asarray(length, float) / 2.0
-        return self._eval(r[..., 0], 0) + r[..., 1:2] * self._normal(r[..., 0])
+        return self._eval(r[..., 0], 0) + (r[..., 1:2] - self.lat_offset) * self._normal(r[..., 0])
 
     def jacobian(self, road: np.ndarray, eps: float = 1e-4) -> np.ndarray:
         """d source / d (lon, lat) at road points [..., 2] -> [..., 2, 2] (central differences)."""
@@ -116,15 +116,17 @@ class FrenetTransform:
 
     def same_as(self, other) -> bool:
         return isinstance(other, FrenetTransform) and self.knots.shape == other.knots.shape and \
-            np.allclose(self.knots, other.knots, atol=1e-9) and self.front_bumper == other.front_bumper
+            np.allclose(self.knots, other.knots, atol=1e-9) and self.front_bumper == other.front_bumper and \
+            abs(self.lat_offset - other.lat_offset) < 1e-9
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "knots": self.knots.tolist(), "front_bumper": self.front_bumper,
-                "units": self.units, "axes": list(self.axes)}
+                "units": self.units, "axes": list(self.axes), "lat_offset": self.lat_offset}
 
     @classmethod
     def from_dict(cls, d: dict) -> FrenetTransform:
-        return cls(np.asarray(d["knots"], float), bool(d["front_bumper"]), d["units"], tuple(d["axes"]))
+        return cls(np.asarray(d["knots"], float), bool(d["front_bumper"]), d["units"], tuple(d["axes"]),
+                   float(d.get("lat_offset", 0.0)))
 
 
 def _densify(line: np.ndarray, step: float = 0.5) -> np.ndarray:
@@ -134,29 +136,44 @@ def _densify(line: np.ndarray, step: float = 0.5) -> np.ndarray:
     return np.stack([np.interp(at, s, line[:, 0]), np.interp(at, s, line[:, 1])], -1)
 
 
-def reference_line(bounds: list, direction: np.ndarray) -> np.ndarray:
-    """Knots of the left road edge from the lane bound polylines (list of [P, 2]) of one direction of
-    travel and its chord direction (unit [2]). Every bound is resampled every 0.5 m first, so each bin
-    along the road holds points of every bound that passes it and its leftmost point is the edge."""
-    u = np.asarray(direction, float)
-    normal = np.array([u[1], -u[0]])
-    pts = np.concatenate([_densify(b) for b in bounds])
-    along, across = pts @ u, pts @ normal
-    b = np.floor((along - along.min()) / BIN).astype(np.int64)
-    order = np.lexsort((across, b))  # per bin, leftmost first
-    first = order[np.r_[True, b[order][1:] != b[order][:-1]]]
-    edge = pts[first]
-    edge = edge[np.argsort(edge @ u)]
-    if len(edge) >= 3:
-        w = max(1, int(round(SMOOTH / BIN)))
-        pad = np.r_[np.repeat(edge[:1], w, 0), edge, np.repeat(edge[-1:], w, 0)]
-        kernel = np.ones(2 * w + 1) / (2 * w + 1)
-        smooth = np.stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(2)], -1)
-        smooth[0], smooth[-1] = edge[0], edge[-1]
-        edge = smooth
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(edge, axis=0), axis=1))]
+def longest_lane(lanelets) -> np.ndarray:
+    """Centre line [P, 2] of the longest chain of lanelets that follow each other (successor links, taking
+    at every fork the successor that continues straightest): one real lane, drawn smooth by the map, so the
+    lanes beside it keep their offset along it."""
+    by_id = {ll.lanelet_id: ll for ll in lanelets}
+
+    def heading(line, end):
+        d = line[-1] - line[-2] if end else line[1] - line[0]
+        return d / max(np.linalg.norm(d), 1e-12)
+
+    best, best_len = None, -1.0
+    for start in sorted(k for k, ll in by_id.items() if not any(p in by_id for p in ll.predecessor)):
+        chain, seen = [by_id[start]], {start}
+        while True:
+            nxt = [by_id[k] for k in chain[-1].successor if k in by_id and k not in seen]
+            if not nxt:
+                break
+            h = heading(chain[-1].center_vertices, True)
+            step = max(nxt, key=lambda ll: float(np.dot(h, heading(ll.center_vertices, False))))
+            chain.append(step)
+            seen.add(step.lanelet_id)
+        line = np.concatenate([c.center_vertices if i == 0 else c.center_vertices[1:] for i, c in enumerate(chain)])
+        length = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+        if length > best_len:
+            best, best_len = line, length
+    return best
+
+
+def lane_frame(lanelets, bounds: list) -> FrenetTransform:
+    """The lane-aligned frame along the longest lane (``longest_lane``), lat shifted so the leftmost lane
+    boundary's smallest offset is 0."""
+    line = _densify(longest_lane(lanelets), 1.0)
+    line = line[np.r_[True, np.linalg.norm(np.diff(line, axis=0), axis=1) > 1e-9]]
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))]
     if s[-1] < 1e-6:
         raise ValueError("the lanes have no length; cannot build a road frame along them")
     at = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / KNOT)) + 1))
-    knots = np.stack([np.interp(at, s, edge[:, 0]), np.interp(at, s, edge[:, 1])], -1)
-    return knots[np.r_[True, np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9]]
+    knots = np.stack([np.interp(at, s, line[:, 0]), np.interp(at, s, line[:, 1])], -1)
+    tf = FrenetTransform(knots[np.r_[True, np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9]])
+    tf.lat_offset = -float(tf.source_to_road(np.concatenate([_densify(b) for b in bounds]))[:, 1].min())
+    return tf
