@@ -71,29 +71,44 @@ def find_links(tracks: Tracks, min_run: int = 10, min_vehicles: int = 2, tol: fl
     s = _steps(tracks, tol, min_step)
     if s.empty:
         return []
-    m = s.merge(s, on=["vid", "qx", "qy"], suffixes=("_a", "_b"))
-    m = m[m["rec_a"] < m["rec_b"]]
+    # a step a vehicle repeats within its recording (steady motion, coordinates written with few digits)
+    # says nothing about the time offset and would make the join quadratic: keep steps seen at most twice
+    s = s[s.groupby(["rec", "vid", "qx", "qy"], sort=False)["frame"].transform("size") <= 2]
+    # only steps that occur in two or more recordings can link them
+    s = s[s.groupby(["vid", "qx", "qy"], sort=False)["rec"].transform("nunique") > 1]
+    by_rec = {r: g for r, g in s.groupby("rec", sort=True)}
+    names = sorted(by_rec)
+    links = []
+    for ia, a in enumerate(names):  # one join per pair of recordings: memory follows one pair's matches
+        for b in names[ia + 1:]:
+            ln = _link(by_rec[a].merge(by_rec[b], on=["vid", "qx", "qy"], suffixes=("_a", "_b")), a, b,
+                       min_run, min_vehicles, tol)
+            if ln is not None:
+                links.append(ln)
+    _check_agreement(tracks, links, tol_m=max(1e-3, 1000 * tol))
+    return links
+
+
+def _link(m: pd.DataFrame, a: str, b: str, min_run: int, min_vehicles: int, tol: float) -> Link | None:
+    """The best (offset, translation) of one pair's matched steps, if enough vehicles agree on it."""
     if m.empty:
-        return []
+        return None
     m = m.assign(d=m["frame_a"] - m["frame_b"],
                  tx=np.round((m["x_a"] - m["x_b"]) / (100 * tol)).astype(np.int64),
                  ty=np.round((m["y_a"] - m["y_b"]) / (100 * tol)).astype(np.int64))
-    per_vehicle = m.groupby(["rec_a", "rec_b", "d", "tx", "ty", "vid"], sort=False).size()
+    per_vehicle = m.groupby(["d", "tx", "ty", "vid"], sort=False).size()
     per_vehicle = per_vehicle[per_vehicle >= min_run].reset_index(name="n")
     if per_vehicle.empty:
-        return []
-    cand = per_vehicle.groupby(["rec_a", "rec_b", "d", "tx", "ty"], sort=False).agg(
-        vehicles=("vid", "nunique"), steps=("n", "sum")).reset_index()
+        return None
+    cand = per_vehicle.groupby(["d", "tx", "ty"], sort=False).agg(vehicles=("vid", "nunique"),
+                                                                 steps=("n", "sum")).reset_index()
     cand = cand[cand["vehicles"] >= min_vehicles]
-    links = []
-    for (a, b), g in cand.groupby(["rec_a", "rec_b"], sort=True):
-        best = g.sort_values(["vehicles", "steps"], ascending=False).iloc[0]
-        sel = m[(m["rec_a"] == a) & (m["rec_b"] == b) & (m["d"] == best["d"]) & (m["tx"] == best["tx"])
-                & (m["ty"] == best["ty"])]
-        t = (float((sel["x_a"] - sel["x_b"]).median()), float((sel["y_a"] - sel["y_b"]).median()))
-        links.append(Link(a, b, int(best["d"]), t, int(best["vehicles"]), int(best["steps"])))
-    _check_agreement(tracks, links, tol_m=max(1e-3, 1000 * tol))
-    return links
+    if cand.empty:
+        return None
+    best = cand.sort_values(["vehicles", "steps"], ascending=False).iloc[0]
+    sel = m[(m["d"] == best["d"]) & (m["tx"] == best["tx"]) & (m["ty"] == best["ty"])]
+    t = (float((sel["x_a"] - sel["x_b"]).median()), float((sel["y_a"] - sel["y_b"]).median()))
+    return Link(a, b, int(best["d"]), t, int(best["vehicles"]), int(best["steps"]))
 
 
 def _check_agreement(tracks: Tracks, links: list[Link], tol_m: float) -> None:
