@@ -9,7 +9,7 @@ import pytest
 from conftest import COMMONROAD_DIR, SHARED_DATA, need
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.prepare import prepare, summarize
-from gstcn.data.scenes import SceneConfig, SplitConfig, build_scenes
+from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, build_scenes
 from gstcn.data.sources import load_tracks
 from gstcn.data.tracks import to_frame_grid
 
@@ -122,3 +122,38 @@ def test_a_site_can_be_held_out_whole_for_testing(tmp_path):
     assert per_site["USA_US101"]["test"] == 0 and per_site["USA_US101"]["train"] > per_site["USA_US101"]["val"] > 0
     with pytest.raises(ValueError, match="not in the data"):
         prepare([US101_FILE], split_cfg=SplitConfig(test_sites=("nowhere",)))
+
+
+def test_lanelets_without_neighbours_or_links_give_one_direction_and_unknown_lanes(tmp_path):
+    """Documented behaviour for a road whose lanelets carry no adjacency or successor information: every
+    lanelet runs with the traffic, so there is one direction; lanes are unknown (0) and scene membership
+    falls back to the lateral distance."""
+    tree = ET.parse(need(US101_FILE))
+    for ll in tree.getroot().iter("lanelet"):
+        for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
+            for e in ll.findall(tag):
+                ll.remove(e)
+    tree.write(tmp_path / "bare.xml")
+    t = read_commonroad(tmp_path / "bare.xml")
+    assert t.recordings == ["bare"] and (t.df["lane"] == 0).all()
+    assert len(build_scenes(t, SceneConfig())) > 0
+
+
+def test_several_sources_in_one_dataset_keep_their_sites(tmp_path, capsys):
+    from conftest import weaving_tracks
+    from gstcn.cli import main
+    from gstcn.data.ngsim import write_ngsim
+
+    write_ngsim(weaving_tracks(seconds=30.0), tmp_path / "simulated.txt", layout="txt")
+    assert main(["prepare", str(tmp_path / "simulated.txt"), str(need(US101_FILE)), "--out", str(tmp_path / "d.npz"),
+                 "--test-sites", "USA_US101", "--split", "random"]) == 0
+    s = summarize(SceneDataset.load(tmp_path / "d.npz"))
+    assert set(s["scenes_per_site"]) == {"simulated", "USA_US101"}
+    assert s["scenes_per_site"]["USA_US101"]["train"] == 0 and s["scenes_per_site"]["simulated"]["test"] == 0
+    assert main(["train", "--data", str(tmp_path / "d.npz"), "--run", str(tmp_path / "r"), "--epochs", "1",
+                 "--patience", "0"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "r" / "checkpoints" / "best.ckpt"), "--data",
+                 str(tmp_path / "d.npz"), "--by-site", "--samples", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "| USA_US101 | GSTCN | mean | all |" in out and "| all | CV (Kalman) | mean | all |" in out
