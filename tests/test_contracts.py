@@ -113,6 +113,10 @@ def test_a_model_refuses_scenes_of_another_spec(short_spec_run, tiny_data):
         predict_dataset(m, default_ds)
     with pytest.raises(ValueError, match="the model reads 11"):
         predict_arrays(m, np.zeros((2, 16, 2)))
+    from gstcn.evaluation.evaluate import evaluate_all
+
+    with pytest.raises(ValueError, match="11 history / 20 future points at 5 Hz"):
+        evaluate_all({"short": m}, default_ds, "test", k=0)
 
 
 def test_the_cv_filter_takes_its_horizon_and_step_from_the_spec():

@@ -72,3 +72,16 @@ def test_the_frame_is_stored_and_read_back(tmp_path):
     pts = np.array([[0.0, 0.0], [50.0, -40.0]])
     np.testing.assert_allclose(back.source_to_road(pts), tf.source_to_road(pts), atol=1e-12)
     assert isinstance(transform_from_dict(SourceTransform(np.eye(2), np.zeros(2)).to_dict()), SourceTransform)
+
+
+def test_missing_points_stay_missing_through_the_frame():
+    from gstcn.data.frame import to_model_frame
+
+    f = FrenetTransform(np.stack([np.linspace(0, 100, 21), np.zeros(21)], -1))
+    h = np.stack([np.linspace(-30, 0, 16), np.full(16, -2.0)], -1)[None, None].repeat(2, 1)
+    h[0, 1, :3] = np.nan  # the second vehicle appears 0.6 s into the history
+    mask = np.isfinite(h).all(-1)
+    rel, origin = to_model_frame(h, mask, np.array([0]), f)
+    assert np.isfinite(rel).all() and np.isfinite(origin).all()
+    np.testing.assert_allclose(rel[0, 1, :4], np.broadcast_to(rel[0, 1, 3], (4, 2)))  # back-filled
+    assert np.isnan(f.source_to_road(np.array([[np.nan, 1.0], [5.0, -2.0]]))[0]).all()

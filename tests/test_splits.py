@@ -104,3 +104,22 @@ def test_shifted_copies_are_linked_with_their_offset_and_grouped():
     assert (ln.a, ln.b, ln.frame_offset) == ("a", "b", 20) and ln.vehicles == 6
     np.testing.assert_allclose(ln.translation, (0.0, -5.0), atol=1e-6)
     assert group_recordings(["a", "b", "c"], links) == {"a": (0, 0), "b": (0, 20), "c": (1, 0)}
+
+
+def test_recordings_sampled_at_5hz_are_linked_too():
+    a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
+    a["lon"] += 0.3 * np.sin(a["frame"] * 0.37 + a["vehicle_id"])
+    a = a[a["frame"] % 2 == 0]  # 5 Hz on the 10 Hz frame grid (MONA)
+    b = a[a["frame"] >= 20].assign(recording="b", frame=lambda d: d["frame"] - 20)
+    tf = SourceTransform(np.eye(2), np.zeros(2))
+    links = find_links(_tracks(pd.concat([a, b]), {"a": tf, "b": tf}))
+    assert [(ln.a, ln.b, ln.frame_offset) for ln in links] == [("a", "b", 20)]
+
+
+def test_three_copies_of_one_file_stay_three_recordings(tmp_path):
+    from gstcn.data.ngsim import write_ngsim
+    from gstcn.data.sources import load_tracks
+
+    write_ngsim(synthetic_tracks(seconds=9), tmp_path / "x.txt", layout="txt")
+    t = load_tracks([tmp_path / "x.txt"] * 3)
+    assert len(t.recordings) == 3 and not t.df.duplicated(["recording", "vehicle_id", "frame"]).any()

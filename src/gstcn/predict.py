@@ -22,7 +22,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
     CommonRoad the centre (x, y in metres)."""
     model.eval()
-    _check_spec(model, ds)
+    check_spec(model, ds)
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
     parts = []
@@ -59,7 +59,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     return pd.concat(parts, ignore_index=True)
 
 
-def _check_spec(model, ds: SceneDataset) -> None:
+def check_spec(model, ds: SceneDataset) -> None:
     """A model reads exactly the history its spec names and writes its future: refuse other scenes."""
     ms, dsp = spec_of(model), ds.spec
     if (ms.hz, ms.hist_steps, ms.fut_steps) != (dsp.hz, dsp.hist_steps, dsp.fut_steps):

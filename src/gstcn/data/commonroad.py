@@ -168,9 +168,10 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
             continue
         rec = base if len(directions) == 1 else f"{base}#{d}"
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
-        tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
         if road_frame == "frenet":
             tf = lane_frame(lls, _left_edges(lls))
+        else:
+            tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
         road = tf.source_to_road(xy[sel])
         parts.append(pd.DataFrame({"recording": rec, "vehicle_id": vid[sel], "frame": frame[sel], "lon": road[:, 0],
                                    "lat": road[:, 1], "lane": lane[sel], "length": attrs[sel, 0],

@@ -72,7 +72,17 @@ class FrenetTransform:
     # ---------------------------------------------------------------- the transform interface (as SourceTransform)
     def source_to_road(self, xy: np.ndarray, length: np.ndarray | float = 0.0) -> np.ndarray:
         p = np.asarray(xy, float)
-        flat = p.reshape(-1, 2)
+        flat_all = p.reshape(-1, 2)
+        ok = np.isfinite(flat_all).all(-1)  # missing points (NaN) stay missing, as in the rigid frame
+        if not ok.all():
+            out = np.full(flat_all.shape, np.nan)
+            if ok.any():
+                out[ok] = self.source_to_road(flat_all[ok])
+            road = out.reshape(p.shape)
+            if self.front_bumper:
+                road[..., 0] -= np.asarray(length, float) / 2.0
+            return road
+        flat = flat_all
         _, k = self._tree.query(flat)
         u = self._grid[k].copy()
         for _ in range(30):  # Newton on (C(u) - p) . C'(u) = 0
@@ -147,7 +157,8 @@ def longest_lane(lanelets) -> np.ndarray:
         return d / max(np.linalg.norm(d), 1e-12)
 
     best, best_len = None, -1.0
-    for start in sorted(k for k, ll in by_id.items() if not any(p in by_id for p in ll.predecessor)):
+    starts = sorted(k for k, ll in by_id.items() if not any(p in by_id for p in ll.predecessor)) or [min(by_id)]
+    for start in starts:  # (a ring of lanelets has no start: it is followed from its smallest id)
         chain, seen = [by_id[start]], {start}
         while True:
             nxt = [by_id[k] for k in chain[-1].successor if k in by_id and k not in seen]

@@ -44,6 +44,8 @@ def _steps(tracks: Tracks, tol: float, min_step: float) -> pd.DataFrame:
     """Per recording, vehicle and frame: the source-frame position and the step from the previous frame,
     quantised to ``tol`` (rows with a step shorter than ``min_step`` are dropped: standing vehicles would
     match everywhere)."""
+    from .clean import native_step
+
     parts = []
     for rec, g in tracks.df.groupby("recording", sort=False):
         tf = tracks.transforms.get(rec)
@@ -52,7 +54,8 @@ def _steps(tracks: Tracks, tol: float, min_step: float) -> pd.DataFrame:
         if tf is not None and tf.units == "ft":
             xy = xy * 0.3048
         vid, frame = g["vehicle_id"].to_numpy(), g["frame"].to_numpy()
-        cont = (vid[1:] == vid[:-1]) & (frame[1:] - frame[:-1] == 1)
+        native = native_step(np.zeros(len(vid), np.int64), vid, frame)[1:]  # 1 frame at 10 Hz, 2 at 5 Hz
+        cont = (vid[1:] == vid[:-1]) & (frame[1:] - frame[:-1] == native)
         step = (xy[1:] - xy[:-1])[cont]
         keep = np.hypot(step[:, 0], step[:, 1]) >= min_step
         idx = np.flatnonzero(cont)[keep] + 1

@@ -99,7 +99,9 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
         if clash and joinable:
             stitched |= clash
         elif clash:  # same recording name from two files (e.g. two copies of one NGSIM file): keep apart
-            src = Path(t.source.split(":", 1)[1]).stem
+            src, k = Path(t.source.split(":", 1)[1]).stem, 2
+            while any(src + "/" + r in transforms for r in t.transforms):  # a third copy: stem#2/..., ...
+                src, k = f"{Path(t.source.split(':', 1)[1]).stem}#{k}", k + 1
             df = df.assign(recording=src + "/" + df["recording"])
             t.transforms = {src + "/" + k: v for k, v in t.transforms.items()}
             t.sites = {src + "/" + k: v for k, v in t.sites.items()}

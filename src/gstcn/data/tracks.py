@@ -133,8 +133,8 @@ def to_frame_grid(vid: np.ndarray, step: np.ndarray, dt: float, xy: np.ndarray, 
     vid [R], step [R] (the source's integer time steps of ``dt`` seconds), xy [R, 2] -> (vid, frame, xy,
     source row of each output row). A step that is a whole number of frames (0.1, 0.2 s: NGSIM, MONA's
     5 Hz) maps exactly (frame = step x dt / 0.1); a finer rate that divides 0.1 s (20, 50 Hz) keeps the
-    samples on the grid; any other rate (25 Hz highD-style, 0.04 s) is interpolated linearly onto the
-    10 Hz frames inside each vehicle's span. Sources slower than 2 Hz are refused: they cannot feed the
+    samples on the grid; any other rate (25 Hz highD-style 0.04 s, or 0.3-0.5 s) is interpolated linearly
+    onto the 10 Hz frames inside each vehicle's span. Sources slower than 2 Hz are refused: they cannot feed the
     scenes' 5 Hz without inventing motion."""
     if not (dt > 0) or not np.isfinite(dt):
         raise ValueError(f"{name}: time step {dt} s is not a positive number")
@@ -142,7 +142,7 @@ def to_frame_grid(vid: np.ndarray, step: np.ndarray, dt: float, xy: np.ndarray, 
         raise ValueError(f"{name}: time step {dt} s ({1 / dt:g} Hz) is too coarse to resample to 5 Hz scenes; "
                          f"sources need at least 2 Hz")
     ratio = dt / FRAME_DT
-    if abs(ratio - round(ratio)) < 1e-9:
+    if abs(ratio - round(ratio)) < 1e-9 and round(ratio) in (1, 2):  # 10 and 5 Hz land on the scenes' grid
         return vid, step.astype(np.int64) * int(round(ratio)), xy, np.arange(len(vid))
     inv = FRAME_DT / dt
     if abs(inv - round(inv)) < 1e-9:

@@ -22,6 +22,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     ``"groups"``)."""
     if hasattr(model, "eval"):
         model.eval()
+    from ..predict import check_spec
+
+    check_spec(model, ds)
     spec = ds.spec
     det, bok = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
