@@ -108,6 +108,22 @@ class Coverage(Metric):
         return self.inside / self.n.clamp(min=1)
 
 
+class Count(Metric):
+    """A sum of counts (scenes, points), summed over processes like the other states."""
+
+    full_state_update = False
+
+    def __init__(self):
+        super().__init__()
+        self.add_state("total", _f64(()), dist_reduce_fx="sum")
+
+    def update(self, n) -> None:
+        self.total += float(n)
+
+    def compute(self) -> torch.Tensor:
+        return self.total
+
+
 class TrajectoryMetrics(nn.Module):
     """All metrics of one kind of prediction (means, or best-of-K samples) for scenes of one spec."""
 
@@ -118,7 +134,7 @@ class TrajectoryMetrics(nn.Module):
         self.rmse, self.rmse_centre = PointRMSE(F), PointRMSE(F)
         self.ade, self.fde, self.nll = ADE(), FDE(), NLL()
         self.coverage = Coverage(F, levels)
-        self.scenes = 0
+        self.scenes, self.points, self.centre_points = Count(), Count(), Count()  # points: at the last horizon
         self.has_params = False
 
     def update(self, mu, fut, mask, centre, params=None) -> None:
@@ -133,12 +149,16 @@ class TrajectoryMetrics(nn.Module):
             self.nll.update(params, fut, mask)
             self.coverage.update(params, fut, mask)
             self.has_params = True
-        self.scenes += int(mu.shape[0])
+        self.scenes.update(mu.shape[0])
+        if self.spec.horizon_steps:
+            last = self.spec.horizon_steps[-1] - 1
+            self.points.update(mask[..., last].sum())
+            self.centre_points.update(mask[b, centre][..., last].sum())
 
     def reset(self) -> None:
         for m in self.children():
             m.reset()
-        self.scenes, self.has_params = 0, False
+        self.has_params = False
 
     def compute(self) -> dict:
         idx = [s - 1 for s in self.spec.horizon_steps]
@@ -151,9 +171,9 @@ class TrajectoryMetrics(nn.Module):
             "rmse_centre": r_c, "rmse_centre_avg": float(torch.tensor(r_c).mean()) if idx else float("nan"),
             "ade": float(self.ade.compute()), "fde": float(self.fde.compute()),
             "nll": float(self.nll.compute()) if self.has_params else float("nan"),
-            "horizons_s": self.spec.horizons_s, "scenes": self.scenes,
-            "vehicle_points_at_horizon": int(self.rmse.n[last]) if last is not None else 0,
-            "centre_points_at_horizon": int(self.rmse_centre.n[last]) if last is not None else 0,
+            "horizons_s": self.spec.horizons_s, "scenes": int(self.scenes.compute()),
+            "vehicle_points_at_horizon": int(self.points.compute()) if last is not None else 0,
+            "centre_points_at_horizon": int(self.centre_points.compute()) if last is not None else 0,
         }
         if self.has_params:
             cov = self.coverage.compute().reshape(len(self.coverage.levels), -1)
