@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from .tracks import Tracks
+from .tracks import FEET, Tracks
 
 
 @dataclass
@@ -40,6 +40,15 @@ class Link:
         return asdict(self)
 
 
+def _source_metres(tracks: Tracks, rec: str, road: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Road-frame positions of recording ``rec`` in its source coordinates, in metres (NGSIM's feet
+    converted), where files of one recording differ by a translation only."""
+    tf = tracks.transforms.get(rec)
+    if tf is None:
+        return road
+    return tf.road_to_source(road, length) * (FEET if tf.units == "ft" else 1.0)
+
+
 def _steps(tracks: Tracks, tol: float, min_step: float) -> pd.DataFrame:
     """Per recording, vehicle and frame: the source-frame position and the step from the previous frame,
     quantised to ``tol`` (rows with a step shorter than ``min_step`` are dropped: standing vehicles would
@@ -48,11 +57,7 @@ def _steps(tracks: Tracks, tol: float, min_step: float) -> pd.DataFrame:
 
     parts = []
     for rec, g in tracks.df.groupby("recording", sort=False):
-        tf = tracks.transforms.get(rec)
-        road = g[["lon", "lat"]].to_numpy(float)
-        xy = tf.road_to_source(road, g["length"].to_numpy(float)) if tf is not None else road
-        if tf is not None and tf.units == "ft":
-            xy = xy * 0.3048
+        xy = _source_metres(tracks, rec, g[["lon", "lat"]].to_numpy(float), g["length"].to_numpy(float))
         vid, frame = g["vehicle_id"].to_numpy(), g["frame"].to_numpy()
         native = native_step(np.zeros(len(vid), np.int64), vid, frame)[1:]  # 1 frame at 10 Hz, 2 at 5 Hz
         cont = (vid[1:] == vid[:-1]) & (frame[1:] - frame[:-1] == native)
@@ -123,12 +128,9 @@ def _check_agreement(tracks: Tracks, links: list[Link], tol_m: float) -> None:
                         suffixes=("_a", "_b"))
         if both.empty:
             continue
-        src = {}
-        for side, rec in (("a", ln.a), ("b", ln.b)):
-            tf = tracks.transforms.get(rec)
-            road = both[[f"lon_{side}", f"lat_{side}"]].to_numpy(float)
-            xy = tf.road_to_source(road, both[f"length_{side}"].to_numpy(float)) if tf is not None else road
-            src[side] = xy * (0.3048 if tf is not None and tf.units == "ft" else 1.0)
+        src = {side: _source_metres(tracks, rec, both[[f"lon_{side}", f"lat_{side}"]].to_numpy(float),
+                                    both[f"length_{side}"].to_numpy(float))
+               for side, rec in (("a", ln.a), ("b", ln.b))}
         gap = np.hypot(*(src["a"] - src["b"] - np.asarray(ln.translation)).T)
         if (gap > tol_m).any():
             i = int(np.argmax(gap))

@@ -105,10 +105,15 @@ class SceneDataset:
         """The scene contract of these scenes (what a model trained on them reads and writes)."""
         return self.config.spec()
 
-    def scene_sites(self) -> np.ndarray:
-        """The site (road section) of every scene: its recording's, as the reader named it."""
+    def recording_sites(self) -> np.ndarray:
+        """The site (road section) of every recording, as the reader named it (datasets prepared before
+        sites existed: the recording's own name)."""
         sites = self.meta.get("sites", {})
-        per_rec = np.array([sites.get(r, r) for r in self.recordings], dtype=object)
+        return np.array([sites.get(r, r) for r in self.recordings], dtype=object)
+
+    def scene_sites(self) -> np.ndarray:
+        """The site of every scene: its recording's."""
+        per_rec = self.recording_sites()
         return per_rec[self.sc_rec] if len(per_rec) else np.zeros(0, dtype=object)
 
     def site_indices(self, site: str, split: str | None = None) -> np.ndarray:
@@ -369,8 +374,7 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         return out[inv]
 
     group, offset = ds.recording_groups()
-    rec_site = np.array([ds.meta.get("sites", {}).get(r, r) for r in ds.recordings], dtype=object)
-    held_trk = np.isin(rec_site[ds.trk_rec], list(cfg.test_sites))
+    held_trk = np.isin(ds.recording_sites()[ds.trk_rec], list(cfg.test_sites))
     ds.trk_split = None
     split = np.full(len(ds), 2, np.int8)  # held-out sites stay test
     if cfg.method == "time":

@@ -95,7 +95,7 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
     for t in parts:
         df = t.df
         clash = set(df["recording"].unique()) & set(transforms)
-        joinable = t.stitchable and all(_same_transform(transforms[r], t.transforms[r]) for r in clash)
+        joinable = t.stitchable and all(transforms[r].same_as(t.transforms[r]) for r in clash)
         if clash and joinable:
             stitched |= clash
         elif clash:  # same recording name from two files (e.g. two copies of one NGSIM file): keep apart
@@ -124,6 +124,3 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
     return Tracks(df, transforms, source=";".join(sorted({t.source.split(":", 1)[0] for t in parts}))
                   + f" ({len(parts)} files)", report=report, sites=sites)
 
-
-def _same_transform(a, b) -> bool:
-    return a.same_as(b)
