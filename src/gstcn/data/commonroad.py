@@ -9,10 +9,11 @@ the road. Per file:
     other direction of travel. Each direction of a file with both (MONA) is its own recording
     (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
     carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
-  * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the left
-    edge of the direction's lanes, lat = signed offset to its right (``data/frenet.py``: lane-aligned on
-    curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean lane direction
-    (lat drifts on curves: metres over 200 m on US-101). Both have lat = 0 on the leftmost lane boundary.
+  * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the centre
+    line of the direction's longest lane, lat = signed offset to its right (``data/frenet.py``:
+    lane-aligned on curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean
+    lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
+    have lat = 0 on the leftmost lane boundary.
     Lanes come from the lanelet network (1 + same-direction left neighbours; isolated ramp lanelets are the
     lane right of the rightmost).
   * **Consecutive files of one recording** (MONA's ``<site>-<n>_<a>_T-<b>``: global steps ending at b, vehicle

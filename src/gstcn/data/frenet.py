@@ -72,17 +72,18 @@ class FrenetTransform:
     # ---------------------------------------------------------------- the transform interface (as SourceTransform)
     def source_to_road(self, xy: np.ndarray, length: np.ndarray | float = 0.0) -> np.ndarray:
         p = np.asarray(xy, float)
-        flat_all = p.reshape(-1, 2)
-        ok = np.isfinite(flat_all).all(-1)  # missing points (NaN) stay missing, as in the rigid frame
-        if not ok.all():
-            out = np.full(flat_all.shape, np.nan)
-            if ok.any():
-                out[ok] = self.source_to_road(flat_all[ok])
-            road = out.reshape(p.shape)
-            if self.front_bumper:
-                road[..., 0] -= np.asarray(length, float) / 2.0
-            return road
-        flat = flat_all
+        flat = p.reshape(-1, 2)
+        ok = np.isfinite(flat).all(-1)  # missing points (NaN) stay missing, as in the rigid frame
+        road = np.full(flat.shape, np.nan)
+        if ok.any():
+            road[ok] = self._project(flat[ok])
+        road = road.reshape(p.shape)
+        if self.front_bumper:
+            road[..., 0] -= np.asarray(length, float) / 2.0
+        return road
+
+    def _project(self, flat: np.ndarray) -> np.ndarray:
+        """Finite source points [M, 2] -> (lon, lat) [M, 2]: the foot point on the line, by Newton."""
         _, k = self._tree.query(flat)
         u = self._grid[k].copy()
         for _ in range(30):  # Newton on (C(u) - p) . C'(u) = 0
@@ -95,10 +96,7 @@ class FrenetTransform:
             if np.abs(step).max(initial=0.0) < 1e-11:
                 break
         lat = ((flat - self._eval(u, 0)) * self._normal(u)).sum(-1) + self.lat_offset
-        road = np.stack([u, lat], -1).reshape(p.shape)
-        if self.front_bumper:
-            road[..., 0] -= np.asarray(length, float) / 2.0
-        return road
+        return np.stack([u, lat], -1)
 
     def road_to_source(self, road: np.ndarray, length: np.ndarray | float = 0.0) -> np.ndarray:
         r = np.array(road, float, copy=True)
@@ -178,13 +176,9 @@ def longest_lane(lanelets) -> np.ndarray:
 def lane_frame(lanelets, bounds: list) -> FrenetTransform:
     """The lane-aligned frame along the longest lane (``longest_lane``), lat shifted so the leftmost lane
     boundary's smallest offset is 0."""
-    line = _densify(longest_lane(lanelets), 1.0)
-    line = line[np.r_[True, np.linalg.norm(np.diff(line, axis=0), axis=1) > 1e-9]]
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))]
-    if s[-1] < 1e-6:
+    line = _densify(longest_lane(lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
+    if np.linalg.norm(np.diff(line, axis=0), axis=1).sum() < 1e-6:
         raise ValueError("the lanes have no length; cannot build a road frame along them")
-    at = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / KNOT)) + 1))
-    knots = np.stack([np.interp(at, s, line[:, 0]), np.interp(at, s, line[:, 1])], -1)
-    tf = FrenetTransform(knots[np.r_[True, np.linalg.norm(np.diff(knots, axis=0), axis=1) > 1e-9]])
+    tf = FrenetTransform(_densify(line, KNOT))
     tf.lat_offset = -float(tf.source_to_road(np.concatenate([_densify(b) for b in bounds]))[:, 1].min())
     return tf
