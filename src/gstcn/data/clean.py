@@ -33,12 +33,17 @@ class CleanConfig:
 def native_step(rec: np.ndarray, vid: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """Per row: its recording's sampling in frames (the most common step between a vehicle's rows)."""
     out = np.ones(len(rec), np.int64)
-    same = (vid[1:] == vid[:-1]) & (rec[1:] == rec[:-1])
     d = frame[1:] - frame[:-1]
-    for r in np.unique(rec):
-        sel = same & (rec[1:] == r) & (d > 0)
-        if sel.any():
-            out[rec == r] = int(np.bincount(d[sel]).argmax())
+    sel = (vid[1:] == vid[:-1]) & (rec[1:] == rec[:-1]) & (d > 0)
+    if not sel.any():
+        return out
+    pairs, counts = np.unique(np.stack([rec[1:][sel], d[sel]], -1), axis=0, return_counts=True)
+    # per recording the most common step, the smallest one among equally common steps
+    best = pairs[np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))]
+    best = best[np.r_[True, best[1:, 0] != best[:-1, 0]]]  # first row per recording
+    k = np.searchsorted(best[:, 0], rec)
+    hit = (k < len(best)) & (best[k.clip(max=len(best) - 1), 0] == rec)
+    out[hit] = best[k[hit], 1]
     return out
 
 
