@@ -68,6 +68,28 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     p = pd.read_csv(d / "p.csv")
     assert p["step"].max() == 20 and (p.groupby(["scene", "vehicle_id"]).size() == 20).all()
     assert (p["frame"] - p["t0_frame"]).max() == 40  # 4 s of 10 Hz frames
+    # the report says how best-of-K sampled, has every untrained baseline, calibration and the reliability figure
+    assert rep["sampler"] == "trajectory" and {"CV (Kalman)", "CV (last 2 points)"} <= set(rep["results"])
+    cal = pd.read_csv(d / "ev-calibration.csv")
+    assert set(cal["nominal"]) == {"68%", "95%"} and "inside_4s" in cal.columns
+    assert (d / "ev-reliability.png").stat().st_size > 10_000
+    assert "best_of_5 (trajectory samples)" in set(pd.read_csv(d / "ev.csv")["prediction"])
+    # K sampled trajectories next to the means, in the source's coordinates
+    assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),
+                 "--samples", "3", "--seed", "1"]) == 0
+    ps = pd.read_csv(d / "ps.csv")
+    assert sorted(ps["sample"].unique()) == [0, 1, 2, 3]
+    key = ["scene", "vehicle_id", "step"]
+    means = ps[ps["sample"] == 0].sort_values(key).reset_index(drop=True)
+    ref = p.sort_values(key).reset_index(drop=True)
+    mx, my = [c for c in p.columns if c.startswith("mu_")]  # the source's axes (here NGSIM Local_X / Local_Y)
+    np.testing.assert_allclose(means[[mx, my]], ref[[mx, my]], atol=1e-9)
+    s1 = ps[ps["sample"] == 1].sort_values(key).reset_index(drop=True)
+    cov = [c for c in p.columns if c.startswith("cov_")]
+    assert s1[cov].isna().all().all() and not np.allclose(s1[mx], ref[mx])
+    # whole-trajectory samples: each vehicle's deviation from its mean keeps one sign along the future
+    dev = np.sign(s1[my] - ref[my]).groupby([s1["scene"], s1["vehicle_id"]]).nunique()
+    assert (dev == 1).mean() > 0.9
 
 
 def test_replay_export_and_online_follow_the_spec(short_spec_run, capsys):

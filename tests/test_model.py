@@ -180,9 +180,56 @@ def test_best_of_k_picks_the_closest_sample():
     g = torch.Generator().manual_seed(0)
     best = best_of_k(p, fut, torch.ones(1, 1, 4, dtype=torch.bool), k=50, generator=g)
     g = torch.Generator().manual_seed(0)
-    s = gaussian.sample(p, 50, g)
+    s = gaussian.sample_trajectories(p, 50, g)  # the default sampler
     ade = ((s - fut) ** 2).sum(-1).sqrt().mean(-1)[:, 0, 0]
     assert torch.allclose(best[0, 0], s[ade.argmin(), 0, 0])
+    g = torch.Generator().manual_seed(0)
+    best = best_of_k(p, fut, torch.ones(1, 1, 4, dtype=torch.bool), k=50, generator=g, sampler="point")
+    s = gaussian.sample(p, 50, torch.Generator().manual_seed(0))
+    ade = ((s - fut) ** 2).sum(-1).sqrt().mean(-1)[:, 0, 0]
+    assert torch.allclose(best[0, 0], s[ade.argmin(), 0, 0])
+
+
+def _trajectory_params(F: int = 6) -> torch.Tensor:
+    """One vehicle, F steps: means along a curve, sigmas growing, correlation changing sign."""
+    t = torch.arange(1, F + 1, dtype=torch.float64)
+    return torch.stack([4 * t, 0.1 * t * t, 0.3 * t, 0.1 + 0.05 * t, torch.linspace(-0.6, 0.7, F, dtype=torch.float64)],
+                       -1).view(1, 1, F, 5)
+
+
+def test_trajectory_samples_keep_every_steps_mean_and_covariance():
+    p = _trajectory_params()
+    s = gaussian.sample_trajectories(p, 200_000, torch.Generator().manual_seed(0))[:, 0, 0]  # [k, F, 2]
+    cov = gaussian.covariance(p)[0, 0]
+    for t in range(p.shape[2]):
+        sd = p[0, 0, t, 2:4]
+        np.testing.assert_allclose(s[:, t].mean(0), p[0, 0, t, :2], atol=float(4 * sd.max() / 200_000 ** 0.5))
+        np.testing.assert_allclose(torch.cov(s[:, t].T), cov[t], rtol=0.02, atol=0.002)
+    # one draw per trajectory: the standardised deviations are the same at every step (correlation 1 over time),
+    # where the per-point sampler's are independent
+    z = (s[..., 0] - p[0, 0, :, 0]) / p[0, 0, :, 2]
+    assert torch.corrcoef(z[:, [0, -1]].T)[0, 1] > 0.999
+    zp = gaussian.sample(p, 20_000, torch.Generator().manual_seed(1))[:, 0, 0, :, 0]
+    zp = (zp - p[0, 0, :, 0]) / p[0, 0, :, 2]
+    assert abs(torch.corrcoef(zp[:, [0, -1]].T)[0, 1]) < 0.05
+    with pytest.raises(ValueError, match="unknown sampler"):
+        gaussian.draw(p, 2, sampler="ancestral")
+
+
+@pytest.mark.parametrize("truth_sampler", ["trajectory", "point"])
+def test_best_of_k_trajectory_samples_is_no_worse_than_the_mean_on_data_from_the_predicted_gaussians(truth_sampler):
+    """Ground truths drawn from the predicted Gaussians (both ways): best-of-5 trajectory samples beat the means."""
+    p = _trajectory_params().expand(1, 2000, -1, -1).clone()
+    fut = gaussian.draw(p, 1, torch.Generator().manual_seed(2), truth_sampler)[0]
+    mask = torch.ones(p.shape[:3], dtype=torch.bool)
+    spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=p.shape[2])
+    mean, bok = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    mean.update(p[..., :2], fut, mask, torch.tensor([0]), p)
+    bok.update(best_of_k(p, fut, mask, 5, torch.Generator().manual_seed(3)), fut, mask, torch.tensor([0]))
+    m, b = mean.compute(), bok.compute()
+    assert b["ade"] < m["ade"] and b["rmse_avg"] < m["rmse_avg"]
+    if truth_sampler == "trajectory":  # the sampler's own correlation: much better than the means
+        assert b["ade"] < 0.75 * m["ade"]
 
 
 def test_constant_velocity_kf_on_a_straight_line():

@@ -1,11 +1,12 @@
 """The bivariate Gaussian every predictor outputs: params [..., 5] = mu_x, mu_y, sigma_x, sigma_y, rho.
 
 The one place its maths lives: covariance and Cholesky factor, negative log-likelihood (the training loss
-and the metric), squared Mahalanobis distance (ellipse coverage), sampling, and the density on a grid for
-figures. ``distribution`` gives the same Gaussian as a ``torch.distributions.MultivariateNormal`` for
-anything else (entropy, log_prob of other shapes); the functions here are written out because they need
-the clamping that keeps the loss finite for any network output, a seeded generator for sampling (the
-distribution's ``sample`` takes none) and numpy inputs for predict and the figures.
+and the metric), squared Mahalanobis distance (ellipse coverage), sampling (whole trajectories or point by
+point), and the density on a grid for figures. ``distribution`` gives the same Gaussian as a
+``torch.distributions.MultivariateNormal`` for anything else (entropy, log_prob of other shapes); the
+functions here are written out because they need the clamping that keeps the loss finite for any network
+output, a seeded generator for sampling (the distribution's ``sample`` takes none) and numpy inputs for
+predict and the figures.
 """
 from __future__ import annotations
 
@@ -88,10 +89,38 @@ def ellipse_radius2(level: float) -> float:
     return -2.0 * math.log(1.0 - level)
 
 
+SAMPLERS = ("trajectory", "point")
+
+
 def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """k draws per point, each point from its own bivariate normal: [..., 5] -> [k, ..., 2]."""
+    """k draws per point, each point from its own bivariate normal: [..., 5] -> [k, ..., 2].
+
+    Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
+    around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
     z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
     return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+
+
+def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """k whole trajectories per vehicle: params [..., F, 5] -> [k, ..., F, 2].
+
+    One standard-normal draw z per sampled trajectory, scaled by every step's Cholesky factor:
+    x_t = mu_t + L_t z. Each step keeps the model's marginal N(mu_t, Sigma_t) exactly; the steps are fully
+    correlated (a vehicle that is ahead of its mean at 1 s stays ahead, in proportion to sigma_t), which is
+    how errors of a driver's speed or lane choice behave, and what makes best-of-K pick among
+    different futures rather than among noise."""
+    z = torch.randn((k,) + params.shape[:-2] + (1, 2), generator=generator, dtype=params.dtype, device=params.device)
+    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+
+
+def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
+         sampler: str = "trajectory") -> torch.Tensor:
+    """k sampled trajectories [k, ..., F, 2] from params [..., F, 5] with the named sampler."""
+    if sampler == "trajectory":
+        return sample_trajectories(params, k, generator)
+    if sampler == "point":
+        return sample(params, k, generator)
+    raise ValueError(f"unknown sampler {sampler!r}; use one of {', '.join(SAMPLERS)}")
 
 
 def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:

@@ -11,23 +11,31 @@ from .data.batching import scene_loader
 from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
-from .gaussian import covariance
+from .gaussian import covariance, draw
 from .spec import spec_of
 
 
 @torch.no_grad()
-def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_size: int = 128) -> pd.DataFrame:
+def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_size: int = 128, samples: int = 0,
+                    sampler: str = "trajectory", seed: int = 0) -> pd.DataFrame:
     """One row per scene / vehicle / future step: ids, frames, mean and covariance in source coordinates.
 
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
-    CommonRoad the centre (x, y in metres)."""
+    CommonRoad the centre (x, y in metres). With ``samples`` K > 0 a ``sample`` column is added: 0 on the
+    rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
+    seeded by ``seed``), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty."""
     model.eval()
     check_spec(model, ds)
+    if samples < 0:
+        raise ValueError(f"samples must be >= 0, got {samples}")
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
+    gen = torch.Generator().manual_seed(seed)
     parts = []
     for b in scene_loader(ds, idx, batch_size):
-        p = model(*b.inputs).double().numpy()
+        pt = model(*b.inputs).double()
+        p = pt.numpy()
+        draws = draw(pt, samples, gen, sampler).numpy() if samples else None  # [K, B, N, F, 2]
         bi, ni = np.nonzero(b.veh_mask.numpy())
         track = b.track.numpy()[bi, ni]
         prm = p[bi, ni]  # [M, F, 5]
@@ -41,22 +49,35 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
             sel = rec == r
             name = ds.recordings[r]
             tf = ds.transforms[name]
-            mu_src, cov_src = from_model_frame(prm[sel], origin[sel], tf, ds.trk_length[track[sel]])
+            lengths = ds.trk_length[track[sel]]
+            mu_src, cov_src = from_model_frame(prm[sel], origin[sel], tf, lengths)
             m = int(sel.sum())
-            parts.append(pd.DataFrame({
+            ids = {
                 "scene": np.repeat(scene[sel], F), "recording": name,
                 "vehicle_id": np.repeat(ds.trk_vid[track[sel]], F),
                 "is_centre": np.repeat(ni[sel] == ds.sc_centre[scene[sel]], F),
                 "t0_frame": np.repeat(t0[sel], F), "step": np.tile(steps, m),
                 "frame": (t0[sel][:, None] + steps[None, :] * step).ravel(),
+            }
+            parts.append(pd.DataFrame(ids | ({"sample": 0} if samples else {}) | {
                 f"mu_{tf.axes[0]}": mu_src[..., 0].ravel(), f"mu_{tf.axes[1]}": mu_src[..., 1].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[0]}": cov_src[..., 0, 0].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[1]}": cov_src[..., 0, 1].ravel(),
                 f"cov_{tf.axes[1]}{tf.axes[1]}": cov_src[..., 1, 1].ravel(), "units": tf.units,
             }))
+            for k in range(samples):
+                # a sampled trajectory is a set of positions: mapped like means (its covariance is not used)
+                sp = prm[sel].copy()
+                sp[..., :2] = draws[k][bi, ni][sel]
+                s_src, _ = from_model_frame(sp, origin[sel], tf, lengths)
+                parts.append(pd.DataFrame(ids | {"sample": k + 1, f"mu_{tf.axes[0]}": s_src[..., 0].ravel(),
+                                                 f"mu_{tf.axes[1]}": s_src[..., 1].ravel(), "units": tf.units}))
     if not parts:
         raise ValueError(f"no scenes in split {split!r}")
-    return pd.concat(parts, ignore_index=True)
+    df = pd.concat(parts, ignore_index=True)
+    if samples:  # each vehicle's mean, then its samples
+        df = df.sort_values(["scene", "vehicle_id", "sample", "step"], kind="stable", ignore_index=True)
+    return df
 
 
 def check_spec(model, ds: SceneDataset) -> None:

@@ -51,18 +51,25 @@ def predictors(checkpoints, spec, untrained=("cv",)) -> dict:
 
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
-    from ..evaluation.evaluate import evaluate_all, format_table, write_report
+    from ..evaluation.evaluate import evaluate_all, format_calibration, format_table, write_report
 
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
-    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed, a.by_site)
+    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed, a.by_site,
+                       sampler=a.sampler)
     rep["data"] = str(a.data)
+    how = ("one normal draw per trajectory, scaled by each step's Cholesky factor" if a.sampler == "trajectory"
+           else "each point drawn on its own")
     print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
-          f"sampled trajectory with the lowest ADE")
+          f"sampled trajectory with the lowest ADE ({a.sampler} samples: {how})")
     print(format_table(rep))
+    cal = format_calibration(rep)
+    if cal:
+        print("\nCalibration: true positions (all vehicles) inside the predicted ellipse of each nominal "
+              "probability (below nominal: overconfident)")
+        print(cal)
     if a.out:
-        js, cs = write_report(rep, a.out)
-        print(f"wrote {js} and {cs}")
+        print("wrote " + ", ".join(map(str, write_report(rep, a.out))))
     return 0
 
 
@@ -72,9 +79,10 @@ def cmd_predict(a) -> int:
     from ..predict import predict_dataset, write_predictions
 
     ds = SceneDataset.load(a.data)
-    df = predict_dataset(load_model(a.checkpoint), ds, a.split)
+    df = predict_dataset(load_model(a.checkpoint), ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
     out = write_predictions(df, a.out)
-    print(f"wrote {len(df):,} predicted points ({df['scene'].nunique()} scenes) to {out}")
+    extra = f", means and {a.samples} {a.sampler}-sampled trajectories per vehicle" if a.samples else ""
+    print(f"wrote {len(df):,} predicted points ({df['scene'].nunique()} scenes{extra}) to {out}")
     return 0
 
 
@@ -83,6 +91,14 @@ def cmd_demo(a) -> int:
 
     run_demo(Path(a.out), minutes=a.minutes, seed=a.seed, train_minutes=a.train_minutes)
     return 0
+
+
+def add_sampler_flag(s) -> None:
+    from ..gaussian import SAMPLERS
+
+    s.add_argument("--sampler", choices=SAMPLERS, default="trajectory",
+                   help="trajectory: one normal draw per sampled trajectory, scaled by every step's Cholesky factor "
+                        "(default); point: every point drawn on its own")
 
 
 def register(sub) -> None:
@@ -113,6 +129,7 @@ def register(sub) -> None:
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test"])
     s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
+    add_sampler_flag(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
     s.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
     s.add_argument("--by-site", action="store_true", help="also one table per site of the split (rows with a site)")
@@ -124,6 +141,10 @@ def register(sub) -> None:
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
     s.add_argument("--out", required=True, help=".csv or .parquet")
+    s.add_argument("--samples", type=int, default=0,
+                   help="also K sampled trajectories per vehicle (rows with sample 1..K; the means have sample 0)")
+    add_sampler_flag(s)
+    s.add_argument("--seed", type=int, default=0, help="sampling seed")
     s.set_defaults(fn=cmd_predict)
 
     s = sub.add_parser("demo", help="simulate, prepare, train, evaluate against CV, plot: the main job")

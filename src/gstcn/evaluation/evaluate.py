@@ -9,13 +9,14 @@ import torch
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from . import tables
-from .metrics import TrajectoryMetrics, best_of_k
+from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
 
 
 @torch.no_grad()
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
-                       transform=None, groups=None) -> dict:
-    """Deterministic means and best-of-k samples, all vehicles and centre vehicle.
+                       transform=None, groups=None, sampler: str = "trajectory") -> dict:
+    """Deterministic means and best-of-k samples (``sampler``: whole trajectories or each point on its
+    own, ``gaussian.draw``), all vehicles and centre vehicle.
 
     ``transform`` alters the gathered scenes before batching (robustness cases); ``groups(batch)`` may
     return {name: vehicle mask [B, N]} to get the metrics of subsets of vehicles as well (under
@@ -26,7 +27,7 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
 
     check_spec(model, ds)
     spec = ds.spec
-    det, bok = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    det, bok = TrajectoryMetrics(spec, RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
     for b in scene_loader(ds, indices, batch_size, transform=transform):
@@ -34,7 +35,7 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         fut = b.fut.double()
         det.update(p[..., :2], fut, b.fut_mask, b.centre, p)
         if k > 0:
-            bok.update(best_of_k(p, fut, b.fut_mask, k, gen), fut, b.fut_mask, b.centre)
+            bok.update(best_of_k(p, fut, b.fut_mask, k, gen, sampler), fut, b.fut_mask, b.centre)
         if groups is not None:
             for name, gm in groups(b).items():
                 acc = sub.setdefault(name, TrajectoryMetrics(spec))
@@ -48,20 +49,21 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
 
 
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
-                 by_site: bool = False) -> dict:
+                 by_site: bool = False, sampler: str = "trajectory") -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
-    res = {name: evaluate_predictor(m, ds, idx, k, seed) for name, m in predictors.items()}
-    out = {"split": split, "scenes": int(len(idx)), "k": k, "seed": seed, "spec": ds.spec.to_dict(), "results": res}
+    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler) for name, m in predictors.items()}
+    out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
+           "spec": ds.spec.to_dict(), "results": res}
     if by_site:
         out["sites"] = {}
         for site in sorted(set(ds.scene_sites()[idx].tolist())):
             sidx = ds.site_indices(site, split)
-            out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "seed": seed,
-                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed)
+            out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
+                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler)
                                               for name, m in predictors.items()}}
     return out
 
@@ -75,12 +77,21 @@ def table_rows(report: dict) -> list[dict]:
     return rows
 
 
+def prediction_label(mode: str, sampler: str | None) -> str:
+    """Table label of a prediction mode: 'mean', or 'best_of_5 (trajectory samples)'."""
+    return mode if mode == "mean" or not sampler else f"{mode} ({sampler} samples)"
+
+
 def _rows(report: dict, site: str | None) -> list[dict]:
     rows = []
+    sampler = report.get("sampler")
     for name, r in report["results"].items():
         for mode, m in r.items():
+            if mode == "groups":
+                continue
             for who, key in (("all", "rmse"), ("centre", "rmse_centre")):
-                row = ({"site": site} if site else {}) | {"model": name, "prediction": mode, "vehicles": who}
+                row = ({"site": site} if site else {}) | {"model": name, "prediction": prediction_label(mode, sampler),
+                                                           "vehicles": who}
                 for h, v in zip(m["horizons_s"], m[key]):
                     row[f"rmse_{h:g}s"] = round(v, 3)
                 row["rmse_avg"] = round(m[key + "_avg"], 3)
@@ -91,12 +102,49 @@ def _rows(report: dict, site: str | None) -> list[dict]:
     return rows
 
 
+def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
+    """Per (site,) model and nominal level: the fraction of true positions (all vehicles) inside the
+    predicted ellipse at every horizon, and the NLL. A calibrated model reads the nominal level; below it
+    the model is overconfident (ellipses too small), above it underconfident."""
+    rows = []
+    parts = [("all", report)] + ([(site, r) for site, r in report["sites"].items()] if "sites" in report else [])
+    for site, rep in parts:
+        for name, r in rep["results"].items():
+            m = r["mean"]
+            if "coverage" not in m:
+                continue
+            for p in levels:
+                cov = m["coverage"].get(f"{p:g}")
+                if cov is None:
+                    continue
+                row = ({"site": site} if "sites" in report else {}) | {"model": name, "nominal": f"{p:.0%}"}
+                for h, v in zip(m["horizons_s"], cov):
+                    row[f"inside_{h:g}s"] = f"{v:.1%}"
+                row["nll"] = round(m["nll"], 3)
+                rows.append(row)
+    return rows
+
+
 def format_table(report: dict) -> str:
     """Markdown table: one row per model / prediction mode / vehicle set."""
     return tables.markdown(table_rows(report))
 
 
-def write_report(report: dict, out: str | Path) -> tuple[Path, Path]:
+def format_calibration(report: dict) -> str:
+    rows = calibration_rows(report)
+    return tables.markdown(rows) if rows else ""
+
+
+def write_report(report: dict, out: str | Path) -> tuple[Path, ...]:
+    """OUT.json (everything), OUT.csv (RMSE table), OUT-calibration.csv and the reliability figure
+    OUT-reliability.png (observed against nominal coverage per model and horizon)."""
+    from .figures import plot_reliability
+
     out = Path(out)
-    return tables.write_json(out.with_suffix(".json"), report), tables.write_csv(out.with_suffix(".csv"),
-                                                                                 table_rows(report))
+    paths = [tables.write_json(out.with_suffix(".json"), report),
+             tables.write_csv(out.with_suffix(".csv"), table_rows(report))]
+    cal = calibration_rows(report)
+    if cal:
+        paths.append(tables.write_csv(out.with_name(out.name + "-calibration.csv"), cal))
+        paths.append(plot_reliability(report, out.with_name(out.name + "-reliability.png")))
+    return tuple(paths)

@@ -1,4 +1,5 @@
-"""Figure of predicted distributions for one scene: past dashed, ground truth solid, density as colour."""
+"""Figures: predicted distributions for one scene (past dashed, ground truth solid, density as colour), and
+the reliability diagram of a report (observed against nominal ellipse coverage)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -41,6 +42,42 @@ def plot_scene(model, ds: SceneDataset, scene: int, out: str | Path, title: str 
     ax.set_xlabel("longitudinal (m, relative to the centre vehicle at t0)")
     ax.set_ylabel("lateral (m)")
     ax.set_title(title or f"scene {scene}: past (dashed), ground truth (solid), predicted density (colour)")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_reliability(report: dict, out: str | Path, horizons=None) -> Path:
+    """One panel per model: the fraction of true positions inside the predicted ellipse against its nominal
+    probability, one line per horizon (``report["results"][model]["mean"]["coverage"]`` from
+    ``evaluate_all``). On the diagonal: calibrated; below: overconfident; above: underconfident."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = [(n, r["mean"]) for n, r in report["results"].items() if "coverage" in r["mean"]]
+    fig, axes = plt.subplots(1, max(len(models), 1), figsize=(3.6 * max(len(models), 1), 3.6), squeeze=False)
+    for ax, (name, m) in zip(axes[0], models):
+        levels = sorted(float(k) for k in m["coverage"])
+        hs = m["horizons_s"]
+        for i, h in enumerate(hs):
+            if horizons is not None and h not in horizons:
+                continue
+            obs = [m["coverage"][f"{p:g}"][i] for p in levels]
+            ax.plot(levels, obs, marker=".", label=f"{h:g} s", color=plt.cm.viridis(i / max(len(hs) - 1, 1)))
+        ax.plot([0, 1], [0, 1], color="0.5", ls="--", lw=1)
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1)
+        ax.set_title(f"{name} (NLL {m['nll']:.2f})", fontsize=9)
+        ax.set_xlabel("nominal probability of the ellipse")
+        ax.legend(fontsize=7, loc="upper left")
+    axes[0][0].set_ylabel("true positions inside")
+    fig.suptitle(f"Calibration on {report.get('scenes', '?')} {report.get('split', '')} scenes "
+                 "(below the diagonal: overconfident)", fontsize=9)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,10 @@ when updated batch by batch and correct under DDP (states are summed over proces
   * NLL: mean bivariate Gaussian negative log-likelihood over the valid points (``gaussian.nll``).
   * Coverage: per horizon, the fraction of true positions inside the predicted ellipse holding 68% / 95%
     of the probability (a calibrated model gives 0.68 / 0.95).
-Best-of-K (:func:`best_of_k`): K trajectories are sampled from the predicted Gaussians (each point from
-its own bivariate normal), and for every vehicle the one with the lowest ADE over its valid points is
-kept, the same sample at every horizon.
+Best-of-K (:func:`best_of_k`): K trajectories are sampled from the predicted Gaussians, and for every
+vehicle the one with the lowest ADE over its valid points is kept, the same sample at every horizon. The
+default sampler draws whole trajectories (``gaussian.sample_trajectories``: one normal draw per
+trajectory, scaled by each step's Cholesky factor); ``sampler='point'`` draws each point on its own.
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ from .. import gaussian
 from ..spec import SceneSpec
 
 COVERAGE_LEVELS = (0.68, 0.95)
+# the nominal levels of the reliability figure (observed against nominal coverage); holds COVERAGE_LEVELS
+RELIABILITY_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.68, 0.7, 0.8, 0.9, 0.95, 0.99)
 
 
 def _f64(*shape) -> torch.Tensor:
@@ -182,9 +185,9 @@ class TrajectoryMetrics(nn.Module):
 
 
 def best_of_k(params: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, k: int = 5,
-              generator: torch.Generator | None = None) -> torch.Tensor:
+              generator: torch.Generator | None = None, sampler: str = "trajectory") -> torch.Tensor:
     """The per-vehicle best of k sampled trajectories (lowest ADE over valid points): [B, N, F, 2]."""
-    s = gaussian.sample(params, k, generator)  # [k, B, N, F, 2]
+    s = gaussian.draw(params, k, generator, sampler)  # [k, B, N, F, 2]
     e = ((s - fut.unsqueeze(0)) ** 2).sum(-1).sqrt()
     m = mask.unsqueeze(0).to(e.dtype)
     ade = (e * m).sum(-1) / m.sum(-1).clamp(min=1)  # [k, B, N]

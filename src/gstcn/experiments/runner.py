@@ -44,6 +44,7 @@ class Preset:
     layers: tuple = ((1, 3), (1, 5), (2, 5), (1, 7))  # (GCN layers, TDE layers)
     gru_hidden: tuple = (16, 32, 64, 100, 128)
     samples: int = 5  # K of best-of-K
+    sampler: str = "trajectory"  # how best-of-K samples (gaussian.draw): whole trajectories or point by point
     bench_repeats: int = 20
 
 
@@ -166,7 +167,13 @@ class Runner:
 
     def evaluate(self, model, transform=None, groups=None, k: int | None = None) -> dict:
         return evaluate_predictor(model, self.ds, self.test, self.preset.samples if k is None else k, seed=0,
-                                  transform=transform, groups=groups)
+                                  transform=transform, groups=groups, sampler=self.preset.sampler)
+
+    def sampled_kind(self) -> str:
+        """How the tables name the best-of-K rows, with the sampling method."""
+        how = {"trajectory": "whole trajectories: one normal draw each, scaled by every step's Cholesky factor",
+               "point": "every point drawn on its own"}[self.preset.sampler]
+        return f"best of {self.preset.samples} sampled trajectories ({how})"
 
     def column(self, arch: str, label: str | None = None, seeds=None, transform_factory=None, groups=None,
                **overrides) -> Column:
@@ -194,7 +201,7 @@ class Runner:
             sums = [(c, s) for c, s in ((c, summary_of(c.results, mode, who)) for c in t.columns) if s]
             if not sums:
                 continue
-            kind = "deterministic means" if mode == "mean" else f"best of {self.preset.samples} samples"
+            kind = "deterministic means" if mode == "mean" else self.sampled_kind()
             md += [f"**{kind}**, RMSE (m), {'all vehicles' if who == 'all' else 'centre vehicle'}", ""]
             rows = []
             for h in range(len(hl) + 1):

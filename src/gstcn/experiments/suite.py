@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 
+from ..evaluation import tables
 from ..models import registry
 from . import quoted
 from .corruption import CaseOne, CaseTwo, SameVehiclesAsCaseTwo
@@ -42,6 +43,35 @@ def one_vehicle(r: Runner) -> dict:
                    "the centre vehicle, as the paper does). Not runnable here, quoted only: "
                    + "; ".join(f"{k}: {v}" for k, v in quoted.NOT_RUNNABLE.items()) + ".")
     return r.write(t, who="centre")
+
+
+def calibration(r: Runner) -> dict:
+    """Per horizon, the fraction of true positions inside the predicted 68% / 95% ellipses and the NLL, for
+    GSTCN and every baseline (mean over seeds), and the reliability figure."""
+    from ..evaluation.figures import plot_reliability
+
+    cols = _main_columns(r)
+    rows, report = [], {"split": "test", "scenes": len(r.test), "results": {}}
+    for c in cols:
+        ms = [res["mean"] for res in c.results]
+        if "coverage" not in ms[0]:
+            continue
+        cov = {lv: np.mean([m["coverage"][lv] for m in ms], axis=0).tolist() for lv in ms[0]["coverage"]}
+        nll = float(np.mean([m["nll"] for m in ms]))
+        report["results"][c.label] = {"mean": {"coverage": cov, "nll": nll, "horizons_s": ms[0]["horizons_s"]}}
+        for lv in ("0.68", "0.95"):
+            row = {"model": c.label, "nominal": f"{float(lv):.0%}"}
+            row.update({h: f"{v:.1%}" for h, v in zip(r.horizons, cov[lv])})
+            row.update(nll=f"{nll:.3f}", seeds=len(ms))
+            rows.append(row)
+    md = ["## Calibration: true positions inside the predicted ellipses (all vehicles)", "",
+          "A calibrated model's 68% ellipse holds 68% of the true positions; fewer: overconfident, more: "
+          "underconfident. NLL: mean bivariate Gaussian negative log-likelihood over all valid future points "
+          "(lower is better). Mean over seeds.", "", tables.markdown(rows), "", "![calibration](calibration.png)"]
+    plot_reliability(report, r.out / "calibration.png")
+    js = {"name": "calibration", "measured": report["results"]}
+    r._save("calibration", "\n".join(md) + "\n", rows, js)
+    return js
 
 
 def size_speed(r: Runner) -> dict:
@@ -243,8 +273,8 @@ def _line_figure(r: Runner, name: str, series, title: str) -> None:
 
 
 EXPERIMENTS = {
-    "all-vehicles": all_vehicles, "one-vehicle": one_vehicle, "size-speed": size_speed, "modules": modules,
-    "adjacency": adjacency, "layers": layers, "gru-hidden": gru_hidden, "location": location,
+    "all-vehicles": all_vehicles, "one-vehicle": one_vehicle, "calibration": calibration, "size-speed": size_speed,
+    "modules": modules, "adjacency": adjacency, "layers": layers, "gru-hidden": gru_hidden, "location": location,
     "robustness": robustness, "qualitative": qualitative,
 }
 
@@ -268,7 +298,7 @@ def paper(r: Runner) -> dict:
     for name in EXPERIMENTS:
         lines += [(r.out / f"{name}.md").read_text(), ""]
         for png in sorted(r.out.glob(f"{name}*.png")):
-            if name != "qualitative":
+            if name not in ("qualitative", "calibration"):  # (those embed their figures)
                 lines.append(f"![{png.stem}]({png.name})")
         lines.append("")
     (r.out / "index.md").write_text("\n".join(lines))

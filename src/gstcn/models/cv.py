@@ -1,4 +1,6 @@
-"""Constant-velocity Kalman filter baseline (the paper's CV), same interface as GSTCN.
+"""Constant-velocity baselines, same interface as GSTCN: the Kalman filter (the paper's CV) and the plain
+two-point extrapolation from the last two history points (``LastTwoPointsCV``; stronger than the filter on
+real US-101 scenes, and what many papers call CV).
 
 State (x, y, vx, vy), white-acceleration process noise with spectral density ``accel_noise`` (m^2/s^3),
 position measurements with standard deviation ``meas_std`` (m). The filter runs over each vehicle's
@@ -77,3 +79,19 @@ class ConstantVelocityKF(nn.Module):
             sx, sy = c[..., 0, 0].sqrt(), c[..., 1, 1].sqrt()
             out.append(torch.stack([x[..., 0], x[..., 1], sx, sy, c[..., 0, 1] / (sx * sy)], -1))
         return torch.stack(out, dim=2).to(hist.dtype)
+
+
+class LastTwoPointsCV(ConstantVelocityKF):
+    """Means: the last position plus the velocity between the last two history points (0.2 s at 5 Hz),
+    held for the whole future; where the point before t0 is missing, the Kalman filter's mean. Covariances:
+    the Kalman filter's (same process model), so that NLL and coverage are defined."""
+
+    def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        out = super().forward(hist, hist_mask, veh_mask)
+        both = (hist_mask[:, :, -1] & hist_mask[:, :, -2] & veh_mask).unsqueeze(-1)  # [B, N, 1]
+        v = hist[:, :, -1] - hist[:, :, -2]  # metres per step
+        steps = torch.arange(1, self.fut_steps + 1, dtype=hist.dtype, device=hist.device).view(1, 1, -1, 1)
+        mu = hist[:, :, -1:, :] + v.unsqueeze(2) * steps
+        out = out.clone()
+        out[..., :2] = torch.where(both.unsqueeze(-1), mu, out[..., :2])
+        return out

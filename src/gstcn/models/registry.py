@@ -13,7 +13,7 @@ from torch import nn
 
 from ..spec import SceneSpec, spec_of
 from .baselines import CSLSTM, VLSTM, CSLSTMConfig, VLSTMConfig
-from .cv import ConstantVelocityKF, CVConfig
+from .cv import ConstantVelocityKF, CVConfig, LastTwoPointsCV
 from .gstcn import GSTCN, GSTCNConfig
 
 
@@ -37,6 +37,8 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in [
           about="CS-LSTM with maneuver classes"),
     Entry("cv", "CV (Kalman)", ConstantVelocityKF, CVConfig, trained=False,
           about="constant-velocity Kalman filter (not trained)"),
+    Entry("cv2", "CV (last 2 points)", LastTwoPointsCV, CVConfig, trained=False,
+          about="constant velocity of the last two history points, the filter's covariance (not trained)"),
 ]}
 
 
