@@ -55,3 +55,51 @@ def test_bench_data_command_runs(sim_file, capsys):
     assert main(["bench", "data", str(sim_file), "--copies", "2"]) == 0
     r = _json.loads(capsys.readouterr().out)
     assert r["recordings"] == 2 and r["rows"] == 2 * len(read_ngsim(sim_file).df) and r["prepare_rows_per_s"] > 0
+
+
+def test_sim_pretraining_then_real_fine_tuning_resumes_and_records_both_stages(sim_file, tmp_path):
+    """Pre-train on SUMO traffic, fine-tune on real NGSIM rows from those weights; the fine-tuning run is
+    interrupted, resumed to its last epoch, and its config names both stages."""
+    import json
+
+    import lightning as L
+    import torch
+
+    from conftest import partial_tracks
+    from gstcn.data.ngsim import write_ngsim
+    from gstcn.data.scenes import SplitConfig
+    from gstcn.models.checkpoint import load_model
+    from gstcn.training.train import TrainConfig, train
+
+    sim = prepare([sim_file], tmp_path / "sim.npz", split_cfg=SplitConfig(method="random", seed=0))
+    pre = train(tmp_path / "sim.npz", tmp_path / "pre", train_cfg=TrainConfig(epochs=1, batch_size=32, patience=0),
+                progress=False, train_indices=sim.indices("train")[:64], val_indices=sim.indices("val")[:16])
+    raw = tmp_path / "real.txt"
+    write_ngsim(partial_tracks(30), raw, layout="txt")
+    real = prepare([raw], tmp_path / "real.npz", split_cfg=SplitConfig(method="vehicle", seed=0))
+    tr, va = real.indices("train")[:48], real.indices("val")[:16]
+    pre_w = load_model(pre).state_dict()
+
+    class Check(L.Callback):  # fine-tuning starts from the pre-trained weights; then a crash after epoch 0
+        def on_train_start(self, trainer, module):
+            if trainer.current_epoch == 0:
+                for k, v in module.model.state_dict().items():
+                    assert torch.equal(v, pre_w[k]), k
+
+        def on_train_epoch_end(self, trainer, module):
+            if trainer.current_epoch == 0:
+                raise RuntimeError("simulated crash")
+
+    cfg = TrainConfig(epochs=3, batch_size=16, patience=0, lr=5e-4, init_from=str(pre))
+    run = tmp_path / "fine"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(tmp_path / "real.npz", run, train_cfg=cfg, progress=False, train_indices=tr, val_indices=va,
+              extra_callbacks=[Check()])
+    train(tmp_path / "real.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    ck = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    assert ck["epoch"] == 2  # resumed to the last epoch (from last.ckpt, not from the pre-trained weights again)
+    c = json.loads((run / "config.json").read_text())
+    assert c["train"]["init_from"] == str(pre)
+    stages = c["stages"]
+    assert len(stages) == 2 and stages[0]["data"] == str((tmp_path / "sim.npz").resolve())
+    assert stages[0]["train"]["epochs"] == 1 and stages[1]["data"] == str((tmp_path / "real.npz").resolve())

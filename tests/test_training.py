@@ -152,7 +152,7 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
     assert "CV (Kalman)" in out and "best_of_5" in out
     rep = json.loads((tmp_path / "ev.json").read_text())
     assert rep["results"]["GSTCN"]["mean"]["scenes"] == len(ds.indices("test"))
-    assert len(pd.read_csv(tmp_path / "ev.csv")) == 8  # 2 models x (mean, best-of-5) x (all, centre vehicle)
+    assert len(pd.read_csv(tmp_path / "ev.csv")) == 12  # 3 models (GSTCN, 2 CVs) x (mean, best-of-5) x (all, centre)
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0
     p = pd.read_parquet(tmp_path / "p.parquet")
     assert p["scene"].nunique() == len(ds.indices("test")) and np.isfinite(p["mu_Local_Y"]).all()
@@ -166,3 +166,61 @@ def test_gstcn_beats_cv_on_real_us101_commonroad(commonroad_dir, tmp_path):
     rep = evaluate_all({"gstcn": load_model(best), "cv": build_model("cv", spec=ds.spec)}, ds, "test", k=0)
     g, c = rep["results"]["gstcn"]["mean"]["rmse"], rep["results"]["cv"]["mean"]["rmse"]
     assert all(gi < ci for gi, ci in zip(g[1:], c[1:])), (g, c)
+
+
+def test_augmentation_mirrors_with_canonical_order_and_scales_along_the_road(ngsim_data):
+    from gstcn.data.batching import collate_scenes
+    from gstcn.training.train import augment
+
+    _, _, ds = ngsim_data
+    idx = ds.indices("train")[:24]
+    b = collate_scenes(ds, idx)
+    torch.manual_seed(0)
+    m = augment(b, mirror=1.0)
+    for i in range(len(b)):
+        n = int(b.veh_mask[i].sum())
+        assert int(m.veh_mask[i].sum()) == n and not m.veh_mask[i, n:].any()  # padding stays last
+        # the same vehicles, lat mirrored, matched through their track index
+        for j in range(n):
+            k = int(torch.nonzero(m.track[i] == b.track[i, j])[0, 0])
+            assert torch.equal(m.hist[i, k, :, 0], b.hist[i, j, :, 0])
+            assert torch.equal(m.hist[i, k, :, 1], -b.hist[i, j, :, 1])
+            assert torch.equal(m.fut_mask[i, k], b.fut_mask[i, j])
+        assert m.track[i, m.centre[i]] == b.track[i, b.centre[i]]
+        assert torch.equal(m.hist[i, m.centre[i], -1], torch.zeros(2))  # the centre is the origin at t0
+        # canonical order of the mirrored scene: lanes left to right, front to back inside a lane
+        pos = m.hist[i, :n, -1]
+        lane = torch.round(pos[:, 1] / 3.66)
+        key = lane * 1e5 - pos[:, 0]
+        assert (key[1:] >= key[:-1]).all()
+    assert torch.equal(augment(b, mirror=0.0).hist, b.hist)  # off: unchanged
+    s = augment(b, speed_scale=0.1)
+    ratio = s.hist[..., 0][b.hist[..., 0].abs() > 1] / b.hist[..., 0][b.hist[..., 0].abs() > 1]
+    assert 0.9 - 1e-6 <= ratio.min() and ratio.max() <= 1.1 + 1e-6 and ratio.std() > 0.01
+    assert torch.equal(s.hist[..., 1], b.hist[..., 1])  # lateral motion unchanged
+
+
+def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(ngsim_data, tmp_path):
+    from gstcn.training.train import with_extra_data
+
+    _, data, ds = ngsim_data
+    raw = tmp_path / "other.txt"
+    write_ngsim(partial_tracks(60), raw, layout="txt")  # 20 more vehicles, and the 40 of ngsim_data again
+    ex = prepare([raw], tmp_path / "other.npz", split_cfg=SplitConfig(method="vehicle", seed=1))
+    joined, rep = with_extra_data(ds, [tmp_path / "other.npz"])
+    r = rep[str(tmp_path / "other.npz")]
+    held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")])
+    assert 0 < r["added"] < r["scenes"] and r["dropped_sharing_ids_with_val_test"] > 0
+    assert len(joined) == len(ds) + r["added"]
+    assert len(joined.indices("train")) == len(ds.indices("train")) + r["added"]
+    assert np.array_equal(joined.indices("test"), ds.indices("test"))  # val / test: the main dataset's only
+    added = np.arange(len(ds), len(joined))
+    assert not np.isin(joined.vehicle_ids(added), held).any()
+    # the added scenes are the extra dataset's own scenes, positions and all
+    g1 = joined.gather(added[:5])
+    keep = np.flatnonzero(~ex.scenes_with_vehicles(held) & (ex.split >= 0))[:5]
+    g2 = ex.gather(keep)
+    np.testing.assert_array_equal(g1["hist"], g2["hist"])
+    np.testing.assert_array_equal(g1["fut_mask"], g2["fut_mask"])
+    with pytest.raises(ValueError, match="recordings named"):
+        ds.concat(ds)

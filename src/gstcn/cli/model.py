@@ -1,6 +1,7 @@
 """Model verbs: train, evaluate, predict, demo. Model names and their flags come from the registry."""
 from __future__ import annotations
 
+import argparse
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -11,10 +12,17 @@ from ..training.train import PRESETS
 
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
-    for k in ("epochs", "batch_size", "lr", "seed", "patience"):
+    for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale",
+              "init_from"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
+    if a.extra_data:
+        cfg.extra_data = tuple(a.extra_data)
+    if a.keep_shared_ids:
+        cfg.exclude_shared_ids = False
+    if a.calibrate is not None:
+        cfg.calibrate = a.calibrate
     return cfg
 
 
@@ -115,6 +123,20 @@ def register(sub) -> None:
     s.add_argument("--lr", type=float)
     s.add_argument("--seed", type=int)
     s.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: off)")
+    s.add_argument("--weight-decay", type=float, help="L2 weight decay of the optimizer")
+    s.add_argument("--extra-data", nargs="+", metavar="NPZ",
+                   help="prepared datasets added to training only (e.g. the per-vehicle NGSIM rows, MONA, SUMO); "
+                        "their scenes holding a vehicle id of --data's val/test scenes are dropped")
+    s.add_argument("--keep-shared-ids", action="store_true",
+                   help="keep extra scenes that share vehicle ids with --data's val/test scenes (other sites)")
+    s.add_argument("--mirror", type=float, help="augmentation: probability of mirroring a scene across the road")
+    s.add_argument("--speed-scale", type=float,
+                   help="augmentation: stretch each scene along the road by 1 +- up to this (e.g. 0.1)")
+    s.add_argument("--init-from", metavar="CKPT",
+                   help="start from these weights (fine-tuning a pre-trained model of the same configuration)")
+    s.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
+                   help="after training, fit one sigma factor per future step on the validation split (68%% / 95%% "
+                        "ellipse coverage) into best.ckpt")
     s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")
     s.add_argument("--devices", default="auto", help="e.g. 1, 2, auto")
     s.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")

@@ -2,6 +2,10 @@
 
 1. original text files: whitespace separated, no header, 18 columns, feet
 2. US DOT open-data CSV: header, 25 columns, one ``Location`` column holding all sites, feet
+3. per-vehicle rows in metres (``../shared/data/ngsim-us101-partial``: header with ``local_x(m)``,
+   ``local_y(m)``, no lane, length or class): lanes from the 12 ft lane width (lane 1 leftmost), length
+   4.5 m and class 2 (car) assumed; the files of one folder are consecutive pieces of one recording per
+   original 15-minute file and are joined (site ``us-101-partial``)
 
 Both become a :class:`~gstcn.data.tracks.Tracks` table in the road frame, metres, vehicle centres.
 Vehicle ids restart per original 15-minute file, so a recording is keyed by
@@ -45,6 +49,8 @@ def detect_layout(path: Path) -> str:
         header = [h.strip().lower() for h in first.split(",")]
         if "vehicle_id" in header and "location" in header:
             return "csv"
+        if "vehicle_id" in header and {"local_x(m)", "local_y(m)"} <= set(header):
+            return "partial"
         if "vehicle_id" in header:
             raise ValueError(f"{path}: CSV header has no 'Location' column; expected the US DOT NGSIM layout "
                              f"(25 columns incl. Location). Header found: {first[:200]}")
@@ -117,6 +123,33 @@ def _read_csv(path: Path, location: str | None) -> pd.DataFrame:
     return df
 
 
+PARTIAL_SITE = "us-101-partial"
+PARTIAL_LENGTH_M = 4.5  # the per-vehicle files carry no length: a typical car's (only the bumper offset uses it)
+LANE_WIDTH_FT = 12.0
+
+
+def _read_partial(path: Path) -> pd.DataFrame:
+    """Per-vehicle rows in metres -> the columns of the feet layouts (so one conversion serves all three)."""
+    df = pd.read_csv(path, engine="c", low_memory=False)
+    df.columns = [str(c).strip() for c in df.columns]
+    cols = ["Vehicle_ID", "Frame_ID", "Global_Time", "local_x(m)", "local_y(m)"]
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+    _check_numeric(df, cols, path, first_data_line=2)
+    df["Local_X"] = df["local_x(m)"] / FEET
+    df["Local_Y"] = df["local_y(m)"] / FEET
+    df["v_Length"] = PARTIAL_LENGTH_M / FEET
+    df["v_Width"] = 1.8 / FEET
+    df["v_Class"] = 2
+    df["Lane_ID"] = (np.floor(df["Local_X"] / LANE_WIDTH_FT) + 1).clip(lower=1).astype(np.int64)
+    start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
+    # every file starts its own recording name from the original file's start time, so the vehicle files of
+    # one 15-minute period share a name and are joined by load_tracks (one vehicle per file: no clashes)
+    df["recording"] = np.array([f"{PARTIAL_SITE}@{u}" for u in start], dtype=object)
+    return df
+
+
 def _recording_names(prefix: str, start_ms: np.ndarray) -> np.ndarray:
     """One recording per original file start time (ms since epoch)."""
     uniq, inv = np.unique(start_ms, return_inverse=True)
@@ -134,7 +167,7 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: file is empty")
     layout = detect_layout(path)
-    raw = _read_txt(path) if layout == "txt" else _read_csv(path, location)
+    raw = {"txt": _read_txt, "partial": _read_partial}[layout](path) if layout != "csv" else _read_csv(path, location)
     if raw.empty:
         raise ValueError(f"{path}: no data rows")
     tf = ngsim_transform()
@@ -155,7 +188,8 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     # the site is the Location (US DOT CSV) or the file name (text files are one site each); recordings are
     # named "<site>" or "<site>@<start time>"
     sites = {rec: str(rec).split("@", 1)[0] for rec in transforms}
-    return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report, sites=sites)
+    return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report, sites=sites,
+                  stitchable=layout == "partial")
 
 
 def write_ngsim(tracks_df: pd.DataFrame, path: str | Path, layout: str = "txt", location: str = "us-101",

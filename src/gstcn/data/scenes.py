@@ -215,6 +215,50 @@ class SceneDataset:
                             meta=dict(self.meta), trk_split=self.trk_split)
 
 
+    def concat(self, other: "SceneDataset", split: str | None = None) -> "SceneDataset":
+        """These scenes and ``other``'s in one dataset (the scene configs must agree); with ``split`` every
+        scene of ``other`` is put into that split (training on extra data: ``split='train'``)."""
+        if other.spec != self.spec or other.config.step != self.config.step:
+            raise ValueError(f"cannot join datasets of different scene specs: {self.spec} and {other.spec}")
+        clash = set(self.recordings) & set(other.recordings)
+        if clash:
+            raise ValueError(f"both datasets hold recordings named {sorted(clash)[:3]}; prepare them apart")
+        nrec, ntrk, nrow, nmem = len(self.recordings), len(self.trk_vid), len(self.pos), len(self.members)
+        shift = {"trk_rec": nrec, "trk_off": nrow, "sc_rec": nrec, "sc_off": nmem, "members": ntrk}
+        kw = {k: np.concatenate([getattr(self, k), getattr(other, k) + shift.get(k, 0)]) for k in _ARRAYS}
+        if split is not None:
+            kw["split"] = np.concatenate([self.split, np.full(len(other), SPLITS.index(split), self.split.dtype)])
+        trk_split = None
+        if self.trk_split is not None or other.trk_split is not None:
+            def own(ds):  # a dataset without per-track splits: each track in its scenes' split (or the one given)
+                if ds is other and split is not None:
+                    return np.full(len(ds.trk_vid), SPLITS.index(split), np.int8)
+                return ds.trk_split if ds.trk_split is not None else np.zeros(len(ds.trk_vid), np.int8)
+            trk_split = np.concatenate([own(self), own(other)])
+        meta = dict(self.meta)
+        meta["sites"] = {**{r: s for r, s in zip(self.recordings, self.recording_sites())},
+                         **{r: s for r, s in zip(other.recordings, other.recording_sites())}}
+        return SceneDataset(**kw, recordings=self.recordings + other.recordings,
+                            transforms={**self.transforms, **other.transforms}, config=self.config, meta=meta,
+                            trk_split=trk_split)
+
+    def vehicle_ids(self, idx) -> np.ndarray:
+        """Every vehicle id that appears in scenes ``idx`` (unique)."""
+        idx = np.asarray(idx, np.int64)
+        if len(idx) == 0:
+            return np.zeros(0, np.int64)
+        mem = np.concatenate([self.members[o:o + n] for o, n in zip(self.sc_off[idx], self.sc_n[idx])])
+        return np.unique(self.trk_vid[mem])
+
+    def scenes_with_vehicles(self, vids) -> np.ndarray:
+        """bool per scene: does any of its vehicles have one of the ids ``vids``."""
+        scene = np.repeat(np.arange(len(self)), self.sc_n)
+        rows = np.concatenate([np.arange(o, o + n) for o, n in zip(self.sc_off, self.sc_n)]) if len(self) \
+            else np.zeros(0, np.int64)
+        hit = np.isin(self.trk_vid[self.members[rows]], np.asarray(vids))
+        return np.bincount(scene[hit], minlength=len(self)) > 0
+
+
 _ARRAYS = ["trk_rec", "trk_vid", "trk_start", "trk_len", "trk_off", "trk_length", "pos", "lane", "valid",
            "sc_rec", "sc_t0", "sc_centre", "sc_off", "sc_n", "members", "split"]
 

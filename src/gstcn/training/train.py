@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.fabric.plugins import TorchCheckpointIO
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
@@ -45,6 +46,13 @@ class TrainConfig:
     patience: int = 15  # early stopping on validation NLL (0: off)
     seed: int = 0
     num_workers: int = 0
+    # the recipe's ingredients (README "Training that generalises"); each is recorded in config.json
+    extra_data: tuple = ()  # prepared datasets whose scenes are added to training (val / test stay the main one's)
+    exclude_shared_ids: bool = True  # drop extra scenes holding a vehicle id of the main val / test scenes
+    mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
+    speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
+    init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
+    calibrate: bool = False  # fit per-step sigma factors on the validation split into best.ckpt (calibrate.py)
 
 
 PRESETS = {
@@ -93,6 +101,7 @@ class PredictorModule(L.LightningModule):
         return masked_nll(params, batch.fut, batch.fut_mask), params
 
     def training_step(self, batch, _):
+        batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale)
         loss, _ = self._loss_and_params(batch)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -128,6 +137,77 @@ class PredictorModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
 
 
+def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0):
+    """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
+    to the centre vehicle at t0; torch's global RNG, seeded by the run):
+
+    * ``mirror``: with this probability a scene is mirrored across the direction of travel (lat -> -lat);
+      its vehicles are re-ordered so that the canonical order (lanes left to right, front to back within a
+      lane, ``data.scenes.canonical_order``) holds for the mirrored lanes;
+    * ``speed_scale``: every scene is stretched along the road by a factor drawn from 1 +- speed_scale, so
+      speeds, accelerations and gaps scale together (lateral motion unchanged)."""
+    if not mirror and not speed_scale:
+        return batch
+    from dataclasses import replace as dc_replace
+
+    B = len(batch)
+    hist, fut = batch.hist.clone(), batch.fut.clone()
+    if speed_scale:
+        s = 1.0 + (torch.rand(B, 1, 1, device=hist.device) * 2 - 1) * speed_scale
+        hist[..., 0] *= s
+        fut[..., 0] *= s
+    out = dc_replace(batch, hist=hist, fut=fut)
+    if mirror:
+        flip = torch.rand(B, device=hist.device) < mirror
+        if flip.any():
+            hist[flip, ..., 1] *= -1
+            fut[flip, ..., 1] *= -1
+            out = _reorder_mirrored(dc_replace(out, hist=hist, fut=fut), flip)
+    return out
+
+
+def _reorder_mirrored(batch, flip):
+    """Canonical vehicle order of the mirrored scenes: lane (from lat at t0, 3.66 m lanes centred on the
+    centre vehicle's), then front to back; padding stays last."""
+    pos = batch.hist[:, :, -1]
+    lane = torch.round(pos[..., 1] / 3.66)
+    key = lane * 1e5 - pos[..., 0].clamp(-4e4, 4e4)
+    key = torch.where(batch.veh_mask, key, torch.full_like(key, float("inf")))
+    ar = torch.arange(key.shape[1], device=key.device).expand_as(key)
+    perm = torch.where(flip[:, None], torch.argsort(key, dim=1, stable=True), ar)
+    take = lambda t: t.gather(1, perm.view(*perm.shape, *([1] * (t.dim() - 2))).expand_as(t))
+    centre = torch.argsort(perm, dim=1).gather(1, batch.centre[:, None])[:, 0]
+    from dataclasses import replace as dc_replace
+
+    return dc_replace(batch, hist=take(batch.hist), hist_mask=take(batch.hist_mask), fut=take(batch.fut),
+                      fut_mask=take(batch.fut_mask), veh_mask=take(batch.veh_mask), track=take(batch.track),
+                      centre=centre)
+
+
+def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None) -> tuple[SceneDataset, dict]:
+    """``ds`` with the scenes of the prepared datasets ``paths`` added to its train split.
+
+    With ``exclude_shared_ids`` an extra scene is dropped if any of its vehicles has the id of a vehicle in
+    ``ds``'s val or test scenes: NGSIM ids are the vehicle ids of the CommonRoad US-101 files, so the
+    per-vehicle NGSIM rows would otherwise bring test vehicles' trajectories into training. (Conservative:
+    ids restart per NGSIM period and site, so some unrelated scenes go too.) Returns the joined dataset
+    and what was added (recorded in the run's config)."""
+    held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude_shared_ids else []
+    report = {}
+    for p in paths:
+        ex = SceneDataset.load(p)
+        keep = np.ones(len(ex), bool)
+        if exclude_shared_ids:
+            keep = ~ex.scenes_with_vehicles(held)
+        keep &= ex.split >= 0
+        report[str(p)] = {"scenes": int(len(ex)), "added": int(keep.sum()),
+                          "dropped_sharing_ids_with_val_test": int((~keep & (ex.split >= 0)).sum())}
+        ds = ds.concat(ex.subset(np.flatnonzero(keep)), split="train")
+        if log:
+            log(f"extra training data {p}: {report[str(p)]}")
+    return ds, report
+
+
 def _write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=2))
@@ -156,6 +236,9 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     elif not resume and last.exists():
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
     ds = dataset if dataset is not None else SceneDataset.load(data)
+    extra_report = {}
+    if train_cfg is not None and train_cfg.extra_data:
+        ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids)
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
@@ -168,6 +251,19 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
+    stages = []
+    if train_cfg.init_from and not (resume and last.exists()):
+        init = Path(train_cfg.init_from)
+        module.model.load_state_dict(load_model(init).state_dict())  # same arch and config, or a clear error
+        prev = init.parent.parent / "config.json"  # the pre-training run's folder
+        if prev.exists():
+            pc = json.loads(prev.read_text())
+            stages = pc.get("stages", []) + [{k: pc.get(k) for k in ("data", "arch", "train", "parameters")}]
+    if train_cfg.init_from and not (resume and cfg_path.exists()):
+        extra_config = {**(extra_config or {}), "stages": stages + [{"data": str(Path(data).resolve()),
+                                                                      "init_from": str(train_cfg.init_from)}]}
+    if extra_report:
+        extra_config = {**(extra_config or {}), "extra_data_added": extra_report}
     if not (resume and cfg_path.exists()):
         _write_json_atomic(cfg_path, {
             "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "spec": spec.to_dict(),
@@ -175,8 +271,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
             "data_summary": summarize(ds), **(extra_config or {})})
     callbacks = [
-        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_nll", mode="min", save_last=True,
-                        save_top_k=1, enable_version_counter=False),
+        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_nll", mode="min", save_top_k=1,
+                        enable_version_counter=False),
+        # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
+        # which left the final epoch off the disk and made --resume of a finished run retrain it)
+        ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, every_n_epochs=1,
+                        enable_version_counter=False),
     ]
     callbacks += list(extra_callbacks or [])
     if train_cfg.patience > 0:
@@ -194,7 +294,16 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     val_loader = scene_loader(ds, va, 256)
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.exists() else None)
     best = ckpt_dir / "best.ckpt"
-    return best if best.exists() else last
+    best = best if best.exists() else last
+    if train_cfg.calibrate and trainer.is_global_zero and "sigma_scale" in module.model.state_dict():
+        from .calibrate import calibrate_checkpoint
+
+        scale = calibrate_checkpoint(best, ds, va)
+        cfg = json.loads(cfg_path.read_text())
+        cfg["calibration"] = {"checkpoint": best.name, "val_scenes": int(len(va)),
+                              "sigma_scale": [round(float(x), 4) for x in scale]}
+        _write_json_atomic(cfg_path, cfg)
+    return best
 
 
 __all__ = ["PRESETS", "PredictorModule", "TrainConfig", "load_model", "train"]  # load_model: models/checkpoint.py
