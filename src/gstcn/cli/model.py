@@ -1,7 +1,6 @@
 """Model verbs: train, evaluate, predict, demo. Model names and their flags come from the registry."""
 from __future__ import annotations
 
-import argparse
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -21,8 +20,7 @@ def train_config(a):
         cfg.extra_data = tuple(a.extra_data)
     if a.keep_shared_ids:
         cfg.exclude_shared_ids = False
-    if a.calibrate is not None:
-        cfg.calibrate = a.calibrate
+
     return cfg
 
 
@@ -134,9 +132,6 @@ def register(sub) -> None:
                    help="augmentation: stretch each scene along the road by 1 +- up to this (e.g. 0.1)")
     s.add_argument("--init-from", metavar="CKPT",
                    help="start from these weights (fine-tuning a pre-trained model of the same configuration)")
-    s.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
-                   help="after training, fit one sigma factor per future step on the validation split (68%% / 95%% "
-                        "ellipse coverage) into best.ckpt")
     s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")
     s.add_argument("--devices", default="auto", help="e.g. 1, 2, auto")
     s.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from ..gaussian import masked_nll
-from .common import displacements, option, register_sigma_scale, spec_field, to_params
+from .common import displacements, option, spec_field, to_params
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
 LANE_WIDTH = 3.66  # m (12 ft)
@@ -92,14 +92,13 @@ class VLSTM(nn.Module):
         self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
         self.decoder = nn.LSTM(cfg.encoder, cfg.decoder, batch_first=True)
         self.head = nn.Linear(cfg.decoder, 5)
-        register_sigma_scale(self, cfg.fut_steps)
 
     def forward(self, hist, hist_mask, veh_mask):
         B, N = hist.shape[:2]
         h = encode_histories(self.embed, self.act, self.encoder, hist).reshape(B * N, 1, -1)
         dec, _ = self.decoder(h.expand(-1, self.cfg.fut_steps, -1))
         out = self.head(dec).reshape(B, N, self.cfg.fut_steps, 5)
-        return to_params(out, hist, self.cfg.output, self.cfg.pos_scale, self.sigma_scale) * veh_mask[..., None, None]
+        return to_params(out, hist, self.cfg.output, self.cfg.pos_scale) * veh_mask[..., None, None]
 
 
 def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8):
@@ -144,7 +143,6 @@ class CSLSTM(nn.Module):
             self.op_lon = nn.Linear(ctx, cfg.lon_classes)
         self.decoder = nn.LSTM(dec_in, cfg.decoder, batch_first=True)
         self.head = nn.Linear(cfg.decoder, 5)
-        register_sigma_scale(self, cfg.fut_steps)
 
     def _social(self, grid: torch.Tensor) -> torch.Tensor:
         x = self.act(self.conv_3x1(self.act(self.soc_conv(grid))))
@@ -190,7 +188,7 @@ class CSLSTM(nn.Module):
                              nn.functional.one_hot(lon, cfg.lon_classes).to(ctx.dtype)], dim=-1)
         dec, _ = self.decoder(ctx.reshape(B * N, 1, -1).expand(-1, cfg.fut_steps, -1))
         out = self.head(dec).reshape(B, N, cfg.fut_steps, 5)
-        return to_params(out, hist, cfg.output, cfg.pos_scale, self.sigma_scale)
+        return to_params(out, hist, cfg.output, cfg.pos_scale)
 
     def maneuver_probs(self, ctx):
         return torch.softmax(self.op_lat(ctx), -1), torch.softmax(self.op_lon(ctx), -1)

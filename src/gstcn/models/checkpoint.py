@@ -45,8 +45,6 @@ def load_model(checkpoint: str | Path, map_location="cpu"):
     hp = ck["hyper_parameters"]
     model = build_model(hp.get("arch", "gstcn"), dict(hp["model_cfg"]), spec_from_hparams(hp))
     state = {k[len(STATE_PREFIX):]: v for k, v in ck["state_dict"].items() if k.startswith(STATE_PREFIX)}
-    if "sigma_scale" in model.state_dict() and "sigma_scale" not in state:
-        state["sigma_scale"] = model.sigma_scale  # written before calibration existed: uncalibrated (ones)
     try:
         model.load_state_dict(state)
     except RuntimeError as exc:

@@ -29,20 +29,12 @@ def displacements(hist: torch.Tensor) -> torch.Tensor:
     return hist - torch.cat([hist[:, :, :1], hist[:, :, :-1]], dim=2)
 
 
-def register_sigma_scale(module: torch.nn.Module, fut_steps: int) -> None:
-    """The per-future-step factor on the predicted sigmas (a buffer, 1 while training): set after training
-    by ``training/calibrate.py`` on the validation split, saved in the checkpoint and exported with the
-    weights, so every path (evaluate, predict, export, online) predicts the calibrated Gaussians."""
-    module.register_buffer("sigma_scale", torch.ones(fut_steps))
-
-
-def to_params(out: torch.Tensor, hist: torch.Tensor, output: str = "cv_residual", pos_scale: float = 10.0,
-              sigma_scale: torch.Tensor | None = None):
+def to_params(out: torch.Tensor, hist: torch.Tensor, output: str = "cv_residual", pos_scale: float = 10.0):
     """Raw network outputs [B, N, F, 5] -> bivariate Gaussian parameters.
 
     Means are offsets (in units of ``pos_scale`` m) from each vehicle's last position (``output='offset'``)
     or from a constant-velocity extrapolation of its last 0.4 s (``'cv_residual'``); sigma = exp(.) clamped,
-    times ``sigma_scale`` [F] where given; rho = 0.999 tanh(.)."""
+    rho = 0.999 tanh(.)."""
     F = out.shape[2]
     mu = hist[:, :, -1:, :] + out[..., :2] * pos_scale
     if output == "cv_residual":
@@ -53,7 +45,5 @@ def to_params(out: torch.Tensor, hist: torch.Tensor, output: str = "cv_residual"
     elif output != "offset":
         raise ValueError(f"unknown output {output!r}; use 'cv_residual' or 'offset'")
     sigma = torch.exp(out[..., 2:4].clamp(-6.0, 6.0))
-    if sigma_scale is not None:
-        sigma = sigma * sigma_scale.to(sigma.dtype).view(1, 1, -1, 1)
     rho = torch.tanh(out[..., 4:5]) * 0.999
     return torch.cat([mu, sigma, rho], dim=-1)

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .common import displacements, option, register_sigma_scale, spec_field, to_params
+from .common import displacements, option, spec_field, to_params
 
 
 @dataclass
@@ -118,7 +118,6 @@ class GSTCN(nn.Module):
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
-        register_sigma_scale(self, F)
 
     def features(self, hist: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin -> V [B, 2, T, N]."""
@@ -178,8 +177,7 @@ class GSTCN(nn.Module):
             enc, h = self.encoder(seq)
             seq, _ = self.decoder(enc, h)
         out = self.head(self.drop(seq))
-        return to_params(out.unsqueeze(0), tail.unsqueeze(0), self.cfg.output, self.cfg.pos_scale,
-                         self.sigma_scale)[0]
+        return to_params(out.unsqueeze(0), tail.unsqueeze(0), self.cfg.output, self.cfg.pos_scale)[0]
 
 
 TAIL_STEPS = 3  # history points per vehicle that the output layer reads (last position, velocity over 0.4 s)

@@ -72,5 +72,5 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
                 enc, hh = model.encoder(seq)
                 seq, _ = model.decoder(enc, hh)
             raw[0, v] = model.head(seq)[0]
-        outs.append(to_params(raw, hist[b:b + 1], cfg.output, cfg.pos_scale, model.sigma_scale)[0])
+        outs.append(to_params(raw, hist[b:b + 1], cfg.output, cfg.pos_scale)[0])
     return torch.stack(outs)

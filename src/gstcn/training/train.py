@@ -52,7 +52,6 @@ class TrainConfig:
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
     init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
-    calibrate: bool = False  # fit per-step sigma factors on the validation split into best.ckpt (calibrate.py)
 
 
 PRESETS = {
@@ -294,16 +293,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     val_loader = scene_loader(ds, va, 256)
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.exists() else None)
     best = ckpt_dir / "best.ckpt"
-    best = best if best.exists() else last
-    if train_cfg.calibrate and trainer.is_global_zero and "sigma_scale" in module.model.state_dict():
-        from .calibrate import calibrate_checkpoint
-
-        scale = calibrate_checkpoint(best, ds, va)
-        cfg = json.loads(cfg_path.read_text())
-        cfg["calibration"] = {"checkpoint": best.name, "val_scenes": int(len(va)),
-                              "sigma_scale": [round(float(x), 4) for x in scale]}
-        _write_json_atomic(cfg_path, cfg)
-    return best
+    return best if best.exists() else last
 
 
 __all__ = ["PRESETS", "PredictorModule", "TrainConfig", "load_model", "train"]  # load_model: models/checkpoint.py
