@@ -62,6 +62,11 @@ def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path
         e = model(*x)
     o = ort(*(t.numpy() for t in x))
     assert torch.allclose(o[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho as well
+    # one opset per domain (the two traced stages each brought one; quantization tools refuse duplicates)
+    import onnx
+
+    domains = [("" if o.domain == "ai.onnx" else o.domain) for o in onnx.load(str(path)).opset_import]
+    assert len(domains) == len(set(domains)) and "" in domains
 
 
 def test_the_two_stages_compose_to_the_forward_pass(model):

@@ -263,3 +263,25 @@ def test_training_steps_reduce_the_loss_on_a_fixed_batch():
         loss.backward()
         opt.step()
     assert float(loss) < first - 0.5
+
+
+def test_ensemble_is_the_moment_matched_mixture_of_its_members():
+    from gstcn.models.ensemble import Ensemble, mixture_to_gaussian
+
+    torch.manual_seed(0)
+    a, b = GSTCN(GSTCNConfig()).eval(), GSTCN(GSTCNConfig()).eval()
+    hist = torch.cumsum(torch.rand(2, 4, 16, 2), dim=2)
+    hm, vm = torch.ones(2, 4, 16, dtype=torch.bool), torch.ones(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        one = Ensemble([a, a])(hist, hm, vm)
+        assert torch.allclose(one, a(hist, hm, vm), atol=1e-5)  # a mixture of one Gaussian is that Gaussian
+        pa, pb, pe = a(hist, hm, vm).double(), b(hist, hm, vm).double(), Ensemble([a, b])(hist, hm, vm).double()
+    assert torch.allclose(pe[..., :2], (pa[..., :2] + pb[..., :2]) / 2, atol=1e-5)
+    # against the moments of draws from the 50/50 mixture, at one point
+    i = (0, 1, 7)
+    n = 200_000
+    g = torch.Generator().manual_seed(0)
+    pick = torch.rand(n, generator=g) < 0.5
+    s = torch.where(pick[:, None], gaussian.sample(pa[i], n, g), gaussian.sample(pb[i], n, g))
+    np.testing.assert_allclose(torch.cov(s.T), gaussian.covariance(pe[i]), rtol=0.03, atol=1e-4)
+    assert mixture_to_gaussian(torch.stack([pa, pb])).shape == pa.shape

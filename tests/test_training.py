@@ -224,3 +224,59 @@ def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(
     np.testing.assert_array_equal(g1["fut_mask"], g2["fut_mask"])
     with pytest.raises(ValueError, match="recordings named"):
         ds.concat(ds)
+
+
+def _weights(path):
+    return {k: v for k, v in torch.load(path, weights_only=True)["state_dict"].items()}
+
+
+def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_path):
+    """Crash after epoch 1, resume: the same final epoch, step and weights as an uninterrupted run of the
+    same seed (the loader's order is fixed per epoch, the random states travel in the checkpoint), with
+    mirror / speed augmentation and dropout drawing from the random generators."""
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    cfg = TrainConfig(epochs=3, batch_size=16, patience=0, mirror=0.5, speed_scale=0.1)
+    straight = train(data, tmp_path / "a", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
+    run = tmp_path / "b"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
+              extra_callbacks=[_Interrupt(after_epoch=1)])
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    a, b = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=True), \
+        torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert (a["epoch"], a["global_step"]) == (b["epoch"], b["global_step"]) == (2, 3 * int(np.ceil(len(tr) / 16)))
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+    assert straight.name == "best.ckpt"
+
+
+def test_last_checkpoint_every_epoch_damaged_last_falls_back_and_resume_extends(ngsim_data, tmp_path, capsys):
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    run = tmp_path / "run"
+    ck = run / "checkpoints"
+    ck.mkdir(parents=True)
+    stale = ck / ".last.ckpt.tmp-99999"  # left by a run killed inside a checkpoint write
+    stale.write_bytes(b"half a checkpoint")
+    train(data, run, GSTCNConfig(), TrainConfig(epochs=2, batch_size=16, patience=0, lr=0.0), progress=False,
+          train_indices=tr, val_indices=va)  # lr 0: the validation metric never improves after epoch 0
+    assert not stale.exists()
+    assert torch.load(ck / "last.ckpt", weights_only=True)["epoch"] == 1  # the final epoch is on disk
+    assert torch.load(ck / "previous.ckpt", weights_only=True)["epoch"] == 0
+    # a truncated last.ckpt: the previous epoch's checkpoint is used, and the command says so
+    data_bytes = (ck / "last.ckpt").read_bytes()
+    (ck / "last.ckpt").write_bytes(data_bytes[: len(data_bytes) // 2])
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=3)
+    assert "previous.ckpt" in capsys.readouterr().err
+    last = torch.load(ck / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 2  # --epochs on resume extends the run (from epoch 0's checkpoint: epochs 1, 2)
+    assert json.loads((run / "config.json").read_text())["train"]["epochs"] == 3
+    # both damaged: a message naming the files
+    (ck / "last.ckpt").write_bytes(b"")
+    (ck / "previous.ckpt").write_bytes(b"")
+    with pytest.raises(ValueError, match="last.ckpt: unreadable.*previous.ckpt: unreadable"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    (run / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="config.json: the run's config is unreadable"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)

@@ -7,7 +7,7 @@ from pathlib import Path
 def cmd_experiment(a) -> int:
     from ..experiments.suite import run_experiment
 
-    run_experiment(a.name, a.data, a.out, a.preset, a.epochs, progress=a.progress)
+    run_experiment(a.name, a.data, a.out, a.preset, a.epochs, progress=a.progress, extra_data=a.extra_data or ())
     index = Path(a.out) / ("index.md" if a.name == "paper" else f"{a.name}.md")
     print(index.read_text())
     print(f"report in {a.out} ({index.name}, CSV and JSON next to it)")
@@ -26,4 +26,6 @@ def register(sub) -> None:
                    help="quick: minutes on a CPU; full: the paper's training recipe and seeds (GPU)")
     s.add_argument("--epochs", type=int, help="override the preset's epochs (e.g. 1 for a smoke test)")
     s.add_argument("--progress", action="store_true", help="show Lightning's progress bars")
+    s.add_argument("--extra-data", nargs="+", metavar="NPZ",
+                   help="prepared datasets added to every model's training (as `gstcn train --extra-data`)")
     s.set_defaults(fn=cmd_experiment)

@@ -34,17 +34,22 @@ def cmd_train(a) -> int:
                                                               if a.model == "gstcn" else ""), file=sys.stderr)
     best = train(a.data, a.run, mcfg, train_config(a), resume=a.resume, devices=a.devices,
                  accelerator=a.accelerator, strategy=a.strategy, num_nodes=a.num_nodes, max_time=a.max_time,
-                 arch=a.model)
+                 arch=a.model, epochs=a.epochs if a.resume else None)
     print(f"best checkpoint: {best}")
     return 0
 
 
-def predictors(checkpoints, spec, untrained=("cv",)) -> dict:
-    """{table label: predictor}: the trained checkpoints, then the untrained registry models (CV) built
-    for the data's scene spec."""
+def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> dict:
+    """{table label: predictor}: the trained checkpoints (with ``ensemble``: one predictor, their moment-
+    matched mixture), then the untrained registry models (CV) built for the data's scene spec."""
     from ..models.checkpoint import load_model
 
     preds = {}
+    if ensemble:
+        m = load_ensemble(checkpoints)
+        preds[f"{registry.display(m.arch) if m.arch in registry.REGISTRY else m.arch} "
+              f"(ensemble of {len(checkpoints)})"] = m
+        checkpoints = []
     for c in checkpoints:
         name = Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
         m = load_model(c)
@@ -55,14 +60,21 @@ def predictors(checkpoints, spec, untrained=("cv",)) -> dict:
     return preds
 
 
+def load_ensemble(checkpoints):
+    from ..models.checkpoint import load_model
+    from ..models.ensemble import Ensemble
+
+    return Ensemble([load_model(c) for c in checkpoints]).eval()
+
+
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import evaluate_all, format_calibration, format_table, write_report
 
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
-    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.samples, a.seed, a.by_site,
-                       sampler=a.sampler)
+    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
+                       a.by_site, sampler=a.sampler)
     rep["data"] = str(a.data)
     how = ("one normal draw per trajectory, scaled by each step's Cholesky factor" if a.sampler == "trajectory"
            else "each point drawn on its own")
@@ -85,7 +97,8 @@ def cmd_predict(a) -> int:
     from ..predict import predict_dataset, write_predictions
 
     ds = SceneDataset.load(a.data)
-    df = predict_dataset(load_model(a.checkpoint), ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
+    model = load_model(a.checkpoint[0]) if len(a.checkpoint) == 1 else load_ensemble(a.checkpoint)
+    df = predict_dataset(model, ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
     out = write_predictions(df, a.out)
     extra = f", means and {a.samples} {a.sampler}-sampled trajectories per vehicle" if a.samples else ""
     print(f"wrote {len(df):,} predicted points ({df['scene'].nunique()} scenes{extra}) to {out}")
@@ -149,12 +162,15 @@ def register(sub) -> None:
     add_sampler_flag(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
     s.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
+    s.add_argument("--ensemble", action="store_true",
+                   help="score the checkpoints as one predictor: their Gaussians' equal-weight mixture, moment-matched")
     s.add_argument("--by-site", action="store_true", help="also one table per site of the split (rows with a site)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 
     s = sub.add_parser("predict", help="predictions in the source coordinates, as CSV or Parquet")
-    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--checkpoint", required=True, nargs="+",
+                   help="one checkpoint, or several: predicted as their ensemble (moment-matched mixture)")
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
     s.add_argument("--out", required=True, help=".csv or .parquet")

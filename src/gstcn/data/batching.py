@@ -80,9 +80,27 @@ class SceneIndex(Dataset):
         return collate_scenes(self.ds, items, self.transform)
 
 
+class EpochShuffle(torch.utils.data.Sampler):
+    """A new order every epoch that depends only on (seed, epoch): Lightning calls ``set_epoch`` before
+    each epoch, so a run resumed at epoch k sees the same order of scenes as an uninterrupted one (a
+    generator that advances would restart from epoch 0's order after a resume)."""
+
+    def __init__(self, n: int, seed: int = 0):
+        self.n, self.seed, self.epoch = n, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g).tolist())
+
+
 def scene_loader(ds: SceneDataset, indices, batch_size: int = 32, shuffle: bool = False, seed: int = 0,
                  num_workers: int = 0, transform=None) -> DataLoader:
     si = SceneIndex(ds, indices, transform)
-    gen = torch.Generator().manual_seed(seed)
-    return DataLoader(si, batch_size=batch_size, shuffle=shuffle, collate_fn=si.collate, generator=gen,
-                      num_workers=num_workers)
+    sampler = EpochShuffle(len(si), seed) if shuffle else None
+    return DataLoader(si, batch_size=batch_size, sampler=sampler, collate_fn=si.collate, num_workers=num_workers)

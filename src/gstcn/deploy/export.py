@@ -139,8 +139,23 @@ def _staged_graph(model, opset: int):
     del g.output[:]
     g.output.append(helper.make_tensor_value_info("params", TensorProto.FLOAT, ["scenes", "vehicles", fut, 5]))
     helper.set_model_props(joined, {STAGED_KEY: f"{','.join(STAGE_OUTPUTS)}->{VEHICLE_OUTPUT}"})
+    _one_opset_per_domain(joined)
     onnx.checker.check_model(joined)
     return joined
+
+
+def _one_opset_per_domain(proto) -> None:
+    """merge_models keeps both stages' opset imports, so the default domain is listed twice ('' and
+    'ai.onnx', or '' twice); onnxruntime runs that, but its quantization tools refuse it. Keep one entry per
+    domain, at the highest version listed."""
+    from onnx import helper
+
+    best: dict[str, int] = {}
+    for op in proto.opset_import:
+        d = "" if op.domain in ("", "ai.onnx") else op.domain
+        best[d] = max(best.get(d, 0), op.version)
+    del proto.opset_import[:]
+    proto.opset_import.extend(helper.make_opsetid(d, v) for d, v in sorted(best.items()))
 
 
 def _prefix_internal(proto, prefix: str):

@@ -51,6 +51,8 @@ class Preset:
 PRESETS = {
     # minutes on a 2-core CPU with the shared US-101 scenes; two seeds for the main comparison
     "quick": Preset("quick", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0, 1)),
+    # the training recipe of `gstcn train --preset recipe` for every model, one seed (with --extra-data)
+    "recipe": Preset("recipe", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0,)),
     # the paper's training recipe (SGD, lr 0.1 x0.1 every 80 epochs, 250 epochs, batch 128), three seeds,
     # the whole layer grid: for a GPU and NGSIM
     "full": Preset("full", TrainConfig(epochs=250, batch_size=128, optimizer="sgd", lr=0.1, lr_step=80,
@@ -92,13 +94,16 @@ def summary_of(results: list, mode: str, who: str) -> dict:
 
 class Runner:
     def __init__(self, data: str | Path, out: str | Path, preset: str = "quick", epochs: int | None = None,
-                 progress: bool = False, log=None):
+                 progress: bool = False, log=None, extra_data=()):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
         p = PRESETS[preset]
         self.preset = replace(p, train=replace(p.train, epochs=epochs)) if epochs else p
+        if extra_data:  # every trained model (GSTCN and the baselines) gets the same extra training scenes
+            self.preset = replace(self.preset, train=replace(self.preset.train,
+                                                             extra_data=tuple(str(x) for x in extra_data)))
         self.progress = progress
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         data = Path(data)

@@ -309,8 +309,8 @@ ALL = {**EXPERIMENTS, "paper": paper}
 
 
 def run_experiment(name: str, data, out, preset: str = "quick", epochs: int | None = None,
-                   progress: bool = False) -> dict:
+                   progress: bool = False, extra_data=()) -> dict:
     if name not in ALL:
         raise ValueError(f"unknown experiment {name!r}; choose from {', '.join(ALL)}")
-    r = Runner(data, out, preset, epochs, progress)
+    r = Runner(data, out, preset, epochs, progress, extra_data=extra_data)
     return ALL[name](r)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -61,6 +62,10 @@ PRESETS = {
     # practical default that converges in minutes on a CPU
     "default": TrainConfig(),
     "quick": TrainConfig(epochs=15, batch_size=32, patience=0),
+    # the recipe that generalised best on unseen real scenes (README, "Training that generalises"): the
+    # default optimiser for 15 epochs without early stopping (the validation split is small), meant with
+    # --extra-data (the per-vehicle NGSIM rows); 15 min on a 2-core CPU with them
+    "recipe": TrainConfig(epochs=15, batch_size=32, patience=0),
 }
 
 
@@ -73,7 +78,70 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         torch.save(checkpoint, tmp)
+        if path.name == LAST and path.exists():  # the previous epoch's stays as the fallback of a damaged last
+            os.replace(path, path.with_name(PREVIOUS))
         os.replace(tmp, path)
+
+
+LAST, PREVIOUS = "last.ckpt", "previous.ckpt"
+
+
+class RandomState(L.Callback):
+    """Keeps the random generators' states in every checkpoint and restores them on resume, so a resumed
+    run draws the same dropout masks and augmentations as the uninterrupted run (the loader's order is
+    fixed per epoch by ``batching.EpochShuffle``): same seed, same final weights."""
+
+    def state_dict(self) -> dict:
+        import random
+
+        return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
+                "numpy_pos": int(np.random.get_state()[2]), "python": list(random.getstate()[1])}
+
+    def load_state_dict(self, state: dict) -> None:
+        import random
+
+        torch.set_rng_state(state["torch"])
+        np.random.set_state(("MT19937", np.array(state["numpy"], np.uint32), state["numpy_pos"], 0, 0.0))
+        random.setstate((3, tuple(state["python"]), None))
+
+
+def clean_stale_temporaries(ckpt_dir: Path) -> list[Path]:
+    """Remove the temporary checkpoint files of killed runs (``.<name>.tmp-<pid>``); one run trains in a
+    folder at a time, so none of them belongs to a live write when a run (re)starts."""
+    stale = sorted(ckpt_dir.glob(".*.tmp-*")) if ckpt_dir.exists() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+def resumable_checkpoint(ckpt_dir: Path, log=None) -> Path:
+    """The checkpoint to resume from: last.ckpt if it reads, else the previous epoch's (previous.ckpt),
+    else a ValueError naming the files and what was wrong with them."""
+    problems = []
+    for name in (LAST, PREVIOUS):
+        p = ckpt_dir / name
+        if not p.exists():
+            problems.append(f"{p}: missing")
+            continue
+        try:
+            ck = torch.load(p, map_location="cpu", weights_only=True)
+            if not isinstance(ck, dict) or "state_dict" not in ck or "epoch" not in ck:
+                raise ValueError("not a training checkpoint (no state_dict / epoch)")
+        except Exception as exc:  # truncated, zero bytes, not a checkpoint
+            problems.append(f"{p}: unreadable ({type(exc).__name__}: {exc})")
+            continue
+        if problems and log:
+            log(f"resuming from {p} (epoch {ck['epoch']}): " + "; ".join(problems))
+        return p
+    raise ValueError("cannot resume: " + "; ".join(problems))
+
+
+def read_run_config(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: the run's config is unreadable ({exc}); it records the model and training "
+                         "settings, so the run cannot be resumed without it") from exc
 
 
 class PredictorModule(L.LightningModule):
@@ -217,23 +285,34 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
           train_cfg: TrainConfig | None = None, resume: bool = False, devices="auto", accelerator: str = "auto",
           strategy: str = "auto", num_nodes: int = 1, progress: bool = True, max_time: str | None = None,
           train_indices=None, val_indices=None, extra_config: dict | None = None,
-          extra_callbacks: list | None = None, arch: str = "gstcn", dataset: SceneDataset | None = None) -> Path:
+          extra_callbacks: list | None = None, arch: str = "gstcn", dataset: SceneDataset | None = None,
+          epochs: int | None = None) -> Path:
     """Train a predictor (GSTCN by default; ``arch`` from models/registry.py, ``model_cfg`` its config) on a
     prepared dataset (``dataset`` when already loaded); returns the path of the best checkpoint. The
-    dataset's scene spec sets the model's history and future lengths and travels with every checkpoint."""
+    dataset's scene spec sets the model's history and future lengths and travels with every checkpoint.
+
+    ``resume`` continues the run folder's run with its own config (``epochs`` may extend it) from
+    last.ckpt, or from the previous epoch's checkpoint where last.ckpt is damaged."""
     from ..data.prepare import summarize
 
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
-    last = ckpt_dir / "last.ckpt"
+    last = ckpt_dir / LAST
     cfg_path = run_dir / "config.json"
     if resume and cfg_path.exists():
-        saved = json.loads(cfg_path.read_text())
+        saved = read_run_config(cfg_path)
         arch = saved.get("arch", "gstcn")
         model_cfg = make_config(arch, **saved["model"])
         train_cfg = TrainConfig(**saved["train"])
-    elif not resume and last.exists():
+        if epochs is not None and epochs != train_cfg.epochs:  # extend (or shorten) a run when resuming it
+            train_cfg.epochs = epochs
+            saved["train"]["epochs"] = epochs
+            _write_json_atomic(cfg_path, saved)
+    elif not resume and (last.exists() or (ckpt_dir / PREVIOUS).exists()):
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
+    clean_stale_temporaries(ckpt_dir)
+    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and (
+        last.exists() or (ckpt_dir / PREVIOUS).exists()) else None
     ds = dataset if dataset is not None else SceneDataset.load(data)
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
@@ -251,7 +330,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     run_dir.mkdir(parents=True, exist_ok=True)
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
     stages = []
-    if train_cfg.init_from and not (resume and last.exists()):
+    if train_cfg.init_from and resume_from is None:
         init = Path(train_cfg.init_from)
         module.model.load_state_dict(load_model(init).state_dict())  # same arch and config, or a clear error
         prev = init.parent.parent / "config.json"  # the pre-training run's folder
@@ -277,7 +356,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, every_n_epochs=1,
                         enable_version_counter=False),
     ]
-    callbacks += list(extra_callbacks or [])
+    callbacks += [RandomState()] + list(extra_callbacks or [])
     if train_cfg.patience > 0:
         callbacks.append(EarlyStopping(monitor="val_nll", mode="min", patience=train_cfg.patience))
     trainer = L.Trainer(
@@ -291,7 +370,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     train_loader = scene_loader(ds, tr, train_cfg.batch_size, shuffle=True, seed=train_cfg.seed,
                                 num_workers=train_cfg.num_workers)
     val_loader = scene_loader(ds, va, 256)
-    trainer.fit(module, train_loader, val_loader, ckpt_path=str(last) if resume and last.exists() else None)
+    trainer.fit(module, train_loader, val_loader, ckpt_path=str(resume_from) if resume_from else None)
     best = ckpt_dir / "best.ckpt"
     return best if best.exists() else last
 
