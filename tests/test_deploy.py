@@ -235,3 +235,53 @@ def test_online_rejects_bad_frames(model):
         pred.update(0.4, [1, 2], [(0.0, 0.0)])
     with pytest.raises(ValueError, match="non-finite"):
         pred.update(0.6, [1], [(np.nan, 0.0)])
+
+
+@pytest.mark.parametrize("frame, error, match", [
+    (dict(t=float("inf")), ValueError, "finite"),
+    (dict(t=float("nan")), ValueError, "finite"),
+    (dict(t="0.4"), TypeError, "number of seconds"),
+    (dict(ego=99), ValueError, "ego vehicle 99"),
+    (dict(lanes=[1]), ValueError, "lanes must be one value per vehicle"),
+    (dict(lanes=[1, -2]), ValueError, "whole numbers >= 0"),
+    (dict(lengths=[4.5, np.nan]), ValueError, "lengths must be finite"),
+    (dict(ids=[1.0, np.nan]), ValueError, "NaN"),
+    (dict(positions=[(0.0, "a"), (1.0, 0.0)]), ValueError, "not numbers"),
+])
+def test_online_predictor_validates_a_frame_before_changing_state(model, frame, error, match):
+    """Every bad input is refused with a message, and the predictor is as it was: a corrected frame at the
+    same time is then accepted."""
+    pred = OnlinePredictor(model)
+    pred.update(0.0, [1, 2], [(0.0, 0.0), (20.0, 3.6)])
+    before = {v: list(tr.times) for v, tr in pred.tracks.items()}
+    args = dict(t=0.2, ids=[1, 2], positions=[(4.0, 0.0), (24.0, 3.6)]) | frame
+    with pytest.raises(error, match=match):
+        pred.update(args.pop("t"), args.pop("ids"), args.pop("positions"), **args)
+    assert {v: list(tr.times) for v, tr in pred.tracks.items()} == before and pred._last_t == 0.0
+    out = pred.update(0.2, [1, 2], [(4.0, 0.0), (24.0, 3.6)], ego=2)
+    assert np.isfinite(out.mean).all()
+
+
+def test_online_latency_log_is_bounded(model):
+    from gstcn.deploy import online
+
+    pred = OnlinePredictor(model)
+    for k in range(30):
+        pred.update(0.2 * k, [1], [(4.0 * k, 0.0)])
+    assert len(pred.latencies) == 30 and pred.latencies.maxlen == online.LATENCY_WINDOW
+
+
+def test_predict_arrays_refuses_infinite_points_no_vehicles_and_bad_centres(model):
+    from gstcn.predict import predict_arrays
+
+    h = np.cumsum(np.ones((3, 16, 2)), axis=1)
+    h[1, 4, 0] = np.inf
+    with pytest.raises(ValueError, match="vehicle 1 at point 4 is infinite"):
+        predict_arrays(model, h)
+    with pytest.raises(ValueError, match="no vehicle"):
+        predict_arrays(model, np.zeros((0, 16, 2)))
+    h[1, 4, 0] = np.nan  # missing: fine
+    with pytest.raises(ValueError, match="centre must be a vehicle index"):
+        predict_arrays(model, h, centre=3)
+    mu, cov = predict_arrays(model, h, centre=2)
+    assert np.isfinite(mu).all() and np.isfinite(cov).all()

@@ -122,9 +122,19 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     if h.shape[1] != spec.hist_steps:
         raise ValueError(f"history has {h.shape[1]} points; the model reads {spec.hist_steps} "
                          f"({spec.hist_seconds:g} s at {spec.hz:g} Hz, the last at t0)")
+    if len(h) == 0:
+        raise ValueError("history holds no vehicle: give at least one [N >= 1, T, 2]")
+    if np.isinf(h).any():
+        v, k = np.argwhere(np.isinf(h).any(-1))[0]
+        raise ValueError(f"history of vehicle {v} at point {k} is infinite; mark missing points NaN (or in mask)")
+    if mask is not None and np.shape(mask) != h.shape[:2]:
+        raise ValueError(f"mask must be [N, T] = {h.shape[:2]}, got {np.shape(mask)}")
+    if not (isinstance(centre, (int, np.integer)) and 0 <= centre < len(h)):
+        raise ValueError(f"centre must be a vehicle index in 0..{len(h) - 1}, got {centre!r}")
     m = ~np.isnan(h).any(-1) if mask is None else np.asarray(mask, bool) & ~np.isnan(h).any(-1)
     if not m[:, -1].all():
-        raise ValueError("every vehicle must be observed at the last history point (t0)")
+        raise ValueError(f"every vehicle must be observed at the last history point (t0); vehicle "
+                         f"{int(np.flatnonzero(~m[:, -1])[0])} is not")
     lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
     rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])
     p = model(torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),

@@ -36,6 +36,8 @@ from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
 from ..spec import SceneSpec, spec_of
 
+LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
+
 
 @dataclass
 class OnlinePrediction:
@@ -74,7 +76,7 @@ class OnlinePredictor:
         self.transform = transform
         self.order = order
         self.tracks: dict = {}
-        self.latencies: list[float] = []
+        self.latencies: deque = deque(maxlen=LATENCY_WINDOW)  # the most recent calls only: bounded memory
         self._last_t: float | None = None
 
     @property
@@ -91,21 +93,13 @@ class OnlinePredictor:
         position is the origin of the model's frame (default: the first vehicle; predictions do not depend
         on it beyond float rounding)."""
         start = time.perf_counter()
-        ids = np.asarray(ids)
-        pos = np.asarray(positions, float)
+        t, ids, pos, lens, lane_arr = self._checked(t, ids, positions, lanes, lengths, ego)
         n = len(ids)
-        if pos.shape != (n, 2):
-            raise ValueError(f"positions must be [n, 2] for {n} ids, got {pos.shape}")
-        if len(np.unique(ids)) != n:
-            raise ValueError(f"duplicate vehicle ids in the frame at t={t}")
-        if not np.isfinite(pos).all():
-            raise ValueError(f"non-finite position in the frame at t={t} (vehicle {ids[~np.isfinite(pos).all(1)][0]})")
-        if self._last_t is not None and t <= self._last_t:
-            raise ValueError(f"frames must come in increasing time: t={t} after t={self._last_t}")
-        self._last_t = t
-        lens = np.zeros(n) if lengths is None else np.asarray(lengths, float)
         road = self.transform.source_to_road(pos, lens) if self.transform is not None else pos
-        lane_arr = np.zeros(n, int) if lanes is None else np.asarray(lanes, int)
+        if not np.isfinite(road).all():
+            raise ValueError(f"frame at t={t}: a position maps outside the road frame (non-finite)")
+        # every input has passed its checks: only now does the predictor's state change
+        self._last_t = t
         for k, vid in enumerate(ids.tolist()):
             tr = self.tracks.setdefault(vid, _Track())
             tr.times.append(t)
@@ -135,6 +129,56 @@ class OnlinePredictor:
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
         return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms)
+
+    def _checked(self, t, ids, positions, lanes, lengths, ego):
+        """Validate one frame without touching any state; returns (t, ids, positions, lengths, lanes)."""
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
+            raise TypeError(f"t must be a number of seconds, got {type(t).__name__} {t!r}")
+        t = float(t)
+        if not np.isfinite(t):
+            raise ValueError(f"t must be finite, got {t}")
+        if self._last_t is not None and t <= self._last_t:
+            raise ValueError(f"frames must come in increasing time: t={t} after t={self._last_t}")
+        ids = np.asarray(ids)
+        if ids.ndim != 1:
+            raise ValueError(f"frame at t={t}: ids must be one-dimensional, got shape {ids.shape}")
+        n = len(ids)
+        if ids.dtype.kind == "f" and not np.isfinite(ids).all():
+            raise ValueError(f"frame at t={t}: vehicle ids must not be NaN or infinite")
+        if ids.dtype.kind not in "iufUSO":
+            raise TypeError(f"frame at t={t}: vehicle ids must be integers or strings, got {ids.dtype}")
+        try:
+            pos = np.asarray(positions, float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"frame at t={t}: positions are not numbers: {exc}") from exc
+        if pos.shape != (n, 2):
+            raise ValueError(f"frame at t={t}: positions must be [n, 2] for {n} ids, got {pos.shape}")
+        if len(np.unique(ids)) != n:
+            raise ValueError(f"duplicate vehicle ids in the frame at t={t}")
+        if not np.isfinite(pos).all():
+            raise ValueError(f"non-finite position in the frame at t={t} (vehicle {ids[~np.isfinite(pos).all(1)][0]})")
+        lens = self._per_vehicle(lengths, n, "lengths", t, float, np.zeros(n))
+        if lengths is not None and not (np.isfinite(lens).all() and (lens >= 0).all()):
+            raise ValueError(f"frame at t={t}: lengths must be finite and >= 0 metres")
+        lane_arr = self._per_vehicle(lanes, n, "lanes", t, float, np.zeros(n))
+        if lanes is not None and not (np.isfinite(lane_arr).all() and (lane_arr == np.round(lane_arr)).all()
+                                      and (lane_arr >= 0).all()):
+            raise ValueError(f"frame at t={t}: lanes must be whole numbers >= 0 (0: unknown)")
+        if ego is not None and not (ids == ego).any():
+            raise ValueError(f"frame at t={t}: the ego vehicle {ego!r} is not among the frame's ids")
+        return t, ids, pos, lens, lane_arr.astype(int)
+
+    @staticmethod
+    def _per_vehicle(values, n, name, t, dtype, default):
+        if values is None:
+            return default
+        try:
+            arr = np.asarray(values, dtype)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"frame at t={t}: {name} are not numbers: {exc}") from exc
+        if arr.shape != (n,):
+            raise ValueError(f"frame at t={t}: {name} must be one value per vehicle ({n}), got shape {arr.shape}")
+        return arr
 
     def _forget(self, t: float) -> None:
         keep_after = t - self.horizon - self.max_gap - 1e-9
