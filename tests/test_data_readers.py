@@ -146,3 +146,39 @@ def test_commonroad_bad_file(tmp_path):
     p.write_text("<commonRoad><oops")
     with pytest.raises(ValueError, match="broken.xml"):
         read_commonroad(p)
+
+
+def test_compressed_bom_quoted_header_and_blank_lines_are_read_like_the_plain_file(tmp_path):
+    """NGSIM ships .txt.gz / .csv.gz; editors add a UTF-8 BOM, quote the header, leave whitespace lines."""
+    import gzip
+
+    tr = partial_tracks(3)
+    write_ngsim(tr, tmp_path / "a.txt", layout="txt")
+    write_ngsim(tr, tmp_path / "b.csv", layout="csv", location="us-101")
+    ref_txt, ref_csv = read_ngsim(tmp_path / "a.txt").df, read_ngsim(tmp_path / "b.csv").df
+    (tmp_path / "a.txt.gz").write_bytes(gzip.compress((tmp_path / "a.txt").read_bytes()))
+    (tmp_path / "b.csv.gz").write_bytes(gzip.compress((tmp_path / "b.csv").read_bytes()))
+    lines = (tmp_path / "b.csv").read_text().splitlines()
+    header = ",".join(f'"{h}"' for h in lines[0].split(","))
+    (tmp_path / "c.csv").write_bytes(b"\xef\xbb\xbf" + "\n".join([header] + lines[1:5] + ["   "] + lines[5:]).encode())
+    pd.testing.assert_frame_equal(read_ngsim(tmp_path / "a.txt.gz").df, ref_txt)
+    pd.testing.assert_frame_equal(read_ngsim(tmp_path / "b.csv.gz").df, ref_csv)
+    pd.testing.assert_frame_equal(read_ngsim(tmp_path / "c.csv").df, ref_csv)
+    assert set(read_ngsim(tmp_path / "a.txt.gz").sites.values()) == {"a"}  # the site name drops both extensions
+    # a folder with compressed files is read by `gstcn prepare`
+    from gstcn.data.sources import expand_paths
+
+    d = tmp_path / "gz"
+    d.mkdir()
+    (d / "a.txt.gz").write_bytes((tmp_path / "a.txt.gz").read_bytes())
+    assert expand_paths([d]) == [d / "a.txt.gz"]
+
+
+def test_a_ragged_line_is_an_error_naming_the_file(tmp_path):
+    p = tmp_path / "r.csv"
+    write_ngsim(partial_tracks(2), tmp_path / "ok.csv", layout="csv", location="us-101")
+    lines = (tmp_path / "ok.csv").read_text().splitlines()
+    lines[3] = lines[3] + ",1,2,3"
+    p.write_text("\n".join(lines))
+    with pytest.raises(ValueError, match=r"r\.csv: malformed line"):
+        read_ngsim(p)

@@ -35,9 +35,38 @@ def ngsim_transform() -> SourceTransform:
                            units="ft", axes=("Local_X", "Local_Y"))
 
 
+def open_text(path: Path):
+    """The file as text: gzip-compressed where it is (NGSIM ships ``.txt.gz`` / ``.csv.gz``), a UTF-8 byte
+    order mark dropped, undecodable bytes replaced (the numeric checks then name the line)."""
+    import gzip
+
+    with open(path, "rb") as fh:
+        gz = fh.read(2) == b"\x1f\x8b"
+    if gz:
+        return gzip.open(path, "rt", encoding="utf-8-sig", errors="replace")
+    return open(path, "r", encoding="utf-8-sig", errors="replace")
+
+
+def _stem(path: Path) -> str:
+    """The file name without its extensions (``trajectories-0750am-0805am.txt.gz`` -> ``...-0805am``)."""
+    name = path.name[:-3] if path.name.lower().endswith(".gz") else path.name
+    return Path(name).stem
+
+
+def _table(path: Path, **kw) -> pd.DataFrame:
+    """pandas.read_csv on the decoded text (compression and BOM as ``open_text``); lines holding only
+    whitespace are dropped; a malformed line is an error naming the file and line."""
+    with open_text(path) as fh:
+        try:
+            df = pd.read_csv(fh, engine="c", low_memory=False, skip_blank_lines=True, **kw)
+        except pd.errors.ParserError as exc:
+            raise ValueError(f"{path}: malformed line: {exc}") from None
+    return df.dropna(how="all").reset_index(drop=True)
+
+
 def detect_layout(path: Path) -> str:
     """Return 'txt' or 'csv' from the first non-empty line; raise ValueError naming the file otherwise."""
-    with open(path, "r", errors="replace") as fh:
+    with open_text(path) as fh:
         first = ""
         for line in fh:
             if line.strip():
@@ -46,7 +75,7 @@ def detect_layout(path: Path) -> str:
     if not first:
         raise ValueError(f"{path}: file is empty")
     if "," in first:
-        header = [h.strip().lower() for h in first.split(",")]
+        header = [h.strip().strip('"').strip("'").strip().lower() for h in first.split(",")]
         if "vehicle_id" in header and "location" in header:
             return "csv"
         if "vehicle_id" in header and {"local_x(m)", "local_y(m)"} <= set(header):
@@ -91,17 +120,16 @@ def _check_numeric(df: pd.DataFrame, cols: list[str], path: Path, first_data_lin
 
 
 def _read_txt(path: Path) -> pd.DataFrame:
-    df = pd.read_csv(path, sep=r"\s+", header=None, engine="c", comment=None, skip_blank_lines=True,
-                     names=TXT_COLUMNS, usecols=range(len(TXT_COLUMNS)), low_memory=False)
+    df = _table(path, sep=r"\s+", header=None, comment=None, names=TXT_COLUMNS, usecols=range(len(TXT_COLUMNS)))
     _check_numeric(df, REQUIRED, path, first_data_line=1)
-    df["Location"] = path.stem
+    df["Location"] = _stem(path)
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
-    df["recording"] = _recording_names(path.stem, start)
+    df["recording"] = _recording_names(_stem(path), start)
     return df
 
 
 def _read_csv(path: Path, location: str | None) -> pd.DataFrame:
-    df = pd.read_csv(path, engine="c", low_memory=False)
+    df = _table(path)
     # header spellings differ between releases (v_length / v_Length ...): match case-insensitively
     canon = {c.lower(): c for c in TXT_COLUMNS + CSV_EXTRA}
     df.columns = [canon.get(str(c).strip().lower(), str(c).strip()) for c in df.columns]
@@ -130,7 +158,7 @@ LANE_WIDTH_FT = 12.0
 
 def _read_partial(path: Path) -> pd.DataFrame:
     """Per-vehicle rows in metres -> the columns of the feet layouts (so one conversion serves all three)."""
-    df = pd.read_csv(path, engine="c", low_memory=False)
+    df = _table(path)
     df.columns = [str(c).strip() for c in df.columns]
     cols = ["Vehicle_ID", "Frame_ID", "Global_Time", "local_x(m)", "local_y(m)"]
     missing = [c for c in cols if c not in df.columns]

@@ -40,7 +40,7 @@ def _read_ngsim(path, location: str | None = None, **_):
 
 READERS: tuple[Reader, ...] = (
     Reader("commonroad", (".xml",), _read_commonroad),
-    Reader("ngsim", (".txt", ".csv"), _read_ngsim),
+    Reader("ngsim", (".txt", ".csv", ".txt.gz", ".csv.gz"), _read_ngsim),
 )
 
 
