@@ -193,3 +193,22 @@ def test_prepare_real_ngsim_in_both_layouts(tmp_path, layout, capsys):
     assert s["vehicles"] == tr["vehicle_id"].nunique()
     assert main(["summary", str(out)]) == 0
     assert "vehicles per scene" in capsys.readouterr().out
+
+
+def test_a_stray_frame_number_costs_no_memory_and_changes_no_scene():
+    """One row a billion frames after the recording (a corrupted Frame_ID): the dense tracks grow with the
+    samples, not with the span of frame numbers, and the scenes are those of the clean table."""
+    df = synthetic_tracks(n_lanes=2, per_lane=3, seconds=12)
+    stray = df.iloc[[0]].assign(frame=10**9)
+    clean = build_scenes(_tracks(df), SceneConfig())
+    dirty = build_scenes(_tracks(pd.concat([df, stray]).sort_values(["recording", "vehicle_id", "frame"])),
+                         SceneConfig())
+    assert len(dirty.pos) <= len(clean.pos) + 1  # was ~5e8 rows (7.5 GiB) before runs were split at long gaps
+    assert len(dirty) == len(clean)
+    a, b = clean.gather(np.arange(len(clean))), dirty.gather(np.arange(len(dirty)))
+    np.testing.assert_array_equal(a["hist"], b["hist"])
+    np.testing.assert_array_equal(a["fut_mask"], b["fut_mask"])
+    # a vehicle away for longer than a scene window comes back as a new run of the same id
+    gap = df[(df["vehicle_id"] != 1) | (df["frame"] < 30) | (df["frame"] > 115)]
+    ds = build_scenes(_tracks(gap), SceneConfig())
+    assert (ds.trk_vid == 1).sum() == 2

@@ -263,13 +263,19 @@ _ARRAYS = ["trk_rec", "trk_vid", "trk_start", "trk_len", "trk_off", "trk_length"
            "sc_rec", "sc_t0", "sc_centre", "sc_off", "sc_n", "members", "split"]
 
 
-def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int):
-    """5 Hz dense runs per (recording, vehicle). df must be sorted by recording, vehicle, frame."""
+def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int, split_gap: int | None = None):
+    """5 Hz dense runs per (recording, vehicle). df must be sorted by recording, vehicle, frame.
+
+    A vehicle's samples more than ``split_gap`` frames apart start a new run: no scene window spans such a
+    gap, so nothing is lost, and the arrays grow with the samples, not with the span of frame numbers (one
+    stray frame number of 1e9 would otherwise ask for gigabytes)."""
     d = df[df["frame"] % step == 0]
     rec_code = pd.Categorical(d["recording"], categories=recordings).codes.astype(np.int32)
     vid = d["vehicle_id"].to_numpy(np.int64)
     frame = d["frame"].to_numpy(np.int64)
     new = np.r_[True, (vid[1:] != vid[:-1]) | (rec_code[1:] != rec_code[:-1])]
+    if split_gap is not None:
+        new[1:] |= np.diff(frame) > split_gap
     g = np.cumsum(new) - 1
     first = np.flatnonzero(new)
     last = np.r_[first[1:], len(d)] - 1
@@ -310,7 +316,10 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
     cfg = cfg or SceneConfig()
     step, th, tf = cfg.step, cfg.hist_steps, cfg.fut_steps
     recordings = tracks.recordings
-    trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(tracks.df, recordings, step)
+    # a run ends where a vehicle is missing for longer than a whole scene window
+    window = (cfg.hist_steps + cfg.fut_steps) * step
+    trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(
+        tracks.df, recordings, step, split_gap=window)
     if len(trk["trk_vid"]) == 0:
         raise ValueError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
     # a track is observed throughout [t0 - (th-1) step, t0 + tf step] <=> its valid count there is th + tf
