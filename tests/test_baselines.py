@@ -52,9 +52,10 @@ def test_registry_holds_every_predictor_and_is_the_one_list():
     from gstcn.cli import build_parser
     from gstcn.experiments.suite import BASELINES, UNTRAINED
 
-    assert set(REGISTRY) == {"gstcn", "vlstm", "cslstm", "cslstm-m", "cv"}
-    assert names(trained=False) == ["cv"] and list(UNTRAINED) == ["cv"]
-    assert list(BASELINES) == ["vlstm", "cslstm", "cslstm-m"] and set(BENCH_BASELINES) == {*BASELINES, "cv"}
+    assert set(REGISTRY) == {"gstcn", "vlstm", "cslstm", "cslstm-m", "cv", "cv2"}
+    assert names(trained=False) == ["cv", "cv2"] and list(UNTRAINED) == ["cv", "cv2"]
+    assert list(BASELINES) == ["vlstm", "cslstm", "cslstm-m"]
+    assert set(BENCH_BASELINES) == {*BASELINES, "cv", "cv2"}
     train = next(a for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions
                  if a.dest == "model")
     assert train.choices == names(trained=True)

@@ -83,6 +83,14 @@ def test_every_experiment_writes_its_report(report, name):
     assert (report / f"{name}.csv").exists()
     measured = js["measured"]
     assert measured
+    if name == "calibration":  # coverage per horizon at every level of the reliability figure, every model
+        assert {"GSTCN", "V-LSTM", "CS-LSTM", "CS-LSTM-M", "CV (Kalman)", "CV (last 2 points)"} <= set(measured)
+        for modes in measured.values():
+            cov = modes["mean"]["coverage"]
+            assert {"0.68", "0.95"} <= set(cov) and all(0 <= v <= 1 for c in cov.values() for v in c)
+            assert all(np.diff([cov[k][0] for k in sorted(cov, key=float)]) >= 0)  # wider ellipses hold more
+        assert "| 68% |" in md and (report / "calibration.png").stat().st_size > 5000
+        return
     for modes in measured.values():
         m = modes["mean"]
         assert len(m["rmse"]) == 5 and all(np.isfinite(m["rmse"]))

@@ -285,3 +285,21 @@ def test_ensemble_is_the_moment_matched_mixture_of_its_members():
     s = torch.where(pick[:, None], gaussian.sample(pa[i], n, g), gaussian.sample(pb[i], n, g))
     np.testing.assert_allclose(torch.cov(s.T), gaussian.covariance(pe[i]), rtol=0.03, atol=1e-4)
     assert mixture_to_gaussian(torch.stack([pa, pb])).shape == pa.shape
+
+
+def test_two_point_cv_extrapolates_the_last_two_points():
+    from gstcn.models.cv import LastTwoPointsCV
+
+    t = torch.arange(16, dtype=torch.float64)
+    hist = torch.zeros(1, 2, 16, 2, dtype=torch.float64)
+    hist[0, 0, :, 0] = 4.0 * t  # 4 m per step, then a last step of 5 m: CV of the last two points uses 5
+    hist[0, 0, -1, 0] = hist[0, 0, -2, 0] + 5.0
+    hist[0, 1, :, 1] = 0.5 * t
+    hm = torch.ones(1, 2, 16, dtype=torch.bool)
+    hm[0, 1, -2] = False  # no point before t0: the Kalman filter's mean instead
+    cv2 = LastTwoPointsCV(fut_steps=25, dt=0.2)
+    out = cv2(hist, hm, torch.ones(1, 2, dtype=torch.bool))
+    steps = torch.arange(1, 26, dtype=torch.float64)
+    assert torch.allclose(out[0, 0, :, 0], hist[0, 0, -1, 0] + 5.0 * steps)
+    kf = ConstantVelocityKF(fut_steps=25, dt=0.2)(hist, hm, torch.ones(1, 2, dtype=torch.bool))
+    assert torch.allclose(out[0, 1], kf[0, 1]) and torch.allclose(out[..., 2:], kf[..., 2:])
