@@ -42,12 +42,7 @@ def plot_scene(model, ds: SceneDataset, scene: int, out: str | Path, title: str 
     ax.set_xlabel("longitudinal (m, relative to the centre vehicle at t0)")
     ax.set_ylabel("lateral (m)")
     ax.set_title(title or f"scene {scene}: past (dashed), ground truth (solid), predicted density (colour)")
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def plot_reliability(report: dict, out: str | Path, horizons=None) -> Path:
@@ -78,6 +73,12 @@ def plot_reliability(report: dict, out: str | Path, horizons=None) -> Path:
     axes[0][0].set_ylabel("true positions inside")
     fig.suptitle(f"Calibration on {report.get('scenes', '?')} {report.get('split', '')} scenes "
                  "(below the diagonal: overconfident)", fontsize=9)
+    return _save(fig, out)
+
+
+def _save(fig, out: str | Path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
