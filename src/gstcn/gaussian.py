@@ -89,7 +89,9 @@ def ellipse_radius2(level: float) -> float:
     return -2.0 * math.log(1.0 - level)
 
 
-SAMPLERS = ("trajectory", "point")
+# how every table and command names each sampler's draws
+SAMPLERS = {"trajectory": "whole trajectories: one normal draw each, scaled by every step's Cholesky factor",
+            "point": "every point drawn on its own"}
 
 
 def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:

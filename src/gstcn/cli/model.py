@@ -76,8 +76,9 @@ def cmd_evaluate(a) -> int:
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler)
     rep["data"] = str(a.data)
-    how = ("one normal draw per trajectory, scaled by each step's Cholesky factor" if a.sampler == "trajectory"
-           else "each point drawn on its own")
+    from ..gaussian import SAMPLERS
+
+    how = SAMPLERS[a.sampler]
     print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
           f"sampled trajectory with the lowest ADE ({a.sampler} samples: {how})")
     print(format_table(rep))
@@ -115,7 +116,7 @@ def cmd_demo(a) -> int:
 def add_sampler_flag(s) -> None:
     from ..gaussian import SAMPLERS
 
-    s.add_argument("--sampler", choices=SAMPLERS, default="trajectory",
+    s.add_argument("--sampler", choices=list(SAMPLERS), default="trajectory",
                    help="trajectory: one normal draw per sampled trajectory, scaled by every step's Cholesky factor "
                         "(default); point: every point drawn on its own")
 

@@ -195,7 +195,7 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: file is empty")
     layout = detect_layout(path)
-    raw = {"txt": _read_txt, "partial": _read_partial}[layout](path) if layout != "csv" else _read_csv(path, location)
+    raw = _read_csv(path, location) if layout == "csv" else {"txt": _read_txt, "partial": _read_partial}[layout](path)
     if raw.empty:
         raise ValueError(f"{path}: no data rows")
     tf = ngsim_transform()

@@ -201,13 +201,19 @@ class SceneDataset:
                    config=SceneConfig(**meta["config"]), meta=meta["meta"],
                    trk_split=z["trk_split"] if "trk_split" in z.files else None)
 
+    def member_rows(self, scene_idx) -> np.ndarray:
+        """Positions in ``members`` of the vehicles of scenes ``scene_idx``, scene after scene."""
+        scene_idx = np.asarray(scene_idx, np.int64)
+        n = self.sc_n[scene_idx].astype(np.int64)
+        start = np.repeat(self.sc_off[scene_idx].astype(np.int64) - (np.cumsum(n) - n), n)
+        return start + np.arange(int(n.sum()))
+
     def subset(self, scene_idx: np.ndarray) -> "SceneDataset":
         """The same tracks with only some scenes (used by experiments and tests)."""
         scene_idx = np.asarray(scene_idx, np.int64)
         n = self.sc_n[scene_idx]
         off = np.r_[0, np.cumsum(n)[:-1]].astype(np.int64)
-        mem = np.concatenate([self.members[o:o + k] for o, k in zip(self.sc_off[scene_idx], n)]) if len(n) \
-            else np.zeros(0, np.int32)
+        mem = self.members[self.member_rows(scene_idx)]
         kw = {k: getattr(self, k) for k in _ARRAYS}
         kw.update(sc_rec=self.sc_rec[scene_idx], sc_t0=self.sc_t0[scene_idx], sc_centre=self.sc_centre[scene_idx],
                   sc_off=off, sc_n=n, members=mem, split=self.split[scene_idx])
@@ -244,18 +250,12 @@ class SceneDataset:
 
     def vehicle_ids(self, idx) -> np.ndarray:
         """Every vehicle id that appears in scenes ``idx`` (unique)."""
-        idx = np.asarray(idx, np.int64)
-        if len(idx) == 0:
-            return np.zeros(0, np.int64)
-        mem = np.concatenate([self.members[o:o + n] for o, n in zip(self.sc_off[idx], self.sc_n[idx])])
-        return np.unique(self.trk_vid[mem])
+        return np.unique(self.trk_vid[self.members[self.member_rows(idx)]])
 
     def scenes_with_vehicles(self, vids) -> np.ndarray:
         """bool per scene: does any of its vehicles have one of the ids ``vids``."""
         scene = np.repeat(np.arange(len(self)), self.sc_n)
-        rows = np.concatenate([np.arange(o, o + n) for o, n in zip(self.sc_off, self.sc_n)]) if len(self) \
-            else np.zeros(0, np.int64)
-        hit = np.isin(self.trk_vid[self.members[rows]], np.asarray(vids))
+        hit = np.isin(self.trk_vid[self.members[self.member_rows(np.arange(len(self)))]], np.asarray(vids))
         return np.bincount(scene[hit], minlength=len(self)) > 0
 
 

@@ -68,11 +68,15 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
     return out
 
 
+def _parts(report: dict) -> list[tuple[str, dict]]:
+    """(site, report) of the whole split ("all"), then of each site where the report has them."""
+    return [("all", report)] + list(report.get("sites", {}).items())
+
+
 def table_rows(report: dict) -> list[dict]:
     """One row per (site,) model / prediction mode / vehicle set, one column per horizon."""
     rows = []
-    parts = [("all", report)] + ([(site, r) for site, r in report["sites"].items()] if "sites" in report else [])
-    for site, rep in parts:
+    for site, rep in _parts(report):
         rows += _rows(rep, site if "sites" in report else None)
     return rows
 
@@ -107,8 +111,7 @@ def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     predicted ellipse at every horizon, and the NLL. A calibrated model reads the nominal level; below it
     the model is overconfident (ellipses too small), above it underconfident."""
     rows = []
-    parts = [("all", report)] + ([(site, r) for site, r in report["sites"].items()] if "sites" in report else [])
-    for site, rep in parts:
+    for site, rep in _parts(report):
         for name, r in rep["results"].items():
             m = r["mean"]
             if "coverage" not in m:

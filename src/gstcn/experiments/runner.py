@@ -176,9 +176,9 @@ class Runner:
 
     def sampled_kind(self) -> str:
         """How the tables name the best-of-K rows, with the sampling method."""
-        how = {"trajectory": "whole trajectories: one normal draw each, scaled by every step's Cholesky factor",
-               "point": "every point drawn on its own"}[self.preset.sampler]
-        return f"best of {self.preset.samples} sampled trajectories ({how})"
+        from ..gaussian import SAMPLERS
+
+        return f"best of {self.preset.samples} sampled trajectories ({SAMPLERS[self.preset.sampler]})"
 
     def column(self, arch: str, label: str | None = None, seeds=None, transform_factory=None, groups=None,
                **overrides) -> Column:

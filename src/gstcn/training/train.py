@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import lightning as L
@@ -215,21 +215,19 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0):
       speeds, accelerations and gaps scale together (lateral motion unchanged)."""
     if not mirror and not speed_scale:
         return batch
-    from dataclasses import replace as dc_replace
-
     B = len(batch)
     hist, fut = batch.hist.clone(), batch.fut.clone()
     if speed_scale:
         s = 1.0 + (torch.rand(B, 1, 1, device=hist.device) * 2 - 1) * speed_scale
         hist[..., 0] *= s
         fut[..., 0] *= s
-    out = dc_replace(batch, hist=hist, fut=fut)
+    out = replace(batch, hist=hist, fut=fut)
     if mirror:
         flip = torch.rand(B, device=hist.device) < mirror
         if flip.any():
             hist[flip, ..., 1] *= -1
             fut[flip, ..., 1] *= -1
-            out = _reorder_mirrored(dc_replace(out, hist=hist, fut=fut), flip)
+            out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip)
     return out
 
 
@@ -244,9 +242,7 @@ def _reorder_mirrored(batch, flip):
     perm = torch.where(flip[:, None], torch.argsort(key, dim=1, stable=True), ar)
     take = lambda t: t.gather(1, perm.view(*perm.shape, *([1] * (t.dim() - 2))).expand_as(t))
     centre = torch.argsort(perm, dim=1).gather(1, batch.centre[:, None])[:, 0]
-    from dataclasses import replace as dc_replace
-
-    return dc_replace(batch, hist=take(batch.hist), hist_mask=take(batch.hist_mask), fut=take(batch.fut),
+    return replace(batch, hist=take(batch.hist), hist_mask=take(batch.hist_mask), fut=take(batch.fut),
                       fut_mask=take(batch.fut_mask), veh_mask=take(batch.veh_mask), track=take(batch.track),
                       centre=centre)
 
@@ -263,10 +259,7 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
     report = {}
     for p in paths:
         ex = SceneDataset.load(p)
-        keep = np.ones(len(ex), bool)
-        if exclude_shared_ids:
-            keep = ~ex.scenes_with_vehicles(held)
-        keep &= ex.split >= 0
+        keep = (~ex.scenes_with_vehicles(held) if exclude_shared_ids else np.ones(len(ex), bool)) & (ex.split >= 0)
         report[str(p)] = {"scenes": int(len(ex)), "added": int(keep.sum()),
                           "dropped_sharing_ids_with_val_test": int((~keep & (ex.split >= 0)).sum())}
         ds = ds.concat(ex.subset(np.flatnonzero(keep)), split="train")
@@ -308,11 +301,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
             train_cfg.epochs = epochs
             saved["train"]["epochs"] = epochs
             _write_json_atomic(cfg_path, saved)
-    elif not resume and (last.exists() or (ckpt_dir / PREVIOUS).exists()):
+    has_run = last.exists() or (ckpt_dir / PREVIOUS).exists()
+    if has_run and not resume:
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
     clean_stale_temporaries(ckpt_dir)
-    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and (
-        last.exists() or (ckpt_dir / PREVIOUS).exists()) else None
+    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run \
+        else None
     ds = dataset if dataset is not None else SceneDataset.load(data)
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
