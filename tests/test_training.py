@@ -222,6 +222,10 @@ def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(
     g2 = ex.gather(keep)
     np.testing.assert_array_equal(g1["hist"], g2["hist"])
     np.testing.assert_array_equal(g1["fut_mask"], g2["fut_mask"])
+    # every array keeps its type (a bool mask turned int64 once and broke CS-LSTM-M's maneuver labels)
+    for k in ("valid", "pos", "lane", "members", "split", "trk_vid"):
+        assert getattr(joined, k).dtype == getattr(ds, k).dtype, k
+    assert g1["fut_mask"].dtype == bool
     with pytest.raises(ValueError, match="recordings named"):
         ds.concat(ds)
 

@@ -22,9 +22,12 @@ from scipy.interpolate import PchipInterpolator
 from .tracks import FRAME_DT, TRACK_COLUMNS, Tracks
 
 
+MAX_PLAUSIBLE_SPEED = 50.0  # m/s (180 km/h): faster between two points of one track is a jump, not motion
+
+
 @dataclass
 class CleanConfig:
-    max_speed: float = 50.0  # m/s (180 km/h): above this between two points is a jump
+    max_speed: float = MAX_PLAUSIBLE_SPEED  # an isolated point this fast in and out is removed
     max_accel: float = 30.0  # m/s^2 on the 10 Hz second difference; raw NGSIM jitter stays below it
     max_gap: float = 1.0  # s: longest gap filled by interpolation
     max_passes: int = 3

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import DataError
 from .frenet import lane_frame
 from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
 
@@ -123,14 +124,21 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     if path.stat().st_size == 0:
-        raise ValueError(f"{path}: file is empty")
+        raise DataError(f"{path}: file is empty")
+    _check_orientations(path)
     try:
         scenario, _ = CommonRoadFileReader(str(path)).open()
     except Exception as exc:  # commonroad raises many kinds; name the file
-        raise ValueError(f"{path}: not a readable CommonRoad scenario: {exc}") from exc
+        raise DataError(f"{path}: not a readable CommonRoad scenario: {exc}") from exc
     net = scenario.lanelet_network
     if not net.lanelets:
-        raise ValueError(f"{path}: the scenario has no lanelets; the road frame and lanes come from them")
+        raise DataError(f"{path}: the scenario has no lanelets; the road frame and lanes come from them")
+    for ll in net.lanelets:
+        for side in ("left_vertices", "right_vertices", "center_vertices"):
+            v = np.asarray(getattr(ll, side), float)
+            if v.ndim != 2 or len(v) < 2 or not np.isfinite(v).all() or np.abs(v).max() > MAX_COORD_M:
+                raise DataError(f"{path}: lanelet {ll.lanelet_id}: {side.split('_')[0]} bound has a point that "
+                                f"is not a finite coordinate within {MAX_COORD_M:g} m, or fewer than 2 points")
     rows = []
     for obs in scenario.dynamic_obstacles:
         states = [obs.initial_state]
@@ -139,13 +147,15 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
         shape = obs.obstacle_shape
         length = float(getattr(shape, "length", 4.5))
         width = float(getattr(shape, "width", 1.8))
+        if not (0 < length <= 100 and 0 < width <= 20):
+            raise DataError(f"{path}: dynamic obstacle {obs.obstacle_id}: shape length {length:g} m / width "
+                            f"{width:g} m is outside (0, 100] / (0, 20] m")
         kind = str(obs.obstacle_type).split(".")[-1].lower()
         vclass = _VCLASS.get(kind, 2)
         for s in states:
-            rows.append((obs.obstacle_id, int(s.time_step), float(s.position[0]), float(s.position[1]),
-                         length, width, vclass))
+            rows.append((obs.obstacle_id, *_state_row(path, obs.obstacle_id, s), length, width, vclass))
     if not rows:
-        raise ValueError(f"{path}: scenario has no dynamic obstacles with trajectories")
+        raise DataError(f"{path}: scenario has no dynamic obstacles with trajectories")
     arr = np.array(rows, dtype=float)
     step = arr[:, 1].astype(np.int64)
     base, site, offset = _global_steps(path, step)
@@ -170,7 +180,11 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
         rec = base if len(directions) == 1 else f"{base}#{d}"
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
         if road_frame == "frenet":
-            tf = lane_frame(lls, _left_edges(lls))
+            try:
+                tf = lane_frame(lls, _left_edges(lls))
+            except ValueError as exc:
+                raise DataError(f"{path}: no lane-aligned road frame along the lanelets of direction {d}: "
+                                f"{exc}") from None
         else:
             tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
         road = tf.source_to_road(xy[sel])
@@ -184,6 +198,56 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
     df = finalize_tracks(df, str(path), report)
     return Tracks(df, transforms, source=f"commonroad:{path}", report=report, sites=sites,
                   stitchable=base != path.stem)
+
+
+MAX_COORD_M = 1e5  # |x|, |y| of any point in a scenario's local frame (100 km); beyond is a corrupt number
+MAX_TIME_STEP = 10**8  # time steps (~116 days at 0.1 s)
+
+
+def _state_row(path: Path, oid, s) -> tuple[int, float, float]:
+    """(time step, x, y) of one state, checked: a state without a point position or an integer time step,
+    or with a non-finite or far-off position, is an error naming the obstacle and the time step."""
+    t = getattr(s, "time_step", None)
+    if not isinstance(t, (int, np.integer)) or not 0 <= t <= MAX_TIME_STEP:
+        raise DataError(f"{path}: dynamic obstacle {oid}: time step {t!r} is not a whole number in 0..{MAX_TIME_STEP}")
+    p = getattr(s, "position", None)
+    try:
+        xy = np.asarray(p, float).reshape(-1)
+    except (TypeError, ValueError):
+        xy = np.zeros(0)
+    if xy.shape != (2,):
+        raise DataError(f"{path}: dynamic obstacle {oid}, time step {t}: the state has no point position "
+                        f"(position = {type(p).__name__})")
+    if not np.isfinite(xy).all() or np.abs(xy).max() > MAX_COORD_M:
+        raise DataError(f"{path}: dynamic obstacle {oid}, time step {t}: position {xy.tolist()} is not a finite "
+                        f"coordinate within {MAX_COORD_M:g} m")
+    return int(t), float(xy[0]), float(xy[1])
+
+
+def _check_orientations(path: Path) -> None:
+    """commonroad-io normalises orientations by repeated subtraction: a value like 1e20 never finishes. The
+    reader does not use orientations; a non-finite or absurd one is an error naming the element's line."""
+    import xml.etree.ElementTree as ET
+
+    obstacle = None
+    try:
+        for event, el in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                if el.tag in ("dynamicObstacle", "staticObstacle"):
+                    obstacle = el.get("id")
+                continue
+            if el.tag == "orientation":
+                for v in el.iter():
+                    if v.tag in ("exact", "intervalStart", "intervalEnd"):
+                        try:
+                            x = float(v.text)
+                        except (TypeError, ValueError):
+                            x = float("nan")
+                        if not np.isfinite(x) or abs(x) > 1e3:
+                            raise DataError(f"{path}: obstacle {obstacle}: orientation {v.tag} = {v.text!r} is "
+                                            f"not a finite angle (|angle| <= 1000 rad)")
+    except ET.ParseError as exc:
+        raise DataError(f"{path}: not a readable CommonRoad scenario: {exc}") from None
 
 
 def _left_edges(lanelets) -> list:
@@ -224,7 +288,7 @@ def _frame_for(lanelets, vid, frame, xy, path) -> SourceTransform:
     last = np.r_[vs[1:] != vs[:-1], True]
     disp = (xs[last] - xs[first]).sum(axis=0)
     if np.linalg.norm(disp) < 1e-6:
-        raise ValueError(f"{path}: vehicles do not move; cannot determine the direction of travel")
+        raise DataError(f"{path}: vehicles do not move; cannot determine the direction of travel")
     c, s = _road_direction(lanelets, disp)
     matrix = np.array([[c, s], [s, -c]])  # lon along travel, lat to the right
     bounds = np.concatenate([ll.left_vertices for ll in lanelets] + [ll.right_vertices for ll in lanelets])

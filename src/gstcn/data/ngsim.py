@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import DataError
 from .tracks import FEET, SourceTransform, Tracks, finalize_tracks
 
 TXT_COLUMNS = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
@@ -53,15 +54,33 @@ def _stem(path: Path) -> str:
     return Path(name).stem
 
 
-def _table(path: Path, **kw) -> pd.DataFrame:
+def _table(path: Path, header: bool, **kw) -> pd.DataFrame:
     """pandas.read_csv on the decoded text (compression and BOM as ``open_text``); lines holding only
-    whitespace are dropped; a malformed line is an error naming the file and line."""
+    whitespace are dropped; a malformed line is an error naming the file and line. Column ``_line`` holds
+    each row's line number in the file, for the errors of later checks."""
     with open_text(path) as fh:
-        try:
-            df = pd.read_csv(fh, engine="c", low_memory=False, skip_blank_lines=True, **kw)
-        except pd.errors.ParserError as exc:
-            raise ValueError(f"{path}: malformed line: {exc}") from None
-    return df.dropna(how="all").reset_index(drop=True)
+        text = fh.read()
+    lines = text.split("\n")
+    keep = [i for i, ln in enumerate(lines) if ln.strip()]
+    if len(keep) < len(lines) - (lines[-1] == ""):  # blank lines inside: parse without them
+        text = "\n".join(lines[i] for i in keep)
+    del lines
+    try:
+        df = pd.read_csv(io.StringIO(text), engine="c", low_memory=False, skip_blank_lines=True,
+                         header=0 if header else None, **kw)
+    except pd.errors.ParserError as exc:
+        raise DataError(f"{path}: malformed line: {exc}") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: no data rows") from None
+    line = np.asarray(keep[1:] if header else keep, np.int64)[:len(df)] + 1
+    if len(line) != len(df):
+        raise DataError(f"{path}: could not map the rows read to lines of the file ({len(df)} rows, "
+                        f"{len(line)} non-empty lines)")
+    df["_line"] = line
+    df = df[df.drop(columns="_line").notna().any(axis=1)].reset_index(drop=True)
+    if df.empty:
+        raise DataError(f"{path}: no data rows")
+    return df
 
 
 def detect_layout(path: Path) -> str:
@@ -73,7 +92,7 @@ def detect_layout(path: Path) -> str:
                 first = line.strip()
                 break
     if not first:
-        raise ValueError(f"{path}: file is empty")
+        raise DataError(f"{path}: file is empty")
     if "," in first:
         header = [h.strip().strip('"').strip("'").strip().lower() for h in first.split(",")]
         if "vehicle_id" in header and "location" in header:
@@ -81,24 +100,24 @@ def detect_layout(path: Path) -> str:
         if "vehicle_id" in header and {"local_x(m)", "local_y(m)"} <= set(header):
             return "partial"
         if "vehicle_id" in header:
-            raise ValueError(f"{path}: CSV header has no 'Location' column; expected the US DOT NGSIM layout "
+            raise DataError(f"{path}: CSV header has no 'Location' column; expected the US DOT NGSIM layout "
                              f"(25 columns incl. Location). Header found: {first[:200]}")
-        raise ValueError(f"{path}: unknown layout: comma-separated but the first line is not an NGSIM header "
+        raise DataError(f"{path}: unknown layout: comma-separated but the first line is not an NGSIM header "
                          f"(no 'Vehicle_ID'): {first[:200]}")
     fields = first.split()
     if len(fields) == len(TXT_COLUMNS):
         try:
             [float(f) for f in fields]
         except ValueError:
-            raise ValueError(f"{path}: unknown layout: 18 whitespace-separated fields but not numeric: "
+            raise DataError(f"{path}: unknown layout: 18 whitespace-separated fields but not numeric: "
                              f"{first[:200]}") from None
         return "txt"
-    raise ValueError(f"{path}: unknown layout: first line has {len(fields)} whitespace-separated fields; the "
+    raise DataError(f"{path}: unknown layout: first line has {len(fields)} whitespace-separated fields; the "
                      f"original NGSIM text layout has {len(TXT_COLUMNS)}, the US DOT CSV has a header row")
 
 
-def _check_numeric(df: pd.DataFrame, cols: list[str], path: Path, first_data_line: int) -> None:
-    """Raise a ValueError naming file, line and column for any non-numeric or missing value."""
+def _check_numeric(df: pd.DataFrame, cols: list[str], path: Path) -> None:
+    """Raise a DataError naming file, line and column for any non-numeric or missing value."""
     for c in cols:
         col = df[c]
         if not pd.api.types.is_numeric_dtype(col):
@@ -106,22 +125,65 @@ def _check_numeric(df: pd.DataFrame, cols: list[str], path: Path, first_data_lin
             bad = num.isna() & col.notna()
             if bad.any():
                 i = int(np.flatnonzero(bad.to_numpy())[0])
-                raise ValueError(f"{path}: line {i + first_data_line}: field {c} is not a number: {col.iloc[i]!r}")
+                raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} is not a number: {col.iloc[i]!r}")
             df[c] = num
             col = df[c]
         nan = col.isna().to_numpy()
         if nan.any():
             i = int(np.flatnonzero(nan)[0])
-            raise ValueError(f"{path}: line {i + first_data_line}: field {c} is empty or NaN "
-                             f"({int(nan.sum())} such rows in this column)")
-        if not np.isfinite(col.to_numpy(dtype=float)).all():
-            i = int(np.flatnonzero(~np.isfinite(col.to_numpy(dtype=float)))[0])
-            raise ValueError(f"{path}: line {i + first_data_line}: field {c} is not finite: {col.iloc[i]!r}")
+            raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} is empty or NaN "
+                            f"({int(nan.sum())} such rows in this column)")
+        v = col.to_numpy(dtype=float)
+        if not np.isfinite(v).all():
+            i = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} is not finite: {col.iloc[i]!r}")
+
+
+# Plausible ranges of the fields the reader uses, in the file's units (whole numbers where marked): a value
+# outside is an error naming the line, never a wrapped integer, an inf or a kilometres-long jump downstream.
+FT_RANGES = {  # column: (low, high, whole number)
+    "Vehicle_ID": (0, 2**53, True), "Frame_ID": (0, 10**9, True), "Global_Time": (0, 10**14, True),
+    "Local_X": (-1e5, 1e5, False), "Local_Y": (-1e5, 1e5, False),  # feet: +-30 km around the section
+    "v_Length": (1.0, 200.0, False), "v_Width": (0.5, 50.0, False),  # feet
+    "v_Class": (0, 20, True), "Lane_ID": (0, 50, True),
+}
+MAX_FRAME_SPREAD = 864_000  # frames (24 h at 10 Hz) from a recording's median frame: beyond is a typo
+
+
+def _check_ranges(df: pd.DataFrame, ranges: dict, path: Path) -> None:
+    for c, (lo, hi, whole) in ranges.items():
+        if c not in df:
+            continue
+        v = df[c].to_numpy(float)
+        bad = (v < lo) | (v > hi)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {df[c].iat[i]!r} is outside "
+                            f"{lo:g}..{hi:g} ({int(bad.sum())} such rows)")
+        if whole:
+            frac = v != np.round(v)
+            if frac.any():
+                i = int(np.flatnonzero(frac)[0])
+                raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {df[c].iat[i]!r} is not a whole "
+                                f"number ({int(frac.sum())} such rows)")
+
+
+def _check_frame_spread(df: pd.DataFrame, path: Path) -> None:
+    """Frames far from the rest of their recording (a digit too many) would stretch it over days."""
+    for _, idx in df.groupby("recording", sort=False).indices.items():
+        f = df["Frame_ID"].to_numpy(np.int64)[idx]
+        far = np.abs(f - np.median(f)) > MAX_FRAME_SPREAD
+        if far.any():
+            i = idx[int(np.flatnonzero(far)[0])]
+            raise DataError(f"{path}: line {df['_line'].iat[i]}: field Frame_ID = {df['Frame_ID'].iat[i]} is more "
+                            f"than {MAX_FRAME_SPREAD} frames (24 h) from the recording's median frame "
+                            f"{int(np.median(f))}")
 
 
 def _read_txt(path: Path) -> pd.DataFrame:
-    df = _table(path, sep=r"\s+", header=None, comment=None, names=TXT_COLUMNS, usecols=range(len(TXT_COLUMNS)))
-    _check_numeric(df, REQUIRED, path, first_data_line=1)
+    df = _table(path, header=False, sep=r"\s+", comment=None, names=TXT_COLUMNS, usecols=range(len(TXT_COLUMNS)))
+    _check_numeric(df, REQUIRED, path)
+    _check_ranges(df, FT_RANGES, path)
     df["Location"] = _stem(path)
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
     df["recording"] = _recording_names(_stem(path), start)
@@ -129,20 +191,25 @@ def _read_txt(path: Path) -> pd.DataFrame:
 
 
 def _read_csv(path: Path, location: str | None) -> pd.DataFrame:
-    df = _table(path)
+    df = _table(path, header=True)
     # header spellings differ between releases (v_length / v_Length ...): match case-insensitively
     canon = {c.lower(): c for c in TXT_COLUMNS + CSV_EXTRA}
     df.columns = [canon.get(str(c).strip().lower(), str(c).strip()) for c in df.columns]
     missing = [c for c in REQUIRED + ["Location"] if c not in df.columns]
     if missing:
-        raise ValueError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+        raise DataError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+    empty = df["Location"].isna().to_numpy() | (df["Location"].astype(str).str.strip() == "").to_numpy()
+    if empty.any():
+        i = int(np.flatnonzero(empty)[0])
+        raise DataError(f"{path}: line {df['_line'].iat[i]}: field Location is empty ({int(empty.sum())} such rows)")
     df["Location"] = df["Location"].astype(str).str.strip().str.lower()
     if location is not None:
         locs = sorted(df["Location"].unique())
         df = df[df["Location"] == location.lower()].reset_index(drop=True)
         if df.empty:
-            raise ValueError(f"{path}: no rows with Location == {location!r}; locations present: {locs}")
-    _check_numeric(df, REQUIRED, path, first_data_line=2)
+            raise DataError(f"{path}: no rows with Location == {location!r}; locations present: {locs}")
+    _check_numeric(df, REQUIRED, path)
+    _check_ranges(df, FT_RANGES, path)
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
     parts = []
     for loc, idx in df.groupby("Location").indices.items():
@@ -158,13 +225,14 @@ LANE_WIDTH_FT = 12.0
 
 def _read_partial(path: Path) -> pd.DataFrame:
     """Per-vehicle rows in metres -> the columns of the feet layouts (so one conversion serves all three)."""
-    df = _table(path)
+    df = _table(path, header=True)
     df.columns = [str(c).strip() for c in df.columns]
     cols = ["Vehicle_ID", "Frame_ID", "Global_Time", "local_x(m)", "local_y(m)"]
     missing = [c for c in cols if c not in df.columns]
     if missing:
-        raise ValueError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
-    _check_numeric(df, cols, path, first_data_line=2)
+        raise DataError(f"{path}: missing column(s) {missing}; found {list(df.columns)}")
+    _check_numeric(df, cols, path)
+    _check_ranges(df, {**FT_RANGES, "local_x(m)": (-3e4, 3e4, False), "local_y(m)": (-3e4, 3e4, False)}, path)
     df["Local_X"] = df["local_x(m)"] / FEET
     df["Local_Y"] = df["local_y(m)"] / FEET
     df["v_Length"] = PARTIAL_LENGTH_M / FEET
@@ -193,11 +261,12 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     if path.stat().st_size == 0:
-        raise ValueError(f"{path}: file is empty")
+        raise DataError(f"{path}: file is empty")
     layout = detect_layout(path)
     raw = _read_csv(path, location) if layout == "csv" else {"txt": _read_txt, "partial": _read_partial}[layout](path)
     if raw.empty:
-        raise ValueError(f"{path}: no data rows")
+        raise DataError(f"{path}: no data rows")
+    _check_frame_spread(raw, path)
     tf = ngsim_transform()
     length_m = raw["v_Length"].to_numpy(float) * FEET
     road = tf.source_to_road(raw[["Local_X", "Local_Y"]].to_numpy(float), length_m)

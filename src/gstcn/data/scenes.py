@@ -24,6 +24,8 @@ import numpy as np
 import pandas as pd
 
 from ..spec import DEFAULT_SPEC, SceneSpec
+from ..errors import DataError
+from .clean import MAX_PLAUSIBLE_SPEED
 from .tracks import FRAME_DT, SourceTransform, Tracks, transform_from_dict
 
 SPLITS = ("train", "val", "test")
@@ -193,9 +195,9 @@ class SceneDataset:
             z = np.load(path, allow_pickle=False)
             meta = json.loads(bytes(z["meta"]).decode())
         except Exception as exc:
-            raise ValueError(f"{path}: not a gstcn prepared dataset: {exc}") from exc
+            raise DataError(f"{path}: not a gstcn prepared dataset: {exc}") from exc
         if meta.get("format") != "gstcn-scenes-1":
-            raise ValueError(f"{path}: unknown dataset format {meta.get('format')!r}")
+            raise DataError(f"{path}: unknown dataset format {meta.get('format')!r}")
         return cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
                    transforms={k: transform_from_dict(v) for k, v in meta["transforms"].items()},
                    config=SceneConfig(**meta["config"]), meta=meta["meta"],
@@ -231,7 +233,9 @@ class SceneDataset:
             raise ValueError(f"both datasets hold recordings named {sorted(clash)[:3]}; prepare them apart")
         nrec, ntrk, nrow, nmem = len(self.recordings), len(self.trk_vid), len(self.pos), len(self.members)
         shift = {"trk_rec": nrec, "trk_off": nrow, "sc_rec": nrec, "sc_off": nmem, "members": ntrk}
-        kw = {k: np.concatenate([getattr(self, k), getattr(other, k) + shift.get(k, 0)]) for k in _ARRAYS}
+        # (only the index arrays are shifted: adding 0 to the bool ``valid`` would make it int64)
+        kw = {k: np.concatenate([getattr(self, k), getattr(other, k) + shift[k] if k in shift else getattr(other, k)])
+              for k in _ARRAYS}
         if split is not None:
             kw["split"] = np.concatenate([self.split, np.full(len(other), SPLITS.index(split), self.split.dtype)])
         trk_split = None
@@ -263,12 +267,15 @@ _ARRAYS = ["trk_rec", "trk_vid", "trk_start", "trk_len", "trk_off", "trk_length"
            "sc_rec", "sc_t0", "sc_centre", "sc_off", "sc_n", "members", "split"]
 
 
-def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int, split_gap: int | None = None):
+def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int, split_gap: int | None = None,
+                  split_speed: float | None = None):
     """5 Hz dense runs per (recording, vehicle). df must be sorted by recording, vehicle, frame.
 
     A vehicle's samples more than ``split_gap`` frames apart start a new run: no scene window spans such a
     gap, so nothing is lost, and the arrays grow with the samples, not with the span of frame numbers (one
-    stray frame number of 1e9 would otherwise ask for gigabytes)."""
+    stray frame number of 1e9 would otherwise ask for gigabytes). A step faster than ``split_speed`` m/s
+    (a teleport: an id handed to another vehicle, a tracking swap; cleaning removes only isolated spikes)
+    also starts a new run, so no window holds it as motion."""
     d = df[df["frame"] % step == 0]
     rec_code = pd.Categorical(d["recording"], categories=recordings).codes.astype(np.int32)
     vid = d["vehicle_id"].to_numpy(np.int64)
@@ -276,6 +283,10 @@ def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int, split_gap:
     new = np.r_[True, (vid[1:] != vid[:-1]) | (rec_code[1:] != rec_code[:-1])]
     if split_gap is not None:
         new[1:] |= np.diff(frame) > split_gap
+    if split_speed is not None:
+        xy = d[["lon", "lat"]].to_numpy(float)
+        dist = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        new[1:] |= dist > split_speed * np.maximum(np.diff(frame), 1) * FRAME_DT
     g = np.cumsum(new) - 1
     first = np.flatnonzero(new)
     last = np.r_[first[1:], len(d)] - 1
@@ -318,10 +329,12 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
     recordings = tracks.recordings
     # a run ends where a vehicle is missing for longer than a whole scene window
     window = (cfg.hist_steps + cfg.fut_steps) * step
+    if not (tracks.df["frame"].to_numpy() % step == 0).any():
+        raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz (no frame number is a multiple of {step})")
     trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(
-        tracks.df, recordings, step, split_gap=window)
+        tracks.df, recordings, step, split_gap=window, split_speed=MAX_PLAUSIBLE_SPEED)
     if len(trk["trk_vid"]) == 0:
-        raise ValueError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
+        raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
     # a track is observed throughout [t0 - (th-1) step, t0 + tf step] <=> its valid count there is th + tf
     valid_before = np.r_[0, np.cumsum(valid)]  # valid samples before each row
     stride = max(1, int(round(cfg.stride_seconds / FRAME_DT)))
@@ -366,7 +379,7 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         sc_n.append(n_per.astype(np.int32))
         members.append(tr[mj].astype(np.int32))
     if not sc_t0:
-        raise ValueError(f"{tracks.source}: no vehicle is observed for a whole window of "
+        raise DataError(f"{tracks.source}: no vehicle is observed for a whole window of "
                          f"{cfg.hist_seconds} s + {cfg.fut_seconds} s; nothing to predict")
     sc_n_a = np.concatenate(sc_n)
     ds = SceneDataset(**trk, pos=pos, lane=lane, valid=valid, sc_rec=np.concatenate(sc_rec),

@@ -12,6 +12,7 @@ from typing import Callable
 
 import pandas as pd
 
+from ..errors import DataError
 from .tracks import Tracks
 
 
@@ -48,7 +49,7 @@ def reader_for(path: Path) -> Reader:
     for r in READERS:
         if r.can_read(path):
             return r
-    raise ValueError(f"{path}: no reader for this file ({_kinds()})")
+    raise DataError(f"{path}: no reader for this file ({_kinds()})")
 
 
 def _kinds() -> str:
@@ -61,7 +62,7 @@ def expand_paths(paths) -> list[Path]:
         if p.is_dir():
             files = sorted(f for f in p.iterdir() if f.is_file() and any(r.can_read(f) for r in READERS))
             if not files:
-                raise ValueError(f"{p}: folder holds no file a reader takes ({_kinds()})")
+                raise DataError(f"{p}: folder holds no file a reader takes ({_kinds()})")
             out += files
         elif p.exists():
             out.append(p)

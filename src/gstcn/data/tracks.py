@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from ..errors import DataError
+
 FEET = 0.3048  # metres per foot
 FRAME_DT = 0.1  # seconds per frame of the tracks table: every source is brought to this 10 Hz grid
 
@@ -114,7 +116,7 @@ class Tracks:
 def finalize_tracks(df: pd.DataFrame, name: str, report: dict) -> pd.DataFrame:
     """Sort, drop exact key duplicates (counted in ``report``) and fix dtypes."""
     if df.empty:
-        raise ValueError(f"{name}: no trajectory rows left to use")
+        raise DataError(f"{name}: no trajectory rows left to use")
     before = len(df)
     df = df.sort_values(["recording", "vehicle_id", "frame"], kind="stable")
     dup = df.duplicated(["recording", "vehicle_id", "frame"], keep="first")
@@ -137,9 +139,9 @@ def to_frame_grid(vid: np.ndarray, step: np.ndarray, dt: float, xy: np.ndarray, 
     onto the 10 Hz frames inside each vehicle's span. Sources slower than 2 Hz are refused: they cannot feed the
     scenes' 5 Hz without inventing motion."""
     if not (dt > 0) or not np.isfinite(dt):
-        raise ValueError(f"{name}: time step {dt} s is not a positive number")
+        raise DataError(f"{name}: time step {dt} s is not a positive number")
     if dt > 0.5 + 1e-9:
-        raise ValueError(f"{name}: time step {dt} s ({1 / dt:g} Hz) is too coarse to resample to 5 Hz scenes; "
+        raise DataError(f"{name}: time step {dt} s ({1 / dt:g} Hz) is too coarse to resample to 5 Hz scenes; "
                          f"sources need at least 2 Hz")
     ratio = dt / FRAME_DT
     if abs(ratio - round(ratio)) < 1e-9 and round(ratio) in (1, 2):  # 10 and 5 Hz land on the scenes' grid
@@ -164,5 +166,5 @@ def to_frame_grid(vid: np.ndarray, step: np.ndarray, dt: float, xy: np.ndarray, 
         out_xy.append(np.stack([np.interp(tf, t, xy[s0:s1, 0]), np.interp(tf, t, xy[s0:s1, 1])], -1))
         out_src.append(order[s0 + np.searchsorted(t, tf - 1e-9).clip(max=s1 - s0 - 1)])
     if not out_v:
-        raise ValueError(f"{name}: no vehicle spans a whole 0.1 s at time step {dt} s")
+        raise DataError(f"{name}: no vehicle spans a whole 0.1 s at time step {dt} s")
     return np.concatenate(out_v), np.concatenate(out_f), np.concatenate(out_xy), np.concatenate(out_src)
