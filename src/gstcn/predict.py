@@ -11,6 +11,7 @@ from .data.batching import scene_loader
 from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
+from .errors import DataError
 from .gaussian import covariance, draw
 from .spec import spec_of
 
@@ -27,7 +28,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     model.eval()
     check_spec(model, ds)
     if samples < 0:
-        raise ValueError(f"samples must be >= 0, got {samples}")
+        raise DataError(f"samples must be >= 0, got {samples}")
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)
@@ -73,7 +74,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
                 parts.append(pd.DataFrame(ids | {"sample": k + 1, f"mu_{tf.axes[0]}": s_src[..., 0].ravel(),
                                                  f"mu_{tf.axes[1]}": s_src[..., 1].ravel(), "units": tf.units}))
     if not parts:
-        raise ValueError(f"no scenes in split {split!r}")
+        raise DataError(f"no scenes in split {split!r}")
     df = pd.concat(parts, ignore_index=True)
     if samples:  # each vehicle's mean, then its samples
         df = df.sort_values(["scene", "vehicle_id", "sample", "step"], kind="stable", ignore_index=True)
@@ -84,7 +85,7 @@ def check_spec(model, ds: SceneDataset) -> None:
     """A model reads exactly the history its spec names and writes its future: refuse other scenes."""
     ms, dsp = spec_of(model), ds.spec
     if (ms.hz, ms.hist_steps, ms.fut_steps) != (dsp.hz, dsp.hist_steps, dsp.fut_steps):
-        raise ValueError(f"the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
+        raise DataError(f"the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
                          f"points at {ms.hz:g} Hz, this dataset has {dsp.hist_steps} / {dsp.fut_steps} at "
                          f"{dsp.hz:g} Hz; prepare the data with the model's --history / --future")
 
@@ -98,9 +99,12 @@ def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
     elif out.suffix.lower() == ".csv":
         df.to_csv(tmp, index=False)
     else:
-        raise ValueError(f"{out}: use a .csv or .parquet file name")
+        raise DataError(f"{out}: use a .csv or .parquet file name")
     tmp.replace(out)
     return out
+
+
+MAX_COORD = 1e7  # |coordinate| of any input point, in the caller's units; beyond it float32 inputs lose metres
 
 
 @torch.no_grad()
@@ -118,22 +122,25 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     h = np.asarray(history, float)
     spec = spec_of(model)
     if h.ndim != 3 or h.shape[-1] != 2:
-        raise ValueError(f"history must be [N, T, 2], got {h.shape}")
+        raise DataError(f"history must be [N, T, 2], got {h.shape}")
     if h.shape[1] != spec.hist_steps:
-        raise ValueError(f"history has {h.shape[1]} points; the model reads {spec.hist_steps} "
+        raise DataError(f"history has {h.shape[1]} points; the model reads {spec.hist_steps} "
                          f"({spec.hist_seconds:g} s at {spec.hz:g} Hz, the last at t0)")
     if len(h) == 0:
-        raise ValueError("history holds no vehicle: give at least one [N >= 1, T, 2]")
+        raise DataError("history holds no vehicle: give at least one [N >= 1, T, 2]")
     if np.isinf(h).any():
         v, k = np.argwhere(np.isinf(h).any(-1))[0]
-        raise ValueError(f"history of vehicle {v} at point {k} is infinite; mark missing points NaN (or in mask)")
+        raise DataError(f"history of vehicle {v} at point {k} is infinite; mark missing points NaN (or in mask)")
+    if np.nanmax(np.abs(h), initial=0.0) > MAX_COORD:
+        v, k = np.argwhere(np.abs(h) > MAX_COORD)[0][:2]
+        raise DataError(f"history of vehicle {v} at point {k} is beyond {MAX_COORD:g} (a corrupt coordinate)")
     if mask is not None and np.shape(mask) != h.shape[:2]:
-        raise ValueError(f"mask must be [N, T] = {h.shape[:2]}, got {np.shape(mask)}")
+        raise DataError(f"mask must be [N, T] = {h.shape[:2]}, got {np.shape(mask)}")
     if not (isinstance(centre, (int, np.integer)) and 0 <= centre < len(h)):
-        raise ValueError(f"centre must be a vehicle index in 0..{len(h) - 1}, got {centre!r}")
+        raise DataError(f"centre must be a vehicle index in 0..{len(h) - 1}, got {centre!r}")
     m = ~np.isnan(h).any(-1) if mask is None else np.asarray(mask, bool) & ~np.isnan(h).any(-1)
     if not m[:, -1].all():
-        raise ValueError(f"every vehicle must be observed at the last history point (t0); vehicle "
+        raise DataError(f"every vehicle must be observed at the last history point (t0); vehicle "
                          f"{int(np.flatnonzero(~m[:, -1])[0])} is not")
     lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
     rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])

@@ -52,7 +52,8 @@ MAX_LANE = 50
 MAX_SPEED = 100.0  # m/s between consecutive 5 Hz samples: no road vehicle; a teleport kept as motion
 
 VALUES = ["nan", "NaN", "inf", "-inf", "", " ", "abc", "1e300", "-1e300", "1e308", "1e309", "-5", "0", "-1",
-          "0.5", "3.7", "40000", "1e9", "1e20", "-1e9", "9223372036854775808", "0x10", "1,5", '"7"', "\u00e9", "None", "1e-300"]
+          "0.5", "3.7", "40000", "1e9", "1e20", "-1e9", "9223372036854775808", "0x10", "1,5", '"7"', "\u00e9",
+          "None", "1e-300"]
 
 
 # ----------------------------------------------------------------------------------------------- seeds
@@ -539,8 +540,10 @@ def _init_worker(memory_mb: int, seeds: list[Seed], workdir: str) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (memory_mb << 20, memory_mb << 20))
     _SEEDS, _WORKDIR = seeds, workdir
     sys.stdout = open(os.devnull, "w")  # commonroad-io prints format notes for every file
+    import logging
     import warnings
 
+    logging.disable(logging.WARNING)
     warnings.simplefilter("ignore")
 
 

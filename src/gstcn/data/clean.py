@@ -19,8 +19,8 @@ import numpy as np
 import pandas as pd
 from scipy.interpolate import PchipInterpolator
 
+from ..errors import ConfigError
 from .tracks import FRAME_DT, TRACK_COLUMNS, Tracks
-
 
 MAX_PLAUSIBLE_SPEED = 50.0  # m/s (180 km/h): faster between two points of one track is a jump, not motion
 
@@ -31,6 +31,15 @@ class CleanConfig:
     max_accel: float = 30.0  # m/s^2 on the 10 Hz second difference; raw NGSIM jitter stays below it
     max_gap: float = 1.0  # s: longest gap filled by interpolation
     max_passes: int = 3
+
+    def __post_init__(self):
+        for name, option in {"max_speed": "--max-speed", "max_accel": "--max-accel", "max_gap": "--max-gap"}.items():
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0 or (v == 0 and name != "max_gap"):
+                raise ConfigError(f"{option} ({name}) must be a {'non-negative' if name == 'max_gap' else 'positive'} "
+                                  f"number, got {v!r}")
+        if not isinstance(self.max_passes, int) or self.max_passes < 1:
+            raise ConfigError(f"max_passes must be a whole number >= 1, got {self.max_passes!r}")
 
 
 def native_step(rec: np.ndarray, vid: np.ndarray, frame: np.ndarray) -> np.ndarray:

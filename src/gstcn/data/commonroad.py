@@ -125,7 +125,7 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
         raise FileNotFoundError(f"{path}: no such file")
     if path.stat().st_size == 0:
         raise DataError(f"{path}: file is empty")
-    _check_orientations(path)
+    _check_numbers(path)
     try:
         scenario, _ = CommonRoadFileReader(str(path)).open()
     except Exception as exc:  # commonroad raises many kinds; name the file
@@ -224,28 +224,39 @@ def _state_row(path: Path, oid, s) -> tuple[int, float, float]:
     return int(t), float(xy[0]), float(xy[1])
 
 
-def _check_orientations(path: Path) -> None:
-    """commonroad-io normalises orientations by repeated subtraction: a value like 1e20 never finishes. The
-    reader does not use orientations; a non-finite or absurd one is an error naming the element's line."""
+_NUMBER_TAGS = {"x", "y", "exact", "intervalStart", "intervalEnd", "length", "width", "radius"}
+
+
+def _check_numbers(path: Path) -> None:
+    """Every number of the file, before commonroad-io reads it: a value that is not a finite number is an
+    error naming the element (obstacle or lanelet id, the path of tags to it), where commonroad-io would say
+    only "could not convert string to float"; time steps must be whole numbers. Orientations must be sane
+    angles: commonroad-io normalises them by repeated subtraction, and a value like 1e20 never finishes."""
     import xml.etree.ElementTree as ET
 
-    obstacle = None
+    stack: list[str] = []
     try:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
-                if el.tag in ("dynamicObstacle", "staticObstacle"):
-                    obstacle = el.get("id")
+                stack.append(f"{el.tag} {el.get('id')}" if el.get("id") else el.tag)
                 continue
-            if el.tag == "orientation":
-                for v in el.iter():
-                    if v.tag in ("exact", "intervalStart", "intervalEnd"):
-                        try:
-                            x = float(v.text)
-                        except (TypeError, ValueError):
-                            x = float("nan")
-                        if not np.isfinite(x) or abs(x) > 1e3:
-                            raise DataError(f"{path}: obstacle {obstacle}: orientation {v.tag} = {v.text!r} is "
-                                            f"not a finite angle (|angle| <= 1000 rad)")
+            stack.pop()
+            if el.tag not in _NUMBER_TAGS or len(el):
+                continue
+            where = " / ".join(stack[1:] + [el.tag])
+            text = (el.text or "").strip()
+            try:
+                x = float(text)
+            except ValueError:
+                raise DataError(f"{path}: {where} = {text!r} is not a number") from None
+            if not np.isfinite(x):
+                raise DataError(f"{path}: {where} = {text!r} is not finite")
+            parent = stack[-1] if stack else ""
+            if parent == "time" and (not x.is_integer() or not 0 <= x <= MAX_TIME_STEP):
+                raise DataError(f"{path}: {where} = {text!r}: a time step is a whole number in 0..{MAX_TIME_STEP}")
+            if parent == "orientation" and abs(x) > 1e3:
+                raise DataError(f"{path}: {where} = {text!r} is not a sane angle (|angle| <= 1000 rad)")
+            el.clear()
     except ET.ParseError as exc:
         raise DataError(f"{path}: not a readable CommonRoad scenario: {exc}") from None
 

@@ -69,7 +69,12 @@ def _table(path: Path, header: bool, **kw) -> pd.DataFrame:
         df = pd.read_csv(io.StringIO(text), engine="c", low_memory=False, skip_blank_lines=True,
                          header=0 if header else None, **kw)
     except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed line: {exc}") from None
+        import re
+
+        # pandas counts the lines it was given; name the file's own line (blank lines were taken out)
+        msg = re.sub(r"line (\d+)", lambda m: f"line {keep[int(m[1]) - 1] + 1}" if 0 < int(m[1]) <= len(keep)
+                     else m[0], str(exc))
+        raise DataError(f"{path}: malformed line: {msg}") from None
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: no data rows") from None
     line = np.asarray(keep[1:] if header else keep, np.int64)[:len(df)] + 1
@@ -147,7 +152,7 @@ FT_RANGES = {  # column: (low, high, whole number)
     "v_Length": (1.0, 200.0, False), "v_Width": (0.5, 50.0, False),  # feet
     "v_Class": (0, 20, True), "Lane_ID": (0, 50, True),
 }
-MAX_FRAME_SPREAD = 864_000  # frames (24 h at 10 Hz) from a recording's median frame: beyond is a typo
+MAX_FRAME_SPREAD = 864_000  # frames (24 h at 10 Hz) from the file's median frame: beyond is a typo
 
 
 def _check_ranges(df: pd.DataFrame, ranges: dict, path: Path) -> None:
@@ -158,26 +163,30 @@ def _check_ranges(df: pd.DataFrame, ranges: dict, path: Path) -> None:
         bad = (v < lo) | (v > hi)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {df[c].iat[i]!r} is outside "
+            raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {_num(v[i])} is outside "
                             f"{lo:g}..{hi:g} ({int(bad.sum())} such rows)")
         if whole:
             frac = v != np.round(v)
             if frac.any():
                 i = int(np.flatnonzero(frac)[0])
-                raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {df[c].iat[i]!r} is not a whole "
+                raise DataError(f"{path}: line {df['_line'].iat[i]}: field {c} = {_num(v[i])} is not a whole "
                                 f"number ({int(frac.sum())} such rows)")
 
 
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e16 else f"{x:g}"
+
+
 def _check_frame_spread(df: pd.DataFrame, path: Path) -> None:
-    """Frames far from the rest of their recording (a digit too many) would stretch it over days."""
-    for _, idx in df.groupby("recording", sort=False).indices.items():
-        f = df["Frame_ID"].to_numpy(np.int64)[idx]
-        far = np.abs(f - np.median(f)) > MAX_FRAME_SPREAD
-        if far.any():
-            i = idx[int(np.flatnonzero(far)[0])]
-            raise DataError(f"{path}: line {df['_line'].iat[i]}: field Frame_ID = {df['Frame_ID'].iat[i]} is more "
-                            f"than {MAX_FRAME_SPREAD} frames (24 h) from the recording's median frame "
-                            f"{int(np.median(f))}")
+    """Frames far from the rest of the file (a digit too many) would stretch a recording over days (one
+    NGSIM file covers minutes; the US DOT CSV restarts frames per 15-minute period)."""
+    f = df["Frame_ID"].to_numpy(np.int64)
+    med = int(np.median(f))
+    far = np.abs(f - med) > MAX_FRAME_SPREAD
+    if far.any():
+        i = int(np.flatnonzero(far)[0])
+        raise DataError(f"{path}: line {df['_line'].iat[i]}: field Frame_ID = {f[i]} is more than "
+                        f"{MAX_FRAME_SPREAD} frames (24 h) from the file's median frame {med}")
 
 
 def _read_txt(path: Path) -> pd.DataFrame:

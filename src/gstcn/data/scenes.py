@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import ConfigError, DataError
 from ..spec import DEFAULT_SPEC, SceneSpec
-from ..errors import DataError
 from .clean import MAX_PLAUSIBLE_SPEED
 from .tracks import FRAME_DT, SourceTransform, Tracks, transform_from_dict
 
@@ -44,11 +44,24 @@ class SceneConfig:
     lateral_range: float = 5.5  # used only where a lane id is unknown (0)
     order: str = "lane"
 
+    def __post_init__(self):
+        _positive(self, {"hz": "", "stride_seconds": "--stride", "lon_range": "--range", "lateral_range": ""})
+        _positive(self, {"hist_seconds": "--history", "fut_seconds": "--future"}, hi=600.0)
+        self.step  # noqa: B018 - raises where hz does not divide the 10 Hz frames
+        if self.hist_steps < 2 or self.fut_steps < 1:
+            raise ConfigError(f"--history {self.hist_seconds:g} s / --future {self.fut_seconds:g} s at {self.hz:g} Hz "
+                              f"give {self.hist_steps} history and {self.fut_steps} future points; at least 2 and 1 "
+                              f"are needed")
+        if not isinstance(self.adjacent_lanes, (int, np.integer)) or not 0 <= self.adjacent_lanes <= 20:
+            raise ConfigError(f"--adjacent-lanes must be a whole number 0..20, got {self.adjacent_lanes!r}")
+        if self.order not in ("lane", "longitudinal"):
+            raise ConfigError(f"unknown vehicle order {self.order!r}; use 'lane' or 'longitudinal'")
+
     @property
     def step(self) -> int:  # raw 10 Hz frames per sample
         s = round(1.0 / (self.hz * FRAME_DT))
         if abs(s * self.hz * FRAME_DT - 1.0) > 1e-9:
-            raise ValueError(f"hz={self.hz} does not divide the 10 Hz source rate")
+            raise ConfigError(f"hz={self.hz} does not divide the 10 Hz source rate")
         return s
 
     @property
@@ -70,6 +83,25 @@ class SplitConfig:
     block_seconds: float = 60.0
     seed: int = 0
     test_sites: tuple[str, ...] = ()  # sites held out whole for testing (cross-site evaluation)
+
+    def __post_init__(self):
+        if self.method not in ("time", "vehicle", "random"):
+            raise ConfigError(f"unknown split method {self.method!r}; use 'time', 'vehicle' or 'random'")
+        _positive(self, {"block_seconds": "--block"})
+        f = np.asarray(self.fractions, float)
+        if f.shape != (3,) or not np.isfinite(f).all() or (f < 0).any() or f.sum() <= 0:
+            raise ConfigError(f"--fractions must be three non-negative numbers (train val test) with a positive "
+                              f"sum, got {self.fractions}")
+
+
+def _positive(cfg, fields: dict, hi: float = 1e9) -> None:
+    """Each field a finite number in (0, hi]; the error names the command-line option."""
+    for name, option in fields.items():
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(v) or not 0 < v <= hi:
+            raise ConfigError(f"{option + ' (' + name + ')' if option else name} must be a number in (0, {hi:g}], "
+                              f"got {v!r}")
 
 
 @dataclass
@@ -101,6 +133,44 @@ class SceneDataset:
 
     def __len__(self) -> int:
         return len(self.sc_t0)
+
+    def check(self, name: str) -> None:
+        """Raise a DataError naming ``name`` and the array if the arrays do not describe consistent scenes
+        of finite, in-range values (a damaged or hand-edited cache must not reach a model as garbage)."""
+        def bad(what):
+            raise DataError(f"{name}: inconsistent prepared dataset: {what}")
+        T, R, S, M = len(self.trk_vid), len(self.pos), len(self.sc_t0), len(self.members)
+        for k in ("trk_rec", "trk_start", "trk_len", "trk_off", "trk_length"):
+            if getattr(self, k).shape != (T,):
+                bad(f"{k} has shape {getattr(self, k).shape}, trk_vid has {T} tracks")
+        if self.pos.shape != (R, 2) or self.lane.shape != (R,) or self.valid.shape != (R,):
+            bad(f"pos {self.pos.shape} / lane {self.lane.shape} / valid {self.valid.shape} disagree")
+        for k in ("sc_rec", "sc_centre", "sc_off", "sc_n", "split"):
+            if getattr(self, k).shape != (S,):
+                bad(f"{k} has shape {getattr(self, k).shape}, sc_t0 has {S} scenes")
+        if self.valid.dtype != bool:
+            bad(f"valid is {self.valid.dtype}, not bool")
+        if T and ((self.trk_off < 0).any() or (self.trk_len < 1).any() or (self.trk_off + self.trk_len > R).any()):
+            bad("a track's rows (trk_off, trk_len) lie outside pos")
+        if T and ((self.trk_rec < 0).any() or (self.trk_rec >= len(self.recordings)).any()):
+            bad("trk_rec names a recording that is not in the list")
+        if S and ((self.sc_rec < 0).any() or (self.sc_rec >= len(self.recordings)).any()):
+            bad("sc_rec names a recording that is not in the list")
+        if S and ((self.sc_n < 1).any() or (self.sc_off < 0).any() or (self.sc_off + self.sc_n > M).any()):
+            bad("a scene's members (sc_off, sc_n) lie outside members")
+        if S and ((self.sc_centre < 0).any() or (self.sc_centre >= self.sc_n).any()):
+            bad("sc_centre is not one of its scene's members")
+        if M and ((self.members < 0).any() or (self.members >= T).any()):
+            bad("members holds a track index that does not exist")
+        if S and not np.isin(self.split, (-1, 0, 1, 2)).all():
+            bad("split holds values other than -1, 0, 1, 2")
+        if self.trk_split is not None and self.trk_split.shape != (T,):
+            bad(f"trk_split has shape {self.trk_split.shape}, not ({T},)")
+        p = self.pos[self.valid]
+        if not np.isfinite(p).all() or (len(p) and np.abs(p).max() > 1e6):
+            bad("an observed position is not finite or beyond 1e6 m")
+        if not (np.isfinite(self.trk_length).all() and (self.trk_length > 0).all()):
+            bad("a vehicle length is not a positive number")
 
     @property
     def spec(self) -> SceneSpec:
@@ -178,6 +248,7 @@ class SceneDataset:
         meta = {"recordings": self.recordings, "transforms": {k: v.to_dict() for k, v in self.transforms.items()},
                 "config": asdict(self.config), "spec": self.spec.to_dict(), "meta": self.meta,
                 "format": "gstcn-scenes-1"}
+        self.check(str(path))
         tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {k: getattr(self, k) for k in _ARRAYS}
         if self.trk_split is not None:
@@ -198,10 +269,19 @@ class SceneDataset:
             raise DataError(f"{path}: not a gstcn prepared dataset: {exc}") from exc
         if meta.get("format") != "gstcn-scenes-1":
             raise DataError(f"{path}: unknown dataset format {meta.get('format')!r}")
-        return cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
-                   transforms={k: transform_from_dict(v) for k, v in meta["transforms"].items()},
-                   config=SceneConfig(**meta["config"]), meta=meta["meta"],
-                   trk_split=z["trk_split"] if "trk_split" in z.files else None)
+        missing = [k for k in _ARRAYS if k not in z.files]
+        if missing:
+            raise DataError(f"{path}: prepared dataset lacks the array(s) {missing}; prepare it again")
+        try:
+            ds = cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
+                     transforms={k: transform_from_dict(v) for k, v in meta["transforms"].items()},
+                     config=SceneConfig(**meta["config"]), meta=meta["meta"],
+                     trk_split=z["trk_split"] if "trk_split" in z.files else None)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{path}: prepared dataset's description (meta) is incomplete or damaged: "
+                            f"{type(exc).__name__}: {exc}") from None
+        ds.check(str(path))
+        return ds
 
     def member_rows(self, scene_idx) -> np.ndarray:
         """Positions in ``members`` of the vehicles of scenes ``scene_idx``, scene after scene."""

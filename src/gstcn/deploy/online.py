@@ -34,7 +34,11 @@ import torch
 from ..data.frame import from_model_frame, to_model_frame
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
+from ..errors import DataError
+from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
+
+MAX_T = 1e11  # s: beyond it float64 seconds cannot tell the 0.2 s steps apart to the millisecond
 
 LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
 
@@ -97,7 +101,7 @@ class OnlinePredictor:
         n = len(ids)
         road = self.transform.source_to_road(pos, lens) if self.transform is not None else pos
         if not np.isfinite(road).all():
-            raise ValueError(f"frame at t={t}: a position maps outside the road frame (non-finite)")
+            raise DataError(f"frame at t={t}: a position maps outside the road frame (non-finite)")
         # every input has passed its checks: only now does the predictor's state change
         self._last_t = t
         for k, vid in enumerate(ids.tolist()):
@@ -135,37 +139,41 @@ class OnlinePredictor:
         if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
             raise TypeError(f"t must be a number of seconds, got {type(t).__name__} {t!r}")
         t = float(t)
-        if not np.isfinite(t):
-            raise ValueError(f"t must be finite, got {t}")
+        if not np.isfinite(t) or abs(t) > MAX_T:
+            raise DataError(f"t must be a finite number of seconds within +-{MAX_T:g} (epoch seconds are fine), "
+                            f"got {t}")
         if self._last_t is not None and t <= self._last_t:
-            raise ValueError(f"frames must come in increasing time: t={t} after t={self._last_t}")
+            raise DataError(f"frames must come in increasing time: t={t} after t={self._last_t}")
         ids = np.asarray(ids)
         if ids.ndim != 1:
-            raise ValueError(f"frame at t={t}: ids must be one-dimensional, got shape {ids.shape}")
+            raise DataError(f"frame at t={t}: ids must be one-dimensional, got shape {ids.shape}")
         n = len(ids)
         if ids.dtype.kind == "f" and not np.isfinite(ids).all():
-            raise ValueError(f"frame at t={t}: vehicle ids must not be NaN or infinite")
+            raise DataError(f"frame at t={t}: vehicle ids must not be NaN or infinite")
         if ids.dtype.kind not in "iufUSO":
             raise TypeError(f"frame at t={t}: vehicle ids must be integers or strings, got {ids.dtype}")
         try:
             pos = np.asarray(positions, float)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"frame at t={t}: positions are not numbers: {exc}") from exc
+            raise DataError(f"frame at t={t}: positions are not numbers: {exc}") from exc
         if pos.shape != (n, 2):
-            raise ValueError(f"frame at t={t}: positions must be [n, 2] for {n} ids, got {pos.shape}")
+            raise DataError(f"frame at t={t}: positions must be [n, 2] for {n} ids, got {pos.shape}")
         if len(np.unique(ids)) != n:
-            raise ValueError(f"duplicate vehicle ids in the frame at t={t}")
+            raise DataError(f"duplicate vehicle ids in the frame at t={t}")
         if not np.isfinite(pos).all():
-            raise ValueError(f"non-finite position in the frame at t={t} (vehicle {ids[~np.isfinite(pos).all(1)][0]})")
+            raise DataError(f"non-finite position in the frame at t={t} (vehicle {ids[~np.isfinite(pos).all(1)][0]})")
+        if n and np.abs(pos).max() > MAX_COORD:
+            raise DataError(f"frame at t={t}: position beyond {MAX_COORD:g} (vehicle "
+                            f"{ids[(np.abs(pos) > MAX_COORD).any(1)][0]}): a corrupt coordinate")
         lens = self._per_vehicle(lengths, n, "lengths", t, float, np.zeros(n))
         if lengths is not None and not (np.isfinite(lens).all() and (lens >= 0).all()):
-            raise ValueError(f"frame at t={t}: lengths must be finite and >= 0 metres")
+            raise DataError(f"frame at t={t}: lengths must be finite and >= 0 metres")
         lane_arr = self._per_vehicle(lanes, n, "lanes", t, float, np.zeros(n))
         if lanes is not None and not (np.isfinite(lane_arr).all() and (lane_arr == np.round(lane_arr)).all()
                                       and (lane_arr >= 0).all()):
-            raise ValueError(f"frame at t={t}: lanes must be whole numbers >= 0 (0: unknown)")
+            raise DataError(f"frame at t={t}: lanes must be whole numbers >= 0 (0: unknown)")
         if ego is not None and not (ids == ego).any():
-            raise ValueError(f"frame at t={t}: the ego vehicle {ego!r} is not among the frame's ids")
+            raise DataError(f"frame at t={t}: the ego vehicle {ego!r} is not among the frame's ids")
         return t, ids, pos, lens, lane_arr.astype(int)
 
     @staticmethod
@@ -175,9 +183,9 @@ class OnlinePredictor:
         try:
             arr = np.asarray(values, dtype)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"frame at t={t}: {name} are not numbers: {exc}") from exc
+            raise DataError(f"frame at t={t}: {name} are not numbers: {exc}") from exc
         if arr.shape != (n,):
-            raise ValueError(f"frame at t={t}: {name} must be one value per vehicle ({n}), got shape {arr.shape}")
+            raise DataError(f"frame at t={t}: {name} must be one value per vehicle ({n}), got shape {arr.shape}")
         return arr
 
     def _forget(self, t: float) -> None:
