@@ -181,18 +181,23 @@ def test_train_and_evaluate_a_baseline_from_the_command_line(smallest_data, tmp_
     assert "| CS-LSTM-M | mean | all |" in out and "| CV (Kalman) | mean | all |" in out
 
 
-def test_cslstm_per_target_as_published_equals_the_one_pass_version():
-    """The published protocol (one sample per target, neighbours encoded anew) and the one-pass version
-    that predicts every vehicle of a scene give the same predictions."""
-    from gstcn.bench.infer import PerTarget
+@pytest.mark.parametrize("arch", ["cslstm", "cslstm-m"])
+def test_cslstm_as_published_equals_the_one_pass_version(arch):
+    """The published form (all targets in one batch, every target's neighbours stacked and encoded anew
+    for it, scattered into its grid, targets decoded) and the one-pass version that encodes each vehicle
+    once give the same predictions, on scenes with padding."""
+    from gstcn.bench.infer import Published
     from gstcn.deploy.export import example_inputs
 
     torch.manual_seed(0)
-    m = build_model("cslstm").eval()
-    x = example_inputs(40, 2, seed=3)
+    m = build_model(arch).eval()
+    hist, hm, vm = example_inputs(40, 2, seed=3)
+    vm[1, 30:] = False  # the second scene holds 30 vehicles
     with torch.no_grad():
-        one_pass = m(*x)
-        pt = PerTarget(m)
-        per_target = pt(*pt.prepare(*x))
-    assert per_target.shape == (80, 25, 5)
-    assert torch.allclose(one_pass.reshape(80, 25, 5), per_target, atol=1e-5)
+        one_pass = m(hist, hm, vm)
+        pub = Published(m)
+        inputs = pub.prepare(hist, hm, vm)
+        published = pub(*inputs)
+    assert published.shape == (70, 25, 5)
+    assert inputs[1].shape[1] > 70  # neighbours are stacked per target: more rows than vehicles
+    assert torch.allclose(one_pass[vm], published, atol=1e-5)

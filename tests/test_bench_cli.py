@@ -23,13 +23,50 @@ def test_bench_infer_reports_every_path_and_ratios(tmp_path, capsys):
     paths = {r["path"] for r in rows}
     assert {"GSTCN reference (loops)", "GSTCN eager", "GSTCN torchscript", "GSTCN onnx", "GSTCN onnx-parallel",
             "V-LSTM eager",
-            "CS-LSTM eager", "CS-LSTM per target (as published)"} <= paths
+            "CS-LSTM eager", "CS-LSTM as published (targets batched, neighbours re-encoded)"} <= paths
     for r in rows:
         assert r["median_ms"] > 0 and r["p25_ms"] <= r["median_ms"] <= r["p75_ms"]
         assert r["ms_per_vehicle"] == pytest.approx(r["median_ms"] / (r["batch"] * r["vehicles"]))
         assert "speedup_vs_reference" in r  # the reference ran for every vehicle count
-    assert not any(r["kind"] in ("reference", "cslstm-per-target") and r["batch"] > 1 for r in rows)
+    assert not any(r["kind"] in ("reference", "cslstm-published") and r["batch"] > 1 for r in rows)
     assert res["machine"]["threads"] >= 1
+
+
+def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targets(tiny_data, tmp_path, capsys):
+    """At 120 vehicles the run splits the time per stage against each stage's floor; with --data it
+    calibrates int8 on train scenes, scores every GSTCN path against fp32 eager on test scenes and runs
+    the throughput mode; the targets are stated with what was measured."""
+    from gstcn.deploy.export import available
+
+    _, npz, _ = tiny_data
+    out = tmp_path / "bench.json"
+    backends = ["eager", "onnx-parallel", "eager-bf16", "onnx-int8"]
+    assert main(["bench", "infer", "--vehicles", "120", "--batch", "1", "--repeats", "2", "--warmup", "1",
+                 "--backends", *backends, "--baselines", "cslstm", "--data", str(npz),
+                 "--throughput-batches", "1", "4", "--accuracy-scenes", "6", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    ran = {r["kind"] for r in res["rows"]}
+    for be in backends:
+        assert (be in ran) == available(be)[0], be
+        assert (be in ran) or any(be in s["path"] for s in res["skipped"])
+    stages = {s["kind"]: s for s in res["stages"]}
+    assert "eager" in stages and ("onnx-parallel" in stages) == (res["machine"]["threads"] > 1)
+    for s in stages.values():
+        assert s["scene_ms"] > 0 and s["vehicle_ms"] > 0 and s["scene_x_floor"] > 0
+        assert s["scene_floor_ms"] + s["vehicle_floor_ms"] == pytest.approx(res["floor"]["floor_ms"], rel=0.05)
+    assert all("x_floor" in r for r in res["rows"] if r["path"].startswith("GSTCN"))
+    acc = {a["kind"]: a for a in res["accuracy"]}
+    assert acc["eager"]["max_mean_diff_m"] == 0 and acc["eager"]["worst_rmse_change"] == 0
+    assert acc["onnx-parallel"]["max_mean_diff_m"] < 1e-4 and acc["onnx-parallel"]["scenes"] == 6
+    tp = res["throughput"]
+    assert {r["batch_scenes"] for r in tp} == {1, 4} and all(r["scenes_per_s"] > 0 for r in tp)
+    assert all(r["padding_waste"] == 0 for r in tp if r["batch_scenes"] == 1)
+    waste = {(r["order"], r["batch_scenes"]): r["padding_waste"] for r in tp}
+    assert waste[("sorted by vehicles", 4)] <= waste[("as split", 4)]
+    targets = [t["target"] for t in res["targets"]]
+    assert any("compute floor" in t for t in targets) and any("as published" in t for t in targets)
+    assert "per stage" in text and "throughput mode" in text and "accuracy on the test split" in text
 
 
 def test_forward_flops_match_a_hand_count_and_bound_the_time():

@@ -284,3 +284,101 @@ def test_last_checkpoint_every_epoch_damaged_last_falls_back_and_resume_extends(
     (run / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="config.json: the run's config is unreadable"):
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+
+
+KILLER = r'''
+"""Runs `gstcn train` and SIGKILLs itself at the point named in $GSTCN_TEST_KILL (a test driver)."""
+import os, signal, sys
+
+import torch
+
+kind, _, n = os.environ.get("GSTCN_TEST_KILL", "none:0").partition(":")
+n, calls = int(n or 0), [0]
+
+
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+if kind == "save":  # inside the n-th checkpoint write: half the bytes on disk, then killed
+    real_save = torch.save
+
+    def save(obj, f, *a, **k):
+        calls[0] += 1
+        if calls[0] == n:
+            import io
+            buf = io.BytesIO()
+            real_save(obj, buf, *a, **k)
+            with open(f, "wb") as fh:
+                fh.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+            die()
+        return real_save(obj, f, *a, **k)
+    torch.save = save
+elif kind == "replace":  # between writing a checkpoint and renaming it into place (or last -> previous)
+    real_replace = os.replace
+
+    def replace(a, b):
+        calls[0] += 1
+        if calls[0] == n:
+            die()
+        return real_replace(a, b)
+    os.replace = replace
+elif kind == "step":  # in the middle of an epoch
+    from gstcn.training.train import PredictorModule
+    real_step = PredictorModule.training_step
+
+    def step(self, *a):
+        calls[0] += 1
+        if calls[0] == n:
+            die()
+        return real_step(self, *a)
+    PredictorModule.training_step = step
+
+from gstcn.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+def test_sigkill_anywhere_then_resume_gives_the_uninterrupted_run(ngsim_data, tmp_path):
+    """A real `gstcn train` process killed with SIGKILL at several points - inside checkpoint writes, between
+    a write and its rename, in the middle of an epoch - and resumed each time ends at the same epoch and
+    step with the same weights (last and best) as an uninterrupted run of the same seed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    _, data, ds = ngsim_data
+    small = tmp_path / "small.npz"
+    keep = np.r_[ds.indices("train")[:48], ds.indices("val")[:16]]
+    ds.subset(keep).save(small)
+    driver = tmp_path / "killer.py"
+    driver.write_text(KILLER)
+    args = ["train", "--data", str(small), "--epochs", "4", "--batch-size", "16", "--patience", "0",
+            "--mirror", "0.5"]
+
+    def launch(run, kill, resume):
+        env = {**os.environ, "GSTCN_TEST_KILL": kill, "OMP_NUM_THREADS": "1"}
+        cmd = [sys.executable, str(driver), *args, "--run", str(run)] + (["--resume"] if resume else [])
+        return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+
+    straight = launch(tmp_path / "straight", "none:0", False)
+    assert straight.returncode == 0, straight.stderr[-2000:]
+    run = tmp_path / "killed"
+    # per launch: where it dies (each launch resumes what the last one left on disk)
+    kills = ["save:2", "step:5", "replace:2", "save:1", "step:2", "replace:1", "none:0"]
+    codes = []
+    for i, kill in enumerate(kills):
+        r = launch(run, kill, resume=i > 0)
+        codes.append(r.returncode)
+        if kill != "none:0":
+            assert r.returncode == -signal.SIGKILL, (kill, r.returncode, r.stderr[-2000:])
+    assert codes[-1] == 0
+    assert not list((run / "checkpoints").glob(".*.tmp-*"))  # the half-written files were cleaned up
+    for name in ("last.ckpt", "best.ckpt"):
+        a = torch.load(tmp_path / "straight" / "checkpoints" / name, weights_only=True)
+        b = torch.load(run / "checkpoints" / name, weights_only=True)
+        assert (a["epoch"], a["global_step"]) == (b["epoch"], b["global_step"]), name
+        for k, v in a["state_dict"].items():
+            assert torch.equal(v, b["state_dict"][k]), (name, k)
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 3

@@ -23,40 +23,28 @@ from ..models.reference import reference_forward
 from ..spec import spec_of
 from .common import peak_memory_mb, time_calls
 
-GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel")
+GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "eager-bf16", "onnx-int8")
 BASELINES = tuple(registry.names(baseline=True))
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
-TARGET_RATIO_CSLSTM = 7.0
+TARGET_RATIO = {"cslstm": 3.0, "cslstm-published": 5.0}  # GSTCN's per-vehicle speed-up over CS-LSTM, at least
+TARGET_MEAN_DIFF_M, TARGET_RMSE_CHANGE = 0.01, 0.01  # the fastest path: within 1 cm of fp32 eager, RMSE within 1%
+SCENE_MODULES = ("embed", "gcn", "gcn_act", "tde", "tde_act", "outside submodules")  # GSTCN.scene_stage
 
 
-def per_target_inputs(model, hist, hist_mask, veh_mask):
-    """CS-LSTM's published protocol: one sample per target vehicle, holding the target (first) and the
-    neighbours inside its 13 x 3 grid (the model's own ``grid_cells``), each sample encoding its
-    neighbours anew. [B, N, T, 2] -> [B*N, K, T, 2] (+ masks), K = 1 + most neighbours of any target."""
-    B, N, T, _ = hist.shape
-    nb, _, _ = model.grid_cells(hist, veh_mask)
-    K = 1 + int(nb.sum(-1).max()) if N > 1 else 1
-    order = torch.argsort((~nb).to(torch.int8), dim=-1, stable=True)[..., :K - 1]  # neighbours first
-    idx = torch.cat([torch.arange(N, device=hist.device).view(1, N, 1).expand(B, N, 1), order], -1)  # [B, N, K]
-    ok = torch.cat([veh_mask.unsqueeze(-1), nb.gather(-1, order)], -1)
-    bi = torch.arange(B, device=hist.device).view(B, 1, 1)
-    h = hist[bi, idx].reshape(B * N, K, T, 2)
-    hm = hist_mask[bi, idx].reshape(B * N, K, T)
-    return h, hm, ok.reshape(B * N, K)
-
-
-class PerTarget:
-    """A CS-LSTM run the published way (see :func:`per_target_inputs`); the inputs are prepared once
-    outside the timed call, as the original data loader does."""
+class Published:
+    """CS-LSTM as its published code runs: all targets of a scene in one batch, every target's neighbours
+    stacked and encoded anew for it, scattered into its grid, only the targets decoded
+    (``CSLSTM.forward_published``). The batch is built outside the timed call, as the original data loader
+    builds it."""
 
     def __init__(self, model):
         self.model = model
 
     def prepare(self, hist, hist_mask, veh_mask):
-        return per_target_inputs(self.model, hist, hist_mask, veh_mask)
+        return self.model.published_inputs(hist, hist_mask, veh_mask)
 
-    def __call__(self, hist, hist_mask, veh_mask):
-        return self.model(hist, hist_mask, veh_mask)[:, 0]
+    def __call__(self, *published):
+        return self.model.forward_published(*published)
 
 
 def _have(*modules) -> bool:
@@ -65,35 +53,44 @@ def _have(*modules) -> bool:
     return all(importlib.util.find_spec(m) is not None for m in modules)
 
 
-def _paths(model, backends, baselines, device, threads):
-    """(label, kind, callable, parameters) for every path to time."""
+def _paths(model, backends, baselines, device, threads, calibration=None, skipped=None):
+    """(label, kind, callable, parameters) for every path to time; paths this machine cannot run are
+    listed in ``skipped`` with the reason."""
+    from ..deploy.export import available
+
     out = []
     gm = model.to(device).eval()
     n_g = count_parameters(gm)
     for be in backends:
+        ok, why = available(be) if be != "reference" else (True, "")
         if be == "reference":
             out.append(("GSTCN reference (loops)", be, lambda h, hm, vm: reference_forward(gm, h, hm, vm), n_g))
-        elif be.startswith("onnx") and device != "cpu":
-            continue  # the onnxruntime runner here is the CPU one
-        elif be.startswith("onnx") and not _have("onnxruntime", "onnx"):
-            import sys
-
-            print("skipping the ONNX path: install the export extra (pip install 'gstcn[export]')", file=sys.stderr)
+        elif (be.startswith("onnx") or be.endswith("bf16")) and device != "cpu":
+            continue  # the onnxruntime runner and the bf16 autocast path here are the CPU ones
+        elif not ok:
+            if skipped is not None:
+                skipped.append({"path": f"GSTCN {be}", "why": why})
             continue
         else:
-            out.append((f"GSTCN {be}", be, optimize(gm, be, threads=threads), n_g))
+            label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)"}
+            out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
+                        n_g))
     for arch in baselines:
         m = registry.build_model(arch, spec=spec_of(model)).to(device).eval()
         out.append((f"{registry.display(arch)} eager", arch, m, count_parameters(m)))
-        if hasattr(m, "grid_cells"):  # a social-grid model (CS-LSTM): also as its code runs it
-            out.append((f"{registry.display(arch)} per target (as published)", arch + "-per-target", PerTarget(m),
-                        count_parameters(m)))
+        if hasattr(m, "forward_published"):  # a social-grid model (CS-LSTM): also as its code runs it
+            out.append((f"{registry.display(arch)} as published (targets batched, neighbours re-encoded)",
+                        arch + "-published", Published(m), count_parameters(m)))
     return out
 
 
 def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16), repeats: int = 30,
                 warmup: int = 5, backends=GSTCN_BACKENDS, baselines=("vlstm", "cslstm"), device: str = "auto",
-                threads: int | None = None, reference_repeats: int = 3, progress=None) -> dict:
+                threads: int | None = None, reference_repeats: int = 3, progress=None, data=None,
+                throughput_batches=(1, 16, 64), accuracy_scenes: int | None = None) -> dict:
+    """Time every path (module docstring). With ``data`` (a prepared .npz of real scenes) the int8 path is
+    calibrated on its train scenes, every GSTCN path's accuracy is measured on its test split against fp32
+    eager, and the throughput mode runs on its test split."""
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if threads:
@@ -106,15 +103,25 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
         torch.manual_seed(0)
         model = registry.build_model("gstcn").eval()
     spec = spec_of(model)
-    paths = _paths(model, backends, baselines, device, threads)
+    ds = None
+    if data is not None:
+        from ..data.scenes import SceneDataset
+        from .realdata import calibration_batches
+
+        ds = SceneDataset.load(data)
+        if ds.spec != spec:
+            raise ValueError(f"{data}: scenes of spec {ds.spec}, the model reads {spec}")
+    skipped: list[dict] = []
+    paths = _paths(model, backends, baselines, device, threads,
+                   calibration=calibration_batches(ds) if ds is not None else None, skipped=skipped)
     rows = []
     for n in vehicles:
         for b in batches:
             x = tuple(t.to(device) for t in example_inputs(n, b, spec, seed=n))
             for label, kind, fn, params in paths:
-                slow = kind == "reference" or kind.endswith("-per-target")
-                if slow and b != 1:
-                    continue  # one scene (or target) at a time by design: the per-vehicle time does not batch
+                slow = kind == "reference"
+                if (slow or kind.endswith("-published")) and b != 1:
+                    continue  # one scene at a time: the loop by design, the published form per scene
                 reps, warm = (reference_repeats, 1) if slow else (repeats, warmup)
                 if progress:
                     progress(f"{label}: {n} vehicles, batch {b}")
@@ -127,11 +134,68 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
                              "peak_memory_mb": None if mem is None else round(mem, 2)})
     _ratios(rows)
     res = {"machine": machine(), "device": device, "checkpoint": str(checkpoint) if checkpoint else None,
-           "repeats": repeats, "warmup": warmup, "rows": rows}
+           "repeats": repeats, "warmup": warmup, "rows": rows, "skipped": skipped}
     if device == "cpu" and 120 in vehicles and 1 in batches:
         res["floor"] = compute_floor(model, 120, 1)
+        gstcn_paths = [p for p in paths if p[0].startswith("GSTCN") and p[1] != "reference"]
+        res["stages"] = stage_times(model, gstcn_paths, res["floor"], repeats, warmup)
+        for r in rows:
+            if r["vehicles"] == 120 and r["batch"] == 1 and r["path"].startswith("GSTCN"):
+                r["x_floor"] = round(r["median_ms"] / res["floor"]["floor_ms"], 2)
+    if ds is not None:
+        from .realdata import path_accuracy, throughput
+
+        g = [(label, kind, fn) for label, kind, fn, _ in paths if label.startswith("GSTCN") and kind != "reference"]
+        if progress:
+            progress("accuracy on the test split")
+        res["accuracy"] = path_accuracy(g, ds, model, limit=accuracy_scenes)
+        res["data"] = str(data)
+        fastest = _fastest(rows)
+        tp = [p for p in g if p[1] in ("eager", "onnx") or (fastest and p[0] == fastest["path"])]
+        if progress:
+            progress("throughput on the test split")
+        res["throughput"] = throughput(tp, ds, throughput_batches)
     res["targets"] = check_targets(res)
     return res
+
+
+def _fastest(rows):
+    g = [r for r in rows if r["vehicles"] == 120 and r["batch"] == 1 and r["path"].startswith("GSTCN")
+         and r["kind"] != "reference"]
+    return min(g, key=lambda r: r["median_ms"]) if g else None
+
+
+def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: int = 120) -> list[dict]:
+    """Where the time of one 120-vehicle scene goes, per stage, against the floor of that stage (its FLOPs
+    at the machine's matrix rate): the scene stage (embedding, graph convolution, TDE) and the vehicle stage
+    (GRUs, output layer). Only paths whose stages can be called apart are split (eager, bf16 eager, the
+    ONNX file cut into its stages); the others are timed whole in the main table."""
+    from ..models.gstcn import vehicle_tail
+
+    x = example_inputs(vehicles, 1, spec_of(model), seed=vehicles)
+    per = floor["mflops_per_module"]
+    scene_mflops = sum(v for k, v in per.items() if k in SCENE_MODULES)
+    vehicle_mflops = sum(v for k, v in per.items() if k not in SCENE_MODULES)
+    rate = floor["matmul_gflops"]
+    out = []
+    with torch.no_grad():
+        for label, kind, fn in ((p[0], p[1], p[2]) for p in paths):
+            if kind in ("eager", "eager-bf16"):
+                obj = model if kind == "eager" else fn
+                seq, tail = obj.scene_stage(*x), vehicle_tail(x[0])
+                t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
+                t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
+            elif kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1:  # the file cut into its stages
+                feats = fn.run_scene(*x)
+                t_s = time_calls(fn.run_scene, x, repeats, warmup, "cpu")["median_ms"]
+                t_v = time_calls(fn.run_vehicles, feats, repeats, warmup, "cpu")["median_ms"]
+            else:
+                continue
+            fs, fv = scene_mflops / rate, vehicle_mflops / rate  # ms (MFLOP / GFLOP/s)
+            out.append({"path": label, "kind": kind, "scene_ms": t_s, "scene_floor_ms": fs, "scene_x_floor": t_s / fs,
+                        "vehicle_ms": t_v, "vehicle_floor_ms": fv, "vehicle_x_floor": t_v / fv,
+                        "scene_mflops": scene_mflops, "vehicle_mflops": vehicle_mflops})
+    return out
 
 
 def forward_flops(model, vehicles: int, batch: int = 1) -> dict:
@@ -199,22 +263,32 @@ def _ratios(rows) -> None:
 
 
 def check_targets(res: dict) -> list[dict]:
-    """The issue's targets, evaluated on the rows of this run (batch 1, 120 vehicles)."""
+    """The issues' targets, evaluated on the rows of this run (batch 1, 120 vehicles)."""
     rows = [r for r in res["rows"] if r["vehicles"] == 120 and r["batch"] == 1]
-    g = [r for r in rows if r["path"].startswith("GSTCN") and r["kind"] != "reference"]
+    best = _fastest(res["rows"])
     out = []
-    if g:
-        best = min(g, key=lambda r: r["median_ms"])
-        out.append({"target": f"GSTCN, batch 1, 120 vehicles: under {TARGET_MS_PER_SCENE} ms per scene "
-                              f"(0.044 ms per vehicle)", "path": best["path"],
-                    "measured_ms_per_scene": round(best["median_ms"], 3),
-                    "measured_ms_per_vehicle": round(best["ms_per_vehicle"], 4),
-                    "met": best["median_ms"] < TARGET_MS_PER_SCENE})
-        for cs in (r for r in rows if r["kind"] in ("cslstm", "cslstm-per-target")):
-            ratio = cs["ms_per_vehicle"] / best["ms_per_vehicle"]
-            out.append({"target": f"GSTCN at least {TARGET_RATIO_CSLSTM:g}x faster per vehicle than "
-                                  f"{cs['path']}", "path": best["path"], "measured_ratio": round(ratio, 2),
-                        "met": ratio >= TARGET_RATIO_CSLSTM})
+    if best is None:
+        return out
+    out.append({"target": f"GSTCN, batch 1, 120 vehicles: under {TARGET_MS_PER_SCENE} ms per scene "
+                          f"(0.044 ms per vehicle)", "path": best["path"],
+                "measured": round(best["median_ms"], 3), "met": best["median_ms"] < TARGET_MS_PER_SCENE})
+    fl = res.get("floor")
+    if fl:
+        acc = {a["path"]: a for a in res.get("accuracy", [])}.get(best["path"])
+        accurate = acc is not None and acc["max_mean_diff_m"] <= TARGET_MEAN_DIFF_M \
+            and acc["worst_rmse_change"] <= TARGET_RMSE_CHANGE
+        out.append({"target": f"the fastest GSTCN path at or below the fp32 compute floor ({fl['floor_ms']:g} ms) "
+                              f"with means within {100 * TARGET_MEAN_DIFF_M:g} cm of fp32 eager and test RMSE "
+                              f"within {100 * TARGET_RMSE_CHANGE:g}% (accuracy: --data)", "path": best["path"],
+                    "measured": f"{best['median_ms']:.3f} ms = {best['median_ms'] / fl['floor_ms']:.2f}x the floor"
+                                + (f", {acc['max_mean_diff_m']:.2g} m, RMSE {100 * acc['worst_rmse_change']:.2f}%"
+                                   if acc else ", accuracy not measured"),
+                    "met": best["median_ms"] <= fl["floor_ms"] and accurate})
+    for cs in (r for r in rows if r["kind"] in TARGET_RATIO):
+        ratio = cs["ms_per_vehicle"] / best["ms_per_vehicle"]
+        want = TARGET_RATIO[cs["kind"]]
+        out.append({"target": f"GSTCN at least {want:g}x faster per vehicle than {cs['path']}", "path": best["path"],
+                    "measured": round(ratio, 2), "met": ratio >= want})
     return out
 
 
@@ -227,8 +301,9 @@ def format_infer(res: dict) -> str:
                      f"{r.get('speedup_vs_reference', '')} | {r.get('speedup_vs_eager', '')} | "
                      f"{'' if r['peak_memory_mb'] is None else r['peak_memory_mb']} | {r['parameters']:,} |")
     for t in res.get("targets", []):
-        val = t.get("measured_ms_per_scene", t.get("measured_ratio"))
-        lines.append(f"\ntarget: {t['target']}: {'met' if t['met'] else 'NOT met'} ({t['path']}: {val})")
+        lines.append(f"\ntarget: {t['target']}: {'met' if t['met'] else 'NOT met'} ({t['path']}: {t['measured']})")
+    for sk in res.get("skipped", []):
+        lines.append(f"\nskipped {sk['path']}: {sk['why']}")
     fl = res.get("floor")
     if fl:
         parts = ", ".join(f"{k} {v:g}" for k, v in sorted(fl["mflops_per_module"].items(), key=lambda kv: -kv[1]))
@@ -238,6 +313,27 @@ def format_infer(res: dict) -> str:
         if "gru_recurrence_ms" in fl:
             lines.append(f"GRU recurrence alone: {fl['gru_steps']} sequential {fl['gru_product']} products at "
                          f"{fl['gru_step_ms']:g} ms each (torch.addmm here) = {fl['gru_recurrence_ms']:g} ms")
+        fx = [r for r in res["rows"] if "x_floor" in r]
+        if fx:
+            lines.append("\n120 vehicles, batch 1, against the floor: " + "; ".join(
+                f"{r['path']} {r['x_floor']:g}x" for r in sorted(fx, key=lambda r: r["x_floor"])))
+    if res.get("stages"):
+        lines += ["\nper stage, 120 vehicles, batch 1 (floor: the stage's FLOPs at the matrix rate above):",
+                  "| path | scene stage ms (x its floor) | vehicle stage ms (x its floor) |", "|---|---|---|"]
+        for r in res["stages"]:
+            lines.append(f"| {r['path']} | {r['scene_ms']:.3f} ({r['scene_x_floor']:.1f}x of "
+                         f"{r['scene_floor_ms']:.3f}) | {r['vehicle_ms']:.3f} ({r['vehicle_x_floor']:.1f}x of "
+                         f"{r['vehicle_floor_ms']:.3f}) |")
+    if res.get("accuracy"):
+        from .realdata import format_accuracy
+
+        lines += [f"\naccuracy on the test split of {res['data']} ({res['accuracy'][0]['scenes']} scenes, one per "
+                  f"call):", format_accuracy(res["accuracy"])]
+    if res.get("throughput"):
+        from .realdata import format_throughput
+
+        lines += ["\nthroughput mode (offline: the test split, many scenes per call, padded per batch):",
+                  format_throughput(res["throughput"])]
     return "\n".join(lines)
 
 

@@ -20,7 +20,8 @@ def cmd_bench_infer(a) -> int:
     from ..bench.infer import bench_infer, format_infer
 
     res = bench_infer(a.checkpoint, a.vehicles, a.batch, a.repeats, a.warmup, a.backends, a.baselines, a.device,
-                      a.threads, progress=lambda s: print(s, file=sys.stderr, flush=True))
+                      a.threads, progress=lambda s: print(s, file=sys.stderr, flush=True), data=a.data,
+                      throughput_batches=a.throughput_batches, accuracy_scenes=a.accuracy_scenes)
     m = res["machine"]
     print(f"inference on {res['device']} ({m.get('gpu', m['cpu'])}, {m['threads']} threads, torch {m['torch']}); "
           f"{res['repeats']} timed calls after {res['warmup']} warm-up calls")
@@ -56,6 +57,11 @@ def register(sub) -> None:
     b.add_argument("--baselines", nargs="*", default=["vlstm", "cslstm"], choices=list(BASELINES))
     b.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     b.add_argument("--threads", type=int, help="torch / onnxruntime intra-op threads (default: all cores)")
+    b.add_argument("--data", help="prepared real scenes: int8 calibration (train split), every path's accuracy "
+                                  "against fp32 eager and the throughput mode (test split)")
+    b.add_argument("--throughput-batches", type=int, nargs="+", default=[1, 16, 64],
+                   help="scenes per call in the throughput mode (with --data)")
+    b.add_argument("--accuracy-scenes", type=int, help="test scenes for the accuracy table (default: all)")
     b.add_argument("--out", help="write the results as JSON")
     b.set_defaults(fn=cmd_bench_infer)
     b = bsub.add_parser("profile", help="where GSTCN's inference time goes, per operator (eager, onnxruntime)")

@@ -22,7 +22,8 @@ import torch
 
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel")
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "eager-bf16", "onnx-int8")
+REDUCED_PRECISION = ("eager-bf16", "onnx-int8")
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
@@ -249,7 +250,17 @@ class OnnxPredictor:
         if self.workers == 1:
             return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
         B, N = feed["hist"].shape[:2]
-        features, tail = self.scene.run(None, feed)
+        out = self.run_vehicles(*self.scene.run(None, feed))
+        return torch.from_numpy(out.reshape(B, N, *out.shape[1:]))
+
+    def run_scene(self, hist, hist_mask, veh_mask):
+        """The scene stage alone (``workers`` > 1): -> (vehicle_features, vehicle_tail) arrays."""
+        return self.scene.run(None, {"hist": np.asarray(hist, dtype=np.float32),
+                                     "hist_mask": np.asarray(hist_mask, dtype=bool),
+                                     "veh_mask": np.asarray(veh_mask, dtype=bool)})
+
+    def run_vehicles(self, features, tail) -> np.ndarray:
+        """The per-vehicle stage on ``workers`` slices at once: -> params [B*N, F, 5]."""
         # never an empty slice: onnxruntime's GRU aborts the process (std::terminate) on a batch of 0
         n_parts = max(1, min(self.workers, len(features)))
         cuts = np.linspace(0, len(features), n_parts + 1).round().astype(int)
@@ -259,8 +270,7 @@ class OnnxPredictor:
             return self.vehicle.run(None, {STAGE_OUTPUTS[0]: features[lo:hi], STAGE_OUTPUTS[1]: tail[lo:hi]})[0]
 
         pending = [self.pool.submit(run, k) for k in range(1, n_parts)]
-        out = np.concatenate([run(0)] + [f.result() for f in pending])  # this thread takes the first slice
-        return torch.from_numpy(out.reshape(B, N, *out.shape[1:]))
+        return np.concatenate([run(0)] + [f.result() for f in pending])  # this thread takes the first slice
 
 
 def export_torchscript(model, path: str | Path) -> Path:
@@ -299,11 +309,113 @@ def trace(model):
         return torch.jit.trace(model.eval(), x, check_inputs=[check])
 
 
-def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None, threads: int | None = None):
-    """A predictor for ``backend`` built from a trained (eval-mode) model."""
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def available(backend: str) -> tuple[bool, str]:
+    """(can this machine run ``backend``, why not): reduced precision needs the CPU's instructions."""
+    import importlib.util
+
+    if backend == "eager-bf16" and not ({"avx512_bf16", "amx_bf16"} & cpu_flags()):
+        return False, "the CPU has no bf16 instructions (avx512_bf16 / amx_bf16)"
+    if backend.startswith("onnx"):
+        missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
+        if missing:
+            return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
+    if backend == "onnx-int8" and importlib.util.find_spec("ml_dtypes") is None:
+        return False, "onnxruntime's quantization tools need ml_dtypes (in the export extra)"
+    return True, ""
+
+
+class Bf16Predictor(torch.nn.Module):
+    """The eager model under CPU autocast to bfloat16: convolutions, matrix products and the GRUs take
+    bf16 operands (fp32 accumulation); the output layer and the mapping to positions stay fp32, so the
+    means are not rounded to bf16's 8 bits (0.4 m at 100 m)."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def scene_stage(self, hist, hist_mask, veh_mask):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return self.model.scene_stage(hist, hist_mask, veh_mask)
+
+    def vehicle_stage(self, seq, tail):
+        from ..models.gstcn import to_params
+
+        m = self.model
+        if m.cfg.use_gru:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                enc, h = m.encoder(seq)
+                seq, _ = m.decoder(enc, h)
+        out = m.head(seq.float())
+        return to_params(out.unsqueeze(0), tail.unsqueeze(0), m.cfg.output, m.cfg.pos_scale)[0]
+
+    def forward(self, hist, hist_mask, veh_mask):
+        from ..models.gstcn import vehicle_tail
+
+        B, N = hist.shape[:2]
+        p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist))
+        return p.reshape(B, N, *p.shape[1:])
+
+
+def quantize_onnx(fp32_path: str | Path, out_path: str | Path, calibration) -> Path:
+    """Static int8 quantization (QDQ: QuantizeLinear / DequantizeLinear around the convolutions and matrix
+    products, weights per channel) with onnxruntime's tools, activation ranges calibrated on
+    ``calibration``: an iterable of (hist, hist_mask, veh_mask) batches, real prepared scenes where the
+    caller has them. The GRUs stay float (onnxruntime has no static int8 GRU)."""
+    import onnx
+    from onnx import helper
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter([{"hist": np.asarray(h, np.float32), "hist_mask": np.asarray(hm, bool),
+                             "veh_mask": np.asarray(vm, bool)} for h, hm, vm in calibration])
+
+        def get_next(self):
+            return next(self.it, None)
+
+    out_path = Path(out_path)
+    tmp = out_path.with_name(f".{out_path.name}.tmp")
+    quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                    op_types_to_quantize=["Conv", "MatMul", "Gemm"])
+    src, q = onnx.load(str(fp32_path), load_external_data=False), onnx.load(str(tmp))
+    helper.set_model_props(q, {p.key: p.value for p in src.metadata_props})  # spec and stage markers
+    onnx.save(q, str(tmp))
+    tmp.replace(out_path)
+    return out_path
+
+
+def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None, threads: int | None = None,
+             calibration=None):
+    """A predictor for ``backend`` built from a trained (eval-mode) model. ``onnx-int8`` calibrates on
+    ``calibration`` ((hist, hist_mask, veh_mask) batches; synthetic scenes of 10-120 vehicles if None)."""
     model = model.eval()
+    ok, why = available(backend) if backend in BACKENDS else (True, "")
+    if not ok:
+        raise RuntimeError(f"backend {backend} is not available here: {why}")
     if backend == "eager":
         return model
+    if backend == "eager-bf16":
+        if not hasattr(model, "scene_stage"):
+            raise ValueError("eager-bf16 is a GSTCN path (scene and vehicle stages)")
+        return Bf16Predictor(model).eval()
+    if backend == "onnx-int8":
+        d = Path(onnx_path).parent if onnx_path else Path(tempfile.mkdtemp(prefix="gstcn-onnx-"))
+        fp32 = export_onnx(model, d / "model-fp32.onnx")
+        if calibration is None:
+            calibration = [example_inputs(n, 1, spec_of(model), seed=n) for n in (10, 30, 60, 90, 120)]
+        return OnnxPredictor(quantize_onnx(fp32, onnx_path or d / "model-int8.onnx", calibration), threads)
     if backend == "torchscript":
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":

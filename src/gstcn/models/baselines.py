@@ -180,6 +180,42 @@ class CSLSTM(nn.Module):
         soc = self._social(grid).reshape(B, N, -1)
         return torch.cat([soc, self.act(self.dyn(enc))], dim=-1)
 
+    def published_inputs(self, hist, hist_mask, veh_mask):
+        """The batch the published CS-LSTM code builds (its data loader): every target's own history, and
+        ALL neighbour histories of all targets stacked (a vehicle that neighbours k targets appears k times:
+        the published model re-encodes it for each), with the grid cell each one goes to.
+
+        -> target hist [M, 1, T, 2], neighbour hist [1, K, T, 2], neighbour's target [K], cell [K]."""
+        cfg = self.cfg
+        B, N = hist.shape[:2]
+        ok, row, col = self.grid_cells(hist, veh_mask)
+        b, i, j = ok.nonzero(as_tuple=True)
+        tb, ti = veh_mask.nonzero(as_tuple=True)
+        target_of = torch.full((B, N), -1, dtype=torch.long, device=hist.device)
+        target_of[tb, ti] = torch.arange(len(tb), device=hist.device)
+        return (hist[tb, ti].unsqueeze(1), hist[b, j].unsqueeze(0), target_of[b, i],
+                row[b, i, j] * cfg.grid_lat + col[b, i, j])
+
+    def forward_published(self, target_hist, nbr_hist, nbr_target, nbr_cell):
+        """CS-LSTM as its published code runs a batch (``published_inputs``): encode the targets and the
+        stacked neighbour histories in two LSTM calls, scatter the neighbour encodings into each target's
+        grid (the published ``masked_scatter_``; here ``index_add`` at the cells), social convolution,
+        decode the targets only. Means and sigmas are those of :meth:`forward` for the same vehicles."""
+        cfg = self.cfg
+        M = target_hist.shape[0]
+        enc_t = encode_histories(self.embed, self.act, self.encoder, target_hist)[:, 0]  # [M, E]
+        enc_n = encode_histories(self.embed, self.act, self.encoder, nbr_hist)[0] if nbr_hist.shape[1] \
+            else enc_t[:0]  # [K, E]; no target has a neighbour in its grid: K = 0
+        cells = cfg.grid_lon * cfg.grid_lat
+        grid = torch.zeros(M * cells, enc_t.shape[-1], dtype=enc_t.dtype, device=enc_t.device)
+        grid = grid.index_add(0, nbr_target * cells + nbr_cell, enc_n)
+        grid = grid.reshape(M, cfg.grid_lon, cfg.grid_lat, -1).permute(0, 3, 1, 2)
+        ctx = torch.cat([self._social(grid), self.act(self.dyn(enc_t))], dim=-1).unsqueeze(1)  # [M, 1, C]
+        if not cfg.use_maneuvers:
+            return self.decode(ctx, target_hist)[:, 0]
+        p_lat, p_lon = self.maneuver_probs(ctx)
+        return self.decode(ctx, target_hist, p_lat.argmax(-1), p_lon.argmax(-1))[:, 0]
+
     def decode(self, ctx, hist, lat=None, lon=None):
         cfg = self.cfg
         B, N, _ = ctx.shape
