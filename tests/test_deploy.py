@@ -69,6 +69,22 @@ def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path
     assert len(domains) == len(set(domains)) and "" in domains
 
 
+@pytest.mark.parametrize("backend", ["eager-bf16", "onnx-int8"])
+def test_reduced_precision_paths_agree_with_eager_to_their_stated_tolerance(model, backend):
+    from gstcn.deploy.export import REDUCED_TOLERANCE, available, optimize
+
+    ok, why = available(backend)
+    if not ok:
+        pytest.skip(f"{backend}: {why}")
+    fast = optimize(model, backend, calibration=[example_inputs(n, 1, seed=n) for n in (5, 30, 120)])
+    diff = max_mean_difference(model, fast, sizes=(1, 12, 60, 120))
+    assert 0 < diff <= REDUCED_TOLERANCE[backend]  # not the fp32 graph by mistake, and within the tolerance
+    hist, hm, vm = example_inputs(30, 2, seed=9)
+    with torch.no_grad():
+        out = torch.as_tensor(fast(hist, hm, vm))
+    assert out.shape == (2, 30, 25, 5) and torch.isfinite(out).all() and (out[..., 2:4] > 0).all()
+
+
 def test_the_two_stages_compose_to_the_forward_pass(model):
     from gstcn.models.gstcn import vehicle_tail
 
