@@ -11,7 +11,7 @@ from .data.batching import scene_loader
 from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
-from .errors import DataError
+from .errors import ConfigError, DataError
 from .gaussian import covariance, draw
 from .spec import spec_of
 
@@ -99,7 +99,7 @@ def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
     elif out.suffix.lower() == ".csv":
         df.to_csv(tmp, index=False)
     else:
-        raise DataError(f"{out}: use a .csv or .parquet file name")
+        raise ConfigError(f"{out}: use a .csv or .parquet file name")
     tmp.replace(out)
     return out
 
