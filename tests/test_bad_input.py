@@ -102,6 +102,17 @@ def test_a_teleport_is_not_kept_as_motion(tmp_path):
         assert len(ds) >= len(ref) - 2 * 8 * len(np.unique(ref.trk_vid))
 
 
+def test_per_vehicle_rows_far_to_the_side_are_refused(tmp_path):
+    """The per-vehicle layout has no lane column: lanes follow from local_x, so local_x 500 m would become
+    lane 142; it is an error naming the line instead."""
+    src = need(COMMONROAD_DIR.parent / "ngsim-us101-partial") / "1002.csv"
+    df = pd.read_csv(src)
+    df.loc[5, "local_x(m)"] += 500.0
+    df.to_csv(tmp_path / "far.csv", index=False)
+    with pytest.raises(DataError, match=r"far\.csv: line 7: field local_x\(m\) = .* puts the vehicle in lane 1\d\d"):
+        read_ngsim(tmp_path / "far.csv")
+
+
 def test_no_sample_on_the_5hz_grid_is_an_error(tmp_path):
     df = synthetic_tracks(n_lanes=1, per_lane=2, seconds=10.0)
     df = df[df["frame"] % 2 == 1]

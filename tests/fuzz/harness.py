@@ -225,8 +225,8 @@ class TableMutator:
             return "vehicle(short row)"
         vid = target[vid_col]
         mine = [i for i in rows if (f := _split(lines[i], self.sep)) and len(f) > vid_col and f[vid_col] == vid]
-        op = rng.choice(["teleport", "far-frame", "odd-frames", "frame-shift", "id-clash", "reverse-time"])
-        frame_col, y_col = cols.get("frame_id", 1), cols.get("y", 5)
+        op = rng.choice(["teleport", "far-frame", "odd-frames", "frame-shift", "id-clash", "reverse-time", "sidestep"])
+        frame_col, y_col, x_col = cols.get("frame_id", 1), cols.get("y", 5), cols.get("x", 4)
         cut = rng.randrange(len(mine))
         for n, i in enumerate(mine):
             f = _split(lines[i], self.sep)
@@ -245,6 +245,8 @@ class TableMutator:
                     f[vid_col] = _split(lines[rows[0]], self.sep)[vid_col]
                 elif op == "reverse-time":
                     f[frame_col] = str(-int(float(f[frame_col])))
+                elif op == "sidestep" and x_col < len(f):  # the whole vehicle far to the side of the road
+                    f[x_col] = repr(float(f[x_col]) + rng.choice([500.0, 2000.0, -300.0]))
             except (ValueError, OverflowError):
                 continue
             lines[i] = _unsplit(f, self.sep)
@@ -278,10 +280,11 @@ class TableMutator:
 
     def _columns(self, lines) -> dict:
         if not self.header:
-            return {"vehicle_id": 0, "frame_id": 1, "y": 5}
+            return {"vehicle_id": 0, "frame_id": 1, "x": 4, "y": 5}
         names = [c.strip().strip('"').lower() for c in lines[0].split(",")]
         out = {}
-        wanted = {"vehicle_id": ("vehicle_id",), "frame_id": ("frame_id",), "y": ("local_y", "local_y(m)")}
+        wanted = {"vehicle_id": ("vehicle_id",), "frame_id": ("frame_id",), "x": ("local_x", "local_x(m)"),
+                  "y": ("local_y", "local_y(m)")}
         for key, cands in wanted.items():
             for c in cands:
                 if c in names:

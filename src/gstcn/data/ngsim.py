@@ -248,6 +248,12 @@ def _read_partial(path: Path) -> pd.DataFrame:
     df["v_Width"] = 1.8 / FEET
     df["v_Class"] = 2
     df["Lane_ID"] = (np.floor(df["Local_X"] / LANE_WIDTH_FT) + 1).clip(lower=1).astype(np.int64)
+    far = df["Lane_ID"].to_numpy() > FT_RANGES["Lane_ID"][1]
+    if far.any():  # the lane follows from local_x: more than 50 lanes from the left edge is no road
+        i = int(np.flatnonzero(far)[0])
+        raise DataError(f"{path}: line {df['_line'].iat[i]}: field local_x(m) = {_num(df['local_x(m)'].iat[i])} "
+                        f"puts the vehicle in lane {df['Lane_ID'].iat[i]} (12 ft lanes); at most "
+                        f"{FT_RANGES['Lane_ID'][1]} ({int(far.sum())} such rows)")
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
     # every file starts its own recording name from the original file's start time, so the vehicle files of
     # one 15-minute period share a name and are joined by load_tracks (one vehicle per file: no clashes)
