@@ -66,6 +66,18 @@ def test_line_numbers_count_the_blank_lines_and_a_non_utf8_byte_names_its_line(t
         read_ngsim(tmp_path / "latin.csv")
 
 
+def test_a_ragged_line_after_blank_lines_is_named_by_its_line_in_the_file(tmp_path):
+    p, _ = _csv(tmp_path)
+    lines = p.read_text().splitlines()
+    lines[9] += ",1,2"  # file line 10 before the blank lines go in
+    lines[2:2] = ["", "  "]  # now file line 12
+    (tmp_path / "r.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"r\.csv: malformed line: .*line 12, saw 27"):
+        read_ngsim(tmp_path / "r.csv")
+    (tmp_path / "mac.csv").write_bytes(p.read_bytes().replace(b"\n", b"\r"))  # classic Mac line ends
+    pd.testing.assert_frame_equal(read_ngsim(tmp_path / "mac.csv").df, read_ngsim(p).df)
+
+
 def test_missing_last_field_header_only_and_location_filter_with_empty_locations(tmp_path):
     p, df = _csv(tmp_path)
     lines = p.read_text().splitlines()

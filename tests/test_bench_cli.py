@@ -42,7 +42,7 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
     out = tmp_path / "bench.json"
     backends = ["eager", "onnx-parallel", "eager-bf16", "onnx-int8"]
     assert main(["bench", "infer", "--vehicles", "120", "--batch", "1", "--repeats", "2", "--warmup", "1",
-                 "--backends", *backends, "--baselines", "cslstm", "--data", str(npz),
+                 "--backends", *backends, "--baselines", "cslstm", "--data", str(npz), "--device", "cpu",
                  "--throughput-batches", "1", "4", "--accuracy-scenes", "6", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     res = json.loads(out.read_text())
@@ -135,10 +135,19 @@ def test_targets_are_judged_on_the_120_vehicle_batch_1_rows():
     def row(path, kind, ms):
         return {"path": path, "kind": kind, "vehicles": 120, "batch": 1, "median_ms": ms, "ms_per_vehicle": ms / 120}
     rows = [row("GSTCN eager", "eager", 9.0), row("GSTCN onnx", "onnx", 5.0), row("CS-LSTM eager", "cslstm", 30.0),
-            {**row("GSTCN eager", "eager", 1.0), "batch": 16}]
-    t = check_targets({"rows": rows})
-    assert t[0]["path"] == "GSTCN onnx" and t[0]["met"] and t[0]["measured_ms_per_scene"] == 5.0
-    assert t[1]["measured_ratio"] == 6.0 and not t[1]["met"]
+            row("CS-LSTM as published", "cslstm-published", 20.0), {**row("GSTCN eager", "eager", 1.0), "batch": 16}]
+    floor = {"floor_ms": 6.0}
+    acc = [{"path": "GSTCN onnx", "max_mean_diff_m": 2e-5, "worst_rmse_change": 0.0}]
+    t = {x["target"].split(" (")[0][:40]: x for x in check_targets({"rows": rows, "floor": floor, "accuracy": acc})}
+    assert len(t) == 4
+    speed, at_floor, one_pass, published = t.values()
+    assert speed["path"] == "GSTCN onnx" and speed["met"] and speed["measured"] == 5.0
+    assert at_floor["met"]  # 5 ms under a 6 ms floor, 2e-5 m and 0% from eager
+    assert one_pass["measured"] == 6.0 and one_pass["met"]  # at least 3x the one-pass CS-LSTM
+    assert published["measured"] == 4.0 and not published["met"]  # at least 5x the published form
+    far = check_targets({"rows": rows, "floor": floor, "accuracy": [{**acc[0], "max_mean_diff_m": 0.02}]})
+    assert not far[1]["met"]  # 2 cm from eager: fast is not enough
+    assert not check_targets({"rows": rows, "floor": floor})[1]["met"]  # accuracy not measured: not met
 
 
 def test_bench_profile_breaks_the_forward_down_by_operator(capsys):

@@ -28,7 +28,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     model.eval()
     check_spec(model, ds)
     if samples < 0:
-        raise DataError(f"samples must be >= 0, got {samples}")
+        raise ConfigError(f"--samples must be >= 0, got {samples}")
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)

@@ -563,23 +563,34 @@ def run(cases: int, base_seed: int = 0, workers: int = 2, timeout: float = 60.0,
     results: list[dict] = []
     todo = list(range(start, start + cases))
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers
+    def died(i):
+        return {"index": i, "outcome": "died", "message": "worker process died",
+                **{k: v for k, v in make_case(seeds, i, base_seed).items() if k in ("seed", "mutations", "options")}}
+
+    def pool(n):
+        return ProcessPoolExecutor(n, initializer=_init_worker, initargs=(memory_mb, seeds, workdir))
+
+    def record(r):
+        results.append(r)
+        todo.remove(r["index"])
+        if progress:
+            progress(len(results), r)
+
     with tempfile.TemporaryDirectory(prefix="gstcn-fuzz-") as workdir:
-        while todo:
-            try:
-                with ProcessPoolExecutor(workers, initializer=_init_worker,
-                                         initargs=(memory_mb, seeds, workdir)) as pool:
-                    futs = {i: pool.submit(_work, (i, base_seed, timeout)) for i in todo}
-                    for i, f in futs.items():
-                        r = f.result()
-                        results.append(r)
-                        todo.remove(i)
-                        if progress:
-                            progress(len(results), r)
-            except BrokenProcessPool:  # a worker died (killed, segfault): that case is a failure, go on
-                dead = todo.pop(0)
-                results.append({"index": dead, "outcome": "died", "message": "worker process died",
-                                **{k: v for k, v in make_case(seeds, dead, base_seed).items()
-                                   if k in ("seed", "mutations", "options")}})
+        try:
+            with pool(workers) as p:
+                futs = {i: p.submit(_work, (i, base_seed, timeout)) for i in todo}
+                for f in futs.values():
+                    record(f.result())
+        except BrokenProcessPool:
+            # a worker died (killed, segfault) and took the pool down: which case did it is unknown, so the
+            # unfinished ones run one per fresh process, and only a case whose own process dies fails
+            for i in list(todo):
+                try:
+                    with pool(1) as p:
+                        record(p.submit(_work, (i, base_seed, timeout)).result())
+                except BrokenProcessPool:
+                    record(died(i))
     counts = collections.Counter(r["outcome"] for r in results)
     by_seed = collections.defaultdict(collections.Counter)
     for r in results:

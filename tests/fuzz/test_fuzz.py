@@ -57,3 +57,21 @@ def _write(tmp_path, seed):
     p = tmp_path / f"seed{seed.suffix}"
     p.write_bytes(seed.data)
     return p
+
+
+def test_a_worker_that_dies_fails_its_own_case_only(monkeypatch):
+    """A case that kills its worker process (as a segfault would) is reported as died; the cases that
+    were in flight with it are rerun and keep their own outcomes (workers are forked: they see the patch)."""
+    import os
+
+    real = harness.run_case
+
+    def run_case(case, workdir, timeout):
+        if case["index"] == 3:
+            os._exit(1)
+        return real(case, workdir, timeout)
+
+    monkeypatch.setattr(harness, "run_case", run_case)
+    rep = harness.run(cases=8, base_seed=0, workers=2, timeout=60.0)
+    assert rep["cases"] == 8
+    assert [f["index"] for f in rep["failures"]] == [3] and rep["failures"][0]["outcome"] == "died"

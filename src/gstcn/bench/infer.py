@@ -17,6 +17,7 @@ import torch
 
 from ..console import machine
 from ..deploy.export import example_inputs, optimize
+from ..errors import ConfigError
 from ..models import registry
 from ..models.gstcn import count_parameters
 from ..models.reference import reference_forward
@@ -104,6 +105,11 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
         model = registry.build_model("gstcn").eval()
     spec = spec_of(model)
     ds = None
+    if data is not None and device != "cpu":
+        raise ConfigError("--data (accuracy, int8 calibration, throughput) runs on the CPU here; add --device cpu")
+    if any(b < 1 for b in throughput_batches) or (accuracy_scenes is not None and accuracy_scenes < 1):
+        raise ConfigError(f"--throughput-batches {list(throughput_batches)} and --accuracy-scenes "
+                          f"{accuracy_scenes} must be at least 1")
     if data is not None:
         from ..data.scenes import SceneDataset
         from .realdata import calibration_batches
@@ -113,7 +119,8 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
             raise ValueError(f"{data}: scenes of spec {ds.spec}, the model reads {spec}")
     skipped: list[dict] = []
     paths = _paths(model, backends, baselines, device, threads,
-                   calibration=calibration_batches(ds) if ds is not None else None, skipped=skipped)
+                   calibration=calibration_batches(ds) if ds is not None and "onnx-int8" in backends else None,
+                   skipped=skipped)
     rows = []
     for n in vehicles:
         for b in batches:

@@ -41,6 +41,10 @@ def path_accuracy(paths, ds: SceneDataset, reference, limit: int | None = None) 
     idx = _split(ds, "test", limit)
     batches = [collate_scenes(ds, [i]) for i in idx]
     ref = [reference(*b.inputs)[..., :2] for b in batches]
+    base = TrajectoryMetrics(ds.spec)  # the fp32 eager RMSE every path is compared with
+    for b, r in zip(batches, ref):
+        base.update(r, b.fut, b.fut_mask, b.centre)
+    base_rmse = base.compute()["rmse"]
     rows = []
     for label, kind, fn in paths:
         m = TrajectoryMetrics(ds.spec)
@@ -53,9 +57,8 @@ def path_accuracy(paths, ds: SceneDataset, reference, limit: int | None = None) 
         res = m.compute()
         rows.append({"path": label, "kind": kind, "max_mean_diff_m": worst, "rmse": res["rmse"],
                      "rmse_avg": res["rmse_avg"], "scenes": len(idx)})
-    eager = next((r for r in rows if r["kind"] == "eager"), rows[0])
     for r in rows:
-        r["rmse_vs_eager"] = [a / b - 1 for a, b in zip(r["rmse"], eager["rmse"])]
+        r["rmse_vs_eager"] = [a / b - 1 for a, b in zip(r["rmse"], base_rmse)]
         r["worst_rmse_change"] = max(abs(x) for x in r["rmse_vs_eager"])
     return rows
 

@@ -14,6 +14,7 @@ Vehicle ids restart per original 15-minute file, so a recording is keyed by
 from __future__ import annotations
 
 import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -54,30 +55,61 @@ def _stem(path: Path) -> str:
     return Path(name).stem
 
 
-def _table(path: Path, header: bool, **kw) -> pd.DataFrame:
-    """pandas.read_csv on the decoded text (compression and BOM as ``open_text``); lines holding only
-    whitespace are dropped; a malformed line is an error naming the file and line. Column ``_line`` holds
-    each row's line number in the file, for the errors of later checks."""
-    with open_text(path) as fh:
-        text = fh.read()
-    lines = text.split("\n")
-    keep = [i for i, ln in enumerate(lines) if ln.strip()]
-    if len(keep) < len(lines) - (lines[-1] == ""):  # blank lines inside: parse without them
-        text = "\n".join(lines[i] for i in keep)
-    del lines
-    try:
-        df = pd.read_csv(io.StringIO(text), engine="c", low_memory=False, skip_blank_lines=True,
-                         header=0 if header else None, **kw)
-    except pd.errors.ParserError as exc:
-        import re
+_BLANK = re.compile(rb"(?m)^[ \t\r\f\v]*(?:\n|\Z)")  # a line holding nothing but whitespace
 
+
+def _raw_bytes(path: Path) -> bytes:
+    """The file's bytes: gunzipped where compressed, without a UTF-8 byte order mark, bare-CR line ends
+    (classic Mac) made newlines."""
+    import gzip
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as exc:
+            raise DataError(f"{path}: damaged gzip file: {exc}") from None
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    if b"\n" not in data and b"\r" in data:
+        data = data.replace(b"\r", b"\n")
+    return data
+
+
+def _table(path: Path, header: bool, **kw) -> pd.DataFrame:
+    """pandas.read_csv on the file's bytes (``_raw_bytes``; undecodable bytes replaced, the numeric checks
+    then name the line); lines holding only whitespace are dropped; a malformed line is an error naming the
+    file and line. Column ``_line`` holds each row's line number in the file, for the errors of later checks.
+    Memory stays about twice the file: the bytes are parsed in place unless blank lines must go first."""
+    data = _raw_bytes(path)
+    n_lines = data.count(b"\n") + (0 if data.endswith(b"\n") or not data else 1)
+    blank, pieces, prev, line = [], [], 0, 1
+    for m in _BLANK.finditer(data):
+        if m.start() >= len(data):
+            break  # the end after the final newline is no line
+        line += data.count(b"\n", prev, m.start())
+        blank.append(line)
+        pieces.append(data[prev:m.start()])
+        prev = m.end()
+        line += 1
+    if blank:  # parse without them (one copy of the data)
+        pieces.append(data[prev:])
+        data = b"".join(pieces)
+    del pieces
+    keep = np.delete(np.arange(1, n_lines + 1, dtype=np.int64), np.asarray(blank, np.int64) - 1)
+    try:
+        df = pd.read_csv(io.BytesIO(data), engine="c", low_memory=False, skip_blank_lines=True,
+                         header=0 if header else None, encoding="utf-8", encoding_errors="replace", **kw)
+    except pd.errors.ParserError as exc:
         # pandas counts the lines it was given; name the file's own line (blank lines were taken out)
-        msg = re.sub(r"line (\d+)", lambda m: f"line {keep[int(m[1]) - 1] + 1}" if 0 < int(m[1]) <= len(keep)
+        msg = re.sub(r"line (\d+)", lambda m: f"line {keep[int(m[1]) - 1]}" if 0 < int(m[1]) <= len(keep)
                      else m[0], str(exc))
         raise DataError(f"{path}: malformed line: {msg}") from None
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: no data rows") from None
-    line = np.asarray(keep[1:] if header else keep, np.int64)[:len(df)] + 1
+    del data
+    line = (keep[1:] if header else keep)[:len(df)]
     if len(line) != len(df):
         raise DataError(f"{path}: could not map the rows read to lines of the file ({len(df)} rows, "
                         f"{len(line)} non-empty lines)")

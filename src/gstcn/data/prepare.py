@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,8 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
             split_cfg: SplitConfig | None = None, clean_cfg: CleanConfig | None = None,
             location: str | None = None, clean: bool = True, log=None, road_frame: str = "frenet") -> SceneDataset:
     log = log or (lambda msg: None)
+    if clean_cfg is not None:  # one speed limit: isolated spikes above it are removed, jumps above it cut tracks
+        scene_cfg = replace(scene_cfg or SceneConfig(), split_speed=clean_cfg.max_speed)
     t = time.perf_counter()
     tracks = load_tracks(paths, location=location, road_frame=road_frame)
     t_read = time.perf_counter() - t

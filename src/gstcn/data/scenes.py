@@ -43,9 +43,11 @@ class SceneConfig:
     adjacent_lanes: int = 1
     lateral_range: float = 5.5  # used only where a lane id is unknown (0)
     order: str = "lane"
+    split_speed: float = MAX_PLAUSIBLE_SPEED  # m/s: a faster step cuts a track in two (prepare: --max-speed)
 
     def __post_init__(self):
-        _positive(self, {"hz": "", "stride_seconds": "--stride", "lon_range": "--range", "lateral_range": ""})
+        _positive(self, {"hz": "", "stride_seconds": "--stride", "lon_range": "--range", "lateral_range": "",
+                         "split_speed": "--max-speed"})
         _positive(self, {"hist_seconds": "--history", "fut_seconds": "--future"}, hi=600.0)
         self.step  # noqa: B018 - raises where hz does not divide the 10 Hz frames
         if self.hist_steps < 2 or self.fut_steps < 1:
@@ -263,24 +265,30 @@ class SceneDataset:
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such prepared dataset (run `gstcn prepare` first)")
         try:
-            z = np.load(path, allow_pickle=False)
+            with np.load(path, allow_pickle=False) as npz:
+                z = {k: npz[k] for k in npz.files}  # read whole: the file is closed on every path
             meta = json.loads(bytes(z["meta"]).decode())
         except Exception as exc:
             raise DataError(f"{path}: not a gstcn prepared dataset: {exc}") from exc
         if meta.get("format") != "gstcn-scenes-1":
             raise DataError(f"{path}: unknown dataset format {meta.get('format')!r}")
-        missing = [k for k in _ARRAYS if k not in z.files]
+        missing = [k for k in _ARRAYS if k not in z]
         if missing:
             raise DataError(f"{path}: prepared dataset lacks the array(s) {missing}; prepare it again")
         try:
             ds = cls(**{k: z[k] for k in _ARRAYS}, recordings=meta["recordings"],
                      transforms={k: transform_from_dict(v) for k, v in meta["transforms"].items()},
                      config=SceneConfig(**meta["config"]), meta=meta["meta"],
-                     trk_split=z["trk_split"] if "trk_split" in z.files else None)
+                     trk_split=z.get("trk_split"))
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"{path}: prepared dataset's description (meta) is incomplete or damaged: "
                             f"{type(exc).__name__}: {exc}") from None
-        ds.check(str(path))
+        try:
+            ds.check(str(path))
+        except (TypeError, ValueError) as exc:  # e.g. text where numbers belong
+            if isinstance(exc, DataError):
+                raise
+            raise DataError(f"{path}: inconsistent prepared dataset: {type(exc).__name__}: {exc}") from None
         return ds
 
     def member_rows(self, scene_idx) -> np.ndarray:
@@ -412,7 +420,7 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
     if not (tracks.df["frame"].to_numpy() % step == 0).any():
         raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz (no frame number is a multiple of {step})")
     trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(
-        tracks.df, recordings, step, split_gap=window, split_speed=MAX_PLAUSIBLE_SPEED)
+        tracks.df, recordings, step, split_gap=window, split_speed=cfg.split_speed)
     if len(trk["trk_vid"]) == 0:
         raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
     # a track is observed throughout [t0 - (th-1) step, t0 + tf step] <=> its valid count there is th + tf

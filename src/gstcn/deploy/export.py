@@ -259,12 +259,18 @@ class OnnxPredictor:
 
     def run_scene(self, hist, hist_mask, veh_mask):
         """The scene stage alone (``workers`` > 1): -> (vehicle_features, vehicle_tail) arrays."""
+        if self.workers == 1:
+            raise ValueError("run_scene / run_vehicles need a predictor cut into its stages (workers > 1)")
+        if np.shape(hist)[0] == 0 or np.shape(hist)[1] == 0:
+            raise ValueError(f"hist {np.shape(hist)}: no scenes or no vehicles, nothing to predict")
         return self.scene.run(None, {"hist": np.asarray(hist, dtype=np.float32),
                                      "hist_mask": np.asarray(hist_mask, dtype=bool),
                                      "veh_mask": np.asarray(veh_mask, dtype=bool)})
 
     def run_vehicles(self, features, tail) -> np.ndarray:
         """The per-vehicle stage on ``workers`` slices at once: -> params [B*N, F, 5]."""
+        if self.workers == 1 or len(features) == 0:  # onnxruntime's GRU aborts the process on a batch of 0
+            raise ValueError("run_vehicles needs a predictor cut into its stages (workers > 1) and >= 1 vehicle")
         # never an empty slice: onnxruntime's GRU aborts the process (std::terminate) on a batch of 0
         n_parts = max(1, min(self.workers, len(features)))
         cuts = np.linspace(0, len(features), n_parts + 1).round().astype(int)
@@ -390,13 +396,16 @@ def quantize_onnx(fp32_path: str | Path, out_path: str | Path, calibration) -> P
 
     out_path = Path(out_path)
     tmp = out_path.with_name(f".{out_path.name}.tmp")
-    quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                    op_types_to_quantize=["Conv", "MatMul", "Gemm"])
-    src, q = onnx.load(str(fp32_path), load_external_data=False), onnx.load(str(tmp))
-    helper.set_model_props(q, {p.key: p.value for p in src.metadata_props})  # spec and stage markers
-    onnx.save(q, str(tmp))
-    tmp.replace(out_path)
+    try:
+        quantize_static(str(fp32_path), str(tmp), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        op_types_to_quantize=["Conv", "MatMul", "Gemm"])
+        src, q = onnx.load(str(fp32_path), load_external_data=False), onnx.load(str(tmp))
+        helper.set_model_props(q, {p.key: p.value for p in src.metadata_props})  # spec and stage markers
+        onnx.save(q, str(tmp))
+        tmp.replace(out_path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out_path
 
 
@@ -415,11 +424,12 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
             raise ValueError("eager-bf16 is a GSTCN path (scene and vehicle stages)")
         return Bf16Predictor(model).eval()
     if backend == "onnx-int8":
-        d = Path(onnx_path).parent if onnx_path else Path(tempfile.mkdtemp(prefix="gstcn-onnx-"))
-        fp32 = export_onnx(model, d / "model-fp32.onnx")
         if calibration is None:
             calibration = [example_inputs(n, 1, spec_of(model), seed=n) for n in (10, 30, 60, 90, 120)]
-        return OnnxPredictor(quantize_onnx(fp32, onnx_path or d / "model-int8.onnx", calibration), threads)
+        out = Path(onnx_path) if onnx_path else Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model-int8.onnx"
+        with tempfile.TemporaryDirectory(prefix="gstcn-fp32-") as d:  # the fp32 file only feeds the quantizer
+            quantize_onnx(export_onnx(model, Path(d) / "model-fp32.onnx"), out, calibration)
+        return OnnxPredictor(out, threads)
     if backend == "torchscript":
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
