@@ -30,7 +30,7 @@ def _write(df, p):
 
 
 @pytest.mark.parametrize("column,value,expect", [
-    ("Lane_ID", "40000", r"line 5: field Lane_ID = 40000.* outside 0\.\.50"),  # was stored as -25536 (int16)
+    ("Lane_ID", "40000", r"line 5: field Lane_ID = 40000.* outside 0\.\.1000"),  # was stored as -25536 (int16)
     ("Lane_ID", "-2", r"line 5: field Lane_ID = -2.* outside"),
     ("v_length", "1e308", r"line 5: field v_Length = .* outside"),
     ("v_length", "0", r"line 5: field v_Length = 0.* outside"),

@@ -46,7 +46,7 @@ def test_ngsim_reader_gives_sane_tracks_or_a_named_error(tmp_path, rows):
         return
     d = t.df
     assert np.isfinite(d[["lon", "lat", "length", "width"]].to_numpy(float)).all()
-    assert (d["lane"] >= 0).all() and (d["lane"] <= 50).all()
+    assert (d["lane"] >= 0).all() and (d["lane"] <= 1000).all()
     assert (d["length"] > 0).all() and (d["vehicle_id"] >= 0).all()
     assert np.abs(d[["lon", "lat"]].to_numpy()).max() < 1e5
     assert not d.duplicated(["recording", "vehicle_id", "frame"]).any()

@@ -16,7 +16,7 @@ of any element replaced, elements removed, ids clashed, the time step changed, t
   garbage   a written dataset with non-finite or out-of-range values (failure)
 
 Output checks on every written dataset (independent of the package's own validation): positions finite and
-within 1e6 m where observed, lanes 0..50, vehicle lengths finite in (0, 100] m, member and centre indices
+within 1e6 m where observed, lanes 0..1000, vehicle lengths finite in (0, 100] m, member and centre indices
 in range, and no step between consecutive observed 5 Hz samples of a track faster than 100 m/s.
 
 Run: ``python tests/fuzz/harness.py --cases 10000 --workers 2 --report runs/fuzz.json``; the suite runs a
@@ -48,7 +48,7 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 FAILURES = ("unnamed", "crash", "hang", "memory", "garbage", "died")
 
 MAX_POS_M = 1e6
-MAX_LANE = 50
+MAX_LANE = 1000  # the readers' bound (NGSIM arterial lane codes); int16 wraps at 32767
 MAX_SPEED = 100.0  # m/s between consecutive 5 Hz samples: no road vehicle; a teleport kept as motion
 
 VALUES = ["nan", "NaN", "inf", "-inf", "", " ", "abc", "1e300", "-1e300", "1e308", "1e309", "-5", "0", "-1",

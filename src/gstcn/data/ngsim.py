@@ -182,7 +182,9 @@ FT_RANGES = {  # column: (low, high, whole number)
     "Vehicle_ID": (0, 2**53, True), "Frame_ID": (0, 10**9, True), "Global_Time": (0, 10**14, True),
     "Local_X": (-1e5, 1e5, False), "Local_Y": (-1e5, 1e5, False),  # feet: +-30 km around the section
     "v_Length": (1.0, 200.0, False), "v_Width": (0.5, 50.0, False),  # feet
-    "v_Class": (0, 20, True), "Lane_ID": (0, 50, True),
+    # Lane_ID: freeways number lanes 1-8; the arterial sites of the US DOT CSV (Lankershim, Peachtree) use
+    # codes for turn bays and intersections, so the bound only keeps the int16 lane column from wrapping
+    "v_Class": (0, 20, True), "Lane_ID": (0, 1000, True),
 }
 MAX_FRAME_SPREAD = 864_000  # frames (24 h at 10 Hz) from the file's median frame: beyond is a typo
 
@@ -262,6 +264,7 @@ def _read_csv(path: Path, location: str | None) -> pd.DataFrame:
 PARTIAL_SITE = "us-101-partial"
 PARTIAL_LENGTH_M = 4.5  # the per-vehicle files carry no length: a typical car's (only the bumper offset uses it)
 LANE_WIDTH_FT = 12.0
+PARTIAL_MAX_LANE = 50  # lanes derived from local_x: beyond 50 x 12 ft from the left edge is no road
 
 
 def _read_partial(path: Path) -> pd.DataFrame:
@@ -280,12 +283,12 @@ def _read_partial(path: Path) -> pd.DataFrame:
     df["v_Width"] = 1.8 / FEET
     df["v_Class"] = 2
     df["Lane_ID"] = (np.floor(df["Local_X"] / LANE_WIDTH_FT) + 1).clip(lower=1).astype(np.int64)
-    far = df["Lane_ID"].to_numpy() > FT_RANGES["Lane_ID"][1]
+    far = df["Lane_ID"].to_numpy() > PARTIAL_MAX_LANE
     if far.any():  # the lane follows from local_x: more than 50 lanes from the left edge is no road
         i = int(np.flatnonzero(far)[0])
         raise DataError(f"{path}: line {df['_line'].iat[i]}: field local_x(m) = {_num(df['local_x(m)'].iat[i])} "
                         f"puts the vehicle in lane {df['Lane_ID'].iat[i]} (12 ft lanes); at most "
-                        f"{FT_RANGES['Lane_ID'][1]} ({int(far.sum())} such rows)")
+                        f"{PARTIAL_MAX_LANE} ({int(far.sum())} such rows)")
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
     # every file starts its own recording name from the original file's start time, so the vehicle files of
     # one 15-minute period share a name and are joined by load_tracks (one vehicle per file: no clashes)
