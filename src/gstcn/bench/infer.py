@@ -48,12 +48,6 @@ class Published:
         return self.model.forward_published(*published)
 
 
-def _have(*modules) -> bool:
-    import importlib.util
-
-    return all(importlib.util.find_spec(m) is not None for m in modules)
-
-
 def _paths(model, backends, baselines, device, threads, calibration=None, skipped=None):
     """(label, kind, callable, parameters) for every path to time; paths this machine cannot run are
     listed in ``skipped`` with the reason."""

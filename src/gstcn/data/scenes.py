@@ -285,9 +285,9 @@ class SceneDataset:
                             f"{type(exc).__name__}: {exc}") from None
         try:
             ds.check(str(path))
+        except DataError:
+            raise
         except (TypeError, ValueError) as exc:  # e.g. text where numbers belong
-            if isinstance(exc, DataError):
-                raise
             raise DataError(f"{path}: inconsistent prepared dataset: {type(exc).__name__}: {exc}") from None
         return ds
 
@@ -421,8 +421,6 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz (no frame number is a multiple of {step})")
     trk, pos, lane, valid, (rec_code, frame, track_of_row, row_of_sample) = _dense_tracks(
         tracks.df, recordings, step, split_gap=window, split_speed=cfg.split_speed)
-    if len(trk["trk_vid"]) == 0:
-        raise DataError(f"{tracks.source}: no samples at {cfg.hz:g} Hz")
     # a track is observed throughout [t0 - (th-1) step, t0 + tf step] <=> its valid count there is th + tf
     valid_before = np.r_[0, np.cumsum(valid)]  # valid samples before each row
     stride = max(1, int(round(cfg.stride_seconds / FRAME_DT)))

@@ -27,7 +27,6 @@ BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "eager-b
 # the recipe's model, all 205 US-101 test scenes (README, Performance): bf16 0.25 m (RMSE -0.1%), int8 2.4 m
 # (RMSE +1.5% at 1 s): bf16 keeps the RMSE within 1%, int8 does not.
 REDUCED_TOLERANCE = {"eager-bf16": 0.5, "onnx-int8": 5.0}
-REDUCED_PRECISION = tuple(REDUCED_TOLERANCE)
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
