@@ -173,12 +173,17 @@ class CSLSTM(nn.Module):
         # with the number of neighbours in the grids, not with N^2 x encoding size
         b, i, j = ok.nonzero(as_tuple=True)
         cell = row[b, i, j] * cfg.grid_lat + col[b, i, j]
-        E = enc.shape[-1]
-        grid = torch.zeros(B * N * cfg.grid_lon * cfg.grid_lat, E, dtype=hist.dtype, device=hist.device)
-        grid = grid.index_add(0, (b * N + i) * (cfg.grid_lon * cfg.grid_lat) + cell, enc[b, j])
-        grid = grid.reshape(B * N, cfg.grid_lon, cfg.grid_lat, E).permute(0, 3, 1, 2)
-        soc = self._social(grid).reshape(B, N, -1)
-        return torch.cat([soc, self.act(self.dyn(enc))], dim=-1)
+        return self._grid_context(enc.reshape(B * N, -1), enc[b, j], b * N + i, cell).reshape(B, N, -1)
+
+    def _grid_context(self, enc_t, enc_n, nbr_target, nbr_cell):
+        """Targets' encodings [M, E] and their neighbours' [K, E] (neighbour k in grid cell ``nbr_cell[k]``
+        of target ``nbr_target[k]``) -> social context and own dynamics [M, 80 + 32]."""
+        cfg = self.cfg
+        cells = cfg.grid_lon * cfg.grid_lat
+        grid = torch.zeros(len(enc_t) * cells, enc_t.shape[-1], dtype=enc_t.dtype, device=enc_t.device)
+        grid = grid.index_add(0, nbr_target * cells + nbr_cell, enc_n)
+        grid = grid.reshape(len(enc_t), cfg.grid_lon, cfg.grid_lat, -1).permute(0, 3, 1, 2)
+        return torch.cat([self._social(grid), self.act(self.dyn(enc_t))], dim=-1)
 
     def published_inputs(self, hist, hist_mask, veh_mask):
         """The batch the published CS-LSTM code builds (its data loader): every target's own history, and
@@ -202,15 +207,10 @@ class CSLSTM(nn.Module):
         grid (the published ``masked_scatter_``; here ``index_add`` at the cells), social convolution,
         decode the targets only. Means and sigmas are those of :meth:`forward` for the same vehicles."""
         cfg = self.cfg
-        M = target_hist.shape[0]
         enc_t = encode_histories(self.embed, self.act, self.encoder, target_hist)[:, 0]  # [M, E]
         enc_n = encode_histories(self.embed, self.act, self.encoder, nbr_hist)[0] if nbr_hist.shape[1] \
             else enc_t[:0]  # [K, E]; no target has a neighbour in its grid: K = 0
-        cells = cfg.grid_lon * cfg.grid_lat
-        grid = torch.zeros(M * cells, enc_t.shape[-1], dtype=enc_t.dtype, device=enc_t.device)
-        grid = grid.index_add(0, nbr_target * cells + nbr_cell, enc_n)
-        grid = grid.reshape(M, cfg.grid_lon, cfg.grid_lat, -1).permute(0, 3, 1, 2)
-        ctx = torch.cat([self._social(grid), self.act(self.dyn(enc_t))], dim=-1).unsqueeze(1)  # [M, 1, C]
+        ctx = self._grid_context(enc_t, enc_n, nbr_target, nbr_cell).unsqueeze(1)  # [M, 1, C]
         if not cfg.use_maneuvers:
             return self.decode(ctx, target_hist)[:, 0]
         p_lat, p_lon = self.maneuver_probs(ctx)
