@@ -11,7 +11,7 @@ from gstcn.data.ngsim import TXT_COLUMNS, read_ngsim
 from gstcn.deploy.online import OnlinePredictor
 from gstcn.errors import DataError
 from gstcn.models.gstcn import GSTCN, GSTCNConfig
-from gstcn.predict import predict_arrays
+from gstcn.predict import MAX_COORD, predict_arrays
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
@@ -68,11 +68,24 @@ def test_predict_arrays_gives_finite_gaussians_or_a_named_error(model, n, data):
             h[data.draw(st.integers(0, n - 1)), data.draw(st.integers(0, T - 1)), data.draw(st.integers(0, 1))] = \
                 data.draw(ANY_FLOAT)
     centre = data.draw(st.one_of(st.integers(-1, n), st.just(0)))
+    # what is wrong with this input, in the words the error must use (nothing: no error allowed)
+    wrong = []
+    if n == 0:
+        wrong.append("no vehicle")
+    if np.isinf(h).any():
+        wrong.append("infinite")
+    if (np.abs(h[np.isfinite(h)]) > MAX_COORD).any():
+        wrong.append("beyond")
+    if not 0 <= centre < n:
+        wrong.append("centre")
+    if n and np.isnan(h[:, -1]).any():
+        wrong.append("observed at the last history point")
     try:
         mu, cov = predict_arrays(model, h, centre=centre)
     except DataError as exc:
-        assert str(exc)
+        assert wrong and any(w in str(exc) for w in wrong), (str(exc), wrong)
         return
+    assert not wrong, wrong
     assert mu.shape == (n, model.cfg.fut_steps, 2) and cov.shape == (n, model.cfg.fut_steps, 2, 2)
     assert np.isfinite(mu).all() and np.isfinite(cov).all()
     assert (np.linalg.eigvalsh(cov) > 0).all()
