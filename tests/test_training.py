@@ -255,6 +255,43 @@ def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_pat
     assert straight.name == "best.ckpt"
 
 
+def test_best_checkpoint_follows_the_selected_validation_metric(ngsim_data, tmp_path):
+    """best.ckpt is the epoch of lowest validation NLL by default and of lowest validation RMSE with
+    select='val_rmse_avg' (read back from the logged metrics); the choice is in config.json; an unknown
+    metric is refused by name."""
+    import csv
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    for select in ("val_nll", "val_rmse_avg"):
+        run = tmp_path / select
+        train(data, run, GSTCNConfig(), TrainConfig(epochs=4, batch_size=16, patience=0, select=select),
+              progress=False, train_indices=tr, val_indices=va)
+        rows = [r for r in csv.DictReader(open(run / "logs" / "version_0" / "metrics.csv")) if r.get(select)]
+        want = min(rows, key=lambda r: float(r[select]))["epoch"]
+        assert torch.load(run / "checkpoints" / "best.ckpt", weights_only=True)["epoch"] == int(want), select
+        assert json.loads((run / "config.json").read_text())["train"]["select"] == select
+    with pytest.raises(ValueError, match="--select 'val_ade'"):
+        train(data, tmp_path / "bad", GSTCNConfig(), TrainConfig(epochs=1, select="val_ade"), progress=False,
+              train_indices=tr, val_indices=va)
+
+
+def test_cosine_learning_rate_falls_along_a_cosine_over_the_epochs(ngsim_data, tmp_path):
+    """With cosine=True epoch e trains at lr (1 + cos(pi e / E)) / 2: the checkpoint after epoch e holds
+    the next epoch's rate (the scheduler steps at the end of each epoch), 0 after the last."""
+    import math
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    cfg = TrainConfig(epochs=3, batch_size=16, patience=0, cosine=True, lr=2e-3)
+    train(data, tmp_path / "run", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
+    for name in ("previous.ckpt", "last.ckpt"):
+        ck = torch.load(tmp_path / "run" / "checkpoints" / name, weights_only=True)
+        want = 2e-3 * (1 + math.cos(math.pi * (ck["epoch"] + 1) / 3)) / 2
+        assert ck["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(want, abs=1e-12), name
+    assert ck["epoch"] == 2 and ck["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(0, abs=1e-12)
+
+
 def test_last_checkpoint_every_epoch_damaged_last_falls_back_and_resume_extends(ngsim_data, tmp_path, capsys):
     _, data, ds = ngsim_data
     tr, va = _small_indices(ds)

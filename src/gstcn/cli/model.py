@@ -12,7 +12,7 @@ from ..training.train import PRESETS
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
     for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale",
-              "init_from"):
+              "init_from", "select", "cosine"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -144,6 +144,12 @@ def register(sub) -> None:
     s.add_argument("--mirror", type=float, help="augmentation: probability of mirroring a scene across the road")
     s.add_argument("--speed-scale", type=float,
                    help="augmentation: stretch each scene along the road by 1 +- up to this (e.g. 0.1)")
+    s.add_argument("--cosine", action="store_true", default=None,
+                   help="learning rate from --lr down to 0 along a cosine over the epochs (instead of halving it "
+                        "when the validation NLL stops falling)")
+    s.add_argument("--select", choices=["val_nll", "val_rmse_avg"],
+                   help="what best.ckpt minimises on the validation split: the NLL (default) or the means' average "
+                        "RMSE over the horizons")
     s.add_argument("--init-from", metavar="CKPT",
                    help="start from these weights (fine-tuning a pre-trained model of the same configuration)")
     s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")

@@ -2,7 +2,7 @@
 
 A run folder holds everything needed to trace and re-run a result:
   config.json   model + training config, data path, data summary, package version
-  checkpoints/  last.ckpt and best.ckpt (lowest validation NLL), written atomically; each holds the
+  checkpoints/  last.ckpt and best.ckpt (lowest validation NLL, or RMSE with select), written atomically; each holds the
                 model's registry name, config and scene spec (``models/checkpoint.py`` reads them)
   metrics.csv   per-epoch train/val NLL and validation RMSE per horizon, ADE, FDE (Lightning CSVLogger,
                 under logs/)
@@ -26,6 +26,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from .. import __version__
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
+from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
 from ..gaussian import masked_nll
 from ..models.checkpoint import load_model
@@ -40,8 +41,9 @@ class TrainConfig:
     batch_size: int = 32
     optimizer: str = "adam"  # 'adam' or 'sgd'
     lr: float = 2e-3
-    lr_step: int = 0  # epochs between lr decays (0: cosine-free constant lr with plateau halving)
+    lr_step: int = 0  # epochs between lr decays (0: plateau halving on the validation NLL, or the cosine)
     lr_gamma: float = 0.5
+    cosine: bool = False  # lr from `lr` down to 0 along a cosine over the epochs (instead of plateau halving)
     weight_decay: float = 0.0
     grad_clip: float = 1.0
     patience: int = 15  # early stopping on validation NLL (0: off)
@@ -53,6 +55,10 @@ class TrainConfig:
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
     init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
+    select: str = "val_nll"  # what best.ckpt minimises: val_nll, or val_rmse_avg (the means' error alone)
+
+
+SELECT_METRICS = ("val_nll", "val_rmse_avg")
 
 
 PRESETS = {
@@ -200,6 +206,9 @@ class PredictorModule(L.LightningModule):
         if c.lr_step > 0:
             sched = torch.optim.lr_scheduler.StepLR(opt, step_size=c.lr_step, gamma=c.lr_gamma)
             return {"optimizer": opt, "lr_scheduler": sched}
+        if c.cosine:  # stepped once per epoch: the last epoch trains at lr (1 + cos(pi (E-1) / E)) / 2
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(c.epochs, 1))
+            return {"optimizer": opt, "lr_scheduler": sched}
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=c.lr_gamma, patience=5)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
 
@@ -314,6 +323,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
+    if train_cfg.select not in SELECT_METRICS:
+        raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
     tr = ds.indices("train") if train_indices is None else train_indices
     va = ds.indices("val") if val_indices is None else val_indices
     if len(tr) == 0:
@@ -343,7 +354,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
             "data_summary": summarize(ds), **(extra_config or {})})
     callbacks = [
-        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val_nll", mode="min", save_top_k=1,
+        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min", save_top_k=1,
                         enable_version_counter=False),
         # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
         # which left the final epoch off the disk and made --resume of a finished run retrain it)
