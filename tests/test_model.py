@@ -139,6 +139,30 @@ def test_coverage_by_hand():
     assert r["coverage"]["0.68"] == pytest.approx([0.5]) and r["coverage"]["0.95"] == pytest.approx([0.75])
 
 
+def test_maneuver_groups_split_lane_changers_from_lane_keepers():
+    """Four vehicles: one stays in its lane, one drifts 1.5 m (less than half a lane), one ends 3.66 m to
+    the side with its last two future points missing (the last observed point counts), one is padding."""
+    from gstcn.data.batching import SceneBatch
+    from gstcn.evaluation.evaluate import maneuver_groups
+
+    B, N, T, F = 1, 4, 3, 4
+    hist = torch.zeros(B, N, T, 2)
+    hist[0, :, :, 1] = torch.tensor([0.0, 3.66, -3.66, 0.0])[:, None]  # lat at t0 (and before)
+    fut = hist[:, :, -1:, :].repeat(1, 1, F, 1).clone()
+    fut[0, 1, :, 1] += torch.tensor([0.5, 1.0, 1.5, 1.5])
+    fut[0, 2, :, 1] += torch.tensor([1.8, 3.66, 0.0, 0.0])  # change done by point 2; points 3-4 unseen
+    fut_mask = torch.ones(B, N, F, dtype=torch.bool)
+    fut_mask[0, 2, 2:] = False
+    veh = torch.tensor([[True, True, True, False]])
+    fut_mask &= veh[..., None]
+    b = SceneBatch(hist=hist, hist_mask=torch.ones(B, N, T, dtype=torch.bool), fut=fut, fut_mask=fut_mask,
+                   veh_mask=veh, centre=torch.tensor([0]), origin=torch.zeros(B, 2, dtype=torch.float64),
+                   track=torch.arange(N)[None], scene=torch.tensor([0]))
+    g = maneuver_groups(b)
+    assert g["keeps lane"].tolist() == [[True, True, False, False]]
+    assert g["changes lane"].tolist() == [[False, False, True, False]]
+
+
 def test_metrics_are_the_same_updated_at_once_or_batch_by_batch():
     spec = SceneSpec(hz=5.0, hist_steps=3, fut_steps=10)
     g = torch.Generator().manual_seed(2)

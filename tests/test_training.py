@@ -153,6 +153,16 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
     rep = json.loads((tmp_path / "ev.json").read_text())
     assert rep["results"]["GSTCN"]["mean"]["scenes"] == len(ds.indices("test"))
     assert len(pd.read_csv(tmp_path / "ev.csv")) == 12  # 3 models (GSTCN, 2 CVs) x (mean, best-of-5) x (all, centre)
+    # by maneuver: the lane keepers and changers together are all vehicles seen in the future
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(data), "--by-maneuver", "--no-cv",
+                 "--out", str(tmp_path / "man")]) == 0
+    groups = json.loads((tmp_path / "man.json").read_text())["results"]["GSTCN"]["groups"]
+    rows = pd.read_csv(tmp_path / "man.csv")
+    assert set(rows["vehicles"]) == {"all", "centre", "keeps lane", "changes lane"}
+    n = groups["keeps lane"]["vehicle_points_at_horizon"] + groups["changes lane"]["vehicle_points_at_horizon"]
+    assert n == rep["results"]["GSTCN"]["mean"]["vehicle_points_at_horizon"]
+    cal = pd.read_csv(tmp_path / "man-calibration.csv")
+    assert set(cal["vehicles"]) == {"all", "keeps lane", "changes lane"} and set(cal["nominal"]) == {"68%", "95%"}
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0
     p = pd.read_parquet(tmp_path / "p.parquet")
     assert p["scene"].nunique() == len(ds.indices("test")) and np.isfinite(p["mu_Local_Y"]).all()

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, fields
 MODEL_FRAME = "road-centre-t0"  # metres; x along the direction of travel (lon), y to its right (lat);
 #                                 origin = the scene's centre vehicle at t0
 OUTPUT_PARAMS = "mu_x,mu_y,sigma_x,sigma_y,rho"  # per vehicle and future point, metres (rho unitless)
+LANE_WIDTH = 3.66  # m (12 ft, the NGSIM lanes): where a lane must be assumed (grids, lane changes, figures)
 
 
 @dataclass(frozen=True)

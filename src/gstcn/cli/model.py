@@ -74,7 +74,7 @@ def cmd_evaluate(a) -> int:
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
-                       a.by_site, sampler=a.sampler)
+                       a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver)
     rep["data"] = str(a.data)
     from ..gaussian import SAMPLERS
 
@@ -84,7 +84,8 @@ def cmd_evaluate(a) -> int:
     print(format_table(rep))
     cal = format_calibration(rep)
     if cal:
-        print("\nCalibration: true positions (all vehicles) inside the predicted ellipse of each nominal "
+        who = "all vehicles, then by maneuver" if a.by_maneuver else "all vehicles"
+        print(f"\nCalibration: true positions ({who}) inside the predicted ellipse of each nominal "
               "probability (below nominal: overconfident)")
         print(cal)
     if a.out:
@@ -172,6 +173,9 @@ def register(sub) -> None:
     s.add_argument("--ensemble", action="store_true",
                    help="score the checkpoints as one predictor: their Gaussians' equal-weight mixture, moment-matched")
     s.add_argument("--by-site", action="store_true", help="also one table per site of the split (rows with a site)")
+    s.add_argument("--by-maneuver", action="store_true",
+                   help="also the means and calibration of the vehicles that keep and that change lane (more than "
+                        "half a lane to the side at their last future point)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

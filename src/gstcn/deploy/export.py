@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
+from ..spec import DEFAULT_SPEC, LANE_WIDTH, SceneSpec, spec_of
 
 BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "eager-bf16", "onnx-int8")
 # largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py). Measured on
@@ -45,7 +45,7 @@ def example_inputs(n_vehicles: int = 12, batch: int = 1, spec: SceneSpec = DEFAU
     v = g.uniform(10, 30, (batch, n_vehicles))
     t = np.arange(-(hist_steps - 1), 1) * spec.dt
     lon = lon0[..., None] + v[..., None] * t + g.normal(0, 0.05, (batch, n_vehicles, hist_steps))
-    lat = (lane[..., None] + 0.5) * 3.66 + g.normal(0, 0.1, (batch, n_vehicles, hist_steps))
+    lat = (lane[..., None] + 0.5) * LANE_WIDTH + g.normal(0, 0.1, (batch, n_vehicles, hist_steps))
     hist = np.stack([lon, lat], -1)
     hist -= hist[:, :1, -1:, :]
     hm = np.ones((batch, n_vehicles, hist_steps), bool)

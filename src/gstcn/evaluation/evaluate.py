@@ -8,6 +8,7 @@ import torch
 
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
+from ..spec import LANE_WIDTH
 from . import tables
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
 
@@ -48,14 +49,33 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     return out
 
 
+MANEUVERS = ("keeps lane", "changes lane")
+
+
+def maneuver_groups(b) -> dict:
+    """{maneuver: vehicle mask [B, N]}: a vehicle changes lane when its last observed future point lies more
+    than half a lane (LANE_WIDTH / 2) to the side of its position at t0, else it keeps its lane (the
+    vehicles whose errors the Gaussian's tails must hold, and the rest)."""
+    fm = b.fut_mask
+    last = (fm.cumsum(-1) == fm.sum(-1, keepdim=True)) & fm  # the last observed future point
+    lat_end = (b.fut[..., 1] * last).sum(-1)
+    moved = (lat_end - b.hist[:, :, -1, 1]).abs() > LANE_WIDTH / 2
+    seen = b.veh_mask & fm.any(-1)
+    return {"keeps lane": seen & ~moved, "changes lane": seen & moved}
+
+
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
-                 by_site: bool = False, sampler: str = "trajectory") -> dict:
+                 by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
-    (``report["sites"][site]`` has the same layout as the report)."""
+    (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
+    metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
+    each result's ``"groups"``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
-    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler) for name, m in predictors.items()}
+    groups = maneuver_groups if by_maneuver else None
+    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups)
+           for name, m in predictors.items()}
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
     if by_site:
@@ -92,6 +112,13 @@ def _rows(report: dict, site: str | None) -> list[dict]:
     for name, r in report["results"].items():
         for mode, m in r.items():
             if mode == "groups":
+                for who, g in m.items():  # the means of a subset of vehicles (e.g. those changing lane)
+                    row = ({"site": site} if site else {}) | {"model": name, "prediction": "mean", "vehicles": who}
+                    for h, v in zip(g["horizons_s"], g["rmse"]):
+                        row[f"rmse_{h:g}s"] = round(v, 3)
+                    row.update(rmse_avg=round(g["rmse_avg"], 3), ade=round(g["ade"], 3), fde=round(g["fde"], 3),
+                               nll=round(g["nll"], 3) if g["nll"] == g["nll"] else "")
+                    rows.append(row)
                 continue
             for who, key in (("all", "rmse"), ("centre", "rmse_centre")):
                 row = ({"site": site} if site else {}) | {"model": name, "prediction": prediction_label(mode, sampler),
@@ -111,20 +138,22 @@ def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     predicted ellipse at every horizon, and the NLL. A calibrated model reads the nominal level; below it
     the model is overconfident (ellipses too small), above it underconfident."""
     rows = []
+    grouped = any("groups" in r for _, rep in _parts(report) for r in rep["results"].values())
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
-            m = r["mean"]
-            if "coverage" not in m:
-                continue
-            for p in levels:
-                cov = m["coverage"].get(f"{p:g}")
-                if cov is None:
+            for who, m in [("all", r["mean"])] + list(r.get("groups", {}).items()):
+                if "coverage" not in m:
                     continue
-                row = ({"site": site} if "sites" in report else {}) | {"model": name, "nominal": f"{p:.0%}"}
-                for h, v in zip(m["horizons_s"], cov):
-                    row[f"inside_{h:g}s"] = f"{v:.1%}"
-                row["nll"] = round(m["nll"], 3)
-                rows.append(row)
+                for p in levels:
+                    cov = m["coverage"].get(f"{p:g}")
+                    if cov is None:
+                        continue
+                    row = ({"site": site} if "sites" in report else {}) | {"model": name}
+                    row |= ({"vehicles": who} if grouped else {}) | {"nominal": f"{p:.0%}"}
+                    for h, v in zip(m["horizons_s"], cov):
+                        row[f"inside_{h:g}s"] = f"{v:.1%}"
+                    row["nll"] = round(m["nll"], 3)
+                    rows.append(row)
     return rows
 
 

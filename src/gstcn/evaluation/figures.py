@@ -10,6 +10,7 @@ import torch
 from ..data.batching import collate_scenes
 from ..data.scenes import SceneDataset
 from ..gaussian import density
+from ..spec import LANE_WIDTH
 
 
 @torch.no_grad()
@@ -31,8 +32,8 @@ def plot_scene(model, ds: SceneDataset, scene: int, out: str | Path, title: str 
     ax.imshow(np.log1p(dens * 50), extent=(lo[0], hi[0], lo[1], hi[1]), origin="lower", aspect="auto",
               cmap="Blues")
     origin = b.origin[0].numpy()
-    for k in range(int(np.floor((lo[1] + origin[1]) / 3.66)), int(np.ceil((hi[1] + origin[1]) / 3.66)) + 1):
-        ax.axhline(k * 3.66 - origin[1], color="0.6", lw=0.8, ls=(0, (8, 8)))  # 12 ft lane lines
+    for k in range(int(np.floor((lo[1] + origin[1]) / LANE_WIDTH)), int(np.ceil((hi[1] + origin[1]) / LANE_WIDTH)) + 1):
+        ax.axhline(k * LANE_WIDTH - origin[1], color="0.6", lw=0.8, ls=(0, (8, 8)))  # 12 ft lane lines
     for n in range(hist.shape[0]):
         c = "C3" if n == int(b.centre[0]) else "k"
         ax.plot(hist[n, hm[n], 0], hist[n, hm[n], 1], ls="--", color=c, lw=1.2)

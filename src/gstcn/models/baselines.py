@@ -29,10 +29,10 @@ import torch
 from torch import nn
 
 from ..gaussian import masked_nll
+from ..spec import LANE_WIDTH
 from .common import displacements, option, spec_field, to_params
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
-LANE_WIDTH = 3.66  # m (12 ft)
 
 
 _OUTPUT_CHOICES = ("cv_residual", "offset")

@@ -32,7 +32,7 @@ from ..gaussian import masked_nll
 from ..models.checkpoint import load_model
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
-from ..spec import SceneSpec
+from ..spec import LANE_WIDTH, SceneSpec
 
 
 @dataclass
@@ -244,7 +244,7 @@ def _reorder_mirrored(batch, flip):
     """Canonical vehicle order of the mirrored scenes: lane (from lat at t0, 3.66 m lanes centred on the
     centre vehicle's), then front to back; padding stays last."""
     pos = batch.hist[:, :, -1]
-    lane = torch.round(pos[..., 1] / 3.66)
+    lane = torch.round(pos[..., 1] / LANE_WIDTH)
     key = lane * 1e5 - pos[..., 0].clamp(-4e4, 4e4)
     key = torch.where(batch.veh_mask, key, torch.full_like(key, float("inf")))
     ar = torch.arange(key.shape[1], device=key.device).expand_as(key)
