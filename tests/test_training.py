@@ -266,20 +266,24 @@ def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_pat
 
 
 def test_best_checkpoint_follows_the_selected_validation_metric(ngsim_data, tmp_path):
-    """best.ckpt is the epoch of lowest validation NLL by default and of lowest validation RMSE with
-    select='val_rmse_avg' (read back from the logged metrics); the choice is in config.json; an unknown
-    metric is refused by name."""
+    """best.ckpt is the epoch of lowest validation NLL by default, of lowest validation RMSE with
+    select='val_rmse_avg' (read back from the logged metrics) and the final epoch with select='last'; the
+    choice is in config.json; an unknown metric is refused by name."""
     import csv
 
     _, data, ds = ngsim_data
     tr, va = _small_indices(ds)
-    for select in ("val_nll", "val_rmse_avg"):
+    for select in ("val_nll", "val_rmse_avg", "last"):
         run = tmp_path / select
         train(data, run, GSTCNConfig(), TrainConfig(epochs=4, batch_size=16, patience=0, select=select),
               progress=False, train_indices=tr, val_indices=va)
-        rows = [r for r in csv.DictReader(open(run / "logs" / "version_0" / "metrics.csv")) if r.get(select)]
-        want = min(rows, key=lambda r: float(r[select]))["epoch"]
-        assert torch.load(run / "checkpoints" / "best.ckpt", weights_only=True)["epoch"] == int(want), select
+        rows = [r for r in csv.DictReader(open(run / "logs" / "version_0" / "metrics.csv")) if r.get("val_nll")]
+        want = 3 if select == "last" else int(min(rows, key=lambda r: float(r[select]))["epoch"])
+        best = torch.load(run / "checkpoints" / "best.ckpt", weights_only=True)
+        assert best["epoch"] == want, select
+        if select == "last":  # the final epoch's weights, the same as last.ckpt's
+            last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+            assert all(torch.equal(v, last["state_dict"][k]) for k, v in best["state_dict"].items())
         assert json.loads((run / "config.json").read_text())["train"]["select"] == select
     with pytest.raises(ValueError, match="--select 'val_ade'"):
         train(data, tmp_path / "bad", GSTCNConfig(), TrainConfig(epochs=1, select="val_ade"), progress=False,

@@ -148,9 +148,9 @@ def register(sub) -> None:
     s.add_argument("--cosine", action="store_true", default=None,
                    help="learning rate from --lr down to 0 along a cosine over the epochs (instead of halving it "
                         "when the validation NLL stops falling)")
-    s.add_argument("--select", choices=["val_nll", "val_rmse_avg"],
-                   help="what best.ckpt minimises on the validation split: the NLL (default) or the means' average "
-                        "RMSE over the horizons")
+    s.add_argument("--select", choices=["val_nll", "val_rmse_avg", "last"],
+                   help="which epoch best.ckpt holds: lowest validation NLL (default), lowest validation RMSE of the "
+                        "means (average over the horizons), or the last epoch (no choice on validation)")
     s.add_argument("--init-from", metavar="CKPT",
                    help="start from these weights (fine-tuning a pre-trained model of the same configuration)")
     s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")

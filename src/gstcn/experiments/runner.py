@@ -25,6 +25,7 @@ from ..evaluation.evaluate import evaluate_predictor
 from ..models import registry
 from ..models.checkpoint import load_model
 from ..spec import DEFAULT_SPEC
+from ..training.train import PRESETS as TRAIN_PRESETS
 from ..training.train import TrainConfig, train
 
 
@@ -52,7 +53,7 @@ PRESETS = {
     # minutes on a 2-core CPU with the shared US-101 scenes; two seeds for the main comparison
     "quick": Preset("quick", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0, 1)),
     # the training recipe of `gstcn train --preset recipe` for every model, one seed (with --extra-data)
-    "recipe": Preset("recipe", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0,)),
+    "recipe": Preset("recipe", replace(TRAIN_PRESETS["recipe"]), seeds=(0,)),
     # the paper's training recipe (SGD, lr 0.1 x0.1 every 80 epochs, 250 epochs, batch 128), three seeds,
     # the whole layer grid: for a GPU and NGSIM
     "full": Preset("full", TrainConfig(epochs=250, batch_size=128, optimizer="sgd", lr=0.1, lr_step=80,

@@ -2,8 +2,9 @@
 
 A run folder holds everything needed to trace and re-run a result:
   config.json   model + training config, data path, data summary, package version
-  checkpoints/  last.ckpt and best.ckpt (lowest validation NLL, or RMSE with select), written atomically; each holds the
-                model's registry name, config and scene spec (``models/checkpoint.py`` reads them)
+  checkpoints/  last.ckpt and best.ckpt (lowest validation NLL; RMSE or the last epoch with select), written
+                atomically; each holds the model's registry name, config and scene spec
+                (``models/checkpoint.py`` reads them)
   metrics.csv   per-epoch train/val NLL and validation RMSE per horizon, ADE, FDE (Lightning CSVLogger,
                 under logs/)
 Resuming (``resume=True``) continues from checkpoints/last.ckpt with optimizer, scheduler, epoch and
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -55,10 +57,10 @@ class TrainConfig:
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
     init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
-    select: str = "val_nll"  # what best.ckpt minimises: val_nll, or val_rmse_avg (the means' error alone)
+    select: str = "val_nll"  # best.ckpt: lowest val_nll, lowest val_rmse_avg (the means alone), or 'last' epoch
 
 
-SELECT_METRICS = ("val_nll", "val_rmse_avg")
+SELECT_METRICS = ("val_nll", "val_rmse_avg", "last")
 
 
 PRESETS = {
@@ -68,10 +70,12 @@ PRESETS = {
     # practical default that converges in minutes on a CPU
     "default": TrainConfig(),
     "quick": TrainConfig(epochs=15, batch_size=32, patience=0),
-    # the recipe that generalised best on unseen real scenes (README, "Training that generalises"): the
-    # default optimiser for 15 epochs without early stopping (the validation split is small), meant with
-    # --extra-data (the per-vehicle NGSIM rows); 15 min on a 2-core CPU with them
-    "recipe": TrainConfig(epochs=15, batch_size=32, patience=0),
+    # the recipe that generalised best on unseen real scenes (README, "Training that generalises"): Adam for
+    # 20 epochs with a cosine learning rate, mirror and speed augmentation, the final weights (the 25-scene
+    # validation split is too small to select on), meant with --extra-data (the per-vehicle NGSIM rows);
+    # 18 min on a 2-core CPU with them
+    "recipe": TrainConfig(epochs=20, batch_size=32, patience=0, cosine=True, mirror=0.5, speed_scale=0.1,
+                          select="last"),
 }
 
 
@@ -354,13 +358,14 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
             "data_summary": summarize(ds), **(extra_config or {})})
     callbacks = [
-        ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min", save_top_k=1,
-                        enable_version_counter=False),
         # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
         # which left the final epoch off the disk and made --resume of a finished run retrain it)
         ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, every_n_epochs=1,
                         enable_version_counter=False),
     ]
+    if train_cfg.select != "last":  # (with 'last', best.ckpt is copied from last.ckpt when the run ends)
+        callbacks.insert(0, ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min",
+                                            save_top_k=1, enable_version_counter=False))
     callbacks += [RandomState()] + list(extra_callbacks or [])
     if train_cfg.patience > 0:
         callbacks.append(EarlyStopping(monitor="val_nll", mode="min", patience=train_cfg.patience))
@@ -377,6 +382,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     val_loader = scene_loader(ds, va, 256)
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(resume_from) if resume_from else None)
     best = ckpt_dir / "best.ckpt"
+    if train_cfg.select == "last" and trainer.is_global_zero and last.exists():
+        tmp = best.with_name(f".{best.name}.tmp-{os.getpid()}")  # atomic, as every checkpoint write
+        shutil.copyfile(last, tmp)
+        os.replace(tmp, best)
     return best if best.exists() else last
 
 
