@@ -163,6 +163,23 @@ def test_maneuver_groups_split_lane_changers_from_lane_keepers():
     assert g["changes lane"].tolist() == [[False, False, True, False]]
 
 
+def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
+    """No vehicle changed lane: the tables show the lane keepers and no 'changes lane' row of zeros."""
+    from gstcn.evaluation.evaluate import calibration_rows, table_rows
+
+    spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=1)
+    full, empty = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    params = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64).expand(1, 2, 1, 5)
+    fut = torch.tensor([[0.5, 0.0], [0.0, 2.0]], dtype=torch.float64).view(1, 2, 1, 2)
+    mask = torch.ones(1, 2, 1, dtype=torch.bool)
+    full.update(params[..., :2], fut, mask, torch.tensor([0]), params)
+    empty.update(params[..., :2], fut, mask & False, torch.tensor([0]), params)
+    res = {"mean": full.compute(), "groups": {"keeps lane": full.compute(), "changes lane": empty.compute()}}
+    report = {"results": {"GSTCN": res}}
+    assert [r["vehicles"] for r in table_rows(report)] == ["all", "centre", "keeps lane"]
+    assert {r["vehicles"] for r in calibration_rows(report)} == {"all", "keeps lane"}
+
+
 def test_metrics_are_the_same_updated_at_once_or_batch_by_batch():
     spec = SceneSpec(hz=5.0, hist_steps=3, fut_steps=10)
     g = torch.Generator().manual_seed(2)

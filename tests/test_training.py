@@ -281,6 +281,11 @@ def test_best_checkpoint_follows_the_selected_validation_metric(ngsim_data, tmp_
         want = 3 if select == "last" else int(min(rows, key=lambda r: float(r[select]))["epoch"])
         best = torch.load(run / "checkpoints" / "best.ckpt", weights_only=True)
         assert best["epoch"] == want, select
+        monitors = [k for k in best["callbacks"] if k.startswith("ModelCheckpoint")]
+        if select == "last":  # no checkpoint chosen on a validation metric at all
+            assert not any("'monitor': 'val_" in k for k in monitors), monitors
+        else:  # the callback that writes best.ckpt watches the selected metric (not only the same epoch by luck)
+            assert any(f"'monitor': '{select}'" in k for k in monitors), monitors
         if select == "last":  # the final epoch's weights, the same as last.ckpt's
             last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
             assert all(torch.equal(v, last["state_dict"][k]) for k, v in best["state_dict"].items())
@@ -304,6 +309,12 @@ def test_cosine_learning_rate_falls_along_a_cosine_over_the_epochs(ngsim_data, t
         want = 2e-3 * (1 + math.cos(math.pi * (ck["epoch"] + 1) / 3)) / 2
         assert ck["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(want, abs=1e-12), name
     assert ck["epoch"] == 2 and ck["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(0, abs=1e-12)
+    # its rate is planned over 3 epochs: extending it on resume is refused, as is a second schedule
+    with pytest.raises(ValueError, match="cosine learning rate cannot change its epochs"):
+        train(data, tmp_path / "run", resume=True, progress=False, train_indices=tr, val_indices=va, epochs=5)
+    with pytest.raises(ValueError, match="--cosine and a step schedule"):
+        train(data, tmp_path / "step", GSTCNConfig(), TrainConfig(epochs=1, cosine=True, lr_step=2), progress=False,
+              train_indices=tr, val_indices=va)
 
 
 def test_last_checkpoint_every_epoch_damaged_last_falls_back_and_resume_extends(ngsim_data, tmp_path, capsys):

@@ -1,6 +1,7 @@
 """Model verbs: train, evaluate, predict, demo. Model names and their flags come from the registry."""
 from __future__ import annotations
 
+import argparse
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -145,12 +146,13 @@ def register(sub) -> None:
     s.add_argument("--mirror", type=float, help="augmentation: probability of mirroring a scene across the road")
     s.add_argument("--speed-scale", type=float,
                    help="augmentation: stretch each scene along the road by 1 +- up to this (e.g. 0.1)")
-    s.add_argument("--cosine", action="store_true", default=None,
+    s.add_argument("--cosine", action=argparse.BooleanOptionalAction, default=None,
                    help="learning rate from --lr down to 0 along a cosine over the epochs (instead of halving it "
-                        "when the validation NLL stops falling)")
+                        "when the validation NLL stops falling; on in --preset recipe, --no-cosine turns it off)")
     s.add_argument("--select", choices=["val_nll", "val_rmse_avg", "last"],
-                   help="which epoch best.ckpt holds: lowest validation NLL (default), lowest validation RMSE of the "
-                        "means (average over the horizons), or the last epoch (no choice on validation)")
+                   help="which epoch best.ckpt holds: lowest validation NLL (the default, except --preset recipe: "
+                        "last), lowest validation RMSE of the means (average over the horizons), or the last epoch "
+                        "(no choice on validation)")
     s.add_argument("--init-from", metavar="CKPT",
                    help="start from these weights (fine-tuning a pre-trained model of the same configuration)")
     s.add_argument("--resume", action="store_true", help="continue the run in --run from its last checkpoint")

@@ -83,7 +83,8 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
         for site in sorted(set(ds.scene_sites()[idx].tolist())):
             sidx = ds.site_indices(site, split)
             out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
-                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler)
+                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler,
+                                                                       groups=groups)
                                               for name, m in predictors.items()}}
     return out
 
@@ -91,6 +92,12 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
 def _parts(report: dict) -> list[tuple[str, dict]]:
     """(site, report) of the whole split ("all"), then of each site where the report has them."""
     return [("all", report)] + list(report.get("sites", {}).items())
+
+
+def _observed(groups: dict) -> list[tuple[str, dict]]:
+    """The groups with at least one vehicle point (a group nobody fell into, e.g. no lane change in a small
+    split, has no metrics: left out of the tables rather than shown as 0% coverage)."""
+    return [(who, g) for who, g in groups.items() if any(v == v for v in g["rmse"])]
 
 
 def table_rows(report: dict) -> list[dict]:
@@ -112,7 +119,7 @@ def _rows(report: dict, site: str | None) -> list[dict]:
     for name, r in report["results"].items():
         for mode, m in r.items():
             if mode == "groups":
-                for who, g in m.items():  # the means of a subset of vehicles (e.g. those changing lane)
+                for who, g in _observed(m):  # the means of a subset of vehicles (e.g. those changing lane)
                     row = ({"site": site} if site else {}) | {"model": name, "prediction": "mean", "vehicles": who}
                     for h, v in zip(g["horizons_s"], g["rmse"]):
                         row[f"rmse_{h:g}s"] = round(v, 3)
@@ -141,7 +148,7 @@ def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     grouped = any("groups" in r for _, rep in _parts(report) for r in rep["results"].values())
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
-            for who, m in [("all", r["mean"])] + list(r.get("groups", {}).items()):
+            for who, m in [("all", r["mean"])] + _observed(r.get("groups", {})):
                 if "coverage" not in m:
                     continue
                 for p in levels:

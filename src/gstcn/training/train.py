@@ -311,6 +311,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         model_cfg = make_config(arch, **saved["model"])
         train_cfg = TrainConfig(**saved["train"])
         if epochs is not None and epochs != train_cfg.epochs:  # extend (or shorten) a run when resuming it
+            if train_cfg.cosine:  # the restored scheduler keeps its own length: the rate would restart from 0
+                raise ConfigError(f"{run_dir}: a run with a cosine learning rate cannot change its epochs on "
+                                  f"resume ({train_cfg.epochs} -> {epochs}); its rate is planned over "
+                                  f"{train_cfg.epochs} epochs. Start a new run (--init-from its checkpoint) instead")
             train_cfg.epochs = epochs
             saved["train"]["epochs"] = epochs
             _write_json_atomic(cfg_path, saved)
@@ -329,6 +333,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     train_cfg = train_cfg or TrainConfig()
     if train_cfg.select not in SELECT_METRICS:
         raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
+    if train_cfg.cosine and train_cfg.lr_step > 0:
+        raise ConfigError(f"--cosine and a step schedule (lr_step {train_cfg.lr_step}) exclude each other")
     tr = ds.indices("train") if train_indices is None else train_indices
     va = ds.indices("val") if val_indices is None else val_indices
     if len(tr) == 0:
@@ -386,6 +392,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         tmp = best.with_name(f".{best.name}.tmp-{os.getpid()}")  # atomic, as every checkpoint write
         shutil.copyfile(last, tmp)
         os.replace(tmp, best)
+    if train_cfg.select == "last":
+        trainer.strategy.barrier()  # every process returns the copied best.ckpt
     return best if best.exists() else last
 
 
