@@ -119,3 +119,9 @@ def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
     _, npz, _ = smallest_data
     main(["experiment", "modules", "--data", str(npz), "--out", str(report), "--epochs", "1"])
     assert {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs} == stamp
+    # other training settings do not silently reuse those runs: refused, naming the run and the setting
+    capsys.readouterr()
+    assert main(["experiment", "modules", "--data", str(npz), "--out", str(report), "--epochs", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "trained with other settings" in err and "epochs 1 -> 2" in err
+    assert {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs} == stamp

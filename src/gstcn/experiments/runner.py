@@ -93,6 +93,23 @@ def summary_of(results: list, mode: str, who: str) -> dict:
             "points_at_horizon": rs[0]["vehicle_points_at_horizon" if who == "all" else "centre_points_at_horizon"]}
 
 
+def _same_training(run: Path, wanted: TrainConfig) -> None:
+    """Refuse to reuse (or resume) a model run of this report folder that was trained with another training
+    config (e.g. an older preset or other --epochs): its results would be reported under the new one."""
+    cfg = run / "config.json"
+    if not cfg.exists():
+        return
+    saved = json.loads(cfg.read_text()).get("train", {})
+    want = json.loads(json.dumps(asdict(wanted)))  # tuples as lists, as config.json holds them
+    diff = sorted(k for k in want if k in saved and saved[k] != want[k])
+    if diff:
+        from ..errors import ConfigError
+
+        raise ConfigError(f"{run}: trained with other settings than this run asks for ("
+                          + ", ".join(f"{k} {saved[k]!r} -> {want[k]!r}" for k in diff)
+                          + "); use another --out or remove that folder")
+
+
 class Runner:
     def __init__(self, data: str | Path, out: str | Path, preset: str = "quick", epochs: int | None = None,
                  progress: bool = False, log=None, extra_data=()):
@@ -156,6 +173,7 @@ class Runner:
             return self._models[key]
         run = self.out / "runs" / key
         done = run / "done.json"
+        _same_training(run, replace(self.preset.train, seed=seed))
         if done.exists():
             # the checkpoint's name, resolved in this run folder (the report folder may have moved)
             best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
