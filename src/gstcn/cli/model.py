@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..models import registry
-from ..training.train import PRESETS
+from ..training.train import PRESETS, SELECT_METRICS
 
 
 def train_config(a):
@@ -149,7 +149,7 @@ def register(sub) -> None:
     s.add_argument("--cosine", action=argparse.BooleanOptionalAction, default=None,
                    help="learning rate from --lr down to 0 along a cosine over the epochs (instead of halving it "
                         "when the validation NLL stops falling; on in --preset recipe, --no-cosine turns it off)")
-    s.add_argument("--select", choices=["val_nll", "val_rmse_avg", "last"],
+    s.add_argument("--select", choices=SELECT_METRICS,
                    help="which epoch best.ckpt holds: lowest validation NLL (the default, except --preset recipe: "
                         "last), lowest validation RMSE of the means (average over the horizons), or the last epoch "
                         "(no choice on validation)")

@@ -49,9 +49,6 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     return out
 
 
-MANEUVERS = ("keeps lane", "changes lane")
-
-
 def maneuver_groups(b) -> dict:
     """{maneuver: vehicle mask [B, N]}: a vehicle changes lane when its last observed future point lies more
     than half a lane (LANE_WIDTH / 2) to the side of its position at t0, else it keeps its lane (the
@@ -113,30 +110,31 @@ def prediction_label(mode: str, sampler: str | None) -> str:
     return mode if mode == "mean" or not sampler else f"{mode} ({sampler} samples)"
 
 
+def _row(head: dict, m: dict, key: str = "rmse", totals: bool = True) -> dict:
+    """One table row: ``head`` (site, model, prediction, vehicles), the RMSE ``key`` at every horizon and its
+    average, and with ``totals`` ADE, FDE and NLL."""
+    row = dict(head)
+    for h, v in zip(m["horizons_s"], m[key]):
+        row[f"rmse_{h:g}s"] = round(v, 3)
+    row["rmse_avg"] = round(m[key + "_avg"], 3)
+    if totals:
+        row.update(ade=round(m["ade"], 3), fde=round(m["fde"], 3),
+                   nll=round(m["nll"], 3) if m["nll"] == m["nll"] else "")
+    return row
+
+
 def _rows(report: dict, site: str | None) -> list[dict]:
     rows = []
     sampler = report.get("sampler")
     for name, r in report["results"].items():
+        head = ({"site": site} if site else {}) | {"model": name}
         for mode, m in r.items():
-            if mode == "groups":
-                for who, g in _observed(m):  # the means of a subset of vehicles (e.g. those changing lane)
-                    row = ({"site": site} if site else {}) | {"model": name, "prediction": "mean", "vehicles": who}
-                    for h, v in zip(g["horizons_s"], g["rmse"]):
-                        row[f"rmse_{h:g}s"] = round(v, 3)
-                    row.update(rmse_avg=round(g["rmse_avg"], 3), ade=round(g["ade"], 3), fde=round(g["fde"], 3),
-                               nll=round(g["nll"], 3) if g["nll"] == g["nll"] else "")
-                    rows.append(row)
+            if mode == "groups":  # the means of subsets of vehicles (e.g. those changing lane)
+                rows += [_row(head | {"prediction": "mean", "vehicles": who}, g) for who, g in _observed(m)]
                 continue
-            for who, key in (("all", "rmse"), ("centre", "rmse_centre")):
-                row = ({"site": site} if site else {}) | {"model": name, "prediction": prediction_label(mode, sampler),
-                                                           "vehicles": who}
-                for h, v in zip(m["horizons_s"], m[key]):
-                    row[f"rmse_{h:g}s"] = round(v, 3)
-                row["rmse_avg"] = round(m[key + "_avg"], 3)
-                if who == "all":
-                    row.update(ade=round(m["ade"], 3), fde=round(m["fde"], 3),
-                               nll=round(m["nll"], 3) if m["nll"] == m["nll"] else "")
-                rows.append(row)
+            label = prediction_label(mode, sampler)
+            rows += [_row(head | {"prediction": label, "vehicles": who}, m, key, totals=who == "all")
+                     for who, key in (("all", "rmse"), ("centre", "rmse_centre"))]
     return rows
 
 

@@ -388,11 +388,11 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     val_loader = scene_loader(ds, va, 256)
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(resume_from) if resume_from else None)
     best = ckpt_dir / "best.ckpt"
-    if train_cfg.select == "last" and trainer.is_global_zero and last.exists():
-        tmp = best.with_name(f".{best.name}.tmp-{os.getpid()}")  # atomic, as every checkpoint write
-        shutil.copyfile(last, tmp)
-        os.replace(tmp, best)
     if train_cfg.select == "last":
+        if trainer.is_global_zero and last.exists():
+            tmp = best.with_name(f".{best.name}.tmp-{os.getpid()}")  # atomic, as every checkpoint write
+            shutil.copyfile(last, tmp)
+            os.replace(tmp, best)
         trainer.strategy.barrier()  # every process returns the copied best.ckpt
     return best if best.exists() else last
 
