@@ -34,7 +34,8 @@ def model():
 
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(adjacency="distance", gcn_layers=2),
-                                 GSTCNConfig(use_tde=False, adjacency="ones"), GSTCNConfig(use_gru=False)])
+                                 GSTCNConfig(use_tde=False, adjacency="ones"), GSTCNConfig(use_gru=False),
+                                 GSTCNConfig(inputs="both")])
 def test_vectorised_forward_equals_the_literal_reference(cfg):
     torch.manual_seed(1)
     m = GSTCN(cfg).double().eval()
@@ -44,6 +45,13 @@ def test_vectorised_forward_equals_the_literal_reference(cfg):
     vm[1, 6:] = False  # padding
     with torch.no_grad():
         assert torch.allclose(m(hist, hm, vm), reference_forward(m, hist, hm, vm), atol=1e-10)
+
+
+def test_onnx_file_of_a_model_with_position_and_displacement_inputs_matches_eager(tmp_path):
+    torch.manual_seed(2)
+    m = GSTCN(GSTCNConfig(inputs="both")).eval()
+    ort = OnnxPredictor(export_onnx(m, tmp_path / "both.onnx"), threads=1)
+    assert max_mean_difference(m, ort, sizes=(1, 37)) <= MEAN_TOLERANCE
 
 
 def test_torchscript_file_matches_eager(model, tmp_path):

@@ -53,7 +53,7 @@ def test_coincident_vehicles_give_no_inf_or_nan():
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(use_gcn=False), GSTCNConfig(use_tde=False),
                                  GSTCNConfig(use_gru=False), GSTCNConfig(inputs="position", output="offset"),
-                                 GSTCNConfig(hidden=64, adjacency="ones")])
+                                 GSTCNConfig(inputs="both"), GSTCNConfig(hidden=64, adjacency="ones")])
 def test_output_shapes_and_valid_covariances(cfg):
     m = GSTCN(cfg).eval()
     hist = torch.randn(3, 7, 16, 2) * 10
@@ -66,6 +66,24 @@ def test_output_shapes_and_valid_covariances(cfg):
     assert (out[..., 2:4] > 0).all() and (out[..., 4].abs() < 1).all()
     cov_det = out[..., 2] ** 2 * out[..., 3] ** 2 * (1 - out[..., 4] ** 2)
     assert (cov_det > 0).all()
+
+
+def test_position_inputs_tell_a_neighbour_ahead_from_one_behind():
+    """Displacement inputs and distance-only edge weights cannot tell whether a neighbour is ahead or behind:
+    with a neighbour 15 m ahead or 15 m behind (same speed, next lane) every input and every edge weight is
+    the same, so vehicle 0's prediction is too. ``inputs='both'`` adds the positions, and it changes."""
+    t = torch.arange(16, dtype=torch.float32)
+
+    def scene(gap):
+        own = torch.stack([t * 2.0, torch.zeros(16)], -1)  # 10 m/s at 5 Hz
+        other = torch.stack([t * 2.0 + gap, torch.full((16,), 3.66)], -1)
+        return torch.stack([own, other])[None], torch.ones(1, 2, 16, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool)
+
+    for inputs, differs in [("displacement", False), ("both", True)]:
+        torch.manual_seed(0)
+        m = GSTCN(GSTCNConfig(inputs=inputs)).eval()
+        ahead, behind = m(*scene(15.0))[0, 0], m(*scene(-15.0))[0, 0]
+        assert (not torch.allclose(ahead, behind, atol=1e-5)) == differs, inputs
 
 
 def test_parameter_count_is_reported():

@@ -1,7 +1,7 @@
 """GSTCN (Sheng et al., IEEE T-ITS), section III and IV-C of ../shared/paper/gstcn-paper.tex.
 
 Shapes (B scenes, N vehicles incl. padding, T history points, F future points, C' = 32 channels):
-  inputs V [B, 2, T, N] -> 1x1 conv embedding [B, C', T, N]
+  inputs V [B, 2, T, N] (4 channels with inputs='both') -> 1x1 conv embedding [B, C', T, N]
   -> spatial graph convolution with the normalised weighted adjacency, per time step  [B, C', T, N]
   -> transpose to [B, T, C', N] -> TDE: 3x3 convolutions with T input channels and F output channels,
      then F -> F with residual connections (5 layers)  [B, F, C', N]
@@ -10,7 +10,9 @@ Shapes (B scenes, N vehicles incl. padding, T history points, F future points, C
 
 Choices where the paper is silent (README, "Model choices"):
   * inputs are per-step displacements (metres per history step) by default (``inputs='displacement'``);
-    ``inputs='position'`` feeds positions relative to the scene origin divided by ``pos_scale``;
+    ``inputs='position'`` feeds positions relative to the scene origin divided by ``pos_scale``, and
+    ``inputs='both'`` the two side by side (the paper's V holds coordinates; displacements alone leave the
+    layers no way to tell a neighbour ahead from one behind: the edge weights depend on distance only);
   * the adjacency always uses the absolute positions (metres) at each history step;
   * the decoder GRU is fed the encoder's output sequence and starts from the encoder's final state;
   * the means are offsets, in units of ``pos_scale`` metres, from a constant-velocity extrapolation of each
@@ -27,6 +29,9 @@ from torch import nn
 from .common import displacements, option, spec_field, to_params
 
 
+INPUTS = ("displacement", "position", "both")
+
+
 @dataclass
 class GSTCNConfig:
     hist_steps: int = spec_field("hist_steps")
@@ -41,8 +46,8 @@ class GSTCNConfig:
     use_gcn: bool = option(True, "the graph convolution (--no-gcn: ablation)", flag="gcn")
     use_tde: bool = option(True, "the temporal dependency extractor (--no-tde: ablation)", flag="tde")
     use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
-    inputs: str = option("displacement", "per-step displacements or positions relative to the scene origin",
-                         choices=("displacement", "position"))
+    inputs: str = option("displacement", "per-step displacements, positions relative to the scene origin, or "
+                         "both (4 input channels)", choices=INPUTS)
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=("cv_residual", "offset"))
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
@@ -101,7 +106,9 @@ class GSTCN(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or GSTCNConfig()
         c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
-        self.embed = nn.Conv2d(2, c, kernel_size=1)
+        if cfg.inputs not in INPUTS:
+            raise ValueError(f"unknown inputs {cfg.inputs!r}; use one of {', '.join(INPUTS)}")
+        self.embed = nn.Conv2d(4 if cfg.inputs == "both" else 2, c, kernel_size=1)
         self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(cfg.gcn_layers)])
         self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.gcn_layers)])
         if cfg.use_tde:
@@ -125,8 +132,8 @@ class GSTCN(nn.Module):
             x = displacements(hist)
         elif self.cfg.inputs == "position":
             x = hist / self.cfg.pos_scale
-        else:
-            raise ValueError(f"unknown inputs {self.cfg.inputs!r}")
+        else:  # both: the displacement says how a vehicle moves, the position where it is among the others
+            x = torch.cat([displacements(hist), hist / self.cfg.pos_scale], dim=-1)
         return x.permute(0, 3, 2, 1)
 
     def temporal(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
