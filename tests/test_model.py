@@ -53,7 +53,7 @@ def test_coincident_vehicles_give_no_inf_or_nan():
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(use_gcn=False), GSTCNConfig(use_tde=False),
                                  GSTCNConfig(use_gru=False), GSTCNConfig(inputs="position", output="offset"),
-                                 GSTCNConfig(inputs="both"), GSTCNConfig(hidden=64, adjacency="ones")])
+                                 GSTCNConfig(inputs="both"), GSTCNConfig(observed_input=True), GSTCNConfig(hidden=64, adjacency="ones")])
 def test_output_shapes_and_valid_covariances(cfg):
     m = GSTCN(cfg).eval()
     hist = torch.randn(3, 7, 16, 2) * 10
@@ -84,6 +84,20 @@ def test_position_inputs_tell_a_neighbour_ahead_from_one_behind():
         m = GSTCN(GSTCNConfig(inputs=inputs)).eval()
         ahead, behind = m(*scene(15.0))[0, 0], m(*scene(-15.0))[0, 0]
         assert (not torch.allclose(ahead, behind, atol=1e-5)) == differs, inputs
+
+
+def test_observed_input_tells_a_vehicle_that_just_appeared_from_a_stopped_one():
+    """A vehicle seen only at t0 is filled as standing still over the history; with ``observed_input`` the
+    model is told which points were observed, so the two cases can get different predictions."""
+    hist = torch.zeros(1, 1, 16, 2)
+    seen = torch.ones(1, 1, 16, dtype=torch.bool)
+    new = torch.zeros(1, 1, 16, dtype=torch.bool)
+    new[..., -1] = True
+    vm = torch.ones(1, 1, dtype=torch.bool)
+    for observed, differs in [(False, False), (True, True)]:
+        torch.manual_seed(0)
+        m = GSTCN(GSTCNConfig(observed_input=observed, use_gcn=False)).eval()
+        assert (not torch.allclose(m(hist, seen, vm), m(hist, new, vm), atol=1e-6)) == differs
 
 
 def test_parameter_count_is_reported():

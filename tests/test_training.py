@@ -210,6 +210,33 @@ def test_augmentation_mirrors_with_canonical_order_and_scales_along_the_road(ngs
     assert torch.equal(s.hist[..., 1], b.hist[..., 1])  # lateral motion unchanged
 
 
+def test_truncated_histories_look_like_vehicles_entering_sensor_range(ngsim_data):
+    """``--truncate``: a cut history is what the data pipeline gives a vehicle first seen k points before t0
+    (the first kept point repeated backwards, those points flagged unobserved); the centre vehicle, partly
+    observed vehicles, padding and the futures are left alone."""
+    from gstcn.data.batching import collate_scenes
+    from gstcn.data.frame import fill_history
+    from gstcn.training.train import augment
+
+    _, _, ds = ngsim_data
+    b = collate_scenes(ds, ds.indices("train")[:24])
+    torch.manual_seed(0)
+    t = augment(b, truncate=0.5)
+    cut = (t.hist_mask != b.hist_mask).any(-1)
+    full = b.hist_mask.all(-1) & b.veh_mask
+    assert cut.any() and not (cut & ~full).any()  # only fully observed real vehicles are cut
+    assert not cut[torch.arange(len(b)), b.centre].any()
+    frac = cut.sum() / (full.sum() - len(b))
+    assert 0.3 < float(frac) < 0.7  # about half of the candidates at p = 0.5
+    kept = t.hist_mask[cut]
+    assert kept[:, -1].all() and (kept.sum(-1) < b.hist_mask.shape[-1]).all()  # t0 kept, >= 1 point gone
+    assert (kept.int().diff(dim=-1) >= 0).all()  # what goes is the start of the history
+    refill = fill_history(np.where(t.hist_mask[..., None].numpy(), b.hist.numpy(), np.nan), t.hist_mask.numpy())
+    np.testing.assert_allclose(t.hist[cut].numpy(), refill[cut.numpy()], atol=1e-6)
+    assert torch.equal(t.hist[~cut], b.hist[~cut]) and torch.equal(t.fut, b.fut)
+    assert torch.equal(augment(b, truncate=0.0).hist_mask, b.hist_mask)
+
+
 def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(ngsim_data, tmp_path):
     from gstcn.training.train import with_extra_data
 

@@ -12,7 +12,7 @@ from ..training.train import PRESETS, SELECT_METRICS
 
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
-    for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale",
+    for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale", "truncate",
               "init_from", "select", "cosine"):
         v = getattr(a, k)
         if v is not None:
@@ -144,6 +144,9 @@ def register(sub) -> None:
     s.add_argument("--keep-shared-ids", action="store_true",
                    help="keep extra scenes that share vehicle ids with --data's val/test scenes (other sites)")
     s.add_argument("--mirror", type=float, help="augmentation: probability of mirroring a scene across the road")
+    s.add_argument("--truncate", type=float,
+                   help="augmentation: probability of cutting a vehicle's history to its last 1..T-1 points "
+                        "(a vehicle entering sensor range)")
     s.add_argument("--speed-scale", type=float,
                    help="augmentation: stretch each scene along the road by 1 +- up to this (e.g. 0.1)")
     s.add_argument("--cosine", action=argparse.BooleanOptionalAction, default=None,

@@ -48,6 +48,9 @@ class GSTCNConfig:
     use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
     inputs: str = option("displacement", "per-step displacements, positions relative to the scene origin, or "
                          "both (4 input channels)", choices=INPUTS)
+    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
+                                  "it was filled (a vehicle that entered sensor range during the history)",
+                                  flag="observed-input")
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=("cv_residual", "offset"))
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
@@ -108,7 +111,7 @@ class GSTCN(nn.Module):
         c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
         if cfg.inputs not in INPUTS:
             raise ValueError(f"unknown inputs {cfg.inputs!r}; use one of {', '.join(INPUTS)}")
-        self.embed = nn.Conv2d(4 if cfg.inputs == "both" else 2, c, kernel_size=1)
+        self.embed = nn.Conv2d((4 if cfg.inputs == "both" else 2) + int(cfg.observed_input), c, kernel_size=1)
         self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(cfg.gcn_layers)])
         self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.gcn_layers)])
         if cfg.use_tde:
@@ -126,14 +129,16 @@ class GSTCN(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
 
-    def features(self, hist: torch.Tensor) -> torch.Tensor:
-        """hist [B, N, T, 2] relative to the scene origin -> V [B, 2, T, N]."""
+    def features(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
+        """hist [B, N, T, 2] relative to the scene origin, hist_mask [B, N, T] -> V [B, C_in, T, N]."""
         if self.cfg.inputs == "displacement":
             x = displacements(hist)
         elif self.cfg.inputs == "position":
             x = hist / self.cfg.pos_scale
         else:  # both: the displacement says how a vehicle moves, the position where it is among the others
             x = torch.cat([displacements(hist), hist / self.cfg.pos_scale], dim=-1)
+        if self.cfg.observed_input:  # without it a filled history (displacement 0) looks like a stopped vehicle
+            x = torch.cat([x, hist_mask.unsqueeze(-1).to(x.dtype)], dim=-1)
         return x.permute(0, 3, 2, 1)
 
     def temporal(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
@@ -164,7 +169,7 @@ class GSTCN(nn.Module):
         # (which mix neighbouring vehicle indices) padding looks like the convolution's own zero border:
         # a scene gives the same outputs whatever else is padded into its batch
         keep = veh_mask.to(hist.dtype).view(B, 1, 1, N)
-        x = self.embed(self.features(hist)) * keep  # [B, C, T, N]
+        x = self.embed(self.features(hist, hist_mask)) * keep  # [B, C, T, N]
         if cfg.use_gcn:
             # Lambda^-1/2 A_hat Lambda^-1/2 X computed as inv * (A_hat @ (inv * X)): the normalised
             # matrix is never materialised

@@ -56,7 +56,7 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
         hm = hist_mask[b, idx]
         keep = torch.zeros(1, 1, 1, N, dtype=hist.dtype)
         keep[..., idx] = 1
-        x = model.embed(model.features(hist[b:b + 1])) * keep  # [1, C, T, N]
+        x = model.embed(model.features(hist[b:b + 1], hist_mask[b:b + 1])) * keep  # [1, C, T, N]
         if cfg.use_gcn:
             for conv, act in zip(model.gcn, model.gcn_act):
                 y = torch.zeros_like(x)

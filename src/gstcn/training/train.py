@@ -56,6 +56,7 @@ class TrainConfig:
     exclude_shared_ids: bool = True  # drop extra scenes holding a vehicle id of the main val / test scenes
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
+    truncate: float = 0.0  # probability of cutting a training vehicle's history to its last 1..T-1 points
     init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
     select: str = "val_nll"  # best.ckpt: lowest val_nll, lowest val_rmse_avg (the means alone), or 'last' epoch
 
@@ -178,7 +179,7 @@ class PredictorModule(L.LightningModule):
         return masked_nll(params, batch.fut, batch.fut_mask), params
 
     def training_step(self, batch, _):
-        batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale)
+        batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate)
         loss, _ = self._loss_and_params(batch)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -217,7 +218,7 @@ class PredictorModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
 
 
-def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0):
+def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
 
@@ -225,7 +226,14 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0):
       its vehicles are re-ordered so that the canonical order (lanes left to right, front to back within a
       lane, ``data.scenes.canonical_order``) holds for the mirrored lanes;
     * ``speed_scale``: every scene is stretched along the road by a factor drawn from 1 +- speed_scale, so
-      speeds, accelerations and gaps scale together (lateral motion unchanged)."""
+      speeds, accelerations and gaps scale together (lateral motion unchanged);
+    * ``truncate``: with this probability a vehicle other than the centre one, observed at every history
+      point, keeps only its last k points (k uniform in 1..T-1), filled before them as the data pipeline
+      fills a vehicle that entered sensor range during the history (``data.frame.fill_history``: the first
+      observed point repeated backwards). Real recordings have such vehicles (MONA-East: 7% of them, 34%
+      of the squared error at 5 s when the model has never seen one); the training scenes have none."""
+    if truncate:
+        batch = truncate_histories(batch, truncate)
     if not mirror and not speed_scale:
         return batch
     B = len(batch)
@@ -242,6 +250,21 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0):
             fut[flip, ..., 1] *= -1
             out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip)
     return out
+
+
+def truncate_histories(batch, p: float):
+    """``augment``'s ``truncate`` (torch's global RNG)."""
+    B, N, T = batch.hist_mask.shape
+    full = batch.hist_mask.all(-1) & batch.veh_mask
+    full[torch.arange(B), batch.centre] = False
+    cut = full & (torch.rand(B, N, device=batch.hist.device) < p)
+    if not cut.any():
+        return batch
+    first = torch.randint(1, T, (B, N), device=batch.hist.device)  # index of the first point kept
+    first = torch.where(cut, first, torch.zeros_like(first))
+    gone = torch.arange(T, device=batch.hist.device).view(1, 1, T) < first.unsqueeze(-1)
+    start = batch.hist.gather(2, first.view(B, N, 1, 1).expand(B, N, 1, 2))
+    return replace(batch, hist=torch.where(gone.unsqueeze(-1), start, batch.hist), hist_mask=batch.hist_mask & ~gone)
 
 
 def _reorder_mirrored(batch, flip):
