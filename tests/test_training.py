@@ -163,6 +163,12 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
     assert n == rep["results"]["GSTCN"]["mean"]["vehicle_points_at_horizon"]
     cal = pd.read_csv(tmp_path / "man-calibration.csv")
     assert set(cal["vehicles"]) == {"all", "keeps lane", "changes lane"} and set(cal["nominal"]) == {"68%", "95%"}
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(data), "--by-history", "--no-cv",
+                 "--out", str(tmp_path / "his")]) == 0
+    groups = json.loads((tmp_path / "his.json").read_text())["results"]["GSTCN"]["groups"]
+    assert set(groups) == {"full history", "entered during history"}
+    n = sum(g["vehicle_points_at_horizon"] for g in groups.values() if g["vehicle_points_at_horizon"])
+    assert n == rep["results"]["GSTCN"]["mean"]["vehicle_points_at_horizon"]
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0
     p = pd.read_parquet(tmp_path / "p.parquet")
     assert p["scene"].nunique() == len(ds.indices("test")) and np.isfinite(p["mu_Local_Y"]).all()

@@ -75,7 +75,7 @@ def cmd_evaluate(a) -> int:
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
-                       a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver)
+                       a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history)
     rep["data"] = str(a.data)
     from ..gaussian import SAMPLERS
 
@@ -85,7 +85,8 @@ def cmd_evaluate(a) -> int:
     print(format_table(rep))
     cal = format_calibration(rep)
     if cal:
-        who = "all vehicles, then by maneuver" if a.by_maneuver else "all vehicles"
+        by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history)) if on]
+        who = "all vehicles" + (", then by " + " and by ".join(by) if by else "")
         print(f"\nCalibration: true positions ({who}) inside the predicted ellipse of each nominal "
               "probability (below nominal: overconfident)")
         print(cal)
@@ -181,6 +182,9 @@ def register(sub) -> None:
     s.add_argument("--by-maneuver", action="store_true",
                    help="also the means and calibration of the vehicles that keep and that change lane (more than "
                         "half a lane to the side at their last future point)")
+    s.add_argument("--by-history", action="store_true",
+                   help="also the means and calibration of the vehicles observed at every history point and of "
+                        "those first seen during the history (entering sensor range)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

@@ -61,16 +61,34 @@ def maneuver_groups(b) -> dict:
     return {"keeps lane": seen & ~moved, "changes lane": seen & moved}
 
 
+def history_groups(b) -> dict:
+    """{history: vehicle mask [B, N]}: observed at every history point, or first seen during the history
+    (entered sensor range or the crop: its earlier points are filled, its velocity partly unknown)."""
+    seen = b.veh_mask & b.fut_mask.any(-1)
+    full = b.hist_mask.all(-1)
+    return {"full history": seen & full, "entered during history": seen & ~full}
+
+
+def _groups(by_maneuver: bool, by_history: bool):
+    """The vehicle groups ``evaluate_predictor`` reports besides all vehicles (None: none)."""
+    parts = [f for f, on in ((maneuver_groups, by_maneuver), (history_groups, by_history)) if on]
+    if not parts:
+        return None
+    return lambda b: {name: m for f in parts for name, m in f(b).items()}
+
+
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
-                 by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False) -> dict:
+                 by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
+                 by_history: bool = False) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
-    each result's ``"groups"``)."""
+    each result's ``"groups"``); with ``by_history`` the same for the vehicles observed over the whole
+    history and those first seen during it (``history_groups``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
-    groups = maneuver_groups if by_maneuver else None
+    groups = _groups(by_maneuver, by_history)
     res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups)
            for name, m in predictors.items()}
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
