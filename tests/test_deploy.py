@@ -35,7 +35,7 @@ def model():
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(adjacency="distance", gcn_layers=2),
                                  GSTCNConfig(use_tde=False, adjacency="ones"), GSTCNConfig(use_gru=False),
-                                 GSTCNConfig(inputs="both", observed_input=True)])
+                                 GSTCNConfig(inputs="both", observed_input=True, base_velocity="own-or-neighbours")])
 def test_vectorised_forward_equals_the_literal_reference(cfg):
     torch.manual_seed(1)
     m = GSTCN(cfg).double().eval()
@@ -47,13 +47,14 @@ def test_vectorised_forward_equals_the_literal_reference(cfg):
         assert torch.allclose(m(hist, hm, vm), reference_forward(m, hist, hm, vm), atol=1e-10)
 
 
-def test_onnx_file_of_a_model_with_positions_displacements_and_observed_flags_matches_eager(tmp_path):
+def test_onnx_file_of_a_model_with_every_input_option_matches_eager(tmp_path):
     torch.manual_seed(2)
-    m = GSTCN(GSTCNConfig(inputs="both", observed_input=True)).eval()
+    m = GSTCN(GSTCNConfig(inputs="both", observed_input=True, base_velocity="own-or-neighbours")).eval()
     ort = OnnxPredictor(export_onnx(m, tmp_path / "both.onnx"), threads=1)
     assert max_mean_difference(m, ort, sizes=(1, 37)) <= MEAN_TOLERANCE
     x = example_inputs(20, 2, seed=4)
     x[1][0, 3, :9] = False  # a vehicle first seen 7 points before t0: the observed channel in ONNX too
+    x[1][1, 4, :15] = False  # one seen at t0 only: its neighbours' velocity
     with torch.no_grad():
         assert np.abs(ort(*(t.numpy() for t in x)) - m(*x).numpy()).max() <= 1e-4
 

@@ -100,6 +100,40 @@ def test_observed_input_tells_a_vehicle_that_just_appeared_from_a_stopped_one():
         assert (not torch.allclose(m(hist, seen, vm), m(hist, new, vm), atol=1e-6)) == differs
 
 
+def test_base_velocity_of_vehicles_first_seen_late():
+    """own-or-neighbours: 0.4 s velocity where the last three points were seen, 0.2 s where two, and the
+    reciprocal-distance weighted mean of the known velocities where only t0 was seen; a fully observed
+    scene gets exactly the predictions of base_velocity='own' (same weights)."""
+    from gstcn.models.gstcn import base_velocity
+
+    t = torch.arange(16, dtype=torch.float64)
+    hist = torch.zeros(1, 4, 16, 2, dtype=torch.float64)
+    hist[0, 0, :, 0] = 2.0 * t  # 2 m per step, seen throughout
+    hist[0, 1, :, 0] = 10.0 + 3.0 * t  # 3 m per step, seen at the last two points only
+    hist[0, 2, :, 0] = 40.0  # seen at t0 only
+    hist[0, 3, :, 0] = 7.0  # padding
+    hm = torch.ones(1, 4, 16, dtype=torch.bool)
+    hm[0, 1, :-2] = False
+    hist[0, 1, :-2, 0] = hist[0, 1, -2, 0]  # filled as the pipeline fills it
+    hm[0, 2, :-1] = False
+    vm = torch.tensor([[True, True, True, False]])
+    v = base_velocity(hist, hm, vm)
+    assert v[0, 0].tolist() == [2.0, 0.0] and v[0, 1].tolist() == [3.0, 0.0]
+    d0, d1 = 40.0 - 30.0, 40.0 - 55.0  # distances at t0 to vehicles 0 and 1
+    w0, w1 = 1 / abs(d0), 1 / abs(d1)
+    assert float(v[0, 2, 0]) == pytest.approx((w0 * 2.0 + w1 * 3.0) / (w0 + w1))
+
+    torch.manual_seed(0)
+    own = GSTCN(GSTCNConfig()).eval()
+    mixed = GSTCN(GSTCNConfig(base_velocity="own-or-neighbours")).eval()
+    mixed.load_state_dict(own.state_dict())
+    x = (torch.randn(2, 5, 16, 2) * 10, torch.ones(2, 5, 16, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool))
+    assert torch.allclose(own(*x), mixed(*x), atol=1e-6)
+    x[1][0, 2, :-1] = False  # one vehicle first seen at t0: only its prediction changes
+    a, b = own(*x), mixed(*x)
+    assert not torch.allclose(a[0, 2], b[0, 2]) and torch.allclose(a[1], b[1], atol=1e-6)
+
+
 def test_parameter_count_is_reported():
     assert count_parameters(GSTCN()) == 40220  # the paper reports 48.9K: README, "Model choices"
 

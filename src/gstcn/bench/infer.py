@@ -171,8 +171,6 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
     at the machine's matrix rate): the scene stage (embedding, graph convolution, TDE) and the vehicle stage
     (GRUs, output layer). Only paths whose stages can be called apart are split (eager, bf16 eager, the
     ONNX file cut into its stages); the others are timed whole in the main table."""
-    from ..models.gstcn import vehicle_tail
-
     x = example_inputs(vehicles, 1, spec_of(model), seed=vehicles)
     per = floor["mflops_per_module"]
     scene_mflops = sum(v for k, v in per.items() if k in SCENE_MODULES)
@@ -183,7 +181,7 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
         for label, kind, fn in ((p[0], p[1], p[2]) for p in paths):
             if kind in ("eager", "eager-bf16"):
                 obj = model if kind == "eager" else fn
-                seq, tail = obj.scene_stage(*x), vehicle_tail(x[0])
+                seq, tail = obj.scene_stage(*x), obj.tail(*x)
                 t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
             elif kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1:  # the file cut into its stages

@@ -91,9 +91,7 @@ class _SceneStage(torch.nn.Module):
         self.model = model
 
     def forward(self, hist, hist_mask, veh_mask):
-        from ..models.gstcn import vehicle_tail
-
-        return self.model.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist)
+        return self.model.scene_stage(hist, hist_mask, veh_mask), self.model.tail(hist, hist_mask, veh_mask)
 
 
 class _VehicleStage(torch.nn.Module):
@@ -357,6 +355,9 @@ class Bf16Predictor(torch.nn.Module):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return self.model.scene_stage(hist, hist_mask, veh_mask)
 
+    def tail(self, hist, hist_mask, veh_mask):
+        return self.model.tail(hist, hist_mask, veh_mask)
+
     def vehicle_stage(self, seq, tail):
         from ..models.gstcn import to_params
 
@@ -369,10 +370,8 @@ class Bf16Predictor(torch.nn.Module):
         return to_params(out.unsqueeze(0), tail.unsqueeze(0), m.cfg.output, m.cfg.pos_scale)[0]
 
     def forward(self, hist, hist_mask, veh_mask):
-        from ..models.gstcn import vehicle_tail
-
         B, N = hist.shape[:2]
-        p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist))
+        p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.model.tail(hist, hist_mask, veh_mask))
         return p.reshape(B, N, *p.shape[1:])
 
 

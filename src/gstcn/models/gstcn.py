@@ -51,6 +51,11 @@ class GSTCNConfig:
     observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
                                   "it was filled (a vehicle that entered sensor range during the history)",
                                   flag="observed-input")
+    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual): the "
+                                "vehicle's own over its last 0.4 s (0 where those points were filled), or "
+                                "own-or-neighbours: over its last observed 0.4 or 0.2 s, and for a vehicle seen "
+                                "only at t0 its neighbours' (reciprocal-distance weighted)",
+                                choices=("own", "own-or-neighbours"))
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=("cv_residual", "offset"))
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
@@ -155,8 +160,20 @@ class GSTCN(nn.Module):
         """hist [B, N, T, 2] (m, relative to the scene origin), hist_mask [B, N, T], veh_mask [B, N]
         -> [B, N, F, 5]: mu_x, mu_y (m, same frame as hist), sigma_x, sigma_y (m), rho."""
         B, N = hist.shape[:2]
-        out = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), vehicle_tail(hist))
+        out = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.tail(hist, hist_mask, veh_mask))
         return out.reshape(B, N, self.cfg.fut_steps, 5)
+
+    def tail(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        """The per-vehicle input of ``vehicle_stage`` besides the features: [B*N, TAIL_STEPS, 2], the last
+        history points (``vehicle_tail``), or with ``base_velocity='own-or-neighbours'`` three points on a
+        line through the last position with the base velocity (the output layer reads only the last point
+        and the velocity between the first and the last)."""
+        if self.cfg.base_velocity == "own":
+            return vehicle_tail(hist)
+        B, N = hist.shape[:2]
+        last = hist[:, :, -1]
+        v = base_velocity(hist, hist_mask, veh_mask, self.cfg.min_distance)
+        return torch.stack([last - 2 * v, last - v, last], 2).reshape(B * N, TAIL_STEPS, 2)
 
     def scene_stage(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """Everything that mixes vehicles: embedding, graph convolution, TDE -> per vehicle features
@@ -199,6 +216,23 @@ def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
     """hist [B, N, T, 2] -> [B*N, TAIL_STEPS, 2], the input ``GSTCN.vehicle_stage`` needs besides features."""
     B, N = hist.shape[:2]
     return hist[:, :, -TAIL_STEPS:].reshape(B * N, TAIL_STEPS, 2)
+
+
+def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch.Tensor:
+    """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed then, else over
+    the last 0.2 s, else (seen at t0 only: its velocity unknown) the reciprocal-distance weighted mean of
+    the velocities of the scene's vehicles that have one (0 if none has)."""
+    h, m = hist, hist_mask & veh_mask.unsqueeze(-1)
+    v4 = (h[:, :, -1] - h[:, :, -3]) / 2.0
+    v2 = h[:, :, -1] - h[:, :, -2]
+    has4 = m[:, :, -1] & m[:, :, -3]
+    has2 = m[:, :, -1] & m[:, :, -2]
+    own = torch.where(has4.unsqueeze(-1), v4, v2)
+    known = (has4 | has2).to(h.dtype)  # [B, N]
+    d = h[:, :, -1].unsqueeze(2) - h[:, :, -1].unsqueeze(1)  # [B, N, N, 2]
+    w = torch.rsqrt((d * d).sum(-1).clamp(min=min_distance * min_distance)) * known.unsqueeze(1)
+    flow = torch.matmul(w, own * known.unsqueeze(-1)) / w.sum(-1, keepdim=True).clamp(min=1e-12)
+    return torch.where((has4 | has2).unsqueeze(-1), own, flow)
 
 
 def count_parameters(model: nn.Module) -> int:

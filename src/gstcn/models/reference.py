@@ -72,5 +72,6 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
                 enc, hh = model.encoder(seq)
                 seq, _ = model.decoder(enc, hh)
             raw[0, v] = model.head(seq)[0]
-        outs.append(to_params(raw, hist[b:b + 1], cfg.output, cfg.pos_scale)[0])
+        tail = model.tail(hist[b:b + 1], hist_mask[b:b + 1], veh_mask[b:b + 1]).view(1, N, -1, 2)
+        outs.append(to_params(raw, tail, cfg.output, cfg.pos_scale)[0])
     return torch.stack(outs)
