@@ -53,7 +53,8 @@ def test_coincident_vehicles_give_no_inf_or_nan():
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(use_gcn=False), GSTCNConfig(use_tde=False),
                                  GSTCNConfig(use_gru=False), GSTCNConfig(inputs="position", output="offset"),
-                                 GSTCNConfig(inputs="both"), GSTCNConfig(observed_input=True), GSTCNConfig(hidden=64, adjacency="ones")])
+                                 GSTCNConfig(inputs="both"), GSTCNConfig(observed_input=True),
+                                 GSTCNConfig(hidden=64, adjacency="ones")])
 def test_output_shapes_and_valid_covariances(cfg):
     m = GSTCN(cfg).eval()
     hist = torch.randn(3, 7, 16, 2) * 10
@@ -77,7 +78,8 @@ def test_position_inputs_tell_a_neighbour_ahead_from_one_behind():
     def scene(gap):
         own = torch.stack([t * 2.0, torch.zeros(16)], -1)  # 10 m/s at 5 Hz
         other = torch.stack([t * 2.0 + gap, torch.full((16,), 3.66)], -1)
-        return torch.stack([own, other])[None], torch.ones(1, 2, 16, dtype=torch.bool), torch.ones(1, 2, dtype=torch.bool)
+        seen = torch.ones(1, 2, 16, dtype=torch.bool)
+        return torch.stack([own, other])[None], seen, torch.ones(1, 2, dtype=torch.bool)
 
     for inputs, differs in [("displacement", False), ("both", True)]:
         torch.manual_seed(0)

@@ -28,7 +28,6 @@ from torch import nn
 
 from .common import displacements, option, spec_field, to_params
 
-
 INPUTS = ("displacement", "position", "both")
 
 
