@@ -3,6 +3,7 @@ data (quick preset with one epoch)."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -125,3 +126,32 @@ def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
     err = capsys.readouterr().err
     assert "trained with other settings" in err and "epochs 1 -> 2" in err
     assert {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs} == stamp
+
+
+def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
+    """--preset recipe brings GSTCN's recipe options; a flag wins; the baselines get none; a report folder's
+    run trained with other model options is refused by name."""
+    from gstcn.cli import build_parser
+    from gstcn.cli.model import model_config
+    from gstcn.errors import ConfigError
+    from gstcn.experiments.runner import _same_training
+    from gstcn.training.train import PRESETS, TrainConfig
+
+    def cfg(*extra):
+        return model_config(build_parser().parse_args(["train", "--data", "d.npz", "--run", "r", *extra]))
+
+    recipe = cfg("--preset", "recipe")
+    assert recipe.observed_input and recipe.base_velocity == "own-or-neighbours"
+    assert PRESETS["recipe"].truncate == 0.1
+    assert not cfg("--preset", "recipe", "--no-observed-input").observed_input
+    assert cfg("--preset", "recipe", "--base-velocity", "own").base_velocity == "own"
+    plain = cfg()
+    assert not plain.observed_input and plain.base_velocity == "own"
+    assert not hasattr(cfg("--preset", "recipe", "--model", "vlstm"), "base_velocity")
+
+    run = tmp_path / "gstcn-s0"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"train": asdict(TrainConfig()), "model": asdict(plain)}))
+    _same_training(run, TrainConfig(), plain)  # the same: reused
+    with pytest.raises(ConfigError, match="base_velocity 'own' -> 'own-or-neighbours'"):
+        _same_training(run, TrainConfig(), recipe)

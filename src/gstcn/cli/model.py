@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..models import registry
-from ..training.train import PRESETS, SELECT_METRICS
+from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS
 
 
 def train_config(a):
@@ -25,11 +25,20 @@ def train_config(a):
     return cfg
 
 
+def model_config(a):
+    """The model config of ``gstcn train``: the preset's model options (``PRESET_MODEL_OPTIONS``), then the
+    flags given (a flag wins over the preset)."""
+    for k, v in PRESET_MODEL_OPTIONS.get(a.preset, {}).get(a.model, {}).items():
+        if getattr(a, f"model_{k}", None) is None:
+            setattr(a, f"model_{k}", v)
+    return registry.config_from_flags(a.model, a)
+
+
 def cmd_train(a) -> int:
     from ..models.gstcn import count_parameters
     from ..training.train import train
 
-    mcfg = registry.config_from_flags(a.model, a)
+    mcfg = model_config(a)
     n = count_parameters(registry.build_model(a.model, mcfg))
     print(f"{registry.display(a.model)} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
                                                               if a.model == "gstcn" else ""), file=sys.stderr)

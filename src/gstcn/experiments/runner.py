@@ -25,8 +25,8 @@ from ..evaluation.evaluate import evaluate_predictor
 from ..models import registry
 from ..models.checkpoint import load_model
 from ..spec import DEFAULT_SPEC
+from ..training.train import PRESET_MODEL_OPTIONS, TrainConfig, train
 from ..training.train import PRESETS as TRAIN_PRESETS
-from ..training.train import TrainConfig, train
 
 
 def horizon_labels(spec=DEFAULT_SPEC) -> list[str]:
@@ -47,13 +47,15 @@ class Preset:
     samples: int = 5  # K of best-of-K
     sampler: str = "trajectory"  # how best-of-K samples (gaussian.draw): whole trajectories or point by point
     bench_repeats: int = 20
+    model_options: dict = field(default_factory=dict)  # {arch: config values} every model of that arch gets
 
 
 PRESETS = {
     # minutes on a 2-core CPU with the shared US-101 scenes; two seeds for the main comparison
     "quick": Preset("quick", TrainConfig(epochs=15, batch_size=32, patience=0), seeds=(0, 1)),
     # the training recipe of `gstcn train --preset recipe` for every model, one seed (with --extra-data)
-    "recipe": Preset("recipe", replace(TRAIN_PRESETS["recipe"]), seeds=(0,)),
+    "recipe": Preset("recipe", replace(TRAIN_PRESETS["recipe"]), seeds=(0,),
+                     model_options=PRESET_MODEL_OPTIONS["recipe"]),
     # the paper's training recipe (SGD, lr 0.1 x0.1 every 80 epochs, 250 epochs, batch 128), three seeds,
     # the whole layer grid: for a GPU and NGSIM
     "full": Preset("full", TrainConfig(epochs=250, batch_size=128, optimizer="sgd", lr=0.1, lr_step=80,
@@ -93,15 +95,22 @@ def summary_of(results: list, mode: str, who: str) -> dict:
             "points_at_horizon": rs[0]["vehicle_points_at_horizon" if who == "all" else "centre_points_at_horizon"]}
 
 
-def _same_training(run: Path, wanted: TrainConfig) -> None:
+def _same_training(run: Path, wanted: TrainConfig, model_cfg=None) -> None:
     """Refuse to reuse (or resume) a model run of this report folder that was trained with another training
-    config (e.g. an older preset or other --epochs): its results would be reported under the new one."""
+    config (e.g. an older preset or other --epochs) or model config (a preset's model options changed):
+    its results would be reported under the new one."""
     cfg = run / "config.json"
     if not cfg.exists():
         return
-    saved = json.loads(cfg.read_text()).get("train", {})
+    saved_all = json.loads(cfg.read_text())
+    saved = saved_all.get("train", {})
     want = json.loads(json.dumps(asdict(wanted)))  # tuples as lists, as config.json holds them
     diff = sorted(k for k in want if k in saved and saved[k] != want[k])
+    if model_cfg is not None:
+        saved_m, want_m = saved_all.get("model", {}), json.loads(json.dumps(asdict(model_cfg)))
+        diff += sorted(k for k in want_m if k in saved_m and saved_m[k] != want_m[k])
+        saved = {**saved_m, **saved}
+        want = {**want_m, **want}
     if diff:
         from ..errors import ConfigError
 
@@ -173,15 +182,15 @@ class Runner:
             return self._models[key]
         run = self.out / "runs" / key
         done = run / "done.json"
-        _same_training(run, replace(self.preset.train, seed=seed))
+        cfg = registry.make_config(arch, **{**self.preset.model_options.get(arch, {}), **overrides})
+        _same_training(run, replace(self.preset.train, seed=seed), cfg)
         if done.exists():
             # the checkpoint's name, resolved in this run folder (the report folder may have moved)
             best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
         else:
             t = time.perf_counter()
             self.log(f"training {key} ({self.preset.train.epochs} epochs)")
-            best = train(self.data_path, run, registry.make_config(arch, **overrides),
-                         replace(self.preset.train, seed=seed),
+            best = train(self.data_path, run, cfg, replace(self.preset.train, seed=seed),
                          resume=(run / "checkpoints" / "last.ckpt").exists(), progress=self.progress, arch=arch,
                          dataset=self.ds)
             done.write_text(json.dumps({"best": Path(best).name, "seconds": round(time.perf_counter() - t, 1)}))

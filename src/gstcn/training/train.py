@@ -73,11 +73,16 @@ PRESETS = {
     "quick": TrainConfig(epochs=15, batch_size=32, patience=0),
     # the recipe that generalised best on unseen real scenes (README, "Training that generalises"): Adam for
     # 20 epochs with a cosine learning rate, mirror and speed augmentation, the final weights (the 25-scene
-    # validation split is too small to select on), meant with --extra-data (the per-vehicle NGSIM rows);
-    # 18 min on a 2-core CPU with them
+    # validation split is too small to select on), 10% of the vehicles' histories truncated, meant with
+    # --extra-data (the per-vehicle NGSIM rows); 18 min on a 2-core CPU with them
     "recipe": TrainConfig(epochs=20, batch_size=32, patience=0, cosine=True, mirror=0.5, speed_scale=0.1,
-                          select="last"),
+                          truncate=0.1, select="last"),
 }
+
+# model options that belong to a preset's recipe, per model (a flag given on the command line wins): the
+# recipe's truncated histories are meant for a GSTCN that is told which points were observed and that
+# takes a vehicle seen at t0 only to move with its neighbours (README, "Results on real scenes never seen")
+PRESET_MODEL_OPTIONS = {"recipe": {"gstcn": {"observed_input": True, "base_velocity": "own-or-neighbours"}}}
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
