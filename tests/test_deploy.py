@@ -42,6 +42,8 @@ def test_vectorised_forward_equals_the_literal_reference(cfg):
     hist, hm, vm = example_inputs(9, 2, seed=3)
     hist = hist.double()
     hm[0, 2, :5] = False  # a vehicle entering during the history
+    hm[1, 3, :-1] = False  # one seen at t0 only (its neighbours' velocity with base_velocity own-or-neighbours)
+    hm[1, 4, -3:-1] = False  # one whose two points before t0 are missing
     vm[1, 6:] = False  # padding
     with torch.no_grad():
         assert torch.allclose(m(hist, hm, vm), reference_forward(m, hist, hm, vm), atol=1e-10)

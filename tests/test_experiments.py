@@ -3,7 +3,7 @@ data (quick preset with one epoch)."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -155,3 +155,23 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
     _same_training(run, TrainConfig(), plain)  # the same: reused
     with pytest.raises(ConfigError, match="base_velocity 'own' -> 'own-or-neighbours'"):
         _same_training(run, TrainConfig(), recipe)
+    # a config written before a setting existed was trained with its default: reused where that default is
+    # wanted, refused where the new value is
+    old_train = {k: v for k, v in asdict(TrainConfig()).items() if k != "truncate"}
+    old_model = {k: v for k, v in asdict(plain).items() if k not in ("observed_input", "base_velocity")}
+    (run / "config.json").write_text(json.dumps({"train": old_train, "model": old_model}))
+    _same_training(run, TrainConfig(), plain)
+    with pytest.raises(ConfigError, match="truncate 0.0 -> 0.1"):
+        _same_training(run, replace(TrainConfig(), truncate=0.1), plain)
+    with pytest.raises(ConfigError, match="observed_input False -> True"):
+        _same_training(run, TrainConfig(), recipe)
+    # a scene spec other than the default: the run's saved model config holds its lengths, and so does the
+    # one the runner asks for (made with the data's spec), so a finished run is reused
+    from gstcn.models.registry import make_config
+    from gstcn.spec import SceneSpec
+
+    short = make_config("gstcn", SceneSpec(hist_steps=11))
+    (run / "config.json").write_text(json.dumps({"train": asdict(TrainConfig()), "model": asdict(short)}))
+    _same_training(run, TrainConfig(), short)
+    with pytest.raises(ConfigError, match="hist_steps 11 -> 16"):
+        _same_training(run, TrainConfig(), plain)

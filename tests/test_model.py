@@ -233,23 +233,25 @@ def test_maneuver_groups_split_lane_changers_from_lane_keepers():
 
 def test_history_groups_split_vehicles_first_seen_during_the_history():
     """Vehicle 0 seen at every history point, vehicle 1 first seen at t0, vehicle 2 seen throughout but
-    never in the future (not scored), vehicle 3 padding."""
+    never in the future (not scored), vehicle 3 seen from the first point with a gap, vehicle 4 padding."""
     from gstcn.data.batching import SceneBatch
     from gstcn.evaluation.evaluate import _groups, history_groups
 
-    B, N, T, F = 1, 4, 3, 2
+    B, N, T, F = 1, 5, 3, 2
     hm = torch.ones(B, N, T, dtype=torch.bool)
     hm[0, 1, :-1] = False
-    fm = torch.tensor([[[True, True], [True, False], [False, False], [False, False]]])
-    veh = torch.tensor([[True, True, True, False]])
+    hm[0, 3, 1] = False
+    fm = torch.tensor([[[True, True], [True, False], [False, False], [True, True], [False, False]]])
+    veh = torch.tensor([[True, True, True, True, False]])
     b = SceneBatch(hist=torch.zeros(B, N, T, 2), hist_mask=hm, fut=torch.zeros(B, N, F, 2), fut_mask=fm,
                    veh_mask=veh, centre=torch.tensor([0]), origin=torch.zeros(B, 2, dtype=torch.float64),
                    track=torch.arange(N)[None], scene=torch.tensor([0]))
     g = history_groups(b)
-    assert g["full history"].tolist() == [[True, False, False, False]]
-    assert g["entered during history"].tolist() == [[False, True, False, False]]
+    assert g["full history"].tolist() == [[True, False, False, False, False]]
+    assert g["entered during history"].tolist() == [[False, True, False, False, False]]
+    assert g["gaps in history"].tolist() == [[False, False, False, True, False]]
     both = _groups(True, True)(b)
-    assert set(both) == {"keeps lane", "changes lane", "full history", "entered during history"}
+    assert set(both) == {"keeps lane", "changes lane", "full history", "entered during history", "gaps in history"}
     assert _groups(False, False) is None
 
 

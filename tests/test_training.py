@@ -166,7 +166,7 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
     assert main(["evaluate", "--checkpoint", str(best), "--data", str(data), "--by-history", "--no-cv",
                  "--out", str(tmp_path / "his")]) == 0
     groups = json.loads((tmp_path / "his.json").read_text())["results"]["GSTCN"]["groups"]
-    assert set(groups) == {"full history", "entered during history"}
+    assert set(groups) == {"full history", "entered during history", "gaps in history"}
     n = sum(g["vehicle_points_at_horizon"] for g in groups.values() if g["vehicle_points_at_horizon"])
     assert n == rep["results"]["GSTCN"]["mean"]["vehicle_points_at_horizon"]
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0

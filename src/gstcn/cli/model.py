@@ -192,8 +192,8 @@ def register(sub) -> None:
                    help="also the means and calibration of the vehicles that keep and that change lane (more than "
                         "half a lane to the side at their last future point)")
     s.add_argument("--by-history", action="store_true",
-                   help="also the means and calibration of the vehicles observed at every history point and of "
-                        "those first seen during the history (entering sensor range)")
+                   help="also the means and calibration of the vehicles observed at every history point, of "
+                        "those first seen during the history (entering sensor range) and of those with gaps")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

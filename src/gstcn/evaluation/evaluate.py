@@ -62,11 +62,14 @@ def maneuver_groups(b) -> dict:
 
 
 def history_groups(b) -> dict:
-    """{history: vehicle mask [B, N]}: observed at every history point, or first seen during the history
-    (entered sensor range or the crop: its earlier points are filled, its velocity partly unknown)."""
+    """{history: vehicle mask [B, N]}: observed at every history point; first seen during the history
+    (entered sensor range or the crop: its earlier points are filled, its velocity partly unknown); or seen
+    from the first point with gaps later (tracking dropouts)."""
     seen = b.veh_mask & b.fut_mask.any(-1)
     full = b.hist_mask.all(-1)
-    return {"full history": seen & full, "entered during history": seen & ~full}
+    entered = ~b.hist_mask[..., 0]
+    return {"full history": seen & full, "entered during history": seen & entered,
+            "gaps in history": seen & ~full & ~entered}
 
 
 def _groups(by_maneuver: bool, by_history: bool):

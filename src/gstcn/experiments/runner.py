@@ -103,14 +103,16 @@ def _same_training(run: Path, wanted: TrainConfig, model_cfg=None) -> None:
     if not cfg.exists():
         return
     saved_all = json.loads(cfg.read_text())
-    saved = saved_all.get("train", {})
-    want = json.loads(json.dumps(asdict(wanted)))  # tuples as lists, as config.json holds them
-    diff = sorted(k for k in want if k in saved and saved[k] != want[k])
+    as_json = lambda c: json.loads(json.dumps(asdict(c)))  # tuples as lists, as config.json holds them
+    # a setting the saved config lacks predates it: the run was trained with its default
+    saved = {**as_json(TrainConfig()), **saved_all.get("train", {})}
+    want = as_json(wanted)
+    diff = sorted(k for k in want if saved[k] != want[k])
     if model_cfg is not None:
-        saved_m, want_m = saved_all.get("model", {}), json.loads(json.dumps(asdict(model_cfg)))
+        saved_m = {**as_json(type(model_cfg)()), **saved_all.get("model", {})}
+        want_m = as_json(model_cfg)
         diff += sorted(k for k in want_m if k in saved_m and saved_m[k] != want_m[k])
-        saved = {**saved_m, **saved}
-        want = {**want_m, **want}
+        saved, want = {**saved_m, **saved}, {**want_m, **want}
     if diff:
         from ..errors import ConfigError
 
@@ -182,7 +184,7 @@ class Runner:
             return self._models[key]
         run = self.out / "runs" / key
         done = run / "done.json"
-        cfg = registry.make_config(arch, **{**self.preset.model_options.get(arch, {}), **overrides})
+        cfg = registry.make_config(arch, self.spec, **{**self.preset.model_options.get(arch, {}), **overrides})
         _same_training(run, replace(self.preset.train, seed=seed), cfg)
         if done.exists():
             # the checkpoint's name, resolved in this run folder (the report folder may have moved)

@@ -29,6 +29,7 @@ from torch import nn
 from .common import displacements, option, spec_field, to_params
 
 INPUTS = ("displacement", "position", "both")
+BASE_VELOCITIES = ("own", "own-or-neighbours")
 
 
 @dataclass
@@ -54,7 +55,7 @@ class GSTCNConfig:
                                 "vehicle's own over its last 0.4 s (0 where those points were filled), or "
                                 "own-or-neighbours: over its last observed 0.4 or 0.2 s, and for a vehicle seen "
                                 "only at t0 its neighbours' (reciprocal-distance weighted)",
-                                choices=("own", "own-or-neighbours"))
+                                choices=BASE_VELOCITIES)
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=("cv_residual", "offset"))
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
@@ -115,6 +116,8 @@ class GSTCN(nn.Module):
         c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
         if cfg.inputs not in INPUTS:
             raise ValueError(f"unknown inputs {cfg.inputs!r}; use one of {', '.join(INPUTS)}")
+        if cfg.base_velocity not in BASE_VELOCITIES:
+            raise ValueError(f"unknown base_velocity {cfg.base_velocity!r}; use one of {', '.join(BASE_VELOCITIES)}")
         self.embed = nn.Conv2d((4 if cfg.inputs == "both" else 2) + int(cfg.observed_input), c, kernel_size=1)
         self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(cfg.gcn_layers)])
         self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.gcn_layers)])
@@ -218,9 +221,10 @@ def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
 
 
 def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch.Tensor:
-    """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed then, else over
-    the last 0.2 s, else (seen at t0 only: its velocity unknown) the reciprocal-distance weighted mean of
-    the velocities of the scene's vehicles that have one (0 if none has)."""
+    """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed at t0 and 0.4 s
+    before, else over the last 0.2 s where observed at t0 and 0.2 s before, else (its recent velocity
+    unknown: seen at t0 only, or with the two points before t0 missing) the reciprocal-distance weighted
+    mean at t0 of the velocities of the scene's vehicles that have one (0 if none has)."""
     h, m = hist, hist_mask & veh_mask.unsqueeze(-1)
     v4 = (h[:, :, -1] - h[:, :, -3]) / 2.0
     v2 = h[:, :, -1] - h[:, :, -2]
@@ -230,7 +234,10 @@ def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch
     known = (has4 | has2).to(h.dtype)  # [B, N]
     d = h[:, :, -1].unsqueeze(2) - h[:, :, -1].unsqueeze(1)  # [B, N, N, 2]
     w = torch.rsqrt((d * d).sum(-1).clamp(min=min_distance * min_distance)) * known.unsqueeze(1)
-    flow = torch.matmul(w, own * known.unsqueeze(-1)) / w.sum(-1, keepdim=True).clamp(min=1e-12)
+    # a product and a sum rather than a matrix product: int8 quantization of the exported file (which
+    # covers MatMul) would round these velocities
+    total = (w.unsqueeze(-1) * (own * known.unsqueeze(-1)).unsqueeze(1)).sum(2)
+    flow = total / w.sum(-1, keepdim=True).clamp(min=1e-12)
     return torch.where((has4 | has2).unsqueeze(-1), own, flow)
 
 

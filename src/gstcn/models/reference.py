@@ -44,6 +44,39 @@ def reference_adjacency(pos, valid, kind: str = "reciprocal", min_distance: floa
     return torch.tensor(a, dtype=pos.dtype)
 
 
+def reference_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: float = 1.0) -> torch.Tensor:
+    """One scene: hist [N, T, 2], hist_mask [N, T], veh_mask [N] -> [N, 3, 2], the points the output layer
+    reads: the last three history points, or (``own-or-neighbours``) three points through the last position
+    with the base velocity, vehicle by vehicle in Python floats."""
+    if kind == "own":
+        return hist[:, -3:].clone()
+    n = hist.shape[0]
+    h, m, real = hist.tolist(), hist_mask.tolist(), veh_mask.tolist()
+    vel = [None] * n
+    for i in range(n):
+        if not (real[i] and m[i][-1]):
+            continue
+        if m[i][-3]:
+            vel[i] = [(h[i][-1][c] - h[i][-3][c]) / 2.0 for c in range(2)]
+        elif m[i][-2]:
+            vel[i] = [h[i][-1][c] - h[i][-2][c] for c in range(2)]
+    out = torch.zeros(n, 3, 2, dtype=hist.dtype)
+    for i in range(n):
+        v = vel[i]
+        if v is None:  # the neighbours' velocities, each weighted by 1 / distance at t0
+            num, den = [0.0, 0.0], 0.0
+            for j in range(n):
+                if vel[j] is None:
+                    continue
+                w = 1.0 / max(math.hypot(h[i][-1][0] - h[j][-1][0], h[i][-1][1] - h[j][-1][1]), min_distance)
+                num = [num[c] + w * vel[j][c] for c in range(2)]
+                den += w
+            v = [num[c] / den if den > 0 else 0.0 for c in range(2)]
+        for k in range(3):
+            out[i, k] = torch.tensor([h[i][-1][c] - (2 - k) * v[c] for c in range(2)], dtype=hist.dtype)
+    return out
+
+
 @torch.no_grad()
 def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
     """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout)."""
@@ -72,6 +105,6 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
                 enc, hh = model.encoder(seq)
                 seq, _ = model.decoder(enc, hh)
             raw[0, v] = model.head(seq)[0]
-        tail = model.tail(hist[b:b + 1], hist_mask[b:b + 1], veh_mask[b:b + 1]).view(1, N, -1, 2)
+        tail = reference_tail(hist[b], hist_mask[b], veh_mask[b], cfg.base_velocity, cfg.min_distance)[None]
         outs.append(to_params(raw, tail, cfg.output, cfg.pos_scale)[0])
     return torch.stack(outs)

@@ -261,7 +261,7 @@ def truncate_histories(batch, p: float):
     """``augment``'s ``truncate`` (torch's global RNG)."""
     B, N, T = batch.hist_mask.shape
     full = batch.hist_mask.all(-1) & batch.veh_mask
-    full[torch.arange(B), batch.centre] = False
+    full[torch.arange(B, device=full.device), batch.centre] = False
     cut = full & (torch.rand(B, N, device=batch.hist.device) < p)
     if not cut.any():
         return batch
