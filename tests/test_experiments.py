@@ -10,7 +10,7 @@ import pytest
 
 from gstcn.cli import main
 from gstcn.data.batching import collate_scenes
-from gstcn.experiments.corruption import CaseOne, CaseTwo, SameVehiclesAsCaseTwo
+from gstcn.experiments.corruption import CaseOne, CaseTwo, Entering, SameVehiclesAsCaseTwo
 from gstcn.experiments.suite import EXPERIMENTS
 
 
@@ -44,6 +44,34 @@ def test_case_one_removes_the_exact_fraction_and_interpolates_only_there(tiny_da
     for p, sl in zip(parts, (slice(0, half), slice(half, None))):
         assert np.allclose(p, out["hist"][sl, :p.shape[1]], equal_nan=True)
         assert np.isnan(out["hist"][sl, p.shape[1]:n]).all()
+
+
+def test_entering_cuts_histories_to_their_last_points_whatever_the_batching(tiny_data):
+    """--entering P: a chosen vehicle keeps its last 1..T-1 history points (the rest unobserved, NaN), never
+    the centre one, never a vehicle already partly observed; futures untouched; the same cuts whatever the
+    batching; P = 0 changes nothing and P = 1 cuts every candidate."""
+    _, _, ds = tiny_data
+    test = ds.indices("test")
+    g = ds.gather(test)
+    out = Entering(1.0, seed=2)(g)
+    cut = (out["hist_mask"] != g["hist_mask"]).any(-1)
+    cand = g["hist_mask"].all(-1) & g["veh_mask"]
+    cand[np.arange(len(test)), g["centre"]] = False
+    assert cand.any() and (cut == cand).all()  # P = 1: exactly the candidates
+    kept = out["hist_mask"][cut]
+    assert kept[:, -1].all() and (kept.sum(-1) < kept.shape[-1]).all()
+    assert (np.diff(kept.astype(int), axis=-1) >= 0).all()  # what goes is the start of the history
+    assert np.isnan(out["hist"][cut][~kept]).all() and np.array_equal(out["fut"], g["fut"], equal_nan=True)
+    assert np.array_equal(Entering(0.0)(g)["hist_mask"], g["hist_mask"])
+    some = Entering(0.5, seed=2)
+    whole = some(ds.gather(test))["hist_mask"]
+    half = len(test) // 2
+    parts = [Entering(0.5, seed=2)(ds.gather(t))["hist_mask"] for t in (test[:half], test[half:])]
+    for part, sl in zip(parts, (slice(0, half), slice(half, None))):
+        assert np.array_equal(part, whole[sl, :part.shape[1]])
+    assert 0 < some.cut < int(cand.sum())
+    with pytest.raises(ValueError, match="probability"):
+        Entering(1.5)
 
 
 def test_case_two_removes_one_non_centre_vehicle_per_scene(tiny_data):

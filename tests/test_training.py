@@ -167,6 +167,14 @@ def test_evaluate_and_predict_commands(ngsim_data, tmp_path, capsys):
                  "--out", str(tmp_path / "his")]) == 0
     groups = json.loads((tmp_path / "his.json").read_text())["results"]["GSTCN"]["groups"]
     assert set(groups) == {"full history", "entered during history", "gaps in history"}
+    # --entering 1: every vehicle but the centre one cut short, seen by every model alike
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(data), "--by-history", "--entering", "1",
+                 "--out", str(tmp_path / "ent")]) == 0
+    ent = json.loads((tmp_path / "ent.json").read_text())
+    assert ent["entering"] == 1.0
+    ent_groups = ent["results"]["GSTCN"]["groups"]
+    assert ent_groups["entered during history"]["vehicle_points_at_horizon"] > 0
+    assert ent_groups["full history"]["vehicle_points_at_horizon"] < groups["full history"]["vehicle_points_at_horizon"]
     n = sum(g["vehicle_points_at_horizon"] for g in groups.values() if g["vehicle_points_at_horizon"])
     assert n == rep["results"]["GSTCN"]["mean"]["vehicle_points_at_horizon"]
     assert main(["predict", "--checkpoint", str(best), "--data", str(data), "--out", str(tmp_path / "p.parquet")]) == 0

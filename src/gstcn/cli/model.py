@@ -83,9 +83,17 @@ def cmd_evaluate(a) -> int:
 
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
+    transform = None
+    if a.entering:
+        from ..experiments.corruption import Entering
+
+        transform = Entering(a.entering, a.seed)
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
-                       a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history)
+                       a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
+                       transform=transform)
     rep["data"] = str(a.data)
+    if a.entering:
+        rep["entering"] = a.entering
     from ..gaussian import SAMPLERS
 
     how = SAMPLERS[a.sampler]
@@ -194,6 +202,10 @@ def register(sub) -> None:
     s.add_argument("--by-history", action="store_true",
                    help="also the means and calibration of the vehicles observed at every history point, of "
                         "those first seen during the history (entering sensor range) and of those with gaps")
+    s.add_argument("--entering", type=float, default=0.0, metavar="P",
+                   help="robustness check: each fully observed vehicle other than the centre one keeps only its "
+                        "last 1..15 history points with probability P (as if it entered sensor range; seeded by "
+                        "--seed); every model sees the same cut scenes")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

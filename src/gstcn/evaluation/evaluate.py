@@ -82,17 +82,18 @@ def _groups(by_maneuver: bool, by_history: bool):
 
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
                  by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
-                 by_history: bool = False) -> dict:
+                 by_history: bool = False, transform=None) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
     each result's ``"groups"``); with ``by_history`` the same for the vehicles observed over the whole
-    history and those first seen during it (``history_groups``)."""
+    history and those first seen during it (``history_groups``). ``transform`` alters the gathered scenes
+    first, for every predictor alike (e.g. ``experiments.corruption.Entering``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     groups = _groups(by_maneuver, by_history)
-    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups)
+    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform)
            for name, m in predictors.items()}
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
@@ -102,7 +103,7 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
             sidx = ds.site_indices(site, split)
             out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
                                   "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler,
-                                                                       groups=groups)
+                                                                       groups=groups, transform=transform)
                                               for name, m in predictors.items()}}
     return out
 

@@ -108,3 +108,33 @@ class SameVehiclesAsCaseTwo:
                 fm[b, r] = False
         g["fut_mask"] = fm
         return g
+
+
+class Entering:
+    """Not one of the paper's cases: vehicles that entered sensor range during the history. Each vehicle
+    other than the centre one, observed at every history point, is chosen with probability ``p``; a chosen
+    one keeps only its last k history points (k uniform in 1..T-1), the earlier ones unobserved (filled
+    before prediction as the pipeline fills them). Seeded per (seed, scene, vehicle position), so the
+    choice does not depend on batching; inputs only, the futures are scored as they are."""
+
+    def __init__(self, p: float, seed: int = 0):
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"entering: a probability in [0, 1] is needed, got {p}")
+        self.p, self.seed = p, seed
+        self.cut = 0  # vehicles cut so far
+
+    def __call__(self, g: dict) -> dict:
+        hist, mask = g["hist"].copy(), g["hist_mask"].copy()
+        T = mask.shape[2]
+        for b, s in enumerate(g["scene"].tolist()):
+            for n in range(int(g["veh_mask"][b].sum())):
+                if n == int(g["centre"][b]) or not mask[b, n].all():
+                    continue
+                rng = np.random.default_rng([self.seed, 4, s, n])
+                if rng.random() >= self.p:
+                    continue
+                first = int(rng.integers(1, T))  # index of the first point kept
+                mask[b, n, :first] = False
+                hist[b, n, :first] = np.nan
+                self.cut += 1
+        return {**g, "hist": hist, "hist_mask": mask}
