@@ -371,7 +371,7 @@ class Bf16Predictor(torch.nn.Module):
 
     def forward(self, hist, hist_mask, veh_mask):
         B, N = hist.shape[:2]
-        p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.model.tail(hist, hist_mask, veh_mask))
+        p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.tail(hist, hist_mask, veh_mask))
         return p.reshape(B, N, *p.shape[1:])
 
 

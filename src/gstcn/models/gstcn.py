@@ -231,14 +231,15 @@ def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch
     has4 = m[:, :, -1] & m[:, :, -3]
     has2 = m[:, :, -1] & m[:, :, -2]
     own = torch.where(has4.unsqueeze(-1), v4, v2)
-    known = (has4 | has2).to(h.dtype)  # [B, N]
+    has = has4 | has2  # [B, N]: the vehicle's own recent velocity is known
+    known = has.to(h.dtype)
     d = h[:, :, -1].unsqueeze(2) - h[:, :, -1].unsqueeze(1)  # [B, N, N, 2]
     w = torch.rsqrt((d * d).sum(-1).clamp(min=min_distance * min_distance)) * known.unsqueeze(1)
     # a product and a sum rather than a matrix product: int8 quantization of the exported file (which
     # covers MatMul) would round these velocities
     total = (w.unsqueeze(-1) * (own * known.unsqueeze(-1)).unsqueeze(1)).sum(2)
     flow = total / w.sum(-1, keepdim=True).clamp(min=1e-12)
-    return torch.where((has4 | has2).unsqueeze(-1), own, flow)
+    return torch.where(has.unsqueeze(-1), own, flow)
 
 
 def count_parameters(model: nn.Module) -> int:
