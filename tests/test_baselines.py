@@ -114,6 +114,19 @@ def test_maneuver_labels():
     lat, lon = maneuver_labels(hist, fut, b.fut_mask)
     assert lat[0, :3].tolist() == [1, 2, 0]
     assert lon[0, 2] == 1 and lon[0, 0] == 0 and lon[0, 3] == 0
+    # the braking vehicle entered sensor range 1 s before t0 (a truncated history, filled standing at its
+    # first observed point): from the observed part its speed, and so its braking, is still seen; from the
+    # whole filled history it would read as slow and the label as normal
+    hm = b.hist_mask.clone()
+    hm[0, 2, :-6] = False
+    filled = hist.clone()
+    filled[0, 2, :-6] = hist[0, 2, -6]
+    assert maneuver_labels(filled, fut, b.fut_mask, hist_mask=hm)[1][0, 2] == 1
+    assert maneuver_labels(filled, fut, b.fut_mask)[1][0, 2] == 0
+    hm[0, 2, :-1] = False  # seen at t0 only: no speed, normal
+    assert maneuver_labels(filled, fut, b.fut_mask, hist_mask=hm)[1][0, 2] == 0
+    full = maneuver_labels(hist, fut, b.fut_mask, hist_mask=b.hist_mask)
+    assert [x.tolist() for x in full] == [x.tolist() for x in (lat, lon)]
 
 
 def test_cslstm_m_modes_and_most_probable_mode():
@@ -181,18 +194,25 @@ def test_train_and_evaluate_a_baseline_from_the_command_line(smallest_data, tmp_
     assert "| CS-LSTM-M | mean | all |" in out and "| CV (Kalman) | mean | all |" in out
 
 
+RECIPE_OPTIONS = {"observed_input": True, "base_velocity": "own-or-neighbours"}
+
+
+@pytest.mark.parametrize("options", [{}, RECIPE_OPTIONS], ids=["defaults", "recipe-options"])
 @pytest.mark.parametrize("arch", ["cslstm", "cslstm-m"])
-def test_cslstm_as_published_equals_the_one_pass_version(arch):
+def test_cslstm_as_published_equals_the_one_pass_version(arch, options):
     """The published form (all targets in one batch, every target's neighbours stacked and encoded anew
     for it, scattered into its grid, targets decoded) and the one-pass version that encodes each vehicle
-    once give the same predictions, on scenes with padding."""
+    once give the same predictions, on scenes with padding; also with the recipe's observed flags and
+    base velocity, on vehicles that entered during the history."""
     from gstcn.bench.infer import Published
     from gstcn.deploy.export import example_inputs
 
     torch.manual_seed(0)
-    m = build_model(arch).eval()
+    m = build_model(arch, options).eval()
     hist, hm, vm = example_inputs(40, 2, seed=3)
     vm[1, 30:] = False  # the second scene holds 30 vehicles
+    hm[0, 5, :-1] = False  # seen at t0 only: its base velocity comes from its neighbours
+    hm[1, 7, :-2] = False
     with torch.no_grad():
         one_pass = m(hist, hm, vm)
         pub = Published(m)
@@ -201,3 +221,37 @@ def test_cslstm_as_published_equals_the_one_pass_version(arch):
     assert published.shape == (70, 25, 5)
     assert inputs[1].shape[1] > 70  # neighbours are stacked per target: more rows than vehicles
     assert torch.allclose(one_pass[vm], published, atol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["vlstm", "cslstm", "cslstm-m"])
+def test_baselines_take_the_recipe_model_options(arch):
+    """The recipe's entering-vehicle options work for the baselines as for GSTCN: base_velocity
+    own-or-neighbours gives exactly the predictions of 'own' (same weights) where every vehicle's recent
+    history was observed and changes only a vehicle seen at t0 alone; observed_input adds the observed
+    flags as an input, so a filled history no longer looks like a stopped vehicle."""
+    torch.manual_seed(0)
+    own = build_model(arch).eval()
+    mixed = build_model(arch, {"base_velocity": "own-or-neighbours"}).eval()
+    mixed.load_state_dict(own.state_dict())
+    b = _batch()
+    hist, hm, vm = b.inputs
+    with torch.no_grad():
+        assert torch.allclose(own(hist, hm, vm), mixed(hist, hm, vm), atol=1e-6)
+        entering = hm.clone()
+        entering[1, 2, :-1] = False
+        filled = hist.clone()
+        filled[1, 2, :-1] = hist[1, 2, -1]  # filled as the pipeline fills it (standing at its t0 position)
+        a, c = own(filled, entering, vm), mixed(filled, entering, vm)
+    # own: a vehicle filled as standing has no velocity; own-or-neighbours moves it with its neighbours
+    moved_own = (a[1, 2, -1, :2] - filled[1, 2, -1]).norm()
+    moved_mixed = (c[1, 2, -1, :2] - filled[1, 2, -1]).norm()
+    assert moved_mixed > moved_own + 50  # neighbours drive 10-30 m/s: 50+ m in 5 s
+    others = torch.ones(3, 6, dtype=torch.bool)
+    others[1, 2] = False
+    assert torch.allclose(a[others], c[others], atol=1e-6)
+
+    flagged = build_model(arch, {"observed_input": True}).eval()
+    assert flagged.embed.in_features == 3
+    with torch.no_grad():
+        differs = flagged(filled, entering, vm)[1, 2] - flagged(filled, hm, vm)[1, 2]
+    assert differs.abs().max() > 1e-6

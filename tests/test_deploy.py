@@ -101,7 +101,7 @@ def test_reduced_precision_paths_agree_with_eager_to_their_stated_tolerance(mode
 
 
 def test_the_two_stages_compose_to_the_forward_pass(model):
-    from gstcn.models.gstcn import vehicle_tail
+    from gstcn.models.common import vehicle_tail
 
     hist, hm, vm = example_inputs(9, 2, seed=4)
     vm[1, 7:] = False

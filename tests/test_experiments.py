@@ -157,7 +157,7 @@ def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
 
 
 def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
-    """--preset recipe brings GSTCN's recipe options; a flag wins; the baselines get none; a report folder's
+    """--preset recipe brings the recipe's model options, to GSTCN and the baselines; a flag wins; a report folder's
     run trained with other model options is refused by name."""
     from gstcn.cli import build_parser
     from gstcn.cli.model import model_config
@@ -175,7 +175,10 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
     assert cfg("--preset", "recipe", "--base-velocity", "own").base_velocity == "own"
     plain = cfg()
     assert not plain.observed_input and plain.base_velocity == "own"
-    assert not hasattr(cfg("--preset", "recipe", "--model", "vlstm"), "base_velocity")
+    for arch in ("vlstm", "cslstm", "cslstm-m"):  # the baselines get the same recipe
+        base = cfg("--preset", "recipe", "--model", arch)
+        assert base.observed_input and base.base_velocity == "own-or-neighbours"
+        assert not cfg("--model", arch).observed_input
 
     run = tmp_path / "gstcn-s0"
     run.mkdir()

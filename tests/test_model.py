@@ -106,7 +106,7 @@ def test_base_velocity_of_vehicles_first_seen_late():
     """own-or-neighbours: 0.4 s velocity where the last three points were seen, 0.2 s where two, and the
     reciprocal-distance weighted mean of the known velocities where only t0 was seen; a fully observed
     scene gets exactly the predictions of base_velocity='own' (same weights)."""
-    from gstcn.models.gstcn import base_velocity
+    from gstcn.models.common import base_velocity
 
     t = torch.arange(16, dtype=torch.float64)
     hist = torch.zeros(1, 4, 16, 2, dtype=torch.float64)

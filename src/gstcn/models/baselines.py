@@ -30,7 +30,7 @@ from torch import nn
 
 from ..gaussian import masked_nll
 from ..spec import LANE_WIDTH
-from .common import displacements, option, spec_field, to_params
+from .common import BASE_VELOCITIES, base_tail, displacements, option, spec_field, to_params
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
 
@@ -47,6 +47,10 @@ class VLSTMConfig:
     decoder: int = option(128, "LSTM decoder units (V-LSTM, CS-LSTM)")
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=_OUTPUT_CHOICES)
+    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
+                                  "it was filled", flag="observed-input")
+    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
+                                "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
 
     def to_dict(self) -> dict:
@@ -70,16 +74,25 @@ class CSLSTMConfig:
     brake_ratio: float = option(0.8, "CS-LSTM-M: braking = mean future speed below this x mean history speed")
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=_OUTPUT_CHOICES)
+    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
+                                  "it was filled", flag="observed-input")
+    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
+                                "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def encode_histories(embed: nn.Linear, act: nn.Module, encoder: nn.LSTM, hist: torch.Tensor) -> torch.Tensor:
-    """Every vehicle's own displacements -> the LSTM encoder's final hidden state, [B, N, E]."""
+def encode_histories(embed: nn.Linear, act: nn.Module, encoder: nn.LSTM, hist: torch.Tensor,
+                     hist_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Every vehicle's own displacements (and, given ``hist_mask``, its observed flags as a third input
+    channel, ``observed_input``) -> the LSTM encoder's final hidden state, [B, N, E]."""
     B, N, T, _ = hist.shape
-    _, (h, _) = encoder(act(embed(displacements(hist))).reshape(B * N, T, -1))
+    x = displacements(hist)
+    if hist_mask is not None:
+        x = torch.cat([x, hist_mask.unsqueeze(-1).to(x.dtype)], dim=-1)
+    _, (h, _) = encoder(act(embed(x)).reshape(B * N, T, -1))
     return h[-1].reshape(B, N, -1)
 
 
@@ -87,7 +100,7 @@ class VLSTM(nn.Module):
     def __init__(self, cfg: VLSTMConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or VLSTMConfig()
-        self.embed = nn.Linear(2, cfg.embedding)
+        self.embed = nn.Linear(2 + int(cfg.observed_input), cfg.embedding)
         self.act = nn.LeakyReLU(0.1)
         self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
         self.decoder = nn.LSTM(cfg.encoder, cfg.decoder, batch_first=True)
@@ -95,17 +108,28 @@ class VLSTM(nn.Module):
 
     def forward(self, hist, hist_mask, veh_mask):
         B, N = hist.shape[:2]
-        h = encode_histories(self.embed, self.act, self.encoder, hist).reshape(B * N, 1, -1)
-        dec, _ = self.decoder(h.expand(-1, self.cfg.fut_steps, -1))
-        out = self.head(dec).reshape(B, N, self.cfg.fut_steps, 5)
-        return to_params(out, hist, self.cfg.output, self.cfg.pos_scale) * veh_mask[..., None, None]
+        cfg = self.cfg
+        h = encode_histories(self.embed, self.act, self.encoder, hist, _flags(cfg, hist_mask)).reshape(B * N, 1, -1)
+        dec, _ = self.decoder(h.expand(-1, cfg.fut_steps, -1))
+        out = self.head(dec).reshape(B, N, cfg.fut_steps, 5)
+        tail = base_tail(hist, hist_mask, veh_mask, cfg.base_velocity)
+        return to_params(out, tail, cfg.output, cfg.pos_scale) * veh_mask[..., None, None]
 
 
-def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8):
+def _flags(cfg, hist_mask):
+    """The encoder's observed-flag input: ``hist_mask`` with ``observed_input``, else none."""
+    return hist_mask if cfg.observed_input else None
+
+
+def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tensor, brake_ratio: float = 0.8,
+                    hist_mask: torch.Tensor | None = None):
     """Lateral (0 keep, 1 left, 2 right) and longitudinal (0 normal, 1 braking) classes per vehicle from the
     ground truth: lateral by the displacement at the last observed future point against half a lane width
     (lat grows to the right); braking when the mean future speed is below ``brake_ratio`` x the mean
-    history speed. Vehicles without any future point get (keep, normal)."""
+    history speed, over the observed part of the history where ``hist_mask`` is given (a vehicle that
+    entered sensor range has a filled, standing history before its first observed point: its speed from
+    the whole history would read as low and hide its braking). Vehicles without any future point, and for
+    the longitudinal class those seen at t0 only, get (keep, normal)."""
     F = fut.shape[2]
     steps = torch.arange(F, device=fut.device).expand_as(fut_mask)
     last = torch.where(fut_mask, steps, torch.full_like(steps, -1)).max(-1).values  # [B, N]
@@ -118,7 +142,13 @@ def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tenso
     lat = torch.where(d[..., 1] > LANE_WIDTH / 2, torch.full_like(lat, 2), lat)
     # speeds in metres per step: only their ratio matters, so the rate does not
     v_fut = d.norm(dim=-1) / (last + 1).clamp(min=1)
-    v_hist = (hist[:, :, -1] - hist[:, :, 0]).norm(dim=-1) / (hist.shape[2] - 1)
+    T = hist.shape[2]
+    if hist_mask is None:
+        first = torch.zeros_like(last)
+    else:  # first observed history point (T - 1 where none before t0 is: no speed, label normal)
+        first = torch.where(hist_mask.any(-1), hist_mask.to(torch.int8).argmax(-1), torch.full_like(last, T - 1))
+    start = hist.gather(2, first[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]
+    v_hist = (hist[:, :, -1] - start).norm(dim=-1) / (T - 1 - first).clamp(min=1)
     lon = (v_fut < brake_ratio * v_hist).long()
     return torch.where(has, lat, 0), torch.where(has, lon, 0)
 
@@ -127,7 +157,7 @@ class CSLSTM(nn.Module):
     def __init__(self, cfg: CSLSTMConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or CSLSTMConfig()
-        self.embed = nn.Linear(2, cfg.embedding)
+        self.embed = nn.Linear(2 + int(cfg.observed_input), cfg.embedding)
         self.act = nn.LeakyReLU(0.1)
         self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
         self.dyn = nn.Linear(cfg.encoder, cfg.dynamics)
@@ -167,7 +197,7 @@ class CSLSTM(nn.Module):
         """[B, N, 80 + 32]: social context and own dynamics of every vehicle as a target."""
         cfg = self.cfg
         B, N = hist.shape[:2]
-        enc = encode_histories(self.embed, self.act, self.encoder, hist) * veh_mask[..., None]  # [B, N, E]
+        enc = encode_histories(self.embed, self.act, self.encoder, hist, _flags(cfg, hist_mask)) * veh_mask[..., None]
         ok, row, col = self.grid_cells(hist, veh_mask)
         # only the (scene, target, neighbour) triples that fall inside a grid are touched: memory grows
         # with the number of neighbours in the grids, not with N^2 x encoding size
@@ -190,7 +220,10 @@ class CSLSTM(nn.Module):
         ALL neighbour histories of all targets stacked (a vehicle that neighbours k targets appears k times:
         the published model re-encodes it for each), with the grid cell each one goes to.
 
-        -> target hist [M, 1, T, 2], neighbour hist [1, K, T, 2], neighbour's target [K], cell [K]."""
+        -> target hist [M, 1, T, 2], neighbour hist [1, K, T, 2], neighbour's target [K], cell [K], and what
+        the targets' encoding and decoding read besides: target hist_mask [M, 1, T], neighbour hist_mask
+        [1, K, T], target tail [M, 1, TAIL_STEPS, 2] (the means' base, ``base_tail``: with base_velocity
+        own-or-neighbours it needs the scene, as the published loader's neighbour histories do)."""
         cfg = self.cfg
         B, N = hist.shape[:2]
         ok, row, col = self.grid_cells(hist, veh_mask)
@@ -198,25 +231,29 @@ class CSLSTM(nn.Module):
         tb, ti = veh_mask.nonzero(as_tuple=True)
         target_of = torch.full((B, N), -1, dtype=torch.long, device=hist.device)
         target_of[tb, ti] = torch.arange(len(tb), device=hist.device)
+        tail = base_tail(hist, hist_mask, veh_mask, cfg.base_velocity)
         return (hist[tb, ti].unsqueeze(1), hist[b, j].unsqueeze(0), target_of[b, i],
-                row[b, i, j] * cfg.grid_lat + col[b, i, j])
+                row[b, i, j] * cfg.grid_lat + col[b, i, j], hist_mask[tb, ti].unsqueeze(1),
+                hist_mask[b, j].unsqueeze(0), tail[tb, ti].unsqueeze(1))
 
-    def forward_published(self, target_hist, nbr_hist, nbr_target, nbr_cell):
+    def forward_published(self, target_hist, nbr_hist, nbr_target, nbr_cell, target_mask, nbr_mask, target_tail):
         """CS-LSTM as its published code runs a batch (``published_inputs``): encode the targets and the
         stacked neighbour histories in two LSTM calls, scatter the neighbour encodings into each target's
         grid (the published ``masked_scatter_``; here ``index_add`` at the cells), social convolution,
         decode the targets only. Means and sigmas are those of :meth:`forward` for the same vehicles."""
         cfg = self.cfg
-        enc_t = encode_histories(self.embed, self.act, self.encoder, target_hist)[:, 0]  # [M, E]
-        enc_n = encode_histories(self.embed, self.act, self.encoder, nbr_hist)[0] if nbr_hist.shape[1] \
-            else enc_t[:0]  # [K, E]; no target has a neighbour in its grid: K = 0
+        enc_t = encode_histories(self.embed, self.act, self.encoder, target_hist, _flags(cfg, target_mask))[:, 0]
+        enc_n = encode_histories(self.embed, self.act, self.encoder, nbr_hist, _flags(cfg, nbr_mask))[0] \
+            if nbr_hist.shape[1] else enc_t[:0]  # [K, E]; no target has a neighbour in its grid: K = 0
         ctx = self._grid_context(enc_t, enc_n, nbr_target, nbr_cell).unsqueeze(1)  # [M, 1, C]
         if not cfg.use_maneuvers:
-            return self.decode(ctx, target_hist)[:, 0]
+            return self.decode(ctx, target_tail)[:, 0]
         p_lat, p_lon = self.maneuver_probs(ctx)
-        return self.decode(ctx, target_hist, p_lat.argmax(-1), p_lon.argmax(-1))[:, 0]
+        return self.decode(ctx, target_tail, p_lat.argmax(-1), p_lon.argmax(-1))[:, 0]
 
-    def decode(self, ctx, hist, lat=None, lon=None):
+    def decode(self, ctx, tail, lat=None, lon=None):
+        """Context [B, N, C] (+ maneuvers) -> params [B, N, F, 5], the means placed on ``tail``
+        (``base_tail``: the last history points, or the base-velocity line)."""
         cfg = self.cfg
         B, N, _ = ctx.shape
         if cfg.use_maneuvers:
@@ -224,30 +261,35 @@ class CSLSTM(nn.Module):
                              nn.functional.one_hot(lon, cfg.lon_classes).to(ctx.dtype)], dim=-1)
         dec, _ = self.decoder(ctx.reshape(B * N, 1, -1).expand(-1, cfg.fut_steps, -1))
         out = self.head(dec).reshape(B, N, cfg.fut_steps, 5)
-        return to_params(out, hist, cfg.output, cfg.pos_scale)
+        return to_params(out, tail, cfg.output, cfg.pos_scale)
+
+    def tail(self, hist, hist_mask, veh_mask):
+        return base_tail(hist, hist_mask, veh_mask, self.cfg.base_velocity)
 
     def maneuver_probs(self, ctx):
         return torch.softmax(self.op_lat(ctx), -1), torch.softmax(self.op_lon(ctx), -1)
 
     def forward(self, hist, hist_mask, veh_mask):
         ctx = self.context(hist, hist_mask, veh_mask)
+        tail = self.tail(hist, hist_mask, veh_mask)
         if not self.cfg.use_maneuvers:
-            return self.decode(ctx, hist) * veh_mask[..., None, None]
+            return self.decode(ctx, tail) * veh_mask[..., None, None]
         p_lat, p_lon = self.maneuver_probs(ctx)
-        return self.decode(ctx, hist, p_lat.argmax(-1), p_lon.argmax(-1)) * veh_mask[..., None, None]
+        return self.decode(ctx, tail, p_lat.argmax(-1), p_lon.argmax(-1)) * veh_mask[..., None, None]
 
     def forward_modes(self, hist, hist_mask, veh_mask):
         """All lateral x longitudinal modes: params [M, B, N, F, 5] and probabilities [M, B, N]."""
         if not self.cfg.use_maneuvers:
             raise ValueError("forward_modes needs a CS-LSTM with use_maneuvers=True (CS-LSTM-M)")
         ctx = self.context(hist, hist_mask, veh_mask)
+        tail = self.tail(hist, hist_mask, veh_mask)
         p_lat, p_lon = self.maneuver_probs(ctx)
         params, probs = [], []
         for i in range(self.cfg.lat_classes):
             for j in range(self.cfg.lon_classes):
                 lat = torch.full(ctx.shape[:2], i, dtype=torch.long, device=ctx.device)
                 lon = torch.full_like(lat, j)
-                params.append(self.decode(ctx, hist, lat, lon))
+                params.append(self.decode(ctx, tail, lat, lon))
                 probs.append(p_lat[..., i] * p_lon[..., j])
         return torch.stack(params), torch.stack(probs)
 
@@ -258,8 +300,8 @@ class CSLSTM(nn.Module):
         if not self.cfg.use_maneuvers:
             return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask)
         ctx = self.context(hist, hm, vm)
-        lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio)
-        nll = masked_nll(self.decode(ctx, hist, lat, lon), batch.fut, batch.fut_mask)
+        lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
+        nll = masked_nll(self.decode(ctx, self.tail(hist, hm, vm), lat, lon), batch.fut, batch.fut_mask)
         w = vm.to(ctx.dtype)
         ce = (nn.functional.cross_entropy(self.op_lat(ctx).flatten(0, 1), lat.flatten(), reduction="none")
               + nn.functional.cross_entropy(self.op_lon(ctx).flatten(0, 1), lon.flatten(), reduction="none"))

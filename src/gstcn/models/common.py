@@ -47,3 +47,50 @@ def to_params(out: torch.Tensor, hist: torch.Tensor, output: str = "cv_residual"
     sigma = torch.exp(out[..., 2:4].clamp(-6.0, 6.0))
     rho = torch.tanh(out[..., 4:5]) * 0.999
     return torch.cat([mu, sigma, rho], dim=-1)
+
+
+BASE_VELOCITIES = ("own", "own-or-neighbours")
+TAIL_STEPS = 3  # history points per vehicle that the output layer reads (last position, velocity over 0.4 s)
+
+
+def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
+    """hist [B, N, T, 2] -> [B*N, TAIL_STEPS, 2], the input ``GSTCN.vehicle_stage`` needs besides features."""
+    B, N = hist.shape[:2]
+    return hist[:, :, -TAIL_STEPS:].reshape(B * N, TAIL_STEPS, 2)
+
+
+def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch.Tensor:
+    """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed at t0 and 0.4 s
+    before, else over the last 0.2 s where observed at t0 and 0.2 s before, else (its recent velocity
+    unknown: seen at t0 only, or with the two points before t0 missing) the reciprocal-distance weighted
+    mean at t0 of the velocities of the scene's vehicles that have one (0 if none has)."""
+    h, m = hist, hist_mask & veh_mask.unsqueeze(-1)
+    v4 = (h[:, :, -1] - h[:, :, -3]) / 2.0
+    v2 = h[:, :, -1] - h[:, :, -2]
+    has4 = m[:, :, -1] & m[:, :, -3]
+    has2 = m[:, :, -1] & m[:, :, -2]
+    own = torch.where(has4.unsqueeze(-1), v4, v2)
+    has = has4 | has2  # [B, N]: the vehicle's own recent velocity is known
+    known = has.to(h.dtype)
+    d = h[:, :, -1].unsqueeze(2) - h[:, :, -1].unsqueeze(1)  # [B, N, N, 2]
+    w = torch.rsqrt((d * d).sum(-1).clamp(min=min_distance * min_distance)) * known.unsqueeze(1)
+    # a product and a sum rather than a matrix product: int8 quantization of the exported file (which
+    # covers MatMul) would round these velocities
+    total = (w.unsqueeze(-1) * (own * known.unsqueeze(-1)).unsqueeze(1)).sum(2)
+    flow = total / w.sum(-1, keepdim=True).clamp(min=1e-12)
+    return torch.where(has.unsqueeze(-1), own, flow)
+
+
+def base_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: float = 1.0) -> torch.Tensor:
+    """[B, N, TAIL_STEPS, 2]: what ``to_params`` reads to place the means' constant-velocity base (the last
+    point, and the velocity between the first and the last). ``kind='own'``: the last history points;
+    ``'own-or-neighbours'``: three points on a line through the last position with :func:`base_velocity`
+    (the same points as 'own' where t0 and 0.4 s before were observed). Shared by GSTCN and the baselines,
+    so that the recipe's entering-vehicle fix is the same for all of them."""
+    if kind == "own":
+        return hist[:, :, -TAIL_STEPS:]
+    if kind != "own-or-neighbours":
+        raise ValueError(f"unknown base_velocity {kind!r}; use one of {', '.join(BASE_VELOCITIES)}")
+    last = hist[:, :, -1]
+    v = base_velocity(hist, hist_mask, veh_mask, min_distance)
+    return torch.stack([last - 2 * v, last - v, last], 2)

@@ -26,10 +26,9 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .common import displacements, option, spec_field, to_params
+from .common import BASE_VELOCITIES, TAIL_STEPS, base_tail, displacements, option, spec_field, to_params
 
 INPUTS = ("displacement", "position", "both")
-BASE_VELOCITIES = ("own", "own-or-neighbours")
 
 
 @dataclass
@@ -170,12 +169,9 @@ class GSTCN(nn.Module):
         history points (``vehicle_tail``), or with ``base_velocity='own-or-neighbours'`` three points on a
         line through the last position with the base velocity (the output layer reads only the last point
         and the velocity between the first and the last)."""
-        if self.cfg.base_velocity == "own":
-            return vehicle_tail(hist)
         B, N = hist.shape[:2]
-        last = hist[:, :, -1]
-        v = base_velocity(hist, hist_mask, veh_mask, self.cfg.min_distance)
-        return torch.stack([last - 2 * v, last - v, last], 2).reshape(B * N, TAIL_STEPS, 2)
+        return base_tail(hist, hist_mask, veh_mask, self.cfg.base_velocity, self.cfg.min_distance).reshape(
+            B * N, TAIL_STEPS, 2)
 
     def scene_stage(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """Everything that mixes vehicles: embedding, graph convolution, TDE -> per vehicle features
@@ -209,37 +205,6 @@ class GSTCN(nn.Module):
             seq, _ = self.decoder(enc, h)
         out = self.head(self.drop(seq))
         return to_params(out.unsqueeze(0), tail.unsqueeze(0), self.cfg.output, self.cfg.pos_scale)[0]
-
-
-TAIL_STEPS = 3  # history points per vehicle that the output layer reads (last position, velocity over 0.4 s)
-
-
-def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
-    """hist [B, N, T, 2] -> [B*N, TAIL_STEPS, 2], the input ``GSTCN.vehicle_stage`` needs besides features."""
-    B, N = hist.shape[:2]
-    return hist[:, :, -TAIL_STEPS:].reshape(B * N, TAIL_STEPS, 2)
-
-
-def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch.Tensor:
-    """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed at t0 and 0.4 s
-    before, else over the last 0.2 s where observed at t0 and 0.2 s before, else (its recent velocity
-    unknown: seen at t0 only, or with the two points before t0 missing) the reciprocal-distance weighted
-    mean at t0 of the velocities of the scene's vehicles that have one (0 if none has)."""
-    h, m = hist, hist_mask & veh_mask.unsqueeze(-1)
-    v4 = (h[:, :, -1] - h[:, :, -3]) / 2.0
-    v2 = h[:, :, -1] - h[:, :, -2]
-    has4 = m[:, :, -1] & m[:, :, -3]
-    has2 = m[:, :, -1] & m[:, :, -2]
-    own = torch.where(has4.unsqueeze(-1), v4, v2)
-    has = has4 | has2  # [B, N]: the vehicle's own recent velocity is known
-    known = has.to(h.dtype)
-    d = h[:, :, -1].unsqueeze(2) - h[:, :, -1].unsqueeze(1)  # [B, N, N, 2]
-    w = torch.rsqrt((d * d).sum(-1).clamp(min=min_distance * min_distance)) * known.unsqueeze(1)
-    # a product and a sum rather than a matrix product: int8 quantization of the exported file (which
-    # covers MatMul) would round these velocities
-    total = (w.unsqueeze(-1) * (own * known.unsqueeze(-1)).unsqueeze(1)).sum(2)
-    flow = total / w.sum(-1, keepdim=True).clamp(min=1e-12)
-    return torch.where(has.unsqueeze(-1), own, flow)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -78,8 +78,8 @@ def build_model(arch: str, cfg=None, spec: SceneSpec | None = None) -> nn.Module
     e = entry(arch)
     if cfg is None:
         cfg = make_config(arch)
-    elif isinstance(cfg, dict):
-        cfg = e.config(**cfg)
+    elif isinstance(cfg, dict):  # with the entry's fixed values (cslstm-m: maneuvers), as make_config gives
+        cfg = make_config(arch, **cfg)
     if spec is not None:
         cfg = with_spec(cfg, spec)
     model = e.model(cfg)

@@ -80,9 +80,11 @@ PRESETS = {
 }
 
 # model options that belong to a preset's recipe, per model (a flag given on the command line wins): the
-# recipe's truncated histories are meant for a GSTCN that is told which points were observed and that
-# takes a vehicle seen at t0 only to move with its neighbours (README, "Results on real scenes never seen")
-PRESET_MODEL_OPTIONS = {"recipe": {"gstcn": {"observed_input": True, "base_velocity": "own-or-neighbours"}}}
+# recipe's truncated histories are meant for a model that is told which points were observed and that
+# takes a vehicle seen at t0 only to move with its neighbours (README, "Results on real scenes never seen");
+# the baselines get the same options, so that the comparison stays one of models, not of recipes
+_ENTERING_VEHICLES = {"observed_input": True, "base_velocity": "own-or-neighbours"}
+PRESET_MODEL_OPTIONS = {"recipe": {arch: dict(_ENTERING_VEHICLES) for arch in ("gstcn", "vlstm", "cslstm", "cslstm-m")}}
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
