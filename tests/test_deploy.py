@@ -137,6 +137,53 @@ def test_onnx_workers_split_the_vehicle_stage_without_changing_outputs(model, tm
         many(h[:, :0], hm[:, :0], vm[:, :0])
 
 
+def _fused_or_skip():
+    from gstcn.deploy.fused import compiler_available
+
+    ok, why = compiler_available()
+    if not ok:
+        pytest.skip(f"onnx-fused cannot be built here: {why}")
+
+
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(hidden=16, channels=24, observed_input=True,
+                                                            base_velocity="own-or-neighbours")],
+                         ids=["default", "other-sizes-recipe-options"])
+def test_fused_gru_kernel_equals_the_eager_vehicle_stage(cfg):
+    """The C++ per-vehicle stage (deploy/fused.py) gives eager's GRU encoder-decoder and output layer on
+    any number of vehicles and threads (fewer vehicles than threads included), all five parameters."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import FusedVehicleStage
+
+    torch.manual_seed(1)
+    m = GSTCN(cfg).eval()
+    for p in m.parameters():
+        p.data.mul_(1.5)
+    for workers in (1, 2, 3):
+        fused = FusedVehicleStage(m, workers)
+        for n in (1, 2, 37, 120):
+            x = example_inputs(n, 1, seed=n)
+            x[1][0, 0, :-1] = False
+            with torch.no_grad():
+                seq, tail = m.scene_stage(*x), m.tail(*x)
+                a, c = m.vehicle_stage(seq, tail), fused(seq, tail)
+            assert c.shape == a.shape == (n, 25, 5)
+            assert torch.allclose(a, c, rtol=1e-4, atol=1e-4), float((a - c).abs().max())
+
+
+def test_onnx_fused_path_matches_eager(model):
+    _fused_or_skip()
+    fused = optimize(model, "onnx-fused", threads=2)
+    for n, b in ((1, 1), (37, 2), (120, 1)):
+        x = example_inputs(n, b, seed=n)
+        with torch.no_grad():
+            e = model(*x)
+        got = fused(*x)
+        assert got.shape == (b, n, 25, 5)
+        assert float((got[..., :2] - e[..., :2]).abs().max()) <= MEAN_TOLERANCE
+    with pytest.raises(ValueError, match="no GRU"):
+        optimize(GSTCN(GSTCNConfig(use_gru=False)).eval(), "onnx-fused")
+
+
 def test_onnx_workers_need_a_staged_file(tmp_path):
     from gstcn.models.registry import build_model
 

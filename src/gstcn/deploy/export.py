@@ -22,7 +22,7 @@ import torch
 
 from ..spec import DEFAULT_SPEC, LANE_WIDTH, SceneSpec, spec_of
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "eager-bf16", "onnx-int8")
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "eager-bf16", "onnx-int8")
 # largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py). Measured on
 # the recipe's model, all 205 US-101 test scenes (README, Performance): bf16 0.25 m (RMSE -0.1%), int8 2.4 m
 # (RMSE +1.5% at 1 s): bf16 keeps the RMSE within 1%, int8 does not.
@@ -190,9 +190,10 @@ class OnnxPredictor:
     the per-vehicle stage (GRUs and output layer, about 40% of the time at 120 vehicles) on ``workers``
     slices of the vehicles at once, each a single-threaded session: onnxruntime's GRU kernel uses one
     thread whatever ``threads`` says. The outputs are the same as ``workers=1`` (vehicles are independent
-    in that stage)."""
+    in that stage). ``vehicle_stage=False`` (with ``workers`` > 1) builds the scene stage only, for a caller
+    that runs the per-vehicle stage itself (``deploy.fused``): ``run_scene``."""
 
-    def __init__(self, path: str | Path, threads: int | None = None, workers: int = 1):
+    def __init__(self, path: str | Path, threads: int | None = None, workers: int = 1, vehicle_stage: bool = True):
         import onnx
         import onnxruntime as ort
 
@@ -235,6 +236,9 @@ class OnnxPredictor:
 
         cut = Extractor(proto)
         self.scene = session(cut.extract_model(INPUT_NAMES, STAGE_OUTPUTS), threads, stop_spinning=True)
+        if not vehicle_stage:
+            self.vehicle = self.pool = None
+            return
         # one session run from several threads at once (onnxruntime's Run is thread-safe)
         self.vehicle = session(cut.extract_model(STAGE_OUTPUTS, [VEHICLE_OUTPUT]), 1)
         self.pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="gstcn-vehicles")
@@ -250,6 +254,8 @@ class OnnxPredictor:
             raise ValueError(f"hist {feed['hist'].shape}: no scenes or no vehicles, nothing to predict")
         if self.workers == 1:
             return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
+        if self.vehicle is None:
+            raise ValueError("this predictor holds the scene stage only (vehicle_stage=False): run_scene")
         B, N = feed["hist"].shape[:2]
         out = self.run_vehicles(*self.scene.run(None, feed))
         return torch.from_numpy(out.reshape(B, N, *out.shape[1:]))
@@ -266,7 +272,7 @@ class OnnxPredictor:
 
     def run_vehicles(self, features, tail) -> np.ndarray:
         """The per-vehicle stage on ``workers`` slices at once: -> params [B*N, F, 5]."""
-        if self.workers == 1 or len(features) == 0:  # onnxruntime's GRU aborts the process on a batch of 0
+        if self.workers == 1 or self.vehicle is None or len(features) == 0:  # (ORT's GRU aborts on a batch of 0)
             raise ValueError("run_vehicles needs a predictor cut into its stages (workers > 1) and >= 1 vehicle")
         # never an empty slice: onnxruntime's GRU aborts the process (std::terminate) on a batch of 0
         n_parts = max(1, min(self.workers, len(features)))
@@ -337,6 +343,12 @@ def available(backend: str) -> tuple[bool, str]:
         missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
         if missing:
             return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
+    if backend == "onnx-fused":
+        from .fused import compiler_available
+
+        ok, why = compiler_available()
+        if not ok:
+            return False, why
     if backend == "onnx-int8" and importlib.util.find_spec("ml_dtypes") is None:
         return False, "onnxruntime's quantization tools need ml_dtypes (in the export extra)"
     return True, ""
@@ -432,6 +444,15 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
         return torch.compile(model, dynamic=False)
+    if backend == "onnx-fused":
+        from .fused import FusedPredictor, supports
+
+        ok, why = supports(model)
+        if not ok:
+            raise ValueError(why)
+        if onnx_path is None:
+            onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"
+        return FusedPredictor(model, export_onnx(model, onnx_path), threads)
     if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"
