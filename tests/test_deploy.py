@@ -145,9 +145,9 @@ def _fused_or_skip():
         pytest.skip(f"onnx-fused cannot be built here: {why}")
 
 
-@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(hidden=16, channels=24, observed_input=True,
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(hidden=20, channels=24, observed_input=True,
                                                             base_velocity="own-or-neighbours")],
-                         ids=["default", "other-sizes-recipe-options"])
+                         ids=["default", "padded-gates-recipe-options"])
 def test_fused_gru_kernel_equals_the_eager_vehicle_stage(cfg):
     """The C++ per-vehicle stage (deploy/fused.py) gives eager's GRU encoder-decoder and output layer on
     any number of vehicles and threads (fewer vehicles than threads included), all five parameters."""
@@ -170,6 +170,36 @@ def test_fused_gru_kernel_equals_the_eager_vehicle_stage(cfg):
             assert torch.allclose(a, c, rtol=1e-4, atol=1e-4), float((a - c).abs().max())
 
 
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(inputs="both", observed_input=True, gcn_layers=2,
+                                                            adjacency="distance"),
+                                 GSTCNConfig(inputs="position", adjacency="ones"), GSTCNConfig(use_gcn=False),
+                                 GSTCNConfig(gcn_layers=2, min_distance=2.5)],
+                         ids=["default", "both-observed-2-layers-distance", "position-ones", "no-gcn",
+                              "2-layers-min-distance"])
+def test_fused_spatial_kernel_equals_the_eager_spatial_stage(cfg):
+    """The C++ features + embedding + graph convolution (deploy/fused.py) give eager's spatial_stage on
+    padded batches with vehicles missing at some steps, for every input and adjacency option, 1-3 threads."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import FusedSpatialStage
+
+    torch.manual_seed(2)
+    m = GSTCN(cfg).eval()
+    for p in m.parameters():
+        p.data.mul_(1.5)
+    x = example_inputs(37, 2, seed=3)
+    x[2][1, 30:] = False
+    x[1][0, 4, :5] = False
+    x[1][1, 2, :-1] = False
+    x[0][0, 7, -1] = x[0][0, 8, -1]  # two vehicles at one point (the minimum distance)
+    x[0][1, 30:] = 0.0  # padding as collate_scenes pads: all at the origin
+    with torch.no_grad():
+        a = m.spatial_stage(*x)
+    for workers in (1, 2, 3):
+        b = FusedSpatialStage(m, workers)(*x)
+        assert b.shape == a.shape == (2, 16, 32, 37)
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-5), float((a - b).abs().max())
+
+
 def test_onnx_fused_path_matches_eager(model):
     _fused_or_skip()
     fused = optimize(model, "onnx-fused", threads=2)
@@ -180,6 +210,7 @@ def test_onnx_fused_path_matches_eager(model):
         got = fused(*x)
         assert got.shape == (b, n, 25, 5)
         assert float((got[..., :2] - e[..., :2]).abs().max()) <= MEAN_TOLERANCE
+        assert torch.allclose(got[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho
     with pytest.raises(ValueError, match="no GRU"):
         optimize(GSTCN(GSTCNConfig(use_gru=False)).eval(), "onnx-fused")
 

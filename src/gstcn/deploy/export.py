@@ -422,7 +422,8 @@ def quantize_onnx(fp32_path: str | Path, out_path: str | Path, calibration) -> P
 def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None, threads: int | None = None,
              calibration=None):
     """A predictor for ``backend`` built from a trained (eval-mode) model. ``onnx-int8`` calibrates on
-    ``calibration`` ((hist, hist_mask, veh_mask) batches; synthetic scenes of 10-120 vehicles if None)."""
+    ``calibration`` ((hist, hist_mask, veh_mask) batches; synthetic scenes of 10-120 vehicles if None).
+    ``onnx-fused`` (``deploy.fused``) keeps its small TDE graph in memory, so ``onnx_path`` does not apply."""
     model = model.eval()
     ok, why = available(backend) if backend in BACKENDS else (True, "")
     if not ok:
@@ -450,9 +451,7 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         ok, why = supports(model)
         if not ok:
             raise ValueError(why)
-        if onnx_path is None:
-            onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"
-        return FusedPredictor(model, export_onnx(model, onnx_path), threads)
+        return FusedPredictor(model, threads)
     if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"

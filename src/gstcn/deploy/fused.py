@@ -1,12 +1,22 @@
-"""``onnx-fused``: onnxruntime runs GSTCN's scene stage, the package's fused GRU kernel its per-vehicle stage.
+"""``onnx-fused``: GSTCN with the package's two small C++ kernels around onnxruntime's convolutions.
 
-The per-vehicle stage (GRU encoder, GRU decoder, output layer) is 2 x 25 sequential steps on small
-[vehicles x 32] states: library GRUs spend most of it in per-step call overhead (onnxruntime's kernel, one
-thread, about 47 us a step at 120 vehicles; PyTorch's about as slow). ``kernels/fused_gru.cpp`` runs
-each vehicle's whole recurrence in one loop with its state and the weights in cache. It is compiled with
-``torch.utils.cpp_extension`` on first use for this machine's CPU (needs a C++ compiler and ninja; about
-a minute, then cached), and split over vehicles on ``workers`` threads (the kernel releases the GIL).
-Outputs agree with the eager model to float rounding (tested, ``tests/test_deploy.py``).
+Where the time of one forward pass goes in the library paths (``gstcn bench profile``): the TDE's 3x3
+convolutions are dense arithmetic that onnxruntime does well; the rest is many small operators whose call
+overhead outweighs their arithmetic. The per-vehicle stage (GRU encoder, GRU decoder, output layer) is
+2 x 25 sequential steps on small [vehicles x 32] states (onnxruntime's GRU, one thread, about 47 us a step
+at 120 vehicles; PyTorch's about as slow); the spatial part of the scene stage (features, embedding,
+adjacency, graph convolution) is about 25 element-wise operators on [T x N x N] tensors. So this path runs
+
+  1. ``spatial_stage`` (``kernels/fused.cpp``): per time step, features, embedding, the adjacency built
+     on the fly and the graph convolution, on ``workers`` threads over the time steps;
+  2. ``GSTCN.temporal_stage`` (the TDE) exported to ONNX and run by onnxruntime (``threads``);
+  3. ``GSTCN.tail`` (the means' base) in eager PyTorch;
+  4. ``vehicle_stage`` (``kernels/fused.cpp``): each vehicle's whole recurrence in one loop, its state and
+     the weights in cache, on ``workers`` threads over the vehicles; then ``to_params`` in PyTorch.
+
+The kernels are compiled with ``torch.utils.cpp_extension`` on first use for this machine's CPU (a C++
+compiler and ninja; about a minute, then cached) and release the GIL. Outputs agree with the eager model
+to float rounding (tested, ``tests/test_deploy.py``).
 """
 from __future__ import annotations
 
@@ -21,15 +31,15 @@ import torch
 
 from ..models.common import to_params
 
-SOURCE = Path(__file__).with_name("kernels") / "fused_gru.cpp"
-MAX_HIDDEN = 128  # the kernel's limits (kernels/fused_gru.cpp)
+SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
+MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
 MAX_INPUT = 256
 
 
 def compiler_available() -> tuple[bool, str]:
     """(can this machine build the kernel, why not)."""
     if not any(shutil.which(c) for c in ("c++", "g++", "clang++")):
-        return False, "no C++ compiler (c++ / g++ / clang++) to build the fused GRU kernel"
+        return False, "no C++ compiler (c++ / g++ / clang++) to build the fused kernels"
     if shutil.which("ninja") is None:
         try:
             import ninja  # noqa: F401  (pip's ninja puts the binary on the path of its own scripts)
@@ -49,11 +59,13 @@ def load_kernel():
     ok, why = compiler_available()
     if not ok:
         raise RuntimeError(why)
-    cpu = [line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")][:1] \
-        if Path("/proc/cpuinfo").exists() else [platform.processor()]
-    key = hashlib.sha1("\n".join([SOURCE.read_text(), *cpu, " ".join(sorted(cpu_flags())),
-                                  torch.__version__]).encode()).hexdigest()[:12]
-    return load(name=f"gstcn_fused_gru_{key}", sources=[str(SOURCE)], verbose=False,
+    info = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    # x86 names its model and flags, ARM its implementer, part and features: the first core's lines
+    cpu = list(dict.fromkeys(line.strip() for line in info if line.split(":")[0].strip() in (
+        "model name", "flags", "Features", "CPU implementer", "CPU part")))
+    key = hashlib.sha1("\n".join([SOURCE.read_text(), platform.machine(), platform.processor(), *cpu,
+                                  " ".join(sorted(cpu_flags())), torch.__version__]).encode()).hexdigest()[:12]
+    return load(name=f"gstcn_fused_{key}", sources=[str(SOURCE)], verbose=False,
                 extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"])
 
 
@@ -66,6 +78,10 @@ def supports(model) -> tuple[bool, str]:
         return False, "the model has no GRU encoder-decoder (--no-gru)"
     if cfg.hidden > MAX_HIDDEN or cfg.channels > MAX_INPUT:
         return False, f"hidden {cfg.hidden} / channels {cfg.channels} beyond the kernel's {MAX_HIDDEN} / {MAX_INPUT}"
+    if not cfg.min_distance > 0:
+        return False, f"min_distance {cfg.min_distance}: must be positive"
+    if any(act.weight.numel() != 1 for act in model.gcn_act):
+        return False, "the kernel's graph convolution takes one PReLU slope per layer"
     return True, ""
 
 
@@ -73,35 +89,24 @@ class FusedVehicleStage:
     """GSTCN's ``vehicle_stage`` (eval mode: dropout is the identity) on the fused kernel, the vehicles
     split across ``workers`` threads."""
 
-    def __init__(self, model, workers: int = 1):
+    def __init__(self, model, workers: int = 1, pool=None):
         ok, why = supports(model)
         if not ok:
             raise ValueError(why)
         self.kernel = load_kernel()
         self.cfg = model.cfg
-        t = lambda p: p.detach().float().t().contiguous()  # [out, in] -> [in, out]
-        v = lambda p: p.detach().float().contiguous()
         e, d = model.encoder, model.decoder
-        self.weights = (t(e.weight_ih_l0), t(e.weight_hh_l0), v(e.bias_ih_l0), v(e.bias_hh_l0),
-                        t(d.weight_ih_l0), t(d.weight_hh_l0), v(d.bias_ih_l0), v(d.bias_hh_l0),
-                        t(model.head.weight), v(model.head.bias))
+        self.weights = (*_gate_padded(e), *_gate_padded(d), model.head.weight.detach().float().t().contiguous(),
+                        model.head.bias.detach().float().contiguous())
         self.workers = max(1, int(workers))
-        self.pool = None
-        if self.workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.pool = ThreadPoolExecutor(self.workers - 1, thread_name_prefix="gstcn-fused")
+        self.pool = pool if pool is not None or self.workers == 1 else _pool(self.workers)
 
     def raw(self, seq: torch.Tensor) -> torch.Tensor:
         """seq [M, F, C] -> the output layer's raw values [M, F, 5]."""
         seq = seq.float().contiguous()
-        out = torch.empty(seq.shape[0], seq.shape[1], self.weights[-1].shape[0])
-        cuts = np.linspace(0, len(seq), min(self.workers, max(1, len(seq))) + 1).round().astype(int)
-        run = lambda k: self.kernel.vehicle_stage(seq, *self.weights, out, int(cuts[k]), int(cuts[k + 1]))
-        pending = [self.pool.submit(run, k) for k in range(1, len(cuts) - 1)] if self.pool else []
-        run(0)  # this thread takes the first slice
-        for f in pending:
-            f.result()
+        out = torch.empty(seq.shape[0], seq.shape[1], self.weights[-1].shape[0], dtype=torch.float32)
+        _split(lambda lo, hi: self.kernel.vehicle_stage(seq, *self.weights, out, lo, hi), len(seq), self.workers,
+               self.pool)
         return out
 
     def __call__(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
@@ -110,26 +115,131 @@ class FusedVehicleStage:
                          self.cfg.pos_scale)[0]
 
 
+LANES = 16  # the kernel's vector width in floats (kernels/fused.cpp, kLanes)
+
+
+def _gate_padded(gru):
+    """A torch GRU's weights as the kernel reads them: transposed to [inputs][3 Hp] and biases [3 Hp], each
+    gate's H units padded with zeros to Hp, a multiple of the kernel's vector width (torch allocates them
+    64-byte aligned)."""
+    H = gru.hidden_size
+    Hp = -(-H // LANES) * LANES
+
+    def pad(w):  # [3H, ...] -> [3, Hp, ...]
+        out = torch.zeros(3, Hp, *w.shape[1:], dtype=torch.float32)
+        out[:, :H] = w.detach().float().reshape(3, H, *w.shape[1:])
+        return out
+
+    wt = lambda w: pad(w).reshape(3 * Hp, -1).t().contiguous()
+    return wt(gru.weight_ih_l0), wt(gru.weight_hh_l0), pad(gru.bias_ih_l0).reshape(-1), pad(gru.bias_hh_l0).reshape(-1)
+
+
+def _pool(workers: int):
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(workers - 1, thread_name_prefix="gstcn-fused")
+
+
+def _split(run, n: int, workers: int, pool) -> None:
+    """run(lo, hi) on up to ``workers`` slices of range(n) at once (this thread takes the first; no empty
+    slice)."""
+    cuts = np.linspace(0, n, min(workers, max(1, n)) + 1).round().astype(int)
+    pending = [pool.submit(run, int(cuts[k]), int(cuts[k + 1])) for k in range(1, len(cuts) - 1)] if pool else []
+    try:
+        run(int(cuts[0]), int(cuts[1]))
+    finally:  # never return (or raise) while a slice is still writing into the caller's tensor
+        for f in pending:
+            f.exception()
+    for f in pending:
+        f.result()
+
+
+class FusedSpatialStage:
+    """``GSTCN.spatial_stage`` on the kernel: hist [B, N, T, 2], hist_mask, veh_mask -> [B, T, C, N], the
+    time steps split across ``workers`` threads."""
+
+    INPUTS = {"displacement": 0, "position": 1, "both": 2}
+    ADJACENCY = {"reciprocal": 0, "distance": 1, "ones": 2}
+
+    def __init__(self, model, workers: int = 1, pool=None):
+        ok, why = supports(model)
+        if not ok:
+            raise ValueError(why)
+        self.kernel = load_kernel()
+        cfg = self.cfg = model.cfg
+        w = lambda p: p.detach().float().contiguous()
+        C, layers = cfg.channels, list(zip(model.gcn, model.gcn_act))
+        stack = lambda ps, empty: w(torch.stack(ps)) if ps else torch.zeros(empty, dtype=torch.float32)
+        self.weights = (w(model.embed.weight[:, :, 0, 0]), w(model.embed.bias),
+                        stack([c.weight[:, :, 0, 0] for c, _ in layers], (0, C, C)),
+                        stack([c.bias for c, _ in layers], (0, C)), stack([a.weight[0] for _, a in layers], (0,)))
+        self.options = (self.INPUTS[cfg.inputs], bool(cfg.observed_input), float(cfg.pos_scale), bool(cfg.use_gcn),
+                        self.ADJACENCY[cfg.adjacency], float(cfg.min_distance))
+        self.workers = max(1, int(workers))
+        self.pool = pool if pool is not None or self.workers == 1 else _pool(self.workers)
+
+    def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
+        hist = torch.as_tensor(hist, dtype=torch.float32).contiguous()
+        hist_mask = torch.as_tensor(hist_mask, dtype=torch.bool).contiguous()
+        veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
+        B, N, T, _ = hist.shape
+        out = torch.empty(B, T, self.cfg.channels, N, dtype=torch.float32)
+        _split(lambda lo, hi: self.kernel.spatial_stage(hist, hist_mask, veh_mask, *self.weights, *self.options, out,
+                                                        lo, hi), B * T, self.workers, self.pool)
+        return out
+
+
+class _TemporalStage(torch.nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x, veh_mask):
+        return self.model.temporal_stage(x, veh_mask)
+
+
 class FusedPredictor:
-    """The ``onnx-fused`` path: the exported file's scene stage in onnxruntime (``threads`` intra-op
-    threads), then :class:`FusedVehicleStage` on ``workers`` threads. Predictor interface: torch tensors or
-    numpy arrays in, a torch tensor [B, N, F, 5] out."""
+    """The ``onnx-fused`` path (module docstring). Predictor interface: torch tensors or numpy arrays in, a
+    torch tensor [B, N, F, 5] out."""
 
-    def __init__(self, model, onnx_path: str | Path, threads: int | None = None, workers: int | None = None):
-        from .export import OnnxPredictor
+    def __init__(self, model, threads: int | None = None, workers: int | None = None):
+        import onnxruntime as ort
 
+        from ..spec import spec_of
+        from .export import _trace_onnx, example_inputs
+
+        model = model.eval()
+        self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
         workers = workers or threads or torch.get_num_threads()
-        self.vehicles = FusedVehicleStage(model.eval(), workers)
-        self.onnx = OnnxPredictor(onnx_path, threads, workers=2, vehicle_stage=False)
-        self.spec, self.arch = self.onnx.spec, self.onnx.arch
+        pool = _pool(workers) if workers > 1 else None
+        self.spatial = FusedSpatialStage(model, workers, pool)
+        self.vehicles = FusedVehicleStage(model, workers, pool)
+        x = example_inputs(12, spec=self.spec)
+        with torch.no_grad():
+            feats = model.spatial_stage(*x)
+        proto = _trace_onnx(_TemporalStage(model), (feats, x[2]), ["spatial", "veh_mask"], ["vehicle_features"],
+                            {"spatial": {0: "scenes", 3: "vehicles"}, "veh_mask": {0: "scenes", 1: "vehicles"},
+                             "vehicle_features": {0: "scene_vehicles"}}, 17)
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = threads
+        so.add_session_config_entry("session.force_spinning_stop", "1")  # leave the cores to the kernels' threads
+        self.tde = ort.InferenceSession(proto.SerializeToString(), so, providers=["CPUExecutionProvider"])
 
     def eval(self):
         return self
 
     def run_scene(self, hist, hist_mask, veh_mask):
-        """The scene stage (onnxruntime): -> (vehicle features [B*N, F, C], tail [B*N, TAIL_STEPS, 2])."""
-        feats, tail = self.onnx.run_scene(hist, hist_mask, veh_mask)
-        return torch.from_numpy(feats), torch.from_numpy(tail)
+        """The scene stage: -> (vehicle features [B*N, F, C], tail [B*N, TAIL_STEPS, 2])."""
+        hist = torch.as_tensor(hist, dtype=torch.float32)
+        hist_mask, veh_mask = torch.as_tensor(hist_mask, dtype=torch.bool), torch.as_tensor(veh_mask, dtype=torch.bool)
+        if hist.shape[0] == 0 or hist.shape[1] == 0:
+            raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
+        x = self.spatial(hist, hist_mask, veh_mask)
+        feats = self.tde.run(None, {"spatial": x.numpy(), "veh_mask": veh_mask.numpy()})[0]
+        with torch.no_grad():
+            tail = self.model.tail(hist, hist_mask, veh_mask)
+        return torch.from_numpy(feats), tail
 
     def run_vehicles(self, features, tail) -> torch.Tensor:
         """The per-vehicle stage (the fused kernel): -> params [B*N, F, 5]."""

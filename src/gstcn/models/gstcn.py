@@ -177,6 +177,11 @@ class GSTCN(nn.Module):
         """Everything that mixes vehicles: embedding, graph convolution, TDE -> per vehicle features
         [B*N, F, C]. What follows (``vehicle_stage``) treats every vehicle on its own, so the deployed
         runner can split it across threads (``deploy.export.OnnxPredictor(workers=...)``)."""
+        return self.temporal_stage(self.spatial_stage(hist, hist_mask, veh_mask), veh_mask)
+
+    def spatial_stage(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        """The scene stage's first part, per time step: embedding and graph convolution -> [B, T, C, N]
+        (the TDE's layout: time steps as its channels)."""
         cfg = self.cfg
         B, N, T, _ = hist.shape
         valid = hist_mask & veh_mask.unsqueeze(-1)
@@ -193,9 +198,13 @@ class GSTCN(nn.Module):
             for conv, act in zip(self.gcn, self.gcn_act):
                 ax = torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv
                 x = act(conv(ax)) * keep
-        x = self.temporal(x.transpose(1, 2), keep)  # [B, T, C, N] -> [B, F, C, N]
-        # [B, F, C, N] -> per vehicle sequences [B*N, F, C]
-        return x.permute(0, 3, 1, 2).reshape(B * N, cfg.fut_steps, cfg.channels)
+        return x.transpose(1, 2)
+
+    def temporal_stage(self, x: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        """The scene stage's second part: the TDE, x [B, T, C, N] -> per vehicle sequences [B*N, F, C]."""
+        B, N = veh_mask.shape
+        x = self.temporal(x, veh_mask.to(x.dtype).view(B, 1, 1, N))  # [B, F, C, N]
+        return x.permute(0, 3, 1, 2).reshape(B * N, self.cfg.fut_steps, self.cfg.channels)
 
     def vehicle_stage(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
         """Per vehicle, shared weights: GRU encoder-decoder and output layer. seq [M, F, C] from

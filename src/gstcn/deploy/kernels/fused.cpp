@@ -1,0 +1,293 @@
+// GSTCN's kernels for the onnx-fused path (deploy/fused.py): the per-vehicle stage (GRU encoder, GRU
+// decoder, output layer) as one pass per vehicle, and the scene stage's spatial part (input features,
+// embedding, graph convolution with the normalised weighted adjacency) as one pass per time step. The
+// TDE's convolutions between them stay in onnxruntime.
+//
+// Why a vehicle-stage kernel of our own: the stage is 2 x 25 sequential GRU steps on a [vehicles x 32]
+// state. In onnxruntime (one thread, 47 us a step here) and in eager PyTorch each step is several small
+// library calls; the arithmetic of a step is 2 x 120 x 32 x 96 multiply-adds, a few microseconds. Vehicles
+// are independent in this stage, so each group of four vehicles runs its whole recurrence with its state
+// in local buffers, the weights (24 KB per GRU at 32 units) in the L1 cache, the matrix-vector products as
+// register-blocked vector loops. The caller splits the vehicles across threads.
+//
+// Equations: torch.nn.GRU's (gates ordered r, z, n; the n gate's hidden product inside r, "linear before
+// reset"), the decoder started from the encoder's final state and fed the encoder's outputs, then the
+// output layer (models/gstcn.py, GSTCN.vehicle_stage). Weights come transposed, [inputs][3 Hp] with each
+// gate padded to Hp units (a multiple of the vector width), so that the vector loops run over gate rows.
+#include <torch/extension.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr int kMaxHidden = 128;
+constexpr int kMaxInput = 256;
+constexpr int kMaxOut = 16;
+constexpr int kLanes = 16;  // floats per vector: one AVX-512 register (GCC splits it where the CPU has less)
+constexpr int kRows = 4;    // vehicles stepped together, so that each weight vector loaded serves four
+typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
+
+inline float sigmoid(float x) { return 1.0f / (1.0f + std::exp(-x)); }
+
+// g[r] = b + x[r] @ wt for R vehicles: wt [K][G] (G a multiple of kLanes, rows 64-byte aligned), b [G].
+// The accumulators stay in registers over the K loop (a plain j-inner loop kept them in memory: 3x slower).
+template <int R>
+inline void matvec(const float* const* x, int K, const float* wt, const float* b, int G, float (*g)[3 * kMaxHidden]) {
+  for (int vb = 0; vb < G; vb += kLanes) {
+    vf acc[R];
+    const vf bias = *reinterpret_cast<const vf*>(b + vb);
+    for (int r = 0; r < R; ++r) acc[r] = bias;
+    for (int k = 0; k < K; ++k) {
+      const vf w = *reinterpret_cast<const vf*>(wt + static_cast<int64_t>(k) * G + vb);
+      for (int r = 0; r < R; ++r) acc[r] += x[r][k] * w;
+    }
+    for (int r = 0; r < R; ++r) *reinterpret_cast<vf*>(g[r] + vb) = acc[r];
+  }
+}
+
+// One GRU step for R vehicles: h[r] <- GRU(x[r], h[r]). Gates laid out [r | z | n], each padded to Hp
+// units with zero weights (a padded unit stays 0: r = z = 1/2, n = tanh(0) = 0).
+template <int R>
+inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H, int Hp, const float* wih_t,
+                     const float* whh_t, const float* b_ih, const float* b_hh) {
+  alignas(64) float gi[R][3 * kMaxHidden], gh[R][3 * kMaxHidden];
+  const float* hp[R];
+  for (int r = 0; r < R; ++r) hp[r] = h[r];
+  matvec<R>(x, K, wih_t, b_ih, 3 * Hp, gi);
+  matvec<R>(hp, H, whh_t, b_hh, 3 * Hp, gh);
+  for (int r = 0; r < R; ++r) {
+    float* hr = h[r];
+    const float *ir = gi[r], *hr_g = gh[r];
+#pragma omp simd
+    for (int u = 0; u < Hp; ++u) {
+      const float rg = sigmoid(ir[u] + hr_g[u]);
+      const float z = sigmoid(ir[Hp + u] + hr_g[Hp + u]);
+      const float n = std::tanh(ir[2 * Hp + u] + rg * hr_g[2 * Hp + u]);
+      hr[u] = (1.0f - z) * n + z * hr[u];
+    }
+  }
+}
+
+struct GruWeights {
+  const float *wih_t, *whh_t, *b_ih, *b_hh;
+};
+
+// Vehicles m0 .. m0 + R - 1: encoder over the F steps from h = 0, decoder from the encoder's final state
+// fed the encoder's outputs, output layer -> y [R][F][O].
+template <int R>
+void vehicles(const float* seq, int64_t m0, int64_t F, int C, int H, int Hp, const GruWeights& e, const GruWeights& d,
+              const float* hw, const float* hb, int O, float* out) {
+  alignas(64) float h[R][kMaxHidden];
+  for (int r = 0; r < R; ++r) std::fill(h[r], h[r] + Hp, 0.0f);
+  std::vector<float> enc(static_cast<size_t>(R) * F * Hp);
+  const float* x[R];
+  for (int64_t t = 0; t < F; ++t) {
+    for (int r = 0; r < R; ++r) x[r] = seq + ((m0 + r) * F + t) * C;
+    gru_step<R>(x, C, h, H, Hp, e.wih_t, e.whh_t, e.b_ih, e.b_hh);
+    for (int r = 0; r < R; ++r) std::copy(h[r], h[r] + Hp, enc.data() + (r * F + t) * Hp);
+  }
+  for (int64_t t = 0; t < F; ++t) {
+    for (int r = 0; r < R; ++r) x[r] = enc.data() + (r * F + t) * Hp;
+    gru_step<R>(x, H, h, H, Hp, d.wih_t, d.whh_t, d.b_ih, d.b_hh);
+    for (int r = 0; r < R; ++r) {
+      float* y = out + ((m0 + r) * F + t) * O;
+      for (int q = 0; q < O; ++q) {
+        float acc = hb[q];
+        for (int u = 0; u < H; ++u) acc += h[r][u] * hw[u * O + q];
+        y[q] = acc;
+      }
+    }
+  }
+}
+
+void check(const torch::Tensor& t, const char* name, int64_t dims) {
+  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == torch::kFloat32 && t.is_contiguous() && t.dim() == dims,
+              name, ": a contiguous float32 CPU tensor of ", dims, " dimensions is needed");
+}
+
+}  // namespace
+
+// seq [M, F, C] (scene-stage features) -> writes the raw output layer [M, F, O] into out, rows begin..end
+// (threads share one output tensor). GRU weights come transposed and gate-padded (deploy/fused.py,
+// _gate_padded): wih_t [C][3 Hp], whh_t [H][3 Hp], biases [3 Hp]; head_w_t [H][O]. Runs without the GIL.
+void vehicle_stage(const torch::Tensor& seq, const torch::Tensor& enc_wih_t, const torch::Tensor& enc_whh_t,
+                   const torch::Tensor& enc_b_ih, const torch::Tensor& enc_b_hh, const torch::Tensor& dec_wih_t,
+                   const torch::Tensor& dec_whh_t, const torch::Tensor& dec_b_ih, const torch::Tensor& dec_b_hh,
+                   const torch::Tensor& head_w_t, const torch::Tensor& head_b, torch::Tensor& out, int64_t begin,
+                   int64_t end) {
+  check(seq, "seq", 3);
+  check(out, "out", 3);
+  const int64_t M = seq.size(0), F = seq.size(1), C = seq.size(2);
+  const int H = static_cast<int>(enc_whh_t.size(0)), Hp = static_cast<int>(enc_whh_t.size(1) / 3);
+  const int O = static_cast<int>(head_b.size(0));
+  TORCH_CHECK(Hp % kLanes == 0 && Hp >= H && Hp <= kMaxHidden && C <= kMaxInput && O <= kMaxOut, "hidden ", H,
+              " (padded ", Hp, "), input ", C, ", outputs ", O, ": beyond this kernel's limits");
+  TORCH_CHECK(enc_whh_t.size(1) % 3 == 0 && enc_wih_t.size(0) == C && enc_wih_t.size(1) == 3 * Hp &&
+                  dec_wih_t.size(0) == H && dec_wih_t.size(1) == 3 * Hp && dec_whh_t.size(0) == H &&
+                  dec_whh_t.size(1) == 3 * Hp && head_w_t.size(0) == H && head_w_t.size(1) == O,
+              "weight shapes do not match the features");
+  for (const auto* b : {&enc_b_ih, &enc_b_hh, &dec_b_ih, &dec_b_hh})
+    TORCH_CHECK(b->dim() == 1 && b->size(0) == 3 * Hp, "GRU biases must hold 3 x ", Hp, " values");
+  TORCH_CHECK(out.size(0) == M && out.size(1) == F && out.size(2) == O, "out must be [M, F, outputs]");
+  TORCH_CHECK(0 <= begin && begin <= end && end <= M, "rows ", begin, "..", end, " outside 0..", M);
+  for (const auto* t : {&enc_wih_t, &enc_whh_t, &enc_b_ih, &enc_b_hh, &dec_wih_t, &dec_whh_t, &dec_b_ih, &dec_b_hh,
+                        &head_w_t, &head_b})
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
+                "weights: contiguous float32 CPU tensors");
+  for (const auto* t : {&enc_wih_t, &enc_whh_t, &enc_b_ih, &enc_b_hh, &dec_wih_t, &dec_whh_t, &dec_b_ih, &dec_b_hh})
+    TORCH_CHECK(reinterpret_cast<uintptr_t>(t->data_ptr()) % 64 == 0, "GRU weights: 64-byte aligned (vector loads)");
+  const GruWeights e{enc_wih_t.data_ptr<float>(), enc_whh_t.data_ptr<float>(), enc_b_ih.data_ptr<float>(),
+                     enc_b_hh.data_ptr<float>()};
+  const GruWeights d{dec_wih_t.data_ptr<float>(), dec_whh_t.data_ptr<float>(), dec_b_ih.data_ptr<float>(),
+                     dec_b_hh.data_ptr<float>()};
+  const float *s = seq.data_ptr<float>(), *hw = head_w_t.data_ptr<float>(), *hb = head_b.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  const int c = static_cast<int>(C);
+  int64_t m = begin;
+  for (; m + kRows <= end; m += kRows) vehicles<kRows>(s, m, F, c, H, Hp, e, d, hw, hb, O, o);
+  for (; m < end; ++m) vehicles<1>(s, m, F, c, H, Hp, e, d, hw, hb, O, o);
+}
+
+// ---------------------------------------------------------------------------------------- spatial part
+// GSTCN.spatial_stage for the time steps (b, t) with begin <= b * T + t < end: input features (displacement
+// and/or position, observed flag), 1x1 embedding, then per graph-convolution layer
+// x <- PReLU(W (Lambda^-1/2 A_hat Lambda^-1/2 x) + b) * keep, A_hat from the positions at that step
+// (models/gstcn.py, _weights). Written into out [B, T, C, N].
+enum Inputs { kDisplacement = 0, kPosition = 1, kBoth = 2 };
+enum Adjacency { kReciprocal = 0, kDistance = 1, kOnes = 2 };
+
+void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, const torch::Tensor& veh_mask,
+                   const torch::Tensor& embed_w, const torch::Tensor& embed_b, const torch::Tensor& gcn_w,
+                   const torch::Tensor& gcn_b, const torch::Tensor& prelu, int64_t inputs, bool observed,
+                   double pos_scale, bool use_gcn, int64_t adjacency, double min_distance, torch::Tensor& out,
+                   int64_t begin, int64_t end) {
+  check(hist, "hist", 4);
+  check(out, "out", 4);
+  TORCH_CHECK(hist_mask.scalar_type() == torch::kBool && hist_mask.is_contiguous() &&
+                  veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous(),
+              "hist_mask and veh_mask: contiguous bool tensors");
+  const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2);
+  TORCH_CHECK(hist.size(3) == 2 && hist_mask.dim() == 3 && hist_mask.size(0) == B && hist_mask.size(1) == N &&
+                  hist_mask.size(2) == T && veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "hist [B, N, T, 2], hist_mask [B, N, T] and veh_mask [B, N] do not match");
+  TORCH_CHECK(embed_w.dim() == 2 && gcn_w.dim() == 3, "embed_w [C, inputs], gcn_w [layers, C, C]");
+  const int64_t C = embed_w.size(0), Cin = embed_w.size(1), L = gcn_w.size(0);
+  TORCH_CHECK(embed_b.numel() == C && gcn_w.size(1) == C && gcn_w.size(2) == C && gcn_b.dim() == 2 &&
+                  gcn_b.size(0) == L && gcn_b.size(1) == C && prelu.numel() == L,
+              "embedding / graph-convolution weights do not match ", C, " channels and ", L, " layers");
+  TORCH_CHECK(min_distance > 0, "min_distance must be positive (the reciprocal weight of coincident vehicles)");
+  const int64_t want_in = (inputs == kBoth ? 4 : 2) + (observed ? 1 : 0);
+  TORCH_CHECK(Cin == want_in, "embedding reads ", Cin, " inputs, the options give ", want_in);
+  TORCH_CHECK(out.size(0) == B && out.size(1) == T && out.size(2) == C && out.size(3) == N, "out must be [B, T, C, N]");
+  TORCH_CHECK(0 <= begin && begin <= end && end <= B * T, "steps ", begin, "..", end, " outside 0..", B * T);
+  for (const auto* t : {&embed_w, &embed_b, &gcn_w, &gcn_b, &prelu})
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
+                "weights: contiguous float32 CPU tensors");
+  const float* h = hist.data_ptr<float>();
+  const bool* hm = hist_mask.data_ptr<bool>();
+  const bool* vm = veh_mask.data_ptr<bool>();
+  const float *ew = embed_w.data_ptr<float>(), *eb = embed_b.data_ptr<float>(), *gw = gcn_w.data_ptr<float>(),
+              *gb = gcn_b.data_ptr<float>(), *pa = prelu.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  const float inv_scale = static_cast<float>(1.0 / pos_scale);
+  const float md2 = static_cast<float>(min_distance * min_distance);
+  std::vector<float> feat(Cin * N), x(C * N), y(C * N), ax(C * N), a(N * N), inv(N), keep(N), valid(N), px(N), py(N);
+  for (int64_t bt = begin; bt < end; ++bt) {
+    const int64_t b = bt / T, t = bt % T;
+    for (int64_t i = 0; i < N; ++i) {
+      const float* p = h + ((b * N + i) * T + t) * 2;
+      const float* q = t > 0 ? p - 2 : p;  // the displacement is 0 at the first point
+      int64_t k = 0;
+      if (inputs != kPosition) {
+        feat[k++ * N + i] = p[0] - q[0];
+        feat[k++ * N + i] = p[1] - q[1];
+      }
+      if (inputs != kDisplacement) {
+        feat[k++ * N + i] = p[0] * inv_scale;
+        feat[k++ * N + i] = p[1] * inv_scale;
+      }
+      const bool seen = hm[(b * N + i) * T + t];
+      if (observed) feat[k++ * N + i] = seen ? 1.0f : 0.0f;
+      keep[i] = vm[b * N + i] ? 1.0f : 0.0f;
+      valid[i] = (seen && vm[b * N + i]) ? 1.0f : 0.0f;
+      px[i] = p[0];
+      py[i] = p[1];
+    }
+    // embedding (1x1 convolution) * keep
+    for (int64_t c = 0; c < C; ++c) {
+      float* xc = x.data() + c * N;
+      for (int64_t i = 0; i < N; ++i) xc[i] = eb[c];
+      for (int64_t k = 0; k < Cin; ++k) {
+        const float w = ew[c * Cin + k];
+        const float* f = feat.data() + k * N;
+#pragma omp simd
+        for (int64_t i = 0; i < N; ++i) xc[i] += w * f[i];
+      }
+#pragma omp simd
+      for (int64_t i = 0; i < N; ++i) xc[i] *= keep[i];
+    }
+    if (use_gcn && L > 0) {
+      // A_hat = A + I on present vehicles, its degree and Lambda^-1/2 (0 for absent ones)
+      for (int64_t i = 0; i < N; ++i) {
+        float* ai = a.data() + i * N;
+#pragma omp simd
+        for (int64_t j = 0; j < N; ++j) {
+          const float dx = px[i] - px[j], dy = py[i] - py[j];
+          const float d2 = dx * dx + dy * dy;
+          float w = adjacency == kReciprocal ? 1.0f / std::sqrt(std::max(d2, md2))
+                  : adjacency == kDistance  ? std::sqrt(d2)
+                                            : 1.0f;
+          ai[j] = (j == i ? 1.0f : w) * valid[i] * valid[j];
+        }
+        float deg = 0.0f;
+        for (int64_t j = 0; j < N; ++j) deg += ai[j];
+        inv[i] = deg > 0.0f ? 1.0f / std::sqrt(std::max(deg, 1e-12f)) : 0.0f;
+      }
+      for (int64_t l = 0; l < L; ++l) {
+        // ax = inv * (A_hat @ (inv * x)), per channel
+        for (int64_t c = 0; c < C; ++c) {
+          const float* xc = x.data() + c * N;
+          float* yc = y.data() + c * N;
+#pragma omp simd
+          for (int64_t j = 0; j < N; ++j) yc[j] = xc[j] * inv[j];
+        }
+        for (int64_t c = 0; c < C; ++c) {
+          const float* yc = y.data() + c * N;
+          float* axc = ax.data() + c * N;
+          for (int64_t i = 0; i < N; ++i) {
+            const float* ai = a.data() + i * N;
+            float s = 0.0f;
+#pragma omp simd reduction(+ : s)
+            for (int64_t j = 0; j < N; ++j) s += ai[j] * yc[j];
+            axc[i] = s * inv[i];
+          }
+        }
+        // 1x1 convolution, PReLU, keep
+        const float* wl = gw + l * C * C;
+        const float alpha = pa[l];
+        for (int64_t c = 0; c < C; ++c) {
+          float* xc = x.data() + c * N;
+          for (int64_t i = 0; i < N; ++i) xc[i] = gb[l * C + c];
+          for (int64_t k = 0; k < C; ++k) {
+            const float w = wl[c * C + k];
+            const float* axk = ax.data() + k * N;
+#pragma omp simd
+            for (int64_t i = 0; i < N; ++i) xc[i] += w * axk[i];
+          }
+#pragma omp simd
+          for (int64_t i = 0; i < N; ++i) xc[i] = (xc[i] >= 0.0f ? xc[i] : alpha * xc[i]) * keep[i];
+        }
+      }
+    }
+    std::copy(x.begin(), x.end(), o + bt * C * N);  // out[b, t] is [C, N], contiguous at (b * T + t) * C * N
+  }
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("vehicle_stage", &vehicle_stage, "GSTCN's per-vehicle stage, rows begin..end (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("spatial_stage", &spatial_stage, "GSTCN.spatial_stage, time steps begin..end (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+}
