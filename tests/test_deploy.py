@@ -200,6 +200,29 @@ def test_fused_spatial_kernel_equals_the_eager_spatial_stage(cfg):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-5), float((a - b).abs().max())
 
 
+@pytest.mark.parametrize("base_velocity", ["own", "own-or-neighbours"])
+def test_fused_tail_kernel_equals_the_eager_tail(base_velocity):
+    """The C++ means' base (GSTCN.tail): vehicles seen throughout, at the last two points only, at t0 only
+    (their neighbours' velocity), padding, and a scene where no vehicle has a velocity."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import FusedPredictor
+
+    torch.manual_seed(3)
+    m = GSTCN(GSTCNConfig(base_velocity=base_velocity, min_distance=1.5)).eval()
+    fused = FusedPredictor(m, threads=1)
+    x = example_inputs(37, 3, seed=4)
+    x[2][1, 30:] = False
+    x[1][0, 3, :-2] = False  # 0.2 s velocity
+    x[1][0, 5, :-1] = False  # seen at t0 only
+    x[1][0, 6, -2] = False  # t0 and 0.4 s before: still the 0.4 s velocity
+    x[1][2, :, :-1] = False  # nobody has a velocity: 0
+    with torch.no_grad():
+        a = m.tail(*x)
+    b = fused.tail(*x)
+    assert b.shape == a.shape == (3 * 37, 3, 2)
+    assert torch.allclose(a, b, rtol=1e-5, atol=1e-4), float((a - b).abs().max())
+
+
 def test_onnx_fused_path_matches_eager(model):
     _fused_or_skip()
     fused = optimize(model, "onnx-fused", threads=2)

@@ -10,7 +10,7 @@ adjacency, graph convolution) is about 25 element-wise operators on [T x N x N] 
   1. ``spatial_stage`` (``kernels/fused.cpp``): per time step, features, embedding, the adjacency built
      on the fly and the graph convolution, on ``workers`` threads over the time steps;
   2. ``GSTCN.temporal_stage`` (the TDE) exported to ONNX and run by onnxruntime (``threads``);
-  3. ``GSTCN.tail`` (the means' base) in eager PyTorch;
+  3. ``tail_stage`` (``kernels/fused.cpp``): ``GSTCN.tail``, the means' constant-velocity base;
   4. ``vehicle_stage`` (``kernels/fused.cpp``): each vehicle's whole recurrence in one loop, its state and
      the weights in cache, on ``workers`` threads over the vehicles; then ``to_params`` in PyTorch.
 
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.common import to_params
+from ..models.common import TAIL_STEPS, to_params
 
 SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
 MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
@@ -213,6 +213,7 @@ class FusedPredictor:
         workers = workers or threads or torch.get_num_threads()
         pool = _pool(workers) if workers > 1 else None
         self.spatial = FusedSpatialStage(model, workers, pool)
+        self.kernel = self.spatial.kernel
         self.vehicles = FusedVehicleStage(model, workers, pool)
         x = example_inputs(12, spec=self.spec)
         with torch.no_grad():
@@ -237,9 +238,16 @@ class FusedPredictor:
             raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
         x = self.spatial(hist, hist_mask, veh_mask)
         feats = self.tde.run(None, {"spatial": x.numpy(), "veh_mask": veh_mask.numpy()})[0]
-        with torch.no_grad():
-            tail = self.model.tail(hist, hist_mask, veh_mask)
-        return torch.from_numpy(feats), tail
+        return torch.from_numpy(feats), self.tail(hist, hist_mask, veh_mask)
+
+    def tail(self, hist, hist_mask, veh_mask) -> torch.Tensor:
+        """``GSTCN.tail`` on the kernel: -> [B*N, TAIL_STEPS, 2]."""
+        hist, hist_mask, veh_mask = hist.contiguous(), hist_mask.contiguous(), veh_mask.contiguous()
+        B, N = hist.shape[:2]
+        out = torch.empty(B * N, TAIL_STEPS, 2, dtype=torch.float32)
+        self.kernel.tail_stage(hist, hist_mask, veh_mask, self.model.cfg.base_velocity == "own-or-neighbours",
+                               float(self.model.cfg.min_distance), out, 0, B)
+        return out
 
     def run_vehicles(self, features, tail) -> torch.Tensor:
         """The per-vehicle stage (the fused kernel): -> params [B*N, F, 5]."""

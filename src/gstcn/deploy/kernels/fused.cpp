@@ -1,7 +1,7 @@
 // GSTCN's kernels for the onnx-fused path (deploy/fused.py): the per-vehicle stage (GRU encoder, GRU
 // decoder, output layer) as one pass per vehicle, and the scene stage's spatial part (input features,
-// embedding, graph convolution with the normalised weighted adjacency) as one pass per time step. The
-// TDE's convolutions between them stay in onnxruntime.
+// embedding, graph convolution with the normalised weighted adjacency) as one pass per time step, and the
+// means' constant-velocity base (GSTCN.tail). The TDE's convolutions stay in onnxruntime.
 //
 // Why a vehicle-stage kernel of our own: the stage is 2 x 25 sequential GRU steps on a [vehicles x 32]
 // state. In onnxruntime (one thread, 47 us a step here) and in eager PyTorch each step is several small
@@ -285,9 +285,83 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
   }
 }
 
+// ---------------------------------------------------------------------------------------- the means' base
+// GSTCN.tail (models/common.py, base_tail / base_velocity) for scenes begin..end: out [B*N, 3, 2], three
+// points on a line through each vehicle's last position with its base velocity. own_or_neighbours false:
+// the last three history points; true: the velocity over the last observed 0.4 s, else 0.2 s, else the
+// reciprocal-distance weighted mean at t0 of the velocities of the scene's vehicles that have one.
+void tail_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, const torch::Tensor& veh_mask,
+                bool own_or_neighbours, double min_distance, torch::Tensor& out, int64_t begin, int64_t end) {
+  check(hist, "hist", 4);
+  check(out, "out", 3);
+  const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2);
+  TORCH_CHECK(T >= 3 && hist.size(3) == 2 && hist_mask.scalar_type() == torch::kBool && hist_mask.is_contiguous() &&
+                  hist_mask.dim() == 3 && hist_mask.size(0) == B && hist_mask.size(1) == N && hist_mask.size(2) == T &&
+                  veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() && veh_mask.dim() == 2 &&
+                  veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "hist [B, N, T >= 3, 2], hist_mask [B, N, T] and veh_mask [B, N] (bool) do not match");
+  TORCH_CHECK(out.size(0) == B * N && out.size(1) == 3 && out.size(2) == 2, "out must be [B*N, 3, 2]");
+  TORCH_CHECK(0 <= begin && begin <= end && end <= B, "scenes ", begin, "..", end, " outside 0..", B);
+  TORCH_CHECK(min_distance > 0, "min_distance must be positive");
+  const float* h = hist.data_ptr<float>();
+  const bool* hm = hist_mask.data_ptr<bool>();
+  const bool* vm = veh_mask.data_ptr<bool>();
+  float* o = out.data_ptr<float>();
+  const float md2 = static_cast<float>(min_distance * min_distance);
+  std::vector<float> vx(N), vy(N), known(N), lx(N), ly(N);
+  for (int64_t b = begin; b < end; ++b) {
+    for (int64_t i = 0; i < N; ++i) {
+      const float* p = h + (b * N + i) * T * 2;
+      const bool* m = hm + (b * N + i) * T;
+      const bool v = vm[b * N + i];
+      lx[i] = p[(T - 1) * 2];
+      ly[i] = p[(T - 1) * 2 + 1];
+      if (!own_or_neighbours) {  // the last three points as they are
+        std::copy(p + (T - 3) * 2, p + T * 2, o + (b * N + i) * 6);
+        continue;
+      }
+      const bool has4 = v && m[T - 1] && m[T - 3], has2 = v && m[T - 1] && m[T - 2];
+      if (has4) {
+        vx[i] = (lx[i] - p[(T - 3) * 2]) / 2.0f;
+        vy[i] = (ly[i] - p[(T - 3) * 2 + 1]) / 2.0f;
+      } else {
+        vx[i] = lx[i] - p[(T - 2) * 2];
+        vy[i] = ly[i] - p[(T - 2) * 2 + 1];
+      }
+      known[i] = (has4 || has2) ? 1.0f : 0.0f;
+    }
+    if (!own_or_neighbours) continue;
+    for (int64_t i = 0; i < N; ++i) {
+      float ux = vx[i], uy = vy[i];
+      if (known[i] == 0.0f) {  // the neighbours' weighted velocity (0 if none has one)
+        float tx = 0.0f, ty = 0.0f, ws = 0.0f;
+        for (int64_t j = 0; j < N; ++j) {
+          const float dx = lx[i] - lx[j], dy = ly[i] - ly[j];
+          const float w = known[j] / std::sqrt(std::max(dx * dx + dy * dy, md2));
+          tx += w * vx[j] * known[j];
+          ty += w * vy[j] * known[j];
+          ws += w;
+        }
+        ws = std::max(ws, 1e-12f);
+        ux = tx / ws;
+        uy = ty / ws;
+      }
+      float* q = o + (b * N + i) * 6;
+      q[0] = lx[i] - 2.0f * ux;
+      q[1] = ly[i] - 2.0f * uy;
+      q[2] = lx[i] - ux;
+      q[3] = ly[i] - uy;
+      q[4] = lx[i];
+      q[5] = ly[i];
+    }
+  }
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vehicle_stage", &vehicle_stage, "GSTCN's per-vehicle stage, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("spatial_stage", &spatial_stage, "GSTCN.spatial_stage, time steps begin..end (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("tail_stage", &tail_stage, "GSTCN.tail, scenes begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
 }
