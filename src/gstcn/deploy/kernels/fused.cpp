@@ -18,6 +18,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <vector>
 
 namespace {
@@ -34,7 +35,7 @@ inline float sigmoid(float x) { return 1.0f / (1.0f + std::exp(-x)); }
 // g[r] = b + x[r] @ wt for R vehicles: wt [K][G] (G a multiple of kLanes, rows 64-byte aligned), b [G].
 // The accumulators stay in registers over the K loop (a plain j-inner loop kept them in memory: 3x slower).
 template <int R>
-inline void matvec(const float* const* x, int K, const float* wt, const float* b, int G, float (*g)[3 * kMaxHidden]) {
+inline void matvec(const float* const* x, int K, const float* wt, const float* b, int G, float* const* g) {
   for (int vb = 0; vb < G; vb += kLanes) {
     vf acc[R];
     const vf bias = *reinterpret_cast<const vf*>(b + vb);
@@ -54,9 +55,14 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
                      const float* whh_t, const float* b_ih, const float* b_hh) {
   alignas(64) float gi[R][3 * kMaxHidden], gh[R][3 * kMaxHidden];
   const float* hp[R];
-  for (int r = 0; r < R; ++r) hp[r] = h[r];
-  matvec<R>(x, K, wih_t, b_ih, 3 * Hp, gi);
-  matvec<R>(hp, H, whh_t, b_hh, 3 * Hp, gh);
+  float *gip[R], *ghp[R];
+  for (int r = 0; r < R; ++r) {
+    hp[r] = h[r];
+    gip[r] = gi[r];
+    ghp[r] = gh[r];
+  }
+  matvec<R>(x, K, wih_t, b_ih, 3 * Hp, gip);
+  matvec<R>(hp, H, whh_t, b_hh, 3 * Hp, ghp);
   for (int r = 0; r < R; ++r) {
     float* hr = h[r];
     const float *ir = gi[r], *hr_g = gh[r];
@@ -99,6 +105,40 @@ void vehicles(const float* seq, int64_t m0, int64_t F, int C, int H, int Hp, con
         y[q] = acc;
       }
     }
+  }
+}
+
+// A 64-byte aligned scratch buffer of n floats (zeroed), for the vector loads.
+struct Aligned {
+  float* p;
+  explicit Aligned(int64_t n) {
+    const size_t bytes = ((static_cast<size_t>(n) * sizeof(float) + 63) / 64) * 64;
+    p = static_cast<float*>(std::aligned_alloc(64, bytes ? bytes : 64));
+    TORCH_CHECK(p != nullptr, "out of memory");
+    std::fill(p, p + n, 0.0f);
+  }
+  ~Aligned() { std::free(p); }
+  Aligned(const Aligned&) = delete;
+  Aligned& operator=(const Aligned&) = delete;
+};
+
+// ax[i] = inv[i] * sum_j a[i][j] * y[j] for all N rows, y [N][Cp] (Cp a multiple of kLanes), ax [N][Cp]:
+// the graph convolution's product, four rows at a time through matvec.
+void aggregate(const float* a, const float* y, const float* zeros, int64_t N, int Cp, float* ax) {
+  int64_t i = 0;
+  for (; i + kRows <= N; i += kRows) {
+    const float* rows[kRows];
+    float* outs[kRows];
+    for (int r = 0; r < kRows; ++r) {
+      rows[r] = a + (i + r) * N;
+      outs[r] = ax + (i + r) * Cp;
+    }
+    matvec<kRows>(rows, static_cast<int>(N), y, zeros, Cp, outs);
+  }
+  for (; i < N; ++i) {
+    const float* rows[1] = {a + i * N};
+    float* outs[1] = {ax + i * Cp};
+    matvec<1>(rows, static_cast<int>(N), y, zeros, Cp, outs);
   }
 }
 
@@ -193,7 +233,9 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
   float* o = out.data_ptr<float>();
   const float inv_scale = static_cast<float>(1.0 / pos_scale);
   const float md2 = static_cast<float>(min_distance * min_distance);
-  std::vector<float> feat(Cin * N), x(C * N), y(C * N), ax(C * N), a(N * N), inv(N), keep(N), valid(N), px(N), py(N);
+  std::vector<float> feat(Cin * N), x(C * N), ax(C * N), a(N * N), inv(N), keep(N), valid(N), px(N), py(N);
+  const int Cp = static_cast<int>((C + kLanes - 1) / kLanes * kLanes);
+  Aligned yt(N * Cp), axt(N * Cp), zeros(Cp);  // vehicle-major [N][Cp] copies for the product
   for (int64_t bt = begin; bt < end; ++bt) {
     const int64_t b = bt / T, t = bt % T;
     for (int64_t i = 0; i < N; ++i) {
@@ -246,24 +288,12 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
         inv[i] = deg > 0.0f ? 1.0f / std::sqrt(std::max(deg, 1e-12f)) : 0.0f;
       }
       for (int64_t l = 0; l < L; ++l) {
-        // ax = inv * (A_hat @ (inv * x)), per channel
-        for (int64_t c = 0; c < C; ++c) {
-          const float* xc = x.data() + c * N;
-          float* yc = y.data() + c * N;
-#pragma omp simd
-          for (int64_t j = 0; j < N; ++j) yc[j] = xc[j] * inv[j];
-        }
-        for (int64_t c = 0; c < C; ++c) {
-          const float* yc = y.data() + c * N;
-          float* axc = ax.data() + c * N;
-          for (int64_t i = 0; i < N; ++i) {
-            const float* ai = a.data() + i * N;
-            float s = 0.0f;
-#pragma omp simd reduction(+ : s)
-            for (int64_t j = 0; j < N; ++j) s += ai[j] * yc[j];
-            axc[i] = s * inv[i];
-          }
-        }
+        // ax = inv * (A_hat @ (inv * x)): y = inv * x vehicle-major, the product four vehicles at a time
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t j = 0; j < N; ++j) yt.p[j * Cp + c] = x[c * N + j] * inv[j];
+        aggregate(a.data(), yt.p, zeros.p, N, Cp, axt.p);
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t i = 0; i < N; ++i) ax[c * N + i] = axt.p[i * Cp + c] * inv[i];
         // 1x1 convolution, PReLU, keep
         const float* wl = gw + l * C * C;
         const float alpha = pa[l];
