@@ -69,7 +69,7 @@ def _paths(model, backends, baselines, device, threads, calibration=None, skippe
             continue
         else:
             label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)",
-                     "onnx-fused": "GSTCN onnx + fused GRU kernel"}
+                     "onnx-fused": "GSTCN onnx TDE + fused kernels"}
             out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
                         n_g))
     for arch in baselines:

@@ -11,8 +11,11 @@ adjacency, graph convolution) is about 25 element-wise operators on [T x N x N] 
      on the fly and the graph convolution, on ``workers`` threads over the time steps;
   2. ``GSTCN.temporal_stage`` (the TDE) exported to ONNX and run by onnxruntime (``threads``);
   3. ``tail_stage`` (``kernels/fused.cpp``): ``GSTCN.tail``, the means' constant-velocity base;
-  4. ``vehicle_stage`` (``kernels/fused.cpp``): each vehicle's whole recurrence in one loop, its state and
-     the weights in cache, on ``workers`` threads over the vehicles; then ``to_params`` in PyTorch.
+  4. ``vehicle_stage`` and ``params_stage`` (``kernels/fused.cpp``): each vehicle's whole recurrence in one
+     loop, its state and the weights in cache, then ``to_params``, on ``workers`` threads over the vehicles.
+
+No PyTorch operator runs on the way (its thread pool, once woken, spins on the cores the kernels' threads
+need).
 
 The kernels are compiled with ``torch.utils.cpp_extension`` on first use for this machine's CPU (a C++
 compiler and ninja; about a minute, then cached) and release the GIL. Outputs agree with the eager model
@@ -29,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.common import TAIL_STEPS, to_params
+from ..models.common import TAIL_STEPS
 
 SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
 MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
@@ -110,9 +113,19 @@ class FusedVehicleStage:
         return out
 
     def __call__(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
-        """Same interface as ``GSTCN.vehicle_stage``: seq [M, F, C], tail [M, TAIL_STEPS, 2] -> [M, F, 5]."""
-        return to_params(self.raw(seq).unsqueeze(0), tail.float().unsqueeze(0), self.cfg.output,
-                         self.cfg.pos_scale)[0]
+        """Same interface as ``GSTCN.vehicle_stage``: seq [M, F, C], tail [M, TAIL_STEPS, 2] -> [M, F, 5]
+        (``to_params`` in the kernel too, each thread on its own vehicles)."""
+        seq, tail = seq.float().contiguous(), tail.float().contiguous()
+        raw = torch.empty(seq.shape[0], seq.shape[1], 5, dtype=torch.float32)
+        out = torch.empty_like(raw)
+        cv = self.cfg.output == "cv_residual"
+
+        def run(lo, hi):
+            self.kernel.vehicle_stage(seq, *self.weights, raw, lo, hi)
+            self.kernel.params_stage(raw, tail, cv, float(self.cfg.pos_scale), out, lo, hi)
+
+        _split(run, len(seq), self.workers, self.pool)
+        return out
 
 
 LANES = 16  # the kernel's vector width in floats (kernels/fused.cpp, kLanes)

@@ -387,10 +387,46 @@ void tail_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, const
   }
 }
 
+// models/common.py to_params for rows begin..end: raw output layer [M, F, 5] and tail [M, 3, 2] ->
+// params [M, F, 5]: means from the last point (+ the constant velocity of the tail's first and last point
+// with cv_residual) plus raw * pos_scale, sigma = exp(clamp(raw, -6, 6)), rho = 0.999 tanh(raw). In the
+// kernel rather than PyTorch: the element-wise PyTorch operators would wake its thread pool, whose threads
+// then spin on the cores the kernels' threads need.
+void params_stage(const torch::Tensor& raw, const torch::Tensor& tail, bool cv_residual, double pos_scale,
+                  torch::Tensor& out, int64_t begin, int64_t end) {
+  check(raw, "raw", 3);
+  check(tail, "tail", 3);
+  check(out, "out", 3);
+  const int64_t M = raw.size(0), F = raw.size(1);
+  TORCH_CHECK(raw.size(2) == 5 && out.size(0) == M && out.size(1) == F && out.size(2) == 5 && tail.size(0) == M &&
+                  tail.size(1) == 3 && tail.size(2) == 2,
+              "raw [M, F, 5], tail [M, 3, 2] and out [M, F, 5] do not match");
+  TORCH_CHECK(0 <= begin && begin <= end && end <= M, "rows ", begin, "..", end, " outside 0..", M);
+  const float *r = raw.data_ptr<float>(), *tl = tail.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  const float ps = static_cast<float>(pos_scale);
+  for (int64_t m = begin; m < end; ++m) {
+    const float* q = tl + m * 6;
+    const float vx = cv_residual ? (q[4] - q[0]) / 2.0f : 0.0f, vy = cv_residual ? (q[5] - q[1]) / 2.0f : 0.0f;
+    for (int64_t t = 0; t < F; ++t) {
+      const float* a = r + (m * F + t) * 5;
+      float* y = o + (m * F + t) * 5;
+      const float step = static_cast<float>(t + 1);
+      y[0] = q[4] + a[0] * ps + vx * step;
+      y[1] = q[5] + a[1] * ps + vy * step;
+      y[2] = std::exp(std::min(std::max(a[2], -6.0f), 6.0f));
+      y[3] = std::exp(std::min(std::max(a[3], -6.0f), 6.0f));
+      y[4] = std::tanh(a[4]) * 0.999f;
+    }
+  }
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vehicle_stage", &vehicle_stage, "GSTCN's per-vehicle stage, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("spatial_stage", &spatial_stage, "GSTCN.spatial_stage, time steps begin..end (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("params_stage", &params_stage, "models.common.to_params, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("tail_stage", &tail_stage, "GSTCN.tail, scenes begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
