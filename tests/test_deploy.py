@@ -303,6 +303,19 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     assert out.latency_ms > 0 and out.model_ms > 0
 
 
+def test_online_predictor_runs_on_the_fused_path(model):
+    """An engineer's stack: the online predictor around ``optimize(model, 'onnx-fused')`` gives the eager
+    model's online predictions."""
+    _fused_or_skip()
+    ds = _scene_data()
+    scene = next(s for s in range(len(ds)) if not ds.gather([s])["hist_mask"].all())
+    eager, _ = _feed_scene(OnlinePredictor(model), ds, scene)
+    fused, _ = _feed_scene(OnlinePredictor(optimize(model, "onnx-fused", threads=2)), ds, scene)
+    assert list(fused.ids) == list(eager.ids)
+    assert np.abs(fused.mean - eager.mean).max() < 1e-4
+    assert np.allclose(fused.cov, eager.cov, rtol=1e-4, atol=1e-6)
+
+
 def test_online_vehicles_entering_leaving_and_skipping_frames(model):
     pred = OnlinePredictor(model, max_gap=1.0)
     x = {1: 0.0, 2: 30.0, 3: -30.0, 4: 60.0}

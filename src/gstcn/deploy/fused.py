@@ -57,7 +57,7 @@ def load_kernel():
     the source and of the CPU's model and flags, so a cached build is never loaded on another CPU."""
     from torch.utils.cpp_extension import load
 
-    from .export import cpu_flags
+    from .common import cpu_flags
 
     ok, why = compiler_available()
     if not ok:
@@ -219,7 +219,7 @@ class FusedPredictor:
         import onnxruntime as ort
 
         from ..spec import spec_of
-        from .export import _trace_onnx, example_inputs
+        from .common import example_inputs, trace_onnx
 
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
@@ -231,7 +231,7 @@ class FusedPredictor:
         x = example_inputs(12, spec=self.spec)
         with torch.no_grad():
             feats = model.spatial_stage(*x)
-        proto = _trace_onnx(_TemporalStage(model), (feats, x[2]), ["spatial", "veh_mask"], ["vehicle_features"],
+        proto = trace_onnx(_TemporalStage(model), (feats, x[2]), ["spatial", "veh_mask"], ["vehicle_features"],
                             {"spatial": {0: "scenes", 3: "vehicles"}, "veh_mask": {0: "scenes", 1: "vehicles"},
                              "vehicle_features": {0: "scene_vehicles"}}, 17)
         so = ort.SessionOptions()

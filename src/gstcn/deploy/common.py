@@ -1,0 +1,54 @@
+"""What the inference paths share (``export`` and ``fused`` both read it): example scenes, ONNX tracing, the
+CPU's feature flags."""
+from __future__ import annotations
+
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..spec import DEFAULT_SPEC, LANE_WIDTH, SceneSpec
+
+
+def example_inputs(n_vehicles: int = 12, batch: int = 1, spec: SceneSpec = DEFAULT_SPEC, seed: int = 0,
+                   points: int | None = None):
+    """A plausible freeway scene batch for ``spec``: vehicles on 6 lanes within +- the spec's range,
+    10-30 m/s, relative to the first vehicle at t0 (as batches from ``collate_scenes`` are). ``points``
+    (default: the spec's history) ending at t0 = the last one; hist [B, N, points, 2] and masks."""
+    hist_steps = spec.hist_steps if points is None else points
+    g = np.random.default_rng(seed)
+    lane = g.integers(0, 6, (batch, n_vehicles))
+    lon0 = g.uniform(-spec.lon_range, spec.lon_range, (batch, n_vehicles))
+    v = g.uniform(10, 30, (batch, n_vehicles))
+    t = np.arange(-(hist_steps - 1), 1) * spec.dt
+    lon = lon0[..., None] + v[..., None] * t + g.normal(0, 0.05, (batch, n_vehicles, hist_steps))
+    lat = (lane[..., None] + 0.5) * LANE_WIDTH + g.normal(0, 0.1, (batch, n_vehicles, hist_steps))
+    hist = np.stack([lon, lat], -1)
+    hist -= hist[:, :1, -1:, :]
+    hm = np.ones((batch, n_vehicles, hist_steps), bool)
+    vm = np.ones((batch, n_vehicles), bool)
+    return torch.from_numpy(hist.astype(np.float32)), torch.from_numpy(hm), torch.from_numpy(vm)
+
+
+def trace_onnx(module, inputs, input_names, output_names, dynamic_axes, opset):
+    import onnx
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        f = Path(tmp) / "m.onnx"
+        torch.onnx.export(module.eval(), inputs, str(f), input_names=input_names, output_names=output_names,
+                          dynamic_axes=dynamic_axes, opset_version=opset, dynamo=False)
+        return onnx.load(str(f))
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (Linux /proc/cpuinfo; empty elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
