@@ -5,6 +5,8 @@
   compile      ``torch.compile`` (inductor; needs a C++ compiler; compiles per input shape)
   onnx         ONNX file (opset 17, dynamic batch and vehicle axes) run by onnxruntime
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
+  onnx-fused   the TDE in onnxruntime between the package's C++ kernels for the rest (``deploy.fused``)
+  eager-bf16, onnx-int8  reduced precision (bf16 autocast; static int8 QDQ), held to REDUCED_TOLERANCE
 
 Every path is checked against eager with :func:`max_mean_difference` (the tests, and ``gstcn export`` on
 every file it writes): the means agree to ``MEAN_TOLERANCE`` metres. Exported files carry the model's scene
