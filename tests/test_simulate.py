@@ -103,3 +103,21 @@ def test_sim_pretraining_then_real_fine_tuning_resumes_and_records_both_stages(s
     stages = c["stages"]
     assert len(stages) == 2 and stages[0]["data"] == str((tmp_path / "sim.npz").resolve())
     assert stages[0]["train"]["epochs"] == 1 and stages[1]["data"] == str((tmp_path / "real.npz").resolve())
+
+
+@pytest.mark.slow
+def test_the_main_job_runs_end_to_end(tmp_path, capsys):
+    """`gstcn demo` (the README's main job, short): simulate, prepare, train, evaluate against CV, figure;
+    and a simulation too short for its three splits is refused before training, naming --minutes."""
+    import json
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--minutes", "2", "--train-minutes", "0.1"]) == 0
+    summary = json.loads((out / "demo.json").read_text())
+    assert (out / "scene.png").stat().st_size > 0 and (out / "run" / "checkpoints" / "best.ckpt").exists()
+    rep = json.loads((out / "evaluation.json").read_text())
+    assert rep["scenes"] > 0 and {"GSTCN", "CV (Kalman)"} <= set(rep["results"])
+    assert all(x > 0 for x in rep["results"]["GSTCN"]["mean"]["rmse"])
+    assert summary["minutes_total"] > 0
+    assert main(["demo", "--out", str(tmp_path / "short"), "--minutes", "1", "--train-minutes", "0.1"]) == 2
+    assert "--minutes 1: the simulation gave no test scenes" in capsys.readouterr().err

@@ -15,6 +15,7 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     from .data.prepare import prepare, summarize
     from .data.scenes import SplitConfig
     from .data.simulate import SimConfig, simulate
+    from .errors import ConfigError
     from .evaluation.evaluate import evaluate_all, format_table, write_report
     from .evaluation.figures import plot_scene
     from .models.checkpoint import load_model
@@ -37,7 +38,12 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     # time blocks of 30 s: train / val / test never share a moment of the recording
     ds = prepare([sim], data, split_cfg=SplitConfig(method="time", block_seconds=30.0, seed=seed),
                  log=con.print)
-    con.print(summarize(ds)["windows_per_split"])
+    splits = summarize(ds)["windows_per_split"]
+    con.print(splits)
+    empty = [k for k in ("train", "val", "test") if not len(ds.indices(k))]
+    if empty:  # say so now, not after the training
+        raise ConfigError(f"--minutes {minutes:g}: the simulation gave no {' / '.join(empty)} scenes (the demo "
+                          f"splits it into 30 s blocks); simulate at least 2 minutes")
     con.rule("3/5 train GSTCN")
     run = out / "run"
     resume = (run / "checkpoints" / "last.ckpt").exists()
