@@ -1,4 +1,4 @@
-"""``onnx-fused``: GSTCN with the package's two small C++ kernels around onnxruntime's convolutions.
+"""``onnx-fused``: GSTCN with the package's small C++ kernels around onnxruntime's convolutions.
 
 Where the time of one forward pass goes in the library paths (``gstcn bench profile``): the TDE's 3x3
 convolutions are dense arithmetic that onnxruntime does well; the rest is many small operators whose call
