@@ -101,15 +101,14 @@ def test_reduced_precision_paths_agree_with_eager_to_their_stated_tolerance(mode
 
 
 def test_the_two_stages_compose_to_the_forward_pass(model):
-    from gstcn.models.common import vehicle_tail
-
     hist, hm, vm = example_inputs(9, 2, seed=4)
     vm[1, 7:] = False
     with torch.no_grad():
         feats = model.scene_stage(hist, hm, vm)
-        staged = model.vehicle_stage(feats, vehicle_tail(hist)).reshape(2, 9, 25, 5)
+        tail = model.tail(hist, hm, vm)
+        staged = model.vehicle_stage(feats, tail).reshape(2, 9, 25, 5)
         # the per-vehicle stage treats vehicles independently: any slicing of them gives the same rows
-        first = model.vehicle_stage(feats[:5], vehicle_tail(hist)[:5])
+        first = model.vehicle_stage(feats[:5], tail[:5])
         assert torch.equal(staged, model(hist, hm, vm))
     assert feats.shape == (18, 25, 32)
     assert torch.allclose(first, staged.reshape(18, 25, 5)[:5], atol=1e-6)

@@ -52,3 +52,15 @@ def cpu_flags() -> set[str]:
     except OSError:
         pass
     return set()
+
+
+class MethodModule(torch.nn.Module):
+    """One method of a model as a module's forward, for tracing a stage on its own (``GSTCN.vehicle_stage``,
+    ``GSTCN.temporal_stage``)."""
+
+    def __init__(self, model, method: str):
+        super().__init__()
+        self.model, self.method = model, method
+
+    def forward(self, *args):
+        return getattr(self.model, self.method)(*args)

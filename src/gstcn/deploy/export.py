@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
-from .common import cpu_flags, example_inputs
+from .common import MethodModule, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
 
 BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "eager-bf16", "onnx-int8")
@@ -78,15 +78,6 @@ class _SceneStage(torch.nn.Module):
         return self.model.scene_stage(hist, hist_mask, veh_mask), self.model.tail(hist, hist_mask, veh_mask)
 
 
-class _VehicleStage(torch.nn.Module):
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-
-    def forward(self, features, tail):
-        return self.model.vehicle_stage(features, tail)
-
-
 def _staged_graph(model, opset: int):
     """Scene stage and per-vehicle stage traced separately, joined with ``onnx.compose.merge_models``
     on the named tensors between them, then the reshape of [B*N, F, 5] to [B, N, F, 5]."""
@@ -99,7 +90,8 @@ def _staged_graph(model, opset: int):
     scene_axes = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES}
     flat = {name: {0: "scene_vehicles"} for name in STAGE_OUTPUTS + [VEHICLE_OUTPUT]}
     scene = _trace_onnx(_SceneStage(model), x, INPUT_NAMES, STAGE_OUTPUTS, {**scene_axes, **flat}, opset)
-    vehicle = _trace_onnx(_VehicleStage(model), (features, tail), STAGE_OUTPUTS, [VEHICLE_OUTPUT], flat, opset)
+    vehicle = _trace_onnx(MethodModule(model, "vehicle_stage"), (features, tail), STAGE_OUTPUTS, [VEHICLE_OUTPUT],
+                          flat, opset)
     joined = compose.merge_models(_prefix_internal(scene, "scene"), _prefix_internal(vehicle, "vehicle"),
                                   io_map=[(n, n) for n in STAGE_OUTPUTS])
     g = joined.graph

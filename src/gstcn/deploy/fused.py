@@ -88,9 +88,9 @@ def supports(model) -> tuple[bool, str]:
     return True, ""
 
 
-class FusedVehicleStage:
-    """GSTCN's ``vehicle_stage`` (eval mode: dropout is the identity) on the fused kernel, the vehicles
-    split across ``workers`` threads."""
+class _KernelStage:
+    """What every kernel stage holds: the model's config, the compiled kernels, ``workers`` threads (a
+    shared ``pool``, or one of its own)."""
 
     def __init__(self, model, workers: int = 1, pool=None):
         ok, why = supports(model)
@@ -98,19 +98,19 @@ class FusedVehicleStage:
             raise ValueError(why)
         self.kernel = load_kernel()
         self.cfg = model.cfg
-        e, d = model.encoder, model.decoder
-        self.weights = (*_gate_padded(e), *_gate_padded(d), model.head.weight.detach().float().t().contiguous(),
-                        model.head.bias.detach().float().contiguous())
         self.workers = max(1, int(workers))
         self.pool = pool if pool is not None or self.workers == 1 else _pool(self.workers)
 
-    def raw(self, seq: torch.Tensor) -> torch.Tensor:
-        """seq [M, F, C] -> the output layer's raw values [M, F, 5]."""
-        seq = seq.float().contiguous()
-        out = torch.empty(seq.shape[0], seq.shape[1], self.weights[-1].shape[0], dtype=torch.float32)
-        _split(lambda lo, hi: self.kernel.vehicle_stage(seq, *self.weights, out, lo, hi), len(seq), self.workers,
-               self.pool)
-        return out
+
+class FusedVehicleStage(_KernelStage):
+    """GSTCN's ``vehicle_stage`` (eval mode: dropout is the identity) on the fused kernel, the vehicles
+    split across ``workers`` threads."""
+
+    def __init__(self, model, workers: int = 1, pool=None):
+        super().__init__(model, workers, pool)
+        e, d = model.encoder, model.decoder
+        self.weights = (*_gate_padded(e), *_gate_padded(d), model.head.weight.detach().float().t().contiguous(),
+                        model.head.bias.detach().float().contiguous())
 
     def __call__(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
         """Same interface as ``GSTCN.vehicle_stage``: seq [M, F, C], tail [M, TAIL_STEPS, 2] -> [M, F, 5]
@@ -167,7 +167,7 @@ def _split(run, n: int, workers: int, pool) -> None:
         f.result()
 
 
-class FusedSpatialStage:
+class FusedSpatialStage(_KernelStage):
     """``GSTCN.spatial_stage`` on the kernel: hist [B, N, T, 2], hist_mask, veh_mask -> [B, T, C, N], the
     time steps split across ``workers`` threads."""
 
@@ -175,11 +175,8 @@ class FusedSpatialStage:
     ADJACENCY = {"reciprocal": 0, "distance": 1, "ones": 2}
 
     def __init__(self, model, workers: int = 1, pool=None):
-        ok, why = supports(model)
-        if not ok:
-            raise ValueError(why)
-        self.kernel = load_kernel()
-        cfg = self.cfg = model.cfg
+        super().__init__(model, workers, pool)
+        cfg = self.cfg
         w = lambda p: p.detach().float().contiguous()
         C, layers = cfg.channels, list(zip(model.gcn, model.gcn_act))
         stack = lambda ps, empty: w(torch.stack(ps)) if ps else torch.zeros(empty, dtype=torch.float32)
@@ -188,8 +185,6 @@ class FusedSpatialStage:
                         stack([c.bias for c, _ in layers], (0, C)), stack([a.weight[0] for _, a in layers], (0,)))
         self.options = (self.INPUTS[cfg.inputs], bool(cfg.observed_input), float(cfg.pos_scale), bool(cfg.use_gcn),
                         self.ADJACENCY[cfg.adjacency], float(cfg.min_distance))
-        self.workers = max(1, int(workers))
-        self.pool = pool if pool is not None or self.workers == 1 else _pool(self.workers)
 
     def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         hist = torch.as_tensor(hist, dtype=torch.float32).contiguous()
@@ -202,15 +197,6 @@ class FusedSpatialStage:
         return out
 
 
-class _TemporalStage(torch.nn.Module):
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
-
-    def forward(self, x, veh_mask):
-        return self.model.temporal_stage(x, veh_mask)
-
-
 class FusedPredictor:
     """The ``onnx-fused`` path (module docstring). Predictor interface: torch tensors or numpy arrays in, a
     torch tensor [B, N, F, 5] out."""
@@ -219,7 +205,7 @@ class FusedPredictor:
         import onnxruntime as ort
 
         from ..spec import spec_of
-        from .common import example_inputs, trace_onnx
+        from .common import MethodModule, example_inputs, trace_onnx
 
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
@@ -231,9 +217,10 @@ class FusedPredictor:
         x = example_inputs(12, spec=self.spec)
         with torch.no_grad():
             feats = model.spatial_stage(*x)
-        proto = trace_onnx(_TemporalStage(model), (feats, x[2]), ["spatial", "veh_mask"], ["vehicle_features"],
-                            {"spatial": {0: "scenes", 3: "vehicles"}, "veh_mask": {0: "scenes", 1: "vehicles"},
-                             "vehicle_features": {0: "scene_vehicles"}}, 17)
+        proto = trace_onnx(MethodModule(model, "temporal_stage"), (feats, x[2]), ["spatial", "veh_mask"],
+                           ["vehicle_features"], {"spatial": {0: "scenes", 3: "vehicles"},
+                                                  "veh_mask": {0: "scenes", 1: "vehicles"},
+                                                  "vehicle_features": {0: "scene_vehicles"}}, 17)
         so = ort.SessionOptions()
         if threads:
             so.intra_op_num_threads = threads

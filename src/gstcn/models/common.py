@@ -53,12 +53,6 @@ BASE_VELOCITIES = ("own", "own-or-neighbours")
 TAIL_STEPS = 3  # history points per vehicle that the output layer reads (last position, velocity over 0.4 s)
 
 
-def vehicle_tail(hist: torch.Tensor) -> torch.Tensor:
-    """hist [B, N, T, 2] -> [B*N, TAIL_STEPS, 2], the input ``GSTCN.vehicle_stage`` needs besides features."""
-    B, N = hist.shape[:2]
-    return hist[:, :, -TAIL_STEPS:].reshape(B * N, TAIL_STEPS, 2)
-
-
 def base_velocity(hist, hist_mask, veh_mask, min_distance: float = 1.0) -> torch.Tensor:
     """[B, N, 2] metres per history step: over the last 0.4 s where the vehicle was observed at t0 and 0.4 s
     before, else over the last 0.2 s where observed at t0 and 0.2 s before, else (its recent velocity

@@ -166,7 +166,7 @@ class GSTCN(nn.Module):
 
     def tail(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """The per-vehicle input of ``vehicle_stage`` besides the features: [B*N, TAIL_STEPS, 2], the last
-        history points (``vehicle_tail``), or with ``base_velocity='own-or-neighbours'`` three points on a
+        history points, or with ``base_velocity='own-or-neighbours'`` three points on a
         line through the last position with the base velocity (the output layer reads only the last point
         and the velocity between the first and the last)."""
         B, N = hist.shape[:2]

@@ -147,6 +147,34 @@ void check(const torch::Tensor& t, const char* name, int64_t dims) {
               name, ": a contiguous float32 CPU tensor of ", dims, " dimensions is needed");
 }
 
+// hist [B, N, T >= min_steps, 2] float32, hist_mask [B, N, T] and veh_mask [B, N] contiguous bool, all CPU.
+void check_scene(const torch::Tensor& hist, const torch::Tensor& hist_mask, const torch::Tensor& veh_mask,
+                 int64_t min_steps) {
+  check(hist, "hist", 4);
+  const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2);
+  TORCH_CHECK(T >= min_steps && hist.size(3) == 2 && hist_mask.device().is_cpu() && veh_mask.device().is_cpu() &&
+                  hist_mask.scalar_type() == torch::kBool && hist_mask.is_contiguous() && hist_mask.dim() == 3 &&
+                  hist_mask.size(0) == B && hist_mask.size(1) == N && hist_mask.size(2) == T &&
+                  veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() && veh_mask.dim() == 2 &&
+                  veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "hist [B, N, T >= ", min_steps, ", 2], hist_mask [B, N, T] and veh_mask [B, N] (contiguous bool) "
+              "do not match");
+}
+
+// y[c] = b[c] + sum_k w[c][k] x[k] over N vehicles (a 1x1 convolution, channel-major): x [K][N], y [C][N].
+void pointwise(const float* w, const float* b, const float* x, int64_t K, int64_t C, int64_t N, float* y) {
+  for (int64_t c = 0; c < C; ++c) {
+    float* yc = y + c * N;
+    for (int64_t i = 0; i < N; ++i) yc[i] = b[c];
+    for (int64_t k = 0; k < K; ++k) {
+      const float wk = w[c * K + k];
+      const float* xk = x + k * N;
+#pragma omp simd
+      for (int64_t i = 0; i < N; ++i) yc[i] += wk * xk[i];
+    }
+  }
+}
+
 }  // namespace
 
 // seq [M, F, C] (scene-stage features) -> writes the raw output layer [M, F, O] into out, rows begin..end
@@ -203,15 +231,9 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
                    const torch::Tensor& gcn_b, const torch::Tensor& prelu, int64_t inputs, bool observed,
                    double pos_scale, bool use_gcn, int64_t adjacency, double min_distance, torch::Tensor& out,
                    int64_t begin, int64_t end) {
-  check(hist, "hist", 4);
+  check_scene(hist, hist_mask, veh_mask, 1);
   check(out, "out", 4);
-  TORCH_CHECK(hist_mask.scalar_type() == torch::kBool && hist_mask.is_contiguous() &&
-                  veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous(),
-              "hist_mask and veh_mask: contiguous bool tensors");
   const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2);
-  TORCH_CHECK(hist.size(3) == 2 && hist_mask.dim() == 3 && hist_mask.size(0) == B && hist_mask.size(1) == N &&
-                  hist_mask.size(2) == T && veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
-              "hist [B, N, T, 2], hist_mask [B, N, T] and veh_mask [B, N] do not match");
   TORCH_CHECK(embed_w.dim() == 2 && gcn_w.dim() == 3, "embed_w [C, inputs], gcn_w [layers, C, C]");
   const int64_t C = embed_w.size(0), Cin = embed_w.size(1), L = gcn_w.size(0);
   TORCH_CHECK(embed_b.numel() == C && gcn_w.size(1) == C && gcn_w.size(2) == C && gcn_b.dim() == 2 &&
@@ -258,15 +280,9 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
       py[i] = p[1];
     }
     // embedding (1x1 convolution) * keep
+    pointwise(ew, eb, feat.data(), Cin, C, N, x.data());
     for (int64_t c = 0; c < C; ++c) {
       float* xc = x.data() + c * N;
-      for (int64_t i = 0; i < N; ++i) xc[i] = eb[c];
-      for (int64_t k = 0; k < Cin; ++k) {
-        const float w = ew[c * Cin + k];
-        const float* f = feat.data() + k * N;
-#pragma omp simd
-        for (int64_t i = 0; i < N; ++i) xc[i] += w * f[i];
-      }
 #pragma omp simd
       for (int64_t i = 0; i < N; ++i) xc[i] *= keep[i];
     }
@@ -295,17 +311,10 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
         for (int64_t c = 0; c < C; ++c)
           for (int64_t i = 0; i < N; ++i) ax[c * N + i] = axt.p[i * Cp + c] * inv[i];
         // 1x1 convolution, PReLU, keep
-        const float* wl = gw + l * C * C;
+        pointwise(gw + l * C * C, gb + l * C, ax.data(), C, C, N, x.data());
         const float alpha = pa[l];
         for (int64_t c = 0; c < C; ++c) {
           float* xc = x.data() + c * N;
-          for (int64_t i = 0; i < N; ++i) xc[i] = gb[l * C + c];
-          for (int64_t k = 0; k < C; ++k) {
-            const float w = wl[c * C + k];
-            const float* axk = ax.data() + k * N;
-#pragma omp simd
-            for (int64_t i = 0; i < N; ++i) xc[i] += w * axk[i];
-          }
 #pragma omp simd
           for (int64_t i = 0; i < N; ++i) xc[i] = (xc[i] >= 0.0f ? xc[i] : alpha * xc[i]) * keep[i];
         }
@@ -322,14 +331,9 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
 // reciprocal-distance weighted mean at t0 of the velocities of the scene's vehicles that have one.
 void tail_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, const torch::Tensor& veh_mask,
                 bool own_or_neighbours, double min_distance, torch::Tensor& out, int64_t begin, int64_t end) {
-  check(hist, "hist", 4);
+  check_scene(hist, hist_mask, veh_mask, 3);
   check(out, "out", 3);
   const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2);
-  TORCH_CHECK(T >= 3 && hist.size(3) == 2 && hist_mask.scalar_type() == torch::kBool && hist_mask.is_contiguous() &&
-                  hist_mask.dim() == 3 && hist_mask.size(0) == B && hist_mask.size(1) == N && hist_mask.size(2) == T &&
-                  veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() && veh_mask.dim() == 2 &&
-                  veh_mask.size(0) == B && veh_mask.size(1) == N,
-              "hist [B, N, T >= 3, 2], hist_mask [B, N, T] and veh_mask [B, N] (bool) do not match");
   TORCH_CHECK(out.size(0) == B * N && out.size(1) == 3 && out.size(2) == 2, "out must be [B*N, 3, 2]");
   TORCH_CHECK(0 <= begin && begin <= end && end <= B, "scenes ", begin, "..", end, " outside 0..", B);
   TORCH_CHECK(min_distance > 0, "min_distance must be positive");
