@@ -222,9 +222,37 @@ def test_fused_tail_kernel_equals_the_eager_tail(base_velocity):
     assert torch.allclose(a, b, rtol=1e-5, atol=1e-4), float((a - b).abs().max())
 
 
-def test_onnx_fused_path_matches_eager(model):
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(fut_steps=12, channels=20, tde_layers=3),
+                                 GSTCNConfig(hist_steps=6, tde_layers=1)],
+                         ids=["default", "12-steps-20-channels-3-layers", "6-history-steps-1-layer"])
+def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg):
+    """The C++ TDE (deploy/fused.py) gives eager's temporal_stage for vehicle counts that fill the kernel's
+    blocks and leave every remainder (1-3 vectors, output channels not a multiple of five), padded batches,
+    scenes split across threads (fewer scenes than threads) and scenes per thread."""
     _fused_or_skip()
-    fused = optimize(model, "onnx-fused", threads=2)
+    from gstcn.deploy.fused import FusedTemporalStage
+
+    torch.manual_seed(4)
+    m = GSTCN(cfg).eval()
+    for a in m.tde_act:
+        a.weight.data.fill_(-0.3)  # a negative slope: the PReLU's both branches matter
+    T = cfg.hist_steps
+    for n, b in ((1, 1), (17, 3), (40, 2), (64, 1), (120, 1), (130, 4)):
+        x = torch.randn(b, T, cfg.channels, n)
+        veh_mask = torch.rand(b, n) > 0.2
+        x = x * veh_mask.view(b, 1, 1, n)  # spatial_stage keeps padding at zero
+        with torch.no_grad():
+            a = m.temporal_stage(x, veh_mask)
+        for workers in (1, 2, 3):
+            c = FusedTemporalStage(m, workers)(x, veh_mask)
+            assert c.shape == a.shape == (b * n, cfg.fut_steps, cfg.channels)
+            assert torch.allclose(a, c, rtol=1e-5, atol=1e-5), (n, b, workers, float((a - c).abs().max()))
+
+
+@pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
+def test_fused_paths_match_eager(model, backend):
+    _fused_or_skip()
+    fused = optimize(model, backend, threads=2)
     for n, b in ((1, 1), (37, 2), (120, 1)):
         x = example_inputs(n, b, seed=n)
         with torch.no_grad():
@@ -234,7 +262,43 @@ def test_onnx_fused_path_matches_eager(model):
         assert float((got[..., :2] - e[..., :2]).abs().max()) <= MEAN_TOLERANCE
         assert torch.allclose(got[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho
     with pytest.raises(ValueError, match="no GRU"):
-        optimize(GSTCN(GSTCNConfig(use_gru=False)).eval(), "onnx-fused")
+        optimize(GSTCN(GSTCNConfig(use_gru=False)).eval(), backend)
+    if backend == "fused":
+        with pytest.raises(ValueError, match="no TDE"):
+            optimize(GSTCN(GSTCNConfig(use_tde=False)).eval(), backend)
+
+
+def test_fused_path_raises_a_failing_threads_error_instead_of_hanging(model):
+    """The kernels' threads meet at spinning barriers: when one fails, the others must stop at their next
+    barrier and the call raise that thread's own error (not hang, not 'another thread failed')."""
+    _fused_or_skip()
+    import threading
+
+    fused = optimize(model, "fused", threads=2)
+
+    class Failing:  # the compiled kernels, except that the worker thread's vehicle stage fails
+        def __init__(self, kernel):
+            self.kernel = kernel
+
+        def __getattr__(self, name):
+            return getattr(self.kernel, name)
+
+        def vehicle_stage(self, *args):
+            if threading.current_thread().name.startswith("gstcn-fused"):  # the pool's thread, not the caller
+                raise RuntimeError("boom in the worker")
+            return self.kernel.vehicle_stage(*args)
+
+    fused.kernel = Failing(fused.kernel)
+    x = example_inputs(37, 1, seed=5)
+    errors = []
+    call = threading.Thread(target=lambda: errors.append(pytest.raises(RuntimeError, fused, *x)), daemon=True)
+    call.start()
+    call.join(timeout=60)
+    assert not call.is_alive(), "the fused call hung after a thread failed"
+    assert errors and "boom in the worker" in str(errors[0].value)
+    fused.kernel = fused.kernel.kernel  # and the predictor still works afterwards
+    with torch.no_grad():
+        assert float((fused(*x)[..., :2] - model(*x)[..., :2]).abs().max()) <= MEAN_TOLERANCE
 
 
 def test_onnx_workers_need_a_staged_file(tmp_path):
@@ -302,14 +366,15 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     assert out.latency_ms > 0 and out.model_ms > 0
 
 
-def test_online_predictor_runs_on_the_fused_path(model):
-    """An engineer's stack: the online predictor around ``optimize(model, 'onnx-fused')`` gives the eager
-    model's online predictions."""
+@pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
+def test_online_predictor_runs_on_the_fused_paths(model, backend):
+    """An engineer's stack: the online predictor around ``optimize(model, 'fused')`` (or 'onnx-fused')
+    gives the eager model's online predictions."""
     _fused_or_skip()
     ds = _scene_data()
     scene = next(s for s in range(len(ds)) if not ds.gather([s])["hist_mask"].all())
     eager, _ = _feed_scene(OnlinePredictor(model), ds, scene)
-    fused, _ = _feed_scene(OnlinePredictor(optimize(model, "onnx-fused", threads=2)), ds, scene)
+    fused, _ = _feed_scene(OnlinePredictor(optimize(model, backend, threads=2)), ds, scene)
     assert list(fused.ids) == list(eager.ids)
     assert np.abs(fused.mean - eager.mean).max() < 1e-4
     assert np.allclose(fused.cov, eager.cov, rtol=1e-4, atol=1e-6)

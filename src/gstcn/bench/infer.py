@@ -24,8 +24,8 @@ from ..models.reference import reference_forward
 from ..spec import spec_of
 from .common import peak_memory_mb, time_calls
 
-GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "eager-bf16",
-                  "onnx-int8")
+GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused",
+                  "eager-bf16", "onnx-int8")
 BASELINES = tuple(registry.names(baseline=True))
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO = {"cslstm": 3.0, "cslstm-published": 5.0}  # GSTCN's per-vehicle speed-up over CS-LSTM, at least
@@ -69,7 +69,7 @@ def _paths(model, backends, baselines, device, threads, calibration=None, skippe
             continue
         else:
             label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)",
-                     "onnx-fused": "GSTCN onnx TDE + fused kernels"}
+                     "onnx-fused": "GSTCN onnx TDE + fused kernels", "fused": "GSTCN fused kernels (TDE too)"}
             out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
                         n_g))
     for arch in baselines:
@@ -172,7 +172,7 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
     """Where the time of one 120-vehicle scene goes, per stage, against the floor of that stage (its FLOPs
     at the machine's matrix rate): the scene stage (embedding, graph convolution, TDE) and the vehicle stage
     (GRUs, output layer). Only paths whose stages can be called apart are split (eager, bf16 eager, the
-    ONNX file cut into its stages, its scene stage with the fused GRU kernel); the others are timed whole
+    ONNX file cut into its stages, the fused kernels' scene and vehicle stages); the others are timed whole
     in the main table."""
     x = example_inputs(vehicles, 1, spec_of(model), seed=vehicles)
     per = floor["mflops_per_module"]
@@ -187,7 +187,8 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
                 seq, tail = obj.scene_stage(*x), obj.tail(*x)
                 t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
-            elif kind == "onnx-fused" or (kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1):  # cut in two
+            elif kind in ("onnx-fused", "fused") or (kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1):
+                # cut in two
                 feats = fn.run_scene(*x)
                 t_s = time_calls(fn.run_scene, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(fn.run_vehicles, feats, repeats, warmup, "cpu")["median_ms"]

@@ -6,6 +6,7 @@
   onnx         ONNX file (opset 17, dynamic batch and vehicle axes) run by onnxruntime
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
   onnx-fused   the TDE in onnxruntime between the package's C++ kernels for the rest (``deploy.fused``)
+  fused        every stage on the package's C++ kernels, the TDE's convolutions too (no onnxruntime)
   eager-bf16, onnx-int8  reduced precision (bf16 autocast; static int8 QDQ), held to REDUCED_TOLERANCE
 
 Every path is checked against eager with :func:`max_mean_difference` (the tests, and ``gstcn export`` on
@@ -26,7 +27,8 @@ from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "eager-bf16", "onnx-int8")
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "eager-bf16",
+            "onnx-int8")
 # largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py). Measured on
 # the recipe's model, all 205 US-101 test scenes (README, Performance): bf16 0.25 m (RMSE -0.1%), int8 2.4 m
 # (RMSE +1.5% at 1 s): bf16 keeps the RMSE within 1%, int8 does not.
@@ -297,7 +299,7 @@ def available(backend: str) -> tuple[bool, str]:
         missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
         if missing:
             return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
-    if backend == "onnx-fused":
+    if backend in ("onnx-fused", "fused"):
         from .fused import compiler_available
 
         ok, why = compiler_available()
@@ -377,7 +379,8 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
              calibration=None):
     """A predictor for ``backend`` built from a trained (eval-mode) model. ``onnx-int8`` calibrates on
     ``calibration`` ((hist, hist_mask, veh_mask) batches; synthetic scenes of 10-120 vehicles if None).
-    ``onnx-fused`` (``deploy.fused``) keeps its small TDE graph in memory, so ``onnx_path`` does not apply."""
+    ``onnx-fused`` (``deploy.fused``) keeps its small TDE graph in memory and ``fused`` has none, so
+    ``onnx_path`` does not apply to them."""
     model = model.eval()
     ok, why = available(backend) if backend in BACKENDS else (True, "")
     if not ok:
@@ -399,13 +402,13 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
         return torch.compile(model, dynamic=False)
-    if backend == "onnx-fused":
-        from .fused import FusedPredictor, supports
+    if backend in ("onnx-fused", "fused"):
+        from .fused import FusedPredictor, supports, supports_tde
 
-        ok, why = supports(model)
+        ok, why = (supports if backend == "onnx-fused" else supports_tde)(model)
         if not ok:
             raise ValueError(why)
-        return FusedPredictor(model, threads)
+        return FusedPredictor(model, threads, tde="onnx" if backend == "onnx-fused" else "kernel")
     if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"

@@ -88,6 +88,18 @@ def supports(model) -> tuple[bool, str]:
     return True, ""
 
 
+def supports_tde(model) -> tuple[bool, str]:
+    """(can the TDE kernel run ``model``'s temporal stage, why not)."""
+    ok, why = supports(model)
+    if not ok:
+        return ok, why
+    if not model.cfg.use_tde:
+        return False, "the model has no TDE (--no-tde): its time map runs in onnxruntime (onnx-fused)"
+    if any(act.weight.numel() != 1 for act in model.tde_act):
+        return False, "the TDE kernel takes one PReLU slope per layer"
+    return True, ""
+
+
 class _KernelStage:
     """What every kernel stage holds: the model's config, the compiled kernels, ``workers`` threads (a
     shared ``pool``, or one of its own)."""
@@ -197,16 +209,66 @@ class FusedSpatialStage(_KernelStage):
         return out
 
 
+class FusedTemporalStage(_KernelStage):
+    """``GSTCN.temporal_stage`` (the TDE) on the kernel: x [B, T, C, N], veh_mask [B, N] -> [B*N, F, C]. With
+    fewer scenes than ``workers`` the threads share each scene's rows (meeting between layers), otherwise
+    each takes whole scenes."""
+
+    def __init__(self, model, workers: int = 1, pool=None):
+        super().__init__(model, workers, pool)
+        w = lambda t: t.detach().float().contiguous()
+        convs = list(model.tde)
+        F = self.cfg.fut_steps
+        self.weights = (w(convs[0].weight.permute(1, 2, 3, 0)),  # [T][3][3][F]: output channels last
+                        w(torch.stack([c.weight.permute(1, 2, 3, 0) for c in convs[1:]])) if len(convs) > 1
+                        else torch.zeros(0, F, 3, 3, F),
+                        w(torch.stack([c.bias for c in convs])), w(torch.stack([a.weight[0] for a in model.tde_act])))
+
+    def __call__(self, x: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
+        x = torch.as_tensor(x, dtype=torch.float32).contiguous()
+        veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
+        B, T, C, N = x.shape
+        F = self.cfg.fut_steps
+        parts = self.workers
+        width = -(-N // LANES) * LANES + LANES  # >= the vectors' columns + the two border columns
+        scratch = torch.empty(parts if B >= parts else 1, 2, max(T, F), C + 2, width)  # the kernel zeros its border
+        out = torch.empty(B * N, F, C, dtype=torch.float32)
+        barrier = self.kernel.SpinBarrier(parts)
+        run = lambda k: self.kernel.temporal_stage(x, veh_mask, *self.weights, scratch, out, k, parts, barrier)
+        _parts(run, parts, self.pool)
+        return out
+
+
+def _parts(run, parts: int, pool, wait: bool = True) -> None:
+    """run(k) for k in range(parts) at once (this thread takes 0). Raises the first thread's own error rather
+    than the 'another thread failed' of the threads it stopped. ``wait=False``: when run(0) returns, run
+    has ended on every thread with its work done (it ends at a barrier), so the others' futures are not
+    waited for (a sleeping thread's wake-up on the future cost about 0.2 ms here); on an error they are."""
+    pending = [pool.submit(run, k) for k in range(1, parts)] if pool else []
+    errors = []
+    try:
+        run(0)
+    except BaseException as e:  # re-raised below, after every thread has stopped
+        errors.append(e)
+    if wait or errors:
+        errors += [e for e in (f.exception() for f in pending) if e is not None]
+    if errors:
+        raise next((e for e in errors if BROKEN not in str(e)), errors[0])
+
+
+BROKEN = "another thread of this call failed"  # kernels/fused.cpp, SpinBarrier::wait
+
+
 class FusedPredictor:
-    """The ``onnx-fused`` path (module docstring). Predictor interface: torch tensors or numpy arrays in, a
-    torch tensor [B, N, F, 5] out."""
+    """The ``fused`` and ``onnx-fused`` paths (module docstring): ``tde="kernel"`` runs the TDE on the
+    package's kernel too (no onnxruntime), ``tde="onnx"`` in onnxruntime. Predictor interface: torch
+    tensors or numpy arrays in, a torch tensor [B, N, F, 5] out."""
 
-    def __init__(self, model, threads: int | None = None, workers: int | None = None):
-        import onnxruntime as ort
-
+    def __init__(self, model, threads: int | None = None, workers: int | None = None, tde: str = "onnx"):
         from ..spec import spec_of
-        from .common import MethodModule, example_inputs, trace_onnx
 
+        if tde not in ("onnx", "kernel"):
+            raise ValueError(f"tde {tde!r}: 'onnx' or 'kernel'")
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
         workers = workers or threads or torch.get_num_threads()
@@ -214,18 +276,13 @@ class FusedPredictor:
         self.spatial = FusedSpatialStage(model, workers, pool)
         self.kernel = self.spatial.kernel
         self.vehicles = FusedVehicleStage(model, workers, pool)
-        x = example_inputs(12, spec=self.spec)
-        with torch.no_grad():
-            feats = model.spatial_stage(*x)
-        proto = trace_onnx(MethodModule(model, "temporal_stage"), (feats, x[2]), ["spatial", "veh_mask"],
-                           ["vehicle_features"], {"spatial": {0: "scenes", 3: "vehicles"},
-                                                  "veh_mask": {0: "scenes", 1: "vehicles"},
-                                                  "vehicle_features": {0: "scene_vehicles"}}, 17)
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = threads
-        so.add_session_config_entry("session.force_spinning_stop", "1")  # leave the cores to the kernels' threads
-        self.tde = ort.InferenceSession(proto.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        if tde == "kernel":
+            ok, why = supports_tde(model)
+            if not ok:
+                raise ValueError(why)
+            self.temporal = FusedTemporalStage(model, workers, pool)
+        else:
+            self.temporal = _onnx_temporal_stage(model, threads, self.spec)
 
     def eval(self):
         return self
@@ -236,9 +293,7 @@ class FusedPredictor:
         hist_mask, veh_mask = torch.as_tensor(hist_mask, dtype=torch.bool), torch.as_tensor(veh_mask, dtype=torch.bool)
         if hist.shape[0] == 0 or hist.shape[1] == 0:
             raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
-        x = self.spatial(hist, hist_mask, veh_mask)
-        feats = self.tde.run(None, {"spatial": x.numpy(), "veh_mask": veh_mask.numpy()})[0]
-        return torch.from_numpy(feats), self.tail(hist, hist_mask, veh_mask)
+        return self.temporal(self.spatial(hist, hist_mask, veh_mask), veh_mask), self.tail(hist, hist_mask, veh_mask)
 
     def tail(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         """``GSTCN.tail`` on the kernel: -> [B*N, TAIL_STEPS, 2]."""
@@ -255,5 +310,72 @@ class FusedPredictor:
 
     def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         B, N = np.shape(hist)[:2]
-        out = self.run_vehicles(*self.run_scene(hist, hist_mask, veh_mask))
+        if isinstance(self.temporal, FusedTemporalStage):
+            out = self._kernels_only(hist, hist_mask, veh_mask)
+        else:
+            out = self.run_vehicles(*self.run_scene(hist, hist_mask, veh_mask))
         return out.reshape(B, N, *out.shape[1:])
+
+    def _kernels_only(self, hist, hist_mask, veh_mask) -> torch.Tensor:
+        """The whole forward pass with every stage on the kernels: the threads are handed the call once and
+        meet at a spinning barrier between stages (handing each stage to the pool anew cost about 0.1 ms a
+        stage here: a sleeping thread's wake-up)."""
+        hist = torch.as_tensor(hist, dtype=torch.float32).contiguous()
+        hist_mask = torch.as_tensor(hist_mask, dtype=torch.bool).contiguous()
+        veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
+        B, N, T, _ = hist.shape
+        if B == 0 or N == 0:
+            raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
+        cfg, k = self.model.cfg, self.kernel
+        F, C, M, parts = cfg.fut_steps, cfg.channels, B * N, self.temporal.workers
+        spatial = torch.empty(B, T, C, N, dtype=torch.float32)
+        feats = torch.empty(M, F, C, dtype=torch.float32)
+        width = -(-N // LANES) * LANES + LANES
+        scratch = torch.empty(parts if B >= parts else 1, 2, max(T, F), C + 2, width)
+        tail = torch.empty(M, TAIL_STEPS, 2, dtype=torch.float32)
+        raw = torch.empty(M, F, 5, dtype=torch.float32)
+        out = torch.empty_like(raw)
+        barrier = k.SpinBarrier(parts)
+        cut = lambda n, i: (n * i // parts, n * (i + 1) // parts)
+        own = cfg.base_velocity == "own-or-neighbours"
+
+        def run(i):
+            try:
+                k.spatial_stage(hist, hist_mask, veh_mask, *self.spatial.weights, *self.spatial.options, spatial,
+                                *cut(B * T, i))
+                k.tail_stage(hist, hist_mask, veh_mask, own, float(cfg.min_distance), tail, *cut(B, i))
+                barrier.wait()
+                k.temporal_stage(spatial, veh_mask, *self.temporal.weights, scratch, feats, i, parts, barrier)
+                barrier.wait()
+                lo, hi = cut(M, i)
+                k.vehicle_stage(feats, *self.vehicles.weights, raw, lo, hi)
+                k.params_stage(raw, tail, cfg.output == "cv_residual", float(cfg.pos_scale), out, lo, hi)
+                barrier.wait()  # every thread's rows are written: this thread may return
+            except BaseException:
+                barrier.abort()  # the other threads raise at their next wait instead of waiting forever
+                raise
+
+        _parts(run, parts, self.temporal.pool, wait=False)
+        return out
+
+
+def _onnx_temporal_stage(model, threads, spec):
+    """``GSTCN.temporal_stage`` exported to ONNX and run by onnxruntime: (x, veh_mask) -> [B*N, F, C]."""
+    import onnxruntime as ort
+
+    from .common import MethodModule, example_inputs, trace_onnx
+
+    x = example_inputs(12, spec=spec)
+    with torch.no_grad():
+        feats = model.spatial_stage(*x)
+    proto = trace_onnx(MethodModule(model, "temporal_stage"), (feats, x[2]), ["spatial", "veh_mask"],
+                       ["vehicle_features"], {"spatial": {0: "scenes", 3: "vehicles"},
+                                              "veh_mask": {0: "scenes", 1: "vehicles"},
+                                              "vehicle_features": {0: "scene_vehicles"}}, 17)
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = threads
+    so.add_session_config_entry("session.force_spinning_stop", "1")  # leave the cores to the kernels' threads
+    session = ort.InferenceSession(proto.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    return lambda x, veh_mask: torch.from_numpy(
+        session.run(None, {"spatial": x.numpy(), "veh_mask": veh_mask.numpy()})[0])

@@ -17,8 +17,13 @@
 #include <torch/extension.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdlib>
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
+#include <thread>
 #include <vector>
 
 namespace {
@@ -48,6 +53,71 @@ inline void matvec(const float* const* x, int K, const float* wt, const float* b
   }
 }
 
+#ifdef __AVX512F__
+// matvec for four rows and G = 16 NV (NV <= 6; the default GRU's three gates of 32 units are 6, the graph
+// convolution's 32 channels 2) with AVX-512 intrinsics: all 4 x NV accumulators at once, so that each step
+// of the K loop has 4 NV independent multiply-adds (the generic form has 4 per weight vector, which leaves
+// the FMA units waiting on latency), named so that GCC keeps them in registers (an array it spills).
+#define GSTCN_MV_ROW(r) __m512 a##r##0 = b0, a##r##1 = b1, a##r##2 = b2, a##r##3 = b3, a##r##4 = b4, a##r##5 = b5;
+#define GSTCN_MV_FMA(r)                                                  \
+  {                                                                      \
+    const __m512 x_ = _mm512_set1_ps(x[r][k]);                           \
+    a##r##0 = _mm512_fmadd_ps(x_, w0, a##r##0);                          \
+    if constexpr (NV > 1) a##r##1 = _mm512_fmadd_ps(x_, w1, a##r##1);    \
+    if constexpr (NV > 2) a##r##2 = _mm512_fmadd_ps(x_, w2, a##r##2);    \
+    if constexpr (NV > 3) a##r##3 = _mm512_fmadd_ps(x_, w3, a##r##3);    \
+    if constexpr (NV > 4) a##r##4 = _mm512_fmadd_ps(x_, w4, a##r##4);    \
+    if constexpr (NV > 5) a##r##5 = _mm512_fmadd_ps(x_, w5, a##r##5);    \
+  }
+#define GSTCN_MV_STORE(r)                                         \
+  _mm512_store_ps(g[r], a##r##0);                                 \
+  if constexpr (NV > 1) _mm512_store_ps(g[r] + 16, a##r##1);      \
+  if constexpr (NV > 2) _mm512_store_ps(g[r] + 32, a##r##2);      \
+  if constexpr (NV > 3) _mm512_store_ps(g[r] + 48, a##r##3);      \
+  if constexpr (NV > 4) _mm512_store_ps(g[r] + 64, a##r##4);      \
+  if constexpr (NV > 5) _mm512_store_ps(g[r] + 80, a##r##5);
+
+template <int NV>
+inline void matvec4(const float* const* x, int K, const float* wt, const float* b, float* const* g) {
+  const __m512 z = _mm512_setzero_ps();
+  const __m512 b0 = _mm512_load_ps(b), b1 = NV > 1 ? _mm512_load_ps(b + 16) : z,
+               b2 = NV > 2 ? _mm512_load_ps(b + 32) : z, b3 = NV > 3 ? _mm512_load_ps(b + 48) : z,
+               b4 = NV > 4 ? _mm512_load_ps(b + 64) : z, b5 = NV > 5 ? _mm512_load_ps(b + 80) : z;
+  GSTCN_MV_ROW(0) GSTCN_MV_ROW(1) GSTCN_MV_ROW(2) GSTCN_MV_ROW(3)
+  for (int k = 0; k < K; ++k) {
+    const float* w = wt + static_cast<int64_t>(k) * NV * kLanes;
+    const __m512 w0 = _mm512_load_ps(w), w1 = NV > 1 ? _mm512_load_ps(w + 16) : z,
+                 w2 = NV > 2 ? _mm512_load_ps(w + 32) : z, w3 = NV > 3 ? _mm512_load_ps(w + 48) : z,
+                 w4 = NV > 4 ? _mm512_load_ps(w + 64) : z, w5 = NV > 5 ? _mm512_load_ps(w + 80) : z;
+    GSTCN_MV_FMA(0) GSTCN_MV_FMA(1) GSTCN_MV_FMA(2) GSTCN_MV_FMA(3)
+  }
+  GSTCN_MV_STORE(0) GSTCN_MV_STORE(1) GSTCN_MV_STORE(2) GSTCN_MV_STORE(3)
+}
+#undef GSTCN_MV_ROW
+#undef GSTCN_MV_FMA
+#undef GSTCN_MV_STORE
+#endif
+
+// g[r] = b + x[r] @ wt for R rows: four rows and up to 6 vectors on the intrinsics above where the CPU has
+// AVX-512, the generic matvec otherwise.
+template <int R>
+inline void products(const float* const* x, int K, const float* wt, const float* b, int G, float* const* g) {
+#ifdef __AVX512F__
+  if constexpr (R == 4) {
+    switch (G / kLanes) {
+      case 1: matvec4<1>(x, K, wt, b, g); return;
+      case 2: matvec4<2>(x, K, wt, b, g); return;
+      case 3: matvec4<3>(x, K, wt, b, g); return;
+      case 4: matvec4<4>(x, K, wt, b, g); return;
+      case 5: matvec4<5>(x, K, wt, b, g); return;
+      case 6: matvec4<6>(x, K, wt, b, g); return;
+      default: break;
+    }
+  }
+#endif
+  matvec<R>(x, K, wt, b, G, g);
+}
+
 // One GRU step for R vehicles: h[r] <- GRU(x[r], h[r]). Gates laid out [r | z | n], each padded to Hp
 // units with zero weights (a padded unit stays 0: r = z = 1/2, n = tanh(0) = 0).
 template <int R>
@@ -61,12 +131,12 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
     gip[r] = gi[r];
     ghp[r] = gh[r];
   }
-  matvec<R>(x, K, wih_t, b_ih, 3 * Hp, gip);
-  matvec<R>(hp, H, whh_t, b_hh, 3 * Hp, ghp);
+  products<R>(x, K, wih_t, b_ih, 3 * Hp, gip);
+  products<R>(hp, H, whh_t, b_hh, 3 * Hp, ghp);
   for (int r = 0; r < R; ++r) {
     float* hr = h[r];
     const float *ir = gi[r], *hr_g = gh[r];
-#pragma omp simd
+#pragma omp simd simdlen(kLanes)  // the 16-lane vector exp / tanh (GCC picks 8 lanes otherwise)
     for (int u = 0; u < Hp; ++u) {
       const float rg = sigmoid(ir[u] + hr_g[u]);
       const float z = sigmoid(ir[Hp + u] + hr_g[Hp + u]);
@@ -133,7 +203,7 @@ void aggregate(const float* a, const float* y, const float* zeros, int64_t N, in
       rows[r] = a + (i + r) * N;
       outs[r] = ax + (i + r) * Cp;
     }
-    matvec<kRows>(rows, static_cast<int>(N), y, zeros, Cp, outs);
+    products<kRows>(rows, static_cast<int>(N), y, zeros, Cp, outs);
   }
   for (; i < N; ++i) {
     const float* rows[1] = {a + i * N};
@@ -425,12 +495,280 @@ void params_stage(const torch::Tensor& raw, const torch::Tensor& tail, bool cv_r
   }
 }
 
+// ---------------------------------------------------------------------------------------- the TDE
+// GSTCN.temporal_stage: L layers of 3x3 convolutions (padding 1) over the [C x N] plane with the time steps as
+// channels (T -> F, then F -> F), y = PReLU(conv(x)) * keep, x <- y for the first layer and x + y after
+// (models/gstcn.py, GSTCN.temporal). onnxruntime runs these as im2col + matrix product at about a third of
+// this CPU's matrix-product rate (the product is only F = 25 rows high); here each output row of the plane
+// is computed directly, the vehicles along the vector lanes and five output channels x four vectors of
+// vehicles in registers (20 accumulators, 9 loads per 20 multiply-adds), the weights as broadcast scalars.
+//
+// Planes are stored padded, [channels][C + 2][W] with a zero border (row 0, row C + 1, column 0 and every
+// column past N), so the nine taps are plain unaligned vector loads at column offsets 0, 1, 2.
+
+// The work of one call is shared by `parts` threads that meet at a spinning barrier between stages and
+// layers (each TDE layer reads its neighbours' rows of the previous one). Spinning rather than sleeping:
+// on these machines waking a sleeping thread costs about 0.1 ms, a third of a stage. A thread that fails
+// breaks the barrier, so that the others raise instead of waiting for it forever.
+struct SpinBarrier {
+  std::atomic<int> waiting{0};
+  std::atomic<int> generation{0};
+  std::atomic<bool> broken{false};
+  int parts = 1;
+  explicit SpinBarrier(int n) : parts(n) {}
+  void wait() {
+    if (parts <= 1) return;
+    const int gen = generation.load(std::memory_order_acquire);
+    if (waiting.fetch_add(1, std::memory_order_acq_rel) + 1 == parts) {
+      waiting.store(0, std::memory_order_relaxed);
+      generation.fetch_add(1, std::memory_order_acq_rel);
+      return;
+    }
+    for (int spins = 0; generation.load(std::memory_order_acquire) == gen; ++spins) {
+      TORCH_CHECK(!broken.load(std::memory_order_acquire), "another thread of this call failed");
+      if (spins > 2000) std::this_thread::yield();  // a thread that is not running yet: give it the core
+    }
+  }
+  void abort() { broken.store(true, std::memory_order_release); }
+};
+
+typedef float vfu __attribute__((vector_size(kLanes * sizeof(float)), aligned(4)));  // unaligned loads
+
+constexpr int kTdeVectors = 4;   // vectors of vehicles per block
+constexpr int kTdeChannels = 5;  // output channels per block: 5 x 4 accumulators + 4 inputs + 1 weight
+
+// Output row c, output channels co0 .. co0 + CO - 1, vehicle vectors v0 .. v0 + NV - 1 of one layer, the
+// portable form (GCC's vector extension). in: padded input planes [Cin][C + 2][W]; wt [Cin][3][3][Fo];
+// res: the residual planes (or nullptr); out: padded output planes [Fo][C + 2][W]; keep [W] (1 for a
+// present vehicle, 0 past N).
+template <int CO, int NV>
+inline void tde_block(const float* in, int Cin, int64_t plane, int W, const float* wt, int Fo, const float* bias,
+                      float alpha, const float* keep, const float* res, float* out, int c, int co0, int v0) {
+  vf acc[CO][NV];
+  for (int k = 0; k < CO; ++k)
+    for (int v = 0; v < NV; ++v) acc[k][v] = vf{} + bias[co0 + k];
+  for (int ci = 0; ci < Cin; ++ci) {
+    for (int dc = 0; dc < 3; ++dc) {
+      const float* row = in + ci * plane + static_cast<int64_t>(c + dc) * W + static_cast<int64_t>(v0) * kLanes;
+      const float* w = wt + ((ci * 3 + dc) * 3) * Fo + co0;
+      for (int dn = 0; dn < 3; ++dn) {
+        vf x[NV];
+        for (int v = 0; v < NV; ++v) x[v] = *reinterpret_cast<const vfu*>(row + v * kLanes + dn);
+        for (int k = 0; k < CO; ++k) {
+          const float wk = w[dn * Fo + k];
+          for (int v = 0; v < NV; ++v) acc[k][v] += wk * x[v];
+        }
+      }
+    }
+  }
+  for (int k = 0; k < CO; ++k) {
+    const int64_t at = (co0 + k) * plane + static_cast<int64_t>(c + 1) * W + 1 + static_cast<int64_t>(v0) * kLanes;
+    for (int v = 0; v < NV; ++v) {
+      const vf a = acc[k][v];
+      vf y = (a >= 0.0f ? a : alpha * a) * *reinterpret_cast<const vfu*>(keep + (v0 + v) * kLanes);
+      if (res != nullptr) y += *reinterpret_cast<const vfu*>(res + at + v * kLanes);
+      *reinterpret_cast<vfu*>(out + at + v * kLanes) = y;
+    }
+  }
+}
+
+#ifdef __AVX512F__
+// The same for CO = 5 with AVX-512 intrinsics and named accumulators: GCC keeps the portable form's
+// [5][4] accumulator array on the stack (about 100 GFLOP/s on one core here against about 130 for this).
+#define GSTCN_TDE_ACC(k) __m512 a##k##0, a##k##1, a##k##2, a##k##3;
+#define GSTCN_TDE_INIT(k)                                          \
+  {                                                                \
+    const __m512 b_ = _mm512_set1_ps(bias[co0 + k]);               \
+    a##k##0 = b_;                                                  \
+    a##k##1 = b_;                                                  \
+    a##k##2 = b_;                                                  \
+    a##k##3 = b_;                                                  \
+  }
+#define GSTCN_TDE_FMA(k, D)                                              \
+  {                                                                      \
+    const __m512 w_ = _mm512_set1_ps(w[(D) * Fo + k]);                   \
+    a##k##0 = _mm512_fmadd_ps(w_, x0, a##k##0);                          \
+    if constexpr (NV > 1) a##k##1 = _mm512_fmadd_ps(w_, x1, a##k##1);    \
+    if constexpr (NV > 2) a##k##2 = _mm512_fmadd_ps(w_, x2, a##k##2);    \
+    if constexpr (NV > 3) a##k##3 = _mm512_fmadd_ps(w_, x3, a##k##3);    \
+  }
+#define GSTCN_TDE_TAP(D)                                                           \
+  {                                                                                \
+    const __m512 x0 = _mm512_loadu_ps(row + (D));                                  \
+    const __m512 x1 = NV > 1 ? _mm512_loadu_ps(row + kLanes + (D)) : x0;           \
+    const __m512 x2 = NV > 2 ? _mm512_loadu_ps(row + 2 * kLanes + (D)) : x0;       \
+    const __m512 x3 = NV > 3 ? _mm512_loadu_ps(row + 3 * kLanes + (D)) : x0;       \
+    GSTCN_TDE_FMA(0, D) GSTCN_TDE_FMA(1, D) GSTCN_TDE_FMA(2, D) GSTCN_TDE_FMA(3, D) GSTCN_TDE_FMA(4, D) \
+  }
+#define GSTCN_TDE_STORE(k, v, a)                                                                      \
+  if constexpr (NV > v) {                                                                              \
+    const int64_t at = (co0 + k) * plane + static_cast<int64_t>(c + 1) * W + 1 + static_cast<int64_t>(v0 + v) * kLanes; \
+    const __mmask16 neg = _mm512_cmp_ps_mask(a, zero, _CMP_LT_OQ);                                     \
+    __m512 y = _mm512_mul_ps(_mm512_mask_mul_ps(a, neg, a, slope), _mm512_loadu_ps(keep + (v0 + v) * kLanes)); \
+    if (res != nullptr) y = _mm512_add_ps(y, _mm512_loadu_ps(res + at));                               \
+    _mm512_storeu_ps(out + at, y);                                                                     \
+  }
+#define GSTCN_TDE_STORES(k) \
+  GSTCN_TDE_STORE(k, 0, a##k##0) GSTCN_TDE_STORE(k, 1, a##k##1) GSTCN_TDE_STORE(k, 2, a##k##2) GSTCN_TDE_STORE(k, 3, a##k##3)
+
+template <int NV>
+inline void tde_block5(const float* in, int Cin, int64_t plane, int W, const float* wt, int Fo, const float* bias,
+                       float alpha, const float* keep, const float* res, float* out, int c, int co0, int v0) {
+  GSTCN_TDE_ACC(0) GSTCN_TDE_ACC(1) GSTCN_TDE_ACC(2) GSTCN_TDE_ACC(3) GSTCN_TDE_ACC(4)
+  GSTCN_TDE_INIT(0) GSTCN_TDE_INIT(1) GSTCN_TDE_INIT(2) GSTCN_TDE_INIT(3) GSTCN_TDE_INIT(4)
+  for (int ci = 0; ci < Cin; ++ci) {
+    for (int dc = 0; dc < 3; ++dc) {
+      const float* row = in + ci * plane + static_cast<int64_t>(c + dc) * W + static_cast<int64_t>(v0) * kLanes;
+      const float* w = wt + ((ci * 3 + dc) * 3) * Fo + co0;
+      GSTCN_TDE_TAP(0) GSTCN_TDE_TAP(1) GSTCN_TDE_TAP(2)
+    }
+  }
+  const __m512 zero = _mm512_setzero_ps(), slope = _mm512_set1_ps(alpha);
+  GSTCN_TDE_STORES(0) GSTCN_TDE_STORES(1) GSTCN_TDE_STORES(2) GSTCN_TDE_STORES(3) GSTCN_TDE_STORES(4)
+}
+#undef GSTCN_TDE_ACC
+#undef GSTCN_TDE_INIT
+#undef GSTCN_TDE_FMA
+#undef GSTCN_TDE_TAP
+#undef GSTCN_TDE_STORE
+#undef GSTCN_TDE_STORES
+#endif
+
+// Output channels co .. co + CO - 1 for the vehicle vectors v .. v + NV - 1.
+template <int CO, int NV>
+inline void tde_run(const float* in, int Cin, int64_t plane, int W, const float* wt, int Fo, const float* bias,
+                    float alpha, const float* keep, const float* res, float* out, int c, int co, int v) {
+#ifdef __AVX512F__
+  if constexpr (CO == 5) {
+    tde_block5<NV>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, co, v);
+    return;
+  }
+#endif
+  tde_block<CO, NV>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, co, v);
+}
+
+// All output channels of row c for the vehicle vectors v .. v + NV - 1 (the inner loop over channel
+// blocks reuses the same input lines from L1).
+template <int NV>
+inline void tde_vectors(const float* in, int Cin, int64_t plane, int W, const float* wt, int Fo, const float* bias,
+                        float alpha, const float* keep, const float* res, float* out, int c, int v) {
+  int co = 0;
+  for (; co + kTdeChannels <= Fo; co += kTdeChannels)
+    tde_run<kTdeChannels, NV>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, co, v);
+  for (; co < Fo; ++co) tde_run<1, NV>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, co, v);
+}
+
+// One layer for output rows r0 .. r1 - 1.
+void tde_layer(const float* in, int Cin, int64_t plane, int W, const float* wt, int Fo, const float* bias, float alpha,
+               const float* keep, const float* res, float* out, int r0, int r1, int Nv) {
+  for (int c = r0; c < r1; ++c) {
+    int v = 0;
+    for (; v + kTdeVectors <= Nv; v += kTdeVectors)
+      tde_vectors<kTdeVectors>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, v);
+    switch (Nv - v) {
+      case 3: tde_vectors<3>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, v); break;
+      case 2: tde_vectors<2>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, v); break;
+      case 1: tde_vectors<1>(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, v); break;
+      default: break;
+    }
+  }
+}
+
+// x [B, T, C, N] (spatial_stage's output), veh_mask [B, N]; weights: w0 [T][3][3][F] (the first layer,
+// channels last), w [L - 1][F][3][3][F], biases [L][F], prelu [L] -> out [B*N, F, C] (the vehicle stage's
+// input). scratch [parts][2][max(T, F)][C + 2][W] (uninitialised), W >= 16 * ceil(N / 16) + 2. This
+// is thread `part` of `parts`: with B >= parts each thread takes whole scenes (its own scratch), else all
+// threads share each scene's rows and meet at `barrier` between layers.
+void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const torch::Tensor& w0,
+                    const torch::Tensor& w, const torch::Tensor& bias, const torch::Tensor& prelu,
+                    torch::Tensor& scratch, torch::Tensor& out, int64_t part, int64_t parts, SpinBarrier& barrier) {
+  check(x, "x", 4);
+  check(out, "out", 3);
+  check(scratch, "scratch", 5);
+  const int64_t B = x.size(0), T = x.size(1), C = x.size(2), N = x.size(3);
+  TORCH_CHECK(veh_mask.device().is_cpu() && veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() &&
+                  veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "veh_mask must be [B, N] contiguous bool");
+  check(w0, "w0", 4);
+  const int64_t F = w0.size(3), L = bias.size(0);
+  TORCH_CHECK(L >= 1 && w0.size(0) == T && w0.size(1) == 3 && w0.size(2) == 3 && w.dim() == 5 &&
+                  w.size(0) == L - 1 && (L == 1 || (w.size(1) == F && w.size(2) == 3 && w.size(3) == 3 &&
+                                                    w.size(4) == F)) &&
+                  bias.dim() == 2 && bias.size(1) == F && prelu.numel() == L,
+              "TDE weights do not match ", T, " history steps");
+  for (const auto* t : {&w, &bias, &prelu})
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
+                "weights: contiguous float32 CPU tensors");
+  const int64_t Nv = (N + kLanes - 1) / kLanes, W = scratch.size(4), Cmax = std::max(T, F);
+  const bool by_scene = B >= parts;
+  TORCH_CHECK(parts >= 1 && 0 <= part && part < parts && (by_scene || barrier.parts == parts),
+              "part ", part, " of ", parts, " does not match the barrier");
+  TORCH_CHECK(scratch.size(0) >= (by_scene ? parts : 1) && scratch.size(1) == 2 && scratch.size(2) >= Cmax && scratch.size(3) == C + 2 &&
+                  W >= Nv * kLanes + 2,
+              "scratch must be [parts, 2, max(T, F), C + 2, W >= 16 ceil(N / 16) + 2]");
+  TORCH_CHECK(out.size(0) == B * N && out.size(1) == F && out.size(2) == C, "out must be [B*N, F, C]");
+  const int64_t b0 = by_scene ? B * part / parts : 0, b1 = by_scene ? B * (part + 1) / parts : B;
+  const int r0 = by_scene ? 0 : static_cast<int>(C * part / parts), r1 = by_scene ? static_cast<int>(C)
+                                                                                   : static_cast<int>(C * (part + 1) / parts);
+  const int64_t plane = (C + 2) * W;
+  float* s = scratch.data_ptr<float>() + (by_scene ? part : 0) * 2 * scratch.size(2) * plane;
+  float* buf[2] = {s, s + scratch.size(2) * plane};
+  const float *xs = x.data_ptr<float>(), *pw0 = w0.data_ptr<float>(), *pw = w.data_ptr<float>(),
+              *pb = bias.data_ptr<float>(), *pa = prelu.data_ptr<float>();
+  const bool* vm = veh_mask.data_ptr<bool>();
+  float* o = out.data_ptr<float>();
+  std::vector<float> keep(W, 0.0f);
+  auto sync = [&] { if (!by_scene) barrier.wait(); };
+  // the zero border (never written after this): rows 0 and C + 1, and in this thread's rows column 0 and
+  // every column past N (the caller's scratch is uninitialised: a torch.zeros would wake PyTorch's threads)
+  for (float* q : buf)
+    for (int64_t ch = 0; ch < Cmax; ++ch) {
+      float* pl = q + ch * plane;
+      if (r0 == 0) std::fill(pl, pl + W, 0.0f);
+      if (r1 == C) std::fill(pl + (C + 1) * W, pl + (C + 2) * W, 0.0f);
+      for (int c = r0; c < r1; ++c) {
+        pl[(c + 1) * W] = 0.0f;
+        std::fill(pl + (c + 1) * W + 1 + N, pl + (c + 2) * W, 0.0f);
+      }
+    }
+  for (int64_t b = b0; b < b1; ++b) {
+    for (int64_t n = 0; n < N; ++n) keep[n] = vm[b * N + n] ? 1.0f : 0.0f;
+    for (int64_t ci = 0; ci < T; ++ci)  // this thread's rows of the input into the padded planes
+      for (int c = r0; c < r1; ++c)
+        std::copy(xs + ((b * T + ci) * C + c) * N, xs + ((b * T + ci) * C + c + 1) * N,
+                  buf[0] + ci * plane + (c + 1) * W + 1);
+    sync();
+    int cur = 0;
+    for (int64_t l = 0; l < L; ++l) {
+      const float* wt = l == 0 ? pw0 : pw + (l - 1) * F * 9 * F;
+      tde_layer(buf[cur], static_cast<int>(l == 0 ? T : F), plane, static_cast<int>(W), wt, static_cast<int>(F),
+                pb + l * F, pa[l], keep.data(), l == 0 ? nullptr : buf[cur], buf[1 - cur], r0, r1,
+                static_cast<int>(Nv));
+      cur = 1 - cur;
+      sync();
+    }
+    for (int64_t n = 0; n < N; ++n)  // [F][C][N] -> out[b * N + n][f][c], this thread's rows c
+      for (int64_t f = 0; f < F; ++f) {
+        const float* src = buf[cur] + f * plane + W + 1 + n;
+        float* dst = o + ((b * N + n) * F + f) * C;
+        for (int c = r0; c < r1; ++c) dst[c] = src[static_cast<int64_t>(c) * W];
+      }
+    sync();  // the next scene's input overwrites buf[0]
+  }
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vehicle_stage", &vehicle_stage, "GSTCN's per-vehicle stage, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("spatial_stage", &spatial_stage, "GSTCN.spatial_stage, time steps begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("params_stage", &params_stage, "models.common.to_params, rows begin..end (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  py::class_<SpinBarrier>(m, "SpinBarrier")
+      .def(py::init<int>())
+      .def("wait", &SpinBarrier::wait, py::call_guard<py::gil_scoped_release>())
+      .def("abort", &SpinBarrier::abort);
+  m.def("temporal_stage", &temporal_stage, "GSTCN.temporal_stage (the TDE), thread part of parts (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("tail_stage", &tail_stage, "GSTCN.tail, scenes begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
