@@ -40,7 +40,7 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
 
     _, npz, _ = tiny_data
     out = tmp_path / "bench.json"
-    backends = ["eager", "onnx-parallel", "onnx-fused", "fused", "eager-bf16", "onnx-int8"]
+    backends = ["eager", "onnx-parallel", "onnx-fused", "fused", "fused-amx", "eager-bf16", "onnx-int8"]
     assert main(["bench", "infer", "--vehicles", "120", "--batch", "1", "--repeats", "2", "--warmup", "1",
                  "--backends", *backends, "--baselines", "cslstm", "--data", str(npz), "--device", "cpu",
                  "--throughput-batches", "1", "4", "--accuracy-scenes", "6", "--out", str(out)]) == 0
@@ -52,7 +52,8 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
         assert (be in ran) or any(be in s["path"] for s in res["skipped"])
     stages = {s["kind"]: s for s in res["stages"]}
     assert "eager" in stages and ("onnx-parallel" in stages) == (res["machine"]["threads"] > 1)
-    assert ("onnx-fused" in stages) == available("onnx-fused")[0] and ("fused" in stages) == available("fused")[0]
+    for be in ("onnx-fused", "fused", "fused-amx"):
+        assert (be in stages) == available(be)[0], be
     for s in stages.values():
         assert s["scene_ms"] > 0 and s["vehicle_ms"] > 0 and s["scene_x_floor"] > 0
         assert s["scene_floor_ms"] + s["vehicle_floor_ms"] == pytest.approx(res["floor"]["floor_ms"], rel=0.05)

@@ -84,7 +84,7 @@ def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path
     assert len(domains) == len(set(domains)) and "" in domains
 
 
-@pytest.mark.parametrize("backend", ["eager-bf16", "onnx-int8"])
+@pytest.mark.parametrize("backend", ["eager-bf16", "onnx-int8", "fused-amx"])
 def test_reduced_precision_paths_agree_with_eager_to_their_stated_tolerance(model, backend):
     from gstcn.deploy.export import REDUCED_TOLERANCE, available, optimize
 
@@ -249,6 +249,38 @@ def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg):
             assert torch.allclose(a, c, rtol=1e-5, atol=1e-5), (n, b, workers, float((a - c).abs().max()))
 
 
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(fut_steps=12, channels=20, tde_layers=3),
+                                 GSTCNConfig(hist_steps=6, tde_layers=1)],
+                         ids=["default", "12-steps-20-channels-3-layers", "6-history-steps-1-layer"])
+def test_amx_tde_kernel_equals_the_eager_temporal_stage_to_split_bf16(cfg):
+    """The TDE on the AMX tile unit (split bf16: hi + lo, three products) gives eager's temporal_stage to
+    about 1e-5 of its scale, on the same cases as the fp32 kernel; skipped where the CPU has no AMX."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import AmxTemporalStage, supports_amx
+
+    torch.manual_seed(4)
+    m = GSTCN(cfg).eval()
+    ok, why = supports_amx(m)
+    if not ok:
+        pytest.skip(why)
+    for a in m.tde_act:
+        a.weight.data.fill_(-0.3)
+    T, worst = cfg.hist_steps, 0.0
+    for n, b in ((1, 1), (17, 3), (40, 2), (120, 1), (130, 4)):
+        x = torch.randn(b, T, cfg.channels, n)
+        veh_mask = torch.rand(b, n) > 0.2
+        x = x * veh_mask.view(b, 1, 1, n)
+        with torch.no_grad():
+            a = m.temporal_stage(x, veh_mask)
+        for workers in (1, 2, 3):
+            c = AmxTemporalStage(m, workers)(x, veh_mask)
+            assert c.shape == a.shape
+            err = float((a - c).abs().max())
+            assert err <= 2e-5 * max(float(a.abs().max()), 1.0), (n, b, workers, err)  # not plain bf16 (~4e-3)
+            worst = max(worst, err)
+    assert worst > 0  # the split-bf16 kernel, not an fp32 one by mistake
+
+
 @pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
 def test_fused_paths_match_eager(model, backend):
     _fused_or_skip()
@@ -268,35 +300,23 @@ def test_fused_paths_match_eager(model, backend):
             optimize(GSTCN(GSTCNConfig(use_tde=False)).eval(), backend)
 
 
-def test_fused_path_raises_a_failing_threads_error_instead_of_hanging(model):
-    """The kernels' threads meet at spinning barriers: when one fails, the others must stop at their next
-    barrier and the call raise that thread's own error (not hang, not 'another thread failed')."""
+@pytest.mark.parametrize("fail_part", [0, 1])
+def test_fused_path_raises_a_failing_threads_error_instead_of_hanging(model, fail_part):
+    """The kernels' threads meet at spinning barriers: when one fails (the caller's part 0 or a worker's),
+    the others must stop at their next barrier and the call raise that part's own error (not hang, not
+    'another thread failed'); the predictor works afterwards."""
     _fused_or_skip()
     import threading
 
     fused = optimize(model, "fused", threads=2)
-
-    class Failing:  # the compiled kernels, except that the worker thread's vehicle stage fails
-        def __init__(self, kernel):
-            self.kernel = kernel
-
-        def __getattr__(self, name):
-            return getattr(self.kernel, name)
-
-        def vehicle_stage(self, *args):
-            if threading.current_thread().name.startswith("gstcn-fused"):  # the pool's thread, not the caller
-                raise RuntimeError("boom in the worker")
-            return self.kernel.vehicle_stage(*args)
-
-    fused.kernel = Failing(fused.kernel)
     x = example_inputs(37, 1, seed=5)
     errors = []
-    call = threading.Thread(target=lambda: errors.append(pytest.raises(RuntimeError, fused, *x)), daemon=True)
+    call = threading.Thread(target=lambda: errors.append(pytest.raises(
+        RuntimeError, fused._kernels_only, *x, fail_part=fail_part)), daemon=True)
     call.start()
     call.join(timeout=60)
     assert not call.is_alive(), "the fused call hung after a thread failed"
-    assert errors and "boom in the worker" in str(errors[0].value)
-    fused.kernel = fused.kernel.kernel  # and the predictor still works afterwards
+    assert errors and f"part {fail_part} failed on purpose" in str(errors[0].value)
     with torch.no_grad():
         assert float((fused(*x)[..., :2] - model(*x)[..., :2]).abs().max()) <= MEAN_TOLERANCE
 

@@ -25,8 +25,9 @@ from ..spec import spec_of
 from .common import peak_memory_mb, time_calls
 
 GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused",
-                  "eager-bf16", "onnx-int8")
+                  "fused-amx", "eager-bf16", "onnx-int8")
 BASELINES = tuple(registry.names(baseline=True))
+FUSED = ("onnx-fused", "fused", "fused-amx")  # the kernel paths (deploy/fused.py), their stages callable apart
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO = {"cslstm": 3.0, "cslstm-published": 5.0}  # GSTCN's per-vehicle speed-up over CS-LSTM, at least
 TARGET_MEAN_DIFF_M, TARGET_RMSE_CHANGE = 0.01, 0.01  # the fastest path: within 1 cm of fp32 eager, RMSE within 1%
@@ -69,7 +70,8 @@ def _paths(model, backends, baselines, device, threads, calibration=None, skippe
             continue
         else:
             label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)",
-                     "onnx-fused": "GSTCN onnx TDE + fused kernels", "fused": "GSTCN fused kernels (TDE too)"}
+                     "onnx-fused": "GSTCN onnx TDE + fused kernels", "fused": "GSTCN fused kernels (TDE too)",
+                     "fused-amx": "GSTCN fused kernels, TDE on AMX (split bf16)"}
             out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
                         n_g))
     for arch in baselines:
@@ -187,7 +189,7 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
                 seq, tail = obj.scene_stage(*x), obj.tail(*x)
                 t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
-            elif kind in ("onnx-fused", "fused") or (kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1):
+            elif kind in FUSED or (kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1):
                 # cut in two
                 feats = fn.run_scene(*x)
                 t_s = time_calls(fn.run_scene, x, repeats, warmup, "cpu")["median_ms"]

@@ -7,7 +7,9 @@
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
   onnx-fused   the TDE in onnxruntime between the package's C++ kernels for the rest (``deploy.fused``)
   fused        every stage on the package's C++ kernels, the TDE's convolutions too (no onnxruntime)
+  fused-amx    the same with the TDE on the CPU's AMX tile unit in split bf16 (hi + lo; ~fp32 accuracy)
   eager-bf16, onnx-int8  reduced precision (bf16 autocast; static int8 QDQ), held to REDUCED_TOLERANCE
+  (as fused-amx is)
 
 Every path is checked against eager with :func:`max_mean_difference` (the tests, and ``gstcn export`` on
 every file it writes): the means agree to ``MEAN_TOLERANCE`` metres. Exported files carry the model's scene
@@ -27,12 +29,13 @@ from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "eager-bf16",
-            "onnx-int8")
-# largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py). Measured on
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "fused-amx",
+            "eager-bf16", "onnx-int8")
+# largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py); fused-amx
+# (split bf16, ~2^-16 per product) gave 2e-4 m on the recipe's model at 120 vehicles. Measured on
 # the recipe's model, all 205 US-101 test scenes (README, Performance): bf16 0.25 m (RMSE -0.1%), int8 2.4 m
 # (RMSE +1.5% at 1 s): bf16 keeps the RMSE within 1%, int8 does not.
-REDUCED_TOLERANCE = {"eager-bf16": 0.5, "onnx-int8": 5.0}
+REDUCED_TOLERANCE = {"eager-bf16": 0.5, "onnx-int8": 5.0, "fused-amx": 1e-3}
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
@@ -299,12 +302,14 @@ def available(backend: str) -> tuple[bool, str]:
         missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
         if missing:
             return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
-    if backend in ("onnx-fused", "fused"):
+    if backend in ("onnx-fused", "fused", "fused-amx"):
         from .fused import compiler_available
 
         ok, why = compiler_available()
         if not ok:
             return False, why
+    if backend == "fused-amx" and not {"amx_bf16", "amx_tile", "avx512_bf16"} <= cpu_flags():
+        return False, "the CPU has no AMX bf16 tile unit (amx_bf16, amx_tile, avx512_bf16)"
     if backend == "onnx-int8" and importlib.util.find_spec("ml_dtypes") is None:
         return False, "onnxruntime's quantization tools need ml_dtypes (in the export extra)"
     return True, ""
@@ -402,13 +407,14 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
         return torch.compile(model, dynamic=False)
-    if backend in ("onnx-fused", "fused"):
-        from .fused import FusedPredictor, supports, supports_tde
+    if backend in ("onnx-fused", "fused", "fused-amx"):
+        from .fused import FusedPredictor, supports, supports_amx, supports_tde
 
-        ok, why = (supports if backend == "onnx-fused" else supports_tde)(model)
+        ok, why = {"onnx-fused": supports, "fused": supports_tde, "fused-amx": supports_amx}[backend](model)
         if not ok:
             raise ValueError(why)
-        return FusedPredictor(model, threads, tde="onnx" if backend == "onnx-fused" else "kernel")
+        return FusedPredictor(model, threads, tde={"onnx-fused": "onnx", "fused": "kernel", "fused-amx": "amx"}[
+            backend])
     if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"

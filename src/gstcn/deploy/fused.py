@@ -1,25 +1,32 @@
-"""``onnx-fused``: GSTCN with the package's small C++ kernels around onnxruntime's convolutions.
+"""``fused``, ``fused-amx``, ``onnx-fused``: GSTCN on the package's small C++ kernels.
 
-Where the time of one forward pass goes in the library paths (``gstcn bench profile``): the TDE's 3x3
-convolutions are dense arithmetic that onnxruntime does well; the rest is many small operators whose call
-overhead outweighs their arithmetic. The per-vehicle stage (GRU encoder, GRU decoder, output layer) is
-2 x 25 sequential steps on small [vehicles x 32] states (onnxruntime's GRU, one thread, about 47 us a step
-at 120 vehicles; PyTorch's about as slow); the spatial part of the scene stage (features, embedding,
-adjacency, graph convolution) is about 25 element-wise operators on [T x N x N] tensors. So this path runs
+Where the time of one forward pass goes in the library paths (``gstcn bench profile``): many small
+operators whose call overhead outweighs their arithmetic, and the TDE's 3x3 convolutions, which
+onnxruntime runs as im2col + a matrix product only F = 25 rows high (about a third of this CPU's matrix
+rate). The per-vehicle stage (GRU encoder, GRU decoder, output layer) is 2 x 25 sequential steps on small
+[vehicles x 32] states (onnxruntime's GRU, one thread, about 47 us a step at 120 vehicles; PyTorch's about
+as slow); the spatial part of the scene stage (features, embedding, adjacency, graph convolution) is about
+25 element-wise operators on [T x N x N] tensors. The kernels (``kernels/fused.cpp``):
 
-  1. ``spatial_stage`` (``kernels/fused.cpp``): per time step, features, embedding, the adjacency built
-     on the fly and the graph convolution, on ``workers`` threads over the time steps;
-  2. ``GSTCN.temporal_stage`` (the TDE) exported to ONNX and run by onnxruntime (``threads``);
-  3. ``tail_stage`` (``kernels/fused.cpp``): ``GSTCN.tail``, the means' constant-velocity base;
-  4. ``vehicle_stage`` and ``params_stage`` (``kernels/fused.cpp``): each vehicle's whole recurrence in one
-     loop, its state and the weights in cache, then ``to_params``, on ``workers`` threads over the vehicles.
+  1. ``spatial_stage``: per time step, features, embedding, the adjacency built on the fly and the graph
+     convolution (time steps split across the threads);
+  2. ``tail_stage``: ``GSTCN.tail``, the means' constant-velocity base;
+  3. the TDE (``GSTCN.temporal_stage``): ``temporal_stage``, direct 3x3 convolutions in fp32 vector
+     registers (``fused``), or ``temporal_stage_amx`` on the AMX tile unit in split bf16 (``fused-amx``;
+     hi + lo parts, three products, ~2^-16 per product: within ``REDUCED_TOLERANCE`` of fp32, not equal
+     to it); ``onnx-fused`` runs it in onnxruntime instead, to show what the kernel buys;
+  4. ``vehicle_stage`` and ``params_stage``: each vehicle's whole recurrence in one loop, four vehicles at a
+     time, the state and the weights in cache, then ``to_params`` (vehicles split across the threads).
 
-No PyTorch operator runs on the way (its thread pool, once woken, spins on the cores the kernels' threads
-need).
+``fused`` and ``fused-amx`` hand the whole pass to C++ once (``fused_forward`` on the predictor's own
+``Team`` of threads, which meet at spinning barriers between stages); ``onnx-fused`` calls each stage
+from Python on a thread pool. No PyTorch operator runs on the way (its thread pool, once woken, spins on
+the cores the kernels' threads need).
 
 The kernels are compiled with ``torch.utils.cpp_extension`` on first use for this machine's CPU (a C++
 compiler and ninja; about a minute, then cached) and release the GIL. Outputs agree with the eager model
-to float rounding (tested, ``tests/test_deploy.py``).
+to float rounding (fp32 paths) or to the stated tolerance (``fused-amx``), tested in
+``tests/test_deploy.py``.
 """
 from __future__ import annotations
 
@@ -210,9 +217,10 @@ class FusedSpatialStage(_KernelStage):
 
 
 class FusedTemporalStage(_KernelStage):
-    """``GSTCN.temporal_stage`` (the TDE) on the kernel: x [B, T, C, N], veh_mask [B, N] -> [B*N, F, C]. With
-    fewer scenes than ``workers`` the threads share each scene's rows (meeting between layers), otherwise
-    each takes whole scenes."""
+    """``GSTCN.temporal_stage`` (the TDE) on the fp32 kernel: x [B, T, C, N], veh_mask [B, N] -> [B*N, F, C].
+    With fewer scenes than ``workers`` the threads share each scene's rows (meeting between layers),
+    otherwise each takes whole scenes. ``scratch`` and ``launch`` are what ``FusedPredictor`` calls on each
+    thread of a whole forward pass."""
 
     def __init__(self, model, workers: int = 1, pool=None):
         super().__init__(model, workers, pool)
@@ -224,51 +232,113 @@ class FusedTemporalStage(_KernelStage):
                         else torch.zeros(0, F, 3, 3, F),
                         w(torch.stack([c.bias for c in convs])), w(torch.stack([a.weight[0] for a in model.tde_act])))
 
+    def scratch(self, B: int, N: int) -> tuple:
+        """Uninitialised work buffers for one call (the kernel zeros the borders it reads)."""
+        S = self.workers if B >= self.workers else 1
+        width = -(-N // LANES) * LANES + LANES  # >= the vectors' columns + the two border columns
+        return (torch.empty(S, 2, max(self.cfg.hist_steps, self.cfg.fut_steps), self.cfg.channels + 2, width),)
+
+    def launch(self, x, veh_mask, scratch, out, part, barrier) -> None:
+        self.kernel.temporal_stage(x, veh_mask, *self.weights, *scratch, out, part, self.workers, barrier)
+
     def __call__(self, x: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         x = torch.as_tensor(x, dtype=torch.float32).contiguous()
         veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
         B, T, C, N = x.shape
-        F = self.cfg.fut_steps
-        parts = self.workers
-        width = -(-N // LANES) * LANES + LANES  # >= the vectors' columns + the two border columns
-        scratch = torch.empty(parts if B >= parts else 1, 2, max(T, F), C + 2, width)  # the kernel zeros its border
-        out = torch.empty(B * N, F, C, dtype=torch.float32)
-        barrier = self.kernel.SpinBarrier(parts)
-        run = lambda k: self.kernel.temporal_stage(x, veh_mask, *self.weights, scratch, out, k, parts, barrier)
-        _parts(run, parts, self.pool)
+        out = torch.empty(B * N, self.cfg.fut_steps, C, dtype=torch.float32)
+        scratch, barrier = self.scratch(B, N), self.kernel.SpinBarrier(self.workers)
+        _parts(lambda k: self.launch(x, veh_mask, scratch, out, k, barrier), self.workers, self.pool)
         return out
 
 
-def _parts(run, parts: int, pool, wait: bool = True) -> None:
+class AmxTemporalStage(FusedTemporalStage):
+    """The TDE on the AMX tile unit in split bf16 (kernels/fused.cpp, temporal_stage_amx): same interface
+    and threads as ``FusedTemporalStage``."""
+
+    def __init__(self, model, workers: int = 1, pool=None):
+        _KernelStage.__init__(self, model, workers, pool)
+        ok, why = supports_amx(model)
+        if not ok:
+            raise ValueError(why)
+        self.weights = (*_amx_weights(model), torch.stack([a.weight[0] for a in model.tde_act]).detach().float()
+                        .contiguous(), self.cfg.fut_steps)
+
+    def scratch(self, B: int, N: int) -> tuple:
+        C, S = self.cfg.channels, self.workers if B >= self.workers else 1
+        wn = -(-N // LANES) * LANES + LANES  # >= the tiles' columns + the two border columns
+        return (torch.empty(S, 2, 2, C + 2, wn, 32, dtype=torch.int16),
+                torch.empty(S, 2, C + 2, wn, 32, dtype=torch.float32))
+
+    def launch(self, x, veh_mask, scratch, out, part, barrier) -> None:
+        self.kernel.temporal_stage_amx(x, veh_mask, *self.weights, *scratch, out, part, self.workers, barrier)
+
+
+def supports_amx(model) -> tuple[bool, str]:
+    """(can the AMX TDE kernel run ``model``, why not)."""
+    from .common import cpu_flags
+
+    ok, why = supports_tde(model)
+    if not ok:
+        return ok, why
+    if not {"amx_bf16", "amx_tile", "avx512_bf16"} <= cpu_flags():
+        return False, "the CPU has no AMX bf16 tile unit (amx_bf16, amx_tile, avx512_bf16)"
+    if model.cfg.hist_steps > 32 or model.cfg.fut_steps > 32:
+        return False, "the AMX TDE kernel takes at most 32 history and 32 future steps"
+    if not load_kernel().amx_available():
+        return False, "this build or the operating system gives no AMX tile state to this process"
+    return True, ""
+
+
+def _amx_weights(model):
+    """The TDE's weights as the AMX kernel reads them: per layer, tap (dc, dn), block of 16 output channels
+    and hi / lo, a [16 input-channel pairs][16 outputs][2] bf16 tile (stored as int16), the channels padded
+    to 32 with zeros; and the biases as [16 x 16] fp32 tiles, each row one block's biases."""
+    convs = list(model.tde)
+    L = len(convs)
+    pack = torch.zeros(L, 9, 2, 2, 16, 16, 2, dtype=torch.bfloat16)
+    bias = torch.zeros(L, 32)
+    for i, conv in enumerate(convs):
+        w = conv.weight.detach().float()  # [F, Cin, 3, 3]
+        F, cin = w.shape[:2]
+        full = torch.zeros(32, 32, 9)
+        full[:F, :cin] = w.reshape(F, cin, 9)
+        t = full.reshape(2, 16, 16, 2, 9).permute(4, 0, 2, 1, 3)  # [co][ci][tap] -> [tap][block][pair][co][2]
+        hi = t.to(torch.bfloat16)
+        pack[i, :, :, 0], pack[i, :, :, 1] = hi, (t - hi.float()).to(torch.bfloat16)
+        bias[i, :F] = conv.bias.detach().float()
+    tiles = bias.reshape(L, 2, 1, 16).expand(L, 2, 16, 16).contiguous()
+    return pack.view(torch.int16).contiguous(), tiles
+
+
+def _parts(run, parts: int, pool) -> None:
     """run(k) for k in range(parts) at once (this thread takes 0). Raises the first thread's own error rather
-    than the 'another thread failed' of the threads it stopped. ``wait=False``: when run(0) returns, run
-    has ended on every thread with its work done (it ends at a barrier), so the others' futures are not
-    waited for (a sleeping thread's wake-up on the future cost about 0.2 ms here); on an error they are."""
+    than the 'another thread failed' of the threads it stopped."""
     pending = [pool.submit(run, k) for k in range(1, parts)] if pool else []
     errors = []
     try:
         run(0)
     except BaseException as e:  # re-raised below, after every thread has stopped
         errors.append(e)
-    if wait or errors:
-        errors += [e for e in (f.exception() for f in pending) if e is not None]
+    errors += [e for e in (f.exception() for f in pending) if e is not None]
     if errors:
         raise next((e for e in errors if BROKEN not in str(e)), errors[0])
 
 
 BROKEN = "another thread of this call failed"  # kernels/fused.cpp, SpinBarrier::wait
+SPIN_MS = 1.0  # how long the fused path's threads stay awake after a call (kernels/fused.cpp, Team)
 
 
 class FusedPredictor:
-    """The ``fused`` and ``onnx-fused`` paths (module docstring): ``tde="kernel"`` runs the TDE on the
-    package's kernel too (no onnxruntime), ``tde="onnx"`` in onnxruntime. Predictor interface: torch
-    tensors or numpy arrays in, a torch tensor [B, N, F, 5] out."""
+    """The ``fused``, ``fused-amx`` and ``onnx-fused`` paths (module docstring): ``tde="kernel"`` runs the
+    TDE on the package's fp32 kernel too (no onnxruntime), ``tde="amx"`` on the AMX kernel (split bf16),
+    ``tde="onnx"`` in onnxruntime. Predictor interface: torch tensors or numpy arrays in, a torch tensor
+    [B, N, F, 5] out."""
 
     def __init__(self, model, threads: int | None = None, workers: int | None = None, tde: str = "onnx"):
         from ..spec import spec_of
 
-        if tde not in ("onnx", "kernel"):
-            raise ValueError(f"tde {tde!r}: 'onnx' or 'kernel'")
+        if tde not in ("onnx", "kernel", "amx"):
+            raise ValueError(f"tde {tde!r}: 'onnx', 'kernel' or 'amx'")
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
         workers = workers or threads or torch.get_num_threads()
@@ -276,11 +346,12 @@ class FusedPredictor:
         self.spatial = FusedSpatialStage(model, workers, pool)
         self.kernel = self.spatial.kernel
         self.vehicles = FusedVehicleStage(model, workers, pool)
-        if tde == "kernel":
-            ok, why = supports_tde(model)
+        if tde in ("kernel", "amx"):
+            ok, why = (supports_tde if tde == "kernel" else supports_amx)(model)
             if not ok:
                 raise ValueError(why)
-            self.temporal = FusedTemporalStage(model, workers, pool)
+            self.temporal = (FusedTemporalStage if tde == "kernel" else AmxTemporalStage)(model, workers, pool)
+            self.team = self.kernel.Team(workers, SPIN_MS)
         else:
             self.temporal = _onnx_temporal_stage(model, threads, self.spec)
 
@@ -316,46 +387,25 @@ class FusedPredictor:
             out = self.run_vehicles(*self.run_scene(hist, hist_mask, veh_mask))
         return out.reshape(B, N, *out.shape[1:])
 
-    def _kernels_only(self, hist, hist_mask, veh_mask) -> torch.Tensor:
-        """The whole forward pass with every stage on the kernels: the threads are handed the call once and
-        meet at a spinning barrier between stages (handing each stage to the pool anew cost about 0.1 ms a
-        stage here: a sleeping thread's wake-up)."""
+    def _kernels_only(self, hist, hist_mask, veh_mask, fail_part: int = -1) -> torch.Tensor:
+        """The whole forward pass with every stage on the kernels, in one call into C++ on the predictor's
+        own threads (``kernels/fused.cpp``, Team and fused_forward). ``fail_part`` is for the tests."""
         hist = torch.as_tensor(hist, dtype=torch.float32).contiguous()
         hist_mask = torch.as_tensor(hist_mask, dtype=torch.bool).contiguous()
         veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
         B, N, T, _ = hist.shape
         if B == 0 or N == 0:
             raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
-        cfg, k = self.model.cfg, self.kernel
-        F, C, M, parts = cfg.fut_steps, cfg.channels, B * N, self.temporal.workers
-        spatial = torch.empty(B, T, C, N, dtype=torch.float32)
-        feats = torch.empty(M, F, C, dtype=torch.float32)
-        width = -(-N // LANES) * LANES + LANES
-        scratch = torch.empty(parts if B >= parts else 1, 2, max(T, F), C + 2, width)
-        tail = torch.empty(M, TAIL_STEPS, 2, dtype=torch.float32)
-        raw = torch.empty(M, F, 5, dtype=torch.float32)
-        out = torch.empty_like(raw)
-        barrier = k.SpinBarrier(parts)
-        cut = lambda n, i: (n * i // parts, n * (i + 1) // parts)
-        own = cfg.base_velocity == "own-or-neighbours"
-
-        def run(i):
-            try:
-                k.spatial_stage(hist, hist_mask, veh_mask, *self.spatial.weights, *self.spatial.options, spatial,
-                                *cut(B * T, i))
-                k.tail_stage(hist, hist_mask, veh_mask, own, float(cfg.min_distance), tail, *cut(B, i))
-                barrier.wait()
-                k.temporal_stage(spatial, veh_mask, *self.temporal.weights, scratch, feats, i, parts, barrier)
-                barrier.wait()
-                lo, hi = cut(M, i)
-                k.vehicle_stage(feats, *self.vehicles.weights, raw, lo, hi)
-                k.params_stage(raw, tail, cfg.output == "cv_residual", float(cfg.pos_scale), out, lo, hi)
-                barrier.wait()  # every thread's rows are written: this thread may return
-            except BaseException:
-                barrier.abort()  # the other threads raise at their next wait instead of waiting forever
-                raise
-
-        _parts(run, parts, self.temporal.pool, wait=False)
+        cfg = self.model.cfg
+        F, C, M = cfg.fut_steps, cfg.channels, B * N
+        out = torch.empty(M, F, 5, dtype=torch.float32)
+        bufs = [torch.empty(B, T, C, N), torch.empty(M, F, C), torch.empty(M, TAIL_STEPS, 2), torch.empty(M, F, 5),
+                out, *self.temporal.scratch(B, N)]
+        amx = isinstance(self.temporal, AmxTemporalStage)
+        self.kernel.fused_forward(self.team, hist, hist_mask, veh_mask, list(self.spatial.weights),
+                                  *self.spatial.options, cfg.base_velocity == "own-or-neighbours", amx,
+                                  list(self.temporal.weights[:3] if amx else self.temporal.weights), F,
+                                  list(self.vehicles.weights), cfg.output == "cv_residual", bufs, fail_part)
         return out
 
 

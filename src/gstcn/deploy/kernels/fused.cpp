@@ -1,7 +1,8 @@
-// GSTCN's kernels for the onnx-fused path (deploy/fused.py): the per-vehicle stage (GRU encoder, GRU
-// decoder, output layer) as one pass per vehicle, and the scene stage's spatial part (input features,
-// embedding, graph convolution with the normalised weighted adjacency) as one pass per time step, and the
-// means' constant-velocity base (GSTCN.tail). The TDE's convolutions stay in onnxruntime.
+// GSTCN's kernels for the fused paths (deploy/fused.py): the per-vehicle stage (GRU encoder, GRU decoder,
+// output layer) as one pass per vehicle, the scene stage's spatial part (input features, embedding, graph
+// convolution with the normalised weighted adjacency) as one pass per time step, the means'
+// constant-velocity base (GSTCN.tail), the TDE's 3x3 convolutions (fp32 vector registers, or the AMX tile
+// unit in split bf16), and the whole forward pass on a team of threads (fused_forward).
 //
 // Why a vehicle-stage kernel of our own: the stage is 2 x 25 sequential GRU steps on a [vehicles x 32]
 // state. In onnxruntime (one thread, 47 us a step here) and in eager PyTorch each step is several small
@@ -18,12 +19,23 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <exception>
+#include <functional>
+#include <mutex>
+#include <string>
 #include <cmath>
 #include <cstdlib>
-#ifdef __AVX512F__
+#if defined(__x86_64__) || defined(__i386__)
 #include <immintrin.h>
+#define GSTCN_RELAX() _mm_pause()
+#else
+#define GSTCN_RELAX() std::this_thread::yield()
 #endif
 #include <thread>
+#include <sys/syscall.h>
+#include <unistd.h>
 #include <vector>
 
 namespace {
@@ -525,7 +537,7 @@ struct SpinBarrier {
       return;
     }
     for (int spins = 0; generation.load(std::memory_order_acquire) == gen; ++spins) {
-      TORCH_CHECK(!broken.load(std::memory_order_acquire), "another thread of this call failed");
+      TORCH_CHECK(!broken.load(std::memory_order_acquire), "another thread of this call failed");  // Team::kBroken
       if (spins > 2000) std::this_thread::yield();  // a thread that is not running yet: give it the core
     }
   }
@@ -757,6 +769,334 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
   }
 }
 
+// ---------------------------------------------------------------------------------------- the TDE on AMX
+// The same layers on the CPU's AMX tile unit (Intel Sapphire Rapids and later: amx_bf16), in "split bf16":
+// every fp32 value v is held as hi = bf16(v) and lo = bf16(v - hi), and each product as hi*hi + hi*lo +
+// lo*hi, accumulated in fp32 (the dropped lo*lo term and the rounding of lo leave about 2^-16 of each
+// product, against fp32's 2^-24). The tile unit does 16 x 16 x 32 multiply-adds per instruction, about
+// ten times what the vector units do here, so the three products still cost a fraction of fp32.
+//
+// Layout: planes channel-last, [C + 2][Wn][32] (32 channels: the steps, padded with zeros), so that the
+// 16 vehicles of one output tile under one 3x3 tap are 16 consecutive 64-byte rows, one tile load with no
+// im2col. Weights come packed by deploy/fused.py (_amx_weights): per layer, tap (dc, dn), 16-channel
+// output block and hi / lo, a 16 x 16 x 2 bf16 tile (the pairs of input channels interleaved, as the tile
+// unit reads them); biases as 16 x 16 fp32 tiles (each row the block's biases) that start the accumulators.
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+#define GSTCN_AMX 1
+#endif
+
+// Whether this process may use the tile unit (Linux asks each process to request the tile state once).
+bool amx_available() {
+#ifdef GSTCN_AMX
+  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18 /* XTILEDATA */) == 0;
+  return ok;
+#else
+  return false;
+#endif
+}
+
+#ifdef GSTCN_AMX
+namespace {
+
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0;
+  uint8_t reserved[14] = {};
+  uint16_t colsb[16] = {};
+  uint8_t rows[16] = {};
+};
+
+// hi = bf16(v) (round to nearest even), lo = bf16(v - hi), 16 values.
+inline void split_bf16(__m512 v, uint16_t* hi, uint16_t* lo) {
+  const __m256i h = reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(v));
+  const __m512 back = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(hi), h);
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(lo), reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(v - back)));
+}
+
+}  // namespace
+#endif
+
+// x [B, T, C, N], veh_mask [B, N]; wpack [L][9][2][2][16][16][2] bf16 (as int16), bias_tiles [L][2][16][16];
+// prelu [L] -> out [B*N, F, C]. scratch_bf16 [parts][2 buffers][2 hi/lo][C + 2][Wn][32] int16 and
+// scratch_f32 [parts][2][C + 2][Wn][32] float32 (uninitialised), Wn >= 16 ceil(N / 16) + 2. Threads as in
+// temporal_stage. T <= 32 and F <= 32.
+void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, const torch::Tensor& wpack,
+                        const torch::Tensor& bias_tiles, const torch::Tensor& prelu, int64_t F,
+                        torch::Tensor& scratch_bf16, torch::Tensor& scratch_f32, torch::Tensor& out, int64_t part,
+                        int64_t parts, SpinBarrier& barrier) {
+#ifndef GSTCN_AMX
+  TORCH_CHECK(false, "this build has no AMX (the CPU lacks amx_bf16 / avx512_bf16)");
+#else
+  TORCH_CHECK(amx_available(), "the operating system refused this process the AMX tile state");
+  check(x, "x", 4);
+  check(out, "out", 3);
+  check(scratch_f32, "scratch_f32", 5);
+  check(bias_tiles, "bias_tiles", 4);
+  const int64_t B = x.size(0), T = x.size(1), C = x.size(2), N = x.size(3), L = prelu.numel();
+  TORCH_CHECK(veh_mask.device().is_cpu() && veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() &&
+                  veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "veh_mask must be [B, N] contiguous bool");
+  TORCH_CHECK(T <= 32 && F <= 32 && L >= 1, "the AMX TDE takes at most 32 history and 32 future steps");
+  TORCH_CHECK(wpack.scalar_type() == torch::kInt16 && wpack.is_contiguous() && wpack.numel() == L * 9 * 2 * 2 * 512 &&
+                  bias_tiles.size(0) == L && bias_tiles.size(1) == 2 && bias_tiles.size(2) == 16 &&
+                  bias_tiles.size(3) == 16 && prelu.scalar_type() == torch::kFloat32 && prelu.is_contiguous(),
+              "packed TDE weights do not match ", L, " layers");
+  const int64_t Nv = (N + kLanes - 1) / kLanes, Wn = scratch_f32.size(3);
+  const bool by_scene = B >= parts;
+  TORCH_CHECK(parts >= 1 && 0 <= part && part < parts && (by_scene || barrier.parts == parts),
+              "part ", part, " of ", parts, " does not match the barrier");
+  const int64_t S = by_scene ? parts : 1;
+  TORCH_CHECK(scratch_bf16.scalar_type() == torch::kInt16 && scratch_bf16.is_contiguous() &&
+                  scratch_bf16.dim() == 6 && scratch_bf16.size(0) >= S && scratch_bf16.size(1) == 2 &&
+                  scratch_bf16.size(2) == 2 && scratch_bf16.size(3) == C + 2 && scratch_bf16.size(4) == Wn &&
+                  scratch_bf16.size(5) == 32 && scratch_f32.size(0) >= S && scratch_f32.size(1) == 2 &&
+                  scratch_f32.size(2) == C + 2 && scratch_f32.size(3) == Wn && scratch_f32.size(4) == 32 &&
+                  Wn >= Nv * kLanes + 2,
+              "AMX scratch must be [parts, 2, 2, C + 2, Wn, 32] int16 and [parts, 2, C + 2, Wn, 32] float32");
+  TORCH_CHECK(out.size(0) == B * N && out.size(1) == F && out.size(2) == C, "out must be [B*N, F, C]");
+  const int64_t b0 = by_scene ? B * part / parts : 0, b1 = by_scene ? B * (part + 1) / parts : B;
+  const int r0 = by_scene ? 0 : static_cast<int>(C * part / parts);
+  const int r1 = by_scene ? static_cast<int>(C) : static_cast<int>(C * (part + 1) / parts);
+  const int64_t plane = (C + 2) * Wn * 32;  // elements of one buffer
+  const int64_t si = by_scene ? part : 0;
+  uint16_t* hb = reinterpret_cast<uint16_t*>(scratch_bf16.data_ptr<int16_t>()) + si * 4 * plane;
+  float* fb = scratch_f32.data_ptr<float>() + si * 2 * plane;
+  uint16_t* hi[2] = {hb, hb + 2 * plane};
+  uint16_t* lo[2] = {hb + plane, hb + 3 * plane};
+  float* ms[2] = {fb, fb + plane};
+  const uint16_t* wp = reinterpret_cast<const uint16_t*>(wpack.data_ptr<int16_t>());
+  const float *bt = bias_tiles.data_ptr<float>(), *pa = prelu.data_ptr<float>(), *xs = x.data_ptr<float>();
+  const bool* vm = veh_mask.data_ptr<bool>();
+  float* o = out.data_ptr<float>();
+  auto sync = [&] { if (!by_scene) barrier.wait(); };
+  // the zero border: rows 0 and C + 1 (first / last part), column 0 and the columns past N in own rows
+  for (int k = 0; k < 2; ++k) {
+    auto zero_cols = [&](int64_t row, int64_t c0, int64_t c1) {
+      std::fill(hi[k] + (row * Wn + c0) * 32, hi[k] + (row * Wn + c1) * 32, 0);
+      std::fill(lo[k] + (row * Wn + c0) * 32, lo[k] + (row * Wn + c1) * 32, 0);
+      std::fill(ms[k] + (row * Wn + c0) * 32, ms[k] + (row * Wn + c1) * 32, 0.0f);
+    };
+    if (r0 == 0) zero_cols(0, 0, Wn);
+    if (r1 == C) zero_cols(C + 1, 0, Wn);
+    for (int c = r0; c < r1; ++c) {
+      zero_cols(c + 1, 0, 1);
+      zero_cols(c + 1, N + 1, Wn);
+    }
+  }
+  TileConfig cfg;
+  for (int t = 0; t < 8; ++t) {
+    cfg.rows[t] = 16;
+    cfg.colsb[t] = 64;
+  }
+  _tile_loadconfig(&cfg);
+  alignas(64) float acc[16][32];
+  std::vector<float> keep(Nv * kLanes, 0.0f);
+  for (int64_t b = b0; b < b1; ++b) {
+    for (int64_t n = 0; n < N; ++n) keep[n] = vm[b * N + n] ? 1.0f : 0.0f;
+    // this thread's rows of the input, channel-last, split into hi / lo (the steps past T zero)
+    // (a gather per 16 steps: step ci of (c, n) is C * N floats after step ci - 1)
+    const __m512i step = _mm512_mullo_epi32(_mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+                                            _mm512_set1_epi32(static_cast<int>(C * N)));
+    const __mmask16 m0 = T >= 16 ? 0xFFFF : static_cast<__mmask16>((1u << T) - 1);
+    const __mmask16 m1 = T <= 16 ? 0 : T >= 32 ? 0xFFFF : static_cast<__mmask16>((1u << (T - 16)) - 1);
+    const float* xb = xs + b * T * C * N;
+    for (int c = r0; c < r1; ++c)
+      for (int64_t n = 0; n < N; ++n) {
+        const float* px = xb + c * N + n;
+        const int64_t at = ((c + 1) * Wn + n + 1) * 32;
+        const __m512 z = _mm512_setzero_ps();
+        split_bf16(_mm512_mask_i32gather_ps(z, m0, step, px, 4), hi[0] + at, lo[0] + at);
+        split_bf16(m1 ? _mm512_mask_i32gather_ps(z, m1, step, px + 16 * C * N, 4) : z, hi[0] + at + 16,
+                   lo[0] + at + 16);
+      }
+    sync();
+    int cur = 0;
+    for (int64_t l = 0; l < L; ++l) {
+      const uint16_t* wl = wp + l * 9 * 2 * 2 * 512;
+      const float* bl = bt + l * 2 * 256;
+      const __m512 slope = _mm512_set1_ps(pa[l]), zero = _mm512_setzero_ps();
+      for (int c = r0; c < r1; ++c)
+        for (int64_t j = 0; j < Nv; ++j) {
+          _tile_loadd(0, bl, 64);
+          _tile_loadd(1, bl + 256, 64);
+          for (int tap = 0; tap < 9; ++tap) {
+            const int64_t at = ((c + tap / 3) * Wn + j * 16 + tap % 3) * 32;
+            const uint16_t* w = wl + tap * 2 * 2 * 512;  // [2 output blocks][hi, lo][512]
+            _tile_loadd(2, hi[cur] + at, 64);
+            _tile_loadd(3, lo[cur] + at, 64);
+            _tile_loadd(4, w, 64);
+            _tile_loadd(5, w + 512, 64);
+            _tile_dpbf16ps(0, 2, 4);
+            _tile_dpbf16ps(0, 2, 5);
+            _tile_dpbf16ps(0, 3, 4);
+            _tile_loadd(6, w + 1024, 64);
+            _tile_loadd(7, w + 1536, 64);
+            _tile_dpbf16ps(1, 2, 6);
+            _tile_dpbf16ps(1, 2, 7);
+            _tile_dpbf16ps(1, 3, 6);
+          }
+          _tile_stored(0, &acc[0][0], 128);
+          _tile_stored(1, &acc[0][16], 128);
+          // PReLU, keep, residual; the layer's output as fp32 (the next residual) and hi / lo
+          for (int q = 0; q < 16; ++q) {
+            const int64_t n = j * 16 + q, at = ((c + 1) * Wn + n + 1) * 32;
+            const __m512 kq = _mm512_set1_ps(keep[n]);
+            for (int h = 0; h < 2; ++h) {
+              const __m512 a = _mm512_load_ps(&acc[q][16 * h]);
+              __m512 y = _mm512_mul_ps(_mm512_mask_mul_ps(a, _mm512_cmp_ps_mask(a, zero, _CMP_LT_OQ), a, slope), kq);
+              if (l > 0) y = _mm512_add_ps(y, _mm512_loadu_ps(ms[cur] + at + 16 * h));
+              _mm512_storeu_ps(ms[1 - cur] + at + 16 * h, y);
+              split_bf16(y, hi[1 - cur] + at + 16 * h, lo[1 - cur] + at + 16 * h);
+            }
+          }
+        }
+      cur = 1 - cur;
+      sync();
+    }
+    for (int64_t n = 0; n < N; ++n) {  // [C][N][F] -> out[b * N + n][f][c] (one vehicle's [F][C] in L1 at a time)
+      float* dst = o + (b * N + n) * F * C;
+      for (int c = r0; c < r1; ++c) {
+        const float* src = ms[cur] + ((c + 1) * Wn + n + 1) * 32;
+        for (int64_t f = 0; f < F; ++f) dst[f * C + c] = src[f];
+      }
+    }
+    sync();
+  }
+  _tile_release();
+#endif
+}
+
+// ---------------------------------------------------------------------------------------- the whole pass
+// A predictor's threads: parts - 1 worker threads of its own plus the caller. Handing each stage to a
+// Python thread pool cost a sleeping thread's wake-up (about 0.1 ms on these VMs) per stage, and each
+// Python-level call on a worker a wait for the GIL; here the caller hands the whole forward pass over
+// once, in C++, and the workers spin for `spin_ms` after a pass before they sleep (back-to-back calls find
+// them awake; an idle predictor leaves the cores to the rest of the stack).
+class Team {
+ public:
+  Team(int parts, double spin_ms) : parts_(std::max(1, parts)), spin_(std::chrono::duration<double, std::milli>(spin_ms)) {
+    for (int i = 1; i < parts_; ++i) threads_.emplace_back([this, i] { work(i); });
+  }
+  ~Team() {
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      stop_ = true;
+    }
+    wake_.notify_all();
+    for (auto& t : threads_) t.join();
+  }
+  int parts() const { return parts_; }
+
+  // job(i) on every part (the caller takes 0); returns when all have ended, rethrowing the first part's own
+  // error (not the "another thread failed" of the parts it stopped).
+  void run(const std::function<void(int)>& job) {
+    std::lock_guard<std::mutex> one_call(calls_);
+    errors_.assign(parts_, nullptr);
+    job_ = &job;
+    done_.store(0, std::memory_order_relaxed);
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
+      ticket_.fetch_add(1, std::memory_order_release);
+    }
+    wake_.notify_all();
+    try {
+      job(0);
+    } catch (...) {
+      errors_[0] = std::current_exception();
+    }
+    for (int spins = 0; done_.load(std::memory_order_acquire) < parts_ - 1; ++spins)
+      if (spins > 2000) std::this_thread::yield();
+    std::exception_ptr first = nullptr;
+    for (auto& e : errors_) {
+      if (!e) continue;
+      if (!first) first = e;
+      try {
+        std::rethrow_exception(e);
+      } catch (const std::exception& x) {
+        if (std::string(x.what()).find(kBroken) == std::string::npos) std::rethrow_exception(e);
+      }
+    }
+    if (first) std::rethrow_exception(first);
+  }
+
+  static constexpr const char* kBroken = "another thread of this call failed";
+
+ private:
+  void work(int i) {
+    uint64_t seen = 0;
+    for (;;) {
+      const auto until = std::chrono::steady_clock::now() + spin_;
+      while (ticket_.load(std::memory_order_acquire) == seen && std::chrono::steady_clock::now() < until)
+        GSTCN_RELAX();
+      if (ticket_.load(std::memory_order_acquire) == seen) {
+        std::unique_lock<std::mutex> lock(mutex_);
+        wake_.wait(lock, [&] { return stop_ || ticket_.load(std::memory_order_acquire) != seen; });
+        if (stop_) return;
+      }
+      seen = ticket_.load(std::memory_order_acquire);
+      try {
+        (*job_)(i);
+      } catch (...) {
+        errors_[i] = std::current_exception();
+      }
+      done_.fetch_add(1, std::memory_order_acq_rel);
+    }
+  }
+
+  const int parts_;
+  const std::chrono::duration<double, std::milli> spin_;
+  std::vector<std::thread> threads_;
+  std::mutex mutex_, calls_;
+  std::condition_variable wake_;
+  bool stop_ = false;
+  std::atomic<uint64_t> ticket_{0};
+  std::atomic<int> done_{0};
+  const std::function<void(int)>* job_ = nullptr;
+  std::vector<std::exception_ptr> errors_;
+};
+
+// GSTCN's forward pass on the kernels, on the team's threads: spatial_stage (time steps split) and
+// tail_stage (scenes split), the TDE (temporal_stage, or temporal_stage_amx with amx), vehicle_stage and
+// params_stage (vehicles split), a barrier between the stages. Weights as deploy/fused.py packs them:
+// spatial [embed_w, embed_b, gcn_w, gcn_b, prelu], tde [w0, w, bias, prelu] or AMX [wpack, bias_tiles,
+// prelu], vehicle [10 tensors, vehicle_stage's]; buffers [spatial, feats, tail, raw, out, scratch...].
+// fail_part >= 0 makes that part fail after the TDE (for the tests of the error path).
+void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& hist_mask,
+                   const torch::Tensor& veh_mask, const std::vector<torch::Tensor>& sw, int64_t inputs,
+                   bool observed, double pos_scale, bool use_gcn, int64_t adjacency, double min_distance,
+                   bool own_or_neighbours, bool amx, const std::vector<torch::Tensor>& tw, int64_t F,
+                   const std::vector<torch::Tensor>& vw, bool cv_residual, std::vector<torch::Tensor> bufs,
+                   int64_t fail_part) {
+  TORCH_CHECK(sw.size() == 5 && tw.size() == (amx ? 3u : 4u) && vw.size() == 10 && bufs.size() == (amx ? 7u : 6u),
+              "fused_forward: weights or buffers do not match the path");
+  const int parts = team.parts();
+  const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2), M = B * N;
+  SpinBarrier barrier(parts);
+  auto cut = [&](int64_t n, int i) { return std::make_pair(n * i / parts, n * (i + 1) / parts); };
+  team.run([&](int i) {
+    try {
+      auto [s0, s1] = cut(B * T, i);
+      spatial_stage(hist, hist_mask, veh_mask, sw[0], sw[1], sw[2], sw[3], sw[4], inputs, observed, pos_scale,
+                    use_gcn, adjacency, min_distance, bufs[0], s0, s1);
+      auto [b0, b1] = cut(B, i);
+      tail_stage(hist, hist_mask, veh_mask, own_or_neighbours, min_distance, bufs[2], b0, b1);
+      barrier.wait();
+      if (amx)
+        temporal_stage_amx(bufs[0], veh_mask, tw[0], tw[1], tw[2], F, bufs[5], bufs[6], bufs[1], i, parts, barrier);
+      else
+        temporal_stage(bufs[0], veh_mask, tw[0], tw[1], tw[2], tw[3], bufs[5], bufs[1], i, parts, barrier);
+      barrier.wait();
+      TORCH_CHECK(i != fail_part, "part ", i, " failed on purpose (fail_part)");
+      auto [m0, m1] = cut(M, i);
+      vehicle_stage(bufs[1], vw[0], vw[1], vw[2], vw[3], vw[4], vw[5], vw[6], vw[7], vw[8], vw[9], bufs[3], m0, m1);
+      params_stage(bufs[3], bufs[2], cv_residual, pos_scale, bufs[4], m0, m1);
+    } catch (...) {
+      barrier.abort();  // the other parts raise at their next wait instead of waiting forever
+      throw;
+    }
+  });
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vehicle_stage", &vehicle_stage, "GSTCN's per-vehicle stage, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
@@ -769,6 +1109,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def("wait", &SpinBarrier::wait, py::call_guard<py::gil_scoped_release>())
       .def("abort", &SpinBarrier::abort);
   m.def("temporal_stage", &temporal_stage, "GSTCN.temporal_stage (the TDE), thread part of parts (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  py::class_<Team>(m, "Team").def(py::init<int, double>()).def_property_readonly("parts", &Team::parts);
+  m.def("fused_forward", &fused_forward, "GSTCN's whole forward pass on the kernels (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("amx_available", &amx_available, "whether this process may use the AMX tile unit");
+  m.def("temporal_stage_amx", &temporal_stage_amx, "GSTCN.temporal_stage on AMX, split bf16 (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("tail_stage", &tail_stage, "GSTCN.tail, scenes begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
