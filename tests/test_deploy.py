@@ -300,6 +300,32 @@ def test_fused_paths_match_eager(model, backend):
             optimize(GSTCN(GSTCNConfig(use_tde=False)).eval(), backend)
 
 
+def test_fused_path_reuses_its_buffers_safely(model):
+    """The fused path keeps its work buffers between calls of one shape: calls of other shapes in between,
+    and calls from two threads at once (one of them then allocates its own), give eager's predictions."""
+    _fused_or_skip()
+    import threading
+
+    fused = optimize(model, "fused", threads=2)
+    scenes = [example_inputs(n, b, seed=n) for n, b in ((37, 1), (120, 1), (37, 2), (37, 1))]
+    with torch.no_grad():
+        want = [model(*x)[..., :2] for x in scenes]
+    for x, w in zip(scenes * 2, want * 2):
+        assert float((fused(*x)[..., :2] - w).abs().max()) <= MEAN_TOLERANCE
+    worst = []
+
+    def hammer(x, w):
+        for _ in range(20):
+            worst.append(float((fused(*x)[..., :2] - w).abs().max()))
+
+    threads = [threading.Thread(target=hammer, args=(scenes[k], want[k])) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(worst) == 40 and max(worst) <= MEAN_TOLERANCE
+
+
 @pytest.mark.parametrize("fail_part", [0, 1])
 def test_fused_path_raises_a_failing_threads_error_instead_of_hanging(model, fail_part):
     """The kernels' threads meet at spinning barriers: when one fails (the caller's part 0 or a worker's),

@@ -34,6 +34,7 @@ import functools
 import hashlib
 import platform
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -352,6 +353,12 @@ class FusedPredictor:
                 raise ValueError(why)
             self.temporal = (FusedTemporalStage if tde == "kernel" else AmxTemporalStage)(model, workers, pool)
             self.team = self.kernel.Team(workers, SPIN_MS)
+            cfg, amx = model.cfg, tde == "amx"
+            # fused_forward's arguments between the scene tensors and the buffers
+            self._args = (list(self.spatial.weights), *self.spatial.options, cfg.base_velocity == "own-or-neighbours",
+                          amx, list(self.temporal.weights[:3] if amx else self.temporal.weights), cfg.fut_steps,
+                          list(self.vehicles.weights), cfg.output == "cv_residual")
+            self._buffers, self._buffers_lock = {}, threading.Lock()
         else:
             self.temporal = _onnx_temporal_stage(model, threads, self.spec)
 
@@ -397,16 +404,31 @@ class FusedPredictor:
         if B == 0 or N == 0:
             raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
         cfg = self.model.cfg
-        F, C, M = cfg.fut_steps, cfg.channels, B * N
-        out = torch.empty(M, F, 5, dtype=torch.float32)
-        bufs = [torch.empty(B, T, C, N), torch.empty(M, F, C), torch.empty(M, TAIL_STEPS, 2), torch.empty(M, F, 5),
-                out, *self.temporal.scratch(B, N)]
-        amx = isinstance(self.temporal, AmxTemporalStage)
-        self.kernel.fused_forward(self.team, hist, hist_mask, veh_mask, list(self.spatial.weights),
-                                  *self.spatial.options, cfg.base_velocity == "own-or-neighbours", amx,
-                                  list(self.temporal.weights[:3] if amx else self.temporal.weights), F,
-                                  list(self.vehicles.weights), cfg.output == "cv_residual", bufs, fail_part)
+        out = torch.empty(B * N, cfg.fut_steps, 5, dtype=torch.float32)
+        # the work buffers (3.5 MB at 120 vehicles) are kept for the next call of the same shape: allocated
+        # afresh, they were mapped and unmapped at every call, which cost 0.4-1 ms here (page faults, and
+        # the other core interrupted to flush its address translations); a call that finds them in use
+        # (another thread's) allocates its own
+        own = self._buffers_lock.acquire(blocking=False)
+        try:
+            bufs = self._buffers.get((B, N, T)) if own else None
+            if bufs is None:
+                bufs = self._work_buffers(B, N, T)
+                if own:
+                    self._buffers = {(B, N, T): bufs}
+            self.kernel.fused_forward(self.team, hist, hist_mask, veh_mask, *self._args, [*bufs[:4], out, *bufs[4:]],
+                                      fail_part)
+        finally:
+            if own:
+                self._buffers_lock.release()
         return out
+
+    def _work_buffers(self, B: int, N: int, T: int) -> list:
+        """spatial stage out, vehicle features, tail, raw output layer, the TDE's scratch."""
+        cfg = self.model.cfg
+        F, C, M = cfg.fut_steps, cfg.channels, B * N
+        return [torch.empty(B, T, C, N), torch.empty(M, F, C), torch.empty(M, TAIL_STEPS, 2), torch.empty(M, F, 5),
+                *self.temporal.scratch(B, N)]
 
 
 def _onnx_temporal_stage(model, threads, spec):
