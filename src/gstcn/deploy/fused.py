@@ -44,6 +44,10 @@ from ..models.common import TAIL_STEPS
 
 SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
 MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
+# -mprefer-vector-width=512 (x86 only): GCC otherwise vectorises the plain loops (adjacency, gates) with
+# 256-bit vectors on AVX-512 CPUs (spatial stage 0.42 -> 0.33 ms on one core here)
+CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd",
+          *(["-mprefer-vector-width=512"] if platform.machine().lower() in ("x86_64", "amd64") else [])]
 MAX_INPUT = 256
 
 
@@ -75,9 +79,8 @@ def load_kernel():
     cpu = list(dict.fromkeys(line.strip() for line in info if line.split(":")[0].strip() in (
         "model name", "flags", "Features", "CPU implementer", "CPU part")))
     key = hashlib.sha1("\n".join([SOURCE.read_text(), platform.machine(), platform.processor(), *cpu,
-                                  " ".join(sorted(cpu_flags())), torch.__version__]).encode()).hexdigest()[:12]
-    return load(name=f"gstcn_fused_{key}", sources=[str(SOURCE)], verbose=False,
-                extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp-simd"])
+                                  " ".join(sorted(cpu_flags())), torch.__version__, *CFLAGS]).encode()).hexdigest()[:12]
+    return load(name=f"gstcn_fused_{key}", sources=[str(SOURCE)], verbose=False, extra_cflags=CFLAGS)
 
 
 def supports(model) -> tuple[bool, str]:

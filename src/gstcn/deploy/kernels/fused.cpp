@@ -152,7 +152,9 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
     for (int u = 0; u < Hp; ++u) {
       const float rg = sigmoid(ir[u] + hr_g[u]);
       const float z = sigmoid(ir[Hp + u] + hr_g[Hp + u]);
-      const float n = std::tanh(ir[2 * Hp + u] + rg * hr_g[2 * Hp + u]);
+      // tanh(a) = 1 - 2 / (exp(2a) + 1): one vector exp instead of the dearer vector tanh (exp's overflow
+      // to inf gives 1, its underflow -1)
+      const float n = 1.0f - 2.0f / (std::exp(2.0f * (ir[2 * Hp + u] + rg * hr_g[2 * Hp + u])) + 1.0f);
       hr[u] = (1.0f - z) * n + z * hr[u];
     }
   }
@@ -180,12 +182,11 @@ void vehicles(const float* seq, int64_t m0, int64_t F, int C, int H, int Hp, con
     for (int r = 0; r < R; ++r) x[r] = enc.data() + (r * F + t) * Hp;
     gru_step<R>(x, H, h, H, Hp, d.wih_t, d.whh_t, d.b_ih, d.b_hh);
     for (int r = 0; r < R; ++r) {
+      // the output layer with the outputs along a vector: hw [H][kMaxOut], hb [kMaxOut] padded with zeros
+      vf acc = *reinterpret_cast<const vf*>(hb);
+      for (int u = 0; u < H; ++u) acc += h[r][u] * *reinterpret_cast<const vf*>(hw + u * kMaxOut);
       float* y = out + ((m0 + r) * F + t) * O;
-      for (int q = 0; q < O; ++q) {
-        float acc = hb[q];
-        for (int u = 0; u < H; ++u) acc += h[r][u] * hw[u * O + q];
-        y[q] = acc;
-      }
+      for (int q = 0; q < O; ++q) y[q] = acc[q];
     }
   }
 }
@@ -292,7 +293,12 @@ void vehicle_stage(const torch::Tensor& seq, const torch::Tensor& enc_wih_t, con
                      enc_b_hh.data_ptr<float>()};
   const GruWeights d{dec_wih_t.data_ptr<float>(), dec_whh_t.data_ptr<float>(), dec_b_ih.data_ptr<float>(),
                      dec_b_hh.data_ptr<float>()};
-  const float *s = seq.data_ptr<float>(), *hw = head_w_t.data_ptr<float>(), *hb = head_b.data_ptr<float>();
+  static_assert(kMaxOut == kLanes, "the output layer runs on one vector of outputs");
+  alignas(64) float hw[kMaxHidden * kMaxOut] = {}, hb[kMaxOut] = {};  // padded to a vector of outputs
+  for (int u = 0; u < H; ++u)
+    for (int q = 0; q < O; ++q) hw[u * kMaxOut + q] = head_w_t.data_ptr<float>()[u * O + q];
+  for (int q = 0; q < O; ++q) hb[q] = head_b.data_ptr<float>()[q];
+  const float* s = seq.data_ptr<float>();
   float* o = out.data_ptr<float>();
   const int c = static_cast<int>(C);
   int64_t m = begin;
@@ -337,9 +343,16 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
   float* o = out.data_ptr<float>();
   const float inv_scale = static_cast<float>(1.0 / pos_scale);
   const float md2 = static_cast<float>(min_distance * min_distance);
-  std::vector<float> feat(Cin * N), x(C * N), ax(C * N), a(N * N), inv(N), keep(N), valid(N), px(N), py(N);
+  std::vector<float> feat(Cin * N), x(C * N), a(N * N), inv(N), keep(N), valid(N), px(N), py(N);
   const int Cp = static_cast<int>((C + kLanes - 1) / kLanes * kLanes);
-  Aligned yt(N * Cp), axt(N * Cp), zeros(Cp);  // vehicle-major [N][Cp] copies for the product
+  Aligned yt(N * Cp), axt(N * Cp), xv(N * Cp), zeros(Cp);  // vehicle-major [N][Cp] copies for the products
+  // the graph convolutions' 1x1 weights transposed and padded for products(): [L][C inputs][Cp], [L][Cp]
+  Aligned gwt(std::max<int64_t>(L, 1) * C * Cp), gbp(std::max<int64_t>(L, 1) * Cp);
+  for (int64_t l = 0; l < L; ++l)
+    for (int64_t c = 0; c < C; ++c) {
+      gbp.p[l * Cp + c] = gb[l * C + c];
+      for (int64_t k = 0; k < C; ++k) gwt.p[(l * C + k) * Cp + c] = gw[(l * C + c) * C + k];
+    }
   for (int64_t bt = begin; bt < end; ++bt) {
     const int64_t b = bt / T, t = bt % T;
     for (int64_t i = 0; i < N; ++i) {
@@ -390,16 +403,34 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
         for (int64_t c = 0; c < C; ++c)
           for (int64_t j = 0; j < N; ++j) yt.p[j * Cp + c] = x[c * N + j] * inv[j];
         aggregate(a.data(), yt.p, zeros.p, N, Cp, axt.p);
-        for (int64_t c = 0; c < C; ++c)
-          for (int64_t i = 0; i < N; ++i) ax[c * N + i] = axt.p[i * Cp + c] * inv[i];
-        // 1x1 convolution, PReLU, keep
-        pointwise(gw + l * C * C, gb + l * C, ax.data(), C, C, N, x.data());
-        const float alpha = pa[l];
-        for (int64_t c = 0; c < C; ++c) {
-          float* xc = x.data() + c * N;
+        for (int64_t i = 0; i < N; ++i) {
+          float* r = axt.p + i * Cp;
 #pragma omp simd
-          for (int64_t i = 0; i < N; ++i) xc[i] = (xc[i] >= 0.0f ? xc[i] : alpha * xc[i]) * keep[i];
+          for (int c = 0; c < Cp; ++c) r[c] *= inv[i];
         }
+        // 1x1 convolution vehicle-major (four vehicles at a time in registers), then PReLU and keep on
+        // the way back to channel-major
+        int64_t i = 0;
+        for (; i + kRows <= N; i += kRows) {
+          const float* rows[kRows];
+          float* outs[kRows];
+          for (int r = 0; r < kRows; ++r) {
+            rows[r] = axt.p + (i + r) * Cp;
+            outs[r] = xv.p + (i + r) * Cp;
+          }
+          products<kRows>(rows, static_cast<int>(C), gwt.p + l * C * Cp, gbp.p + l * Cp, Cp, outs);
+        }
+        for (; i < N; ++i) {
+          const float* rows[1] = {axt.p + i * Cp};
+          float* outs[1] = {xv.p + i * Cp};
+          matvec<1>(rows, static_cast<int>(C), gwt.p + l * C * Cp, gbp.p + l * Cp, Cp, outs);
+        }
+        const float alpha = pa[l];
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t j = 0; j < N; ++j) {
+            const float v = xv.p[j * Cp + c];
+            x[c * N + j] = (v >= 0.0f ? v : alpha * v) * keep[j];
+          }
       }
     }
     std::copy(x.begin(), x.end(), o + bt * C * N);  // out[b, t] is [C, N], contiguous at (b * T + t) * C * N
