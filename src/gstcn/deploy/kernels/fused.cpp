@@ -130,6 +130,55 @@ inline void products(const float* const* x, int K, const float* wt, const float*
   matvec<R>(x, K, wt, b, G, g);
 }
 
+#ifdef __AVX512F__
+// exp(x) for 16 floats, inline: exp(x) = 2^n * e^f with n = round(x / ln 2), f = x - n ln 2 in
+// [-ln2/2, ln2/2] (ln 2 in two parts, Cody-Waite), e^f by its Taylor polynomial to degree 7 (relative error
+// below 2e-7 there), 2^n by vscalefps (which saturates to 0 / inf as exp does). The library's vector exp
+// is a call per vector; the GRU's gates make 3 exps per unit and step, as much time as their products.
+inline __m512 exp16(__m512 x) {
+  x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.7f)), _mm512_set1_ps(-103.0f));
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)), _MM_FROUND_TO_NEAREST_INT);
+  __m512 f = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), x);
+  f = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), f);
+  __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 720.0f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 120.0f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 24.0f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 6.0f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
+  return _mm512_scalef_ps(p, n);
+}
+
+// 1 / d for 16 floats: the 14-bit reciprocal estimate and one Newton step (about 2^-28, below float's
+// rounding), instead of a division (a quarter of the throughput).
+inline __m512 reciprocal16(__m512 d) {
+  const __m512 r = _mm512_rcp14_ps(d);
+  return _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
+}
+
+// The GRU's gates for R vehicles (gru_step's portable loop below, with exp16 and reciprocal16):
+// r = sigmoid(i_r + h_r), z = sigmoid(i_z + h_z), n = tanh(i_n + r h_n) = 1 - 2 / (exp(2a) + 1),
+// h = (1 - z) n + z h.
+template <int R>
+inline void gates_avx512(const float (*gi)[3 * kMaxHidden], const float (*gh)[3 * kMaxHidden], float (*h)[kMaxHidden],
+                         int Hp) {
+  const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
+  for (int r = 0; r < R; ++r)
+    for (int u = 0; u < Hp; u += kLanes) {
+      const __m512 rg = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
+                            _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi[r] + u), _mm512_load_ps(gh[r] + u))))));
+      const __m512 z = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
+                           _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi[r] + Hp + u), _mm512_load_ps(gh[r] + Hp + u))))));
+      const __m512 a = _mm512_fmadd_ps(rg, _mm512_load_ps(gh[r] + 2 * Hp + u), _mm512_load_ps(gi[r] + 2 * Hp + u));
+      const __m512 n = _mm512_fnmadd_ps(two, reciprocal16(_mm512_add_ps(exp16(_mm512_add_ps(a, a)), one)), one);
+      const __m512 hv = _mm512_load_ps(h[r] + u);
+      _mm512_store_ps(h[r] + u, _mm512_fmadd_ps(z, _mm512_sub_ps(hv, n), n));  // (1 - z) n + z h
+    }
+}
+#endif
+
 // One GRU step for R vehicles: h[r] <- GRU(x[r], h[r]). Gates laid out [r | z | n], each padded to Hp
 // units with zero weights (a padded unit stays 0: r = z = 1/2, n = tanh(0) = 0).
 template <int R>
@@ -145,6 +194,10 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
   }
   products<R>(x, K, wih_t, b_ih, 3 * Hp, gip);
   products<R>(hp, H, whh_t, b_hh, 3 * Hp, ghp);
+#ifdef __AVX512F__
+  gates_avx512<R>(gi, gh, h, Hp);
+  return;
+#endif
   for (int r = 0; r < R; ++r) {
     float* hr = h[r];
     const float *ir = gi[r], *hr_g = gh[r];
@@ -1135,13 +1188,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::call_guard<py::gil_scoped_release>());
   m.def("params_stage", &params_stage, "models.common.to_params, rows begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
-  py::class_<SpinBarrier>(m, "SpinBarrier")
+  py::class_<SpinBarrier>(m, "SpinBarrier", py::module_local())
       .def(py::init<int>())
       .def("wait", &SpinBarrier::wait, py::call_guard<py::gil_scoped_release>())
       .def("abort", &SpinBarrier::abort);
   m.def("temporal_stage", &temporal_stage, "GSTCN.temporal_stage (the TDE), thread part of parts (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
-  py::class_<Team>(m, "Team").def(py::init<int, double>()).def_property_readonly("parts", &Team::parts);
+  py::class_<Team>(m, "Team", py::module_local()).def(py::init<int, double>()).def_property_readonly("parts", &Team::parts);
   m.def("fused_forward", &fused_forward, "GSTCN's whole forward pass on the kernels (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
   m.def("amx_available", &amx_available, "whether this process may use the AMX tile unit");
