@@ -999,25 +999,28 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
       const uint16_t* wl = wp + l * 9 * 2 * 2 * 512;
       const float* bl = bt + l * 2 * 256;
       const __m512 slope = _mm512_set1_ps(pa[l]), zero = _mm512_setzero_ps();
-      for (int c = r0; c < r1; ++c)
-        for (int64_t j = 0; j < Nv; ++j) {
+      // a column of 16 vehicles at a time down the rows: the three input rows a block reads stay in L1
+      // for the next row's block (row-major order read them from L2)
+      for (int64_t j = 0; j < Nv; ++j)
+        for (int c = r0; c < r1; ++c) {
           _tile_loadd(0, bl, 64);
           _tile_loadd(1, bl + 256, 64);
           for (int tap = 0; tap < 9; ++tap) {
             const int64_t at = ((c + tap / 3) * Wn + j * 16 + tap % 3) * 32;
             const uint16_t* w = wl + tap * 2 * 2 * 512;  // [2 output blocks][hi, lo][512]
+            // the two accumulators' products alternate, so that each waits less on its previous one
             _tile_loadd(2, hi[cur] + at, 64);
-            _tile_loadd(3, lo[cur] + at, 64);
             _tile_loadd(4, w, 64);
-            _tile_loadd(5, w + 512, 64);
-            _tile_dpbf16ps(0, 2, 4);
-            _tile_dpbf16ps(0, 2, 5);
-            _tile_dpbf16ps(0, 3, 4);
             _tile_loadd(6, w + 1024, 64);
-            _tile_loadd(7, w + 1536, 64);
+            _tile_dpbf16ps(0, 2, 4);
             _tile_dpbf16ps(1, 2, 6);
-            _tile_dpbf16ps(1, 2, 7);
+            _tile_loadd(3, lo[cur] + at, 64);
+            _tile_dpbf16ps(0, 3, 4);
             _tile_dpbf16ps(1, 3, 6);
+            _tile_loadd(5, w + 512, 64);
+            _tile_loadd(7, w + 1536, 64);
+            _tile_dpbf16ps(0, 2, 5);
+            _tile_dpbf16ps(1, 2, 7);
           }
           _tile_stored(0, &acc[0][0], 128);
           _tile_stored(1, &acc[0][16], 128);
