@@ -298,6 +298,9 @@ def test_fused_paths_match_eager(model, backend):
     if backend == "fused":
         with pytest.raises(ValueError, match="no TDE"):
             optimize(GSTCN(GSTCNConfig(use_tde=False)).eval(), backend)
+        h, hm, vm = example_inputs(5, 1, seed=2)
+        with pytest.raises(ValueError, match="15 history points, the model takes 16"):
+            fused(h[:, :, 1:], hm[:, :, 1:], vm)
 
 
 def test_fused_path_reuses_its_buffers_safely(model):

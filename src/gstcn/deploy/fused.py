@@ -228,6 +228,7 @@ class FusedTemporalStage(_KernelStage):
 
     def __init__(self, model, workers: int = 1, pool=None):
         super().__init__(model, workers, pool)
+        self._calls = threading.Lock()
         w = lambda t: t.detach().float().contiguous()
         convs = list(model.tde)
         F = self.cfg.fut_steps
@@ -249,9 +250,15 @@ class FusedTemporalStage(_KernelStage):
         x = torch.as_tensor(x, dtype=torch.float32).contiguous()
         veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
         B, T, C, N = x.shape
+        if T != self.cfg.hist_steps or C != self.cfg.channels:
+            raise ValueError(f"x [B, T, C, N] = {tuple(x.shape)}: the model takes T = {self.cfg.hist_steps}, "
+                             f"C = {self.cfg.channels}")
         out = torch.empty(B * N, self.cfg.fut_steps, C, dtype=torch.float32)
         scratch, barrier = self.scratch(B, N), self.kernel.SpinBarrier(self.workers)
-        _parts(lambda k: self.launch(x, veh_mask, scratch, out, k, barrier), self.workers, self.pool)
+        # one call at a time: the parts meet at a barrier on a shared pool, and two calls' parts queued
+        # across each other would each hold a pool thread spinning for a part that never starts
+        with self._calls:
+            _parts(lambda k: self.launch(x, veh_mask, scratch, out, k, barrier), self.workers, self.pool)
         return out
 
 
@@ -261,6 +268,7 @@ class AmxTemporalStage(FusedTemporalStage):
 
     def __init__(self, model, workers: int = 1, pool=None):
         _KernelStage.__init__(self, model, workers, pool)
+        self._calls = threading.Lock()
         ok, why = supports_amx(model)
         if not ok:
             raise ValueError(why)
@@ -407,6 +415,8 @@ class FusedPredictor:
         if B == 0 or N == 0:
             raise ValueError(f"hist {tuple(hist.shape)}: no scenes or no vehicles, nothing to predict")
         cfg = self.model.cfg
+        if T != cfg.hist_steps:  # the AMX kernel's padded weights would take any T <= 32 silently
+            raise ValueError(f"hist has {T} history points, the model takes {cfg.hist_steps}")
         out = torch.empty(B * N, cfg.fut_steps, 5, dtype=torch.float32)
         # the work buffers (3.5 MB at 120 vehicles) are kept for the next call of the same shape: allocated
         # afresh, they were mapped and unmapped at every call, which cost 0.4-1 ms here (page faults, and

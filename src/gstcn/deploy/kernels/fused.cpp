@@ -136,7 +136,8 @@ inline void products(const float* const* x, int K, const float* wt, const float*
 // below 2e-7 there), 2^n by vscalefps (which saturates to 0 / inf as exp does). The library's vector exp
 // is a call per vector; the GRU's gates make 3 exps per unit and step, as much time as their products.
 inline __m512 exp16(__m512 x) {
-  x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.7f)), _mm512_set1_ps(-103.0f));
+  // (constant first: min / max return their second operand when one is NaN, so a NaN stays NaN)
+  x = _mm512_max_ps(_mm512_set1_ps(-103.0f), _mm512_min_ps(_mm512_set1_ps(88.7f), x));
   const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)), _MM_FROUND_TO_NEAREST_INT);
   __m512 f = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), x);
   f = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), f);
@@ -820,8 +821,8 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
   for (float* q : buf)
     for (int64_t ch = 0; ch < Cmax; ++ch) {
       float* pl = q + ch * plane;
-      if (r0 == 0) std::fill(pl, pl + W, 0.0f);
-      if (r1 == C) std::fill(pl + (C + 1) * W, pl + (C + 2) * W, 0.0f);
+      if (by_scene || part == 0) std::fill(pl, pl + W, 0.0f);  // one writer per border row
+      if (by_scene || part == parts - 1) std::fill(pl + (C + 1) * W, pl + (C + 2) * W, 0.0f);
       for (int c = r0; c < r1; ++c) {
         pl[(c + 1) * W] = 0.0f;
         std::fill(pl + (c + 1) * W + 1 + N, pl + (c + 2) * W, 0.0f);
@@ -960,8 +961,8 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
       std::fill(lo[k] + (row * Wn + c0) * 32, lo[k] + (row * Wn + c1) * 32, 0);
       std::fill(ms[k] + (row * Wn + c0) * 32, ms[k] + (row * Wn + c1) * 32, 0.0f);
     };
-    if (r0 == 0) zero_cols(0, 0, Wn);
-    if (r1 == C) zero_cols(C + 1, 0, Wn);
+    if (by_scene || part == 0) zero_cols(0, 0, Wn);  // one writer per border row
+    if (by_scene || part == parts - 1) zero_cols(C + 1, 0, Wn);
     for (int c = r0; c < r1; ++c) {
       zero_cols(c + 1, 0, 1);
       zero_cols(c + 1, N + 1, Wn);
@@ -973,6 +974,9 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
     cfg.colsb[t] = 64;
   }
   _tile_loadconfig(&cfg);
+  struct Release {  // the tile state is given back however the function ends (a broken barrier throws)
+    ~Release() { _tile_release(); }
+  } release;
   alignas(64) float acc[16][32];
   std::vector<float> keep(Nv * kLanes, 0.0f);
   for (int64_t b = b0; b < b1; ++b) {
@@ -1049,7 +1053,6 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
     }
     sync();
   }
-  _tile_release();
 #endif
 }
 
@@ -1077,6 +1080,8 @@ class Team {
   // job(i) on every part (the caller takes 0); returns when all have ended, rethrowing the first part's own
   // error (not the "another thread failed" of the parts it stopped).
   void run(const std::function<void(int)>& job) {
+    TORCH_CHECK(getpid() == pid_, "this predictor's threads do not exist in a forked process: build the predictor "
+                "after the fork");
     std::lock_guard<std::mutex> one_call(calls_);
     errors_.assign(parts_, nullptr);
     job_ = &job;
@@ -1131,6 +1136,7 @@ class Team {
   }
 
   const int parts_;
+  const pid_t pid_ = getpid();  // threads do not survive a fork
   const std::chrono::duration<double, std::milli> spin_;
   std::vector<std::thread> threads_;
   std::mutex mutex_, calls_;
@@ -1147,7 +1153,7 @@ class Team {
 // params_stage (vehicles split), a barrier between the stages. Weights as deploy/fused.py packs them:
 // spatial [embed_w, embed_b, gcn_w, gcn_b, prelu], tde [w0, w, bias, prelu] or AMX [wpack, bias_tiles,
 // prelu], vehicle [10 tensors, vehicle_stage's]; buffers [spatial, feats, tail, raw, out, scratch...].
-// fail_part >= 0 makes that part fail after the TDE (for the tests of the error path).
+// fail_part >= 0 makes that part fail before the first barrier (for the tests of the error path).
 void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& hist_mask,
                    const torch::Tensor& veh_mask, const std::vector<torch::Tensor>& sw, int64_t inputs,
                    bool observed, double pos_scale, bool use_gcn, int64_t adjacency, double min_distance,
@@ -1167,13 +1173,14 @@ void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& h
                     use_gcn, adjacency, min_distance, bufs[0], s0, s1);
       auto [b0, b1] = cut(B, i);
       tail_stage(hist, hist_mask, veh_mask, own_or_neighbours, min_distance, bufs[2], b0, b1);
+      // before a barrier, so that the other parts are waiting there when this one fails
+      TORCH_CHECK(i != fail_part, "part ", i, " failed on purpose (fail_part)");
       barrier.wait();
       if (amx)
         temporal_stage_amx(bufs[0], veh_mask, tw[0], tw[1], tw[2], F, bufs[5], bufs[6], bufs[1], i, parts, barrier);
       else
         temporal_stage(bufs[0], veh_mask, tw[0], tw[1], tw[2], tw[3], bufs[5], bufs[1], i, parts, barrier);
       barrier.wait();
-      TORCH_CHECK(i != fail_part, "part ", i, " failed on purpose (fail_part)");
       auto [m0, m1] = cut(M, i);
       vehicle_stage(bufs[1], vw[0], vw[1], vw[2], vw[3], vw[4], vw[5], vw[6], vw[7], vw[8], vw[9], bufs[3], m0, m1);
       params_stage(bufs[3], bufs[2], cv_residual, pos_scale, bufs[4], m0, m1);
