@@ -303,6 +303,18 @@ def test_fused_paths_match_eager(model, backend):
             fused(h[:, :, 1:], hm[:, :, 1:], vm)
 
 
+def test_fused_stage_times_are_taken_inside_the_pass(model):
+    """The fused path's per-stage split (gstcn bench infer) reads clock stamps at its barriers: two positive
+    times whose sum is about one pass, and the pass's predictions are unchanged by the stamping."""
+    _fused_or_skip()
+    fused = optimize(model, "fused", threads=2)
+    x = example_inputs(60, 1, seed=6)
+    scene, vehicle = fused.stage_times(*x)
+    assert scene > 0 and vehicle > 0 and scene + vehicle < 1000
+    with torch.no_grad():
+        assert float((fused(*x)[..., :2] - model(*x)[..., :2]).abs().max()) <= MEAN_TOLERANCE
+
+
 def test_fused_path_reuses_its_buffers_safely(model):
     """The fused path keeps its work buffers between calls of one shape: calls of other shapes in between,
     and calls from two threads at once (one of them then allocates its own), give eager's predictions."""

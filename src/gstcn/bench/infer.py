@@ -13,6 +13,7 @@ what the machine can do at all.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..console import machine
@@ -174,8 +175,8 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
     """Where the time of one 120-vehicle scene goes, per stage, against the floor of that stage (its FLOPs
     at the machine's matrix rate): the scene stage (embedding, graph convolution, TDE) and the vehicle stage
     (GRUs, output layer). Only paths whose stages can be called apart are split (eager, bf16 eager, the
-    ONNX file cut into its stages, the fused kernels' scene and vehicle stages); the others are timed whole
-    in the main table."""
+    ONNX file cut into its stages, onnx-fused's stages) or timed inside the pass (fused, fused-amx: clock
+    stamps at the barriers between the stages); the others are timed whole in the main table."""
     x = example_inputs(vehicles, 1, spec_of(model), seed=vehicles)
     per = floor["mflops_per_module"]
     scene_mflops = sum(v for k, v in per.items() if k in SCENE_MODULES)
@@ -189,6 +190,11 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
                 seq, tail = obj.scene_stage(*x), obj.tail(*x)
                 t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
+            elif kind in ("fused", "fused-amx"):  # one pass in C++: its stages timed inside it
+                for _ in range(warmup):
+                    fn.stage_times(*x)
+                times = np.array([fn.stage_times(*x) for _ in range(repeats)])
+                t_s, t_v = (float(v) for v in np.median(times, axis=0))
             elif kind in FUSED or (kind == "onnx-parallel" and getattr(fn, "workers", 1) > 1):
                 # cut in two
                 feats = fn.run_scene(*x)

@@ -337,6 +337,7 @@ def _parts(run, parts: int, pool) -> None:
 
 
 BROKEN = "another thread of this call failed"  # kernels/fused.cpp, SpinBarrier::wait
+NO_STAMPS = torch.empty(0, dtype=torch.float64)
 SPIN_MS = 1.0  # how long the fused path's threads stay awake after a call (kernels/fused.cpp, Team)
 
 
@@ -405,9 +406,18 @@ class FusedPredictor:
             out = self.run_vehicles(*self.run_scene(hist, hist_mask, veh_mask))
         return out.reshape(B, N, *out.shape[1:])
 
-    def _kernels_only(self, hist, hist_mask, veh_mask, fail_part: int = -1) -> torch.Tensor:
+    def stage_times(self, hist, hist_mask, veh_mask) -> tuple[float, float]:
+        """(scene stage ms, vehicle stage ms) of one whole pass, timed inside it (``fused`` and ``fused-amx``):
+        from the first part's start to the TDE's last barrier, and from there to the last part's end."""
+        stamps = torch.empty(self.temporal.workers, 4, dtype=torch.float64)
+        self._kernels_only(hist, hist_mask, veh_mask, stamps=stamps)
+        s = stamps.numpy()
+        return (s[:, 2].max() - s[:, 0].min()) / 1e3, (s[:, 3].max() - s[:, 2].max()) / 1e3
+
+    def _kernels_only(self, hist, hist_mask, veh_mask, fail_part: int = -1, stamps=None) -> torch.Tensor:
         """The whole forward pass with every stage on the kernels, in one call into C++ on the predictor's
-        own threads (``kernels/fused.cpp``, Team and fused_forward). ``fail_part`` is for the tests."""
+        own threads (``kernels/fused.cpp``, Team and fused_forward). ``fail_part`` is for the tests,
+        ``stamps`` for ``stage_times``."""
         hist = torch.as_tensor(hist, dtype=torch.float32).contiguous()
         hist_mask = torch.as_tensor(hist_mask, dtype=torch.bool).contiguous()
         veh_mask = torch.as_tensor(veh_mask, dtype=torch.bool).contiguous()
@@ -430,7 +440,7 @@ class FusedPredictor:
                 if own:
                     self._buffers = {(B, N, T): bufs}
             self.kernel.fused_forward(self.team, hist, hist_mask, veh_mask, *self._args, [*bufs[:4], out, *bufs[4:]],
-                                      fail_part)
+                                      fail_part, NO_STAMPS if stamps is None else stamps)
         finally:
             if own:
                 self._buffers_lock.release()

@@ -1159,15 +1159,26 @@ void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& h
                    bool observed, double pos_scale, bool use_gcn, int64_t adjacency, double min_distance,
                    bool own_or_neighbours, bool amx, const std::vector<torch::Tensor>& tw, int64_t F,
                    const std::vector<torch::Tensor>& vw, bool cv_residual, std::vector<torch::Tensor> bufs,
-                   int64_t fail_part) {
+                   int64_t fail_part, torch::Tensor& stamps) {
   TORCH_CHECK(sw.size() == 5 && tw.size() == (amx ? 3u : 4u) && vw.size() == 10 && bufs.size() == (amx ? 7u : 6u),
               "fused_forward: weights or buffers do not match the path");
   const int parts = team.parts();
   const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2), M = B * N;
   SpinBarrier barrier(parts);
   auto cut = [&](int64_t n, int i) { return std::make_pair(n * i / parts, n * (i + 1) / parts); };
+  // stamps [parts][4] float64 (or empty): each part's clock (us) at its start, after the spatial stage's
+  // barrier, after the TDE's barrier and at its end, for `gstcn bench infer`'s per-stage split
+  const bool stamp = stamps.numel() > 0;
+  TORCH_CHECK(!stamp || (stamps.scalar_type() == torch::kFloat64 && stamps.is_contiguous() && stamps.numel() == 4 * parts),
+              "stamps must be an empty tensor or [parts, 4] float64");
+  double* st = stamp ? stamps.data_ptr<double>() : nullptr;
+  auto clock = [&](int i, int k) {
+    if (stamp)
+      st[i * 4 + k] = std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now().time_since_epoch()).count();
+  };
   team.run([&](int i) {
     try {
+      clock(i, 0);
       auto [s0, s1] = cut(B * T, i);
       spatial_stage(hist, hist_mask, veh_mask, sw[0], sw[1], sw[2], sw[3], sw[4], inputs, observed, pos_scale,
                     use_gcn, adjacency, min_distance, bufs[0], s0, s1);
@@ -1176,14 +1187,17 @@ void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& h
       // before a barrier, so that the other parts are waiting there when this one fails
       TORCH_CHECK(i != fail_part, "part ", i, " failed on purpose (fail_part)");
       barrier.wait();
+      clock(i, 1);
       if (amx)
         temporal_stage_amx(bufs[0], veh_mask, tw[0], tw[1], tw[2], F, bufs[5], bufs[6], bufs[1], i, parts, barrier);
       else
         temporal_stage(bufs[0], veh_mask, tw[0], tw[1], tw[2], tw[3], bufs[5], bufs[1], i, parts, barrier);
       barrier.wait();
+      clock(i, 2);
       auto [m0, m1] = cut(M, i);
       vehicle_stage(bufs[1], vw[0], vw[1], vw[2], vw[3], vw[4], vw[5], vw[6], vw[7], vw[8], vw[9], bufs[3], m0, m1);
       params_stage(bufs[3], bufs[2], cv_residual, pos_scale, bufs[4], m0, m1);
+      clock(i, 3);
     } catch (...) {
       barrier.abort();  // the other parts raise at their next wait instead of waiting forever
       throw;
