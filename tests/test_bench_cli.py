@@ -132,6 +132,20 @@ def test_replay_feeds_a_file_through_the_online_predictor(tiny_data, tiny_checkp
     assert two["rmse_m"] == pytest.approx(one["rmse_m"], abs=1e-4)
     with pytest.raises(SystemExit, match="give --onnx"):
         main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--workers", "2"])
+    # a checkpoint on another inference path: the fused kernels give the eager model's errors
+    from gstcn.deploy.export import available
+
+    assert main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--seconds", "2", "--hz", "5"]) == 0
+    eager = json.loads(capsys.readouterr().out)
+    if available("fused")[0]:
+        assert main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--seconds", "2", "--hz", "5",
+                     "--backend", "fused", "--threads", "2"]) == 0
+        fast = json.loads(capsys.readouterr().out)
+        assert fast["frames"] == eager["frames"] and fast["rmse_m"] == pytest.approx(eager["rmse_m"], abs=1e-4)
+    with pytest.raises(SystemExit, match="choose from"):
+        main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--backend", "fastest"])
+    with pytest.raises(SystemExit, match="runs in onnxruntime as it is"):
+        main(["replay", str(raw), "--onnx", str(tmp_path / "m.onnx"), "--backend", "fused"])
 
 
 def test_targets_are_judged_on_the_120_vehicle_batch_1_rows():

@@ -37,7 +37,19 @@ def cmd_replay(a) -> int:
 
     if a.workers > 1 and not a.onnx:
         raise SystemExit("--workers splits an ONNX model's per-vehicle stage; give --onnx with it")
-    model = OnnxPredictor(a.onnx, workers=a.workers) if a.onnx else load_model(a.checkpoint)
+    if a.onnx and a.backend != "eager":
+        raise SystemExit("--backend optimises a checkpoint's model; an --onnx file runs in onnxruntime as it is")
+    if a.onnx:
+        model = OnnxPredictor(a.onnx, workers=a.workers)
+    else:
+        from ..deploy.export import BACKENDS, available, optimize
+
+        if a.backend not in BACKENDS:
+            raise SystemExit(f"--backend {a.backend!r}: choose from {', '.join(BACKENDS)}")
+        ok, why = available(a.backend)
+        if not ok:
+            raise SystemExit(f"--backend {a.backend} is not available here: {why}")
+        model = optimize(load_model(a.checkpoint), a.backend, threads=a.threads)
     res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
                  progress=print if a.verbose else None)
     print(json.dumps(res, indent=2))
@@ -57,6 +69,10 @@ def register(sub) -> None:
     g.add_argument("--onnx", help="run an exported ONNX model with onnxruntime instead")
     s.add_argument("--workers", type=int, default=1,
                    help="with --onnx: threads that share the per-vehicle stage (GRUs), e.g. the core count")
+    s.add_argument("--backend", default="eager",
+                   help="with --checkpoint: the inference path (deploy.export.optimize: eager, torchscript, onnx, "
+                        "onnx-parallel, onnx-fused, fused, fused-amx, ...), e.g. fused")
+    s.add_argument("--threads", type=int, help="with --backend: threads of the path (default: the core count)")
     s.add_argument("--recording", help="which recording of the file (default: the first)")
     s.add_argument("--seconds", type=float, default=30.0)
     s.add_argument("--start", type=float, help="seconds into the recording")
