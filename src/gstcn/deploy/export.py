@@ -303,13 +303,13 @@ def available(backend: str) -> tuple[bool, str]:
         if missing:
             return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
     if backend in ("onnx-fused", "fused", "fused-amx"):
-        from .fused import compiler_available
+        from .fused import AMX_FLAGS, compiler_available
 
         ok, why = compiler_available()
         if not ok:
             return False, why
-    if backend == "fused-amx" and not {"amx_bf16", "amx_tile", "avx512_bf16"} <= cpu_flags():
-        return False, "the CPU has no AMX bf16 tile unit (amx_bf16, amx_tile, avx512_bf16)"
+        if backend == "fused-amx" and not AMX_FLAGS <= cpu_flags():
+            return False, f"the CPU has no AMX bf16 tile unit ({', '.join(sorted(AMX_FLAGS))})"
     if backend == "onnx-int8" and importlib.util.find_spec("ml_dtypes") is None:
         return False, "onnxruntime's quantization tools need ml_dtypes (in the export extra)"
     return True, ""

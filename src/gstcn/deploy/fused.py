@@ -49,6 +49,7 @@ MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
 CFLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp-simd",
           *(["-mprefer-vector-width=512"] if platform.machine().lower() in ("x86_64", "amd64") else [])]
 MAX_INPUT = 256
+AMX_FLAGS = {"amx_bf16", "amx_tile", "avx512_bf16"}  # what the AMX TDE kernel needs of the CPU
 
 
 def compiler_available() -> tuple[bool, str]:
@@ -178,16 +179,9 @@ def _pool(workers: int):
 
 def _split(run, n: int, workers: int, pool) -> None:
     """run(lo, hi) on up to ``workers`` slices of range(n) at once (this thread takes the first; no empty
-    slice)."""
+    slice; returns or raises only when every slice has stopped writing into the caller's tensor)."""
     cuts = np.linspace(0, n, min(workers, max(1, n)) + 1).round().astype(int)
-    pending = [pool.submit(run, int(cuts[k]), int(cuts[k + 1])) for k in range(1, len(cuts) - 1)] if pool else []
-    try:
-        run(int(cuts[0]), int(cuts[1]))
-    finally:  # never return (or raise) while a slice is still writing into the caller's tensor
-        for f in pending:
-            f.exception()
-    for f in pending:
-        f.result()
+    _parts(lambda k: run(int(cuts[k]), int(cuts[k + 1])), len(cuts) - 1, pool)
 
 
 class FusedSpatialStage(_KernelStage):
@@ -220,28 +214,35 @@ class FusedSpatialStage(_KernelStage):
         return out
 
 
+def _padded_width(N: int) -> int:
+    """Columns of a TDE kernel's padded plane for N vehicles: the vector (or tile) columns + the borders."""
+    return -(-N // LANES) * LANES + LANES
+
+
 class FusedTemporalStage(_KernelStage):
     """``GSTCN.temporal_stage`` (the TDE) on the fp32 kernel: x [B, T, C, N], veh_mask [B, N] -> [B*N, F, C].
     With fewer scenes than ``workers`` the threads share each scene's rows (meeting between layers),
     otherwise each takes whole scenes. ``scratch`` and ``launch`` are what ``FusedPredictor`` calls on each
-    thread of a whole forward pass."""
+    thread of a whole forward pass; ``weights`` is what ``launch`` passes to the kernel."""
 
     def __init__(self, model, workers: int = 1, pool=None):
         super().__init__(model, workers, pool)
         self._calls = threading.Lock()
+        self.weights = self._pack(model)
+
+    def _pack(self, model) -> tuple:
         w = lambda t: t.detach().float().contiguous()
-        convs = list(model.tde)
-        F = self.cfg.fut_steps
-        self.weights = (w(convs[0].weight.permute(1, 2, 3, 0)),  # [T][3][3][F]: output channels last
-                        w(torch.stack([c.weight.permute(1, 2, 3, 0) for c in convs[1:]])) if len(convs) > 1
-                        else torch.zeros(0, F, 3, 3, F),
-                        w(torch.stack([c.bias for c in convs])), w(torch.stack([a.weight[0] for a in model.tde_act])))
+        convs, F = list(model.tde), self.cfg.fut_steps
+        return (w(convs[0].weight.permute(1, 2, 3, 0)),  # [T][3][3][F]: output channels last
+                w(torch.stack([c.weight.permute(1, 2, 3, 0) for c in convs[1:]])) if len(convs) > 1
+                else torch.zeros(0, F, 3, 3, F),
+                w(torch.stack([c.bias for c in convs])), _slopes(model))
 
     def scratch(self, B: int, N: int) -> tuple:
         """Uninitialised work buffers for one call (the kernel zeros the borders it reads)."""
         S = self.workers if B >= self.workers else 1
-        width = -(-N // LANES) * LANES + LANES  # >= the vectors' columns + the two border columns
-        return (torch.empty(S, 2, max(self.cfg.hist_steps, self.cfg.fut_steps), self.cfg.channels + 2, width),)
+        T, F, C = self.cfg.hist_steps, self.cfg.fut_steps, self.cfg.channels
+        return (torch.empty(S, 2, max(T, F), C + 2, _padded_width(N)),)
 
     def launch(self, x, veh_mask, scratch, out, part, barrier) -> None:
         self.kernel.temporal_stage(x, veh_mask, *self.weights, *scratch, out, part, self.workers, barrier)
@@ -266,23 +267,25 @@ class AmxTemporalStage(FusedTemporalStage):
     """The TDE on the AMX tile unit in split bf16 (kernels/fused.cpp, temporal_stage_amx): same interface
     and threads as ``FusedTemporalStage``."""
 
-    def __init__(self, model, workers: int = 1, pool=None):
-        _KernelStage.__init__(self, model, workers, pool)
-        self._calls = threading.Lock()
+    def _pack(self, model) -> tuple:
         ok, why = supports_amx(model)
         if not ok:
             raise ValueError(why)
-        self.weights = (*_amx_weights(model), torch.stack([a.weight[0] for a in model.tde_act]).detach().float()
-                        .contiguous(), self.cfg.fut_steps)
+        return (*_amx_weights(model), _slopes(model))
 
     def scratch(self, B: int, N: int) -> tuple:
-        C, S = self.cfg.channels, self.workers if B >= self.workers else 1
-        wn = -(-N // LANES) * LANES + LANES  # >= the tiles' columns + the two border columns
+        C, S, wn = self.cfg.channels, self.workers if B >= self.workers else 1, _padded_width(N)
         return (torch.empty(S, 2, 2, C + 2, wn, 32, dtype=torch.int16),
                 torch.empty(S, 2, C + 2, wn, 32, dtype=torch.float32))
 
     def launch(self, x, veh_mask, scratch, out, part, barrier) -> None:
-        self.kernel.temporal_stage_amx(x, veh_mask, *self.weights, *scratch, out, part, self.workers, barrier)
+        self.kernel.temporal_stage_amx(x, veh_mask, *self.weights, self.cfg.fut_steps, *scratch, out, part,
+                                       self.workers, barrier)
+
+
+def _slopes(model) -> torch.Tensor:
+    """The TDE's PReLU slopes [L] (one per layer: supports_tde)."""
+    return torch.stack([a.weight[0] for a in model.tde_act]).detach().float().contiguous()
 
 
 def supports_amx(model) -> tuple[bool, str]:
@@ -292,8 +295,8 @@ def supports_amx(model) -> tuple[bool, str]:
     ok, why = supports_tde(model)
     if not ok:
         return ok, why
-    if not {"amx_bf16", "amx_tile", "avx512_bf16"} <= cpu_flags():
-        return False, "the CPU has no AMX bf16 tile unit (amx_bf16, amx_tile, avx512_bf16)"
+    if not AMX_FLAGS <= cpu_flags():
+        return False, f"the CPU has no AMX bf16 tile unit ({', '.join(sorted(AMX_FLAGS))})"
     if model.cfg.hist_steps > 32 or model.cfg.fut_steps > 32:
         return False, "the AMX TDE kernel takes at most 32 history and 32 future steps"
     if not load_kernel().amx_available():
@@ -368,7 +371,7 @@ class FusedPredictor:
             cfg, amx = model.cfg, tde == "amx"
             # fused_forward's arguments between the scene tensors and the buffers
             self._args = (list(self.spatial.weights), *self.spatial.options, cfg.base_velocity == "own-or-neighbours",
-                          amx, list(self.temporal.weights[:3] if amx else self.temporal.weights), cfg.fut_steps,
+                          amx, list(self.temporal.weights), cfg.fut_steps,
                           list(self.vehicles.weights), cfg.output == "cv_residual")
             self._buffers, self._buffers_lock = {}, threading.Lock()
         else:
