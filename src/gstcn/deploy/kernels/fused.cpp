@@ -235,12 +235,18 @@ void vehicles(const float* seq, int64_t m0, int64_t F, int C, int H, int Hp, con
   for (int64_t t = 0; t < F; ++t) {
     for (int r = 0; r < R; ++r) x[r] = enc.data() + (r * F + t) * Hp;
     gru_step<R>(x, H, h, H, Hp, d.wih_t, d.whh_t, d.b_ih, d.b_hh);
+    // the output layer with the outputs along a vector: hw [H][kMaxOut], hb [kMaxOut] padded with zeros; the
+    // R vehicles' sums side by side in the u loop (one vehicle at a time, each step of its chain of H
+    // multiply-adds waited on the previous one)
+    vf acc[R];
+    for (int r = 0; r < R; ++r) acc[r] = *reinterpret_cast<const vf*>(hb);
+    for (int u = 0; u < H; ++u) {
+      const vf w = *reinterpret_cast<const vf*>(hw + u * kMaxOut);
+      for (int r = 0; r < R; ++r) acc[r] += h[r][u] * w;
+    }
     for (int r = 0; r < R; ++r) {
-      // the output layer with the outputs along a vector: hw [H][kMaxOut], hb [kMaxOut] padded with zeros
-      vf acc = *reinterpret_cast<const vf*>(hb);
-      for (int u = 0; u < H; ++u) acc += h[r][u] * *reinterpret_cast<const vf*>(hw + u * kMaxOut);
       float* y = out + ((m0 + r) * F + t) * O;
-      for (int q = 0; q < O; ++q) y[q] = acc[q];
+      for (int q = 0; q < O; ++q) y[q] = acc[r][q];
     }
   }
 }
