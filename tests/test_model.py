@@ -175,6 +175,33 @@ def test_masked_nll_ignores_masked_points():
     assert float(masked_nll(p, y, m)) == pytest.approx(np.log(2 * np.pi))
 
 
+def test_beta_nll_weights_the_means_pull_and_keeps_each_points_best_sigma():
+    """beta 0 is the masked NLL; beta 1 with round Gaussians (sigma_x = sigma_y, rho 0) gives every point's
+    mean the squared error's gradient whatever its sigma (the plain NLL divides it by sigma^2); the gradient
+    for a sigma is still zero at sigma = |error| (each point's optimum kept); masked points count nowhere."""
+    mu = torch.zeros(4, 2, dtype=torch.float64, requires_grad=True)
+    sig = torch.tensor([0.5, 1.0, 2.0, 4.0], dtype=torch.float64)
+    y = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
+    mask = torch.tensor([True, True, True, False])
+
+    def params(s):
+        return torch.cat([mu, s[:, None], s[:, None], torch.zeros(4, 1, dtype=torch.float64)], -1)
+
+    assert float(gaussian.beta_weighted_nll(params(sig), y, mask, 0.0)) == pytest.approx(
+        float(masked_nll(params(sig), y, mask)))
+    for beta, expect in ((0.0, -1 / sig ** 2), (1.0, -torch.ones(4, dtype=torch.float64))):
+        mu.grad = None
+        gaussian.beta_weighted_nll(params(sig), y, mask, beta).backward()
+        g = mu.grad[:, 0]
+        assert g[3] == 0  # masked
+        ratio = g[:3] / expect[:3]  # the same factor for every point: the pull is proportional to `expect`
+        assert torch.allclose(ratio, ratio[0].expand(3)), (beta, g)
+    s = torch.tensor([1.0, 1.0, 1.0, 1.0], dtype=torch.float64, requires_grad=True)  # = |error| on x
+    y1 = torch.tensor([[1.0, 1.0]] * 4, dtype=torch.float64)
+    gaussian.beta_weighted_nll(params(s), y1, mask, 0.5).backward()
+    assert torch.allclose(s.grad, torch.zeros(4, dtype=torch.float64), atol=1e-12)
+
+
 def test_nll_equals_torch_multivariate_normal_and_the_covariance_is_consistent():
     g = torch.Generator().manual_seed(1)
     p = torch.cat([torch.randn(50, 2, generator=g) * 3, torch.rand(50, 2, generator=g) * 3 + 0.1,

@@ -306,6 +306,40 @@ def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_pat
     assert straight.name == "best.ckpt"
 
 
+def test_ema_weights_are_what_the_checkpoint_serves_and_a_resumed_run_keeps_averaging(ngsim_data, tmp_path):
+    """With ema the checkpoints' state_dict is the moving average (EMA of the raw weights after every step:
+    recomputed here from the raw weights would need every step, so checked as: it differs from the raw
+    weights kept beside it, and load_model serves it), and a run interrupted after epoch 1 and resumed ends
+    with the same averaged and raw weights as the uninterrupted run; a decay outside [0, 1) is refused."""
+    from gstcn.errors import ConfigError
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    cfg = TrainConfig(epochs=3, batch_size=16, patience=0, ema=0.9, select="last")
+    train(data, tmp_path / "a", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
+    run = tmp_path / "b"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
+              extra_callbacks=[_Interrupt(after_epoch=1)])
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    a, b = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=True), \
+        torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert (a["epoch"], a["global_step"]) == (b["epoch"], b["global_step"])
+    for key in ("state_dict", "current_model_state"):
+        for k, v in a[key].items():
+            assert torch.equal(v, b[key][k]), (key, k)
+    moved = [k for k, v in a["state_dict"].items() if v.is_floating_point() and
+             not torch.allclose(v, a["current_model_state"][k])]
+    assert len(moved) > len(a["state_dict"]) // 2, "the averaged weights should differ from the raw ones"
+    model = load_model(tmp_path / "a" / "checkpoints" / "best.ckpt")
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, a["state_dict"]["model." + k]), k
+    assert json.loads((run / "config.json").read_text())["train"]["ema"] == 0.9
+    with pytest.raises(ConfigError, match="--ema 1.0"):
+        train(data, tmp_path / "bad", GSTCNConfig(), TrainConfig(epochs=1, ema=1.0), progress=False,
+              train_indices=tr, val_indices=va)
+
+
 def test_best_checkpoint_follows_the_selected_validation_metric(ngsim_data, tmp_path):
     """best.ckpt is the epoch of lowest validation NLL by default, of lowest validation RMSE with
     select='val_rmse_avg' (read back from the logged metrics) and the final epoch with select='last'; the

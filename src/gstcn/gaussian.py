@@ -74,6 +74,23 @@ def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -
     return (per_point * m).sum() / m.sum().clamp(min=1.0)
 
 
+def beta_weighted_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, beta: float) -> torch.Tensor:
+    """The NLL with each point weighted by det(Sigma)^(beta / 2), the weight held constant in the gradient
+    (beta-NLL, Seitzer et al., ICLR 2022, for two dimensions; the weights divided by their mean over the
+    points, so the loss keeps the NLL's scale). Why: the NLL's gradient for a mean is its error over the
+    variance, so points predicted with wide Gaussians (the far horizons, the hard vehicles) pull little on
+    the means; beta 1 gives every point's mean the squared error's pull (with sigma_x = sigma_y), beta 0
+    is the plain NLL. Each point's optimal sigma is unchanged (its weight is a constant factor there)."""
+    per_point = nll(params, target)
+    m = mask.to(per_point.dtype)
+    if beta == 0:
+        return (per_point * m).sum() / m.sum().clamp(min=1.0)
+    _, _, sx, sy, rho = params.detach().unbind(-1)
+    det = (sx.clamp(min=MIN_SIGMA) * sy.clamp(min=MIN_SIGMA)) ** 2 * (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
+    w = det ** (beta / 2) * m
+    return (per_point * w).sum() / w.sum().clamp(min=1e-12)
+
+
 def mahalanobis2(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Squared Mahalanobis distance of ``target`` from the Gaussian, per point (the z / (1 - rho^2) above)."""
     mx, my, sx, sy, rho = params.unbind(-1)

@@ -13,7 +13,7 @@ from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
     for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale", "truncate",
-              "init_from", "select", "cosine"):
+              "init_from", "select", "cosine", "ema", "beta_nll"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -156,6 +156,13 @@ def register(sub) -> None:
     s.add_argument("--seed", type=int)
     s.add_argument("--patience", type=int, help="early-stopping patience in epochs (0: off)")
     s.add_argument("--weight-decay", type=float, help="L2 weight decay of the optimizer")
+    s.add_argument("--beta-nll", type=float,
+                   help="training loss: each point's NLL weighted by det(Sigma)^(beta/2), held constant in the "
+                        "gradient (beta-NLL; 0.5 e.g.), so that the wide far-horizon Gaussians' means are not "
+                        "neglected (0: the plain NLL, the default)")
+    s.add_argument("--ema", type=float,
+                   help="decay per step of an exponential moving average of the weights (e.g. 0.999): validation and "
+                        "the checkpoints hold the averaged weights (0: off, the default)")
     s.add_argument("--extra-data", nargs="+", metavar="NPZ",
                    help="prepared datasets added to training only (e.g. the per-vehicle NGSIM rows, MONA, SUMO); "
                         "their scenes holding a vehicle id of --data's val/test scenes are dropped")

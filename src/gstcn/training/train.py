@@ -23,14 +23,14 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.fabric.plugins import TorchCheckpointIO
-from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, WeightAveraging
 
 from .. import __version__
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
-from ..gaussian import masked_nll
+from ..gaussian import beta_weighted_nll, masked_nll
 from ..models.checkpoint import load_model
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
@@ -59,6 +59,8 @@ class TrainConfig:
     truncate: float = 0.0  # probability of cutting a training vehicle's history to its last 1..T-1 points
     init_from: str = ""  # checkpoint whose weights start the run (fine-tuning after pre-training)
     select: str = "val_nll"  # best.ckpt: lowest val_nll, lowest val_rmse_avg (the means alone), or 'last' epoch
+    ema: float = 0.0  # decay per optimizer step of an exponential moving average of the weights (0: off)
+    beta_nll: float = 0.0  # training loss: each point's NLL weighted by det(Sigma)^(beta/2) (0: plain NLL)
 
 
 SELECT_METRICS = ("val_nll", "val_rmse_avg", "last")
@@ -102,6 +104,16 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 
 
 LAST, PREVIOUS = "last.ckpt", "previous.ckpt"
+
+
+class EmaWeights(WeightAveraging):
+    """An exponential moving average of the weights, updated after every optimizer step (Lightning's
+    WeightAveraging): validation, best.ckpt and last.ckpt see the averaged weights (what evaluate, predict
+    and --init-from load); the checkpoint keeps the raw weights beside them, so --resume goes on exactly."""
+
+    def __init__(self, decay: float):
+        from torch.optim.swa_utils import get_ema_avg_fn
+        super().__init__(avg_fn=get_ema_avg_fn(decay))
 
 
 class RandomState(L.Callback):
@@ -179,15 +191,17 @@ class PredictorModule(L.LightningModule):
     def forward(self, hist, hist_mask, veh_mask):
         return self.model(hist, hist_mask, veh_mask)
 
-    def _loss_and_params(self, batch):
+    def _loss_and_params(self, batch, beta: float = 0.0):
         if hasattr(self.model, "training_loss"):  # its own loss (CS-LSTM-M); the metrics read its forward
             return self.model.training_loss(batch), None
         params = self.model(*batch.inputs)
+        if beta:
+            return beta_weighted_nll(params, batch.fut, batch.fut_mask, beta), params
         return masked_nll(params, batch.fut, batch.fut_mask), params
 
     def training_step(self, batch, _):
         batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate)
-        loss, _ = self._loss_and_params(batch)
+        loss, _ = self._loss_and_params(batch, self.tcfg.beta_nll)  # (validation: the plain NLL)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
         return loss
@@ -363,6 +377,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     train_cfg = train_cfg or TrainConfig()
     if train_cfg.select not in SELECT_METRICS:
         raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
+    if not 0.0 <= train_cfg.beta_nll <= 1.0:
+        raise ConfigError(f"--beta-nll {train_cfg.beta_nll!r}: a power in [0, 1] (0: the plain NLL)")
+    if train_cfg.beta_nll and arch == "cslstm-m":
+        raise ConfigError("--beta-nll: CS-LSTM-M trains with its own loss (NLL under the true maneuvers)")
+    if not 0.0 <= train_cfg.ema < 1.0:
+        raise ConfigError(f"--ema {train_cfg.ema!r}: a decay in [0, 1) (0: no weight averaging)")
     if train_cfg.cosine and train_cfg.lr_step > 0:
         raise ConfigError(f"--cosine and a step schedule (lr_step {train_cfg.lr_step}) exclude each other")
     tr = ds.indices("train") if train_indices is None else train_indices
@@ -402,6 +422,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     if train_cfg.select != "last":  # (with 'last', best.ckpt is copied from last.ckpt when the run ends)
         callbacks.insert(0, ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min",
                                             save_top_k=1, enable_version_counter=False))
+    if train_cfg.ema:
+        callbacks.append(EmaWeights(train_cfg.ema))
     callbacks += [RandomState()] + list(extra_callbacks or [])
     if train_cfg.patience > 0:
         callbacks.append(EarlyStopping(monitor="val_nll", mode="min", patience=train_cfg.patience))
