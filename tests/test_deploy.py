@@ -281,6 +281,36 @@ def test_amx_tde_kernel_equals_the_eager_temporal_stage_to_split_bf16(cfg):
     assert worst > 0  # the split-bf16 kernel, not an fp32 one by mistake
 
 
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(hidden=20, channels=20, fut_steps=12),
+                                 GSTCNConfig(hidden=40, channels=40)],
+                         ids=["default", "20-hidden-20-channels-12-steps", "40-hidden-40-channels"])
+def test_amx_vehicle_stage_equals_the_eager_vehicle_stage_to_split_bf16(cfg):
+    """The GRUs with their products on the AMX tile unit (vehicle_stage_amx) give eager's vehicle_stage to
+    split-bf16 precision: vehicle counts below, at and past the kernel's 16- and 32-vehicle groups, inputs
+    and hidden units padded to the tiles' 32 (20) and needing two tiles (40), the rows split across
+    threads; skipped where the CPU has no AMX."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import FusedVehicleStage, supports_amx
+
+    torch.manual_seed(5)
+    m = GSTCN(cfg).eval()
+    ok, why = supports_amx(m)
+    if not ok:
+        pytest.skip(why)
+    worst = 0.0
+    for n in (1, 15, 16, 17, 33, 120):
+        seq, tail = torch.randn(n, cfg.fut_steps, cfg.channels), torch.randn(n, 3, 2) * 5
+        with torch.no_grad():
+            a = m.vehicle_stage(seq, tail)
+        for workers in (1, 2, 3):
+            c = FusedVehicleStage(m, workers, amx=True)(seq, tail)
+            assert c.shape == a.shape == (n, cfg.fut_steps, 5)
+            err = float((a - c).abs().max())
+            assert err <= 1e-4, (n, workers, err)  # plain bf16 (hi products only): ~5e-3
+            worst = max(worst, err)
+    assert worst > 0  # the split-bf16 kernel, not the fp32 one by mistake
+
+
 @pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
 def test_fused_paths_match_eager(model, backend):
     _fused_or_skip()

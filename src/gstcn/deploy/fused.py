@@ -128,12 +128,15 @@ class _KernelStage:
 
 class FusedVehicleStage(_KernelStage):
     """GSTCN's ``vehicle_stage`` (eval mode: dropout is the identity) on the fused kernel, the vehicles
-    split across ``workers`` threads."""
+    split across ``workers`` threads; with ``amx`` the GRUs' products on the AMX tile unit in split bf16
+    (``vehicle_stage_amx``)."""
 
-    def __init__(self, model, workers: int = 1, pool=None):
+    def __init__(self, model, workers: int = 1, pool=None, amx: bool = False):
         super().__init__(model, workers, pool)
         e, d = model.encoder, model.decoder
-        self.weights = (*_gate_padded(e), *_gate_padded(d), model.head.weight.detach().float().t().contiguous(),
+        pack = _amx_gru if amx else _gate_padded
+        self.amx = amx
+        self.weights = (*pack(e), *pack(d), model.head.weight.detach().float().t().contiguous(),
                         model.head.bias.detach().float().contiguous())
 
     def __call__(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
@@ -144,8 +147,10 @@ class FusedVehicleStage(_KernelStage):
         out = torch.empty_like(raw)
         cv = self.cfg.output == "cv_residual"
 
+        stage = self.kernel.vehicle_stage_amx if self.amx else self.kernel.vehicle_stage
+
         def run(lo, hi):
-            self.kernel.vehicle_stage(seq, *self.weights, raw, lo, hi)
+            stage(seq, *self.weights, raw, lo, hi)
             self.kernel.params_stage(raw, tail, cv, float(self.cfg.pos_scale), out, lo, hi)
 
         _split(run, len(seq), self.workers, self.pool)
@@ -169,6 +174,30 @@ def _gate_padded(gru):
 
     wt = lambda w: pad(w).reshape(3 * Hp, -1).t().contiguous()
     return wt(gru.weight_ih_l0), wt(gru.weight_hh_l0), pad(gru.bias_ih_l0).reshape(-1), pad(gru.bias_hh_l0).reshape(-1)
+
+
+def _amx_gru(gru):
+    """A torch GRU's weights as vehicle_stage_amx reads them: each product's transposed matrix
+    (``_gate_padded``: [inputs][3 Hp]) with its inputs padded to a multiple of 32 (the hidden inputs to
+    Hp first, as the state is held), cut into [16 input pairs][16 columns][2] bf16 tiles per 32-input
+    block and 16-column block, hi and lo ([KB, Jb, 2, 16, 16, 2] as int16); the biases as [Jb, 16, 16] fp32
+    tiles, each row one block's biases."""
+    wih_t, whh_t, bih, bhh = _gate_padded(gru)
+
+    def tiles(wt):
+        K, G = wt.shape
+        kb, jb = -(-K // 32), G // 16
+        full = torch.zeros(kb * 32, G)
+        full[:K] = wt
+        t = full.reshape(kb, 16, 2, jb, 16).permute(0, 3, 1, 4, 2)  # [kb][pair][2][jb][col] -> [kb][jb][pair][col][2]
+        hi = t.to(torch.bfloat16)
+        pack = torch.stack([hi, (t - hi.float()).to(torch.bfloat16)], 2)
+        return pack.view(torch.int16).contiguous()
+
+    def bias(b):
+        return b.reshape(-1, 1, 16).expand(-1, 16, 16).contiguous()
+
+    return tiles(wih_t), tiles(whh_t), bias(bih), bias(bhh)
 
 
 def _pool(workers: int):
@@ -361,7 +390,7 @@ class FusedPredictor:
         pool = _pool(workers) if workers > 1 else None
         self.spatial = FusedSpatialStage(model, workers, pool)
         self.kernel = self.spatial.kernel
-        self.vehicles = FusedVehicleStage(model, workers, pool)
+        self.vehicles = FusedVehicleStage(model, workers, pool, amx=tde == "amx")
         if tde in ("kernel", "amx"):
             ok, why = (supports_tde if tde == "kernel" else supports_amx)(model)
             if not ok:

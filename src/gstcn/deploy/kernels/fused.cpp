@@ -159,24 +159,28 @@ inline __m512 reciprocal16(__m512 d) {
   return _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
 }
 
-// The GRU's gates for R vehicles (gru_step's portable loop below, with exp16 and reciprocal16):
+// The GRU's gates for one vehicle (gru_step's portable loop below, with exp16 and reciprocal16): gi, gh
+// [3 Hp] its input and hidden products (biases included), h [Hp];
 // r = sigmoid(i_r + h_r), z = sigmoid(i_z + h_z), n = tanh(i_n + r h_n) = 1 - 2 / (exp(2a) + 1),
 // h = (1 - z) n + z h.
+inline void gates_row(const float* gi, const float* gh, float* h, int Hp) {
+  const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
+  for (int u = 0; u < Hp; u += kLanes) {
+    const __m512 rg = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
+                          _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi + u), _mm512_load_ps(gh + u))))));
+    const __m512 z = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
+                         _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi + Hp + u), _mm512_load_ps(gh + Hp + u))))));
+    const __m512 a = _mm512_fmadd_ps(rg, _mm512_load_ps(gh + 2 * Hp + u), _mm512_load_ps(gi + 2 * Hp + u));
+    const __m512 n = _mm512_fnmadd_ps(two, reciprocal16(_mm512_add_ps(exp16(_mm512_add_ps(a, a)), one)), one);
+    const __m512 hv = _mm512_load_ps(h + u);
+    _mm512_store_ps(h + u, _mm512_fmadd_ps(z, _mm512_sub_ps(hv, n), n));  // (1 - z) n + z h
+  }
+}
+
 template <int R>
 inline void gates_avx512(const float (*gi)[3 * kMaxHidden], const float (*gh)[3 * kMaxHidden], float (*h)[kMaxHidden],
                          int Hp) {
-  const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
-  for (int r = 0; r < R; ++r)
-    for (int u = 0; u < Hp; u += kLanes) {
-      const __m512 rg = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
-                            _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi[r] + u), _mm512_load_ps(gh[r] + u))))));
-      const __m512 z = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
-                           _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi[r] + Hp + u), _mm512_load_ps(gh[r] + Hp + u))))));
-      const __m512 a = _mm512_fmadd_ps(rg, _mm512_load_ps(gh[r] + 2 * Hp + u), _mm512_load_ps(gi[r] + 2 * Hp + u));
-      const __m512 n = _mm512_fnmadd_ps(two, reciprocal16(_mm512_add_ps(exp16(_mm512_add_ps(a, a)), one)), one);
-      const __m512 hv = _mm512_load_ps(h[r] + u);
-      _mm512_store_ps(h[r] + u, _mm512_fmadd_ps(z, _mm512_sub_ps(hv, n), n));  // (1 - z) n + z h
-    }
+  for (int r = 0; r < R; ++r) gates_row(gi[r], gh[r], h[r], Hp);
 }
 #endif
 
@@ -1062,6 +1066,204 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
 #endif
 }
 
+// ---------------------------------------------------------------------------------------- GRUs on AMX
+// vehicle_stage with the GRUs' matrix products on the tile unit, in split bf16 as the AMX TDE: 16 vehicles
+// at a time (one tile of rows), all F input products of a GRU at once before its recurrence (they do not
+// depend on the state: the encoder's inputs are the features, the decoder's the encoder's outputs), then
+// per step the hidden product [16 x Hp] x [Hp x 3 Hp] on tiles and the gates (gates_row) on vector
+// registers. The products were two thirds of the fp32 vehicle stage's work. Weights packed by
+// deploy/fused.py (_amx_gru): per 32-input block, 16-column block and hi / lo, a [16 pairs][16][2] bf16
+// tile (inputs padded to a multiple of 32 with zeros); biases as [16 x 16] fp32 tiles, each row one
+// block's biases, that start the accumulators.
+#ifdef GSTCN_AMX
+namespace {
+
+// rows r < rows of a [16 x K] fp32 block (row r at src + r * ld) as hi / lo bf16 A tiles [KB][16][32], the
+// inputs past K and the rows past `rows` zero.
+inline void split_rows(const float* src, int64_t ld, int rows, int K, int KB, uint16_t* hi, uint16_t* lo) {
+  for (int kb = 0; kb < KB; ++kb)
+    for (int r = 0; r < 16; ++r)
+      for (int half = 0; half < 2; ++half) {
+        const int k0 = kb * 32 + half * 16;
+        const int n = r < rows ? std::max(0, std::min(16, K - k0)) : 0;
+        const __m512 v = _mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1), src + r * ld + k0);
+        const int64_t at = (kb * 16 + r) * 32 + half * 16;
+        split_bf16(v, hi + at, lo + at);
+      }
+}
+
+// g (16 rows, row stride ld floats) = bias + A W for the 3 Hp = 16 Jb columns: A as split_rows leaves it,
+// W packed [KB][Jb][hi, lo][512], bias tiles [Jb][256]. Two column blocks at a time (accumulators 0 and 1).
+inline void tile_products(const uint16_t* ahi, const uint16_t* alo, int KB, const uint16_t* w, const float* bias,
+                          int Jb, float* g, int64_t ld) {
+  for (int j = 0; j < Jb; j += 2) {
+    const bool two = j + 1 < Jb;
+    _tile_loadd(0, bias + j * 256, 64);
+    if (two) _tile_loadd(1, bias + (j + 1) * 256, 64);
+    for (int kb = 0; kb < KB; ++kb) {
+      const uint16_t* wb = w + (kb * Jb + j) * 1024;
+      _tile_loadd(2, ahi + kb * 512, 64);
+      _tile_loadd(3, alo + kb * 512, 64);
+      _tile_loadd(4, wb, 64);
+      _tile_loadd(5, wb + 512, 64);
+      _tile_dpbf16ps(0, 2, 4);
+      _tile_dpbf16ps(0, 2, 5);
+      _tile_dpbf16ps(0, 3, 4);
+      if (two) {
+        _tile_loadd(6, wb + 1024, 64);
+        _tile_loadd(7, wb + 1536, 64);
+        _tile_dpbf16ps(1, 2, 6);
+        _tile_dpbf16ps(1, 2, 7);
+        _tile_dpbf16ps(1, 3, 6);
+      }
+    }
+    _tile_stored(0, g + j * 16, ld * sizeof(float));
+    if (two) _tile_stored(1, g + (j + 1) * 16, ld * sizeof(float));
+  }
+}
+
+struct AmxGru {
+  const uint16_t *wih, *whh;
+  const float *bih, *bhh;
+  int KBi;  // 32-input blocks of the input product
+};
+
+// scratch of one thread, kept between calls (allocated per call they were mapped and unmapped each time),
+// for kGroups groups of 16 vehicles
+constexpr int kGroups = 2;
+struct AmxScratch {
+  std::vector<float> raw;
+  float* gi[kGroups];  // [F][16][G3]: a GRU's input products for the group's vehicles
+  float* enc[kGroups];  // [F][16][Hp]: the encoder's outputs
+  float* gh[kGroups];  // [16][G3]
+  float* h[kGroups];  // [16][Hp]
+  uint16_t *hi[kGroups], *lo[kGroups];  // [KB][16][32]
+  void fit(int64_t F, int G3, int Hp, int KB) {
+    const int64_t per = F * 16 * G3 + F * 16 * Hp + 16 * G3 + 16 * Hp + KB * 512;  // floats (hi + lo: KB * 512)
+    const int64_t n = kGroups * per + 16;
+    if (static_cast<int64_t>(raw.size()) < n) raw.assign(n, 0.0f);
+    float* p = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(raw.data()) + 63) & ~uintptr_t(63));
+    for (int g = 0; g < kGroups; ++g, p += per) {  // every part a multiple of 16 floats: 64-byte aligned
+      gi[g] = p;
+      enc[g] = gi[g] + F * 16 * G3;
+      gh[g] = enc[g] + F * 16 * Hp;
+      h[g] = gh[g] + 16 * G3;
+      hi[g] = reinterpret_cast<uint16_t*>(h[g] + 16 * Hp);
+      lo[g] = hi[g] + KB * 512;
+    }
+  }
+};
+
+// Vehicles m0 .. m0 + rows - 1 (rows <= 16 kGroups): vehicles<R>'s recurrences with the products on tiles.
+// The groups of 16 go through each step together (the products of every group, then the gates of every
+// group), so that one group's gates run on the vector units while the next group's products are still on
+// the tile unit (one group alone waits for its products, then its gates, in turn).
+void vehicles_amx(const float* seq, int64_t m0, int rows, int64_t F, int C, int H, int Hp, const AmxGru& e,
+                  const AmxGru& d, const float* hw, const float* hb, int O, float* out, AmxScratch& s) {
+  const int G3 = 3 * Hp, Jb = G3 / 16, KBh = (Hp + 31) / 32, groups = (rows + 15) / 16;
+  int n[kGroups];
+  for (int g = 0; g < groups; ++g) n[g] = std::min(16, rows - 16 * g);
+  auto gru = [&](const AmxGru& w, bool last) {
+    for (int g = 0; g < groups; ++g)  // the input products of every step
+      for (int64_t t = 0; t < F; ++t) {
+        if (last)  // the decoder is fed the encoder's outputs
+          split_rows(s.enc[g] + t * 16 * Hp, Hp, n[g], Hp, w.KBi, s.hi[g], s.lo[g]);
+        else
+          split_rows(seq + (m0 + 16 * g) * F * C + t * C, F * C, n[g], C, w.KBi, s.hi[g], s.lo[g]);
+        tile_products(s.hi[g], s.lo[g], w.KBi, w.wih, w.bih, Jb, s.gi[g] + t * 16 * G3, G3);
+      }
+    for (int64_t t = 0; t < F; ++t) {
+      for (int g = 0; g < groups; ++g) {
+        split_rows(s.h[g], Hp, 16, Hp, KBh, s.hi[g], s.lo[g]);
+        tile_products(s.hi[g], s.lo[g], KBh, w.whh, w.bhh, Jb, s.gh[g], G3);
+      }
+      for (int g = 0; g < groups; ++g) {
+        for (int r = 0; r < 16; ++r) gates_row(s.gi[g] + (t * 16 + r) * G3, s.gh[g] + r * G3, s.h[g] + r * Hp, Hp);
+        if (!last) {
+          std::copy(s.h[g], s.h[g] + 16 * Hp, s.enc[g] + t * 16 * Hp);
+          continue;
+        }
+        vf acc[16];  // the output layer, as in vehicles<R>
+        for (int r = 0; r < 16; ++r) acc[r] = *reinterpret_cast<const vf*>(hb);
+        for (int u = 0; u < H; ++u) {
+          const vf wv = *reinterpret_cast<const vf*>(hw + u * kMaxOut);
+          for (int r = 0; r < 16; ++r) acc[r] += s.h[g][r * Hp + u] * wv;
+        }
+        for (int r = 0; r < n[g]; ++r) {
+          float* y = out + ((m0 + 16 * g + r) * F + t) * O;
+          for (int q = 0; q < O; ++q) y[q] = acc[r][q];
+        }
+      }
+    }
+  };
+  for (int g = 0; g < groups; ++g) std::fill(s.h[g], s.h[g] + 16 * Hp, 0.0f);
+  gru(e, false);
+  gru(d, true);  // from the encoder's final state
+}
+
+}  // namespace
+#endif
+
+// vehicle_stage with the GRUs on AMX (above): enc / dec [wih pack, whh pack, bih tiles, bhh tiles] as
+// deploy/fused.py (_amx_gru) packs them, then head_w_t [H][O], head_b [O]; rows begin..end of seq [M, F, C].
+void vehicle_stage_amx(const torch::Tensor& seq, const torch::Tensor& enc_wih, const torch::Tensor& enc_whh,
+                       const torch::Tensor& enc_bih, const torch::Tensor& enc_bhh, const torch::Tensor& dec_wih,
+                       const torch::Tensor& dec_whh, const torch::Tensor& dec_bih, const torch::Tensor& dec_bhh,
+                       const torch::Tensor& head_w_t, const torch::Tensor& head_b, torch::Tensor& out, int64_t begin,
+                       int64_t end) {
+#ifndef GSTCN_AMX
+  TORCH_CHECK(false, "this build has no AMX (the CPU lacks amx_bf16 / avx512_bf16)");
+#else
+  TORCH_CHECK(amx_available(), "the operating system refused this process the AMX tile state");
+  check(seq, "seq", 3);
+  check(out, "out", 3);
+  const int64_t M = seq.size(0), F = seq.size(1), C = seq.size(2);
+  const int H = static_cast<int>(head_w_t.size(0)), O = static_cast<int>(head_b.size(0));
+  // packs [KB][Jb][2][16][16][2] int16, bias tiles [Jb][16][16] float32
+  for (const auto* t : {&enc_wih, &enc_whh, &dec_wih, &dec_whh})
+    TORCH_CHECK(t->scalar_type() == torch::kInt16 && t->is_contiguous() && t->dim() == 6 && t->size(2) == 2 &&
+                    t->size(3) == 16 && t->size(4) == 16 && t->size(5) == 2,
+                "AMX GRU weights: [KB, Jb, 2, 16, 16, 2] int16 packs");
+  for (const auto* t : {&enc_bih, &enc_bhh, &dec_bih, &dec_bhh}) check(*t, "AMX GRU bias tiles", 3);
+  const int Jb = static_cast<int>(enc_bih.size(0)), G3 = 16 * Jb, Hp = G3 / 3;
+  TORCH_CHECK(G3 % 3 == 0 && Hp % kLanes == 0 && Hp >= H && Hp <= kMaxHidden && O <= kMaxOut, "hidden ", H,
+              " (padded ", Hp, "), outputs ", O, ": beyond this kernel's limits");
+  const int KBh = (Hp + 31) / 32;
+  TORCH_CHECK(enc_wih.size(0) == (C + 31) / 32 && dec_wih.size(0) == KBh && enc_whh.size(0) == KBh &&
+                  dec_whh.size(0) == KBh && enc_wih.size(1) == Jb && enc_whh.size(1) == Jb && dec_wih.size(1) == Jb &&
+                  dec_whh.size(1) == Jb && head_w_t.size(1) == O,
+              "AMX GRU weights do not match ", C, " features and ", Hp, " padded hidden units");
+  for (const auto* t : {&enc_bih, &enc_bhh, &dec_bih, &dec_bhh})
+    TORCH_CHECK(t->size(0) == Jb && t->size(1) == 16 && t->size(2) == 16, "AMX GRU bias tiles: [Jb, 16, 16]");
+  TORCH_CHECK(out.size(0) == M && out.size(1) == F && out.size(2) == O, "out must be [M, F, outputs]");
+  TORCH_CHECK(0 <= begin && begin <= end && end <= M, "rows ", begin, "..", end, " outside 0..", M);
+  auto u16 = [](const torch::Tensor& t) { return reinterpret_cast<const uint16_t*>(t.data_ptr<int16_t>()); };
+  const AmxGru e{u16(enc_wih), u16(enc_whh), enc_bih.data_ptr<float>(), enc_bhh.data_ptr<float>(),
+                 static_cast<int>(enc_wih.size(0))};
+  const AmxGru d{u16(dec_wih), u16(dec_whh), dec_bih.data_ptr<float>(), dec_bhh.data_ptr<float>(), KBh};
+  alignas(64) float hw[kMaxHidden * kMaxOut] = {}, hb[kMaxOut] = {};
+  for (int u = 0; u < H; ++u)
+    for (int q = 0; q < O; ++q) hw[u * kMaxOut + q] = head_w_t.data_ptr<float>()[u * O + q];
+  for (int q = 0; q < O; ++q) hb[q] = head_b.data_ptr<float>()[q];
+  thread_local AmxScratch scratch;
+  scratch.fit(F, G3, Hp, std::max(static_cast<int>(enc_wih.size(0)), KBh));
+  TileConfig cfg;
+  for (int t = 0; t < 8; ++t) {
+    cfg.rows[t] = 16;
+    cfg.colsb[t] = 64;
+  }
+  _tile_loadconfig(&cfg);
+  struct Release {
+    ~Release() { _tile_release(); }
+  } release;
+  const float* sq = seq.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  for (int64_t m = begin; m < end; m += 16 * kGroups)
+    vehicles_amx(sq, m, static_cast<int>(std::min<int64_t>(16 * kGroups, end - m)), F, static_cast<int>(C), H, Hp, e,
+                 d, hw, hb, O, o, scratch);
+#endif
+}
+
 // ---------------------------------------------------------------------------------------- the whole pass
 // A predictor's threads: parts - 1 worker threads of its own plus the caller. Handing each stage to a
 // Python thread pool cost a sleeping thread's wake-up (about 0.1 ms on these VMs) per stage, and each
@@ -1201,7 +1403,8 @@ void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& h
       barrier.wait();
       clock(i, 2);
       auto [m0, m1] = cut(M, i);
-      vehicle_stage(bufs[1], vw[0], vw[1], vw[2], vw[3], vw[4], vw[5], vw[6], vw[7], vw[8], vw[9], bufs[3], m0, m1);
+      (amx ? vehicle_stage_amx : vehicle_stage)(bufs[1], vw[0], vw[1], vw[2], vw[3], vw[4], vw[5], vw[6], vw[7],
+                                                vw[8], vw[9], bufs[3], m0, m1);
       params_stage(bufs[3], bufs[2], cv_residual, pos_scale, bufs[4], m0, m1);
       clock(i, 3);
     } catch (...) {
@@ -1229,6 +1432,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::call_guard<py::gil_scoped_release>());
   m.def("amx_available", &amx_available, "whether this process may use the AMX tile unit");
   m.def("temporal_stage_amx", &temporal_stage_amx, "GSTCN.temporal_stage on AMX, split bf16 (deploy/fused.py)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("vehicle_stage_amx", &vehicle_stage_amx, "vehicle_stage with the GRUs' products on AMX, split bf16",
         py::call_guard<py::gil_scoped_release>());
   m.def("tail_stage", &tail_stage, "GSTCN.tail, scenes begin..end (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
