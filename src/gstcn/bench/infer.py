@@ -72,7 +72,7 @@ def _paths(model, backends, baselines, device, threads, calibration=None, skippe
         else:
             label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)",
                      "onnx-fused": "GSTCN onnx TDE + fused kernels", "fused": "GSTCN fused kernels (TDE too)",
-                     "fused-amx": "GSTCN fused kernels, TDE on AMX (split bf16)"}
+                     "fused-amx": "GSTCN fused kernels, TDE and GRU products on AMX (split bf16)"}
             out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
                         n_g))
     for arch in baselines:

@@ -16,7 +16,9 @@ as slow); the spatial part of the scene stage (features, embedding, adjacency, g
      hi + lo parts, three products, ~2^-16 per product: within ``REDUCED_TOLERANCE`` of fp32, not equal
      to it); ``onnx-fused`` runs it in onnxruntime instead, to show what the kernel buys;
   4. ``vehicle_stage`` and ``params_stage``: each vehicle's whole recurrence in one loop, four vehicles at a
-     time, the state and the weights in cache, then ``to_params`` (vehicles split across the threads).
+     time, the state and the weights in cache, then ``to_params`` (vehicles split across the threads);
+     ``fused-amx`` runs ``vehicle_stage_amx`` instead: the GRUs' matrix products on the AMX tile unit in
+     split bf16 as its TDE, 16 vehicles per tile, two groups of 16 in lockstep.
 
 ``fused`` and ``fused-amx`` hand the whole pass to C++ once (``fused_forward`` on the predictor's own
 ``Team`` of threads, which meet at spinning barriers between stages); ``onnx-fused`` calls each stage
