@@ -87,6 +87,9 @@ PRESETS = {
 # the baselines get the same options, so that the comparison stays one of models, not of recipes
 _ENTERING_VEHICLES = {"observed_input": True, "base_velocity": "own-or-neighbours"}
 PRESET_MODEL_OPTIONS = {"recipe": {arch: dict(_ENTERING_VEHICLES) for arch in ("gstcn", "vlstm", "cslstm", "cslstm-m")}}
+# and no dropout before GSTCN's output layer (the paper's 0.5 cost accuracy and calibration on held-out real
+# scenes once the training data grew; README "What each ingredient contributed"); the baselines have none
+PRESET_MODEL_OPTIONS["recipe"]["gstcn"]["dropout"] = 0.0
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
