@@ -218,6 +218,37 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
   }
 }
 
+// The output layer for R vehicles: y_r = hb + h_r @ hw, with the outputs along a vector (hw [H][kMaxOut],
+// hb [kMaxOut] padded with zeros); h_r at h + r * ldh, vehicle r's outputs written at y + r * ldy, the
+// first `rows` vehicles. The R sums side by side in the u loop (one vehicle at a time, each step of its
+// chain of H multiply-adds waited on the previous one).
+template <int R>
+inline void output_layer(const float* h, int64_t ldh, int H, const float* hw, const float* hb, int O, float* y,
+                         int64_t ldy, int rows = R) {
+  vf acc[R];
+  for (int r = 0; r < R; ++r) acc[r] = *reinterpret_cast<const vf*>(hb);
+  for (int u = 0; u < H; ++u) {
+    const vf w = *reinterpret_cast<const vf*>(hw + u * kMaxOut);
+    for (int r = 0; r < R; ++r) acc[r] += h[r * ldh + u] * w;
+  }
+  for (int r = 0; r < rows; ++r)
+    for (int q = 0; q < O; ++q) y[r * ldy + q] = acc[r][q];
+}
+
+static_assert(kMaxOut == kLanes, "the output layer runs on one vector of outputs");
+
+// The output layer's weights padded to a vector of outputs (output_layer's hw, hb), from head_w_t [H][O]
+// and head_b [O].
+struct PaddedHead {
+  alignas(64) float hw[kMaxHidden * kMaxOut] = {}, hb[kMaxOut] = {};
+  PaddedHead(const torch::Tensor& head_w_t, const torch::Tensor& head_b) {
+    const int64_t H = head_w_t.size(0), O = head_b.size(0);
+    for (int64_t u = 0; u < H; ++u)
+      for (int64_t q = 0; q < O; ++q) hw[u * kMaxOut + q] = head_w_t.data_ptr<float>()[u * O + q];
+    for (int64_t q = 0; q < O; ++q) hb[q] = head_b.data_ptr<float>()[q];
+  }
+};
+
 struct GruWeights {
   const float *wih_t, *whh_t, *b_ih, *b_hh;
 };
@@ -239,19 +270,7 @@ void vehicles(const float* seq, int64_t m0, int64_t F, int C, int H, int Hp, con
   for (int64_t t = 0; t < F; ++t) {
     for (int r = 0; r < R; ++r) x[r] = enc.data() + (r * F + t) * Hp;
     gru_step<R>(x, H, h, H, Hp, d.wih_t, d.whh_t, d.b_ih, d.b_hh);
-    // the output layer with the outputs along a vector: hw [H][kMaxOut], hb [kMaxOut] padded with zeros; the
-    // R vehicles' sums side by side in the u loop (one vehicle at a time, each step of its chain of H
-    // multiply-adds waited on the previous one)
-    vf acc[R];
-    for (int r = 0; r < R; ++r) acc[r] = *reinterpret_cast<const vf*>(hb);
-    for (int u = 0; u < H; ++u) {
-      const vf w = *reinterpret_cast<const vf*>(hw + u * kMaxOut);
-      for (int r = 0; r < R; ++r) acc[r] += h[r][u] * w;
-    }
-    for (int r = 0; r < R; ++r) {
-      float* y = out + ((m0 + r) * F + t) * O;
-      for (int q = 0; q < O; ++q) y[q] = acc[r][q];
-    }
+    output_layer<R>(h[0], kMaxHidden, H, hw, hb, O, out + (m0 * F + t) * O, F * O);
   }
 }
 
@@ -357,17 +376,13 @@ void vehicle_stage(const torch::Tensor& seq, const torch::Tensor& enc_wih_t, con
                      enc_b_hh.data_ptr<float>()};
   const GruWeights d{dec_wih_t.data_ptr<float>(), dec_whh_t.data_ptr<float>(), dec_b_ih.data_ptr<float>(),
                      dec_b_hh.data_ptr<float>()};
-  static_assert(kMaxOut == kLanes, "the output layer runs on one vector of outputs");
-  alignas(64) float hw[kMaxHidden * kMaxOut] = {}, hb[kMaxOut] = {};  // padded to a vector of outputs
-  for (int u = 0; u < H; ++u)
-    for (int q = 0; q < O; ++q) hw[u * kMaxOut + q] = head_w_t.data_ptr<float>()[u * O + q];
-  for (int q = 0; q < O; ++q) hb[q] = head_b.data_ptr<float>()[q];
+  const PaddedHead head(head_w_t, head_b);
   const float* s = seq.data_ptr<float>();
   float* o = out.data_ptr<float>();
   const int c = static_cast<int>(C);
   int64_t m = begin;
-  for (; m + kRows <= end; m += kRows) vehicles<kRows>(s, m, F, c, H, Hp, e, d, hw, hb, O, o);
-  for (; m < end; ++m) vehicles<1>(s, m, F, c, H, Hp, e, d, hw, hb, O, o);
+  for (; m + kRows <= end; m += kRows) vehicles<kRows>(s, m, F, c, H, Hp, e, d, head.hw, head.hb, O, o);
+  for (; m < end; ++m) vehicles<1>(s, m, F, c, H, Hp, e, d, head.hw, head.hb, O, o);
 }
 
 // ---------------------------------------------------------------------------------------- spatial part
@@ -900,6 +915,22 @@ struct alignas(64) TileConfig {
   uint8_t rows[16] = {};
 };
 
+// This thread's tile registers for the lifetime of the object: all eight 16 rows x 64 bytes (the only
+// shape the kernels use), given back however the caller ends (a broken barrier throws).
+struct TileSession {
+  TileSession() {
+    TileConfig cfg;
+    for (int t = 0; t < 8; ++t) {
+      cfg.rows[t] = 16;
+      cfg.colsb[t] = 64;
+    }
+    _tile_loadconfig(&cfg);
+  }
+  ~TileSession() { _tile_release(); }
+  TileSession(const TileSession&) = delete;
+  TileSession& operator=(const TileSession&) = delete;
+};
+
 // hi = bf16(v) (round to nearest even), lo = bf16(v - hi), 16 values.
 inline void split_bf16(__m512 v, uint16_t* hi, uint16_t* lo) {
   const __m256i h = reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(v));
@@ -978,15 +1009,7 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
       zero_cols(c + 1, N + 1, Wn);
     }
   }
-  TileConfig cfg;
-  for (int t = 0; t < 8; ++t) {
-    cfg.rows[t] = 16;
-    cfg.colsb[t] = 64;
-  }
-  _tile_loadconfig(&cfg);
-  struct Release {  // the tile state is given back however the function ends (a broken barrier throws)
-    ~Release() { _tile_release(); }
-  } release;
+  const TileSession tiles;
   alignas(64) float acc[16][32];
   std::vector<float> keep(Nv * kLanes, 0.0f);
   for (int64_t b = b0; b < b1; ++b) {
@@ -1183,16 +1206,7 @@ void vehicles_amx(const float* seq, int64_t m0, int rows, int64_t F, int C, int 
           std::copy(s.h[g], s.h[g] + 16 * Hp, s.enc[g] + t * 16 * Hp);
           continue;
         }
-        vf acc[16];  // the output layer, as in vehicles<R>
-        for (int r = 0; r < 16; ++r) acc[r] = *reinterpret_cast<const vf*>(hb);
-        for (int u = 0; u < H; ++u) {
-          const vf wv = *reinterpret_cast<const vf*>(hw + u * kMaxOut);
-          for (int r = 0; r < 16; ++r) acc[r] += s.h[g][r * Hp + u] * wv;
-        }
-        for (int r = 0; r < n[g]; ++r) {
-          float* y = out + ((m0 + 16 * g + r) * F + t) * O;
-          for (int q = 0; q < O; ++q) y[q] = acc[r][q];
-        }
+        output_layer<16>(s.h[g], Hp, H, hw, hb, O, out + ((m0 + 16 * g) * F + t) * O, F * O, n[g]);
       }
     }
   };
@@ -1241,26 +1255,15 @@ void vehicle_stage_amx(const torch::Tensor& seq, const torch::Tensor& enc_wih, c
   const AmxGru e{u16(enc_wih), u16(enc_whh), enc_bih.data_ptr<float>(), enc_bhh.data_ptr<float>(),
                  static_cast<int>(enc_wih.size(0))};
   const AmxGru d{u16(dec_wih), u16(dec_whh), dec_bih.data_ptr<float>(), dec_bhh.data_ptr<float>(), KBh};
-  alignas(64) float hw[kMaxHidden * kMaxOut] = {}, hb[kMaxOut] = {};
-  for (int u = 0; u < H; ++u)
-    for (int q = 0; q < O; ++q) hw[u * kMaxOut + q] = head_w_t.data_ptr<float>()[u * O + q];
-  for (int q = 0; q < O; ++q) hb[q] = head_b.data_ptr<float>()[q];
+  const PaddedHead head(head_w_t, head_b);
   thread_local AmxScratch scratch;
   scratch.fit(F, G3, Hp, std::max(static_cast<int>(enc_wih.size(0)), KBh));
-  TileConfig cfg;
-  for (int t = 0; t < 8; ++t) {
-    cfg.rows[t] = 16;
-    cfg.colsb[t] = 64;
-  }
-  _tile_loadconfig(&cfg);
-  struct Release {
-    ~Release() { _tile_release(); }
-  } release;
+  const TileSession tiles;
   const float* sq = seq.data_ptr<float>();
   float* o = out.data_ptr<float>();
   for (int64_t m = begin; m < end; m += 16 * kGroups)
     vehicles_amx(sq, m, static_cast<int>(std::min<int64_t>(16 * kGroups, end - m)), F, static_cast<int>(C), H, Hp, e,
-                 d, hw, hb, O, o, scratch);
+                 d, head.hw, head.hb, O, o, scratch);
 #endif
 }
 
