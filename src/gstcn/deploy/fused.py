@@ -192,14 +192,21 @@ def _amx_gru(gru):
         full = torch.zeros(kb * 32, G)
         full[:K] = wt
         t = full.reshape(kb, 16, 2, jb, 16).permute(0, 3, 1, 4, 2)  # [kb][pair][2][jb][col] -> [kb][jb][pair][col][2]
-        hi = t.to(torch.bfloat16)
-        pack = torch.stack([hi, (t - hi.float()).to(torch.bfloat16)], 2)
-        return pack.view(torch.int16).contiguous()
+        return _hi_lo(t, 2)
 
-    def bias(b):
-        return b.reshape(-1, 1, 16).expand(-1, 16, 16).contiguous()
+    return tiles(wih_t), tiles(whh_t), _bias_tiles(bih), _bias_tiles(bhh)
 
-    return tiles(wih_t), tiles(whh_t), bias(bih), bias(bhh)
+
+def _hi_lo(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """``t`` in split bf16, hi = bf16(t) and lo = bf16(t - hi) stacked at ``dim``, as int16 (the kernels' tiles)."""
+    hi = t.to(torch.bfloat16)
+    return torch.stack([hi, (t - hi.float()).to(torch.bfloat16)], dim).view(torch.int16).contiguous()
+
+
+def _bias_tiles(b: torch.Tensor) -> torch.Tensor:
+    """Biases [..., 16 k] as [..., k, 16, 16] fp32 tiles, each row one 16-column block's biases (the tile
+    that starts an accumulator)."""
+    return b.reshape(*b.shape[:-1], -1, 1, 16).expand(*b.shape[:-1], -1, 16, 16).contiguous()
 
 
 def _pool(workers: int):
@@ -341,19 +348,15 @@ def _amx_weights(model):
     to 32 with zeros; and the biases as [16 x 16] fp32 tiles, each row one block's biases."""
     convs = list(model.tde)
     L = len(convs)
-    pack = torch.zeros(L, 9, 2, 2, 16, 16, 2, dtype=torch.bfloat16)
+    full = torch.zeros(L, 32, 32, 9)
     bias = torch.zeros(L, 32)
     for i, conv in enumerate(convs):
         w = conv.weight.detach().float()  # [F, Cin, 3, 3]
         F, cin = w.shape[:2]
-        full = torch.zeros(32, 32, 9)
-        full[:F, :cin] = w.reshape(F, cin, 9)
-        t = full.reshape(2, 16, 16, 2, 9).permute(4, 0, 2, 1, 3)  # [co][ci][tap] -> [tap][block][pair][co][2]
-        hi = t.to(torch.bfloat16)
-        pack[i, :, :, 0], pack[i, :, :, 1] = hi, (t - hi.float()).to(torch.bfloat16)
+        full[i, :F, :cin] = w.reshape(F, cin, 9)
         bias[i, :F] = conv.bias.detach().float()
-    tiles = bias.reshape(L, 2, 1, 16).expand(L, 2, 16, 16).contiguous()
-    return pack.view(torch.int16).contiguous(), tiles
+    t = full.reshape(L, 2, 16, 16, 2, 9).permute(0, 5, 1, 3, 2, 4)  # [co][ci][tap] -> [tap][block][pair][co][2]
+    return _hi_lo(t, 3), _bias_tiles(bias)
 
 
 def _parts(run, parts: int, pool) -> None:
