@@ -249,20 +249,29 @@ def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg):
             assert torch.allclose(a, c, rtol=1e-5, atol=1e-5), (n, b, workers, float((a - c).abs().max()))
 
 
+def _amx_model_or_skip(cfg, seed):
+    """A GSTCN of ``cfg`` (eval mode, weights from ``seed``) for the AMX kernels' tests; skipped with the
+    reason where there is no compiler or the CPU / OS gives no AMX."""
+    _fused_or_skip()
+    from gstcn.deploy.fused import supports_amx
+
+    torch.manual_seed(seed)
+    m = GSTCN(cfg).eval()
+    ok, why = supports_amx(m)
+    if not ok:
+        pytest.skip(why)
+    return m
+
+
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(fut_steps=12, channels=20, tde_layers=3),
                                  GSTCNConfig(hist_steps=6, tde_layers=1)],
                          ids=["default", "12-steps-20-channels-3-layers", "6-history-steps-1-layer"])
 def test_amx_tde_kernel_equals_the_eager_temporal_stage_to_split_bf16(cfg):
     """The TDE on the AMX tile unit (split bf16: hi + lo, three products) gives eager's temporal_stage to
     about 1e-5 of its scale, on the same cases as the fp32 kernel; skipped where the CPU has no AMX."""
-    _fused_or_skip()
-    from gstcn.deploy.fused import AmxTemporalStage, supports_amx
+    from gstcn.deploy.fused import AmxTemporalStage
 
-    torch.manual_seed(4)
-    m = GSTCN(cfg).eval()
-    ok, why = supports_amx(m)
-    if not ok:
-        pytest.skip(why)
+    m = _amx_model_or_skip(cfg, seed=4)
     for a in m.tde_act:
         a.weight.data.fill_(-0.3)
     T, worst = cfg.hist_steps, 0.0
@@ -289,14 +298,9 @@ def test_amx_vehicle_stage_equals_the_eager_vehicle_stage_to_split_bf16(cfg):
     split-bf16 precision: vehicle counts below, at and past the kernel's 16- and 32-vehicle groups, inputs
     and hidden units padded to the tiles' 32 (20) and needing two tiles (40), the rows split across
     threads; skipped where the CPU has no AMX."""
-    _fused_or_skip()
-    from gstcn.deploy.fused import FusedVehicleStage, supports_amx
+    from gstcn.deploy.fused import FusedVehicleStage
 
-    torch.manual_seed(5)
-    m = GSTCN(cfg).eval()
-    ok, why = supports_amx(m)
-    if not ok:
-        pytest.skip(why)
+    m = _amx_model_or_skip(cfg, seed=5)
     worst = 0.0
     for n in (1, 15, 16, 17, 33, 120):
         seq, tail = torch.randn(n, cfg.fut_steps, cfg.channels), torch.randn(n, 3, 2) * 5

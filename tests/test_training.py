@@ -285,6 +285,18 @@ def _weights(path):
     return {k: v for k, v in torch.load(path, weights_only=True)["state_dict"].items()}
 
 
+def _straight_and_resumed(data, tmp_path, cfg, tr, va):
+    """The same training run twice: uninterrupted (in tmp_path / 'a'), and crashed after epoch 1 then
+    resumed (tmp_path / 'b'). -> (the first run's returned checkpoint, both last.ckpt dicts)."""
+    straight = train(data, tmp_path / "a", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
+    run = tmp_path / "b"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
+              extra_callbacks=[_Interrupt(after_epoch=1)])
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    return straight, *(torch.load(d / "checkpoints" / "last.ckpt", weights_only=True) for d in (tmp_path / "a", run))
+
+
 def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_path):
     """Crash after epoch 1, resume: the same final epoch, step and weights as an uninterrupted run of the
     same seed (the loader's order is fixed per epoch, the random states travel in the checkpoint), with
@@ -292,14 +304,7 @@ def test_a_resumed_run_ends_where_the_uninterrupted_run_ends(ngsim_data, tmp_pat
     _, data, ds = ngsim_data
     tr, va = _small_indices(ds)
     cfg = TrainConfig(epochs=3, batch_size=16, patience=0, mirror=0.5, speed_scale=0.1)
-    straight = train(data, tmp_path / "a", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
-    run = tmp_path / "b"
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
-              extra_callbacks=[_Interrupt(after_epoch=1)])
-    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
-    a, b = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=True), \
-        torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    straight, a, b = _straight_and_resumed(data, tmp_path, cfg, tr, va)
     assert (a["epoch"], a["global_step"]) == (b["epoch"], b["global_step"]) == (2, 3 * int(np.ceil(len(tr) / 16)))
     for k, v in a["state_dict"].items():
         assert torch.equal(v, b["state_dict"][k]), k
@@ -316,14 +321,7 @@ def test_ema_weights_are_what_the_checkpoint_serves_and_a_resumed_run_keeps_aver
     _, data, ds = ngsim_data
     tr, va = _small_indices(ds)
     cfg = TrainConfig(epochs=3, batch_size=16, patience=0, ema=0.9, select="last")
-    train(data, tmp_path / "a", GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va)
-    run = tmp_path / "b"
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va,
-              extra_callbacks=[_Interrupt(after_epoch=1)])
-    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
-    a, b = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=True), \
-        torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    _, a, b = _straight_and_resumed(data, tmp_path, cfg, tr, va)
     assert (a["epoch"], a["global_step"]) == (b["epoch"], b["global_step"])
     for key in ("state_dict", "current_model_state"):
         for k, v in a[key].items():
@@ -334,7 +332,7 @@ def test_ema_weights_are_what_the_checkpoint_serves_and_a_resumed_run_keeps_aver
     model = load_model(tmp_path / "a" / "checkpoints" / "best.ckpt")
     for k, v in model.state_dict().items():
         assert torch.equal(v, a["state_dict"]["model." + k]), k
-    assert json.loads((run / "config.json").read_text())["train"]["ema"] == 0.9
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["train"]["ema"] == 0.9
     with pytest.raises(ConfigError, match="--ema 1.0"):
         train(data, tmp_path / "bad", GSTCNConfig(), TrainConfig(epochs=1, ema=1.0), progress=False,
               train_indices=tr, val_indices=va)
