@@ -1,6 +1,6 @@
 """A/B of two builds of the fused kernels on the fused-amx path, in one process (robust to this kind of
-machine's slow phases): an earlier kernels/fused.cpp (whose fused-amx ran the GRUs in fp32) against the
-current one (GRU products on AMX).
+machine's slow phases): an earlier kernels/fused.cpp against the current one. An earlier build whose
+fused-amx ran the GRUs in fp32 (before vehicle_stage_amx, e.g. b7db7ee) is handed the fp32 GRU weights.
 
     git show b7db7ee:src/gstcn/deploy/kernels/fused.cpp > /tmp/fused_old.cpp
     python scripts/ab_fused_builds.py CHECKPOINT /tmp/fused_old.cpp THREADS
@@ -26,7 +26,9 @@ old = load(name="gstcn_ab_old", sources=[old_source], extra_cflags=fused.CFLAGS,
 m = load_model(checkpoint).eval()
 new_p = optimize(m, "fused-amx", threads=threads)
 kernel, amx_gru = fused.load_kernel, fused._amx_gru
-fused.load_kernel, fused._amx_gru = (lambda: old), fused._gate_padded  # the old build reads fp32 GRU weights
+fused.load_kernel = lambda: old
+if "vehicle_stage_amx" not in open(old_source).read():
+    fused._amx_gru = fused._gate_padded  # a build with fp32 GRUs on the fused-amx path reads fp32 GRU weights
 old_p = optimize(m, "fused-amx", threads=threads)
 fused.load_kernel, fused._amx_gru = kernel, amx_gru
 x = example_inputs(120, 1, seed=120)

@@ -131,25 +131,34 @@ inline void products(const float* const* x, int K, const float* wt, const float*
 }
 
 #ifdef __AVX512F__
-// exp(x) for 16 floats, inline: exp(x) = 2^n * e^f with n = round(x / ln 2), f = x - n ln 2 in
-// [-ln2/2, ln2/2] (ln 2 in two parts, Cody-Waite), e^f by its Taylor polynomial to degree 7 (relative error
-// below 2e-7 there), 2^n by vscalefps (which saturates to 0 / inf as exp does). The library's vector exp
-// is a call per vector; the GRU's gates make 3 exps per unit and step, as much time as their products.
-inline __m512 exp16(__m512 x) {
-  // (constant first: min / max return their second operand when one is NaN, so a NaN stays NaN)
-  x = _mm512_max_ps(_mm512_set1_ps(-103.0f), _mm512_min_ps(_mm512_set1_ps(88.7f), x));
-  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)), _MM_FROUND_TO_NEAREST_INT);
-  __m512 f = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145752f), x);
-  f = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860677e-6f), f);
-  __m512 p = _mm512_set1_ps(1.0f / 5040.0f);
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 720.0f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 120.0f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 24.0f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f / 6.0f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
-  p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0f));
-  return _mm512_scalef_ps(p, n);
+// exp(K x) for S vectors of 16 floats side by side, inline (K = -1 for the sigmoids' exp(-x), 2 for tanh's
+// exp(2x), folded into the constants instead of an extra operation): K x = n ln 2 + f with n = round(K x /
+// ln 2) and f in [-ln2/2, ln2/2]; with g = f / K = x - n ln2 / K (ln 2 / K in two parts, Cody-Waite: both
+// exact multiples of n), e^f = 1 + sum_j c_j K^j g^j, c_j a degree-5 minimax fit of e^f's relative error
+// on [-ln2/2, ln2/2] (4.3e-7, a few float roundings; the Taylor polynomial needs degree 7 for 2e-7); 2^n by
+// vscalefps. x is first clamped to |K x| <= 88, so that exp(K x) stays finite (the reciprocal's Newton
+// step would make inf * 0 = NaN of an inf) and a huge |x| cannot break the range reduction. Each step is
+// done for all S vectors before the next: one exp is a chain of ~10 dependent operations, and the S chains
+// side by side keep the vector units busy (one vector at a time waited on its chain). The library's vector
+// exp is a call per vector; the GRU's gates make 3 exps per unit and step, as much time as their products.
+template <int K, int S>
+inline void exp_k16(__m512 (&x)[S]) {
+  constexpr float kMax = 88.0f / (K < 0 ? -K : K), k = static_cast<float>(K);
+  __m512 n[S];
+  for (int i = 0; i < S; ++i) {
+    // (constant first: min / max return their second operand when one is NaN, so a NaN stays NaN)
+    x[i] = _mm512_max_ps(_mm512_set1_ps(-kMax), _mm512_min_ps(_mm512_set1_ps(kMax), x[i]));
+    n[i] = _mm512_roundscale_ps(_mm512_mul_ps(x[i], _mm512_set1_ps(k * 1.44269504f)), _MM_FROUND_TO_NEAREST_INT);
+  }
+  for (int i = 0; i < S; ++i) x[i] = _mm512_fnmadd_ps(n[i], _mm512_set1_ps(0.693145752f / k), x[i]);
+  for (int i = 0; i < S; ++i) x[i] = _mm512_fnmadd_ps(n[i], _mm512_set1_ps(1.42860677e-6f / k), x[i]);  // g
+  constexpr float c[6] = {1.0f, 0.99999374f * k, 0.49999374f * k * k, 0.16687655f * k * k * k,
+                          0.041875273f * k * k * k * k, 0.006953325f * k * k * k * k * k};
+  __m512 p[S];
+  for (int i = 0; i < S; ++i) p[i] = _mm512_fmadd_ps(_mm512_set1_ps(c[5]), x[i], _mm512_set1_ps(c[4]));
+  for (int j = 3; j >= 0; --j)
+    for (int i = 0; i < S; ++i) p[i] = _mm512_fmadd_ps(p[i], x[i], _mm512_set1_ps(c[j]));
+  for (int i = 0; i < S; ++i) x[i] = _mm512_scalef_ps(p[i], n[i]);
 }
 
 // 1 / d for 16 floats: the 14-bit reciprocal estimate and one Newton step (about 2^-28, below float's
@@ -159,28 +168,45 @@ inline __m512 reciprocal16(__m512 d) {
   return _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0f)));
 }
 
-// The GRU's gates for one vehicle (gru_step's portable loop below, with exp16 and reciprocal16): gi, gh
-// [3 Hp] its input and hidden products (biases included), h [Hp];
-// r = sigmoid(i_r + h_r), z = sigmoid(i_z + h_z), n = tanh(i_n + r h_n) = 1 - 2 / (exp(2a) + 1),
-// h = (1 - z) n + z h.
-inline void gates_row(const float* gi, const float* gh, float* h, int Hp) {
+// The GRU's gates (gru_step's portable loop below, with exp_k16 and reciprocal16) for `rows` vehicles: gi,
+// gh their input and hidden products (biases included; row r at gi + r * ldg, gates laid out [r | z | n],
+// each Hp wide), h [Hp] at h + r * ldh; r = sigmoid(i_r + h_r), z = sigmoid(i_z + h_z), n = tanh(i_n + r
+// h_n) = 1 - 2 / (exp(2a) + 1), h = (1 - z) n + z h. The rows' 16-unit vectors ("slots") go S at a time
+// through each step (exp_k16), the rest one at a time.
+template <int S>
+inline void gate_slots(const float* gi, const float* gh, float* h, int64_t ldg, int64_t ldh, int Hp, int s0) {
   const __m512 one = _mm512_set1_ps(1.0f), two = _mm512_set1_ps(2.0f);
-  for (int u = 0; u < Hp; u += kLanes) {
-    const __m512 rg = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
-                          _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi + u), _mm512_load_ps(gh + u))))));
-    const __m512 z = reciprocal16(_mm512_add_ps(one, exp16(_mm512_sub_ps(
-                         _mm512_setzero_ps(), _mm512_add_ps(_mm512_load_ps(gi + Hp + u), _mm512_load_ps(gh + Hp + u))))));
-    const __m512 a = _mm512_fmadd_ps(rg, _mm512_load_ps(gh + 2 * Hp + u), _mm512_load_ps(gi + 2 * Hp + u));
-    const __m512 n = _mm512_fnmadd_ps(two, reciprocal16(_mm512_add_ps(exp16(_mm512_add_ps(a, a)), one)), one);
-    const __m512 hv = _mm512_load_ps(h + u);
-    _mm512_store_ps(h + u, _mm512_fmadd_ps(z, _mm512_sub_ps(hv, n), n));  // (1 - z) n + z h
+  const int per = Hp / kLanes;
+  const float *ig[S], *hg[S];
+  float* hs[S];
+  for (int i = 0; i < S; ++i) {
+    const int r = (s0 + i) / per, u = (s0 + i) % per * kLanes;
+    ig[i] = gi + r * ldg + u;
+    hg[i] = gh + r * ldg + u;
+    hs[i] = h + r * ldh + u;
+  }
+  __m512 rz[2 * S], a[S];
+  for (int i = 0; i < S; ++i) {
+    rz[i] = _mm512_add_ps(_mm512_load_ps(ig[i]), _mm512_load_ps(hg[i]));
+    rz[S + i] = _mm512_add_ps(_mm512_load_ps(ig[i] + Hp), _mm512_load_ps(hg[i] + Hp));
+  }
+  exp_k16<-1>(rz);
+  for (int i = 0; i < 2 * S; ++i) rz[i] = reciprocal16(_mm512_add_ps(one, rz[i]));
+  for (int i = 0; i < S; ++i) a[i] = _mm512_fmadd_ps(rz[i], _mm512_load_ps(hg[i] + 2 * Hp), _mm512_load_ps(ig[i] + 2 * Hp));
+  exp_k16<2>(a);
+  for (int i = 0; i < S; ++i) {
+    const __m512 n = _mm512_fnmadd_ps(two, reciprocal16(_mm512_add_ps(a[i], one)), one);
+    _mm512_store_ps(hs[i], _mm512_fmadd_ps(rz[S + i], _mm512_sub_ps(_mm512_load_ps(hs[i]), n), n));  // (1-z) n + z h
   }
 }
 
-template <int R>
-inline void gates_avx512(const float (*gi)[3 * kMaxHidden], const float (*gh)[3 * kMaxHidden], float (*h)[kMaxHidden],
-                         int Hp) {
-  for (int r = 0; r < R; ++r) gates_row(gi[r], gh[r], h[r], Hp);
+constexpr int kSlots = 4;  // 8 sigmoid chains and 4 tanh chains side by side: past it, registers spill
+
+inline void gates_rows(const float* gi, const float* gh, float* h, int64_t ldg, int64_t ldh, int rows, int Hp) {
+  const int slots = rows * (Hp / kLanes);
+  int s0 = 0;
+  for (; s0 + kSlots <= slots; s0 += kSlots) gate_slots<kSlots>(gi, gh, h, ldg, ldh, Hp, s0);
+  for (; s0 < slots; ++s0) gate_slots<1>(gi, gh, h, ldg, ldh, Hp, s0);
 }
 #endif
 
@@ -200,7 +226,7 @@ inline void gru_step(const float* const* x, int K, float (*h)[kMaxHidden], int H
   products<R>(x, K, wih_t, b_ih, 3 * Hp, gip);
   products<R>(hp, H, whh_t, b_hh, 3 * Hp, ghp);
 #ifdef __AVX512F__
-  gates_avx512<R>(gi, gh, h, Hp);
+  gates_rows(gi[0], gh[0], h[0], 3 * kMaxHidden, kMaxHidden, R, Hp);
   return;
 #endif
   for (int r = 0; r < R; ++r) {
@@ -1093,7 +1119,7 @@ void temporal_stage_amx(const torch::Tensor& x, const torch::Tensor& veh_mask, c
 // vehicle_stage with the GRUs' matrix products on the tile unit, in split bf16 as the AMX TDE: 16 vehicles
 // at a time (one tile of rows), all F input products of a GRU at once before its recurrence (they do not
 // depend on the state: the encoder's inputs are the features, the decoder's the encoder's outputs), then
-// per step the hidden product [16 x Hp] x [Hp x 3 Hp] on tiles and the gates (gates_row) on vector
+// per step the hidden product [16 x Hp] x [Hp x 3 Hp] on tiles and the gates (gates_rows) on vector
 // registers. The products were two thirds of the fp32 vehicle stage's work. Weights packed by
 // deploy/fused.py (_amx_gru): per 32-input block, 16-column block and hi / lo, a [16 pairs][16][2] bf16
 // tile (inputs padded to a multiple of 32 with zeros); biases as [16 x 16] fp32 tiles, each row one
@@ -1201,7 +1227,9 @@ void vehicles_amx(const float* seq, int64_t m0, int rows, int64_t F, int C, int 
         tile_products(s.hi[g], s.lo[g], KBh, w.whh, w.bhh, Jb, s.gh[g], G3);
       }
       for (int g = 0; g < groups; ++g) {
-        for (int r = 0; r < 16; ++r) gates_row(s.gi[g] + (t * 16 + r) * G3, s.gh[g] + r * G3, s.h[g] + r * Hp, Hp);
+        // the group's padding rows (past n[g]) keep their zero state: their products are computed with the
+        // tile's other rows, their gates not
+        gates_rows(s.gi[g] + t * 16 * G3, s.gh[g], s.h[g], G3, Hp, n[g], Hp);
         if (!last) {
           std::copy(s.h[g], s.h[g] + 16 * Hp, s.enc[g] + t * 16 * Hp);
           continue;
