@@ -419,6 +419,40 @@ void vehicle_stage(const torch::Tensor& seq, const torch::Tensor& enc_wih_t, con
 enum Inputs { kDisplacement = 0, kPosition = 1, kBoth = 2 };
 enum Adjacency { kReciprocal = 0, kDistance = 1, kOnes = 2 };
 
+#ifdef __AVX512F__
+// 1 / sqrt(x) for 16 floats > 0: the 14-bit estimate and one Newton step (about 2^-27), instead of a square
+// root and a division (each a fraction of the throughput: together they were half of the spatial stage's
+// adjacency time).
+inline __m512 rsqrt16(__m512 x) {
+  const __m512 r = _mm512_rsqrt14_ps(x);
+  const __m512 hx = _mm512_mul_ps(x, _mm512_set1_ps(0.5f));
+  return _mm512_mul_ps(r, _mm512_fnmadd_ps(_mm512_mul_ps(hx, r), r, _mm512_set1_ps(1.5f)));  // r (1.5 - x r^2 / 2)
+}
+
+// Row i of the reciprocal-distance A_hat (1 on the diagonal, 1 / max(d, min_distance) off it, 0 where
+// either vehicle is absent) into ai [N]; returns Lambda^-1/2 of the row (0 for an absent vehicle).
+inline float reciprocal_row(const float* px, const float* py, const float* valid, int64_t N, int64_t i, float md2,
+                            float* ai) {
+  const __m512 xi = _mm512_set1_ps(px[i]), yi = _mm512_set1_ps(py[i]), vi = _mm512_set1_ps(valid[i]);
+  const __m512 floor2 = _mm512_set1_ps(md2), one = _mm512_set1_ps(1.0f);
+  const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+  __m512 deg = _mm512_setzero_ps();
+  for (int64_t j = 0; j < N; j += kLanes) {
+    const __mmask16 m = N - j >= kLanes ? 0xFFFF : static_cast<__mmask16>((1u << (N - j)) - 1);
+    const __m512 dx = _mm512_sub_ps(xi, _mm512_maskz_loadu_ps(m, px + j));
+    const __m512 dy = _mm512_sub_ps(yi, _mm512_maskz_loadu_ps(m, py + j));
+    __m512 w = rsqrt16(_mm512_max_ps(floor2, _mm512_fmadd_ps(dx, dx, _mm512_mul_ps(dy, dy))));
+    const __mmask16 self = _mm512_cmpeq_epi32_mask(_mm512_add_epi32(lane, _mm512_set1_epi32(static_cast<int>(j))),
+                                                   _mm512_set1_epi32(static_cast<int>(i)));
+    w = _mm512_mul_ps(_mm512_mul_ps(_mm512_mask_mov_ps(w, self, one), vi), _mm512_maskz_loadu_ps(m, valid + j));
+    _mm512_mask_storeu_ps(ai + j, m, w);
+    deg = _mm512_add_ps(deg, w);  // the lanes past N are 0 (valid loaded as 0 there)
+  }
+  const float d = _mm512_reduce_add_ps(deg);
+  return d > 0.0f ? 1.0f / std::sqrt(std::max(d, 1e-12f)) : 0.0f;
+}
+#endif
+
 void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, const torch::Tensor& veh_mask,
                    const torch::Tensor& embed_w, const torch::Tensor& embed_b, const torch::Tensor& gcn_w,
                    const torch::Tensor& gcn_b, const torch::Tensor& prelu, int64_t inputs, bool observed,
@@ -490,6 +524,12 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
       // A_hat = A + I on present vehicles, its degree and Lambda^-1/2 (0 for absent ones)
       for (int64_t i = 0; i < N; ++i) {
         float* ai = a.data() + i * N;
+#ifdef __AVX512F__
+        if (adjacency == kReciprocal) {  // the default: 16 pairs at a time, 1 / sqrt as rsqrt16
+          inv[i] = reciprocal_row(px.data(), py.data(), valid.data(), N, i, md2, ai);
+          continue;
+        }
+#endif
 #pragma omp simd
         for (int64_t j = 0; j < N; ++j) {
           const float dx = px[i] - px[j], dy = py[i] - py[j];
