@@ -315,6 +315,28 @@ def test_amx_vehicle_stage_equals_the_eager_vehicle_stage_to_split_bf16(cfg):
     assert worst > 0  # the split-bf16 kernel, not the fp32 one by mistake
 
 
+@pytest.mark.parametrize("backend", ["fused", "fused-amx"])
+def test_fused_paths_pass_a_nan_on_as_eager_does(model, backend):
+    """A NaN position gives NaN outputs where eager's are NaN (the scene's vehicles, through the graph
+    convolution) and leaves the other scenes as they were: the kernels' fast exponentials, reciprocals and
+    square roots must not turn bad input into plausible numbers."""
+    from gstcn.deploy.export import available
+
+    _fused_or_skip()
+    ok, why = available(backend)
+    if not ok:
+        pytest.skip(f"{backend}: {why}")
+    fast = optimize(model, backend, threads=2)
+    h, hm, vm = example_inputs(30, 2, seed=3)
+    h[0, 4, 7, 0] = float("nan")
+    with torch.no_grad():
+        e = model(h, hm, vm)
+    got = torch.as_tensor(fast(h, hm, vm))
+    assert torch.isnan(e[0]).any(-1).all() and not torch.isnan(e[1]).any()  # eager: every vehicle of scene 0
+    assert torch.equal(torch.isnan(got).any(-1), torch.isnan(e).any(-1))
+    assert float((got[1, ..., :2] - e[1, ..., :2]).abs().max()) <= 1e-3
+
+
 @pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
 def test_fused_paths_match_eager(model, backend):
     _fused_or_skip()

@@ -146,7 +146,9 @@ inline void exp_k16(__m512 (&x)[S]) {
   constexpr float kMax = 88.0f / (K < 0 ? -K : K), k = static_cast<float>(K);
   __m512 n[S];
   for (int i = 0; i < S; ++i) {
-    // (constant first: min / max return their second operand when one is NaN, so a NaN stays NaN)
+    // (constant first: min / max return their second operand when one is NaN, so a NaN stays NaN - as
+    // written; -ffast-math lets the compiler drop that, and a NaN input's NaN outputs are tested for the
+    // whole pass instead: tests/test_deploy.py, test_fused_paths_pass_a_nan_on_as_eager_does)
     x[i] = _mm512_max_ps(_mm512_set1_ps(-kMax), _mm512_min_ps(_mm512_set1_ps(kMax), x[i]));
     n[i] = _mm512_roundscale_ps(_mm512_mul_ps(x[i], _mm512_set1_ps(k * 1.44269504f)), _MM_FROUND_TO_NEAREST_INT);
   }
