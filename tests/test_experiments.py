@@ -171,7 +171,8 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
     recipe = cfg("--preset", "recipe")
     assert recipe.observed_input and recipe.base_velocity == "own-or-neighbours" and recipe.dropout == 0.0
     assert cfg("--preset", "recipe", "--dropout", "0.5").dropout == 0.5 and cfg().dropout == 0.5
-    assert PRESETS["recipe"].truncate == 0.1 and PRESETS["recipe"].speed_scale == 0.2 and PRESETS["recipe"].mirror == 0.5
+    r = PRESETS["recipe"]
+    assert r.truncate == 0.1 and r.speed_scale == 0.2 and r.mirror == 0.5
     assert not cfg("--preset", "recipe", "--no-observed-input").observed_input
     assert cfg("--preset", "recipe", "--base-velocity", "own").base_velocity == "own"
     plain = cfg()
