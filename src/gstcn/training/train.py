@@ -77,7 +77,8 @@ PRESETS = {
     # 20 epochs with a cosine learning rate, mirror and speed augmentation, the final weights (the 25-scene
     # validation split is too small to select on), 10% of the vehicles' histories truncated, meant with
     # --extra-data (the per-vehicle NGSIM rows); 18 min on a 2-core CPU with them. Speed scaling 1 +- 0.2
-    # (0.1 before: four seeds each, 0.2 better on validation for three and on both test sites on average)
+    # (0.1 before: five seeds each, 0.2 better on validation for four, level for one, and on both test sites
+    # on average)
     "recipe": TrainConfig(epochs=20, batch_size=32, patience=0, cosine=True, mirror=0.5, speed_scale=0.2,
                           truncate=0.1, select="last"),
 }
