@@ -322,8 +322,7 @@ def test_fused_paths_pass_a_nan_on_as_eager_does(model, backend):
     square roots must not turn bad input into plausible numbers."""
     from gstcn.deploy.export import available
 
-    _fused_or_skip()
-    ok, why = available(backend)
+    ok, why = available(backend)  # the compiler too
     if not ok:
         pytest.skip(f"{backend}: {why}")
     fast = optimize(model, backend, threads=2)

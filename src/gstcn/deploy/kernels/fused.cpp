@@ -431,7 +431,7 @@ inline __m512 rsqrt16(__m512 x) {
 }
 
 // Row i of the reciprocal-distance A_hat (1 on the diagonal, 1 / max(d, min_distance) off it, 0 where
-// either vehicle is absent) into ai [N]; returns Lambda^-1/2 of the row (0 for an absent vehicle).
+// either vehicle is absent) into ai [N]; returns the row's degree (its sum).
 inline float reciprocal_row(const float* px, const float* py, const float* valid, int64_t N, int64_t i, float md2,
                             float* ai) {
   const __m512 xi = _mm512_set1_ps(px[i]), yi = _mm512_set1_ps(py[i]), vi = _mm512_set1_ps(valid[i]);
@@ -449,8 +449,7 @@ inline float reciprocal_row(const float* px, const float* py, const float* valid
     _mm512_mask_storeu_ps(ai + j, m, w);
     deg = _mm512_add_ps(deg, w);  // the lanes past N are 0 (valid loaded as 0 there)
   }
-  const float d = _mm512_reduce_add_ps(deg);
-  return d > 0.0f ? 1.0f / std::sqrt(std::max(d, 1e-12f)) : 0.0f;
+  return _mm512_reduce_add_ps(deg);
 }
 #endif
 
@@ -525,23 +524,24 @@ void spatial_stage(const torch::Tensor& hist, const torch::Tensor& hist_mask, co
       // A_hat = A + I on present vehicles, its degree and Lambda^-1/2 (0 for absent ones)
       for (int64_t i = 0; i < N; ++i) {
         float* ai = a.data() + i * N;
-#ifdef __AVX512F__
-        if (adjacency == kReciprocal) {  // the default: 16 pairs at a time, 1 / sqrt as rsqrt16
-          inv[i] = reciprocal_row(px.data(), py.data(), valid.data(), N, i, md2, ai);
-          continue;
-        }
-#endif
-#pragma omp simd
-        for (int64_t j = 0; j < N; ++j) {
-          const float dx = px[i] - px[j], dy = py[i] - py[j];
-          const float d2 = dx * dx + dy * dy;
-          float w = adjacency == kReciprocal ? 1.0f / std::sqrt(std::max(d2, md2))
-                  : adjacency == kDistance  ? std::sqrt(d2)
-                                            : 1.0f;
-          ai[j] = (j == i ? 1.0f : w) * valid[i] * valid[j];
-        }
         float deg = 0.0f;
-        for (int64_t j = 0; j < N; ++j) deg += ai[j];
+#ifdef __AVX512F__
+        if (adjacency == kReciprocal)  // the default: 16 pairs at a time, 1 / sqrt as rsqrt16
+          deg = reciprocal_row(px.data(), py.data(), valid.data(), N, i, md2, ai);
+        else
+#endif
+        {
+#pragma omp simd
+          for (int64_t j = 0; j < N; ++j) {
+            const float dx = px[i] - px[j], dy = py[i] - py[j];
+            const float d2 = dx * dx + dy * dy;
+            float w = adjacency == kReciprocal ? 1.0f / std::sqrt(std::max(d2, md2))
+                    : adjacency == kDistance  ? std::sqrt(d2)
+                                              : 1.0f;
+            ai[j] = (j == i ? 1.0f : w) * valid[i] * valid[j];
+          }
+          for (int64_t j = 0; j < N; ++j) deg += ai[j];
+        }
         inv[i] = deg > 0.0f ? 1.0f / std::sqrt(std::max(deg, 1e-12f)) : 0.0f;
       }
       for (int64_t l = 0; l < L; ++l) {
