@@ -36,7 +36,9 @@ def main() -> None:
             continue
         cfg = json.loads(cfg_path.read_text())
         extra = [Path(p).name for p in cfg["train"].get("extra_data", [])]
-        if cfg.get("arch") != "gstcn" or cfg["train"]["epochs"] != a.epochs or Path(cfg["data"]).name != a.data or extra != [a.extra]:
+        same = (cfg.get("arch"), cfg["train"]["epochs"], Path(cfg["data"]).name, extra) == (
+            "gstcn", a.epochs, a.data, [a.extra])
+        if not same:
             continue
         val = [r for r in csv.DictReader(metrics.open()) if r.get("val_rmse_avg")]
         if not val:
