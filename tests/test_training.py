@@ -21,7 +21,7 @@ from gstcn.evaluation.evaluate import evaluate_all
 from gstcn.models.gstcn import GSTCNConfig
 from gstcn.models.registry import build_model
 from gstcn.predict import predict_arrays, predict_dataset
-from gstcn.training.train import TrainConfig, load_model, train
+from gstcn.training.train import SMALL_VALIDATION, TrainConfig, load_model, train, validation_warning
 
 
 @pytest.fixture(scope="module")
@@ -49,10 +49,12 @@ def _small_indices(ds, n=40):
     return ds.indices("train")[:n], ds.indices("val")[:20]
 
 
-def test_save_load_round_trip(ngsim_data, tmp_path):
+def test_save_load_round_trip(ngsim_data, tmp_path, capsys):
     _, data, ds = ngsim_data
     tr, va = _small_indices(ds)
     best = train(data, tmp_path / "run", GSTCNConfig(), TINY, progress=False, train_indices=tr, val_indices=va)
+    # a validation split this small is named as such, on stderr and in the run's config
+    assert f"the validation split has only {len(va)} scenes" in capsys.readouterr().err
     m = load_model(best)
     ck = torch.load(best, weights_only=False)
     from gstcn.training.train import PredictorModule
@@ -65,6 +67,8 @@ def test_save_load_round_trip(ngsim_data, tmp_path):
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["model"]["adjacency"] == "reciprocal" and cfg["parameters"] == 40220
     assert cfg["data_summary"]["scenes"] == len(ds)
+    assert cfg["warnings"] == [validation_warning(len(va))] and len(va) < SMALL_VALIDATION
+    assert validation_warning(SMALL_VALIDATION) is None and validation_warning(SMALL_VALIDATION - 1)
     assert (tmp_path / "run" / "logs" / "version_0" / "metrics.csv").exists()
     assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp*"))  # atomic writes leave no temp files
 

@@ -244,6 +244,19 @@ class PredictorModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
 
 
+SMALL_VALIDATION = 100  # scenes; README, "what the validation split can tell" (25 scenes ranked runs unlike the tests)
+
+
+def validation_warning(n_val: int) -> str | None:
+    """The warning for a validation split of ``n_val`` scenes, or None when it is not small: on the shared
+    US-101 split (25 validation scenes) the validation RMSE ranked 25 runs unlike either test set (Spearman
+    0.31) while the two test sets agreed (0.83), so model choices made on so few scenes are noise."""
+    if n_val >= SMALL_VALIDATION:
+        return None
+    return (f"the validation split has only {n_val} scenes (< {SMALL_VALIDATION}): model choices made on it "
+            f"(--select, hyperparameters) are noisy; prepare with a larger validation share where the data allow")
+
+
 def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
@@ -396,6 +409,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ValueError(f"{data}: the train split is empty")
     if len(va) == 0:
         raise ValueError(f"{data}: the validation split is empty; prepare with other --fractions or --split")
+    small_val = validation_warning(len(va))
+    if small_val:
+        print(f"warning: {data}: {small_val}", file=sys.stderr)
+        extra_config = {**(extra_config or {}), "warnings": [small_val]}
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
