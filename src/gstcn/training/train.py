@@ -244,7 +244,7 @@ class PredictorModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": "val_nll"}}
 
 
-SMALL_VALIDATION = 100  # scenes; README, "what the validation split can tell" (25 scenes ranked runs unlike the tests)
+SMALL_VALIDATION = 100  # scenes (README, Results: the speed-scaling round, scripts/val_test_agreement.py)
 
 
 def validation_warning(n_val: int) -> str | None:
