@@ -10,19 +10,15 @@ import argparse
 
 import numpy as np
 
-from gstcn.data.scenes import FRAME_DT, SceneDataset
+from gstcn.data.scenes import SceneDataset
 
 
 def block_keys(ds: SceneDataset) -> np.ndarray:
-    """Each scene's (recording group, time block) key as ``assign_splits`` (method 'time') makes it."""
+    """Each scene's (recording group, time block) key, as ``assign_splits`` (method 'time') made the split."""
     cfg = ds.meta.get("split") or {}
     if cfg.get("method") != "time":
         raise SystemExit(f"the dataset was split by {cfg.get('method')!r}; this script moves time blocks")
-    c = ds.config
-    group, offset = ds.recording_groups()
-    block = max(1, int(round(cfg["block_seconds"] / FRAME_DT)))
-    start = ds.sc_t0 + offset[ds.sc_rec] - (c.hist_steps - 1) * c.step
-    return group[ds.sc_rec].astype(np.int64) * (1 << 32) + start // block
+    return ds.time_blocks(cfg["block_seconds"])[0]
 
 
 def main() -> None:
@@ -40,10 +36,11 @@ def main() -> None:
     for k in train_keys[np.argsort(counts)]:  # smallest first, so that training loses as little as it can
         if (split == 1).sum() >= a.min_val:
             break
-        if (split == 0).sum() - (keys == k).sum() <= 0:
+        block = (keys == k) & (split == 0)
+        if (split == 0).sum() - block.sum() <= 0:
             break
-        split[(keys == k) & (split == 0)] = 1
-        moved.append(int((keys == k).sum()))
+        split[block] = 1
+        moved.append(int(block.sum()))
     if (split == 1).sum() < a.min_val:
         raise SystemExit(f"cannot reach {a.min_val} validation scenes without emptying the train split")
     ds.split = split

@@ -205,6 +205,18 @@ class SceneDataset:
         g[lone] = (g.max() + 1 if (~lone).any() else 0) + np.arange(int(lone.sum()))
         return g, off
 
+    def time_blocks(self, block_seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        """(key, crosses) per scene for the 'time' split: key = (recording group, block of ``block_seconds``
+        on the group's time axis in which the window's span [t0 - history, t0 + future] starts); crosses: the
+        span ends in another block."""
+        c = self.config
+        group, offset = self.recording_groups()
+        block = max(1, int(round(block_seconds / FRAME_DT)))
+        start = self.sc_t0 + offset[self.sc_rec] - (c.hist_steps - 1) * c.step  # on the group's time axis
+        end = self.sc_t0 + offset[self.sc_rec] + c.fut_steps * c.step
+        b0, b1 = start // block, end // block
+        return group[self.sc_rec] * (1 << 32) + b0, b0 != b1
+
     def indices(self, split: str | None) -> np.ndarray:
         if split is None:
             return np.flatnonzero(self.split >= 0)
@@ -507,7 +519,6 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         fr = np.array([fr[0], fr[1], 0.0])
     fr = fr / fr.sum()
     rng = np.random.default_rng(cfg.seed)
-    c = ds.config
 
     def to_split(keys: np.ndarray) -> np.ndarray:
         uk, inv = np.unique(keys, return_inverse=True)
@@ -525,17 +536,14 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         out[perm] = lab
         return out[inv]
 
-    group, offset = ds.recording_groups()
+    group, _ = ds.recording_groups()
     held_trk = np.isin(ds.recording_sites()[ds.trk_rec], list(cfg.test_sites))
     ds.trk_split = None
     split = np.full(len(ds), 2, np.int8)  # held-out sites stay test
     if cfg.method == "time":
-        block = max(1, int(round(cfg.block_seconds / FRAME_DT)))
-        start = ds.sc_t0 + offset[ds.sc_rec] - (c.hist_steps - 1) * c.step  # on the group's time axis
-        end = ds.sc_t0 + offset[ds.sc_rec] + c.fut_steps * c.step
-        b0, b1 = start // block, end // block
-        split[~held] = to_split((group[ds.sc_rec] * (1 << 32) + b0)[~held])
-        split[(b0 != b1) & ~held] = -1
+        key, crosses = ds.time_blocks(cfg.block_seconds)
+        split[~held] = to_split(key[~held])
+        split[crosses & ~held] = -1
     elif cfg.method == "vehicle":
         trk_split = np.full(len(ds.trk_rec), 2, np.int8)
         trk_split[~held_trk] = to_split((group[ds.trk_rec] * (1 << 40) + ds.trk_vid)[~held_trk])
