@@ -131,6 +131,7 @@ class SceneDataset:
     config: SceneConfig
     meta: dict = field(default_factory=dict)
     # vehicle split only: each track's split; a member's future is ground truth only in its own split
+    # (-1: ground truth in any scene, for the tracks of a dataset without per-track splits joined by concat)
     trk_split: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -247,7 +248,7 @@ class SceneDataset:
         rows = np.where(inside, self.trk_off[t][:, :, None] + k.clip(min=0), 0)
         ok = inside & self.valid[rows]
         if self.trk_split is not None:  # vehicle split: other splits' vehicles are inputs, not ground truth
-            own = (self.trk_split[t] == self.split[idx][:, None]) | ~veh_mask
+            own = (self.trk_split[t] == self.split[idx][:, None]) | (self.trk_split[t] < 0) | ~veh_mask
             ok[:, :, th:] &= own[:, :, None]
         xy = np.where(ok[..., None], self.pos[rows], np.nan)
         return {"hist": xy[:, :, :th], "fut": xy[:, :, th:], "hist_mask": ok[:, :, :th], "fut_mask": ok[:, :, th:],
@@ -343,7 +344,8 @@ class SceneDataset:
             def own(ds):  # a dataset without per-track splits: each track in its scenes' split (or the one given)
                 if ds is other and split is not None:
                     return np.full(len(ds.trk_vid), SPLITS.index(split), np.int8)
-                return ds.trk_split if ds.trk_split is not None else np.zeros(len(ds.trk_vid), np.int8)
+                # -1, not 0: a time-split dataset's val/test futures must stay ground truth in its own scenes
+                return ds.trk_split if ds.trk_split is not None else np.full(len(ds.trk_vid), -1, np.int8)
             trk_split = np.concatenate([own(self), own(other)])
         meta = dict(self.meta)
         meta["sites"] = {**{r: s for r, s in zip(self.recordings, self.recording_sites())},
