@@ -285,6 +285,54 @@ def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(
         ds.concat(ds)
 
 
+def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):
+    """--extra-val: an extra dataset's own val-block scenes join validation when none of their vehicles is in
+    any main scene; the rest of its val blocks is neither validated nor trained on; val/test futures stay
+    ground truth (a main dataset without per-track splits joined to one with them used to lose them)."""
+    from gstcn.errors import ConfigError
+    from gstcn.training.train import with_extra_data
+
+    write_ngsim(partial_tracks(40), tmp_path / "main.txt", layout="txt")
+    write_ngsim(partial_tracks(60), tmp_path / "other.txt", layout="txt")  # the same 40 vehicles and 20 more
+    blocks = dict(method="time", block_seconds=10.0)
+    ds = prepare([tmp_path / "main.txt"], tmp_path / "main.npz", split_cfg=SplitConfig(**blocks))
+    ex = prepare([tmp_path / "other.txt"], tmp_path / "other.npz", split_cfg=SplitConfig(**blocks, seed=3))
+    joined, rep = with_extra_data(ds, [tmp_path / "other.npz"], extra_val=True)
+    r = rep[str(tmp_path / "other.npz")]
+    assert r["added_to_val"] > 0 and r["dropped_own_val_sharing_ids"] > 0 and r["added"] > 0
+    assert len(joined) == len(ds) + r["added"] + r["added_to_val"]
+    assert len(joined.indices("val")) == len(ds.indices("val")) + r["added_to_val"]
+    assert len(joined.indices("train")) == len(ds.indices("train")) + r["added"]
+    assert np.array_equal(joined.indices("test"), ds.indices("test"))
+    new_val = joined.indices("val")[len(ds.indices("val")):]
+    assert new_val.min() >= len(ds)  # the added validation scenes are the extra's ...
+    assert not np.isin(joined.vehicle_ids(new_val), ds.vehicle_ids(ds.indices(None))).any()  # ... unseen ones
+    held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")])
+    added_train = joined.indices("train")[len(ds.indices("train")):]
+    assert not np.isin(joined.vehicle_ids(added_train), held).any()
+    # no scene of the extra's val blocks is trained on: the added train scenes are its train / test blocks
+    own_val = ex.split == 1
+    ok = ~ex.scenes_with_vehicles(held) & (ex.split >= 0)
+    g_train = joined.gather(added_train)
+    g_ex = ex.gather(np.flatnonzero(ok & ~own_val))
+    np.testing.assert_array_equal(g_train["hist"], g_ex["hist"])
+    # every validation future is ground truth, in the main scenes as in the added ones
+    main_val = ds.indices("val")
+    np.testing.assert_array_equal(joined.gather(main_val)["fut_mask"], ds.gather(main_val)["fut_mask"])
+    assert joined.gather(new_val)["fut_mask"][:, 0].any(axis=1).all()  # each centre vehicle has a future
+    # a vehicle-split extra joined to this time-split dataset: the main val / test futures stay ground truth
+    write_ngsim(partial_tracks(60), tmp_path / "veh.txt", layout="txt")
+    prepare([tmp_path / "veh.txt"], tmp_path / "veh.npz", split_cfg=SplitConfig(method="vehicle", seed=1))
+    mixed, _ = with_extra_data(ds, [tmp_path / "veh.npz"])
+    assert mixed.trk_split is not None
+    vt = np.r_[ds.indices("val"), ds.indices("test")]
+    np.testing.assert_array_equal(mixed.gather(vt)["fut_mask"], ds.gather(vt)["fut_mask"])
+    with pytest.raises(ConfigError, match="veh.npz: --extra-val needs"):
+        with_extra_data(ds, [tmp_path / "veh.npz"], extra_val=True)
+    with pytest.raises(ConfigError, match="--extra-val needs a time"):
+        with_extra_data(mixed, [tmp_path / "other.npz"], extra_val=True)
+
+
 def _weights(path):
     return {k: v for k, v in torch.load(path, weights_only=True)["state_dict"].items()}
 

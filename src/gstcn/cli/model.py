@@ -21,6 +21,8 @@ def train_config(a):
         cfg.extra_data = tuple(a.extra_data)
     if a.keep_shared_ids:
         cfg.exclude_shared_ids = False
+    if a.extra_val:
+        cfg.extra_val = True
 
     return cfg
 
@@ -168,6 +170,9 @@ def register(sub) -> None:
                         "their scenes holding a vehicle id of --data's val/test scenes are dropped")
     s.add_argument("--keep-shared-ids", action="store_true",
                    help="keep extra scenes that share vehicle ids with --data's val/test scenes (other sites)")
+    s.add_argument("--extra-val", action="store_true",
+                   help="validate on the --extra-data sets' own val time blocks as well (those scenes are not "
+                        "trained on; scenes sharing a vehicle id with any --data scene are left out)")
     s.add_argument("--mirror", type=float, help="augmentation: probability of mirroring a scene across the road")
     s.add_argument("--truncate", type=float,
                    help="augmentation: probability of cutting a vehicle's history to its last 1..T-1 points "

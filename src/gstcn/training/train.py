@@ -27,7 +27,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, WeightAv
 
 from .. import __version__
 from ..data.batching import scene_loader
-from ..data.scenes import SceneDataset
+from ..data.scenes import SPLITS, SceneDataset
 from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
 from ..gaussian import beta_weighted_nll, masked_nll
@@ -54,6 +54,7 @@ class TrainConfig:
     # the recipe's ingredients (README "Training that generalises"); each is recorded in config.json
     extra_data: tuple = ()  # prepared datasets whose scenes are added to training (val / test stay the main one's)
     exclude_shared_ids: bool = True  # drop extra scenes holding a vehicle id of the main val / test scenes
+    extra_val: bool = False  # validate on the extra datasets' own val time blocks too (not trained on)
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
     truncate: float = 0.0  # probability of cutting a training vehicle's history to its last 1..T-1 points
@@ -322,24 +323,54 @@ def _reorder_mirrored(batch, flip):
                       centre=centre)
 
 
-def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None) -> tuple[SceneDataset, dict]:
+def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None,
+                    extra_val: bool = False) -> tuple[SceneDataset, dict]:
     """``ds`` with the scenes of the prepared datasets ``paths`` added to its train split.
 
     With ``exclude_shared_ids`` an extra scene is dropped if any of its vehicles has the id of a vehicle in
     ``ds``'s val or test scenes: NGSIM ids are the vehicle ids of the CommonRoad US-101 files, so the
     per-vehicle NGSIM rows would otherwise bring test vehicles' trajectories into training. (Conservative:
-    ids restart per NGSIM period and site, so some unrelated scenes go too.) Returns the joined dataset
-    and what was added (recorded in the run's config)."""
+    ids restart per NGSIM period and site, so some unrelated scenes go too.)
+
+    With ``extra_val`` each extra dataset's own val split (its time blocks, prepared as any dataset) joins
+    the validation split instead of training: the 25 US-101 validation scenes are too few to choose on
+    (README). Such a scene is used only if none of its vehicle ids is in any of ``ds``'s scenes (train
+    included: the same vehicle-moment may be in a CommonRoad training scene), and the rest of that val
+    split is dropped, not trained on (it overlaps in time the validation scenes kept). Returns the joined
+    dataset and what was added (recorded in the run's config)."""
     held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude_shared_ids else []
+    if extra_val and ds.trk_split is not None:
+        raise ConfigError("--extra-val needs a time- or recording-split dataset: with a vehicle split (per-track "
+                          "splits) an extra scene's tracks have no split of their own")
+    anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
     report = {}
     for p in paths:
         ex = SceneDataset.load(p)
-        keep = (~ex.scenes_with_vehicles(held) if exclude_shared_ids else np.ones(len(ex), bool)) & (ex.split >= 0)
-        report[str(p)] = {"scenes": int(len(ex)), "added": int(keep.sum()),
-                          "dropped_sharing_ids_with_val_test": int((~keep & (ex.split >= 0)).sum())}
-        ds = ds.concat(ex.subset(np.flatnonzero(keep)), split="train")
+        if extra_val and ex.trk_split is not None:
+            raise ConfigError(f"{p}: --extra-val needs extra data prepared with a time or recording split, not a "
+                              "vehicle split (its val scenes hold other splits' vehicles)")
+        ok = (~ex.scenes_with_vehicles(held) if exclude_shared_ids else np.ones(len(ex), bool)) & (ex.split >= 0)
+        row = {"scenes": int(len(ex))}
+        if extra_val:
+            own_val = ex.split == SPLITS.index("val")
+            to_val = ok & own_val & ~ex.scenes_with_vehicles(anywhere)
+            to_train = ok & ~own_val
+            row.update(added=int(to_train.sum()), added_to_val=int(to_val.sum()),
+                       dropped_own_val_sharing_ids=int((ok & own_val & ~to_val).sum()))
+        else:
+            to_val, to_train = np.zeros(len(ex), bool), ok
+            row["added"] = int(ok.sum())
+        row["dropped_sharing_ids_with_val_test"] = int((~ok & (ex.split >= 0)).sum())
+        report[str(p)] = row
+        keep = np.flatnonzero(to_train | to_val)
+        sub = ex.subset(keep)
+        if extra_val:  # (no per-track splits here: checked above)
+            sub.split = np.where(to_val[keep], SPLITS.index("val"), SPLITS.index("train")).astype(ex.split.dtype)
+            ds = ds.concat(sub)
+        else:  # all train, every vehicle's future ground truth (also a vehicle-split extra's)
+            ds = ds.concat(sub, split="train")
         if log:
-            log(f"extra training data {p}: {report[str(p)]}")
+            log(f"extra data {p}: {row}")
     return ds, report
 
 
@@ -389,7 +420,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     ds = dataset if dataset is not None else SceneDataset.load(data)
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
-        ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids)
+        ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
+                                           extra_val=train_cfg.extra_val)
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
