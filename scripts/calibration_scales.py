@@ -1,0 +1,70 @@
+"""Can a per-horizon scale of the predicted covariances, fitted on a large validation split, bring the
+68% / 95% ellipses to nominal on unseen test sets? Prints the scales fitted two ways (the NLL's closed form
+s^2 = mean squared Mahalanobis distance / 2, and the scale that minimises the larger of the two coverage
+misses on validation) and the 68% / 95% coverage at 1..5 s on each test set before and after.
+
+    python scripts/calibration_scales.py CHECKPOINT [--data runs/us101-lf.npz] [--extra runs/partial.npz]
+        [--test runs/us101-lf.npz runs/cross-mona.npz]
+
+Validation = the --extra-val split: --data's val scenes and the extra dataset's unseen val blocks."""
+import argparse
+
+import numpy as np
+import torch
+
+from gstcn import gaussian
+from gstcn.data.batching import scene_loader
+from gstcn.data.scenes import SceneDataset
+from gstcn.models.checkpoint import load_model
+from gstcn.training.train import with_extra_data
+
+LEVELS = (0.68, 0.95)
+
+
+@torch.no_grad()
+def mahalanobis2(model, ds, idx) -> np.ndarray:
+    """[vehicles, F] squared Mahalanobis distances of the true positions, NaN where there is no truth."""
+    out = []
+    for b in scene_loader(ds, idx, 128):
+        d2 = gaussian.mahalanobis2(model(*b.inputs).double(), b.fut.double())
+        out.append(np.where(b.fut_mask.numpy(), d2.numpy(), np.nan).reshape(-1, d2.shape[-1]))
+    return np.concatenate(out)
+
+
+def coverage(d2: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """[levels, F] fraction inside each ellipse with the covariances scaled by s^2 per step."""
+    r2 = np.array([gaussian.ellipse_radius2(p) for p in LEVELS])[:, None, None]
+    ok = ~np.isnan(d2)
+    inside = (np.where(ok, d2, np.inf) / s**2)[None] <= r2
+    return inside.sum(1) / ok.sum(0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint")
+    ap.add_argument("--data", default="runs/us101-lf.npz")
+    ap.add_argument("--extra", default="runs/partial.npz")
+    ap.add_argument("--test", nargs="+", default=["runs/us101-lf.npz", "runs/cross-mona.npz"])
+    a = ap.parse_args()
+    model = load_model(a.checkpoint).eval()
+    joined, _ = with_extra_data(SceneDataset.load(a.data), [a.extra], extra_val=True)
+    val = mahalanobis2(model, joined, joined.indices("val"))
+    steps = val.shape[1]
+    s_nll = np.sqrt(np.nanmean(val, 0) / 2)
+    grid = np.exp(np.linspace(np.log(0.5), np.log(2.0), 301))
+    miss = np.stack([np.abs(coverage(val, np.full(steps, g)) - np.array(LEVELS)[:, None]).max(0) for g in grid])
+    s_cov = grid[miss.argmin(0)]
+    h = np.arange(4, steps, 5)  # 1..5 s at 5 Hz
+    print(f"validation: {len(joined.indices('val'))} scenes, {int((~np.isnan(val)).any(1).sum())} vehicles")
+    print("scale (NLL)     ", np.round(s_nll[h], 3).tolist())
+    print("scale (coverage)", np.round(s_cov[h], 3).tolist())
+    sets = [("validation", val)] + [(p, mahalanobis2(model, ds, ds.indices("test")))
+                                    for p in a.test for ds in [SceneDataset.load(p)]]
+    for name, d2 in sets:
+        for how, s in (("as predicted", np.ones(steps)), ("NLL scale", s_nll), ("coverage scale", s_cov)):
+            c = np.round(100 * coverage(d2, s)[:, h], 1)
+            print(f"{name}, {how}: 68% {c[0].tolist()}  95% {c[1].tolist()}")
+
+
+if __name__ == "__main__":
+    main()
