@@ -315,7 +315,7 @@ class SceneDataset:
         """The same tracks with only some scenes (used by experiments and tests)."""
         scene_idx = np.asarray(scene_idx, np.int64)
         n = self.sc_n[scene_idx]
-        off = np.r_[0, np.cumsum(n)[:-1]].astype(np.int64)
+        off = (np.cumsum(n) - n).astype(np.int64)  # (np.r_[0, ...] would leave one offset for no scene)
         mem = self.members[self.member_rows(scene_idx)]
         kw = {k: getattr(self, k) for k in _ARRAYS}
         kw.update(sc_rec=self.sc_rec[scene_idx], sc_t0=self.sc_t0[scene_idx], sc_centre=self.sc_centre[scene_idx],
