@@ -319,7 +319,25 @@ def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):
     # every validation future is ground truth, in the main scenes as in the added ones
     main_val = ds.indices("val")
     np.testing.assert_array_equal(joined.gather(main_val)["fut_mask"], ds.gather(main_val)["fut_mask"])
-    assert joined.gather(new_val)["fut_mask"][:, 0].any(axis=1).all()  # each centre vehicle has a future
+    # the added validation scenes are the extra's own val-block scenes, unseen and whole
+    g_val = joined.gather(new_val)
+    unseen = ~ex.scenes_with_vehicles(ds.vehicle_ids(ds.indices(None)))
+    np.testing.assert_array_equal(g_val["hist"], ex.gather(np.flatnonzero(own_val & ok & unseen))["hist"])
+    assert g_val["fut_mask"][np.arange(len(new_val)), joined.sc_centre[new_val]].all()
+    # a second extra is checked against the first one's new validation and training vehicles
+    write_ngsim(partial_tracks(60), tmp_path / "again.txt", layout="txt")  # the same vehicles again
+    prepare([tmp_path / "again.txt"], tmp_path / "again.npz", split_cfg=SplitConfig(**blocks, seed=3))
+    two, rep2 = with_extra_data(ds, [tmp_path / "other.npz", tmp_path / "again.npz"], extra_val=True)
+    first, second = np.arange(len(joined)), np.arange(len(joined), len(two))
+    t1, v1 = first[two.split[first] == 0][len(ds.indices("train")):], new_val
+    t2, v2 = second[two.split[second] == 0], second[two.split[second] == 1]
+    assert len(t2) > 0 and not np.isin(two.vehicle_ids(t2), two.vehicle_ids(v1)).any()
+    assert not np.isin(two.vehicle_ids(v2), two.vehicle_ids(t1)).any() if len(v2) else True
+    assert rep2[str(tmp_path / "again.npz")]["added_to_val"] < r["added_to_val"]
+    # an extra that loses every scene to the filters joins as nothing (and the result still saves and loads)
+    none = ds.concat(ex.subset(np.array([], np.int64)), split="train")
+    none.save(tmp_path / "none.npz")
+    assert len(SceneDataset.load(tmp_path / "none.npz")) == len(ds)
     # a vehicle-split extra joined to this time-split dataset: the main val / test futures stay ground truth
     write_ngsim(partial_tracks(60), tmp_path / "veh.txt", layout="txt")
     prepare([tmp_path / "veh.txt"], tmp_path / "veh.npz", split_cfg=SplitConfig(method="vehicle", seed=1))
@@ -331,6 +349,12 @@ def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):
         with_extra_data(ds, [tmp_path / "veh.npz"], extra_val=True)
     with pytest.raises(ConfigError, match="--extra-val needs a time"):
         with_extra_data(mixed, [tmp_path / "other.npz"], extra_val=True)
+    # random windows overlap across splits: not a validation to add
+    prepare([tmp_path / "veh.txt"], tmp_path / "rnd.npz", split_cfg=SplitConfig(method="random", seed=1))
+    with pytest.raises(ConfigError, match="rnd.npz: --extra-val needs .* not random split"):
+        with_extra_data(ds, [tmp_path / "rnd.npz"], extra_val=True)
+    with pytest.raises(ConfigError, match="give --extra-data too"):
+        train(tmp_path / "main.npz", tmp_path / "run", GSTCNConfig(), TrainConfig(extra_val=True), progress=False)
 
 
 def _weights(path):

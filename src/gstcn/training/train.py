@@ -336,19 +336,23 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
     the validation split instead of training: the 25 US-101 validation scenes are too few to choose on
     (README). Such a scene is used only if none of its vehicle ids is in any of ``ds``'s scenes (train
     included: the same vehicle-moment may be in a CommonRoad training scene), and the rest of that val
-    split is dropped, not trained on (it overlaps in time the validation scenes kept). Returns the joined
-    dataset and what was added (recorded in the run's config)."""
-    held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude_shared_ids else []
+    split is dropped, not trained on (it overlaps in time the validation scenes kept). Each extra dataset is
+    checked against ``ds`` as joined so far, so a second extra neither trains on the first one's new
+    validation vehicles nor validates on its training ones. Returns the joined dataset and what was added
+    (recorded in the run's config)."""
     if extra_val and ds.trk_split is not None:
-        raise ConfigError("--extra-val needs a time- or recording-split dataset: with a vehicle split (per-track "
-                          "splits) an extra scene's tracks have no split of their own")
-    anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
+        raise ConfigError("--extra-val needs a time-split dataset: with a vehicle split (per-track splits) an "
+                          "extra scene's tracks have no split of their own")
     report = {}
     for p in paths:
+        held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude_shared_ids else []
+        anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
         ex = SceneDataset.load(p)
-        if extra_val and ex.trk_split is not None:
-            raise ConfigError(f"{p}: --extra-val needs extra data prepared with a time or recording split, not a "
-                              "vehicle split (its val scenes hold other splits' vehicles)")
+        method = ex.meta.get("split", {}).get("method")
+        if extra_val and (ex.trk_split is not None or method != "time"):
+            raise ConfigError(f"{p}: --extra-val needs extra data prepared with the time split (gstcn prepare's "
+                              f"default), not {method or 'an unknown'} split: only time blocks keep its val "
+                              "scenes apart from its training ones")
         ok = (~ex.scenes_with_vehicles(held) if exclude_shared_ids else np.ones(len(ex), bool)) & (ex.split >= 0)
         row = {"scenes": int(len(ex))}
         if extra_val:
@@ -419,6 +423,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         else None
     ds = dataset if dataset is not None else SceneDataset.load(data)
     extra_report = {}
+    if train_cfg is not None and train_cfg.extra_val and not train_cfg.extra_data:
+        raise ConfigError("--extra-val takes the validation blocks of --extra-data: give --extra-data too")
     if train_cfg is not None and train_cfg.extra_data:
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
                                            extra_val=train_cfg.extra_val)
