@@ -332,7 +332,7 @@ def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):
     t1, v1 = first[two.split[first] == 0][len(ds.indices("train")):], new_val
     t2, v2 = second[two.split[second] == 0], second[two.split[second] == 1]
     assert len(t2) > 0 and not np.isin(two.vehicle_ids(t2), two.vehicle_ids(v1)).any()
-    assert not np.isin(two.vehicle_ids(v2), two.vehicle_ids(t1)).any() if len(v2) else True
+    assert not np.isin(two.vehicle_ids(v2), two.vehicle_ids(t1)).any()
     assert rep2[str(tmp_path / "again.npz")]["added_to_val"] < r["added_to_val"]
     # an extra that loses every scene to the filters joins as nothing (and the result still saves and loads)
     none = ds.concat(ex.subset(np.array([], np.int64)), split="train")

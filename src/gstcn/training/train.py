@@ -423,8 +423,6 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         else None
     ds = dataset if dataset is not None else SceneDataset.load(data)
     extra_report = {}
-    if train_cfg is not None and train_cfg.extra_val and not train_cfg.extra_data:
-        raise ConfigError("--extra-val takes the validation blocks of --extra-data: give --extra-data too")
     if train_cfg is not None and train_cfg.extra_data:
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
                                            extra_val=train_cfg.extra_val)
@@ -441,6 +439,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ConfigError(f"--ema {train_cfg.ema!r}: a decay in [0, 1) (0: no weight averaging)")
     if train_cfg.cosine and train_cfg.lr_step > 0:
         raise ConfigError(f"--cosine and a step schedule (lr_step {train_cfg.lr_step}) exclude each other")
+    if train_cfg.extra_val and not train_cfg.extra_data:
+        raise ConfigError("--extra-val takes the validation blocks of --extra-data: give --extra-data too")
     tr = ds.indices("train") if train_indices is None else train_indices
     va = ds.indices("val") if val_indices is None else val_indices
     if len(tr) == 0:
