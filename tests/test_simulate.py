@@ -10,7 +10,7 @@ pytest.importorskip("sumo", reason="the simulator is the optional extra gstcn[si
 from gstcn.cli import main
 from gstcn.data.ngsim import read_ngsim
 from gstcn.data.prepare import prepare, summarize
-from gstcn.data.simulate import SimConfig, simulate
+from gstcn.data.simulate import SimConfig, sim_config, simulate
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +40,28 @@ def test_simulation_looks_like_a_freeway(sim_file):
     assert v.max() < 2.5
     lc = (d.groupby("vehicle_id")["lane"].diff().fillna(0) != 0).sum()
     assert lc > 20
+
+
+def test_the_us101_profile_is_slower_and_noisier_than_the_demo(sim_file, tmp_path, capsys):
+    """`--profile us101` (the settings closer to NGSIM US-101): a lower speed limit, and white position noise
+    on top of SUMO's exact positions, so 10 Hz lateral steps jitter where the demo's are smooth; the
+    summary records every setting used; an unknown profile is refused by name."""
+    import json as _json
+
+    out = tmp_path / "us101.txt"
+    assert main(["simulate", "--profile", "us101", "--minutes", "1", "--warmup", "1.5", "--seed", "7",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    info = _json.loads(printed[printed.index("{\n"):])  # the summary follows the progress bar
+    assert info["config"]["road_speed"] == 17.0 and info["config"]["noise_lat"] == 0.03
+    demo, us = read_ngsim(sim_file).df, read_ngsim(out).df
+    speed = lambda d: (d.groupby("vehicle_id")["lon"].diff() / 0.1).dropna()
+    assert speed(us).median() < 0.8 * speed(demo).median()
+    # a lane keeper's lateral position: smooth in the demo, jittering by the noise (0.03 m per point) here
+    jitter = lambda d: d.groupby("vehicle_id")["lat"].diff().diff().abs().median()
+    assert jitter(demo) < 0.005 and 0.02 < jitter(us) < 0.1
+    with pytest.raises(ValueError, match="unknown simulation profile 'i80'"):
+        sim_config("i80")
 
 
 def test_prepare_simulated_file(sim_file, tmp_path):

@@ -12,9 +12,9 @@ _SCENE, _SPLIT, _CLEAN = SceneConfig(), SplitConfig(), CleanConfig()
 
 def cmd_simulate(a) -> int:
     from ..console import progress_bar
-    from ..data.simulate import SimConfig, simulate
+    from ..data.simulate import sim_config, simulate
 
-    cfg = SimConfig(minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed)
+    cfg = sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed)
     with progress_bar("simulating (SUMO)") as bar:
         task = bar.add_task("sim", total=1.0)
         info = simulate(a.out, cfg, progress=lambda s, e: bar.update(task, completed=min(s / e, 1.0)))
@@ -99,6 +99,9 @@ def register(sub) -> None:
     s.add_argument("--minutes", type=float, default=5.0, help="recorded minutes (after the warm-up)")
     s.add_argument("--warmup", type=float, default=3.0, help="warm-up minutes, not recorded")
     s.add_argument("--seed", type=int, default=0, help="SUMO random seed (same seed, same file)")
+    s.add_argument("--profile", default="demo", choices=["demo", "us101"],
+                   help="traffic settings: demo (stop-and-go congestion) or us101 (closer to NGSIM US-101's "
+                        "speeds and constant-velocity errors; data/simulate.py, PROFILES)")
     s.add_argument("--out", required=True, help="output file (NGSIM original text layout)")
     s.set_defaults(fn=cmd_simulate)
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 import subprocess
 import tempfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,36 @@ class SimConfig:
     onramp_vph: tuple[float, float, float] = (500.0, 700.0, 900.0)
     offramp_share: float = 0.12  # of mainline traffic leaving at the off-ramp
     truck_share: float = 0.05
+    # car drivers (EIDM car following, SL2015 lane changing); trucks keep their own values
+    car_accel: float = 2.6  # m/s^2
+    car_decel: float = 4.5  # m/s^2, comfortable braking
+    car_tau: float = 1.2  # s, desired time headway
+    car_sigma: float = 0.3  # driver imperfection
+    lc_speed_gain: float = 1.0  # eagerness to change lanes for speed
+    road_speed: float = 29.1  # m/s, speed limit of the mainline (65 mph)
+    # white Gaussian noise added to the recorded positions (m), standing in for a tracker's error:
+    # SUMO's positions are exact, while NGSIM's two-point velocities carry the noise of video tracking
+    noise_lon: float = 0.0
+    noise_lat: float = 0.0
+
+
+# Named settings of SimConfig. "demo": the original congestion scenario (stop-and-go waves from the
+# bottleneck; two-point CV errors 0.79 / 2.72 / 5.65 / 9.42 / 13.91 m at 1..5 s on a 5-minute run, median
+# speed 23 m/s). "us101": chosen by scripts/traffic_stats.py to be closer to the shared NGSIM US-101 scenes
+# (median speed 12.6 against 13.7 m/s, 14% against 10% of the time below 5 m/s, CV errors 0.69 / 1.83 /
+# 3.50 / 5.67 / 8.27 m against 0.75 / 1.84 / 3.24 / 4.90 / 6.88 m, lateral 0.29..1.77 against 0.26..1.64 m):
+# a 17 m/s limit, gentler drivers, fewer lane changes for speed, and tracker-like position noise.
+PROFILES: dict[str, dict] = {
+    "demo": {},
+    "us101": {"car_accel": 1.5, "car_decel": 3.0, "lc_speed_gain": 0.5, "road_speed": 17.0,
+              "mainline_vph": (5000.0, 5750.0, 6500.0), "noise_lon": 0.06, "noise_lat": 0.03},
+}
+
+
+def sim_config(profile: str = "demo", **overrides) -> SimConfig:
+    if profile not in PROFILES:
+        raise ValueError(f"unknown simulation profile {profile!r}; known: {', '.join(PROFILES)}")
+    return SimConfig(**{**PROFILES[profile], **overrides})
 
 
 def sumo_home() -> Path:
@@ -51,7 +81,7 @@ def _bin(name: str) -> str:
     return str(sumo_home() / "bin" / name)
 
 
-def _write_network(d: Path) -> Path:
+def _write_network(d: Path, road_speed: float = 29.1) -> Path:
     y_main = 0.0  # left road edge (lanes spread to the right = negative y)
     ramp_y = -6 * LANE_W - 40.0
     nodes = f"""<nodes>
@@ -66,10 +96,10 @@ def _write_network(d: Path) -> Path:
     # ramps end / start parallel to the mainline, otherwise netconvert builds huge junctions
     ry = -5 * LANE_W - LANE_W / 2
     edges = f"""<edges>
-  <edge id="approach" from="a0" to="s0" numLanes="5" speed="29.1" spreadType="right" width="3.66"/>
-  <edge id="study" from="s0" to="s1" numLanes="6" speed="29.1" spreadType="right" width="3.66"/>
-  <edge id="down" from="s1" to="m0" numLanes="5" speed="29.1" spreadType="right" width="3.66"/>
-  <edge id="exit" from="m0" to="x0" numLanes="4" speed="29.1" spreadType="right" width="3.66"/>
+  <edge id="approach" from="a0" to="s0" numLanes="5" speed="{road_speed}" spreadType="right" width="3.66"/>
+  <edge id="study" from="s0" to="s1" numLanes="6" speed="{road_speed}" spreadType="right" width="3.66"/>
+  <edge id="down" from="s1" to="m0" numLanes="5" speed="{road_speed}" spreadType="right" width="3.66"/>
+  <edge id="exit" from="m0" to="x0" numLanes="4" speed="{road_speed}" spreadType="right" width="3.66"/>
   <edge id="onramp" from="r0" to="s0" numLanes="1" speed="20" spreadType="center" width="3.66"
         shape="-400,{ramp_y} -150,{ry - 4} -60,{ry} 0,{ry}"/>
   <edge id="offramp" from="s1" to="o1" numLanes="1" speed="20" spreadType="center" width="3.66"
@@ -109,10 +139,11 @@ def _write_routes(d: Path, cfg: SimConfig) -> Path:
     for k in range(3):
         periods.append((warm + k * phase, warm + (k + 1) * phase, cfg.mainline_vph[k], cfg.onramp_vph[k]))
     lines = ['<routes>',
-             '  <vType id="car" vClass="passenger" length="4.6" width="1.8" minGap="2.0" maxSpeed="36" accel="2.6" '
-             'decel="4.5" carFollowModel="EIDM" tau="1.2" laneChangeModel="SL2015" lcStrategic="1.0" '
-             'lcCooperative="0.8" lcSpeedGain="1.0" lcKeepRight="0.3" lcSublane="1.0" latAlignment="center" '
-             'maxSpeedLat="1.0" speedFactor="normc(1.05,0.1,0.75,1.35)" sigma="0.3" '
+             f'  <vType id="car" vClass="passenger" length="4.6" width="1.8" minGap="2.0" maxSpeed="36" '
+             f'accel="{cfg.car_accel}" decel="{cfg.car_decel}" carFollowModel="EIDM" tau="{cfg.car_tau}" '
+             f'laneChangeModel="SL2015" lcStrategic="1.0" lcCooperative="0.8" lcSpeedGain="{cfg.lc_speed_gain}" '
+             'lcKeepRight="0.3" lcSublane="1.0" latAlignment="center" '
+             f'maxSpeedLat="1.0" speedFactor="normc(1.05,0.1,0.75,1.35)" sigma="{cfg.car_sigma}" '
              'probability="{:.3f}"/>'.format(1 - cfg.truck_share),
              '  <vType id="truck" vClass="truck" length="12.0" width="2.5" minGap="2.5" maxSpeed="28" accel="1.2" '
              'decel="3.5" carFollowModel="EIDM" tau="1.5" laneChangeModel="SL2015" lcStrategic="1.0" '
@@ -140,7 +171,7 @@ def _write_routes(d: Path, cfg: SimConfig) -> Path:
 
 def run_sumo(cfg: SimConfig, workdir: Path, progress=None) -> Path:
     """Run SUMO; returns the FCD CSV of the study section. ``progress(sim_seconds, total_seconds)``."""
-    net = _write_network(workdir)
+    net = _write_network(workdir, cfg.road_speed)
     routes = _write_routes(workdir, cfg)
     (workdir / "edges.txt").write_text("edge:study\n")
     fcd = workdir / "fcd.csv"
@@ -214,10 +245,15 @@ def simulate(out: str | Path, cfg: SimConfig | None = None, progress=None, keep_
         work.mkdir(parents=True, exist_ok=True)
         fcd = run_sumo(cfg, work, progress)
         tracks = fcd_to_tracks(fcd)
+    if cfg.noise_lon > 0 or cfg.noise_lat > 0:
+        rng = np.random.default_rng(cfg.seed)
+        tracks["lon"] += rng.normal(0.0, cfg.noise_lon, len(tracks))
+        tracks["lat"] += rng.normal(0.0, cfg.noise_lat, len(tracks))
     tmp_out = out.with_name(out.name + ".tmp")
     write_ngsim(tracks, tmp_out, layout="txt")
     tmp_out.replace(out)
     lc = (tracks["lane"].diff().fillna(0) != 0) & (tracks["vehicle_id"].diff().fillna(1) == 0)
     return {"file": str(out), "rows": int(len(tracks)), "vehicles": int(tracks["vehicle_id"].nunique()),
             "lane_changes": int(lc.sum()), "mean_speed_mps": float(tracks["speed"].mean()),
-            "min_speed_mps": float(tracks["speed"].min()), "seed": cfg.seed, "minutes": cfg.minutes}
+            "min_speed_mps": float(tracks["speed"].min()), "seed": cfg.seed, "minutes": cfg.minutes,
+            "config": asdict(cfg)}
