@@ -40,7 +40,8 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
 
     _, npz, _ = tiny_data
     out = tmp_path / "bench.json"
-    backends = ["eager", "onnx-parallel", "onnx-fused", "fused", "fused-amx", "eager-bf16", "onnx-int8"]
+    backends = ["eager", "onnx-parallel", "onnx-fused", "fused", "fused-winograd", "fused-amx", "eager-bf16",
+                "onnx-int8"]
     assert main(["bench", "infer", "--vehicles", "120", "--batch", "1", "--repeats", "2", "--warmup", "1",
                  "--backends", *backends, "--baselines", "cslstm", "--data", str(npz), "--device", "cpu",
                  "--throughput-batches", "1", "4", "--accuracy-scenes", "6", "--out", str(out)]) == 0
@@ -52,7 +53,7 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
         assert (be in ran) or any(be in s["path"] for s in res["skipped"])
     stages = {s["kind"]: s for s in res["stages"]}
     assert "eager" in stages and ("onnx-parallel" in stages) == (res["machine"]["threads"] > 1)
-    for be in ("onnx-fused", "fused", "fused-amx"):
+    for be in ("onnx-fused", "fused", "fused-winograd", "fused-amx"):
         assert (be in stages) == available(be)[0], be
     for s in stages.values():
         assert s["scene_ms"] > 0 and s["vehicle_ms"] > 0 and s["scene_x_floor"] > 0
@@ -61,7 +62,7 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
     acc = {a["kind"]: a for a in res["accuracy"]}
     assert acc["eager"]["max_mean_diff_m"] == 0 and acc["eager"]["worst_rmse_change"] == 0
     assert acc["onnx-parallel"]["max_mean_diff_m"] < 1e-4 and acc["onnx-parallel"]["scenes"] == 6
-    for be in ("onnx-fused", "fused"):
+    for be in ("onnx-fused", "fused", "fused-winograd"):
         if be in acc:
             assert acc[be]["max_mean_diff_m"] < 1e-4 and acc[be]["worst_rmse_change"] < 1e-4
     tp = res["throughput"]

@@ -222,15 +222,22 @@ def test_fused_tail_kernel_equals_the_eager_tail(base_velocity):
     assert torch.allclose(a, b, rtol=1e-5, atol=1e-4), float((a - b).abs().max())
 
 
-@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(fut_steps=12, channels=20, tde_layers=3),
+@pytest.mark.parametrize("winograd", [0, 2, 4], ids=["direct", "winograd-F2", "winograd-F4"])
+@pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(fut_steps=12, channels=21, tde_layers=3),
                                  GSTCNConfig(hist_steps=6, tde_layers=1)],
-                         ids=["default", "12-steps-20-channels-3-layers", "6-history-steps-1-layer"])
-def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg):
-    """The C++ TDE (deploy/fused.py) gives eager's temporal_stage for vehicle counts that fill the kernel's
-    blocks and leave every remainder (1-3 vectors, output channels not a multiple of five), padded batches,
-    scenes split across threads (fewer scenes than threads) and scenes per thread."""
+                         ids=["default", "12-steps-21-channels-3-layers", "6-history-steps-1-layer"])
+def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg, winograd):
+    """The C++ TDE (deploy/fused.py), direct and by Winograd F(2,3) and F(4,3) along the rows, gives eager's
+    temporal_stage for vehicle counts that fill the kernel's blocks and leave every remainder (1-3 vectors,
+    output channels not a multiple of five), padded batches, scenes split across threads (fewer scenes than
+    threads: with 21 feature rows and 1-3 threads a thread's rows are not a multiple of the tile, so its last
+    rows take the direct form) and scenes per thread."""
     _fused_or_skip()
-    from gstcn.deploy.fused import FusedTemporalStage
+    from functools import partial
+
+    from gstcn.deploy.fused import FusedTemporalStage, WinogradTemporalStage
+
+    stage = partial(WinogradTemporalStage, tile=winograd) if winograd else FusedTemporalStage
 
     torch.manual_seed(4)
     m = GSTCN(cfg).eval()
@@ -244,7 +251,7 @@ def test_fused_tde_kernel_equals_the_eager_temporal_stage(cfg):
         with torch.no_grad():
             a = m.temporal_stage(x, veh_mask)
         for workers in (1, 2, 3):
-            c = FusedTemporalStage(m, workers)(x, veh_mask)
+            c = stage(m, workers)(x, veh_mask)
             assert c.shape == a.shape == (b * n, cfg.fut_steps, cfg.channels)
             assert torch.allclose(a, c, rtol=1e-5, atol=1e-5), (n, b, workers, float((a - c).abs().max()))
 
@@ -315,7 +322,7 @@ def test_amx_vehicle_stage_equals_the_eager_vehicle_stage_to_split_bf16(cfg):
     assert worst > 0  # the split-bf16 kernel, not the fp32 one by mistake
 
 
-@pytest.mark.parametrize("backend", ["fused", "fused-amx"])
+@pytest.mark.parametrize("backend", ["fused", "fused-winograd", "fused-amx"])
 def test_fused_paths_pass_a_nan_on_as_eager_does(model, backend):
     """A NaN position gives NaN outputs where eager's are NaN (the scene's vehicles, through the graph
     convolution) and leaves the other scenes as they were: the kernels' fast exponentials, reciprocals and
@@ -336,7 +343,7 @@ def test_fused_paths_pass_a_nan_on_as_eager_does(model, backend):
     assert float((got[1, ..., :2] - e[1, ..., :2]).abs().max()) <= 1e-3
 
 
-@pytest.mark.parametrize("backend", ["onnx-fused", "fused"])
+@pytest.mark.parametrize("backend", ["onnx-fused", "fused", "fused-winograd"])
 def test_fused_paths_match_eager(model, backend):
     _fused_or_skip()
     fused = optimize(model, backend, threads=2)
@@ -350,7 +357,7 @@ def test_fused_paths_match_eager(model, backend):
         assert torch.allclose(got[..., 2:], e[..., 2:], rtol=1e-4, atol=1e-5)  # sigmas and rho
     with pytest.raises(ValueError, match="no GRU"):
         optimize(GSTCN(GSTCNConfig(use_gru=False)).eval(), backend)
-    if backend == "fused":
+    if backend != "onnx-fused":
         with pytest.raises(ValueError, match="no TDE"):
             optimize(GSTCN(GSTCNConfig(use_tde=False)).eval(), backend)
         h, hm, vm = example_inputs(5, 1, seed=2)

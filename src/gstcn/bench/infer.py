@@ -26,9 +26,9 @@ from ..spec import spec_of
 from .common import peak_memory_mb, time_calls
 
 GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused",
-                  "fused-amx", "eager-bf16", "onnx-int8")
+                  "fused-winograd", "fused-amx", "eager-bf16", "onnx-int8")
 BASELINES = tuple(registry.names(baseline=True))
-FUSED = ("onnx-fused", "fused", "fused-amx")  # the kernel paths (deploy/fused.py), their stages callable apart
+FUSED = ("onnx-fused", "fused", "fused-winograd", "fused-amx")  # the kernel paths (deploy/fused.py), their stages callable apart
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO = {"cslstm": 3.0, "cslstm-published": 5.0}  # GSTCN's per-vehicle speed-up over CS-LSTM, at least
 TARGET_MEAN_DIFF_M, TARGET_RMSE_CHANGE = 0.01, 0.01  # the fastest path: within 1 cm of fp32 eager, RMSE within 1%
@@ -72,6 +72,7 @@ def _paths(model, backends, baselines, device, threads, calibration=None, skippe
         else:
             label = {"eager-bf16": "GSTCN eager bf16 (autocast)", "onnx-int8": "GSTCN onnx int8 (QDQ, static)",
                      "onnx-fused": "GSTCN onnx TDE + fused kernels", "fused": "GSTCN fused kernels (TDE too)",
+                     "fused-winograd": "GSTCN fused kernels, TDE by Winograd F(4,3) rows",
                      "fused-amx": "GSTCN fused kernels, TDE and GRU products on AMX (split bf16)"}
             out.append((label.get(be, f"GSTCN {be}"), be, optimize(gm, be, threads=threads, calibration=calibration),
                         n_g))
@@ -190,7 +191,7 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
                 seq, tail = obj.scene_stage(*x), obj.tail(*x)
                 t_s = time_calls(obj.scene_stage, x, repeats, warmup, "cpu")["median_ms"]
                 t_v = time_calls(obj.vehicle_stage, (seq, tail), repeats, warmup, "cpu")["median_ms"]
-            elif kind in ("fused", "fused-amx"):  # one pass in C++: its stages timed inside it
+            elif kind in ("fused", "fused-winograd", "fused-amx"):  # one pass in C++: its stages timed inside it
                 for _ in range(warmup):
                     fn.stage_times(*x)
                 times = np.array([fn.stage_times(*x) for _ in range(repeats)])

@@ -71,7 +71,7 @@ def register(sub) -> None:
                    help="with --onnx: threads that share the per-vehicle stage (GRUs), e.g. the core count")
     s.add_argument("--backend", default="eager",
                    help="with --checkpoint: the inference path (deploy.export.optimize: eager, torchscript, onnx, "
-                        "onnx-parallel, onnx-fused, fused, fused-amx, ...), e.g. fused")
+                        "onnx-parallel, onnx-fused, fused, fused-winograd, fused-amx, ...), e.g. fused")
     s.add_argument("--threads", type=int, help="with --backend: threads of the path (default: the core count)")
     s.add_argument("--recording", help="which recording of the file (default: the first)")
     s.add_argument("--seconds", type=float, default=30.0)

@@ -7,6 +7,8 @@
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
   onnx-fused   the TDE in onnxruntime between the package's C++ kernels for the rest (``deploy.fused``)
   fused        every stage on the package's C++ kernels, the TDE's convolutions too (no onnxruntime)
+  fused-winograd  the same with the TDE's convolutions by Winograd F(2,3) along the rows (fp32, a third
+               fewer multiply-adds)
   fused-amx    the same with the TDE and the GRUs' products on the CPU's AMX tile unit in split bf16 (hi + lo;
                ~fp32 accuracy)
   eager-bf16, onnx-int8  reduced precision (bf16 autocast; static int8 QDQ), held to REDUCED_TOLERANCE
@@ -30,13 +32,15 @@ from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
 
-BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "fused-amx",
-            "eager-bf16", "onnx-int8")
+BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "fused-winograd",
+            "fused-amx", "eager-bf16", "onnx-int8")
 # largest |mu_path - mu_eager| (m) each reduced-precision path is held to (tests/test_deploy.py); fused-amx
 # (split bf16, ~2^-16 per product) gave 2e-4 m on the recipe's model at 120 vehicles. Measured on
 # the recipe's model, all 205 US-101 test scenes (README, Performance): bf16 0.25 m (RMSE -0.1%), int8 2.4 m
 # (RMSE +1.5% at 1 s): bf16 keeps the RMSE within 1%, int8 does not.
 REDUCED_TOLERANCE = {"eager-bf16": 0.5, "onnx-int8": 5.0, "fused-amx": 1e-3}
+# the kernel paths (deploy/fused.py) and where each runs the TDE
+FUSED_TDE = {"onnx-fused": "onnx", "fused": "kernel", "fused-winograd": "winograd", "fused-amx": "amx"}
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
@@ -303,7 +307,7 @@ def available(backend: str) -> tuple[bool, str]:
         missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
         if missing:
             return False, f"install the export extra (pip install 'gstcn[export]'): {missing} missing"
-    if backend in ("onnx-fused", "fused", "fused-amx"):
+    if backend in FUSED_TDE:
         from .fused import AMX_FLAGS, compiler_available
 
         ok, why = compiler_available()
@@ -408,14 +412,14 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         return TracedPredictor(trace(model), spec_of(model))
     if backend == "compile":
         return torch.compile(model, dynamic=False)
-    if backend in ("onnx-fused", "fused", "fused-amx"):
+    if backend in FUSED_TDE:
         from .fused import FusedPredictor, supports, supports_amx, supports_tde
 
-        ok, why = {"onnx-fused": supports, "fused": supports_tde, "fused-amx": supports_amx}[backend](model)
+        ok, why = (supports if backend == "onnx-fused" else supports_amx if backend == "fused-amx"
+                   else supports_tde)(model)
         if not ok:
             raise ValueError(why)
-        return FusedPredictor(model, threads, tde={"onnx-fused": "onnx", "fused": "kernel", "fused-amx": "amx"}[
-            backend])
+        return FusedPredictor(model, threads, tde=FUSED_TDE[backend])
     if backend in ("onnx", "onnx-parallel"):
         if onnx_path is None:
             onnx_path = Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model.onnx"

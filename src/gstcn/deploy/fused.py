@@ -12,7 +12,9 @@ as slow); the spatial part of the scene stage (features, embedding, adjacency, g
      convolution (time steps split across the threads);
   2. ``tail_stage``: ``GSTCN.tail``, the means' constant-velocity base;
   3. the TDE (``GSTCN.temporal_stage``): ``temporal_stage``, direct 3x3 convolutions in fp32 vector
-     registers (``fused``), or ``temporal_stage_amx`` on the AMX tile unit in split bf16 (``fused-amx``;
+     registers (``fused``), ``temporal_stage_winograd``, the same by Winograd F(2,3) along the feature rows,
+     a third fewer multiply-adds (``fused-winograd``), or ``temporal_stage_amx`` on the AMX tile unit in
+     split bf16 (``fused-amx``;
      hi + lo parts, three products, ~2^-16 per product: within ``REDUCED_TOLERANCE`` of fp32, not equal
      to it); ``onnx-fused`` runs it in onnxruntime instead, to show what the kernel buys;
   4. ``vehicle_stage`` and ``params_stage``: each vehicle's whole recurrence in one loop, four vehicles at a
@@ -301,6 +303,45 @@ class FusedTemporalStage(_KernelStage):
         return out
 
 
+# Winograd F(m,3)'s G (kernels/fused.cpp, WinoTile, holds B^T and A^T): m + 2 rows, one per transformed row
+WINOGRAD_G = {2: [[1, 0, 0], [1 / 2, 1 / 2, 1 / 2], [1 / 2, -1 / 2, 1 / 2], [0, 0, 1]],
+              4: [[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+                  [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]]}
+WINOGRAD_TILE = 4  # F(4,3): half the direct form's multiply-adds (F(2,3): a third fewer; README, Performance)
+
+
+class WinogradTemporalStage(FusedTemporalStage):
+    """The TDE by Winograd F(m,3) along the feature rows, fp32 (kernels/fused.cpp, temporal_stage_winograd):
+    ``tile`` m = 2 (a third fewer multiply-adds than the direct form) or 4 (half); same interface and threads
+    as ``FusedTemporalStage``."""
+
+    def __init__(self, model, workers: int = 1, pool=None, tile: int = WINOGRAD_TILE):
+        if tile not in WINOGRAD_G:
+            raise ValueError(f"Winograd tile {tile}: 2 or 4 output rows")
+        self.tile = tile
+        super().__init__(model, workers, pool)
+
+    def _pack(self, model) -> tuple:
+        w0, w, bias, prelu = super()._pack(model)
+        return w0, w, winograd_rows(w0, 1, self.tile), winograd_rows(w, 2, self.tile), bias, prelu
+
+    def scratch(self, B: int, N: int) -> tuple:
+        T, F = self.cfg.hist_steps, self.cfg.fut_steps
+        return (*super().scratch(B, N), torch.empty(self.workers, self.tile + 2, max(T, F), _padded_width(N)))
+
+    def launch(self, x, veh_mask, scratch, out, part, barrier) -> None:
+        self.kernel.temporal_stage_winograd(x, veh_mask, *self.weights, *scratch, out, part, self.workers, barrier)
+
+
+def winograd_rows(w: torch.Tensor, dim: int, tile: int = WINOGRAD_TILE) -> torch.Tensor:
+    """3x3 kernels with the 3 row taps at ``dim`` (the input channels at ``dim`` - 1, then the column taps and
+    the output channels) -> G w with its m + 2 rows moved in front of the input channels: [Cin][3][3][F] ->
+    [m + 2][Cin][3][F]. Computed in float64, rounded once to float32."""
+    G = torch.tensor(WINOGRAD_G[tile], dtype=torch.float64)
+    g = torch.tensordot(w.double(), G, dims=([dim], [1]))  # the transformed axis last
+    return g.movedim(-1, dim - 1).float().contiguous()
+
+
 class AmxTemporalStage(FusedTemporalStage):
     """The TDE on the AMX tile unit in split bf16 (kernels/fused.cpp, temporal_stage_amx): same interface
     and threads as ``FusedTemporalStage``."""
@@ -373,22 +414,24 @@ def _parts(run, parts: int, pool) -> None:
         raise next((e for e in errors if BROKEN not in str(e)), errors[0])
 
 
+TDE_KINDS = {"kernel": 0, "amx": 1, "winograd": 2}  # fused_forward's `tde` (kernels/fused.cpp)
 BROKEN = "another thread of this call failed"  # kernels/fused.cpp, SpinBarrier::wait
 NO_STAMPS = torch.empty(0, dtype=torch.float64)
 SPIN_MS = 1.0  # how long the fused path's threads stay awake after a call (kernels/fused.cpp, Team)
 
 
 class FusedPredictor:
-    """The ``fused``, ``fused-amx`` and ``onnx-fused`` paths (module docstring): ``tde="kernel"`` runs the
-    TDE on the package's fp32 kernel too (no onnxruntime), ``tde="amx"`` on the AMX kernel (split bf16),
-    ``tde="onnx"`` in onnxruntime. Predictor interface: torch tensors or numpy arrays in, a torch tensor
+    """The ``fused``, ``fused-amx``, ``fused-winograd`` and ``onnx-fused`` paths (module docstring):
+    ``tde="kernel"`` runs the TDE on the package's fp32 kernel too (no onnxruntime), ``tde="amx"`` on the AMX
+    kernel (split bf16), ``tde="winograd"`` on the fp32 Winograd kernel, ``tde="onnx"`` in onnxruntime. Predictor interface: torch tensors or numpy arrays in, a torch tensor
     [B, N, F, 5] out."""
 
-    def __init__(self, model, threads: int | None = None, workers: int | None = None, tde: str = "onnx"):
+    def __init__(self, model, threads: int | None = None, workers: int | None = None, tde: str = "onnx",
+                 winograd_tile: int = WINOGRAD_TILE):
         from ..spec import spec_of
 
-        if tde not in ("onnx", "kernel", "amx"):
-            raise ValueError(f"tde {tde!r}: 'onnx', 'kernel' or 'amx'")
+        if tde not in TDE_KINDS and tde != "onnx":
+            raise ValueError(f"tde {tde!r}: 'onnx', 'kernel', 'amx' or 'winograd'")
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
         workers = workers or threads or torch.get_num_threads()
@@ -396,16 +439,18 @@ class FusedPredictor:
         self.spatial = FusedSpatialStage(model, workers, pool)
         self.kernel = self.spatial.kernel
         self.vehicles = FusedVehicleStage(model, workers, pool, amx=tde == "amx")
-        if tde in ("kernel", "amx"):
-            ok, why = (supports_tde if tde == "kernel" else supports_amx)(model)
+        if tde in TDE_KINDS:
+            ok, why = (supports_amx if tde == "amx" else supports_tde)(model)
             if not ok:
                 raise ValueError(why)
-            self.temporal = (FusedTemporalStage if tde == "kernel" else AmxTemporalStage)(model, workers, pool)
+            stage = {"kernel": FusedTemporalStage, "amx": AmxTemporalStage, "winograd": WinogradTemporalStage}[tde]
+            self.temporal = (stage(model, workers, pool, tile=winograd_tile) if tde == "winograd"
+                             else stage(model, workers, pool))
             self.team = self.kernel.Team(workers, SPIN_MS)
-            cfg, amx = model.cfg, tde == "amx"
+            cfg = model.cfg
             # fused_forward's arguments between the scene tensors and the buffers
             self._args = (list(self.spatial.weights), *self.spatial.options, cfg.base_velocity == "own-or-neighbours",
-                          amx, list(self.temporal.weights), cfg.fut_steps,
+                          TDE_KINDS[tde], list(self.temporal.weights), cfg.fut_steps,
                           list(self.vehicles.weights), cfg.output == "cv_residual")
             self._buffers, self._buffers_lock = {}, threading.Lock()
         else:

@@ -863,21 +863,184 @@ void tde_layer(const float* in, int Cin, int64_t plane, int W, const float* wt, 
   }
 }
 
-// x [B, T, C, N] (spatial_stage's output), veh_mask [B, N]; weights: w0 [T][3][3][F] (the first layer,
-// channels last), w [L - 1][F][3][3][F], biases [L][F], prelu [L] -> out [B*N, F, C] (the vehicle stage's
-// input). scratch [parts][2][max(T, F)][C + 2][W] (uninitialised), W >= 16 * ceil(N / 16) + 2. This
-// is thread `part` of `parts`: with B >= parts each thread takes whole scenes (its own scratch), else all
-// threads share each scene's rows and meet at `barrier` between layers.
-void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const torch::Tensor& w0,
-                    const torch::Tensor& w, const torch::Tensor& bias, const torch::Tensor& prelu,
-                    torch::Tensor& scratch, torch::Tensor& out, int64_t part, int64_t parts, SpinBarrier& barrier) {
-  check(x, "x", 4);
-  check(out, "out", 3);
-  check(scratch, "scratch", 5);
-  const int64_t B = x.size(0), T = x.size(1), C = x.size(2), N = x.size(3);
-  TORCH_CHECK(veh_mask.device().is_cpu() && veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() &&
-                  veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
-              "veh_mask must be [B, N] contiguous bool");
+
+// ------------------------------------------------------------- the TDE by Winograd F(m,3) along the rows
+// `fused-winograd`: the same layers with m output rows c .. c + m - 1 at a time from the m + 2 input rows
+// c .. c + m + 1 (padded) by Winograd's minimal filtering in one dimension (Lavin and Gray, CVPR 2016), the
+// column taps (along the vector lanes) kept direct:
+//   u = B^T d   (per input channel, whole rows: K = m + 2 transformed rows)
+//   g = G w     (the row taps of each weight, deploy/fused.py winograd_rows)
+//   m_k = sum over input channels and column taps dn of u_k(shifted by dn) * g_k,   y = A^T m
+// K x 3 multiply-adds per input channel and m output rows instead of m x 9: F(2,3) 12 for 2 rows (a third
+// fewer), F(4,3) 18 for 4 (half), for a few additions per input value (u, shared by all output channels)
+// and per output. fp32 throughout; the results differ from the direct form by rounding (F(4,3)'s larger
+// constants round a little more).
+template <int M>
+struct WinoTile;
+template <>
+struct WinoTile<2> {
+  static constexpr int K = 4;
+  static constexpr float BT[4][4] = {{1, 0, -1, 0}, {0, 1, 1, 0}, {0, -1, 1, 0}, {0, 1, 0, -1}};
+  static constexpr float AT[2][4] = {{1, 1, 1, 0}, {0, 1, -1, -1}};
+};
+template <>
+struct WinoTile<4> {
+  static constexpr int K = 6;
+  static constexpr float BT[6][6] = {{4, 0, -5, 0, 1, 0}, {0, -4, -4, 1, 1, 0}, {0, 4, -4, -1, 1, 0},
+                                     {0, -2, -1, 2, 1, 0}, {0, 2, -1, -2, 1, 0}, {0, 4, 0, -5, 0, 1}};
+  static constexpr float AT[4][6] = {{1, 1, 1, 1, 1, 0}, {0, 1, -1, 2, -2, 0}, {0, 1, 1, 4, 4, 0}, {0, 1, -1, 8, -8, 1}};
+};
+
+// m[k][co][v] for k < K, output channels co0 .. co0 + CO - 1 and vehicle vectors v0 .. v0 + NV - 1 of one
+// tile of rows; u [K][Cin][W] (this tile's transformed rows), g [K][Cin][3][Fo].
+template <int K, int CO, int NV>
+inline void wino_products(const float* u, int Cin, int W, const float* g, int Fo, int co0, int v0,
+                          float (*m)[CO][NV][kLanes]) {
+  for (int k = 0; k < K; ++k) {
+    vf acc[CO][NV];
+    for (int j = 0; j < CO; ++j)
+      for (int v = 0; v < NV; ++v) acc[j][v] = vf{};
+    for (int ci = 0; ci < Cin; ++ci) {
+      const float* row = u + (static_cast<int64_t>(k) * Cin + ci) * W + static_cast<int64_t>(v0) * kLanes;
+      const float* w = g + ((static_cast<int64_t>(k) * Cin + ci) * 3) * Fo + co0;
+      for (int dn = 0; dn < 3; ++dn) {
+        vf x[NV];
+        for (int v = 0; v < NV; ++v) x[v] = *reinterpret_cast<const vfu*>(row + v * kLanes + dn);
+        for (int j = 0; j < CO; ++j) {
+          const float wj = w[dn * Fo + j];
+          for (int v = 0; v < NV; ++v) acc[j][v] += wj * x[v];
+        }
+      }
+    }
+    for (int j = 0; j < CO; ++j)
+      for (int v = 0; v < NV; ++v) *reinterpret_cast<vf*>(m[k][j][v]) = acc[j][v];
+  }
+}
+
+#ifdef __AVX512F__
+// The same for CO = 5 with named AVX-512 accumulators (as tde_block5, and for the same reason).
+#define GSTCN_WG_ACC(j) __m512 a##j##0 = zero, a##j##1 = zero, a##j##2 = zero, a##j##3 = zero;
+#define GSTCN_WG_FMA(j, D)                                               \
+  {                                                                      \
+    const __m512 w_ = _mm512_set1_ps(w[(D) * Fo + j]);                   \
+    a##j##0 = _mm512_fmadd_ps(w_, x0, a##j##0);                          \
+    if constexpr (NV > 1) a##j##1 = _mm512_fmadd_ps(w_, x1, a##j##1);    \
+    if constexpr (NV > 2) a##j##2 = _mm512_fmadd_ps(w_, x2, a##j##2);    \
+    if constexpr (NV > 3) a##j##3 = _mm512_fmadd_ps(w_, x3, a##j##3);    \
+  }
+#define GSTCN_WG_TAP(D)                                                            \
+  {                                                                                \
+    const __m512 x0 = _mm512_loadu_ps(row + (D));                                  \
+    const __m512 x1 = NV > 1 ? _mm512_loadu_ps(row + kLanes + (D)) : x0;           \
+    const __m512 x2 = NV > 2 ? _mm512_loadu_ps(row + 2 * kLanes + (D)) : x0;       \
+    const __m512 x3 = NV > 3 ? _mm512_loadu_ps(row + 3 * kLanes + (D)) : x0;       \
+    GSTCN_WG_FMA(0, D) GSTCN_WG_FMA(1, D) GSTCN_WG_FMA(2, D) GSTCN_WG_FMA(3, D) GSTCN_WG_FMA(4, D) \
+  }
+#define GSTCN_WG_STORE(j)                                           \
+  _mm512_store_ps(m[k][j][0], a##j##0);                             \
+  if constexpr (NV > 1) _mm512_store_ps(m[k][j][1], a##j##1);       \
+  if constexpr (NV > 2) _mm512_store_ps(m[k][j][2], a##j##2);       \
+  if constexpr (NV > 3) _mm512_store_ps(m[k][j][3], a##j##3);
+
+template <int K, int NV>
+inline void wino_products5(const float* u, int Cin, int W, const float* g, int Fo, int co0, int v0,
+                           float (*m)[5][NV][kLanes]) {
+  const __m512 zero = _mm512_setzero_ps();
+  for (int k = 0; k < K; ++k) {
+    GSTCN_WG_ACC(0) GSTCN_WG_ACC(1) GSTCN_WG_ACC(2) GSTCN_WG_ACC(3) GSTCN_WG_ACC(4)
+    for (int ci = 0; ci < Cin; ++ci) {
+      const float* row = u + (static_cast<int64_t>(k) * Cin + ci) * W + static_cast<int64_t>(v0) * kLanes;
+      const float* w = g + ((static_cast<int64_t>(k) * Cin + ci) * 3) * Fo + co0;
+      GSTCN_WG_TAP(0) GSTCN_WG_TAP(1) GSTCN_WG_TAP(2)
+    }
+    GSTCN_WG_STORE(0) GSTCN_WG_STORE(1) GSTCN_WG_STORE(2) GSTCN_WG_STORE(3) GSTCN_WG_STORE(4)
+  }
+}
+#undef GSTCN_WG_ACC
+#undef GSTCN_WG_FMA
+#undef GSTCN_WG_TAP
+#undef GSTCN_WG_STORE
+#endif
+
+// Output rows c .. c + M - 1, channels co0 .. co0 + CO - 1, vehicle vectors v0 .. v0 + NV - 1: the products,
+// then y = PReLU(A^T m + bias) * keep (+ the residual), as tde_block writes them.
+template <int M, int CO, int NV>
+inline void wino_tile(const float* u, int Cin, int64_t plane, int W, const float* g, int Fo, const float* bias,
+                      float alpha, const float* keep, const float* res, float* out, int c, int co0, int v0) {
+  using Tile = WinoTile<M>;
+  constexpr int K = Tile::K;
+  alignas(64) float m[K][CO][NV][kLanes];
+#ifdef __AVX512F__
+  if constexpr (CO == 5)
+    wino_products5<K, NV>(u, Cin, W, g, Fo, co0, v0, m);
+  else
+#endif
+    wino_products<K, CO, NV>(u, Cin, W, g, Fo, co0, v0, m);
+  for (int j = 0; j < CO; ++j)
+    for (int v = 0; v < NV; ++v) {
+      vf mk[K];
+      for (int k = 0; k < K; ++k) mk[k] = *reinterpret_cast<const vf*>(m[k][j][v]);
+      const vf kv = *reinterpret_cast<const vfu*>(keep + (v0 + v) * kLanes);
+      for (int r = 0; r < M; ++r) {
+        vf a = vf{} + bias[co0 + j];
+        for (int k = 0; k < K; ++k)
+          if (Tile::AT[r][k] != 0.0f) a += Tile::AT[r][k] * mk[k];
+        const int64_t at = (co0 + j) * plane + static_cast<int64_t>(c + 1 + r) * W + 1 + static_cast<int64_t>(v0 + v) * kLanes;
+        vf y = (a >= 0.0f ? a : alpha * a) * kv;
+        if (res != nullptr) y += *reinterpret_cast<const vfu*>(res + at);
+        *reinterpret_cast<vfu*>(out + at) = y;
+      }
+    }
+}
+
+template <int M, int NV>
+inline void wino_vectors(const float* u, int Cin, int64_t plane, int W, const float* g, int Fo, const float* bias,
+                         float alpha, const float* keep, const float* res, float* out, int c, int v) {
+  int co = 0;
+  for (; co + kTdeChannels <= Fo; co += kTdeChannels)
+    wino_tile<M, kTdeChannels, NV>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, co, v);
+  for (; co < Fo; ++co) wino_tile<M, 1, NV>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, co, v);
+}
+
+// One layer for output rows r0 .. r1 - 1, M at a time (the last rows short of M by the direct tde_layer,
+// with the untransformed weights wt); u: this thread's [K][Cin][W] buffer.
+template <int M>
+void wino_layer(const float* in, int Cin, int64_t plane, int W, const float* g, const float* wt, int Fo,
+                const float* bias, float alpha, const float* keep, const float* res, float* out, int r0, int r1,
+                int Nv, float* u) {
+  using Tile = WinoTile<M>;
+  constexpr int K = Tile::K;
+  int c = r0;
+  for (; c + M <= r1; c += M) {
+    for (int ci = 0; ci < Cin; ++ci) {  // u = B^T d over the whole padded rows (the borders stay zero)
+      const float* d = in + ci * plane + static_cast<int64_t>(c) * W;
+      for (int k = 0; k < K; ++k) {
+        float* uk = u + (static_cast<int64_t>(k) * Cin + ci) * W;
+        for (int n = 0; n < W; n += kLanes) {
+          vf acc = vf{};
+          for (int i = 0; i < K; ++i)
+            if (Tile::BT[k][i] != 0.0f) acc += Tile::BT[k][i] * *reinterpret_cast<const vfu*>(d + static_cast<int64_t>(i) * W + n);
+          *reinterpret_cast<vfu*>(uk + n) = acc;
+        }
+      }
+    }
+    int v = 0;
+    for (; v + kTdeVectors <= Nv; v += kTdeVectors)
+      wino_vectors<M, kTdeVectors>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, v);
+    switch (Nv - v) {
+      case 3: wino_vectors<M, 3>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, v); break;
+      case 2: wino_vectors<M, 2>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, v); break;
+      case 1: wino_vectors<M, 1>(u, Cin, plane, W, g, Fo, bias, alpha, keep, res, out, c, v); break;
+      default: break;
+    }
+  }
+  if (c < r1) tde_layer(in, Cin, plane, W, wt, Fo, bias, alpha, keep, res, out, c, r1, Nv);
+}
+
+// The checks of the TDE's fp32 weights: w0 [T][3][3][F] (the first layer, channels last), w [L - 1][F][3][3][F],
+// biases [L][F], prelu [L].
+void check_tde_weights(const torch::Tensor& w0, const torch::Tensor& w, const torch::Tensor& bias,
+                       const torch::Tensor& prelu, int64_t T) {
   check(w0, "w0", 4);
   const int64_t F = w0.size(3), L = bias.size(0);
   TORCH_CHECK(L >= 1 && w0.size(0) == T && w0.size(1) == 3 && w0.size(2) == 3 && w.dim() == 5 &&
@@ -888,6 +1051,24 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
   for (const auto* t : {&w, &bias, &prelu})
     TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
                 "weights: contiguous float32 CPU tensors");
+}
+
+// The TDE's planes and threads, around `layer(l, in, Cin, res, out, r0, r1, Nv)`, which computes output
+// rows r0 .. r1 - 1 of layer l: x [B, T, C, N] (spatial_stage's output), veh_mask [B, N] -> out [B*N, F, C]
+// (the vehicle stage's input). scratch [parts][2][max(T, F)][C + 2][W] (uninitialised),
+// W >= 16 * ceil(N / 16) + 2. This is thread `part` of `parts`: with B >= parts each thread takes whole
+// scenes (its own scratch), else all threads share each scene's rows and meet at `barrier` between layers.
+template <class Layer>
+void temporal_planes(const torch::Tensor& x, const torch::Tensor& veh_mask, int64_t F, int64_t L,
+                     torch::Tensor& scratch, torch::Tensor& out, int64_t part, int64_t parts, SpinBarrier& barrier,
+                     Layer&& layer) {
+  check(x, "x", 4);
+  check(out, "out", 3);
+  check(scratch, "scratch", 5);
+  const int64_t B = x.size(0), T = x.size(1), C = x.size(2), N = x.size(3);
+  TORCH_CHECK(veh_mask.device().is_cpu() && veh_mask.scalar_type() == torch::kBool && veh_mask.is_contiguous() &&
+                  veh_mask.dim() == 2 && veh_mask.size(0) == B && veh_mask.size(1) == N,
+              "veh_mask must be [B, N] contiguous bool");
   const int64_t Nv = (N + kLanes - 1) / kLanes, W = scratch.size(4), Cmax = std::max(T, F);
   const bool by_scene = B >= parts;
   TORCH_CHECK(parts >= 1 && 0 <= part && part < parts && (by_scene || barrier.parts == parts),
@@ -902,8 +1083,7 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
   const int64_t plane = (C + 2) * W;
   float* s = scratch.data_ptr<float>() + (by_scene ? part : 0) * 2 * scratch.size(2) * plane;
   float* buf[2] = {s, s + scratch.size(2) * plane};
-  const float *xs = x.data_ptr<float>(), *pw0 = w0.data_ptr<float>(), *pw = w.data_ptr<float>(),
-              *pb = bias.data_ptr<float>(), *pa = prelu.data_ptr<float>();
+  const float* xs = x.data_ptr<float>();
   const bool* vm = veh_mask.data_ptr<bool>();
   float* o = out.data_ptr<float>();
   std::vector<float> keep(W, 0.0f);
@@ -929,10 +1109,8 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
     sync();
     int cur = 0;
     for (int64_t l = 0; l < L; ++l) {
-      const float* wt = l == 0 ? pw0 : pw + (l - 1) * F * 9 * F;
-      tde_layer(buf[cur], static_cast<int>(l == 0 ? T : F), plane, static_cast<int>(W), wt, static_cast<int>(F),
-                pb + l * F, pa[l], keep.data(), l == 0 ? nullptr : buf[cur], buf[1 - cur], r0, r1,
-                static_cast<int>(Nv));
+      layer(static_cast<int>(l), buf[cur], static_cast<int>(l == 0 ? T : F), plane, static_cast<int>(W), keep.data(),
+            l == 0 ? nullptr : buf[cur], buf[1 - cur], r0, r1, static_cast<int>(Nv));
       cur = 1 - cur;
       sync();
     }
@@ -944,6 +1122,61 @@ void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const
       }
     sync();  // the next scene's input overwrites buf[0]
   }
+}
+
+// The TDE, direct 3x3 convolutions (`fused`): temporal_planes with tde_layer; weights check_tde_weights'.
+void temporal_stage(const torch::Tensor& x, const torch::Tensor& veh_mask, const torch::Tensor& w0,
+                    const torch::Tensor& w, const torch::Tensor& bias, const torch::Tensor& prelu,
+                    torch::Tensor& scratch, torch::Tensor& out, int64_t part, int64_t parts, SpinBarrier& barrier) {
+  check(x, "x", 4);
+  check_tde_weights(w0, w, bias, prelu, x.size(1));
+  const int64_t F = w0.size(3);
+  const float *pw0 = w0.data_ptr<float>(), *pw = w.data_ptr<float>(), *pb = bias.data_ptr<float>(),
+              *pa = prelu.data_ptr<float>();
+  temporal_planes(x, veh_mask, F, bias.size(0), scratch, out, part, parts, barrier,
+                  [&](int l, const float* in, int Cin, int64_t plane, int W, const float* keep, const float* res,
+                      float* o, int r0, int r1, int Nv) {
+                    const float* wt = l == 0 ? pw0 : pw + (l - 1) * F * 9 * F;
+                    tde_layer(in, Cin, plane, W, wt, static_cast<int>(F), pb + l * F, pa[l], keep, res, o, r0, r1, Nv);
+                  });
+}
+
+// The TDE by Winograd F(m,3) along the rows (`fused-winograd`): the direct weights (for the rows short of a
+// tile) and g0 [K][T][3][F], g [L - 1][K][F][3][F] (G w, deploy/fused.py), K = m + 2 (4: F(2,3), 6: F(4,3));
+// wscratch [parts][K][max(T, F)][W] (each thread's transformed rows).
+void temporal_stage_winograd(const torch::Tensor& x, const torch::Tensor& veh_mask, const torch::Tensor& w0,
+                             const torch::Tensor& w, const torch::Tensor& g0, const torch::Tensor& g,
+                             const torch::Tensor& bias, const torch::Tensor& prelu, torch::Tensor& scratch,
+                             torch::Tensor& wscratch, torch::Tensor& out, int64_t part, int64_t parts,
+                             SpinBarrier& barrier) {
+  check(x, "x", 4);
+  check_tde_weights(w0, w, bias, prelu, x.size(1));
+  const int64_t T = x.size(1), F = w0.size(3), L = bias.size(0);
+  check(g0, "g0", 4);
+  check(wscratch, "wscratch", 4);
+  const int64_t K = g0.size(0);
+  TORCH_CHECK((K == 4 || K == 6) && g0.size(1) == T && g0.size(2) == 3 && g0.size(3) == F && g.dim() == 5 &&
+                  g.size(0) == L - 1 && (L == 1 || (g.size(1) == K && g.size(2) == F && g.size(3) == 3 && g.size(4) == F)) &&
+                  g.is_contiguous() && g.scalar_type() == torch::kFloat32,
+              "Winograd TDE weights must be g0 [K][T][3][F] and g [L - 1][K][F][3][F] float32, K 4 or 6");
+  TORCH_CHECK(wscratch.size(0) >= parts && wscratch.size(1) == K && wscratch.size(2) >= std::max(T, F) &&
+                  wscratch.size(3) == scratch.size(4) && wscratch.size(3) % kLanes == 0,
+              "wscratch must be [parts, K, max(T, F), W] with the planes' W (a multiple of 16)");
+  const float *pw0 = w0.data_ptr<float>(), *pw = w.data_ptr<float>(), *pg0 = g0.data_ptr<float>(),
+              *pg = g.data_ptr<float>(), *pb = bias.data_ptr<float>(), *pa = prelu.data_ptr<float>();
+  float* u = wscratch.data_ptr<float>() + part * K * wscratch.size(2) * wscratch.size(3);
+  temporal_planes(x, veh_mask, F, L, scratch, out, part, parts, barrier,
+                  [&](int l, const float* in, int Cin, int64_t plane, int W, const float* keep, const float* res,
+                      float* o, int r0, int r1, int Nv) {
+                    const float* wt = l == 0 ? pw0 : pw + (l - 1) * F * 9 * F;
+                    const float* gl = l == 0 ? pg0 : pg + (l - 1) * K * F * 3 * F;
+                    if (K == 4)
+                      wino_layer<2>(in, Cin, plane, W, gl, wt, static_cast<int>(F), pb + l * F, pa[l], keep, res, o,
+                                    r0, r1, Nv, u);
+                    else
+                      wino_layer<4>(in, Cin, plane, W, gl, wt, static_cast<int>(F), pb + l * F, pa[l], keep, res, o,
+                                    r0, r1, Nv, u);
+                  });
 }
 
 // ---------------------------------------------------------------------------------------- the TDE on AMX
@@ -1429,18 +1662,22 @@ class Team {
 };
 
 // GSTCN's forward pass on the kernels, on the team's threads: spatial_stage (time steps split) and
-// tail_stage (scenes split), the TDE (temporal_stage, or temporal_stage_amx with amx), vehicle_stage and
-// params_stage (vehicles split), a barrier between the stages. Weights as deploy/fused.py packs them:
-// spatial [embed_w, embed_b, gcn_w, gcn_b, prelu], tde [w0, w, bias, prelu] or AMX [wpack, bias_tiles,
-// prelu], vehicle [10 tensors, vehicle_stage's]; buffers [spatial, feats, tail, raw, out, scratch...].
+// tail_stage (scenes split), the TDE (tde: 0 temporal_stage, 1 temporal_stage_amx, 2 temporal_stage_winograd),
+// vehicle_stage (vehicle_stage_amx with tde 1) and params_stage (vehicles split), a barrier between the
+// stages. Weights as deploy/fused.py packs them: spatial [embed_w, embed_b, gcn_w, gcn_b, prelu], tde
+// [w0, w, bias, prelu], AMX [wpack, bias_tiles, prelu] or Winograd [w0, w, g0, g, bias, prelu], vehicle
+// [10 tensors, vehicle_stage's]; buffers [spatial, feats, tail, raw, out, scratch...].
 // fail_part >= 0 makes that part fail before the first barrier (for the tests of the error path).
 void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& hist_mask,
                    const torch::Tensor& veh_mask, const std::vector<torch::Tensor>& sw, int64_t inputs,
                    bool observed, double pos_scale, bool use_gcn, int64_t adjacency, double min_distance,
-                   bool own_or_neighbours, bool amx, const std::vector<torch::Tensor>& tw, int64_t F,
+                   bool own_or_neighbours, int64_t tde, const std::vector<torch::Tensor>& tw, int64_t F,
                    const std::vector<torch::Tensor>& vw, bool cv_residual, std::vector<torch::Tensor> bufs,
                    int64_t fail_part, torch::Tensor& stamps) {
-  TORCH_CHECK(sw.size() == 5 && tw.size() == (amx ? 3u : 4u) && vw.size() == 10 && bufs.size() == (amx ? 7u : 6u),
+  TORCH_CHECK(0 <= tde && tde <= 2, "fused_forward: tde must be 0 (fp32), 1 (AMX) or 2 (Winograd)");
+  const bool amx = tde == 1;
+  const size_t n_tw[3] = {4, 3, 6}, n_bufs[3] = {6, 7, 7};
+  TORCH_CHECK(sw.size() == 5 && tw.size() == n_tw[tde] && vw.size() == 10 && bufs.size() == n_bufs[tde],
               "fused_forward: weights or buffers do not match the path");
   const int parts = team.parts();
   const int64_t B = hist.size(0), N = hist.size(1), T = hist.size(2), M = B * N;
@@ -1470,6 +1707,9 @@ void fused_forward(Team& team, const torch::Tensor& hist, const torch::Tensor& h
       clock(i, 1);
       if (amx)
         temporal_stage_amx(bufs[0], veh_mask, tw[0], tw[1], tw[2], F, bufs[5], bufs[6], bufs[1], i, parts, barrier);
+      else if (tde == 2)
+        temporal_stage_winograd(bufs[0], veh_mask, tw[0], tw[1], tw[2], tw[3], tw[4], tw[5], bufs[5], bufs[6], bufs[1],
+                                i, parts, barrier);
       else
         temporal_stage(bufs[0], veh_mask, tw[0], tw[1], tw[2], tw[3], bufs[5], bufs[1], i, parts, barrier);
       barrier.wait();
@@ -1499,6 +1739,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def("abort", &SpinBarrier::abort);
   m.def("temporal_stage", &temporal_stage, "GSTCN.temporal_stage (the TDE), thread part of parts (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
+  m.def("temporal_stage_winograd", &temporal_stage_winograd,
+        "GSTCN.temporal_stage by Winograd F(2,3) along the rows (deploy/fused.py)", py::call_guard<py::gil_scoped_release>());
   py::class_<Team>(m, "Team", py::module_local()).def(py::init<int, double>()).def_property_readonly("parts", &Team::parts);
   m.def("fused_forward", &fused_forward, "GSTCN's whole forward pass on the kernels (deploy/fused.py)",
         py::call_guard<py::gil_scoped_release>());
