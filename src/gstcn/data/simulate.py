@@ -41,7 +41,7 @@ class SimConfig:
     car_accel: float = 2.6  # m/s^2
     car_decel: float = 4.5  # m/s^2, comfortable braking
     car_tau: float = 1.2  # s, desired time headway
-    car_sigma: float = 0.3  # driver imperfection
+    car_sigma: float = 0.3  # driver imperfection (0.1 and 0.2 gave the same traffic statistics with EIDM)
     lc_speed_gain: float = 1.0  # eagerness to change lanes for speed
     road_speed: float = 29.1  # m/s, speed limit of the mainline (65 mph)
     # white Gaussian noise added to the recorded positions (m), standing in for a tracker's error:

@@ -7,8 +7,8 @@
   onnx-parallel  the same file, its per-vehicle stage split across one worker thread per core
   onnx-fused   the TDE in onnxruntime between the package's C++ kernels for the rest (``deploy.fused``)
   fused        every stage on the package's C++ kernels, the TDE's convolutions too (no onnxruntime)
-  fused-winograd  the same with the TDE's convolutions by Winograd F(2,3) along the rows (fp32, a third
-               fewer multiply-adds)
+  fused-winograd  the same with the TDE's convolutions by Winograd F(4,3) along the rows (fp32, half the
+               TDE's multiply-adds)
   fused-amx    the same with the TDE and the GRUs' products on the CPU's AMX tile unit in split bf16 (hi + lo;
                ~fp32 accuracy)
   eager-bf16, onnx-int8  reduced precision (bf16 autocast; static int8 QDQ), held to REDUCED_TOLERANCE

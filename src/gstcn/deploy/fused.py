@@ -12,8 +12,9 @@ as slow); the spatial part of the scene stage (features, embedding, adjacency, g
      convolution (time steps split across the threads);
   2. ``tail_stage``: ``GSTCN.tail``, the means' constant-velocity base;
   3. the TDE (``GSTCN.temporal_stage``): ``temporal_stage``, direct 3x3 convolutions in fp32 vector
-     registers (``fused``), ``temporal_stage_winograd``, the same by Winograd F(2,3) along the feature rows,
-     a third fewer multiply-adds (``fused-winograd``), or ``temporal_stage_amx`` on the AMX tile unit in
+     registers (``fused``), ``temporal_stage_winograd``, the same by Winograd F(4,3) along the feature rows,
+     half the multiply-adds (``fused-winograd``; F(2,3), a third fewer, as an option), or
+     ``temporal_stage_amx`` on the AMX tile unit in
      split bf16 (``fused-amx``;
      hi + lo parts, three products, ~2^-16 per product: within ``REDUCED_TOLERANCE`` of fp32, not equal
      to it); ``onnx-fused`` runs it in onnxruntime instead, to show what the kernel buys;
