@@ -28,7 +28,8 @@ from .common import peak_memory_mb, time_calls
 GSTCN_BACKENDS = ("reference", "eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused",
                   "fused-winograd", "fused-amx", "eager-bf16", "onnx-int8")
 BASELINES = tuple(registry.names(baseline=True))
-FUSED = ("onnx-fused", "fused", "fused-winograd", "fused-amx")  # the kernel paths (deploy/fused.py), their stages callable apart
+# the kernel paths (deploy/fused.py), their stages callable apart
+FUSED = ("onnx-fused", "fused", "fused-winograd", "fused-amx")
 TARGET_MS_PER_SCENE = 5.3  # the paper: 0.044 ms per vehicle x 120 vehicles (GTX 1080 Ti)
 TARGET_RATIO = {"cslstm": 3.0, "cslstm-published": 5.0}  # GSTCN's per-vehicle speed-up over CS-LSTM, at least
 TARGET_MEAN_DIFF_M, TARGET_RMSE_CHANGE = 0.01, 0.01  # the fastest path: within 1 cm of fp32 eager, RMSE within 1%

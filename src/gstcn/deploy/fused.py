@@ -424,7 +424,8 @@ SPIN_MS = 1.0  # how long the fused path's threads stay awake after a call (kern
 class FusedPredictor:
     """The ``fused``, ``fused-amx``, ``fused-winograd`` and ``onnx-fused`` paths (module docstring):
     ``tde="kernel"`` runs the TDE on the package's fp32 kernel too (no onnxruntime), ``tde="amx"`` on the AMX
-    kernel (split bf16), ``tde="winograd"`` on the fp32 Winograd kernel, ``tde="onnx"`` in onnxruntime. Predictor interface: torch tensors or numpy arrays in, a torch tensor
+    kernel (split bf16), ``tde="winograd"`` on the fp32 Winograd kernel (F(m,3), m = ``winograd_tile``),
+    ``tde="onnx"`` in onnxruntime. Predictor interface: torch tensors or numpy arrays in, a torch tensor
     [B, N, F, 5] out."""
 
     def __init__(self, model, threads: int | None = None, workers: int | None = None, tde: str = "onnx",
