@@ -817,11 +817,9 @@ inline void tde_block5(const float* in, int Cin, int64_t plane, int W, const flo
 }
 #undef GSTCN_TDE_ACC
 #undef GSTCN_TDE_INIT
-#undef GSTCN_TDE_FMA
-#undef GSTCN_TDE_TAP
 #undef GSTCN_TDE_STORE
 #undef GSTCN_TDE_STORES
-#endif
+#endif  // GSTCN_TDE_FMA and GSTCN_TDE_TAP stay defined for wino_products5
 
 // Output channels co .. co + CO - 1 for the vehicle vectors v .. v + NV - 1.
 template <int CO, int NV>
@@ -918,24 +916,9 @@ inline void wino_products(const float* u, int Cin, int W, const float* g, int Fo
 }
 
 #ifdef __AVX512F__
-// The same for CO = 5 with named AVX-512 accumulators (as tde_block5, and for the same reason).
+// The same for CO = 5 with named AVX-512 accumulators (as tde_block5, and for the same reason; its FMA and
+// tap macros, which read the weights w[dn * Fo + j] and the rows row + dn as here).
 #define GSTCN_WG_ACC(j) __m512 a##j##0 = zero, a##j##1 = zero, a##j##2 = zero, a##j##3 = zero;
-#define GSTCN_WG_FMA(j, D)                                               \
-  {                                                                      \
-    const __m512 w_ = _mm512_set1_ps(w[(D) * Fo + j]);                   \
-    a##j##0 = _mm512_fmadd_ps(w_, x0, a##j##0);                          \
-    if constexpr (NV > 1) a##j##1 = _mm512_fmadd_ps(w_, x1, a##j##1);    \
-    if constexpr (NV > 2) a##j##2 = _mm512_fmadd_ps(w_, x2, a##j##2);    \
-    if constexpr (NV > 3) a##j##3 = _mm512_fmadd_ps(w_, x3, a##j##3);    \
-  }
-#define GSTCN_WG_TAP(D)                                                            \
-  {                                                                                \
-    const __m512 x0 = _mm512_loadu_ps(row + (D));                                  \
-    const __m512 x1 = NV > 1 ? _mm512_loadu_ps(row + kLanes + (D)) : x0;           \
-    const __m512 x2 = NV > 2 ? _mm512_loadu_ps(row + 2 * kLanes + (D)) : x0;       \
-    const __m512 x3 = NV > 3 ? _mm512_loadu_ps(row + 3 * kLanes + (D)) : x0;       \
-    GSTCN_WG_FMA(0, D) GSTCN_WG_FMA(1, D) GSTCN_WG_FMA(2, D) GSTCN_WG_FMA(3, D) GSTCN_WG_FMA(4, D) \
-  }
 #define GSTCN_WG_STORE(j)                                           \
   _mm512_store_ps(m[k][j][0], a##j##0);                             \
   if constexpr (NV > 1) _mm512_store_ps(m[k][j][1], a##j##1);       \
@@ -951,15 +934,17 @@ inline void wino_products5(const float* u, int Cin, int W, const float* g, int F
     for (int ci = 0; ci < Cin; ++ci) {
       const float* row = u + (static_cast<int64_t>(k) * Cin + ci) * W + static_cast<int64_t>(v0) * kLanes;
       const float* w = g + ((static_cast<int64_t>(k) * Cin + ci) * 3) * Fo + co0;
-      GSTCN_WG_TAP(0) GSTCN_WG_TAP(1) GSTCN_WG_TAP(2)
+      GSTCN_TDE_TAP(0) GSTCN_TDE_TAP(1) GSTCN_TDE_TAP(2)
     }
     GSTCN_WG_STORE(0) GSTCN_WG_STORE(1) GSTCN_WG_STORE(2) GSTCN_WG_STORE(3) GSTCN_WG_STORE(4)
   }
 }
 #undef GSTCN_WG_ACC
-#undef GSTCN_WG_FMA
-#undef GSTCN_WG_TAP
 #undef GSTCN_WG_STORE
+#endif
+#ifdef __AVX512F__
+#undef GSTCN_TDE_FMA
+#undef GSTCN_TDE_TAP
 #endif
 
 // Output rows c .. c + M - 1, channels co0 .. co0 + CO - 1, vehicle vectors v0 .. v0 + NV - 1: the products,
