@@ -726,6 +726,20 @@ typedef float vfu __attribute__((vector_size(kLanes * sizeof(float)), aligned(4)
 constexpr int kTdeVectors = 4;   // vectors of vehicles per block
 constexpr int kTdeChannels = 5;  // output channels per block: 5 x 4 accumulators + 4 inputs + 1 weight
 
+// The three column taps of one input row: acc[k][v] += w[dn][k] * row[v vectors + dn], w [3][Fo] (the
+// portable form's inner loop, shared by the direct TDE and the Winograd products).
+template <int CO, int NV>
+inline void tde_taps(const float* row, const float* w, int Fo, vf (&acc)[CO][NV]) {
+  for (int dn = 0; dn < 3; ++dn) {
+    vf x[NV];
+    for (int v = 0; v < NV; ++v) x[v] = *reinterpret_cast<const vfu*>(row + v * kLanes + dn);
+    for (int k = 0; k < CO; ++k) {
+      const float wk = w[dn * Fo + k];
+      for (int v = 0; v < NV; ++v) acc[k][v] += wk * x[v];
+    }
+  }
+}
+
 // Output row c, output channels co0 .. co0 + CO - 1, vehicle vectors v0 .. v0 + NV - 1 of one layer, the
 // portable form (GCC's vector extension). in: padded input planes [Cin][C + 2][W]; wt [Cin][3][3][Fo];
 // res: the residual planes (or nullptr); out: padded output planes [Fo][C + 2][W]; keep [W] (1 for a
@@ -739,15 +753,7 @@ inline void tde_block(const float* in, int Cin, int64_t plane, int W, const floa
   for (int ci = 0; ci < Cin; ++ci) {
     for (int dc = 0; dc < 3; ++dc) {
       const float* row = in + ci * plane + static_cast<int64_t>(c + dc) * W + static_cast<int64_t>(v0) * kLanes;
-      const float* w = wt + ((ci * 3 + dc) * 3) * Fo + co0;
-      for (int dn = 0; dn < 3; ++dn) {
-        vf x[NV];
-        for (int v = 0; v < NV; ++v) x[v] = *reinterpret_cast<const vfu*>(row + v * kLanes + dn);
-        for (int k = 0; k < CO; ++k) {
-          const float wk = w[dn * Fo + k];
-          for (int v = 0; v < NV; ++v) acc[k][v] += wk * x[v];
-        }
-      }
+      tde_taps<CO, NV>(row, wt + ((ci * 3 + dc) * 3) * Fo + co0, Fo, acc);
     }
   }
   for (int k = 0; k < CO; ++k) {
@@ -900,15 +906,7 @@ inline void wino_products(const float* u, int Cin, int W, const float* g, int Fo
       for (int v = 0; v < NV; ++v) acc[j][v] = vf{};
     for (int ci = 0; ci < Cin; ++ci) {
       const float* row = u + (static_cast<int64_t>(k) * Cin + ci) * W + static_cast<int64_t>(v0) * kLanes;
-      const float* w = g + ((static_cast<int64_t>(k) * Cin + ci) * 3) * Fo + co0;
-      for (int dn = 0; dn < 3; ++dn) {
-        vf x[NV];
-        for (int v = 0; v < NV; ++v) x[v] = *reinterpret_cast<const vfu*>(row + v * kLanes + dn);
-        for (int j = 0; j < CO; ++j) {
-          const float wj = w[dn * Fo + j];
-          for (int v = 0; v < NV; ++v) acc[j][v] += wj * x[v];
-        }
-      }
+      tde_taps<CO, NV>(row, g + ((static_cast<int64_t>(k) * Cin + ci) * 3) * Fo + co0, Fo, acc);
     }
     for (int j = 0; j < CO; ++j)
       for (int v = 0; v < NV; ++v) *reinterpret_cast<vf*>(m[k][j][v]) = acc[j][v];
