@@ -7,6 +7,12 @@ point), and the density on a grid for figures. ``distribution`` gives the same G
 functions here are written out because they need the clamping that keeps the loss finite for any network
 output, a seeded generator for sampling (the distribution's ``sample`` takes none) and numpy inputs for
 predict and the figures.
+
+Heavier tails (``dof``): a model trained with ``--distribution student-t`` predicts, at each future step t, a
+bivariate Student-t with ``dof[t]`` > 2 degrees of freedom whose mean and covariance are the same five
+params (so every consumer of the Gaussian contract reads the same first two moments; the t's scale matrix
+is the covariance times (dof - 2) / dof). The functions below take ``dof`` [F] (None: the Gaussian) and
+give that t's NLL, ellipses and samples; ``dof_of(model)`` reads it from a predictor.
 """
 from __future__ import annotations
 
@@ -50,12 +56,22 @@ def distribution(params: torch.Tensor) -> torch.distributions.MultivariateNormal
     return torch.distributions.MultivariateNormal(params[..., :2], scale_tril=scale_tril(params))
 
 
-def nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-point negative log-likelihood of ``target`` [..., 2].
+def dof_of(model) -> torch.Tensor | None:
+    """The predictor's degrees of freedom per future step [F] (a Student-t predictive distribution), or
+    None where it predicts Gaussians (``distribution='gaussian'``, ensembles, CV)."""
+    f = getattr(model, "dof", None)
+    return f() if callable(f) else None
+
+
+def nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-point negative log-likelihood of ``target`` [..., 2] (``dof`` [F]: under the Student-t of that
+    mean and covariance, ``student_t_nll``).
 
     -log N = log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2) + z / (2 (1 - rho^2)),
     z = (dx/sx)^2 + (dy/sy)^2 - 2 rho (dx/sx)(dy/sy). Sigmas and 1 - rho^2 are clamped away from 0 so the
     loss is finite for any network output."""
+    if dof is not None:
+        return student_t_nll(params, target, dof)
     mx, my, sx, sy, rho = params.unbind(-1)
     sx = sx.clamp(min=MIN_SIGMA)
     sy = sy.clamp(min=MIN_SIGMA)
@@ -66,22 +82,42 @@ def nll(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + z / (2 * one_m)
 
 
-def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor) -> torch.Tensor:
+    """Per-point NLL of ``target`` under the bivariate Student-t with ``dof`` [F] degrees of freedom (> 2)
+    whose mean and covariance Sigma are ``params``: with its scale matrix S = Sigma (dof - 2) / dof,
+    -log t = log Gamma(v/2) - log Gamma(v/2 + 1) + log(pi (v - 2)) + 0.5 log|Sigma|
+             + (v/2 + 1) log(1 + d2 / (v - 2)),
+    d2 the squared Mahalanobis distance under Sigma. It tends to the Gaussian's NLL as v grows."""
+    mx, my, sx, sy, rho = params.unbind(-1)
+    sx = sx.clamp(min=MIN_SIGMA)
+    sy = sy.clamp(min=MIN_SIGMA)
+    one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
+    nx = (target[..., 0] - mx) / sx
+    ny = (target[..., 1] - my) / sy
+    d2 = (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
+    v = dof.to(params.dtype)
+    return (torch.lgamma(v / 2) - torch.lgamma(v / 2 + 1) + torch.log(math.pi * (v - 2)) + torch.log(sx)
+            + torch.log(sy) + 0.5 * torch.log(one_m) + (v / 2 + 1) * torch.log1p(d2 / (v - 2)))
+
+
+def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+               dof: torch.Tensor | None = None) -> torch.Tensor:
     """Mean NLL over the points where ``mask`` is true (the paper sums; the mean only rescales the learning
     rate and keeps batches with different numbers of vehicles comparable)."""
-    per_point = nll(params, target)
+    per_point = nll(params, target, dof)
     m = mask.to(per_point.dtype)
     return (per_point * m).sum() / m.sum().clamp(min=1.0)
 
 
-def beta_weighted_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, beta: float) -> torch.Tensor:
+def beta_weighted_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, beta: float,
+                      dof: torch.Tensor | None = None) -> torch.Tensor:
     """The NLL with each point weighted by det(Sigma)^(beta / 2), the weight held constant in the gradient
     (beta-NLL, Seitzer et al., ICLR 2022, for two dimensions; the weights divided by their mean over the
     points, so the loss keeps the NLL's scale). Why: the NLL's gradient for a mean is its error over the
     variance, so points predicted with wide Gaussians (the far horizons, the hard vehicles) pull little on
     the means; beta 1 gives every point's mean the squared error's pull (with sigma_x = sigma_y), beta 0
     is the plain NLL. Each point's optimal sigma is unchanged (its weight is a constant factor there)."""
-    per_point = nll(params, target)
+    per_point = nll(params, target, dof)
     m = mask.to(per_point.dtype)
     if beta == 0:
         return (per_point * m).sum() / m.sum().clamp(min=1.0)
@@ -100,10 +136,14 @@ def mahalanobis2(params: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
 
 
-def ellipse_radius2(level: float) -> float:
-    """Squared Mahalanobis radius of the ellipse holding probability ``level`` of a 2-D Gaussian
-    (the chi-square quantile with 2 degrees of freedom: -2 ln(1 - level))."""
-    return -2.0 * math.log(1.0 - level)
+def ellipse_radius2(level: float, dof: torch.Tensor | None = None):
+    """Squared Mahalanobis radius (under the covariance) of the ellipse holding probability ``level``: of
+    a 2-D Gaussian, the chi-square quantile with 2 degrees of freedom, -2 ln(1 - level) (a float); of the
+    Student-t with ``dof`` [F] and that covariance, (v - 2) ((1 - level)^(-2/v) - 1) per step (a tensor;
+    its d2 / (v - 2) * v / 2 follows an F(2, v) distribution)."""
+    if dof is None:
+        return -2.0 * math.log(1.0 - level)
+    return (dof - 2) * ((1.0 - level) ** (-2.0 / dof) - 1)
 
 
 # how every table and command names each sampler's draws
@@ -111,34 +151,62 @@ SAMPLERS = {"trajectory": "whole trajectories: one normal draw each, scaled by e
             "point": "every point drawn on its own"}
 
 
-def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """k draws per point, each point from its own bivariate normal: [..., 5] -> [k, ..., 2].
+def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor | None, generator) -> torch.Tensor | float:
+    """The Student-t draws' factor sqrt((v - 2) / chi2_v) per step [..., F] (1 for Gaussians) from one
+    uniform u per element of ``shape`` (which ends in F or 1): chi2_v = 2 P^-1(v / 2, u), the inverse of the
+    regularised lower incomplete gamma function (scipy), so that a u shared by a trajectory's steps gives
+    each step its own t marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance."""
+    if dof is None:
+        return 1.0
+    from scipy.special import gammaincinv
+
+    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+    v = dof.detach().double().cpu()
+    chi2 = 2 * torch.from_numpy(gammaincinv((v / 2).numpy(), u.numpy()))
+    return ((v - 2) / chi2).sqrt().to(params.dtype).to(params.device)
+
+
+def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
+           dof: torch.Tensor | None = None) -> torch.Tensor:
+    """k draws per point, each point from its own bivariate normal (or Student-t with ``dof`` [F]):
+    [..., 5] -> [k, ..., 2].
 
     Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
     around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
     z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
-    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+    g = _t_factor((k,) + params.shape[:-1], params, dof, generator)
+    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1) * (
+        g.unsqueeze(-1) if dof is not None else g)
 
 
-def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
+                        dof: torch.Tensor | None = None) -> torch.Tensor:
     """k whole trajectories per vehicle: params [..., F, 5] -> [k, ..., F, 2].
 
     One standard-normal draw z per sampled trajectory, scaled by every step's Cholesky factor:
     x_t = mu_t + L_t z. Each step keeps the model's marginal N(mu_t, Sigma_t) exactly; the steps are fully
     correlated (a vehicle that is ahead of its mean at 1 s stays ahead, in proportion to sigma_t), which is
     how errors of a driver's speed or lane choice behave, and what makes best-of-K pick among
-    different futures rather than among noise."""
+    different futures rather than among noise. With ``dof`` (Student-t steps) z is also scaled by each
+    step's sqrt((v_t - 2) / chi2), the chi-square variables of one trajectory sharing one uniform draw
+    (``_t_factor``): every step keeps its t marginal, and a trajectory far out in the tail at one step is
+    far out at all of them."""
     z = torch.randn((k,) + params.shape[:-2] + (1, 2), generator=generator, dtype=params.dtype, device=params.device)
-    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+    out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+    if dof is not None:
+        u_shape = (k,) + params.shape[:-2] + (1,)
+        out = out * _t_factor(u_shape, params, dof, generator).unsqueeze(-1)
+    return params[..., :2] + out
 
 
 def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
-         sampler: str = "trajectory") -> torch.Tensor:
-    """k sampled trajectories [k, ..., F, 2] from params [..., F, 5] with the named sampler."""
+         sampler: str = "trajectory", dof: torch.Tensor | None = None) -> torch.Tensor:
+    """k sampled trajectories [k, ..., F, 2] from params [..., F, 5] with the named sampler (``dof``:
+    Student-t steps)."""
     if sampler == "trajectory":
-        return sample_trajectories(params, k, generator)
+        return sample_trajectories(params, k, generator, dof)
     if sampler == "point":
-        return sample(params, k, generator)
+        return sample(params, k, generator, dof)
     raise ValueError(f"unknown sampler {sampler!r}; use one of {', '.join(SAMPLERS)}")
 
 

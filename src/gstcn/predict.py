@@ -12,7 +12,7 @@ from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
 from .errors import ConfigError, DataError
-from .gaussian import covariance, draw
+from .gaussian import covariance, dof_of, draw
 from .spec import spec_of
 
 
@@ -24,7 +24,9 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
     CommonRoad the centre (x, y in metres). With ``samples`` K > 0 a ``sample`` column is added: 0 on the
     rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
-    seeded by ``seed``), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty."""
+    seeded by ``seed``), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty.
+    A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
+    each step's t, whose mean and covariance are the row's (its samples are drawn from the t)."""
     model.eval()
     check_spec(model, ds)
     if samples < 0:
@@ -32,11 +34,13 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)
+    dof = dof_of(model)
+    dof = None if dof is None else dof.detach().double()
     parts = []
     for b in scene_loader(ds, idx, batch_size):
         pt = model(*b.inputs).double()
         p = pt.numpy()
-        draws = draw(pt, samples, gen, sampler).numpy() if samples else None  # [K, B, N, F, 2]
+        draws = draw(pt, samples, gen, sampler, dof).numpy() if samples else None  # [K, B, N, F, 2]
         bi, ni = np.nonzero(b.veh_mask.numpy())
         track = b.track.numpy()[bi, ni]
         prm = p[bi, ni]  # [M, F, 5]
@@ -65,7 +69,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
                 f"cov_{tf.axes[0]}{tf.axes[0]}": cov_src[..., 0, 0].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[1]}": cov_src[..., 0, 1].ravel(),
                 f"cov_{tf.axes[1]}{tf.axes[1]}": cov_src[..., 1, 1].ravel(), "units": tf.units,
-            }))
+            } | ({"dof": np.tile(dof.numpy(), m)} if dof is not None else {})))
             for k in range(samples):
                 # a sampled trajectory is a set of positions: mapped like means (its covariance is not used)
                 sp = prm[sel].copy()

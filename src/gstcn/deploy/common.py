@@ -64,3 +64,15 @@ class MethodModule(torch.nn.Module):
 
     def forward(self, *args):
         return getattr(self.model, self.method)(*args)
+
+
+def carry_dof(predictor, dof):
+    """Give ``predictor`` (a deployed path: fused, traced, onnxruntime, compiled) the Student-t degrees of
+    freedom per step of the model it was made from (``gaussian.dof_of``; ``dof`` a tensor, a list or None),
+    as a fixed ``dof()``: the forward pass gives the t's mean and covariance, the shape of its tails is not
+    an output, and without it NLL, ellipses and samples of the deployed path would silently be the
+    Gaussian's."""
+    if dof is not None:
+        values = torch.as_tensor(dof, dtype=torch.float64).detach().cpu().clone()
+        predictor.dof = lambda: values
+    return predictor

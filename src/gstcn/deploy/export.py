@@ -21,6 +21,7 @@ expose as ``.spec`` so the online predictor and replay read histories as the mod
 """
 from __future__ import annotations
 
+import json
 import tempfile
 import warnings
 from pathlib import Path
@@ -28,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..gaussian import dof_of
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
-from .common import MethodModule, cpu_flags, example_inputs
+from .common import MethodModule, carry_dof, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
 
 BACKENDS = ("eager", "torchscript", "compile", "onnx", "onnx-parallel", "onnx-fused", "fused", "fused-winograd",
@@ -45,6 +47,13 @@ MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and s
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
 SPEC_FILE = "gstcn_spec.json"  # the same in a TorchScript file's extra files
+DOF_KEY = "gstcn.dof"  # ONNX metadata: a Student-t model's degrees of freedom per future step (JSON list)
+DOF_FILE = "gstcn_dof.json"  # the same in a TorchScript file's extra files ("" for Gaussian models)
+
+
+def _dof_json(model) -> str:
+    dof = dof_of(model)
+    return "" if dof is None else json.dumps([float(v) for v in dof.detach().double().cpu()])
 
 
 def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
@@ -67,7 +76,10 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
         dyn = {name: {0: "scenes", 1: "vehicles"} for name in INPUT_NAMES + ["params"]}
         proto = _trace_onnx(model, example_inputs(12, spec=spec), INPUT_NAMES, ["params"], dyn, opset)
     props = {p.key: p.value for p in proto.metadata_props}
-    helper.set_model_props(proto, {**props, SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")})
+    props |= {SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")}
+    if _dof_json(model):
+        props[DOF_KEY] = _dof_json(model)
+    helper.set_model_props(proto, props)
     tmp = path.with_name(f".{path.name}.tmp")
     onnx.save(proto, str(tmp))
     tmp.replace(path)  # atomic: a half-written model file never sits under the final name
@@ -183,6 +195,7 @@ class OnnxPredictor:
         # files exported before the spec was stored were all made for the default scenes
         self.spec = SceneSpec.from_json(props[SPEC_KEY]) if SPEC_KEY in props else DEFAULT_SPEC
         self.arch = props.get("gstcn.arch", "")
+        carry_dof(self, json.loads(props[DOF_KEY]) if DOF_KEY in props else None)
 
         def session(proto_or_path, intra, stop_spinning=False):
             so = ort.SessionOptions()
@@ -269,7 +282,7 @@ def export_torchscript(model, path: str | Path) -> Path:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated but still the
         torch.jit.save(traced, str(tmp),                      # format C++ stacks load without Python
-                       _extra_files={SPEC_FILE: spec_of(model).to_json()})
+                       _extra_files={SPEC_FILE: spec_of(model).to_json(), DOF_FILE: _dof_json(model)})
     tmp.replace(path)
     return path
 
@@ -397,6 +410,11 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         raise RuntimeError(f"backend {backend} is not available here: {why}")
     if backend == "eager":
         return model
+    return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), dof_of(model))
+
+
+def _optimized(model, backend: str, onnx_path, threads, calibration):
+    """``optimize``'s predictor for a backend other than eager."""
     if backend == "eager-bf16":
         if not hasattr(model, "scene_stage"):
             raise ValueError("eager-bf16 is a GSTCN path (scene and vehicle stages)")
@@ -445,8 +463,9 @@ def load_torchscript(path: str | Path):
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such TorchScript file")
-    extra = {SPEC_FILE: ""}
+    extra = {SPEC_FILE: "", DOF_FILE: ""}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.load(str(path), _extra_files=extra).eval()
-    return TracedPredictor(traced, SceneSpec.from_json(extra[SPEC_FILE]) if extra[SPEC_FILE] else DEFAULT_SPEC).eval()
+    pred = TracedPredictor(traced, SceneSpec.from_json(extra[SPEC_FILE]) if extra[SPEC_FILE] else DEFAULT_SPEC).eval()
+    return carry_dof(pred, json.loads(extra[DOF_FILE]) if extra[DOF_FILE] else None)

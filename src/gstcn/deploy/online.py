@@ -35,6 +35,7 @@ from ..data.frame import from_model_frame, to_model_frame
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
 from ..errors import DataError
+from ..gaussian import dof_of
 from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
 
@@ -52,6 +53,7 @@ class OnlinePrediction:
     observed: np.ndarray  # [n, T] which history points were observed (not missing)
     latency_ms: float  # the whole call: history, batching, model, conversion
     model_ms: float  # the forward pass alone
+    dof: np.ndarray | None = None  # [F] a Student-t model's degrees of freedom per step (mean, cov: the t's)
 
     def by_id(self, vid) -> tuple[np.ndarray, np.ndarray]:
         k = np.flatnonzero(self.ids == vid)
@@ -82,6 +84,8 @@ class OnlinePredictor:
         self.tracks: dict = {}
         self.latencies: deque = deque(maxlen=LATENCY_WINDOW)  # the most recent calls only: bounded memory
         self._last_t: float | None = None
+        dof = dof_of(self.model)
+        self.dof = None if dof is None else dof.detach().double().cpu().numpy()
 
     @property
     def horizon(self) -> float:
@@ -114,7 +118,7 @@ class OnlinePredictor:
         if n == 0:
             F = self.spec.fut_steps
             return OnlinePrediction(t, ids, np.zeros((0, F, 2)), np.zeros((0, F, 2, 2)),
-                                    np.zeros((0, self.hist_steps), bool), 0.0, 0.0)
+                                    np.zeros((0, self.hist_steps), bool), 0.0, 0.0, self.dof)
         hist, mask = self._history(t, ids)
         order = self.order or ("lane" if lanes is not None else "longitudinal")
         vid_key = np.arange(n) if ids.dtype.kind not in "iu" else ids
@@ -132,7 +136,7 @@ class OnlinePredictor:
         mu, cov = from_model_frame(p, origin[0], self.transform, lens_o)
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
-        return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms)
+        return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, self.dof)
 
     def _checked(self, t, ids, positions, lanes, lengths, ego):
         """Validate one frame without touching any state; returns (t, ids, positions, lengths, lanes)."""

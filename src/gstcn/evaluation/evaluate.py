@@ -6,6 +6,7 @@ from pathlib import Path
 
 import torch
 
+from .. import gaussian
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..spec import LANE_WIDTH
@@ -30,18 +31,22 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     spec = ds.spec
     det, bok = TrajectoryMetrics(spec, RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
+    dof = gaussian.dof_of(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
+    dof = None if dof is None else dof.detach().double()
     sub: dict = {}
     for b in scene_loader(ds, indices, batch_size, transform=transform):
         p = model(*b.inputs).double()
         fut = b.fut.double()
-        det.update(p[..., :2], fut, b.fut_mask, b.centre, p)
+        det.update(p[..., :2], fut, b.fut_mask, b.centre, p, dof)
         if k > 0:
-            bok.update(best_of_k(p, fut, b.fut_mask, k, gen, sampler), fut, b.fut_mask, b.centre)
+            bok.update(best_of_k(p, fut, b.fut_mask, k, gen, sampler, dof), fut, b.fut_mask, b.centre)
         if groups is not None:
             for name, gm in groups(b).items():
                 acc = sub.setdefault(name, TrajectoryMetrics(spec))
-                acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p)
+                acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p, dof)
     out = {"mean": det.compute()}
+    if dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
+        out["mean"]["dof"] = [float(dof[s - 1]) for s in spec.horizon_steps]
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:

@@ -8,9 +8,10 @@ when updated batch by batch and correct under DDP (states are summed over proces
     horizon_steps``: points 5, 10, ..., 25 at 5 Hz) and their average; for all vehicles and the centre one.
   * ADE: mean Euclidean error over all valid future points; FDE: at the last future point, over the
     vehicles observed there.
-  * NLL: mean bivariate Gaussian negative log-likelihood over the valid points (``gaussian.nll``).
+  * NLL: mean negative log-likelihood over the valid points (``gaussian.nll``: of the bivariate Gaussian,
+    or of the Student-t of a predictor with degrees of freedom ``dof``).
   * Coverage: per horizon, the fraction of true positions inside the predicted ellipse holding 68% / 95%
-    of the probability (a calibrated model gives 0.68 / 0.95).
+    of the probability (a calibrated model gives 0.68 / 0.95; the Student-t's ellipses for a ``dof``).
 Best-of-K (:func:`best_of_k`): K trajectories are sampled from the predicted Gaussians, and for every
 vehicle the one with the lowest ADE over its valid points is kept, the same sample at every horizon. The
 default sampler draws whole trajectories (``gaussian.sample_trajectories``: one normal draw per
@@ -32,6 +33,10 @@ RELIABILITY_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.68, 0.7, 0.8, 0.9, 0.95, 0
 
 def _f64(*shape) -> torch.Tensor:
     return torch.zeros(*shape, dtype=torch.float64)
+
+
+def _double(dof):
+    return None if dof is None else dof.detach().double()
 
 
 class PointRMSE(Metric):
@@ -78,9 +83,9 @@ class FDE(ADE):
 
 
 class NLL(ADE):
-    def update(self, params, fut, mask) -> None:
+    def update(self, params, fut, mask, dof=None) -> None:
         m = mask.to(torch.float64)
-        self.total += (gaussian.nll(params.double(), fut.double()) * m).sum()
+        self.total += (gaussian.nll(params.double(), fut.double(), _double(dof)) * m).sum()
         self.n += m.sum()
 
     def compute(self) -> torch.Tensor:
@@ -100,10 +105,15 @@ class Coverage(Metric):
         self.add_state("inside", _f64(len(self.levels), fut_steps), dist_reduce_fx="sum")
         self.add_state("n", _f64(fut_steps), dist_reduce_fx="sum")
 
-    def update(self, params, fut, mask) -> None:
+    def update(self, params, fut, mask, dof=None) -> None:
         m = mask.to(torch.float64)
         d2 = gaussian.mahalanobis2(params.double(), fut.double())  # [..., F]
-        hit = (d2.unsqueeze(0) <= self.radius2.view(-1, *([1] * d2.dim()))).to(torch.float64) * m
+        if dof is None:
+            r2 = self.radius2.view(-1, *([1] * d2.dim()))
+        else:  # the Student-t's radius per level and step [L, F]
+            r2 = torch.stack([gaussian.ellipse_radius2(p, _double(dof)) for p in self.levels]).to(d2.device)
+            r2 = r2.view(len(self.levels), *([1] * (d2.dim() - 1)), -1)
+        hit = (d2.unsqueeze(0) <= r2).to(torch.float64) * m
         self.inside += hit.reshape(len(self.levels), -1, d2.shape[-1]).sum(1)
         self.n += m.reshape(-1, m.shape[-1]).sum(0)
 
@@ -140,17 +150,17 @@ class TrajectoryMetrics(nn.Module):
         self.scenes, self.points, self.centre_points = Count(), Count(), Count()  # points: at the last horizon
         self.has_params = False
 
-    def update(self, mu, fut, mask, centre, params=None) -> None:
+    def update(self, mu, fut, mask, centre, params=None, dof=None) -> None:
         """mu [B, N, F, 2] (predicted means or samples), fut [B, N, F, 2], mask [B, N, F] (valid future
-        points), centre [B]; ``params`` [B, N, F, 5] for NLL and coverage."""
+        points), centre [B]; ``params`` [B, N, F, 5] for NLL and coverage (``dof`` [F]: of Student-t steps)."""
         b = torch.arange(mu.shape[0], device=mu.device)
         self.rmse.update(mu, fut, mask)
         self.rmse_centre.update(mu[b, centre], fut[b, centre], mask[b, centre])
         self.ade.update(mu, fut, mask)
         self.fde.update(mu, fut, mask)
         if params is not None:
-            self.nll.update(params, fut, mask)
-            self.coverage.update(params, fut, mask)
+            self.nll.update(params, fut, mask, dof)
+            self.coverage.update(params, fut, mask, dof)
             self.has_params = True
         self.scenes.update(mu.shape[0])
         if self.spec.horizon_steps:
@@ -185,9 +195,10 @@ class TrajectoryMetrics(nn.Module):
 
 
 def best_of_k(params: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, k: int = 5,
-              generator: torch.Generator | None = None, sampler: str = "trajectory") -> torch.Tensor:
+              generator: torch.Generator | None = None, sampler: str = "trajectory",
+              dof: torch.Tensor | None = None) -> torch.Tensor:
     """The per-vehicle best of k sampled trajectories (lowest ADE over valid points): [B, N, F, 2]."""
-    s = gaussian.draw(params, k, generator, sampler)  # [k, B, N, F, 2]
+    s = gaussian.draw(params, k, generator, sampler, dof)  # [k, B, N, F, 2]
     e = ((s - fut.unsqueeze(0)) ** 2).sum(-1).sqrt()
     m = mask.unsqueeze(0).to(e.dtype)
     ade = (e * m).sum(-1) / m.sum(-1).clamp(min=1)  # [k, B, N]

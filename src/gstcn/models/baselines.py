@@ -28,9 +28,20 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from ..gaussian import masked_nll
+from ..gaussian import dof_of, masked_nll
 from ..spec import LANE_WIDTH
-from .common import BASE_VELOCITIES, base_tail, displacements, option, spec_field, to_params
+from .common import (
+    BASE_VELOCITIES,
+    DISTRIBUTION_HELP,
+    DISTRIBUTIONS,
+    HasDof,
+    base_tail,
+    displacements,
+    make_dof,
+    option,
+    spec_field,
+    to_params,
+)
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
 
@@ -52,6 +63,7 @@ class VLSTMConfig:
     base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
                                 "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
+    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +91,7 @@ class CSLSTMConfig:
     base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
                                 "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
+    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -96,7 +109,7 @@ def encode_histories(embed: nn.Linear, act: nn.Module, encoder: nn.LSTM, hist: t
     return h[-1].reshape(B, N, -1)
 
 
-class VLSTM(nn.Module):
+class VLSTM(HasDof, nn.Module):
     def __init__(self, cfg: VLSTMConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or VLSTMConfig()
@@ -105,6 +118,7 @@ class VLSTM(nn.Module):
         self.encoder = nn.LSTM(cfg.embedding, cfg.encoder, batch_first=True)
         self.decoder = nn.LSTM(cfg.encoder, cfg.decoder, batch_first=True)
         self.head = nn.Linear(cfg.decoder, 5)
+        self.student_dof = make_dof(cfg.distribution, cfg.fut_steps)
 
     def forward(self, hist, hist_mask, veh_mask):
         B, N = hist.shape[:2]
@@ -153,7 +167,7 @@ def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tenso
     return torch.where(has, lat, 0), torch.where(has, lon, 0)
 
 
-class CSLSTM(nn.Module):
+class CSLSTM(HasDof, nn.Module):
     def __init__(self, cfg: CSLSTMConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or CSLSTMConfig()
@@ -173,6 +187,7 @@ class CSLSTM(nn.Module):
             self.op_lon = nn.Linear(ctx, cfg.lon_classes)
         self.decoder = nn.LSTM(dec_in, cfg.decoder, batch_first=True)
         self.head = nn.Linear(cfg.decoder, 5)
+        self.student_dof = make_dof(cfg.distribution, cfg.fut_steps)
 
     def _social(self, grid: torch.Tensor) -> torch.Tensor:
         x = self.act(self.conv_3x1(self.act(self.soc_conv(grid))))
@@ -298,10 +313,11 @@ class CSLSTM(nn.Module):
         plain NLL otherwise."""
         hist, hm, vm = batch.inputs
         if not self.cfg.use_maneuvers:
-            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask)
+            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask, dof_of(self))
         ctx = self.context(hist, hm, vm)
         lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
-        nll = masked_nll(self.decode(ctx, self.tail(hist, hm, vm), lat, lon), batch.fut, batch.fut_mask)
+        nll = masked_nll(self.decode(ctx, self.tail(hist, hm, vm), lat, lon), batch.fut, batch.fut_mask,
+                         dof_of(self))
         w = vm.to(ctx.dtype)
         ce = (nn.functional.cross_entropy(self.op_lat(ctx).flatten(0, 1), lat.flatten(), reduction="none")
               + nn.functional.cross_entropy(self.op_lon(ctx).flatten(0, 1), lon.flatten(), reduction="none"))

@@ -5,11 +5,18 @@ veh_mask [B, N] and return [B, N, F, 5] = mu_x, mu_y (metres, same frame), sigma
 """
 from __future__ import annotations
 
+import math
 from dataclasses import field
 
 import torch
+from torch import nn
 
 from ..spec import DEFAULT_SPEC
+
+DISTRIBUTIONS = ("gaussian", "student-t")
+DISTRIBUTION_HELP = ("the predictive distribution at each future step: the bivariate Gaussian of the five outputs, or "
+              "the Student-t with that mean and covariance and learned degrees of freedom per step (heavier "
+              "tails: a core narrower than the Gaussian's where the errors have outliers; gaussian.py)")
 
 
 def option(default, help: str, choices=None, flag: str | None = None):
@@ -21,6 +28,36 @@ def option(default, help: str, choices=None, flag: str | None = None):
 def spec_field(name: str):
     """A config field that comes from the data's scene spec (set by training, never a flag)."""
     return field(default=getattr(DEFAULT_SPEC, name), metadata={"spec": name})
+
+
+class StudentDof(nn.Module):
+    """Degrees of freedom per future step of a Student-t predictive distribution, learned with the model:
+    dof_t = 2 + exp(a_t), a_t clamped to [-3, 6] (dof in 2.05 .. 405; above 2 so that the covariance, what
+    the five outputs give, exists), starting at dof 10. One number per step rather than per vehicle: the
+    tails' weight is a property of the traffic (how often drivers do what their past does not say), the
+    per-vehicle spread is the sigmas'."""
+
+    def __init__(self, steps: int, init: float = 10.0):
+        super().__init__()
+        self.raw = nn.Parameter(torch.full((steps,), math.log(init - 2.0)))
+
+    def forward(self) -> torch.Tensor:
+        return 2.0 + self.raw.clamp(-3.0, 6.0).exp()
+
+
+class HasDof:
+    """For predictors with the ``distribution`` option: ``dof()`` [F] of a Student-t model (read through
+    ``gaussian.dof_of``), None for Gaussians. The model sets ``self.student_dof = make_dof(...)``."""
+
+    def dof(self) -> torch.Tensor | None:
+        return self.student_dof() if self.student_dof is not None else None
+
+
+def make_dof(kind: str, steps: int) -> StudentDof | None:
+    """The ``distribution`` option's degrees-of-freedom module (None for Gaussians)."""
+    if kind not in DISTRIBUTIONS:
+        raise ValueError(f"unknown distribution {kind!r}; use one of {', '.join(DISTRIBUTIONS)}")
+    return StudentDof(steps) if kind == "student-t" else None
 
 
 def displacements(hist: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,19 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .common import BASE_VELOCITIES, TAIL_STEPS, base_tail, displacements, option, spec_field, to_params
+from .common import (
+    BASE_VELOCITIES,
+    DISTRIBUTION_HELP,
+    DISTRIBUTIONS,
+    TAIL_STEPS,
+    HasDof,
+    base_tail,
+    displacements,
+    make_dof,
+    option,
+    spec_field,
+    to_params,
+)
 
 INPUTS = ("displacement", "position", "both")
 
@@ -57,6 +69,7 @@ class GSTCNConfig:
                                 choices=BASE_VELOCITIES)
     output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
                          "position", choices=("cv_residual", "offset"))
+    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
     pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
     min_distance: float = option(1.0, "m: coincident vehicles get edge weight 1/min_distance, never inf")
 
@@ -108,7 +121,7 @@ def _inv_sqrt_degree(a_hat):
     return torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
 
 
-class GSTCN(nn.Module):
+class GSTCN(HasDof, nn.Module):
     def __init__(self, cfg: GSTCNConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or GSTCNConfig()
@@ -134,6 +147,7 @@ class GSTCN(nn.Module):
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
+        self.student_dof = make_dof(cfg.distribution, F)  # Student-t degrees of freedom (HasDof.dof)
 
     def features(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin, hist_mask [B, N, T] -> V [B, C_in, T, N]."""

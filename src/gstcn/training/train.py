@@ -30,7 +30,7 @@ from ..data.batching import scene_loader
 from ..data.scenes import SPLITS, SceneDataset
 from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
-from ..gaussian import beta_weighted_nll, masked_nll
+from ..gaussian import beta_weighted_nll, dof_of, masked_nll
 from ..models.checkpoint import load_model
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
@@ -200,10 +200,10 @@ class PredictorModule(L.LightningModule):
     def _loss_and_params(self, batch, beta: float = 0.0):
         if hasattr(self.model, "training_loss"):  # its own loss (CS-LSTM-M); the metrics read its forward
             return self.model.training_loss(batch), None
-        params = self.model(*batch.inputs)
+        params, dof = self.model(*batch.inputs), dof_of(self.model)
         if beta:
-            return beta_weighted_nll(params, batch.fut, batch.fut_mask, beta), params
-        return masked_nll(params, batch.fut, batch.fut_mask), params
+            return beta_weighted_nll(params, batch.fut, batch.fut_mask, beta, dof), params
+        return masked_nll(params, batch.fut, batch.fut_mask, dof), params
 
     def training_step(self, batch, _):
         batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate)

@@ -1,0 +1,170 @@
+"""The Student-t predictive distribution (``--distribution student-t``): its maths in gaussian.py (NLL,
+ellipses, samples), the metrics that use it, and the degrees of freedom travelling from training through
+the checkpoint into evaluate, predict, the exported files and the online predictor."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from scipy.stats import multivariate_t
+
+from conftest import weaving_tracks
+from gstcn import gaussian
+from gstcn.cli import main
+from gstcn.data.ngsim import write_ngsim
+from gstcn.evaluation.metrics import TrajectoryMetrics, best_of_k
+from gstcn.spec import SceneSpec
+
+
+def _params(n=40, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.randn(n, 2, generator=g) * 3, torch.rand(n, 2, generator=g) * 3 + 0.1,
+                      torch.rand(n, 1, generator=g) * 1.9 - 0.95], -1).double()
+
+
+def test_student_t_nll_is_scipys_t_with_that_covariance_and_tends_to_the_gaussian():
+    p = _params()
+    y = torch.randn(40, 2, generator=torch.Generator().manual_seed(2)).double() * 4
+    for v in (2.3, 4.0, 12.0):
+        dof = torch.tensor(v, dtype=torch.float64)
+        got = gaussian.nll(p, y, dof).numpy()
+        cov = gaussian.covariance(p).numpy() * (v - 2) / v  # scipy's shape matrix: the t's scale
+        want = [-multivariate_t(loc=p[i, :2].numpy(), shape=cov[i], df=v).logpdf(y[i].numpy()) for i in range(40)]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    big = torch.tensor(1e7, dtype=torch.float64)
+    np.testing.assert_allclose(gaussian.nll(p, y, big).numpy(), gaussian.nll(p, y).numpy(), rtol=1e-3)
+    # the t gives a far outlier a much smaller NLL than the Gaussian of the same covariance does
+    far = p[:, :2] + 8 * p[:, 2:4]
+    assert (gaussian.nll(p, far, torch.tensor(3.0, dtype=torch.float64)) < gaussian.nll(p, far) - 5).all()
+
+
+def test_student_t_ellipses_by_hand():
+    """dof 3: the 68% ellipse has d2 = (3 - 2) (0.32^(-2/3) - 1) = 1.1375 (under the covariance), the 95%
+    one 6.368; the Gaussian's are 2.279 and 5.991 (a narrower core, a wider tail). Points at d2 = 1, 1.5,
+    6.2 and 16 of a unit covariance: 1 and 3 of 4 inside the t's, 2 and 2 inside the Gaussian's."""
+    r68 = gaussian.ellipse_radius2(0.68, torch.tensor([3.0], dtype=torch.float64))
+    r95 = gaussian.ellipse_radius2(0.95, torch.tensor([3.0], dtype=torch.float64))
+    assert float(r68[0]) == pytest.approx(0.32 ** (-2 / 3) - 1) and float(r95[0]) == pytest.approx(0.05 ** (-2 / 3) - 1)
+    spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=1)
+    params = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64).expand(1, 4, 1, 5)
+    fut = torch.tensor([[1.0, 0.0], [0.0, math.sqrt(1.5)], [math.sqrt(6.2), 0.0], [0.0, 4.0]], dtype=torch.float64)
+    fut = fut.view(1, 4, 1, 2)
+    mask, centre = torch.ones(1, 4, 1, dtype=torch.bool), torch.tensor([0])
+    t, g = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    t.update(params[..., :2], fut, mask, centre, params, torch.tensor([3.0], dtype=torch.float64))
+    g.update(params[..., :2], fut, mask, centre, params)
+    rt, rg = t.compute(), g.compute()
+    assert rt["coverage"]["0.68"] == pytest.approx([0.25]) and rt["coverage"]["0.95"] == pytest.approx([0.75])
+    assert rg["coverage"]["0.68"] == pytest.approx([0.5]) and rg["coverage"]["0.95"] == pytest.approx([0.5])
+
+
+def _trajectory_params(F=6):
+    t = torch.arange(1, F + 1, dtype=torch.float64)
+    return torch.stack([4 * t, 0.1 * t * t, 0.3 * t, 0.1 + 0.05 * t, torch.linspace(-0.6, 0.7, F, dtype=torch.float64)],
+                       -1).view(1, 1, F, 5)
+
+
+def test_t_trajectory_samples_keep_every_steps_mean_covariance_and_t_marginal():
+    """Different dof per step: every step's samples have the predicted mean and covariance and fill the
+    t's ellipses to their levels (so the marginals are the t's, not Gaussians with that covariance); one
+    uniform per trajectory makes the steps co-move."""
+    p = _trajectory_params()
+    dof = torch.tensor([5.0, 6.0, 8.0, 10.0, 20.0, 40.0], dtype=torch.float64)
+    n = 200_000
+    s = gaussian.sample_trajectories(p, n, torch.Generator().manual_seed(0), dof)[:, 0, 0]  # [n, F, 2]
+    cov = gaussian.covariance(p)[0, 0]
+    for t in range(p.shape[2]):
+        sd = p[0, 0, t, 2:4]
+        np.testing.assert_allclose(s[:, t].mean(0), p[0, 0, t, :2], atol=float(5 * sd.max() / n ** 0.5))
+        np.testing.assert_allclose(torch.cov(s[:, t].T), cov[t], rtol=0.05, atol=0.003)
+        d2 = gaussian.mahalanobis2(p[0, 0, t].expand(n, 5), s[:, t])
+        for level in (0.5, 0.68, 0.95, 0.99):
+            inside = float((d2 <= gaussian.ellipse_radius2(level, dof[t])).double().mean())
+            assert inside == pytest.approx(level, abs=0.005)
+        # a Gaussian's ellipses would hold too many at 68% and too few at 99% for dof 5
+        if t == 0:
+            assert float((d2 <= gaussian.ellipse_radius2(0.68)).double().mean()) > 0.70
+            assert float((d2 <= gaussian.ellipse_radius2(0.99)).double().mean()) < 0.985
+    z = (s[..., 0] - p[0, 0, :, 0]) / p[0, 0, :, 2]
+    assert torch.corrcoef(z[:, [0, -1]].T)[0, 1] > 0.9  # dof 5 against 40: co-moving, not proportional
+    pt = gaussian.sample(p, 50_000, torch.Generator().manual_seed(1), dof)[:, 0, 0]  # point by point
+    d2 = gaussian.mahalanobis2(p[0, 0, 0].expand(50_000, 5), pt[:, 0])
+    assert float((d2 <= gaussian.ellipse_radius2(0.95, dof[0])).double().mean()) == pytest.approx(0.95, abs=0.005)
+
+
+def test_best_of_k_t_samples_is_no_worse_than_the_mean_on_data_from_the_predicted_t():
+    p = _trajectory_params().expand(1, 2000, -1, -1).clone()
+    dof = torch.full((p.shape[2],), 4.0, dtype=torch.float64)
+    fut = gaussian.draw(p, 1, torch.Generator().manual_seed(2), "trajectory", dof)[0]
+    mask = torch.ones(p.shape[:3], dtype=torch.bool)
+    spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=p.shape[2])
+    mean, bok = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
+    mean.update(p[..., :2], fut, mask, torch.tensor([0]), p, dof)
+    bok.update(best_of_k(p, fut, mask, 5, torch.Generator().manual_seed(3), dof=dof), fut, mask, torch.tensor([0]))
+    m, b = mean.compute(), bok.compute()
+    assert b["ade"] < 0.75 * m["ade"] and b["rmse_avg"] < m["rmse_avg"]
+    assert m["coverage"]["0.68"] == pytest.approx([0.68] * len(m["coverage"]["0.68"]), abs=0.04)
+
+
+@pytest.fixture(scope="module")
+def t_run(tmp_path_factory):
+    """Two epochs of GSTCN with --distribution student-t on 40 s of synthetic traffic."""
+    d = tmp_path_factory.mktemp("t")
+    raw = d / "traffic.txt"
+    write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
+    assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--split", "random"]) == 0
+    assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "2", "--patience", "0",
+                 "--batch-size", "8", "--distribution", "student-t", "--lr", "0.02"]) == 0
+    return d, d / "s.npz", d / "run" / "checkpoints" / "last.ckpt"
+
+
+def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_and_online(t_run, capsys):
+    from gstcn.deploy.export import OnnxPredictor, load_torchscript, optimize
+    from gstcn.deploy.online import OnlinePredictor
+    from gstcn.models.checkpoint import load_model
+
+    d, npz, ck = t_run
+    cfg = json.loads((d / "run" / "config.json").read_text())
+    assert cfg["model"]["distribution"] == "student-t"
+    model = load_model(ck)
+    dof = gaussian.dof_of(model).detach().double()
+    assert dof.shape == (25,) and (dof > 2).all() and not torch.allclose(dof, torch.full_like(dof, 10.0))
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(d / "ev")]) == 0
+    rep = json.loads((d / "ev.json").read_text())
+    g = rep["results"]["GSTCN"]["mean"]
+    np.testing.assert_allclose(g["dof"], dof[[4, 9, 14, 19, 24]].numpy(), rtol=1e-6)
+    assert "dof" not in rep["results"]["CV (Kalman)"]["mean"]  # the Gaussian baselines stay Gaussian
+    # the report's NLL and coverage are the t's: recomputed here from the model's outputs
+    from gstcn.data.batching import scene_loader
+    from gstcn.data.scenes import SceneDataset
+
+    ds = SceneDataset.load(npz)
+    m = TrajectoryMetrics(ds.spec, (0.68, 0.95))
+    with torch.no_grad():
+        for b in scene_loader(ds, ds.indices("test"), 128):
+            p = model(*b.inputs).double()
+            m.update(p[..., :2], b.fut.double(), b.fut_mask, b.centre, p, dof)
+    mine = m.compute()
+    assert g["nll"] == pytest.approx(mine["nll"], rel=1e-9)
+    assert g["coverage"]["0.68"] == pytest.approx(mine["coverage"]["0.68"])
+    assert main(["predict", "--checkpoint", str(ck), "--data", str(npz), "--out", str(d / "p.csv"),
+                 "--samples", "2"]) == 0
+    p = pd.read_csv(d / "p.csv")
+    means = p[p["sample"] == 0]
+    np.testing.assert_allclose(means.groupby("step")["dof"].first().to_numpy(), dof.numpy(), rtol=1e-6)
+    # exported files and every deployed path keep the dof (NLL, ellipses, samples stay the t's)
+    assert main(["export", "--checkpoint", str(ck), "--out", str(d / "m.onnx")]) == 0
+    assert main(["export", "--checkpoint", str(ck), "--format", "torchscript", "--out", str(d / "m.pt")]) == 0
+    for pred in (OnnxPredictor(d / "m.onnx"), load_torchscript(d / "m.pt"), optimize(model, "fused"),
+                 optimize(model, "torchscript")):
+        np.testing.assert_allclose(gaussian.dof_of(pred).numpy(), dof.numpy(), rtol=1e-6)
+    online = OnlinePredictor(model)
+    for k in range(16):
+        out = online.update(k * 0.2, [1, 2], [(20 * k * 0.2, 1.8), (30 + 22 * k * 0.2, 5.5)])
+    np.testing.assert_allclose(out.dof, dof.numpy(), rtol=1e-6)
+    assert OnlinePredictor(load_model(d / "run" / "checkpoints" / "last.ckpt")).dof is not None
