@@ -1,7 +1,10 @@
 """Can a per-horizon scale of the predicted covariances, fitted on a large validation split, bring the
 68% / 95% ellipses to nominal on unseen test sets? Prints the scales fitted two ways (the NLL's closed form
 s^2 = mean squared Mahalanobis distance / 2, and the scale that minimises the larger of the two coverage
-misses on validation) and the 68% / 95% coverage at 1..5 s on each test set before and after.
+misses on validation) and the 68% / 95% coverage at 1..5 s on each test set before and after. Then a
+post-hoc Student-t per step: scale s and degrees of freedom v fitted by maximum likelihood to the squared
+Mahalanobis distances (the t of shape s^2 Sigma, v), on validation (applied to every set: the coverage of
+its ellipses) and, as a diagnostic of how heavy each set's tails are, on each set itself (its v only).
 
     python scripts/calibration_scales.py CHECKPOINT [--data runs/us101-lf.npz] [--extra runs/partial.npz]
         [--test runs/us101-lf.npz runs/cross-mona.npz]
@@ -11,6 +14,8 @@ import argparse
 
 import numpy as np
 import torch
+from scipy.optimize import minimize
+from scipy.special import gammaln
 
 from gstcn import gaussian
 from gstcn.data.batching import scene_loader
@@ -35,6 +40,24 @@ def coverage(d2: np.ndarray, s: np.ndarray) -> np.ndarray:
     """[levels, F] fraction inside each ellipse with the covariances scaled by s^2 per step."""
     r2 = np.array([gaussian.ellipse_radius2(p) for p in LEVELS])[:, None, None]
     ok = ~np.isnan(d2)
+    inside = (np.where(ok, d2, np.inf) / s**2)[None] <= r2
+    return inside.sum(1) / ok.sum(0)
+
+
+def t_fit(d2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per step: scale s and dof v of the 2-D Student-t with shape s^2 Sigma that maximise the likelihood
+    of the squared Mahalanobis distances d2 [vehicles, F] (their density's terms that depend on s, v)."""
+    def nll(q, x):
+        s2, v = np.exp(2 * q[0]), np.exp(q[1])
+        return -np.mean(gammaln(v / 2 + 1) - gammaln(v / 2) - np.log(v * s2) - (v / 2 + 1) * np.log1p(x / (s2 * v)))
+    fits = [minimize(nll, [0.0, np.log(5.0)], args=(x[~np.isnan(x)],), method="Nelder-Mead").x for x in d2.T]
+    return np.exp([f[0] for f in fits]), np.exp([f[1] for f in fits])
+
+
+def t_coverage(d2: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[levels, F] fraction inside the t's ellipses (shape s^2 Sigma, dof v): d2 / s^2 <= v ((1-p)^(-2/v) - 1)."""
+    ok = ~np.isnan(d2)
+    r2 = np.stack([v * ((1 - p) ** (-2 / v) - 1) for p in LEVELS])[:, None, :]
     inside = (np.where(ok, d2, np.inf) / s**2)[None] <= r2
     return inside.sum(1) / ok.sum(0)
 
@@ -64,6 +87,12 @@ def main() -> None:
         for how, s in (("as predicted", np.ones(steps)), ("NLL scale", s_nll), ("coverage scale", s_cov)):
             c = np.round(100 * coverage(d2, s)[:, h], 1)
             print(f"{name}, {how}: 68% {c[0].tolist()}  95% {c[1].tolist()}")
+    t_s, t_v = t_fit(val)
+    print("post-hoc t fitted on validation: scale", np.round(t_s[h], 3).tolist(), "dof", np.round(t_v[h], 2).tolist())
+    for name, d2 in sets:
+        c = np.round(100 * t_coverage(d2, t_s, t_v)[:, h], 1)
+        own = np.round(t_fit(d2)[1][h], 2).tolist()
+        print(f"{name}, validation's t: 68% {c[0].tolist()}  95% {c[1].tolist()}; dof fitted on this set: {own}")
 
 
 if __name__ == "__main__":

@@ -170,6 +170,8 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
 
     recipe = cfg("--preset", "recipe")
     assert recipe.observed_input and recipe.base_velocity == "own-or-neighbours" and recipe.dropout == 0.0
+    assert recipe.distribution == "student-t" and cfg().distribution == "gaussian"
+    assert cfg("--preset", "recipe", "--distribution", "gaussian").distribution == "gaussian"
     assert cfg("--preset", "recipe", "--dropout", "0.5").dropout == 0.5 and cfg().dropout == 0.5
     r = PRESETS["recipe"]
     assert r.truncate == 0.1 and r.speed_scale == 0.2 and r.mirror == 0.5
@@ -179,7 +181,7 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
     assert not plain.observed_input and plain.base_velocity == "own"
     for arch in ("vlstm", "cslstm", "cslstm-m"):  # the baselines get the same recipe
         base = cfg("--preset", "recipe", "--model", arch)
-        assert base.observed_input and base.base_velocity == "own-or-neighbours"
+        assert base.observed_input and base.base_velocity == "own-or-neighbours" and base.distribution == "student-t"
         assert not cfg("--model", arch).observed_input
 
     run = tmp_path / "gstcn-s0"

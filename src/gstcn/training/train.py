@@ -93,6 +93,10 @@ PRESET_MODEL_OPTIONS = {"recipe": {arch: dict(_ENTERING_VEHICLES) for arch in ("
 # and no dropout before GSTCN's output layer (the paper's 0.5 cost accuracy and calibration on held-out real
 # scenes once the training data grew; README "What each ingredient contributed"); the baselines have none
 PRESET_MODEL_OPTIONS["recipe"]["gstcn"]["dropout"] = 0.0
+# and every model predicts a Student-t per step (heavier tails than one Gaussian; README "Heavier tails": on
+# the --extra-val validation, the rule written before its runs, it kept the means and fixed the calibration)
+for _options in PRESET_MODEL_OPTIONS["recipe"].values():
+    _options["distribution"] = "student-t"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
