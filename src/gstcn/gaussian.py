@@ -151,13 +151,11 @@ SAMPLERS = {"trajectory": "whole trajectories: one normal draw each, scaled by e
             "point": "every point drawn on its own"}
 
 
-def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor | None, generator) -> torch.Tensor | float:
-    """The Student-t draws' factor sqrt((v - 2) / chi2_v) per step [..., F] (1 for Gaussians) from one
-    uniform u per element of ``shape`` (which ends in F or 1): chi2_v = 2 P^-1(v / 2, u), the inverse of the
-    regularised lower incomplete gamma function (scipy), so that a u shared by a trajectory's steps gives
-    each step its own t marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance."""
-    if dof is None:
-        return 1.0
+def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor, generator) -> torch.Tensor:
+    """The Student-t draws' factor sqrt((v - 2) / chi2_v) per step [..., F] from one uniform u per element
+    of ``shape`` (which ends in F or 1): chi2_v = 2 P^-1(v / 2, u), the inverse of the regularised lower
+    incomplete gamma function (scipy), so that a u shared by a trajectory's steps gives each step its own t
+    marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance."""
     from scipy.special import gammaincinv
 
     u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
@@ -174,9 +172,10 @@ def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = Non
     Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
     around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
     z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
-    g = _t_factor((k,) + params.shape[:-1], params, dof, generator)
-    return params[..., :2] + (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1) * (
-        g.unsqueeze(-1) if dof is not None else g)
+    out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+    if dof is not None:
+        out = out * _t_factor((k,) + params.shape[:-1], params, dof, generator).unsqueeze(-1)
+    return params[..., :2] + out
 
 
 def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
@@ -194,8 +193,7 @@ def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator
     z = torch.randn((k,) + params.shape[:-2] + (1, 2), generator=generator, dtype=params.dtype, device=params.device)
     out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
     if dof is not None:
-        u_shape = (k,) + params.shape[:-2] + (1,)
-        out = out * _t_factor(u_shape, params, dof, generator).unsqueeze(-1)
+        out = out * _t_factor((k,) + params.shape[:-2] + (1,), params, dof, generator).unsqueeze(-1)
     return params[..., :2] + out
 
 
