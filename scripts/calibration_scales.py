@@ -70,6 +70,9 @@ def main() -> None:
     ap.add_argument("--test", nargs="+", default=["runs/us101-lf.npz", "runs/cross-mona.npz"])
     a = ap.parse_args()
     model = load_model(a.checkpoint).eval()
+    if gaussian.dof_of(model) is not None:
+        raise SystemExit(f"{a.checkpoint}: a Student-t model; this script rescales Gaussians (its coverage is the "
+                         "Gaussian's): use scripts/extra_val_metrics.py or gstcn evaluate")
     joined, _ = with_extra_data(SceneDataset.load(a.data), [a.extra], extra_val=True)
     val = mahalanobis2(model, joined, joined.indices("val"))
     steps = val.shape[1]

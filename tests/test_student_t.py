@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from scipy.stats import f as f_dist
 from scipy.stats import multivariate_t
 
 from conftest import weaving_tracks
@@ -40,6 +41,15 @@ def test_student_t_nll_is_scipys_t_with_that_covariance_and_tends_to_the_gaussia
     # the t gives a far outlier a much smaller NLL than the Gaussian of the same covariance does
     far = p[:, :2] + 8 * p[:, 2:4]
     assert (gaussian.nll(p, far, torch.tensor(3.0, dtype=torch.float64)) < gaussian.nll(p, far) - 5).all()
+    # the figures' density is the same t's (and integrates to 1)
+    g = np.linspace(-80, 80, 1601)
+    gx, gy = np.meshgrid(g, g)
+    one = p[:1].numpy()
+    dens = gaussian.density(one, gx, gy, [3.5])
+    assert dens.sum() * (g[1] - g[0]) ** 2 == pytest.approx(1.0, abs=2e-3)
+    at = np.array([[float(y[0, 0])]]), np.array([[float(y[0, 1])]])
+    assert math.log(gaussian.density(one, *at, [3.5])[0, 0]) == pytest.approx(
+        -float(gaussian.nll(p[:1], y[:1], torch.tensor(3.5, dtype=torch.float64))[0]), rel=1e-9)
 
 
 def test_student_t_ellipses_by_hand():
@@ -49,6 +59,11 @@ def test_student_t_ellipses_by_hand():
     r68 = gaussian.ellipse_radius2(0.68, torch.tensor([3.0], dtype=torch.float64))
     r95 = gaussian.ellipse_radius2(0.95, torch.tensor([3.0], dtype=torch.float64))
     assert float(r68[0]) == pytest.approx(0.32 ** (-2 / 3) - 1) and float(r95[0]) == pytest.approx(0.05 ** (-2 / 3) - 1)
+    # against scipy: d2 v / (v - 2) / 2 (the distance under the t's scale, halved) follows F(2, v)
+    for v in (2.5, 3.0, 5.0, 30.0):
+        for level in (0.5, 0.68, 0.95):
+            r2 = float(gaussian.ellipse_radius2(level, torch.tensor(v, dtype=torch.float64)))
+            assert f_dist.cdf(r2 * v / (v - 2) / 2, 2, v) == pytest.approx(level, abs=1e-10)
     spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=1)
     params = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64).expand(1, 4, 1, 5)
     fut = torch.tensor([[1.0, 0.0], [0.0, math.sqrt(1.5)], [math.sqrt(6.2), 0.0], [0.0, 4.0]], dtype=torch.float64)
@@ -152,6 +167,18 @@ def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_a
     mine = m.compute()
     assert g["nll"] == pytest.approx(mine["nll"], rel=1e-9)
     assert g["coverage"]["0.68"] == pytest.approx(mine["coverage"]["0.68"])
+    # and its best of 5 draws from the t: the same draws again (seed 0, batch by batch), unlike the Gaussian's
+    bests = {}
+    for name, d_ in (("t", dof), ("gaussian", None)):
+        gen, acc = torch.Generator().manual_seed(0), TrajectoryMetrics(ds.spec)
+        with torch.no_grad():
+            for b in scene_loader(ds, ds.indices("test"), 128):
+                p = model(*b.inputs).double()
+                fut = b.fut.double()
+                acc.update(best_of_k(p, fut, b.fut_mask, 5, gen, dof=d_), fut, b.fut_mask, b.centre)
+        bests[name] = acc.compute()["rmse"]
+    assert rep["results"]["GSTCN"]["best_of_5"]["rmse"] == pytest.approx(bests["t"], rel=1e-9)
+    assert bests["t"] != pytest.approx(bests["gaussian"], rel=1e-6)
     assert main(["predict", "--checkpoint", str(ck), "--data", str(npz), "--out", str(d / "p.csv"),
                  "--samples", "2"]) == 0
     p = pd.read_csv(d / "p.csv")
@@ -161,10 +188,29 @@ def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_a
     assert main(["export", "--checkpoint", str(ck), "--out", str(d / "m.onnx")]) == 0
     assert main(["export", "--checkpoint", str(ck), "--format", "torchscript", "--out", str(d / "m.pt")]) == 0
     for pred in (OnnxPredictor(d / "m.onnx"), load_torchscript(d / "m.pt"), optimize(model, "fused"),
-                 optimize(model, "torchscript")):
-        np.testing.assert_allclose(gaussian.dof_of(pred).numpy(), dof.numpy(), rtol=1e-6)
+                 optimize(model, "torchscript"), optimize(model, "compile"), optimize(model, "eager-bf16")):
+        np.testing.assert_allclose(gaussian.dof_of(pred).detach().double().numpy(), dof.numpy(), rtol=1e-6)
+    assert model.dof().requires_grad and "dof" not in vars(model)  # the model's own dof stays a learned one
     online = OnlinePredictor(model)
     for k in range(16):
         out = online.update(k * 0.2, [1, 2], [(20 * k * 0.2, 1.8), (30 + 22 * k * 0.2, 5.5)])
     np.testing.assert_allclose(out.dof, dof.numpy(), rtol=1e-6)
-    assert OnlinePredictor(load_model(d / "run" / "checkpoints" / "last.ckpt")).dof is not None
+
+
+def test_an_ensemble_of_t_models_is_a_t_and_init_from_a_gaussian_model_starts_a_t_run(tmp_path):
+    from gstcn.models.ensemble import Ensemble
+    from gstcn.models.registry import build_model
+    from gstcn.training.train import _load_init_weights
+
+    torch.manual_seed(0)
+    a, b = (build_model("gstcn", {"distribution": "student-t"}) for _ in range(2))
+    with torch.no_grad():
+        b.student_dof.raw.add_(1.0)
+    np.testing.assert_allclose(gaussian.dof_of(Ensemble([a, b])).numpy(),
+                               ((a.dof() + b.dof()) / 2).detach().double().numpy(), rtol=1e-12)
+    assert gaussian.dof_of(Ensemble([a, build_model("gstcn")])) is None  # with a Gaussian member: Gaussian
+    gauss, t = build_model("gstcn"), build_model("gstcn", {"distribution": "student-t"})
+    _load_init_weights(t, gauss.state_dict(), tmp_path / "g.ckpt")
+    assert torch.equal(t.head.weight, gauss.head.weight) and float(t.dof()[0]) == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="unexpected.*student_dof"):
+        _load_init_weights(build_model("gstcn"), t.state_dict(), tmp_path / "t.ckpt")

@@ -86,7 +86,8 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
     """Per-point NLL of ``target`` under the bivariate Student-t with ``dof`` [F] degrees of freedom (> 2)
     whose mean and covariance Sigma are ``params``: with its scale matrix S = Sigma (dof - 2) / dof,
     -log t = log Gamma(v/2) - log Gamma(v/2 + 1) + log(pi (v - 2)) + 0.5 log|Sigma|
-             + (v/2 + 1) log(1 + d2 / (v - 2)),
+             + (v/2 + 1) log(1 + d2 / (v - 2))
+           = log(2 pi (v - 2) / v) + 0.5 log|Sigma| + (v/2 + 1) log(1 + d2 / (v - 2))   (Gamma(x+1) = x Gamma(x)),
     d2 the squared Mahalanobis distance under Sigma. It tends to the Gaussian's NLL as v grows."""
     mx, my, sx, sy, rho = params.unbind(-1)
     sx = sx.clamp(min=MIN_SIGMA)
@@ -95,9 +96,9 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
     nx = (target[..., 0] - mx) / sx
     ny = (target[..., 1] - my) / sy
     d2 = (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
-    v = dof.to(params.dtype)
-    return (torch.lgamma(v / 2) - torch.lgamma(v / 2 + 1) + torch.log(math.pi * (v - 2)) + torch.log(sx)
-            + torch.log(sy) + 0.5 * torch.log(one_m) + (v / 2 + 1) * torch.log1p(d2 / (v - 2)))
+    v = dof.to(params)
+    return (torch.log(2 * math.pi * (v - 2) / v) + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m)
+            + (v / 2 + 1) * torch.log1p(d2 / (v - 2)))
 
 
 def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
@@ -208,12 +209,18 @@ def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
     raise ValueError(f"unknown sampler {sampler!r}; use one of {', '.join(SAMPLERS)}")
 
 
-def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    """Sum of the Gaussians' densities [..., 5] (flattened) on grid points gx, gy (same shape)."""
-    p = np.asarray(params, float).reshape(-1, 5)
+def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray, dof=None) -> np.ndarray:
+    """Sum of the densities of params [..., F, 5] (flattened; Gaussians, or with ``dof`` [F] the Student-t's
+    of that mean and covariance, as ``student_t_nll``) on grid points gx, gy (same shape)."""
+    params = np.asarray(params, float)
+    v = np.broadcast_to(np.inf if dof is None else np.asarray(dof, float), params.shape[:-1]).reshape(-1)
     dens = np.zeros_like(gx, dtype=float)
-    for mx, my, sx, sy, r in p:
+    for (mx, my, sx, sy, r), vk in zip(params.reshape(-1, 5), v):
         dx, dy = (gx - mx) / sx, (gy - my) / sy
         z = (dx * dx + dy * dy - 2 * r * dx * dy) / (1 - r * r)
-        dens += np.exp(-z / 2) / (2 * np.pi * sx * sy * np.sqrt(1 - r * r))
+        norm = 2 * np.pi * sx * sy * np.sqrt(1 - r * r)
+        if np.isinf(vk):
+            dens += np.exp(-z / 2) / norm
+        else:
+            dens += (1 + z / (vk - 2)) ** (-vk / 2 - 1) / (norm * (vk - 2) / vk)
     return dens

@@ -72,7 +72,11 @@ def carry_dof(predictor, dof):
     as a fixed ``dof()``: the forward pass gives the t's mean and covariance, the shape of its tails is not
     an output, and without it NLL, ellipses and samples of the deployed path would silently be the
     Gaussian's."""
-    if dof is not None:
+    from ..gaussian import dof_of
+
+    # a predictor that reads its model's own dof already (torch.compile's wrapper forwards attributes, and
+    # setting one would freeze the model's learned dof) is left as it is
+    if dof is not None and dof_of(predictor) is None:
         values = torch.as_tensor(dof, dtype=torch.float64).detach().cpu().clone()
         predictor.dof = lambda: values
     return predictor

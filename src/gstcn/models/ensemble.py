@@ -2,7 +2,10 @@
 
 Each point's prediction is the equal-weight mixture of the members' bivariate Gaussians, moment-matched to
 one Gaussian: mean = average of the means; covariance = average of (covariance + mean offset outer
-product), so the members' disagreement widens the ellipse. Same interface as every predictor; evaluation
+product), so the members' disagreement widens the ellipse. Where every member predicts Student-t steps
+(``distribution='student-t'``) the ensemble does too, with that mean and covariance and the members'
+average degrees of freedom per step (``dof``): an approximation, as is the moment-matched Gaussian (a
+mixture of t's is no t), which keeps the members' tails. Same interface as every predictor; evaluation
 and predict take it like a single model (``gstcn evaluate --checkpoint A B C --ensemble``).
 """
 from __future__ import annotations
@@ -31,6 +34,13 @@ class Ensemble(nn.Module):
     def forward(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         ps = torch.stack([m(hist, hist_mask, veh_mask) for m in self.members])  # [K, B, N, F, 5]
         return mixture_to_gaussian(ps)
+
+    def dof(self) -> torch.Tensor | None:
+        """The members' average degrees of freedom per step where all are Student-t models, else None."""
+        dofs = [gaussian.dof_of(m) for m in self.members]
+        if any(d is None for d in dofs):
+            return None
+        return torch.stack([d.detach().double() for d in dofs]).mean(0)
 
 
 def mixture_to_gaussian(ps: torch.Tensor) -> torch.Tensor:

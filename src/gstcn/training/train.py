@@ -327,6 +327,21 @@ def _reorder_mirrored(batch, flip):
                       centre=centre)
 
 
+def _load_init_weights(model, weights: dict, init: Path) -> None:
+    """``--init-from``: the weights of the same arch and config, or a clear error; a Gaussian model's weights
+    may start a Student-t run (its degrees of freedom, which the Gaussian has none of, start at their
+    initial value and are learned in this run)."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)  # a shape mismatch still raises
+    dof_only = [k for k in missing if k.startswith("student_dof.")]
+    if unexpected or len(dof_only) < len(missing):
+        raise ValueError(f"--init-from {init}: its weights do not fit this model (missing "
+                         f"{[k for k in missing if k not in dof_only]}, unexpected {list(unexpected)}); train with "
+                         "the same model options as the checkpoint (its config.json)")
+    if dof_only:
+        print(f"--init-from {init}: a Gaussian model's weights; the Student-t degrees of freedom start at "
+              f"{float(model.dof()[0].detach()):g} and are learned in this run", file=sys.stderr)
+
+
 def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None,
                     extra_val: bool = False) -> tuple[SceneDataset, dict]:
     """``ds`` with the scenes of the prepared datasets ``paths`` added to its train split.
@@ -461,7 +476,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     stages = []
     if train_cfg.init_from and resume_from is None:
         init = Path(train_cfg.init_from)
-        module.model.load_state_dict(load_model(init).state_dict())  # same arch and config, or a clear error
+        _load_init_weights(module.model, load_model(init).state_dict(), init)
         prev = init.parent.parent / "config.json"  # the pre-training run's folder
         if prev.exists():
             pc = json.loads(prev.read_text())
