@@ -72,14 +72,19 @@ def nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor | None = N
     loss is finite for any network output."""
     if dof is not None:
         return student_t_nll(params, target, dof)
+    sx, sy, one_m, d2 = _clamped(params, target)
+    return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + d2 / 2
+
+
+def _clamped(params: torch.Tensor, target: torch.Tensor):
+    """The NLLs' sigmas and 1 - rho^2 clamped away from 0, and the squared Mahalanobis distance z / (1 - rho^2)."""
     mx, my, sx, sy, rho = params.unbind(-1)
     sx = sx.clamp(min=MIN_SIGMA)
     sy = sy.clamp(min=MIN_SIGMA)
     one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
     nx = (target[..., 0] - mx) / sx
     ny = (target[..., 1] - my) / sy
-    z = nx * nx + ny * ny - 2 * rho * nx * ny
-    return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + z / (2 * one_m)
+    return sx, sy, one_m, (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
 
 
 def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor) -> torch.Tensor:
@@ -89,13 +94,7 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
              + (v/2 + 1) log(1 + d2 / (v - 2))
            = log(2 pi (v - 2) / v) + 0.5 log|Sigma| + (v/2 + 1) log(1 + d2 / (v - 2))   (Gamma(x+1) = x Gamma(x)),
     d2 the squared Mahalanobis distance under Sigma. It tends to the Gaussian's NLL as v grows."""
-    mx, my, sx, sy, rho = params.unbind(-1)
-    sx = sx.clamp(min=MIN_SIGMA)
-    sy = sy.clamp(min=MIN_SIGMA)
-    one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
-    nx = (target[..., 0] - mx) / sx
-    ny = (target[..., 1] - my) / sy
-    d2 = (nx * nx + ny * ny - 2 * rho * nx * ny) / one_m
+    sx, sy, one_m, d2 = _clamped(params, target)
     v = dof.to(params)
     return (torch.log(2 * math.pi * (v - 2) / v) + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m)
             + (v / 2 + 1) * torch.log1p(d2 / (v - 2)))
