@@ -63,6 +63,13 @@ def dof_of(model) -> torch.Tensor | None:
     return f() if callable(f) else None
 
 
+def fixed_dof(model) -> torch.Tensor | None:
+    """``dof_of`` as numbers: float64 on the CPU, no gradient (for scoring, sampling, drawing and exporting;
+    training reads ``dof_of``, whose gradient it needs)."""
+    dof = dof_of(model)
+    return None if dof is None else dof.detach().double().cpu()
+
+
 def nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor | None = None) -> torch.Tensor:
     """Per-point negative log-likelihood of ``target`` [..., 2] (``dof`` [F]: under the Student-t of that
     mean and covariance, ``student_t_nll``).

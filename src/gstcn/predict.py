@@ -12,7 +12,7 @@ from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
 from .errors import ConfigError, DataError
-from .gaussian import covariance, dof_of, draw
+from .gaussian import covariance, draw, fixed_dof
 from .spec import spec_of
 
 
@@ -34,8 +34,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     idx = ds.indices(split) if split != "all" else np.arange(len(ds))
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)
-    dof = dof_of(model)
-    dof = None if dof is None else dof.detach().double()
+    dof = fixed_dof(model)
     parts = []
     for b in scene_loader(ds, idx, batch_size):
         pt = model(*b.inputs).double()

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..gaussian import dof_of
+from ..gaussian import fixed_dof
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, carry_dof, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
@@ -52,8 +52,8 @@ DOF_FILE = "gstcn_dof.json"  # the same in a TorchScript file's extra files ("" 
 
 
 def _dof_json(model) -> str:
-    dof = dof_of(model)
-    return "" if dof is None else json.dumps([float(v) for v in dof.detach().double().cpu()])
+    dof = fixed_dof(model)
+    return "" if dof is None else json.dumps(dof.tolist())
 
 
 def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
@@ -77,8 +77,9 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
         proto = _trace_onnx(model, example_inputs(12, spec=spec), INPUT_NAMES, ["params"], dyn, opset)
     props = {p.key: p.value for p in proto.metadata_props}
     props |= {SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")}
-    if _dof_json(model):
-        props[DOF_KEY] = _dof_json(model)
+    dof = _dof_json(model)
+    if dof:
+        props[DOF_KEY] = dof
     helper.set_model_props(proto, props)
     tmp = path.with_name(f".{path.name}.tmp")
     onnx.save(proto, str(tmp))
@@ -410,7 +411,7 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         raise RuntimeError(f"backend {backend} is not available here: {why}")
     if backend == "eager":
         return model
-    return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), dof_of(model))
+    return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), fixed_dof(model))
 
 
 def _optimized(model, backend: str, onnx_path, threads, calibration):

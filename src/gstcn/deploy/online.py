@@ -35,7 +35,7 @@ from ..data.frame import from_model_frame, to_model_frame
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
 from ..errors import DataError
-from ..gaussian import dof_of
+from ..gaussian import fixed_dof
 from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
 
@@ -84,8 +84,8 @@ class OnlinePredictor:
         self.tracks: dict = {}
         self.latencies: deque = deque(maxlen=LATENCY_WINDOW)  # the most recent calls only: bounded memory
         self._last_t: float | None = None
-        dof = dof_of(self.model)
-        self.dof = None if dof is None else dof.detach().double().cpu().numpy()
+        dof = fixed_dof(self.model)
+        self.dof = None if dof is None else dof.numpy()
 
     @property
     def horizon(self) -> float:

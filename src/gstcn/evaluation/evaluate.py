@@ -31,8 +31,7 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     spec = ds.spec
     det, bok = TrajectoryMetrics(spec, RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
-    dof = gaussian.dof_of(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
-    dof = None if dof is None else dof.detach().double()
+    dof = gaussian.fixed_dof(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
     sub: dict = {}
     for b in scene_loader(ds, indices, batch_size, transform=transform):
         p = model(*b.inputs).double()

@@ -9,7 +9,7 @@ import torch
 
 from ..data.batching import collate_scenes
 from ..data.scenes import SceneDataset
-from ..gaussian import density, dof_of
+from ..gaussian import density, fixed_dof
 from ..spec import LANE_WIDTH
 
 
@@ -27,8 +27,8 @@ def plot_scene(model, ds: SceneDataset, scene: int, out: str | Path, title: str 
     lo = np.nanmin(np.r_[hist[hm], fut[fm], p[..., :2].reshape(-1, 2)], axis=0) - 5
     hi = np.nanmax(np.r_[hist[hm], fut[fm], p[..., :2].reshape(-1, 2)], axis=0) + 5
     gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 600), np.linspace(lo[1], hi[1], 160))
-    dof = dof_of(model)  # a Student-t model's tails, drawn as they are
-    dens = density(p[b.veh_mask[0].numpy()], gx, gy, None if dof is None else dof.detach().double().numpy())
+    dof = fixed_dof(model)  # a Student-t model's tails, drawn as they are
+    dens = density(p[b.veh_mask[0].numpy()], gx, gy, None if dof is None else dof.numpy())
     fig, ax = plt.subplots(figsize=(14, 4))
     ax.imshow(np.log1p(dens * 50), extent=(lo[0], hi[0], lo[1], hi[1]), origin="lower", aspect="auto",
               cmap="Blues")

@@ -37,10 +37,10 @@ class Ensemble(nn.Module):
 
     def dof(self) -> torch.Tensor | None:
         """The members' average degrees of freedom per step where all are Student-t models, else None."""
-        dofs = [gaussian.dof_of(m) for m in self.members]
+        dofs = [gaussian.fixed_dof(m) for m in self.members]
         if any(d is None for d in dofs):
             return None
-        return torch.stack([d.detach().double() for d in dofs]).mean(0)
+        return torch.stack(dofs).mean(0)
 
 
 def mixture_to_gaussian(ps: torch.Tensor) -> torch.Tensor:
