@@ -70,7 +70,12 @@ def test_bench_infer_on_real_scenes_reports_stages_accuracy_throughput_and_targe
     assert all(r["padding_waste"] == 0 for r in tp if r["batch_scenes"] == 1)
     waste = {(r["order"], r["batch_scenes"]): r["padding_waste"] for r in tp}
     assert waste[("sorted by vehicles", 4)] <= waste[("as split", 4)]
+    fp = res["floor_paired"]
+    g = [r for r in res["rows"] if r["path"].startswith("GSTCN")]
+    assert fp["path"] == min(g, key=lambda r: r["median_ms"])["path"]
+    assert fp["x_floor_median"] > 0 and "in pairs" in text
     targets = [t["target"] for t in res["targets"]]
+    assert any("in pairs" in t for t in targets)
     assert any("compute floor" in t for t in targets) and any("as published" in t for t in targets)
     assert "per stage" in text and "throughput mode" in text and "accuracy on the test split" in text
 
@@ -168,6 +173,28 @@ def test_targets_are_judged_on_the_120_vehicle_batch_1_rows():
     far = check_targets({"rows": rows, "floor": floor, "accuracy": [{**acc[0], "max_mean_diff_m": 0.02}]})
     assert not far[1]["met"]  # 2 cm from eager: fast is not enough
     assert not check_targets({"rows": rows, "floor": floor})[1]["met"]  # accuracy not measured: not met
+    # the pair reading is a second line, judged on its own median
+    paired = {"path": "GSTCN onnx", "x_floor_median": 1.1, "x_floor_p25": 0.9, "x_floor_p75": 1.3}
+    both = check_targets({"rows": rows, "floor": floor, "accuracy": acc, "floor_paired": paired})
+    assert len(both) == 5 and both[1]["met"] and "in pairs" in both[2]["target"] and not both[2]["met"]
+    assert both[2]["measured"] == "1.10x [0.90-1.30]"
+    paired["x_floor_median"] = 0.9
+    ok = check_targets({"rows": rows, "floor": floor, "accuracy": acc, "floor_paired": paired})
+    assert ok[2]["met"]
+
+
+def test_paired_floor_reads_the_floors_own_product_as_about_one_floor():
+    """A 'path' that is the very product the floor's rate is measured on sits at about 1x the floor."""
+    import torch
+
+    from gstcn.bench.infer import paired_floor
+
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    fp = paired_floor(lambda: a @ b, (), 2 * 1024 ** 3 / 1e6, blocks=5, calls=3, matmuls=3)
+    assert fp["blocks"] == 5 and 0 <= fp["blocks_at_or_below"] <= 5
+    assert fp["x_floor_p25"] <= fp["x_floor_median"] <= fp["x_floor_p75"]
+    assert 0.5 < fp["x_floor_median"] < 2.0
+    assert fp["floor_ms_median"] > 0 and fp["path_ms_median"] > 0
 
 
 def test_bench_profile_breaks_the_forward_down_by_operator(capsys):

@@ -147,6 +147,12 @@ def bench_infer(checkpoint=None, vehicles=(10, 30, 60, 120, 240), batches=(1, 16
         res["floor"] = compute_floor(model, 120, 1)
         gstcn_paths = [p for p in paths if p[0].startswith("GSTCN") and p[1] != "reference"]
         res["stages"] = stage_times(model, gstcn_paths, res["floor"], repeats, warmup)
+        best = _fastest(rows)
+        if best is not None:
+            fn = next(p[2] for p in gstcn_paths if p[0] == best["path"])
+            x = example_inputs(120, 1, spec, seed=120)
+            res["floor_paired"] = {"path": best["path"], **paired_floor(
+                fn, fn.prepare(*x) if hasattr(fn, "prepare") else x, res["floor"]["mflops"])}
         for r in rows:
             if r["vehicles"] == 120 and r["batch"] == 1 and r["path"].startswith("GSTCN"):
                 r["x_floor"] = round(r["median_ms"] / res["floor"]["floor_ms"], 2)
@@ -264,6 +270,31 @@ def compute_floor(model, vehicles: int = 120, batch: int = 1) -> dict:
     return out
 
 
+def paired_floor(fn, inputs, mflops: float, blocks: int = 21, calls: int = 10, matmuls: int = 3) -> dict:
+    """The path's multiple of the floor read in pairs: ``blocks`` blocks, each ``calls`` calls of the path
+    right beside ``matmuls`` of the 1024 x 1024 products the floor's rate is measured on (the order alternating
+    from block to block), one ratio per block, the median over blocks reported. On a machine whose speed moves
+    between moments (the matrix rate of the floor has moved by 2x between runs on these machines) the main
+    table's ratio divides a path's time by a rate measured minutes apart; each pair here sees the same moment."""
+    ratios, path_ms, floor_ms = [], [], []
+    for k in range(blocks):
+        order = (0, 1) if k % 2 == 0 else (1, 0)
+        for which in order:
+            if which == 0:
+                t = time_calls(fn, inputs, calls, 1, "cpu")["median_ms"]
+            else:
+                f = mflops / matmul_rate(repeats=matmuls)  # MFLOP / GFLOP/s = ms
+        path_ms.append(t)
+        floor_ms.append(f)
+        ratios.append(t / f)
+    q = np.percentile(ratios, [25, 50, 75])
+    return {"blocks": blocks, "calls": calls, "x_floor_median": round(float(q[1]), 3),
+            "x_floor_p25": round(float(q[0]), 3), "x_floor_p75": round(float(q[2]), 3),
+            "blocks_at_or_below": int(sum(r <= 1.0 for r in ratios)),
+            "path_ms_median": round(float(np.median(path_ms)), 4),
+            "floor_ms_median": round(float(np.median(floor_ms)), 4)}
+
+
 def _ratios(rows) -> None:
     ref = {r["vehicles"]: r["ms_per_vehicle"] for r in rows if r["kind"] == "reference"}
     eager = {(r["vehicles"], r["batch"]): r["ms_per_vehicle"] for r in rows if r["kind"] == "eager"}
@@ -297,6 +328,12 @@ def check_targets(res: dict) -> list[dict]:
                                 + (f", {acc['max_mean_diff_m']:.2g} m, RMSE {100 * acc['worst_rmse_change']:.2f}%"
                                    if acc else ", accuracy not measured"),
                     "met": best["median_ms"] <= fl["floor_ms"] and accurate})
+        fp = res.get("floor_paired")
+        if fp and fp["path"] == best["path"]:
+            out.append({"target": "the same, read in pairs (the median over blocks of the path's time beside a "
+                                  "matrix rate measured at that moment; paired_floor)", "path": best["path"],
+                        "measured": f"{fp['x_floor_median']:.2f}x [{fp['x_floor_p25']:.2f}-{fp['x_floor_p75']:.2f}]",
+                        "met": fp["x_floor_median"] <= 1.0 and accurate})
     for cs in (r for r in rows if r["kind"] in TARGET_RATIO):
         ratio = cs["ms_per_vehicle"] / best["ms_per_vehicle"]
         want = TARGET_RATIO[cs["kind"]]
@@ -330,6 +367,13 @@ def format_infer(res: dict) -> str:
         if fx:
             lines.append("\n120 vehicles, batch 1, against the floor: " + "; ".join(
                 f"{r['path']} {r['x_floor']:g}x" for r in sorted(fx, key=lambda r: r["x_floor"])))
+        fp = res.get("floor_paired")
+        if fp:
+            lines.append(f"the fastest path against the floor in pairs ({fp['blocks']} blocks of {fp['calls']} calls, "
+                         f"each beside its own matrix-rate measurement): {fp['path']} {fp['x_floor_median']:g}x "
+                         f"[{fp['x_floor_p25']:g}-{fp['x_floor_p75']:g}] (median {fp['path_ms_median']:g} ms against "
+                         f"{fp['floor_ms_median']:g} ms), at or below the floor in {fp['blocks_at_or_below']} of "
+                         f"{fp['blocks']} blocks")
     if res.get("stages"):
         lines += ["\nper stage, 120 vehicles, batch 1 (floor: the stage's FLOPs at the matrix rate above):",
                   "| path | scene stage ms (x its floor) | vehicle stage ms (x its floor) |", "|---|---|---|"]
