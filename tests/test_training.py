@@ -357,6 +357,46 @@ def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):
         train(tmp_path / "main.npz", tmp_path / "run", GSTCNConfig(), TrainConfig(extra_val=True), progress=False)
 
 
+def test_main_repeat_shows_the_main_scenes_several_times_per_epoch(tmp_path):
+    """--main-repeat R: --data's training scenes R times per epoch, the extra ones once, recorded in the
+    run's config; refused without --extra-data or below 1."""
+    from gstcn.errors import ConfigError
+    from gstcn.training.train import repeat_main, with_extra_data
+
+    tr = np.array([0, 2, 5, 7, 9])
+    assert sorted(repeat_main(tr, 6, 3).tolist()) == sorted([0, 2, 5] * 3 + [7, 9])
+    assert np.array_equal(repeat_main(tr, 6, 1), tr)
+    write_ngsim(partial_tracks(40), tmp_path / "main.txt", layout="txt")
+    write_ngsim(partial_tracks(60), tmp_path / "other.txt", layout="txt")
+    blocks = dict(method="time", block_seconds=10.0)
+    ds = prepare([tmp_path / "main.txt"], tmp_path / "main.npz", split_cfg=SplitConfig(**blocks))
+    prepare([tmp_path / "other.txt"], tmp_path / "other.npz", split_cfg=SplitConfig(**blocks, seed=3))
+    extra = (str(tmp_path / "other.npz"),)
+    joined, _ = with_extra_data(ds, extra)
+    n_main, n_extra = len(ds.indices("train")), len(joined.indices("train")) - len(ds.indices("train"))
+    assert n_main > 0 and n_extra > 0
+
+    class Seen(L.Callback):
+        def __init__(self):
+            self.scenes = 0
+
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            self.scenes += batch.veh_mask.shape[0]
+
+    for r in (1, 3):
+        seen = Seen()
+        train(tmp_path / "main.npz", tmp_path / f"run{r}", GSTCNConfig(),
+              TrainConfig(epochs=1, batch_size=8, patience=0, extra_data=extra, main_repeat=r), progress=False,
+              extra_callbacks=[seen])
+        assert seen.scenes == r * n_main + n_extra
+        assert json.loads((tmp_path / f"run{r}" / "config.json").read_text())["train"]["main_repeat"] == r
+    with pytest.raises(ConfigError, match="give --extra-data too"):
+        train(tmp_path / "main.npz", tmp_path / "no-extra", GSTCNConfig(), TrainConfig(main_repeat=2), progress=False)
+    with pytest.raises(ConfigError, match="at least 1"):
+        train(tmp_path / "main.npz", tmp_path / "zero", GSTCNConfig(), TrainConfig(main_repeat=0, extra_data=extra),
+              progress=False)
+
+
 def _weights(path):
     return {k: v for k, v in torch.load(path, weights_only=True)["state_dict"].items()}
 

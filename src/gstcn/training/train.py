@@ -62,6 +62,8 @@ class TrainConfig:
     select: str = "val_nll"  # best.ckpt: lowest val_nll, lowest val_rmse_avg (the means alone), or 'last' epoch
     ema: float = 0.0  # decay per optimizer step of an exponential moving average of the weights (0: off)
     beta_nll: float = 0.0  # training loss: each point's NLL weighted by det(Sigma)^(beta/2) (0: plain NLL)
+    main_repeat: int = 1  # with extra_data: --data's training scenes this many times per epoch (dense scenes'
+    # weight against the per-vehicle rows' sparse ones)
 
 
 SELECT_METRICS = ("val_nll", "val_rmse_avg", "last")
@@ -342,6 +344,13 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
               f"{float(model.dof()[0].detach()):g} and are learned in this run", file=sys.stderr)
 
 
+def repeat_main(train_indices, n_main: int, repeat: int) -> np.ndarray:
+    """The training indices with the main dataset's scenes (indices below ``n_main``: with_extra_data puts
+    the extra scenes after them) ``repeat`` times and the extra ones once (``--main-repeat``)."""
+    tr = np.asarray(train_indices, np.int64)
+    return np.r_[np.tile(tr[tr < n_main], repeat - 1), tr]
+
+
 def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None,
                     extra_val: bool = False) -> tuple[SceneDataset, dict]:
     """``ds`` with the scenes of the prepared datasets ``paths`` added to its train split.
@@ -441,6 +450,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run \
         else None
     ds = dataset if dataset is not None else SceneDataset.load(data)
+    n_main = len(ds)  # with_extra_data appends the extra scenes after --data's
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
@@ -461,6 +471,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     if train_cfg.extra_val and not train_cfg.extra_data:
         raise ConfigError("--extra-val takes the validation blocks of --extra-data: give --extra-data too")
     tr = ds.indices("train") if train_indices is None else train_indices
+    if train_cfg.main_repeat < 1:
+        raise ConfigError(f"--main-repeat {train_cfg.main_repeat!r}: a count of at least 1 (1: each scene once)")
+    if train_cfg.main_repeat > 1:
+        if not train_cfg.extra_data:
+            raise ConfigError("--main-repeat weighs --data's scenes against --extra-data's: give --extra-data too")
+        tr = repeat_main(tr, n_main, train_cfg.main_repeat)
     va = ds.indices("val") if val_indices is None else val_indices
     if len(tr) == 0:
         raise ValueError(f"{data}: the train split is empty")
