@@ -255,6 +255,35 @@ def test_truncated_histories_look_like_vehicles_entering_sensor_range(ngsim_data
     assert torch.equal(augment(b, truncate=0.0).hist_mask, b.hist_mask)
 
 
+def test_dropped_neighbours_are_padding_to_the_model_and_the_loss(ngsim_data):
+    """``--drop-neighbours``: removed vehicles are masked out of input and loss (their kept positions change
+    nothing in the centre vehicle's prediction); the centre vehicle always stays."""
+    from dataclasses import replace
+
+    from gstcn.data.batching import collate_scenes
+    from gstcn.training.train import augment
+
+    _, _, ds = ngsim_data
+    b = collate_scenes(ds, ds.indices("train")[:24])
+    c = torch.arange(len(b))
+    assert augment(b, drop_neighbours=0.0) is b
+    torch.manual_seed(0)
+    half = augment(b, drop_neighbours=0.5)
+    others = b.veh_mask.clone()
+    others[c, b.centre] = False
+    gone = others & ~half.veh_mask
+    assert half.veh_mask[c, b.centre].all() and 0.3 < gone.sum() / others.sum() < 0.7
+    assert not half.hist_mask[gone].any() and not half.fut_mask[gone].any()
+    assert torch.equal(half.hist_mask[half.veh_mask], b.hist_mask[half.veh_mask])
+    alone = augment(b, drop_neighbours=1.0)
+    assert torch.equal(alone.veh_mask.sum(1), torch.ones(len(b), dtype=torch.long))
+    m = build_model("gstcn").eval()
+    zeroed = replace(alone, hist=torch.where(alone.veh_mask[..., None, None], alone.hist, torch.zeros_like(b.hist)))
+    with torch.no_grad():
+        torch.testing.assert_close(m(*alone.inputs)[c, b.centre], m(*zeroed.inputs)[c, b.centre])
+        assert not torch.allclose(m(*alone.inputs)[c, b.centre], m(*b.inputs)[c, b.centre])
+
+
 def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(ngsim_data, tmp_path):
     from gstcn.training.train import with_extra_data
 

@@ -13,7 +13,7 @@ from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
     for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale", "truncate",
-              "init_from", "select", "cosine", "ema", "beta_nll", "main_repeat"):
+              "init_from", "select", "cosine", "ema", "beta_nll", "main_repeat", "drop_neighbours"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -165,6 +165,9 @@ def register(sub) -> None:
     s.add_argument("--ema", type=float,
                    help="decay per step of an exponential moving average of the weights (e.g. 0.999): validation and "
                         "the checkpoints hold the averaged weights (0: off, the default)")
+    s.add_argument("--drop-neighbours", type=float, metavar="P",
+                   help="augmentation: remove each vehicle but the centre one from a training scene with "
+                        "probability P (0: off, the default)")
     s.add_argument("--main-repeat", type=int,
                    help="with --extra-data: --data's training scenes this many times per epoch (1: once, the "
                         "default), so that its scenes with every neighbour weigh more against sparse extra ones")

@@ -62,6 +62,7 @@ class TrainConfig:
     select: str = "val_nll"  # best.ckpt: lowest val_nll, lowest val_rmse_avg (the means alone), or 'last' epoch
     ema: float = 0.0  # decay per optimizer step of an exponential moving average of the weights (0: off)
     beta_nll: float = 0.0  # training loss: each point's NLL weighted by det(Sigma)^(beta/2) (0: plain NLL)
+    drop_neighbours: float = 0.0  # probability of removing each vehicle but the centre one from a training scene
     main_repeat: int = 1  # with extra_data: --data's training scenes this many times per epoch (dense scenes'
     # weight against the per-vehicle rows' sparse ones)
 
@@ -212,7 +213,8 @@ class PredictorModule(L.LightningModule):
         return masked_nll(params, batch.fut, batch.fut_mask, dof), params
 
     def training_step(self, batch, _):
-        batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate)
+        batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate,
+                        self.tcfg.drop_neighbours)
         loss, _ = self._loss_and_params(batch, self.tcfg.beta_nll)  # (validation: the plain NLL)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -264,7 +266,8 @@ def validation_warning(n_val: int) -> str | None:
             f"(--select, hyperparameters) are noisy; prepare with a larger validation share where the data allow")
 
 
-def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0):
+def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0,
+            drop_neighbours: float = 0.0):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
 
@@ -277,7 +280,12 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
       point, keeps only its last k points (k uniform in 1..T-1), filled before them as the data pipeline
       fills a vehicle that entered sensor range during the history (``data.frame.fill_history``: the first
       observed point repeated backwards). Real recordings have such vehicles (MONA-East: 7% of them, 34%
-      of the squared error at 5 s when the model has never seen one); the training scenes have none."""
+      of the squared error at 5 s when the model has never seen one); the training scenes have none;
+    * ``drop_neighbours``: each vehicle but the centre one is removed from its scene with this probability
+      (masked out as padding: neither input nor loss), so that a few dense training scenes cannot be learnt
+      by their exact neighbour configurations."""
+    if drop_neighbours:
+        batch = drop_vehicles(batch, drop_neighbours)
     if truncate:
         batch = truncate_histories(batch, truncate)
     if not mirror and not speed_scale:
@@ -296,6 +304,18 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
             fut[flip, ..., 1] *= -1
             out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip)
     return out
+
+
+def drop_vehicles(batch, p: float):
+    """``augment``'s ``drop_neighbours`` (torch's global RNG): the centre vehicle always stays."""
+    B, N = batch.veh_mask.shape
+    gone = batch.veh_mask & (torch.rand(B, N, device=batch.veh_mask.device) < p)
+    gone[torch.arange(B, device=gone.device), batch.centre] = False
+    if not gone.any():
+        return batch
+    keep = ~gone
+    return replace(batch, veh_mask=batch.veh_mask & keep, hist_mask=batch.hist_mask & keep[..., None],
+                   fut_mask=batch.fut_mask & keep[..., None])
 
 
 def truncate_histories(batch, p: float):
