@@ -255,7 +255,7 @@ def test_truncated_histories_look_like_vehicles_entering_sensor_range(ngsim_data
     assert torch.equal(augment(b, truncate=0.0).hist_mask, b.hist_mask)
 
 
-def test_dropped_neighbours_are_padding_to_the_model_and_the_loss(ngsim_data):
+def test_dropped_neighbours_are_padding_to_the_model_and_the_loss(ngsim_data, tmp_path):
     """``--drop-neighbours``: removed vehicles are masked out of input and loss (their kept positions change
     nothing in the centre vehicle's prediction); the centre vehicle always stays."""
     from dataclasses import replace
@@ -282,6 +282,10 @@ def test_dropped_neighbours_are_padding_to_the_model_and_the_loss(ngsim_data):
     with torch.no_grad():
         torch.testing.assert_close(m(*alone.inputs)[c, b.centre], m(*zeroed.inputs)[c, b.centre])
         assert not torch.allclose(m(*alone.inputs)[c, b.centre], m(*b.inputs)[c, b.centre])
+    from gstcn.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--drop-neighbours 1.5"):
+        train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), TrainConfig(drop_neighbours=1.5), progress=False)
 
 
 def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(ngsim_data, tmp_path):

@@ -484,6 +484,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ConfigError(f"--beta-nll {train_cfg.beta_nll!r}: a power in [0, 1] (0: the plain NLL)")
     if train_cfg.beta_nll and arch == "cslstm-m":
         raise ConfigError("--beta-nll: CS-LSTM-M trains with its own loss (NLL under the true maneuvers)")
+    if not 0.0 <= train_cfg.drop_neighbours <= 1.0:
+        raise ConfigError(f"--drop-neighbours {train_cfg.drop_neighbours!r}: a probability in [0, 1] (0: off)")
     if not 0.0 <= train_cfg.ema < 1.0:
         raise ConfigError(f"--ema {train_cfg.ema!r}: a decay in [0, 1) (0: no weight averaging)")
     if train_cfg.cosine and train_cfg.lr_step > 0:
