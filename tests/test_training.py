@@ -666,3 +666,47 @@ def test_sigkill_anywhere_then_resume_gives_the_uninterrupted_run(ngsim_data, tm
         for k, v in a["state_dict"].items():
             assert torch.equal(v, b["state_dict"][k]), (name, k)
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 3
+
+
+def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_future(ngsim_data, tmp_path):
+    """``--smooth``: local linear fits keep a constant-velocity track exactly (at its ends and around
+    unobserved points too), take most of a white jitter out, smooth history and future each on its own
+    (the smoothed history does not depend on the future) and keep a late-entering vehicle's filled points
+    equal to its first observed one."""
+    from dataclasses import replace
+
+    from gstcn.data.batching import collate_scenes
+    from gstcn.errors import ConfigError
+    from gstcn.training.train import augment, local_linear, smooth_tracks
+
+    g = torch.Generator().manual_seed(0)
+    B, N, T, F = 64, 3, 16, 25
+    t = torch.arange(T + F, dtype=torch.float32)
+    v = torch.randn(B, N, 1, 2, generator=g) * torch.tensor([10.0, 0.5]) / 5  # m per step
+    line = torch.randn(B, N, 1, 2, generator=g) * 20 + v * t.view(1, 1, -1, 1)
+    mask = torch.ones(B, N, T + F, dtype=torch.bool)
+    mask[:, 0, 5] = False  # a missed point in the middle of the history
+    sigma = torch.linspace(0.5, 3.0, B)
+    torch.testing.assert_close(local_linear(line, mask, sigma)[mask], line[mask], atol=1e-3, rtol=0)
+    noisy = line + torch.randn(line.shape, generator=g) * 0.1
+    h, f = smooth_tracks(noisy[:, :, :T], mask[:, :, :T], noisy[:, :, T:], mask[:, :, T:], torch.full((B,), 2.0))
+    err = lambda x, ref, m: float((x - ref)[m].pow(2).mean().sqrt())
+    assert err(h, line[:, :, :T], mask[:, :, :T]) < 0.7 * err(noisy[:, :, :T], line[:, :, :T], mask[:, :, :T])
+    assert err(f, line[:, :, T:], mask[:, :, T:]) < 0.6 * err(noisy[:, :, T:], line[:, :, T:], mask[:, :, T:])
+    h2, _ = smooth_tracks(noisy[:, :, :T], mask[:, :, :T], noisy[:, :, T:] + 5.0, mask[:, :, T:], torch.full((B,), 2.0))
+    assert torch.equal(h, h2)
+    late = mask[:, :, :T].clone()
+    late[:, 1, :7] = False  # entered at point 7: points 0-6 hold point 7's position, as fill_history writes
+    filled = torch.where(late[..., None], noisy[:, :, :T], noisy[:, :, 7:8])
+    hl, _ = smooth_tracks(filled, late, noisy[:, :, T:], mask[:, :, T:], torch.full((B,), 2.0))
+    assert torch.equal(hl[:, 1, :7], hl[:, 1, 7:8].expand(-1, 7, -1))
+
+    _, _, ds = ngsim_data
+    b = collate_scenes(ds, ds.indices("train")[:24])
+    assert augment(b, smooth=0.0) is b
+    s = augment(b, smooth=1.0)
+    assert torch.equal(s.hist_mask, b.hist_mask) and torch.equal(s.fut_mask, b.fut_mask)
+    moved = (s.hist - b.hist).abs().amax(dim=(1, 2, 3))
+    assert (moved > 0).all() and float(moved.max()) < 2.0  # every scene smoothed, none moved far
+    with pytest.raises(ConfigError, match="--smooth 2"):
+        train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth=2.0), progress=False)

@@ -13,7 +13,8 @@ from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS
 def train_config(a):
     cfg = replace(PRESETS[a.preset])
     for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale", "truncate",
-              "init_from", "select", "cosine", "ema", "beta_nll", "main_repeat", "drop_neighbours"):
+              "init_from", "select", "cosine", "ema", "beta_nll", "main_repeat", "drop_neighbours",
+              "smooth"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -168,6 +169,10 @@ def register(sub) -> None:
     s.add_argument("--drop-neighbours", type=float, metavar="P",
                    help="augmentation: remove each vehicle but the centre one from a training scene with "
                         "probability P (0: off, the default)")
+    s.add_argument("--smooth", type=float, metavar="P",
+                   help="augmentation: smooth every track of a training scene (history and future each on its own, "
+                        "local linear fits over 0.1-0.6 s) with probability P, so that the model sees tracker noise "
+                        "of more than one level (0: off, the default)")
     s.add_argument("--main-repeat", type=int,
                    help="with --extra-data: --data's training scenes this many times per epoch (1: once, the "
                         "default), so that its scenes with every neighbour weigh more against sparse extra ones")

@@ -65,6 +65,7 @@ class TrainConfig:
     drop_neighbours: float = 0.0  # probability of removing each vehicle but the centre one from a training scene
     main_repeat: int = 1  # with extra_data: --data's training scenes this many times per epoch (dense scenes'
     # weight against the per-vehicle rows' sparse ones)
+    smooth: float = 0.0  # probability of smoothing every track of a training scene (a less noisy tracker)
 
 
 SELECT_METRICS = ("val_nll", "val_rmse_avg", "last")
@@ -214,7 +215,7 @@ class PredictorModule(L.LightningModule):
 
     def training_step(self, batch, _):
         batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate,
-                        self.tcfg.drop_neighbours)
+                        self.tcfg.drop_neighbours, self.tcfg.smooth)
         loss, _ = self._loss_and_params(batch, self.tcfg.beta_nll)  # (validation: the plain NLL)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -267,7 +268,7 @@ def validation_warning(n_val: int) -> str | None:
 
 
 def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0,
-            drop_neighbours: float = 0.0):
+            drop_neighbours: float = 0.0, smooth: float = 0.0):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
 
@@ -283,7 +284,15 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
       of the squared error at 5 s when the model has never seen one); the training scenes have none;
     * ``drop_neighbours``: each vehicle but the centre one is removed from its scene with this probability
       (masked out as padding: neither input nor loss), so that a few dense training scenes cannot be learnt
-      by their exact neighbour configurations."""
+      by their exact neighbour configurations;
+    * ``smooth``: with this probability every track of a scene is smoothed, its history and its future
+      each on its own (nothing of the future reaches the input), as a less noisy tracker would have
+      recorded it (``smooth_tracks``). NGSIM's positions jitter about three times as much from step to step
+      as MONA's (median |second difference| 0.049 m on the US-101 CommonRoad scenes, 0.015 m on MONA-East),
+      and a model that has only seen one noise level cannot tell from a history how much of its 1 s
+      uncertainty is the tracker's."""
+    if smooth:
+        batch = smooth_scenes(batch, smooth)
     if drop_neighbours:
         batch = drop_vehicles(batch, drop_neighbours)
     if truncate:
@@ -304,6 +313,53 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
             fut[flip, ..., 1] *= -1
             out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip)
     return out
+
+
+SMOOTH_SIGMA = (0.5, 3.0)  # kernel widths (steps) drawn per smoothed scene: 0.1-0.6 s at 5 Hz; 3 steps bring
+# US-101's step-to-step jitter (median |second difference| 0.059 m in its test histories) to 0.017 m, near MONA-East's 0.010
+
+
+def local_linear(x: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Each point of x [B, N, L, 2] replaced by a local linear fit through the observed points (``mask``
+    [B, N, L]) with Gaussian weights of width ``sigma`` [B] steps: constant velocity is kept exactly, at
+    the ends too (where a plain moving average would lag behind a moving vehicle); only the noise and
+    the fastest wiggles go. A point with fewer than two observed points to fit on keeps its value."""
+    L = x.shape[2]
+    t = torch.arange(L, dtype=x.dtype, device=x.device)
+    d = t.view(1, L) - t.view(L, 1)  # [i, j] = j - i
+    w = torch.exp(-0.5 * (d.view(1, L, L) / sigma.view(-1, 1, 1).to(x.dtype)) ** 2)  # [B, i, j]
+    w = w[:, None] * mask[:, :, None, :].to(x.dtype)  # [B, N, i, j]
+    s0, s1, s2 = w.sum(-1), (w * d).sum(-1), (w * d * d).sum(-1)
+    t0, t1 = torch.einsum("bnij,bnjc->bnic", w, x), torch.einsum("bnij,bnjc->bnic", w * d, x)
+    det = s0 * s2 - s1 * s1
+    ok = (det > 1e-6 * s0.clamp_min(1e-12) ** 2) & mask
+    fit = (s2[..., None] * t0 - s1[..., None] * t1) / torch.where(ok, det, torch.ones_like(det))[..., None]
+    return torch.where(ok[..., None], fit, x)
+
+
+def smooth_tracks(hist, hist_mask, fut, fut_mask, sigma):
+    """``local_linear`` on the history and on the future separately; the history's points before a
+    vehicle's first observed one stay filled with it, as ``data.frame.fill_history`` fills them."""
+    h = local_linear(hist, hist_mask, sigma)
+    first = hist_mask.to(torch.int8).argmax(-1)  # first observed point (0 for a vehicle never observed)
+    start = h.gather(2, first[..., None, None].expand(*first.shape, 1, 2))
+    before = torch.arange(hist.shape[2], device=hist.device).view(1, 1, -1) < first[..., None]
+    return torch.where(before[..., None], start, h), local_linear(fut, fut_mask, sigma)
+
+
+def smooth_scenes(batch, p: float):
+    """``augment``'s ``smooth`` (torch's global RNG): each scene smoothed with probability p, with a kernel
+    width drawn from ``SMOOTH_SIGMA``."""
+    B = len(batch)
+    pick = torch.rand(B, device=batch.hist.device) < p
+    if not pick.any():
+        return batch
+    lo, hi = SMOOTH_SIGMA
+    sigma = lo + (hi - lo) * torch.rand(int(pick.sum()), device=batch.hist.device)
+    h, f = smooth_tracks(batch.hist[pick], batch.hist_mask[pick], batch.fut[pick], batch.fut_mask[pick], sigma)
+    hist, fut = batch.hist.clone(), batch.fut.clone()
+    hist[pick], fut[pick] = h, f
+    return replace(batch, hist=hist, fut=fut)
 
 
 def drop_vehicles(batch, p: float):
@@ -486,6 +542,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ConfigError("--beta-nll: CS-LSTM-M trains with its own loss (NLL under the true maneuvers)")
     if not 0.0 <= train_cfg.drop_neighbours <= 1.0:
         raise ConfigError(f"--drop-neighbours {train_cfg.drop_neighbours!r}: a probability in [0, 1] (0: off)")
+    if not 0.0 <= train_cfg.smooth <= 1.0:
+        raise ConfigError(f"--smooth {train_cfg.smooth!r}: a probability in [0, 1] (0: off)")
     if not 0.0 <= train_cfg.ema < 1.0:
         raise ConfigError(f"--ema {train_cfg.ema!r}: a decay in [0, 1) (0: no weight averaging)")
     if train_cfg.cosine and train_cfg.lr_step > 0:
