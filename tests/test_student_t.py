@@ -214,3 +214,62 @@ def test_an_ensemble_of_t_models_is_a_t_and_init_from_a_gaussian_model_starts_a_
     assert torch.equal(t.head.weight, gauss.head.weight) and float(t.dof()[0]) == pytest.approx(10.0)
     with pytest.raises(ValueError, match="unexpected.*student_dof"):
         _load_init_weights(build_model("gstcn"), t.state_dict(), tmp_path / "t.ckpt")
+
+
+def test_fit_dof_recovers_the_tails_of_known_student_t_draws():
+    """``training.calibrate.fit_dof``: d2 of a bivariate t with v dof and that covariance is (v - 2) chi2_2 /
+    chi2_v; the fitted dof come back within a few percent and their ellipses hold the nominal shares."""
+    from gstcn.training.calibrate import coverage, fit_dof
+
+    rng = np.random.default_rng(0)
+    v = np.array([2.6, 4.0, 9.0])
+    d2 = (v - 2) * rng.chisquare(2, (40000, 3)) / rng.chisquare(v, (40000, 3))
+    d2[::7, 1] = np.nan  # no truth at some points
+    fitted = fit_dof(d2)
+    np.testing.assert_allclose(fitted, v, rtol=0.08)
+    np.testing.assert_allclose(coverage(d2, fitted), [[0.68] * 3, [0.95] * 3], atol=0.01)
+    gauss = rng.chisquare(2, (40000, 1))  # Gaussian errors: the largest dof allowed, or near it
+    assert fit_dof(gauss)[0] > 50
+
+
+def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_path, capsys):
+    """``gstcn calibrate``: a new checkpoint whose network gives the same outputs, whose dof are the fit's
+    (evaluate's coverage on the fitted split is the fit's own), NLL there no higher; Gaussians refused."""
+    from gstcn.data.batching import scene_loader
+    from gstcn.data.scenes import SceneDataset
+    from gstcn.models.checkpoint import load_model, read_checkpoint
+
+    d, npz, ck = t_run
+    out = tmp_path / "cal.ckpt"
+    assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--split", "val", "--folds", "2",
+                 "--out", str(out)]) == 0
+    assert "cross-fitted over 2 folds" in capsys.readouterr().out
+    rec = read_checkpoint(out)["calibration"]
+    before, after = load_model(ck), load_model(out)
+    np.testing.assert_allclose(gaussian.fixed_dof(after).numpy(), rec["dof_after"], rtol=1e-4)
+    np.testing.assert_allclose(gaussian.fixed_dof(before).numpy(), rec["dof_before"], rtol=1e-4)
+    assert rec["nll_gain"] >= 0 and len(rec["coverage_cross_fitted"]) == 2
+    ds = SceneDataset.load(npz)
+    with torch.no_grad():
+        for b in scene_loader(ds, ds.indices("val"), 64):
+            torch.testing.assert_close(after(*b.inputs), before(*b.inputs))
+    reps = {}
+    for name, c in (("before", ck), ("after", out)):
+        assert main(["evaluate", "--checkpoint", str(c), "--data", str(npz), "--split", "val", "--samples", "0",
+                     "--no-cv", "--out", str(tmp_path / name)]) == 0
+        reps[name] = json.loads((tmp_path / f"{name}.json").read_text())["results"]["GSTCN"]["mean"]
+    steps = [4, 9, 14, 19, 24]  # the report's horizons 1..5 s at 5 Hz
+    for i, level in enumerate(("0.68", "0.95")):
+        np.testing.assert_allclose(reps["after"]["coverage"][level], np.array(rec["coverage_after"][i])[steps],
+                                   atol=1e-4)  # the record keeps 4 decimals
+    assert reps["after"]["nll"] <= reps["before"]["nll"] + 1e-9
+    # a Gaussian model has no dof to refit; the source checkpoint is never overwritten
+    gauss = d / "gauss-run"
+    assert main(["train", "--data", str(npz), "--run", str(gauss), "--epochs", "1", "--patience", "0",
+                 "--batch-size", "8"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", "--checkpoint", str(gauss / "checkpoints" / "last.ckpt"), "--data", str(npz),
+                 "--out", str(tmp_path / "g.ckpt")]) == 2
+    assert "predicts Gaussians" in capsys.readouterr().err
+    assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(ck)]) == 2
+    assert "must not replace" in capsys.readouterr().err

@@ -115,6 +115,27 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def cmd_calibrate(a) -> int:
+    import numpy as np
+
+    from ..training.calibrate import calibrate_checkpoint, largest_miss
+
+    rec = calibrate_checkpoint(a.checkpoint, a.data, a.out, a.split, a.folds)
+    dof = lambda key: " / ".join(f"{v:.2f}" for v in rec[key])
+    pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * c:.1f}" for c in row)
+                                for p, row in zip(rec["levels"], cov))
+    print(f"degrees of freedom per step refitted on {rec['vehicles']:,} vehicles of {rec['scenes']} {a.split} scenes "
+          f"of {a.data} (means and covariances unchanged)")
+    print(f"  dof before: {dof('dof_before')}\n  dof after:  {dof('dof_after')}")
+    print(f"  NLL on those scenes {rec['nll_gain']:.4f} lower")
+    for key, what in (("coverage_before", "before"), ("coverage_after", "after (fitted on these scenes)"),
+                      ("coverage_cross_fitted", f"after, cross-fitted over {a.folds} folds")):
+        if key in rec:
+            print(f"  ellipses hold, {what}: {pct(rec[key])}% (largest miss {largest_miss(np.array(rec[key])):.1f} points)")
+    print(f"wrote {a.out}")
+    return 0
+
+
 def cmd_predict(a) -> int:
     from ..data.scenes import SceneDataset
     from ..models.checkpoint import load_model
@@ -231,6 +252,18 @@ def register(sub) -> None:
                         "--seed); every model sees the same cut scenes")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
+
+    s = sub.add_parser("calibrate", help="refit a Student-t model's degrees of freedom per step on held-out scenes "
+                                         "(a new checkpoint; the network unchanged)")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True, help="prepared .npz whose --split scenes the dof are fitted on")
+    s.add_argument("--split", default="val", choices=["train", "val", "test"],
+                   help="the scenes to fit on (default val: scenes neither trained on nor tested on)")
+    s.add_argument("--folds", type=int, default=0,
+                   help="also the split's coverage cross-fitted over this many folds of its scenes (each fold "
+                        "scored with the dof fitted on the others): the gain on scenes the fit did not see")
+    s.add_argument("--out", required=True, help="the calibrated checkpoint (.ckpt)")
+    s.set_defaults(fn=cmd_calibrate)
 
     s = sub.add_parser("predict", help="predictions in the source coordinates, as CSV or Parquet")
     s.add_argument("--checkpoint", required=True, nargs="+",
