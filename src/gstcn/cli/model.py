@@ -131,7 +131,8 @@ def cmd_calibrate(a) -> int:
     for key, what in (("coverage_before", "before"), ("coverage_after", "after (fitted on these scenes)"),
                       ("coverage_cross_fitted", f"after, cross-fitted over {a.folds} folds")):
         if key in rec:
-            print(f"  ellipses hold, {what}: {pct(rec[key])}% (largest miss {largest_miss(np.array(rec[key])):.1f} points)")
+            miss = largest_miss(np.array(rec[key]))
+            print(f"  ellipses hold, {what}: {pct(rec[key])}% (largest miss {miss:.1f} points)")
     print(f"wrote {a.out}")
     return 0
 

@@ -71,7 +71,7 @@ def fit_dof(d2: np.ndarray) -> np.ndarray:
         x = col[~np.isnan(col)]
         if len(x) == 0:
             raise ValueError("a future step without any true position to fit its degrees of freedom on")
-        r = minimize_scalar(lambda a: dof_nll(2 + math.exp(a), x), bounds=RAW_BOUNDS, method="bounded",
+        r = minimize_scalar(lambda a, x=x: dof_nll(2 + math.exp(a), x), bounds=RAW_BOUNDS, method="bounded",
                             options={"xatol": 1e-4})
         out.append(2 + math.exp(r.x))
     return np.array(out)

@@ -315,8 +315,9 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
     return out
 
 
-SMOOTH_SIGMA = (0.5, 3.0)  # kernel widths (steps) drawn per smoothed scene: 0.1-0.6 s at 5 Hz; 3 steps bring
-# US-101's step-to-step jitter (median |second difference| 0.059 m in its test histories) to 0.017 m, near MONA-East's 0.010
+# kernel widths (steps) drawn per smoothed scene: 0.1-0.6 s at 5 Hz; 3 steps bring US-101's step-to-step
+# jitter (median |second difference| 0.059 m in its test histories) to 0.017 m, near MONA-East's 0.010
+SMOOTH_SIGMA = (0.5, 3.0)
 
 
 def local_linear(x: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
