@@ -248,7 +248,12 @@ def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_pat
     before, after = load_model(ck), load_model(out)
     np.testing.assert_allclose(gaussian.fixed_dof(after).numpy(), rec["dof_after"], rtol=1e-4)
     np.testing.assert_allclose(gaussian.fixed_dof(before).numpy(), rec["dof_before"], rtol=1e-4)
-    assert rec["nll_gain"] >= 0 and len(rec["coverage_cross_fitted"]) == 2
+    assert rec["nll_gain"] >= 0
+    crossed = np.array(rec["coverage_cross_fitted"])
+    assert crossed.shape == (2, 25) and ((crossed >= 0) & (crossed <= 1)).all()
+    assert np.abs(crossed - np.array(rec["coverage_after"])).max() < 0.15  # near the in-sample fit, not it
+    assert not np.array_equal(crossed, np.array(rec["coverage_after"]))
+    assert "optimizer_states" not in read_checkpoint(out)  # a model to use, not a run to resume
     ds = SceneDataset.load(npz)
     with torch.no_grad():
         for b in scene_loader(ds, ds.indices("val"), 64):

@@ -676,6 +676,7 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     from dataclasses import replace
 
     from gstcn.data.batching import collate_scenes
+    from gstcn.data.frame import fill_history
     from gstcn.errors import ConfigError
     from gstcn.training.train import augment, local_linear, smooth_tracks
 
@@ -695,11 +696,17 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     assert err(f, line[:, :, T:], mask[:, :, T:]) < 0.6 * err(noisy[:, :, T:], line[:, :, T:], mask[:, :, T:])
     h2, _ = smooth_tracks(noisy[:, :, :T], mask[:, :, :T], noisy[:, :, T:] + 5.0, mask[:, :, T:], torch.full((B,), 2.0))
     assert torch.equal(h, h2)
+    # unobserved points refilled from the smoothed observed ones as fill_history fills them: vehicle 1 entered
+    # at point 7 (points 0-6 hold point 7), vehicle 0 missed point 5 (it holds point 4), vehicle 2 has a hole
+    # at the end (points 13-15 hold point 12)
     late = mask[:, :, :T].clone()
-    late[:, 1, :7] = False  # entered at point 7: points 0-6 hold point 7's position, as fill_history writes
-    filled = torch.where(late[..., None], noisy[:, :, :T], noisy[:, :, 7:8])
+    late[:, 1, :7] = False
+    late[:, 2, 13:] = False
+    filled = torch.from_numpy(fill_history(noisy[:, :, :T].numpy(), late.numpy()))
     hl, _ = smooth_tracks(filled, late, noisy[:, :, T:], mask[:, :, T:], torch.full((B,), 2.0))
     assert torch.equal(hl[:, 1, :7], hl[:, 1, 7:8].expand(-1, 7, -1))
+    assert torch.equal(hl[:, 0, 5], hl[:, 0, 4]) and torch.equal(hl[:, 2, 13:], hl[:, 2, 12:13].expand(-1, 3, -1))
+    assert not torch.equal(hl[:, 0, 4], filled[:, 0, 4])  # (the observed ones did move)
 
     _, _, ds = ngsim_data
     b = collate_scenes(ds, ds.indices("train")[:24])
@@ -708,5 +715,8 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     assert torch.equal(s.hist_mask, b.hist_mask) and torch.equal(s.fut_mask, b.fut_mask)
     moved = (s.hist - b.hist).abs().amax(dim=(1, 2, 3))
     assert (moved > 0).all() and float(moved.max()) < 2.0  # every scene smoothed, none moved far
+    c = torch.arange(len(b))
+    assert torch.equal(s.hist[c, s.centre, -1], torch.zeros(len(b), 2))  # the origin: the centre at t0, as in data
+    assert torch.equal(s.fut[~s.fut_mask], b.fut[~b.fut_mask])  # no truth stays no truth
     with pytest.raises(ConfigError, match="--smooth 2"):
         train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth=2.0), progress=False)

@@ -29,10 +29,12 @@ from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
+from ..predict import check_spec
 
 DOF_KEY = STATE_PREFIX + "student_dof.raw"
 RAW_BOUNDS = (-3.0, 6.0)  # StudentDof's clamp of log(dof - 2): dof in 2.05 .. 405
 LEVELS = (0.68, 0.95)
+RESUME_ONLY = ("optimizer_states", "lr_schedulers", "loops", "callbacks", "current_model_state")
 
 
 @torch.no_grad()
@@ -120,6 +122,7 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
     model = load_model(checkpoint)
     ds = SceneDataset.load(data)
+    check_spec(model, ds)
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"{data}: its {split} split is empty; calibrate fits on held-out scenes")
@@ -138,7 +141,10 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
         rec["coverage_cross_fitted"] = cross_fitted_coverage(d2, scene, folds).round(4).tolist()
     state = dict(ck["state_dict"])
     state[DOF_KEY] = torch.log(torch.as_tensor(after, dtype=state[DOF_KEY].dtype) - 2).clamp(*RAW_BOUNDS)
-    ck = {**ck, "state_dict": state, "calibration": rec}
+    # a model to use, not a run to resume: the optimizer, loop and callback states (EMA's raw weights among
+    # them, which hold the old dof) are left out, so nothing can bring the old dof back
+    ck = {k: v for k, v in ck.items() if k not in RESUME_ONLY}
+    ck.update(state_dict=state, calibration=rec)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     torch.save(ck, tmp)

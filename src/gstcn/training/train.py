@@ -339,18 +339,24 @@ def local_linear(x: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor) -> to
 
 
 def smooth_tracks(hist, hist_mask, fut, fut_mask, sigma):
-    """``local_linear`` on the history and on the future separately; the history's points before a
-    vehicle's first observed one stay filled with it, as ``data.frame.fill_history`` fills them."""
+    """``local_linear`` on the history and on the future separately; the history's unobserved points are
+    filled again from the smoothed observed ones as ``data.frame.fill_history`` fills them (the previous
+    observed point, or the first one before it)."""
     h = local_linear(hist, hist_mask, sigma)
-    first = hist_mask.to(torch.int8).argmax(-1)  # first observed point (0 for a vehicle never observed)
-    start = h.gather(2, first[..., None, None].expand(*first.shape, 1, 2))
-    before = torch.arange(hist.shape[2], device=hist.device).view(1, 1, -1) < first[..., None]
-    return torch.where(before[..., None], start, h), local_linear(fut, fut_mask, sigma)
+    T = hist.shape[2]
+    steps = torch.arange(T, device=hist.device).expand_as(hist_mask)
+    prv = torch.where(hist_mask, steps, torch.full_like(steps, -1)).cummax(-1).values
+    nxt = torch.where(hist_mask, steps, torch.full_like(steps, T - 1)).flip(-1).cummin(-1).values.flip(-1)
+    src = torch.where(prv >= 0, prv, nxt)
+    filled = h.gather(2, src[..., None].expand(*src.shape, 2))
+    seen = hist_mask.any(-1)[..., None, None]
+    return torch.where(seen, filled, hist), local_linear(fut, fut_mask, sigma)
 
 
 def smooth_scenes(batch, p: float):
     """``augment``'s ``smooth`` (torch's global RNG): each scene smoothed with probability p, with a kernel
-    width drawn from ``SMOOTH_SIGMA``."""
+    width drawn from ``SMOOTH_SIGMA``, then moved so that the centre vehicle's smoothed position at t0 is
+    the origin again, as the model frame's origin is at test time."""
     B = len(batch)
     pick = torch.rand(B, device=batch.hist.device) < p
     if not pick.any():
@@ -358,8 +364,11 @@ def smooth_scenes(batch, p: float):
     lo, hi = SMOOTH_SIGMA
     sigma = lo + (hi - lo) * torch.rand(int(pick.sum()), device=batch.hist.device)
     h, f = smooth_tracks(batch.hist[pick], batch.hist_mask[pick], batch.fut[pick], batch.fut_mask[pick], sigma)
+    origin = h[torch.arange(len(h), device=h.device), batch.centre[pick], -1][:, None, None]  # [b, 1, 1, 2]
+    real = batch.veh_mask[pick][..., None, None]
     hist, fut = batch.hist.clone(), batch.fut.clone()
-    hist[pick], fut[pick] = h, f
+    hist[pick] = torch.where(real, h - origin, h)
+    fut[pick] = torch.where(real & batch.fut_mask[pick][..., None], f - origin, f)
     return replace(batch, hist=hist, fut=fut)
 
 
