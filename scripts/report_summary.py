@@ -12,7 +12,7 @@ for path in sys.argv[1:]:
     print(f"{path}: {rep['scenes']} {rep['split']} scenes of {rep.get('data', '?')}")
     for name, res in rep["results"].items():
         m = res["mean"]
-        cov = m.get("coverage") or {}
+        cov = {k: v for k, v in (m.get("coverage") or {}).items() if k in ("0.68", "0.95")}  # the rules' levels
         miss = max((abs(c - float(level)) * 100 for level, row in cov.items() for c in row), default=float("nan"))
         cells = "  ".join(f"{int(float(level) * 100)}%: " + " / ".join(f"{100 * c:.1f}" for c in row)
                           for level, row in cov.items())
