@@ -138,7 +138,7 @@ def t_run(tmp_path_factory):
 
 
 def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_and_online(t_run, capsys):
-    from gstcn.deploy.export import OnnxPredictor, load_torchscript, optimize
+    from gstcn.deploy.export import OnnxPredictor, available, load_torchscript, optimize
     from gstcn.deploy.online import OnlinePredictor
     from gstcn.models.checkpoint import load_model
 
@@ -187,8 +187,10 @@ def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_a
     # exported files and every deployed path keep the dof (NLL, ellipses, samples stay the t's)
     assert main(["export", "--checkpoint", str(ck), "--out", str(d / "m.onnx")]) == 0
     assert main(["export", "--checkpoint", str(ck), "--format", "torchscript", "--out", str(d / "m.pt")]) == 0
-    for pred in (OnnxPredictor(d / "m.onnx"), load_torchscript(d / "m.pt"), optimize(model, "fused"),
-                 optimize(model, "torchscript"), optimize(model, "compile"), optimize(model, "eager-bf16")):
+    # (bf16 only where the CPU has the instructions: an AMD EPYC without avx512 has none)
+    paths = [optimize(model, b) for b in ("fused", "torchscript", "compile", "eager-bf16") if available(b)[0]]
+    assert len(paths) >= 3
+    for pred in [OnnxPredictor(d / "m.onnx"), load_torchscript(d / "m.pt")] + paths:
         np.testing.assert_allclose(gaussian.dof_of(pred).detach().double().numpy(), dof.numpy(), rtol=1e-6)
     assert model.dof().requires_grad and "dof" not in vars(model)  # the model's own dof stays a learned one
     online = OnlinePredictor(model)
