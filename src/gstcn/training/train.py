@@ -287,10 +287,10 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
       by their exact neighbour configurations;
     * ``smooth``: with this probability every track of a scene is smoothed, its history and its future
       each on its own (nothing of the future reaches the input), as a less noisy tracker would have
-      recorded it (``smooth_tracks``). NGSIM's positions jitter about three times as much from step to step
-      as MONA's (median |second difference| 0.049 m on the US-101 CommonRoad scenes, 0.015 m on MONA-East),
-      and a model that has only seen one noise level cannot tell from a history how much of its 1 s
-      uncertainty is the tracker's."""
+      recorded it (``smooth_tracks``). NGSIM's positions jitter about six times as much from step to step
+      as MONA's (median |second difference| 0.059 m in 400 US-101 test histories, 0.0096 m in 400 MONA-East
+      ones), and a model that has only seen one noise level cannot tell from a history how much of its 1 s
+      uncertainty is the tracker's. (Measured, not kept: README, "Tracker noise and the tails".)"""
     if smooth:
         batch = smooth_scenes(batch, smooth)
     if drop_neighbours:
