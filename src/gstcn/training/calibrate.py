@@ -10,14 +10,14 @@ the dof from the model (``deploy.common.carry_dof``). The fit needs only the squ
 d2 of the true positions under the predicted covariances: with v dof the per-point NLL is, up to terms
 free of v, log((v - 2) / v) + (v/2 + 1) log(1 + d2 / (v - 2)) (``gaussian.student_t_nll``).
 
-``calibrate_checkpoint`` writes a new checkpoint (atomically) with the refitted dof and a record of what
-it was fitted on; with ``folds`` it also reports the coverage of the split's scenes cross-fitted (each fold
-scored with the dof fitted on the others), an estimate of the gain on scenes the fit did not see.
+``calibrate_checkpoint`` writes a new checkpoint (atomically, ``train.AtomicCheckpointIO``) with the refitted
+dof and a record of what it was fitted on; with ``folds`` it also reports the coverage of the split's
+scenes cross-fitted (each fold scored with the dof fitted on the others), an estimate of the gain on scenes
+the fit did not see.
 """
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,7 @@ from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
 from ..predict import check_spec
+from .train import AtomicCheckpointIO
 
 DOF_KEY = STATE_PREFIX + "student_dof.raw"
 RAW_BOUNDS = (-3.0, 6.0)  # StudentDof's clamp of log(dof - 2): dof in 2.05 .. 405
@@ -79,12 +80,21 @@ def fit_dof(d2: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def coverage(d2: np.ndarray, dof: np.ndarray) -> np.ndarray:
-    """[levels, F] fraction of the points inside the t's ellipse of each level (``gaussian.ellipse_radius2``)."""
-    ok = ~np.isnan(d2)
+def inside(d2: np.ndarray, dof: np.ndarray) -> np.ndarray:
+    """[levels, vehicles, F]: is each point inside the t's ellipse of each level (``gaussian.ellipse_radius2``);
+    a point without truth (NaN) is not."""
     r2 = np.stack([gaussian.ellipse_radius2(p, torch.as_tensor(dof)).numpy() for p in LEVELS])[:, None, :]
-    inside = np.where(ok, d2, np.inf)[None] <= r2
-    return inside.sum(1) / np.maximum(ok.sum(0), 1)
+    return np.where(np.isnan(d2), np.inf, d2)[None] <= r2
+
+
+def share(inside_: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """[levels, F] fraction of the points with truth that are inside."""
+    return inside_.sum(1) / np.maximum((~np.isnan(d2)).sum(0), 1)
+
+
+def coverage(d2: np.ndarray, dof: np.ndarray) -> np.ndarray:
+    """[levels, F] fraction of the points inside the t's ellipse of each level."""
+    return share(inside(d2, dof), d2)
 
 
 def largest_miss(cov: np.ndarray) -> float:
@@ -99,13 +109,10 @@ def cross_fitted_coverage(d2: np.ndarray, scene: np.ndarray, folds: int) -> np.n
     if folds < 2 or folds > n:
         raise ConfigError(f"--folds {folds}: between 2 and the split's {n} scenes")
     fold = np.minimum(scene * folds // n, folds - 1)
-    inside = np.zeros((len(LEVELS),) + d2.shape, bool)
+    held_out = np.zeros((len(LEVELS),) + d2.shape, bool)
     for k in range(folds):
-        dof = fit_dof(d2[fold != k])
-        r2 = np.stack([gaussian.ellipse_radius2(p, torch.as_tensor(dof)).numpy() for p in LEVELS])
-        inside[:, fold == k] = np.where(np.isnan(d2[fold == k]), np.inf, d2[fold == k])[None] <= r2[:, None, :]
-    ok = ~np.isnan(d2)
-    return inside.sum(1) / np.maximum(ok.sum(0), 1)
+        held_out[:, fold == k] = inside(d2[fold == k], fit_dof(d2[fold != k]))
+    return share(held_out, d2)
 
 
 def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int = 0) -> dict:
@@ -145,8 +152,5 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     # them, which hold the old dof) are left out, so nothing can bring the old dof back
     ck = {k: v for k, v in ck.items() if k not in RESUME_ONLY}
     ck.update(state_dict=state, calibration=rec)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    torch.save(ck, tmp)
-    os.replace(tmp, out)
+    AtomicCheckpointIO().save_checkpoint(ck, out)  # the project's one checkpoint writer (temporary + rename)
     return rec
