@@ -282,6 +282,35 @@ def test_history_groups_split_vehicles_first_seen_during_the_history():
     assert _groups(False, False) is None
 
 
+def test_speed_groups_band_vehicles_by_their_speed_at_t0():
+    """Five vehicles at 5 Hz moving 0.4 / 1.2 / 2.2 / 3.6 m per 0.2 s along the road (2, 6, 11, 18 m/s; one
+    also 0.5 m sideways per step, 3.2 m/s in all: speed, not its along-road part) and one first seen at t0
+    (no speed to band by); a sixth is padding."""
+    from gstcn.data.batching import SceneBatch
+    from gstcn.evaluation.evaluate import _groups, speed_groups
+
+    B, N, T, F = 1, 6, 4, 2
+    step = torch.tensor([[0.4, 0.0], [1.2, 0.0], [2.2, 0.0], [3.6, 0.0], [0.4, 0.5], [0.0, 0.0]])
+    hist = step.view(1, N, 1, 2) * torch.arange(T, dtype=torch.float32).view(1, 1, T, 1)
+    hm = torch.ones(B, N, T, dtype=torch.bool)
+    hm[0, 5, :-1] = False
+    hist = torch.cat([hist, hist[:, :1]], 1)  # the padding vehicle: a copy of the first, not real
+    hm = torch.cat([hm, hm[:, :1]], 1)
+    veh = torch.tensor([[True] * N + [False]])
+    b = SceneBatch(hist=hist, hist_mask=hm, fut=torch.zeros(B, N + 1, F, 2),
+                   fut_mask=veh[..., None].expand(B, N + 1, F), veh_mask=veh, centre=torch.tensor([0]),
+                   origin=torch.zeros(B, 2, dtype=torch.float64),
+                   track=torch.arange(N + 1)[None], scene=torch.tensor([0]))
+    g = {k: v[0].tolist() for k, v in speed_groups(b, hz=5.0).items()}
+    assert list(g) == ["speed < 5 m/s", "speed 5-10 m/s", "speed 10-15 m/s", "speed >= 15 m/s", "speed unknown"]
+    assert g["speed < 5 m/s"] == [True, False, False, False, True, False, False]
+    assert g["speed 5-10 m/s"] == [False, True, False, False, False, False, False]
+    assert g["speed 10-15 m/s"] == [False, False, True, False, False, False, False]
+    assert g["speed >= 15 m/s"] == [False, False, False, True, False, False, False]
+    assert g["speed unknown"] == [False, False, False, False, False, True, False]
+    assert set(_groups(False, False, True, 5.0)(b)) == set(g)
+
+
 def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
     """No vehicle changed lane: the tables show the lane keepers and no 'changes lane' row of zeros."""
     from gstcn.evaluation.evaluate import calibration_rows, table_rows
@@ -297,6 +326,7 @@ def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
     report = {"results": {"GSTCN": res}}
     assert [r["vehicles"] for r in table_rows(report)] == ["all", "centre", "keeps lane"]
     assert {r["vehicles"] for r in calibration_rows(report)} == {"all", "keeps lane"}
+    assert {r["points"] for r in calibration_rows(report)} == {2}  # the vehicles each row stands on
 
 
 def test_metrics_are_the_same_updated_at_once_or_batch_by_batch():

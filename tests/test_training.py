@@ -672,7 +672,8 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     """``--smooth``: local linear fits keep a constant-velocity track exactly (at its ends and around
     unobserved points too), take most of a white jitter out, smooth history and future each on its own
     (the smoothed history does not depend on the future) and keep a late-entering vehicle's filled points
-    equal to its first observed one."""
+    equal to its first observed one; ``--smooth-mode whole`` smooths each track as one (its history then
+    does depend on the future, as an offline-smoothed recording's does) and keeps the line too."""
     from dataclasses import replace
 
     from gstcn.data.batching import collate_scenes
@@ -707,6 +708,19 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     assert torch.equal(hl[:, 1, :7], hl[:, 1, 7:8].expand(-1, 7, -1))
     assert torch.equal(hl[:, 0, 5], hl[:, 0, 4]) and torch.equal(hl[:, 2, 13:], hl[:, 2, 12:13].expand(-1, 3, -1))
     assert not torch.equal(hl[:, 0, 4], filled[:, 0, 4])  # (the observed ones did move)
+    # smoothed whole, as recordings are offline: the line stays, the history now depends on the future, and
+    # its last point (a two-sided fit) is nearer the truth than the one-sided fit of history alone
+    hw, fw = smooth_tracks(noisy[:, :, :T], mask[:, :, :T], noisy[:, :, T:], mask[:, :, T:], torch.full((B,), 2.0),
+                           whole=True)
+    lw, _ = smooth_tracks(line[:, :, :T], mask[:, :, :T], line[:, :, T:], mask[:, :, T:], sigma, whole=True)
+    torch.testing.assert_close(lw[mask[:, :, :T]], line[:, :, :T][mask[:, :, :T]], atol=1e-3, rtol=0)
+    hw2, _ = smooth_tracks(noisy[:, :, :T], mask[:, :, :T], noisy[:, :, T:] + 5.0, mask[:, :, T:],
+                           torch.full((B,), 2.0), whole=True)
+    assert not torch.equal(hw[:, :, -1], hw2[:, :, -1])
+    end = torch.zeros_like(mask[:, :, :T])
+    end[:, :, -1] = True
+    assert err(hw, line[:, :, :T], end) < 0.8 * err(h, line[:, :, :T], end)
+    assert err(fw, line[:, :, T:], mask[:, :, T:]) < err(f, line[:, :, T:], mask[:, :, T:])
 
     _, _, ds = ngsim_data
     b = collate_scenes(ds, ds.indices("train")[:24])
@@ -718,5 +732,12 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
     c = torch.arange(len(b))
     assert torch.equal(s.hist[c, s.centre, -1], torch.zeros(len(b), 2))  # the origin: the centre at t0, as in data
     assert torch.equal(s.fut[~s.fut_mask], b.fut[~b.fut_mask])  # no truth stays no truth
+    w = augment(b, smooth=1.0, smooth_mode="whole")
+    assert torch.equal(w.hist[c, w.centre, -1], torch.zeros(len(b), 2)) and not torch.equal(w.hist, s.hist)
     with pytest.raises(ConfigError, match="--smooth 2"):
         train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth=2.0), progress=False)
+    with pytest.raises(ConfigError, match="--smooth-mode 'offline'"):
+        train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth=0.3, smooth_mode="offline"),
+              progress=False)
+    with pytest.raises(ConfigError, match="without --smooth"):
+        train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth_mode="whole"), progress=False)

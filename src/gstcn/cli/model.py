@@ -14,7 +14,7 @@ def train_config(a):
     cfg = replace(PRESETS[a.preset])
     for k in ("epochs", "batch_size", "lr", "seed", "patience", "weight_decay", "mirror", "speed_scale", "truncate",
               "init_from", "select", "cosine", "ema", "beta_nll", "main_repeat", "drop_neighbours",
-              "smooth"):
+              "smooth", "smooth_mode"):
         v = getattr(a, k)
         if v is not None:
             setattr(cfg, k, v)
@@ -93,7 +93,7 @@ def cmd_evaluate(a) -> int:
         transform = Entering(a.entering, a.seed)
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
-                       transform=transform)
+                       transform=transform, by_speed=a.by_speed)
     rep["data"] = str(a.data)
     if a.entering:
         rep["entering"] = a.entering
@@ -105,7 +105,7 @@ def cmd_evaluate(a) -> int:
     print(format_table(rep))
     cal = format_calibration(rep)
     if cal:
-        by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history)) if on]
+        by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history), ("speed", a.by_speed)) if on]
         who = "all vehicles" + (", then by " + " and by ".join(by) if by else "")
         print(f"\nCalibration: true positions ({who}) inside the predicted ellipse of each nominal "
               "probability (below nominal: overconfident)")
@@ -195,6 +195,10 @@ def register(sub) -> None:
                    help="augmentation: smooth every track of a training scene (history and future each on its own, "
                         "local linear fits over 0.1-0.6 s) with probability P, so that the model sees tracker noise "
                         "of more than one level (0: off, the default)")
+    s.add_argument("--smooth-mode", choices=("apart", "whole"),
+                   help="with --smooth: 'apart' (the default) smooths history and future each on its own, nothing "
+                        "of the future in the input; 'whole' smooths each track as one, as recordings are smoothed "
+                        "offline before they are published (the history's last points then hold some future)")
     s.add_argument("--main-repeat", type=int,
                    help="with --extra-data: --data's training scenes this many times per epoch (1: once, the "
                         "default), so that its scenes with every neighbour weigh more against sparse extra ones")
@@ -247,6 +251,9 @@ def register(sub) -> None:
     s.add_argument("--by-history", action="store_true",
                    help="also the means and calibration of the vehicles observed at every history point, of "
                         "those first seen during the history (entering sensor range) and of those with gaps")
+    s.add_argument("--by-speed", action="store_true",
+                   help="also the means and calibration of the vehicles by their speed at t0 (over the last 0.4 s): "
+                        "below 5, 5-10, 10-15 and from 15 m/s, and those without the points to tell")
     s.add_argument("--entering", type=float, default=0.0, metavar="P",
                    help="robustness check: each fully observed vehicle other than the centre one keeps only its "
                         "last 1..15 history points with probability P (as if it entered sensor range; seeded by "

@@ -76,9 +76,31 @@ def history_groups(b) -> dict:
             "gaps in history": seen & ~full & ~entered}
 
 
-def _groups(by_maneuver: bool, by_history: bool):
+SPEED_BANDS = (5.0, 10.0, 15.0)  # m/s: congested, slow, moving, free-flowing; fixed, so that sites compare
+
+
+def speed_groups(b, hz: float) -> dict:
+    """{speed band: vehicle mask [B, N]}: each vehicle's speed at t0 over the last 0.4 s of its history
+    (``hz`` samples per second), in the bands of ``SPEED_BANDS``; a vehicle not observed at all three of
+    those points has no speed to band by ("speed unknown": it entered during the history or has a gap).
+    Where the ellipses miss with speed, a site with other speeds than the training scenes misses as a whole."""
+    seen = b.veh_mask & b.fut_mask.any(-1)
+    known = b.hist_mask[..., -3:].all(-1)
+    v = torch.linalg.norm(b.hist[:, :, -1] - b.hist[:, :, -3], dim=-1) * hz / 2
+    edges = (0.0,) + SPEED_BANDS + (float("inf"),)
+    out = {}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        name = f"speed < {hi:g} m/s" if lo == 0 else (f"speed >= {lo:g} m/s" if hi == float("inf")
+                                                       else f"speed {lo:g}-{hi:g} m/s")
+        out[name] = seen & known & (v >= lo) & (v < hi)
+    out["speed unknown"] = seen & ~known
+    return out
+
+
+def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: float = 5.0):
     """The vehicle groups ``evaluate_predictor`` reports besides all vehicles (None: none)."""
-    parts = [f for f, on in ((maneuver_groups, by_maneuver), (history_groups, by_history)) if on]
+    parts = [f for f, on in ((maneuver_groups, by_maneuver), (history_groups, by_history),
+                             (lambda b: speed_groups(b, hz), by_speed)) if on]
     if not parts:
         return None
     return lambda b: {name: m for f in parts for name, m in f(b).items()}
@@ -86,17 +108,18 @@ def _groups(by_maneuver: bool, by_history: bool):
 
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
                  by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
-                 by_history: bool = False, transform=None) -> dict:
+                 by_history: bool = False, transform=None, by_speed: bool = False) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
     each result's ``"groups"``); with ``by_history`` the same for the vehicles observed over the whole
-    history and those first seen during it (``history_groups``). ``transform`` alters the gathered scenes
+    history and those first seen during it (``history_groups``); with ``by_speed`` for the vehicles of each
+    speed band at t0 (``speed_groups``). ``transform`` alters the gathered scenes
     first, for every predictor alike (e.g. ``experiments.corruption.Entering``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
-    groups = _groups(by_maneuver, by_history)
+    groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz)
     res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform)
            for name, m in predictors.items()}
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
@@ -180,7 +203,10 @@ def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
                     if cov is None:
                         continue
                     row = ({"site": site} if "sites" in report else {}) | {"model": name}
-                    row |= ({"vehicles": who} if grouped else {}) | {"nominal": f"{p:.0%}"}
+                    # with groups, how many vehicles each row stands on (true positions at the last horizon):
+                    # a group of a few dozen moves by several points from sampling alone
+                    row |= ({"vehicles": who, "points": m["vehicle_points_at_horizon"]} if grouped else {})
+                    row |= {"nominal": f"{p:.0%}"}
                     for h, v in zip(m["horizons_s"], cov):
                         row[f"inside_{h:g}s"] = f"{v:.1%}"
                     row["nll"] = round(m["nll"], 3)

@@ -66,6 +66,8 @@ class TrainConfig:
     main_repeat: int = 1  # with extra_data: --data's training scenes this many times per epoch (dense scenes'
     # weight against the per-vehicle rows' sparse ones)
     smooth: float = 0.0  # probability of smoothing every track of a training scene (a less noisy tracker)
+    smooth_mode: str = "apart"  # 'apart': history and future each on its own (as a causal tracker could);
+    # 'whole': each track as one, as recordings are smoothed offline (the history then holds some future)
 
 
 SELECT_METRICS = ("val_nll", "val_rmse_avg", "last")
@@ -215,7 +217,7 @@ class PredictorModule(L.LightningModule):
 
     def training_step(self, batch, _):
         batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate,
-                        self.tcfg.drop_neighbours, self.tcfg.smooth)
+                        self.tcfg.drop_neighbours, self.tcfg.smooth, self.tcfg.smooth_mode)
         loss, _ = self._loss_and_params(batch, self.tcfg.beta_nll)  # (validation: the plain NLL)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -268,7 +270,7 @@ def validation_warning(n_val: int) -> str | None:
 
 
 def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0,
-            drop_neighbours: float = 0.0, smooth: float = 0.0):
+            drop_neighbours: float = 0.0, smooth: float = 0.0, smooth_mode: str = "apart"):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
 
@@ -290,9 +292,14 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
       recorded it (``smooth_tracks``). NGSIM's positions jitter about six times as much from step to step
       as MONA's (median |second difference| 0.059 m in 400 US-101 test histories, 0.0096 m in 400 MONA-East
       ones), and a model that has only seen one noise level cannot tell from a history how much of its 1 s
-      uncertainty is the tracker's. (Measured, not kept: README, "Tracker noise and the tails".)"""
+      uncertainty is the tracker's. (Measured, not kept: README, "Tracker noise and the tails".) With
+      ``smooth_mode='whole'`` each track is smoothed as one, history and future together, as a recording is
+      smoothed offline before it is published: there, as in MONA-East, a history is quiet and its last
+      points already lie on the smooth path the vehicle went on to take (two-point CV error at 0.2 s 0.03 m
+      on MONA-East against 0.10 m on NGSIM), while a history smoothed on its own ends in a one-sided fit
+      whose lag under acceleration makes the next second harder, not easier, to predict."""
     if smooth:
-        batch = smooth_scenes(batch, smooth)
+        batch = smooth_scenes(batch, smooth, whole=smooth_mode == "whole")
     if drop_neighbours:
         batch = drop_vehicles(batch, drop_neighbours)
     if truncate:
@@ -318,6 +325,7 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
 # kernel widths (steps) drawn per smoothed scene: 0.1-0.6 s at 5 Hz; 3 steps bring US-101's step-to-step
 # jitter (median |second difference| 0.059 m in its test histories) to 0.017 m, near MONA-East's 0.010
 SMOOTH_SIGMA = (0.5, 3.0)
+SMOOTH_MODES = ("apart", "whole")
 
 
 def local_linear(x: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
@@ -338,22 +346,27 @@ def local_linear(x: torch.Tensor, mask: torch.Tensor, sigma: torch.Tensor) -> to
     return torch.where(ok[..., None], fit, x)
 
 
-def smooth_tracks(hist, hist_mask, fut, fut_mask, sigma):
-    """``local_linear`` on the history and on the future separately; the history's unobserved points are
-    filled again from the smoothed observed ones as ``data.frame.fill_history`` fills them (the previous
-    observed point, or the first one before it)."""
-    h = local_linear(hist, hist_mask, sigma)
+def smooth_tracks(hist, hist_mask, fut, fut_mask, sigma, whole: bool = False):
+    """``local_linear`` on the history and on the future separately (``whole``: on each track as one, the
+    history's points then fitted on future points too); the history's unobserved points are filled again
+    from the smoothed observed ones as ``data.frame.fill_history`` fills them (the previous observed point,
+    or the first one before it)."""
     T = hist.shape[2]
+    if whole:
+        both = local_linear(torch.cat([hist, fut], 2), torch.cat([hist_mask, fut_mask], 2), sigma)
+        h, f = both[:, :, :T], both[:, :, T:]
+    else:
+        h, f = local_linear(hist, hist_mask, sigma), local_linear(fut, fut_mask, sigma)
     steps = torch.arange(T, device=hist.device).expand_as(hist_mask)
     prv = torch.where(hist_mask, steps, torch.full_like(steps, -1)).cummax(-1).values
     nxt = torch.where(hist_mask, steps, torch.full_like(steps, T - 1)).flip(-1).cummin(-1).values.flip(-1)
     src = torch.where(prv >= 0, prv, nxt)
     filled = h.gather(2, src[..., None].expand(*src.shape, 2))
     seen = hist_mask.any(-1)[..., None, None]
-    return torch.where(seen, filled, hist), local_linear(fut, fut_mask, sigma)
+    return torch.where(seen, filled, hist), f
 
 
-def smooth_scenes(batch, p: float):
+def smooth_scenes(batch, p: float, whole: bool = False):
     """``augment``'s ``smooth`` (torch's global RNG): each scene smoothed with probability p, with a kernel
     width drawn from ``SMOOTH_SIGMA``, then moved so that the centre vehicle's smoothed position at t0 is
     the origin again, as the model frame's origin is at test time."""
@@ -363,7 +376,8 @@ def smooth_scenes(batch, p: float):
         return batch
     lo, hi = SMOOTH_SIGMA
     sigma = lo + (hi - lo) * torch.rand(int(pick.sum()), device=batch.hist.device)
-    h, f = smooth_tracks(batch.hist[pick], batch.hist_mask[pick], batch.fut[pick], batch.fut_mask[pick], sigma)
+    h, f = smooth_tracks(batch.hist[pick], batch.hist_mask[pick], batch.fut[pick], batch.fut_mask[pick], sigma,
+                         whole)
     origin = h[torch.arange(len(h), device=h.device), batch.centre[pick], -1][:, None, None]  # [b, 1, 1, 2]
     real = batch.veh_mask[pick][..., None, None]
     hist, fut = batch.hist.clone(), batch.fut.clone()
@@ -554,6 +568,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ConfigError(f"--drop-neighbours {train_cfg.drop_neighbours!r}: a probability in [0, 1] (0: off)")
     if not 0.0 <= train_cfg.smooth <= 1.0:
         raise ConfigError(f"--smooth {train_cfg.smooth!r}: a probability in [0, 1] (0: off)")
+    if train_cfg.smooth_mode not in SMOOTH_MODES:
+        raise ConfigError(f"--smooth-mode {train_cfg.smooth_mode!r}: choose one of {', '.join(SMOOTH_MODES)}")
+    if train_cfg.smooth_mode != "apart" and not train_cfg.smooth:
+        raise ConfigError(f"--smooth-mode {train_cfg.smooth_mode}: smooths nothing without --smooth P (P > 0)")
     if not 0.0 <= train_cfg.ema < 1.0:
         raise ConfigError(f"--ema {train_cfg.ema!r}: a decay in [0, 1) (0: no weight averaging)")
     if train_cfg.cosine and train_cfg.lr_step > 0:
