@@ -1,5 +1,5 @@
 """How noisy and how easy to extrapolate the tracks of prepared datasets are: per dataset split, the median
-|second difference| of the 5 Hz history positions (step-to-step jitter; along and across the road too) and
+|second difference| of the history positions (step-to-step jitter; along and across the road too) and
 the centre vehicles' two-point constant-velocity error at 0.2 s, 1 s and 5 s, optionally after smoothing
 every track as ``gstcn train --smooth`` does (``--sigma`` kernel steps; ``apart``: history and future each on
 its own, ``whole``: each track as one). The statistics behind docs/results/smooth-whole/prereg.md.
@@ -32,7 +32,7 @@ def cv_errors(hist, fut, centre, hz, seconds=(0.2, 1.0, 5.0)):
     c = torch.arange(len(hist))
     h, f = hist[c, centre], fut[c, centre]
     v = h[:, -1] - h[:, -2]
-    steps = [round(s * hz) for s in seconds]
+    steps = [min(max(1, round(s * hz)), fut.shape[2]) for s in seconds]  # (the last point if the future is shorter)
     return [float(torch.linalg.norm(h[:, -1] + v * k - f[:, k - 1], dim=-1).pow(2).mean().sqrt()) for k in steps]
 
 

@@ -309,6 +309,12 @@ def test_speed_groups_band_vehicles_by_their_speed_at_t0():
     assert g["speed >= 15 m/s"] == [False, False, False, True, False, False, False]
     assert g["speed unknown"] == [False, False, False, False, False, True, False]
     assert set(_groups(False, False, True, 5.0)(b)) == set(g)
+    # the same tracks at 10 Hz are twice as fast (4, 12, 22, 36 and 6.4 m/s)
+    g10 = {k: v[0].tolist()[:5] for k, v in speed_groups(b, hz=10.0).items()}
+    assert g10["speed < 5 m/s"] == [True, False, False, False, False]
+    assert g10["speed 5-10 m/s"] == [False, False, False, False, True]
+    assert g10["speed 10-15 m/s"] == [False, True, False, False, False]
+    assert g10["speed >= 15 m/s"] == [False, False, True, True, False]
 
 
 def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():

@@ -194,7 +194,7 @@ def register(sub) -> None:
     s.add_argument("--smooth", type=float, metavar="P",
                    help="augmentation: smooth every track of a training scene (history and future each on its own, "
                         "local linear fits over 0.1-0.6 s) with probability P, so that the model sees tracker noise "
-                        "of more than one level (0: off, the default)")
+                        "of more than one level (0: off, the default; see --smooth-mode)")
     s.add_argument("--smooth-mode", choices=("apart", "whole"),
                    help="with --smooth: 'apart' (the default) smooths history and future each on its own, nothing "
                         "of the future in the input; 'whole' smooths each track as one, as recordings are smoothed "

@@ -81,12 +81,13 @@ SPEED_BANDS = (5.0, 10.0, 15.0)  # m/s: congested, slow, moving, free-flowing; f
 
 def speed_groups(b, hz: float) -> dict:
     """{speed band: vehicle mask [B, N]}: each vehicle's speed at t0 over the last 0.4 s of its history
-    (``hz`` samples per second), in the bands of ``SPEED_BANDS``; a vehicle not observed at all three of
-    those points has no speed to band by ("speed unknown": it entered during the history or has a gap).
+    (``hz`` samples per second), in the bands of ``SPEED_BANDS``; a vehicle not observed at every point of
+    those 0.4 s has no speed to band by ("speed unknown": it entered during the history or has a gap).
     Where the ellipses miss with speed, a site with other speeds than the training scenes misses as a whole."""
     seen = b.veh_mask & b.fut_mask.any(-1)
-    known = b.hist_mask[..., -3:].all(-1)
-    v = torch.linalg.norm(b.hist[:, :, -1] - b.hist[:, :, -3], dim=-1) * hz / 2
+    k = min(max(1, round(0.4 * hz)), b.hist.shape[2] - 1)  # history steps in 0.4 s (2 at 5 Hz, 4 at 10 Hz)
+    known = b.hist_mask[..., -(k + 1):].all(-1)
+    v = torch.linalg.norm(b.hist[:, :, -1] - b.hist[:, :, -1 - k], dim=-1) * hz / k
     edges = (0.0,) + SPEED_BANDS + (float("inf"),)
     out = {}
     for lo, hi in zip(edges[:-1], edges[1:]):
