@@ -297,7 +297,8 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
       smoothed offline before it is published: there, as in MONA-East, a history is quiet and its last
       points already lie on the smooth path the vehicle went on to take (two-point CV error at 0.2 s 0.03 m
       on MONA-East against 0.10 m on NGSIM), while a history smoothed on its own ends in a one-sided fit
-      whose lag under acceleration makes the next second harder, not easier, to predict."""
+      whose lag under acceleration makes the next second harder, not easier, to predict. (Measured, not kept
+      either: it lowered MONA-East's means, not its 1 s ellipses; README, "Tracker noise and the tails".)"""
     if smooth:
         batch = smooth_scenes(batch, smooth, whole=smooth_mode == "whole")
     if drop_neighbours:
