@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..models import registry
-from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS
+from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS, SMOOTH_MODES
 
 
 def train_config(a):
@@ -195,7 +195,7 @@ def register(sub) -> None:
                    help="augmentation: smooth every track of a training scene (history and future each on its own, "
                         "local linear fits over 0.1-0.6 s) with probability P, so that the model sees tracker noise "
                         "of more than one level (0: off, the default; see --smooth-mode)")
-    s.add_argument("--smooth-mode", choices=("apart", "whole"),
+    s.add_argument("--smooth-mode", choices=SMOOTH_MODES,
                    help="with --smooth: 'apart' (the default) smooths history and future each on its own, nothing "
                         "of the future in the input; 'whole' smooths each track as one, as recordings are smoothed "
                         "offline before they are published (the history's last points then hold some future)")
