@@ -13,9 +13,20 @@ bivariate Student-t with ``dof[t]`` > 2 degrees of freedom whose mean and covari
 params (so every consumer of the Gaussian contract reads the same first two moments; the t's scale matrix
 is the covariance times (dof - 2) / dof). The functions below take ``dof`` [F] (None: the Gaussian) and
 give that t's NLL, ellipses and samples; ``dof_of(model)`` reads it from a predictor.
+
+Independent axes (``dof`` [F, 2], ``--distribution student-t-axes``): the error whitened by the Cholesky
+factor L of the covariance, z = L^-1 (x - mu), has two independent unit-variance Student-t components with
+``dof[t, 0]`` and ``dof[t, 1]`` degrees of freedom: z_a = the error along the frame's first axis (along the
+lanes in the road frame) over sigma_x, z_b = the second axis's error given the first. Same mean and
+covariance again. Why: the bivariate t scales both axes by one shared chi-square, so a large error along
+the road comes with a large one across it; on the recipe's errors the two hardly move together (Spearman
+correlation of |z_a| and |z_b| 0.02-0.15 at 1..5 s against 0.17-0.22 for the t; README, "Independent
+axes"), and the shared scale puts too few points in the 68% ellipse when they do not. The shape of ``dof``
+says which family a function is given.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -57,8 +68,8 @@ def distribution(params: torch.Tensor) -> torch.distributions.MultivariateNormal
 
 
 def dof_of(model) -> torch.Tensor | None:
-    """The predictor's degrees of freedom per future step [F] (a Student-t predictive distribution), or
-    None where it predicts Gaussians (``distribution='gaussian'``, ensembles, CV)."""
+    """The predictor's degrees of freedom per future step [F] (a Student-t predictive distribution; [F, 2]
+    for the independent-axes t), or None where it predicts Gaussians (``distribution='gaussian'``, ensembles, CV)."""
     f = getattr(model, "dof", None)
     return f() if callable(f) else None
 
@@ -72,13 +83,13 @@ def fixed_dof(model) -> torch.Tensor | None:
 
 def nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor | None = None) -> torch.Tensor:
     """Per-point negative log-likelihood of ``target`` [..., 2] (``dof`` [F]: under the Student-t of that
-    mean and covariance, ``student_t_nll``).
+    mean and covariance, ``student_t_nll``; [F, 2]: the independent-axes t, ``axes_t_nll``).
 
     -log N = log(2 pi) + log sx + log sy + 0.5 log(1 - rho^2) + z / (2 (1 - rho^2)),
     z = (dx/sx)^2 + (dy/sy)^2 - 2 rho (dx/sx)(dy/sy). Sigmas and 1 - rho^2 are clamped away from 0 so the
     loss is finite for any network output."""
     if dof is not None:
-        return student_t_nll(params, target, dof)
+        return axes_t_nll(params, target, dof) if is_axes(dof) else student_t_nll(params, target, dof)
     sx, sy, one_m, d2 = _clamped(params, target)
     return LOG_2PI + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m) + d2 / 2
 
@@ -105,6 +116,39 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
     v = dof.to(params)
     return (torch.log(2 * math.pi * (v - 2) / v) + torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m)
             + (v / 2 + 1) * torch.log1p(d2 / (v - 2)))
+
+
+def is_axes(dof) -> bool:
+    """Whether ``dof`` is of the independent-axes family ([F, 2]) rather than the bivariate t ([F])."""
+    return dof is not None and np.ndim(dof) == 2
+
+
+def whitened(params: torch.Tensor, target: torch.Tensor):
+    """The error whitened by the Cholesky factor, z_a = dx / sx and z_b = (dy / sy - rho z_a) / sqrt(1 - rho^2)
+    (clamped as in the NLLs), and the log-determinant's half log sx + log sy + 0.5 log(1 - rho^2)."""
+    mx, my, sx, sy, rho = params.unbind(-1)
+    sx = sx.clamp(min=MIN_SIGMA)
+    sy = sy.clamp(min=MIN_SIGMA)
+    one_m = (1 - rho * rho).clamp(min=MIN_ONE_MINUS_RHO2)
+    za = (target[..., 0] - mx) / sx
+    zb = ((target[..., 1] - my) / sy - rho * za) / torch.sqrt(one_m)
+    return za, zb, torch.log(sx) + torch.log(sy) + 0.5 * torch.log(one_m)
+
+
+def unit_t_nll(z: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """-log density at z of the univariate Student-t with v (> 2) dof scaled to unit variance (scale
+    sqrt((v - 2) / v)): log Gamma(v/2) - log Gamma((v+1)/2) + 0.5 log(pi (v - 2)) + (v+1)/2 log(1 + z^2 / (v - 2));
+    0.5 log(2 pi) + z^2 / 2 as v grows."""
+    return (torch.lgamma(v / 2) - torch.lgamma((v + 1) / 2) + 0.5 * torch.log(math.pi * (v - 2))
+            + (v + 1) / 2 * torch.log1p(z * z / (v - 2)))
+
+
+def axes_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor) -> torch.Tensor:
+    """Per-point NLL of ``target`` under the independent-axes t (``dof`` [F, 2]) with the covariance of
+    ``params``: the two whitened components' unit-variance t NLLs plus the log-determinant's half."""
+    za, zb, half_logdet = whitened(params, target)
+    v = dof.to(params)
+    return unit_t_nll(za, v[..., 0]) + unit_t_nll(zb, v[..., 1]) + half_logdet
 
 
 def masked_nll(params: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
@@ -150,7 +194,39 @@ def ellipse_radius2(level: float, dof: torch.Tensor | None = None):
     its d2 / (v - 2) * v / 2 follows an F(2, v) distribution)."""
     if dof is None:
         return -2.0 * math.log(1.0 - level)
+    if is_axes(dof):  # [F, 2] -> [F]: no closed form, computed once per level and dof pair
+        d = torch.as_tensor(dof, dtype=torch.float64).detach().cpu()
+        return torch.tensor([axes_radius2(float(level), float(a), float(b)) for a, b in d.tolist()],
+                            dtype=torch.float64)
     return (dof - 2) * ((1.0 - level) ** (-2.0 / dof) - 1)
+
+
+_THETA, _WEIGHT = np.polynomial.legendre.leggauss(96)  # Gauss-Legendre nodes on [-1, 1]
+
+
+def axes_ellipse_probability(r2: float, va: float, vb: float) -> float:
+    """P(z_a^2 + z_b^2 <= r2) for independent unit-variance t's with va and vb dof: 2 int_0^r f_a(u)
+    (2 F_b(sqrt(r2 - u^2)) - 1) du with u = r sin(theta), so that the integrand is smooth on [0, pi/2]."""
+    from scipy.special import stdtr
+
+    r = math.sqrt(r2)
+    th = (_THETA + 1) * math.pi / 4
+    u, w = r * np.sin(th), r * np.cos(th)
+    fa = np.exp(-unit_t_nll(torch.from_numpy(u), torch.tensor(va, dtype=torch.float64)).numpy())
+    inner = 2 * stdtr(vb, w / math.sqrt((vb - 2) / vb)) - 1  # P(|z_b| <= w), w = sqrt(r2 - u^2)
+    return float(2 * np.sum(_WEIGHT * fa * inner * w) * math.pi / 4)
+
+
+@functools.lru_cache(maxsize=8192)
+def axes_radius2(level: float, va: float, vb: float) -> float:
+    """The squared Mahalanobis radius of the independent-axes t's ellipse holding ``level`` (bisection on
+    ``axes_ellipse_probability``)."""
+    from scipy.optimize import brentq
+
+    hi = -2.0 * math.log(1.0 - level)
+    while axes_ellipse_probability(hi, va, vb) < level:
+        hi *= 2
+    return float(brentq(lambda r2: axes_ellipse_probability(r2, va, vb) - level, 0.0, hi, xtol=1e-10, rtol=1e-12))
 
 
 # how every table and command names each sampler's draws
@@ -162,7 +238,8 @@ def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor, generator) -> torc
     """The Student-t draws' factor sqrt((v - 2) / chi2_v) per step [..., F] from one uniform u per element
     of ``shape`` (which ends in F or 1): chi2_v = 2 P^-1(v / 2, u), the inverse of the regularised lower
     incomplete gamma function (scipy), so that a u shared by a trajectory's steps gives each step its own t
-    marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance."""
+    marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance. ``dof`` [F, 2] with a
+    ``shape`` ending in (F or 1, 2) gives a factor per step and axis."""
     from scipy.special import gammaincinv
 
     u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
@@ -179,8 +256,10 @@ def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = Non
     Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
     around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
     z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
+    if is_axes(dof):  # each whitened axis its own t factor, before the Cholesky factor mixes them
+        z = z * _t_factor((k,) + params.shape[:-1] + (2,), params, dof, generator)
     out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
-    if dof is not None:
+    if dof is not None and not is_axes(dof):
         out = out * _t_factor((k,) + params.shape[:-1], params, dof, generator).unsqueeze(-1)
     return params[..., :2] + out
 
@@ -198,8 +277,10 @@ def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator
     (``_t_factor``): every step keeps its t marginal, and a trajectory far out in the tail at one step is
     far out at all of them."""
     z = torch.randn((k,) + params.shape[:-2] + (1, 2), generator=generator, dtype=params.dtype, device=params.device)
+    if is_axes(dof):  # one uniform per trajectory and axis, each step its own t marginal per axis
+        z = z * _t_factor((k,) + params.shape[:-2] + (1, 2), params, dof, generator)
     out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
-    if dof is not None:
+    if dof is not None and not is_axes(dof):
         out = out * _t_factor((k,) + params.shape[:-2] + (1,), params, dof, generator).unsqueeze(-1)
     return params[..., :2] + out
 
@@ -217,8 +298,20 @@ def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
 
 def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray, dof=None) -> np.ndarray:
     """Sum of the densities of params [..., F, 5] (flattened; Gaussians, or with ``dof`` [F] the Student-t's
-    of that mean and covariance, as ``student_t_nll``) on grid points gx, gy (same shape)."""
+    of that mean and covariance, as ``student_t_nll``, or with [F, 2] the independent-axes t's,
+    ``axes_t_nll``) on grid points gx, gy (same shape)."""
     params = np.asarray(params, float)
+    if is_axes(dof):
+        pairs = np.broadcast_to(np.asarray(dof, float), params.shape[:-1] + (2,)).reshape(-1, 2)
+        dens = np.zeros_like(gx, dtype=float)
+        for (mx, my, sx, sy, r), (va, vb) in zip(params.reshape(-1, 5), pairs):
+            pt = torch.tensor([mx, my, sx, sy, r], dtype=torch.float64)
+            g = torch.from_numpy(np.stack([gx, gy], -1).astype(float))
+            za, zb, half_logdet = whitened(pt, g)
+            logp = -(unit_t_nll(za, torch.tensor(va, dtype=torch.float64))
+                     + unit_t_nll(zb, torch.tensor(vb, dtype=torch.float64)) + half_logdet)
+            dens += np.exp(logp.numpy())
+        return dens
     v = np.broadcast_to(np.inf if dof is None else np.asarray(dof, float), params.shape[:-1]).reshape(-1)
     dens = np.zeros_like(gx, dtype=float)
     for (mx, my, sx, sy, r), vk in zip(params.reshape(-1, 5), v):

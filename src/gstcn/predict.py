@@ -16,6 +16,16 @@ from .gaussian import covariance, draw, fixed_dof
 from .spec import spec_of
 
 
+def _dof_columns(dof, m: int) -> dict:
+    """The Student-t columns of ``m`` vehicles' rows (every step's dof, repeated per vehicle)."""
+    if dof is None:
+        return {}
+    d = dof.numpy()
+    if d.ndim == 2:
+        return {"dof_along": np.tile(d[:, 0], m), "dof_across": np.tile(d[:, 1], m)}
+    return {"dof": np.tile(d, m)}
+
+
 @torch.no_grad()
 def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_size: int = 128, samples: int = 0,
                     sampler: str = "trajectory", seed: int = 0) -> pd.DataFrame:
@@ -26,7 +36,10 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
     seeded by ``seed``), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty.
     A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
-    each step's t, whose mean and covariance are the row's (its samples are drawn from the t)."""
+    each step's t, whose mean and covariance are the row's (its samples are drawn from the t); one with
+    independent axes (``'student-t-axes'``) ``dof_along`` and ``dof_across`` instead: those of the t of the
+    error along the model frame's first axis (along the lanes in the road frame) and of the t of the error
+    across given it (``gaussian.py``)."""
     model.eval()
     check_spec(model, ds)
     if samples < 0:
@@ -68,7 +81,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
                 f"cov_{tf.axes[0]}{tf.axes[0]}": cov_src[..., 0, 0].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[1]}": cov_src[..., 0, 1].ravel(),
                 f"cov_{tf.axes[1]}{tf.axes[1]}": cov_src[..., 1, 1].ravel(), "units": tf.units,
-            } | ({"dof": np.tile(dof.numpy(), m)} if dof is not None else {})))
+            } | _dof_columns(dof, m)))
             for k in range(samples):
                 # a sampled trajectory is a set of positions: mapped like means (its covariance is not used)
                 sp = prm[sel].copy()

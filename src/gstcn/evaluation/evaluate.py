@@ -45,7 +45,7 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
                 acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p, dof)
     out = {"mean": det.compute()}
     if dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
-        out["mean"]["dof"] = [float(dof[s - 1]) for s in spec.horizon_steps]
+        out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:

@@ -13,10 +13,12 @@ from torch import nn
 
 from ..spec import DEFAULT_SPEC
 
-DISTRIBUTIONS = ("gaussian", "student-t")
-DISTRIBUTION_HELP = ("the predictive distribution at each future step: the bivariate Gaussian of the five outputs, or "
+DISTRIBUTIONS = ("gaussian", "student-t", "student-t-axes")
+DISTRIBUTION_HELP = ("the predictive distribution at each future step: the bivariate Gaussian of the five outputs, "
               "the Student-t with that mean and covariance and learned degrees of freedom per step (heavier "
-              "tails: a core narrower than the Gaussian's where the errors have outliers; gaussian.py)")
+              "tails: a core narrower than the Gaussian's where the errors have outliers), or student-t-axes: "
+              "the same mean and covariance with independent t's along and across (the whitened axes), each "
+              "with its own learned degrees of freedom per step (gaussian.py)")
 
 
 def option(default, help: str, choices=None, flag: str | None = None):
@@ -38,16 +40,18 @@ class StudentDof(nn.Module):
     per-vehicle spread is the sigmas'. (The clamp stops the gradient outside its bounds; the recipe learns
     dof 2.7-4.2, far inside them.)"""
 
-    def __init__(self, steps: int, init: float = 10.0):
+    def __init__(self, steps: int, init: float = 10.0, axes: int = 1):
         super().__init__()
-        self.raw = nn.Parameter(torch.full((steps,), math.log(init - 2.0)))
+        # [F] for the bivariate t, [F, 2] for the independent-axes t (one per whitened axis)
+        self.raw = nn.Parameter(torch.full((steps,) if axes == 1 else (steps, axes), math.log(init - 2.0)))
 
     def forward(self) -> torch.Tensor:
         return 2.0 + self.raw.clamp(-3.0, 6.0).exp()
 
 
 class HasDof:
-    """For predictors with the ``distribution`` option: ``dof()`` [F] of a Student-t model (read through
+    """For predictors with the ``distribution`` option: ``dof()`` [F] of a Student-t model ([F, 2] with
+    independent axes) (read through
     ``gaussian.dof_of``), None for Gaussians. The model sets ``self.student_dof = make_dof(...)``."""
 
     def dof(self) -> torch.Tensor | None:
@@ -58,6 +62,8 @@ def make_dof(kind: str, steps: int) -> StudentDof | None:
     """The ``distribution`` option's degrees-of-freedom module (None for Gaussians)."""
     if kind not in DISTRIBUTIONS:
         raise ValueError(f"unknown distribution {kind!r}; use one of {', '.join(DISTRIBUTIONS)}")
+    if kind == "student-t-axes":
+        return StudentDof(steps, axes=2)
     return StudentDof(steps) if kind == "student-t" else None
 
 

@@ -40,6 +40,9 @@ class Ensemble(nn.Module):
         dofs = [gaussian.fixed_dof(m) for m in self.members]
         if any(d is None for d in dofs):
             return None
+        if len({tuple(d.shape) for d in dofs}) > 1:
+            raise ValueError("an ensemble's members mix the bivariate Student-t and the independent-axes one "
+                             "(--distribution student-t and student-t-axes); use members of one distribution")
         return torch.stack(dofs).mean(0)
 
 

@@ -125,6 +125,9 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     if DOF_KEY not in ck["state_dict"]:
         raise ConfigError(f"{checkpoint}: predicts Gaussians; calibrate refits a Student-t's degrees of freedom "
                           "(train with --distribution student-t, as --preset recipe does)")
+    if ck["state_dict"][DOF_KEY].dim() != 1:
+        raise ConfigError(f"{checkpoint}: predicts independent-axes t's (--distribution student-t-axes); calibrate "
+                          "refits the bivariate Student-t's degrees of freedom only")
     if out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
     model = load_model(checkpoint)

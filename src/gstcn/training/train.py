@@ -442,7 +442,7 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
                          "the same model options as the checkpoint (its config.json)")
     if dof_only:
         print(f"--init-from {init}: a Gaussian model's weights; the Student-t degrees of freedom start at "
-              f"{float(model.dof()[0].detach()):g} and are learned in this run", file=sys.stderr)
+              f"{float(model.dof().flatten()[0].detach()):g} and are learned in this run", file=sys.stderr)
 
 
 def repeat_main(train_indices, n_main: int, repeat: int) -> np.ndarray:
