@@ -53,7 +53,9 @@ class OnlinePrediction:
     observed: np.ndarray  # [n, T] which history points were observed (not missing)
     latency_ms: float  # the whole call: history, batching, model, conversion
     model_ms: float  # the forward pass alone
-    dof: np.ndarray | None = None  # [F] a Student-t model's degrees of freedom per step (mean, cov: the t's)
+    # [F] a Student-t model's degrees of freedom per step (mean, cov: the t's); [F, 2] with independent axes
+    # (along, across the model frame: --distribution student-t-axes)
+    dof: np.ndarray | None = None
 
     def by_id(self, vid) -> tuple[np.ndarray, np.ndarray]:
         k = np.flatnonzero(self.ids == vid)
