@@ -97,6 +97,28 @@ def test_axes_ellipses_hold_their_level_of_independent_t_draws():
     assert covs[1]["0.68"] == pytest.approx([0.0]) and covs[1]["0.95"] == pytest.approx([0.75])
 
 
+def test_coverage_per_axis_by_hand_and_on_draws_of_each_family():
+    """``AxisCoverage``: each whitened axis inside its own interval. By hand with a unit covariance (Gaussian
+    intervals 0.994 / 1.960): points (0.5, 0), (0, 1.5), (2.5, 0), (0, 0) put 3 of 4 along inside both
+    intervals, 3 of 4 across inside the 68% one and 4 of 4 inside the 95% one. On draws of the Gaussian, the
+    bivariate t and the independent-axes t (with a correlation) every axis holds its level."""
+    from gstcn.evaluation.metrics import AxisCoverage
+
+    p = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0], dtype=torch.float64).expand(1, 4, 1, 5)
+    fut = torch.tensor([[0.5, 0.0], [0.0, 1.5], [2.5, 0.0], [0.0, 0.0]], dtype=torch.float64).view(1, 4, 1, 2)
+    m = AxisCoverage(1)
+    m.update(p, fut, torch.ones(1, 4, 1, dtype=torch.bool))
+    np.testing.assert_allclose(m.compute()[..., 0].numpy(), [[0.75, 0.75], [0.75, 1.0]])
+    p = torch.tensor([1.0, -2.0, 1.5, 0.4, 0.6], dtype=torch.float64).expand(1, 100_000, 2, 5).clone()
+    for dof in (None, torch.tensor([2.6, 6.0], dtype=torch.float64),
+                torch.tensor([[2.6, 8.0], [5.0, 2.3]], dtype=torch.float64)):
+        fut = gaussian.draw(p, 1, torch.Generator().manual_seed(4), "point", dof)[0]
+        m = AxisCoverage(2)
+        m.update(p, fut, torch.ones(p.shape[:3], dtype=torch.bool), dof)
+        np.testing.assert_allclose(m.compute().numpy(), np.array([0.68, 0.95])[:, None, None] * np.ones((2, 2, 2)),
+                                   atol=0.006)
+
+
 def test_axes_samples_keep_each_steps_mean_and_covariance_with_independent_axes():
     F = 4
     t = torch.arange(1, F + 1, dtype=torch.float64)
@@ -154,6 +176,10 @@ def test_axes_dof_are_learned_and_travel_to_evaluate_predict_export_and_online(a
                  "--out", str(d / "ev")]) == 0
     g = json.loads((d / "ev.json").read_text())["results"]["GSTCN"]["mean"]
     np.testing.assert_allclose(g["dof"], dof[[4, 9, 14, 19, 24]].numpy(), rtol=1e-6)
+    axes = g["coverage_axes"]["0.68"]  # per whitened axis, beside the ellipses (and its own CSV file)
+    assert set(axes) == {"along", "across"} and all(0 <= v <= 1 for v in axes["along"] + axes["across"])
+    assert set(pd.read_csv(d / "ev-calibration-axes.csv")["axis"]) == {"along", "across"}
+    assert "Per axis of the error whitened" in capsys.readouterr().out
     # the report's coverage is the axes family's (recomputed here from the model's outputs and radii)
     from gstcn.data.batching import scene_loader
     from gstcn.data.scenes import SceneDataset

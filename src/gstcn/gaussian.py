@@ -201,6 +201,24 @@ def ellipse_radius2(level: float, dof: torch.Tensor | None = None):
     return (dof - 2) * ((1.0 - level) ** (-2.0 / dof) - 1)
 
 
+def axis_interval(level: float, dof: torch.Tensor | None = None, steps: int = 1) -> torch.Tensor:
+    """[steps or F, 2]: the half-width q of the interval |z| <= q holding ``level`` of each whitened axis
+    (``whitened``: z_a along, z_b across given along). Every one of them is a unit-variance variable of the
+    predictive distribution: N(0, 1) for the Gaussian; for the bivariate t (``dof`` [F]) a t with the
+    step's dof (any linear map of a multivariate t is a t of the same dof), scaled by sqrt((v - 2) / v);
+    for the independent-axes t (``dof`` [F, 2]) each axis's own."""
+    from scipy.stats import norm
+    from scipy.stats import t as t_dist
+
+    p = (1.0 + level) / 2
+    if dof is None:
+        return torch.full((steps, 2), float(norm.ppf(p)), dtype=torch.float64)
+    v = torch.as_tensor(dof, dtype=torch.float64).detach().cpu()
+    v = v if is_axes(v) else v.unsqueeze(-1).expand(-1, 2)
+    q = t_dist.ppf(p, v.numpy()) * np.sqrt((v.numpy() - 2) / v.numpy())
+    return torch.from_numpy(np.asarray(q, dtype=np.float64))
+
+
 _THETA, _WEIGHT = np.polynomial.legendre.leggauss(96)  # Gauss-Legendre nodes on [-1, 1]
 
 

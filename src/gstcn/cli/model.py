@@ -82,7 +82,13 @@ def load_ensemble(checkpoints):
 
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
-    from ..evaluation.evaluate import evaluate_all, format_calibration, format_table, write_report
+    from ..evaluation.evaluate import (
+        evaluate_all,
+        format_axis_calibration,
+        format_calibration,
+        format_table,
+        write_report,
+    )
 
     ds = SceneDataset.load(a.data)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
@@ -110,6 +116,9 @@ def cmd_evaluate(a) -> int:
         print(f"\nCalibration: true positions ({who}) inside the predicted ellipse of each nominal "
               "probability (below nominal: overconfident)")
         print(cal)
+        print("\nPer axis of the error whitened by the predicted covariance (along the lanes; across them, given "
+              "the error along): inside that axis's own interval")
+        print(format_axis_calibration(rep))
     if a.out:
         print("wrote " + ", ".join(map(str, write_report(rep, a.out))))
     return 0

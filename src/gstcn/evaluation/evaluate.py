@@ -215,6 +215,27 @@ def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     return rows
 
 
+def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
+    """Per (site,) model, nominal level and whitened axis (along; across given along): the fraction of the
+    errors (all vehicles) inside that axis's own interval of the level at every horizon (``metrics.
+    AxisCoverage``). Where the ellipse's coverage is off, which axis it is; where it looks right, whether an
+    axis too wide and one too narrow hide each other."""
+    rows = []
+    for site, rep in _parts(report):
+        for name, r in rep["results"].items():
+            axes = r["mean"].get("coverage_axes")
+            if not axes:
+                continue
+            for p in levels:
+                for axis, cov in axes.get(f"{p:g}", {}).items():
+                    row = ({"site": site} if "sites" in report else {}) | {"model": name}
+                    row |= {"nominal": f"{p:.0%}", "axis": axis}
+                    for h, v in zip(r["mean"]["horizons_s"], cov):
+                        row[f"inside_{h:g}s"] = f"{v:.1%}"
+                    rows.append(row)
+    return rows
+
+
 def format_table(report: dict) -> str:
     """Markdown table: one row per model / prediction mode / vehicle set."""
     return tables.markdown(table_rows(report))
@@ -225,9 +246,15 @@ def format_calibration(report: dict) -> str:
     return tables.markdown(rows) if rows else ""
 
 
+def format_axis_calibration(report: dict) -> str:
+    rows = axis_calibration_rows(report)
+    return tables.markdown(rows) if rows else ""
+
+
 def write_report(report: dict, out: str | Path) -> tuple[Path, ...]:
-    """OUT.json (everything), OUT.csv (RMSE table), OUT-calibration.csv and the reliability figure
-    OUT-reliability.png (observed against nominal coverage per model and horizon)."""
+    """OUT.json (everything), OUT.csv (RMSE table), OUT-calibration.csv, OUT-calibration-axes.csv (per
+    whitened axis) and the reliability figure OUT-reliability.png (observed against nominal coverage per
+    model and horizon)."""
     from .figures import plot_reliability
 
     out = Path(out)
@@ -236,5 +263,8 @@ def write_report(report: dict, out: str | Path) -> tuple[Path, ...]:
     cal = calibration_rows(report)
     if cal:
         paths.append(tables.write_csv(out.with_name(out.name + "-calibration.csv"), cal))
+        axes = axis_calibration_rows(report)
+        if axes:
+            paths.append(tables.write_csv(out.with_name(out.name + "-calibration-axes.csv"), axes))
         paths.append(plot_reliability(report, out.with_name(out.name + "-reliability.png")))
     return tuple(paths)

@@ -12,6 +12,10 @@ when updated batch by batch and correct under DDP (states are summed over proces
     or of the Student-t of a predictor with degrees of freedom ``dof``).
   * Coverage: per horizon, the fraction of true positions inside the predicted ellipse holding 68% / 95%
     of the probability (a calibrated model gives 0.68 / 0.95; the Student-t's ellipses for a ``dof``).
+  * Coverage per axis: the same for each axis of the error whitened by the predicted covariance's Cholesky
+    factor (``gaussian.whitened``: along the frame's first axis, the lanes in the road frame; across it
+    given the error along), each inside its own marginal interval (``gaussian.axis_interval``): which axis
+    an ellipse's miss is on, or whether two misses of opposite sign hide each other in the ellipse.
 Best-of-K (:func:`best_of_k`): K trajectories are sampled from the predicted Gaussians, and for every
 vehicle the one with the lowest ADE over its valid points is kept, the same sample at every horizon. The
 default sampler draws whole trajectories (``gaussian.sample_trajectories``: one normal draw per
@@ -121,6 +125,36 @@ class Coverage(Metric):
         return self.inside / self.n.clamp(min=1)
 
 
+class AxisCoverage(Metric):
+    """Fraction of valid points whose whitened error along / across is inside that axis's ``level`` interval,
+    per future point [L, 2, F]."""
+
+    full_state_update = False
+
+    def __init__(self, fut_steps: int, levels=COVERAGE_LEVELS):
+        super().__init__()
+        self.levels = tuple(levels)
+        self.add_state("inside", _f64(len(self.levels), 2, fut_steps), dist_reduce_fx="sum")
+        self.add_state("n", _f64(fut_steps), dist_reduce_fx="sum")
+
+    def update(self, params, fut, mask, dof=None) -> None:
+        m = mask.to(torch.float64)
+        za, zb, _ = gaussian.whitened(params.double(), fut.double())
+        z = torch.stack([za, zb], -1).abs()  # [..., F, 2]
+        F = z.shape[-2]
+        for i, p in enumerate(self.levels):
+            q = gaussian.axis_interval(p, _double(dof), F).to(z.device)  # [F, 2]
+            hit = (z <= q).to(torch.float64) * m.unsqueeze(-1)
+            self.inside[i] += hit.reshape(-1, F, 2).sum(0).T
+        self.n += m.reshape(-1, m.shape[-1]).sum(0)
+
+    def compute(self) -> torch.Tensor:
+        return self.inside / self.n.clamp(min=1)
+
+
+AXES = ("along", "across")  # the report's names of the two whitened axes (road frame: along / across the lanes)
+
+
 class Count(Metric):
     """A sum of counts (scenes, points), summed over processes like the other states."""
 
@@ -147,6 +181,7 @@ class TrajectoryMetrics(nn.Module):
         self.rmse, self.rmse_centre = PointRMSE(F), PointRMSE(F)
         self.ade, self.fde, self.nll = ADE(), FDE(), NLL()
         self.coverage = Coverage(F, levels)
+        self.axis_coverage = AxisCoverage(F, levels)
         self.scenes, self.points, self.centre_points = Count(), Count(), Count()  # points: at the last horizon
         self.has_params = False
 
@@ -161,6 +196,7 @@ class TrajectoryMetrics(nn.Module):
         if params is not None:
             self.nll.update(params, fut, mask, dof)
             self.coverage.update(params, fut, mask, dof)
+            self.axis_coverage.update(params, fut, mask, dof)
             self.has_params = True
         self.scenes.update(mu.shape[0])
         if self.spec.horizon_steps:
@@ -191,6 +227,9 @@ class TrajectoryMetrics(nn.Module):
         if self.has_params:
             cov = self.coverage.compute().reshape(len(self.coverage.levels), -1)
             out["coverage"] = {f"{p:g}": cov[i, idx].tolist() for i, p in enumerate(self.coverage.levels)}
+            ax = self.axis_coverage.compute().reshape(len(self.axis_coverage.levels), 2, -1)
+            out["coverage_axes"] = {f"{p:g}": {name: ax[i, k, idx].tolist() for k, name in enumerate(AXES)}
+                                    for i, p in enumerate(self.axis_coverage.levels)}
         return out
 
 
