@@ -70,6 +70,29 @@ def weaving_tracks(seconds: float = 40.0, n_lanes: int = 3, per_lane: int = 5, s
     return pd.concat(out, ignore_index=True)
 
 
+def random_params(n: int = 40, seed: int = 1):
+    """n random predictive parameters [n, 5] (float64): means, sigmas 0.1-3.1, correlations within +-0.95."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.randn(n, 2, generator=g) * 3, torch.rand(n, 2, generator=g) * 3 + 0.1,
+                      torch.rand(n, 1, generator=g) * 1.9 - 0.95], -1).double()
+
+
+def two_epoch_run(d: Path, distribution: str) -> tuple[Path, Path, Path]:
+    """Two epochs of GSTCN with ``--distribution`` on 40 s of synthetic traffic, through the CLI, in folder
+    ``d``: (d, the prepared .npz, the run's last.ckpt)."""
+    from gstcn.cli import main
+    from gstcn.data.ngsim import write_ngsim
+
+    raw = d / "traffic.txt"
+    write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
+    assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--split", "random"]) == 0
+    assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "2", "--patience", "0",
+                 "--batch-size", "8", "--distribution", distribution, "--lr", "0.02"]) == 0
+    return d, d / "s.npz", d / "run" / "checkpoints" / "last.ckpt"
+
+
 def _tiny(tmp_path_factory, seconds):
     from gstcn.data.ngsim import write_ngsim
     from gstcn.data.prepare import prepare

@@ -13,18 +13,12 @@ import torch
 from scipy.stats import f as f_dist
 from scipy.stats import multivariate_t
 
-from conftest import weaving_tracks
+from conftest import random_params as _params
+from conftest import two_epoch_run
 from gstcn import gaussian
 from gstcn.cli import main
-from gstcn.data.ngsim import write_ngsim
 from gstcn.evaluation.metrics import TrajectoryMetrics, best_of_k
 from gstcn.spec import SceneSpec
-
-
-def _params(n=40, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return torch.cat([torch.randn(n, 2, generator=g) * 3, torch.rand(n, 2, generator=g) * 3 + 0.1,
-                      torch.rand(n, 1, generator=g) * 1.9 - 0.95], -1).double()
 
 
 def test_student_t_nll_is_scipys_t_with_that_covariance_and_tends_to_the_gaussian():
@@ -128,13 +122,7 @@ def test_best_of_k_t_samples_is_no_worse_than_the_mean_on_data_from_the_predicte
 @pytest.fixture(scope="module")
 def t_run(tmp_path_factory):
     """Two epochs of GSTCN with --distribution student-t on 40 s of synthetic traffic."""
-    d = tmp_path_factory.mktemp("t")
-    raw = d / "traffic.txt"
-    write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
-    assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--split", "random"]) == 0
-    assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "2", "--patience", "0",
-                 "--batch-size", "8", "--distribution", "student-t", "--lr", "0.02"]) == 0
-    return d, d / "s.npz", d / "run" / "checkpoints" / "last.ckpt"
+    return two_epoch_run(tmp_path_factory.mktemp("t"), "student-t")
 
 
 def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_and_online(t_run, capsys):

@@ -14,18 +14,12 @@ import torch
 from scipy.stats import spearmanr
 from scipy.stats import t as t_dist
 
-from conftest import weaving_tracks
+from conftest import random_params as _params
+from conftest import two_epoch_run
 from gstcn import gaussian
 from gstcn.cli import main
-from gstcn.data.ngsim import write_ngsim
 from gstcn.evaluation.metrics import TrajectoryMetrics
 from gstcn.spec import SceneSpec
-
-
-def _params(n=40, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    return torch.cat([torch.randn(n, 2, generator=g) * 3, torch.rand(n, 2, generator=g) * 3 + 0.1,
-                      torch.rand(n, 1, generator=g) * 1.9 - 0.95], -1).double()
 
 
 def test_axes_nll_is_two_univariate_t_of_the_whitened_error_and_tends_to_the_gaussian():
@@ -151,13 +145,7 @@ def test_axes_samples_keep_each_steps_mean_and_covariance_with_independent_axes(
 @pytest.fixture(scope="module")
 def axes_run(tmp_path_factory):
     """Two epochs of GSTCN with --distribution student-t-axes on 40 s of synthetic traffic."""
-    d = tmp_path_factory.mktemp("axes")
-    raw = d / "traffic.txt"
-    write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
-    assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--split", "random"]) == 0
-    assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "2", "--patience", "0",
-                 "--batch-size", "8", "--distribution", "student-t-axes", "--lr", "0.02"]) == 0
-    return d, d / "s.npz", d / "run" / "checkpoints" / "last.ckpt"
+    return two_epoch_run(tmp_path_factory.mktemp("axes"), "student-t-axes")
 
 
 def test_axes_dof_are_learned_and_travel_to_evaluate_predict_export_and_online(axes_run, tmp_path, capsys):
