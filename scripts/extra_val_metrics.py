@@ -9,6 +9,7 @@ coverage at 1..5 s, with the largest miss from nominal. For choosing between set
 import argparse
 import json
 
+import numpy as np
 import torch
 
 from gstcn.data.scenes import SceneDataset
@@ -34,7 +35,7 @@ def main() -> None:
         miss = max(abs(v - 100 * float(lvl)) for lvl, vs in cov.items() for v in vs)
         out[ck] = {"rmse": [round(v, 3) for v in m["rmse"]], "rmse_avg": round(m["rmse_avg"], 4),
                    "nll": round(m["nll"], 4), "coverage": cov, "largest_miss_points": round(miss, 1),
-                   "dof": [round(v, 2) for v in m.get("dof", [])]}
+                   "dof": np.round(np.asarray(m.get("dof", [])), 2).tolist()}  # a pair per step with axes
         print(f"{ck}: {len(idx)} validation scenes, RMSE {out[ck]['rmse']} avg {out[ck]['rmse_avg']}, "
               f"NLL {out[ck]['nll']}, 68% {cov['0.68']}, 95% {cov['0.95']}, largest miss {miss:.1f} points"
               + (f", dof {out[ck]['dof']}" if out[ck]["dof"] else ""))

@@ -195,9 +195,9 @@ def ellipse_radius2(level: float, dof: torch.Tensor | None = None):
     if dof is None:
         return -2.0 * math.log(1.0 - level)
     if is_axes(dof):  # [F, 2] -> [F]: no closed form, computed once per level and dof pair
-        d = torch.as_tensor(dof, dtype=torch.float64).detach().cpu()
-        return torch.tensor([axes_radius2(float(level), float(a), float(b)) for a, b in d.tolist()],
-                            dtype=torch.float64)
+        d = torch.as_tensor(dof).detach()
+        r2 = [axes_radius2(float(level), float(a), float(b)) for a, b in d.double().cpu().tolist()]
+        return torch.tensor(r2, dtype=d.dtype if d.is_floating_point() else torch.float64, device=d.device)
     return (dof - 2) * ((1.0 - level) ** (-2.0 / dof) - 1)
 
 
@@ -244,6 +244,11 @@ def axes_radius2(level: float, va: float, vb: float) -> float:
     hi = -2.0 * math.log(1.0 - level)
     while axes_ellipse_probability(hi, va, vb) < level:
         hi *= 2
+        # the quadrature resolves the t's peak (width about its scale over r) only for moderate radii: up to
+        # level 0.999 at any dof of StudentDof's range the error is below 1e-12 (checked against scipy's quad)
+        if hi > 1e4:
+            raise ValueError(f"level {level:g} with dof ({va:g}, {vb:g}): the ellipse radius is beyond the "
+                             "range this quadrature is accurate in")
     return float(brentq(lambda r2: axes_ellipse_probability(r2, va, vb) - level, 0.0, hi, xtol=1e-10, rtol=1e-12))
 
 

@@ -39,7 +39,9 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     each step's t, whose mean and covariance are the row's (its samples are drawn from the t); one with
     independent axes (``'student-t-axes'``) ``dof_along`` and ``dof_across`` instead: those of the t of the
     error along the model frame's first axis (along the lanes in the road frame) and of the t of the error
-    across given it (``gaussian.py``)."""
+    across given it (``gaussian.py``). That family is defined by the model frame's Cholesky factor and, unlike
+    the Gaussian and the bivariate t, does not survive the map to source coordinates: the rows give its mean
+    and covariance there, the shape of its tails only in the model frame."""
     model.eval()
     check_spec(model, ds)
     if samples < 0:
