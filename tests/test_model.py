@@ -319,7 +319,7 @@ def test_speed_groups_band_vehicles_by_their_speed_at_t0():
 
 def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
     """No vehicle changed lane: the tables show the lane keepers and no 'changes lane' row of zeros."""
-    from gstcn.evaluation.evaluate import calibration_rows, table_rows
+    from gstcn.evaluation.evaluate import axis_calibration_rows, calibration_rows, table_rows
 
     spec = SceneSpec(hz=1.0, hist_steps=3, fut_steps=1)
     full, empty = TrajectoryMetrics(spec), TrajectoryMetrics(spec)
@@ -333,6 +333,13 @@ def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
     assert [r["vehicles"] for r in table_rows(report)] == ["all", "centre", "keeps lane"]
     assert {r["vehicles"] for r in calibration_rows(report)} == {"all", "keeps lane"}
     assert {r["points"] for r in calibration_rows(report)} == {2}  # the vehicles each row stands on
+    # the per-axis table likewise, one row per group, level and axis: along (0.5, 0) inside 68%, across
+    # (0, 2.0) outside it: half of each axis's errors at 68%, all along and half across at 95%
+    axes = axis_calibration_rows(report)
+    assert [(r["vehicles"], r["nominal"], r["axis"], r["inside_1s"]) for r in axes] == [
+        (who, lv, ax, share) for who in ("all", "keeps lane")
+        for lv, ax, share in (("68%", "along", "100.0%"), ("68%", "across", "50.0%"),
+                              ("95%", "along", "100.0%"), ("95%", "across", "50.0%"))]
 
 
 def test_metrics_are_the_same_updated_at_once_or_batch_by_batch():

@@ -200,6 +200,12 @@ def test_axes_dof_are_learned_and_travel_to_evaluate_predict_export_and_online(a
     np.testing.assert_allclose(gaussian.fixed_dof(Ensemble([model, model])).numpy(), dof.numpy(), rtol=1e-12)
     with pytest.raises(ValueError, match="mix the bivariate Student-t and the independent-axes"):
         gaussian.dof_of(Ensemble([model, build_model("gstcn", {"distribution": "student-t"})]))
+    # --init-from between the two t families is refused with the reason
+    from gstcn.training.train import _load_init_weights
+
+    with pytest.raises(ValueError, match=r"shape \(25,\), this model's \(25, 2\)"):
+        _load_init_weights(build_model("gstcn", {"distribution": "student-t-axes"}),
+                           build_model("gstcn", {"distribution": "student-t"}).state_dict(), tmp_path / "t.ckpt")
     # calibrate refits the bivariate t's dof only
     capsys.readouterr()
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(tmp_path / "c.ckpt")]) == 2

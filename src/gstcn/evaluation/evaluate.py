@@ -221,18 +221,18 @@ def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     AxisCoverage``). Where the ellipse's coverage is off, which axis it is; where it looks right, whether an
     axis too wide and one too narrow hide each other."""
     rows = []
+    grouped = any("groups" in r for _, rep in _parts(report) for r in rep["results"].values())
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
-            axes = r["mean"].get("coverage_axes")
-            if not axes:
-                continue
-            for p in levels:
-                for axis, cov in axes.get(f"{p:g}", {}).items():
-                    row = ({"site": site} if "sites" in report else {}) | {"model": name}
-                    row |= {"nominal": f"{p:.0%}", "axis": axis}
-                    for h, v in zip(r["mean"]["horizons_s"], cov):
-                        row[f"inside_{h:g}s"] = f"{v:.1%}"
-                    rows.append(row)
+            for who, m in [("all", r["mean"])] + _observed(r.get("groups", {})):
+                for p in levels:
+                    for axis, cov in m.get("coverage_axes", {}).get(f"{p:g}", {}).items():
+                        row = ({"site": site} if "sites" in report else {}) | {"model": name}
+                        row |= ({"vehicles": who, "points": m["vehicle_points_at_horizon"]} if grouped else {})
+                        row |= {"nominal": f"{p:.0%}", "axis": axis}
+                        for h, v in zip(m["horizons_s"], cov):
+                            row[f"inside_{h:g}s"] = f"{v:.1%}"
+                        rows.append(row)
     return rows
 
 

@@ -434,7 +434,13 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
     """``--init-from``: the weights of the same arch and config, or a clear error; a Gaussian model's weights
     may start a Student-t run (its degrees of freedom, which the Gaussian has none of, start at their
     initial value and are learned in this run)."""
-    missing, unexpected = model.load_state_dict(weights, strict=False)  # a shape mismatch still raises
+    own = model.state_dict()
+    for k, w in weights.items():  # the dof's shape says which t: [F] bivariate, [F, 2] independent axes
+        if k.startswith("student_dof.") and k in own and tuple(w.shape) != tuple(own[k].shape):
+            raise ValueError(f"--init-from {init}: its Student-t degrees of freedom have shape {tuple(w.shape)}, this "
+                             f"model's {tuple(own[k].shape)} (--distribution student-t is [F], student-t-axes [F, 2]); "
+                             "train with the checkpoint's --distribution (its config.json)")
+    missing, unexpected = model.load_state_dict(weights, strict=False)  # another shape mismatch still raises
     dof_only = [k for k in missing if k.startswith("student_dof.")]
     if unexpected or len(dof_only) < len(missing):
         raise ValueError(f"--init-from {init}: its weights do not fit this model (missing "
