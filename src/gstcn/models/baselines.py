@@ -31,22 +31,21 @@ from torch import nn
 from ..gaussian import dof_of, masked_nll
 from ..spec import LANE_WIDTH
 from .common import (
-    BASE_VELOCITIES,
-    DISTRIBUTION_HELP,
-    DISTRIBUTIONS,
     HasDof,
     base_tail,
+    base_velocity_option,
     displacements,
+    distribution_option,
     make_dof,
+    observed_input_option,
     option,
+    output_option,
+    pos_scale_option,
     spec_field,
     to_params,
 )
 
 CELL_LON = 15 * 0.3048  # m, CS-LSTM's 15 ft grid cell
-
-
-_OUTPUT_CHOICES = ("cv_residual", "offset")
 
 
 @dataclass
@@ -56,27 +55,20 @@ class VLSTMConfig:
     embedding: int = option(32, "size of the input embedding (V-LSTM, CS-LSTM)")
     encoder: int = option(64, "LSTM encoder units (V-LSTM, CS-LSTM)")
     decoder: int = option(128, "LSTM decoder units (V-LSTM, CS-LSTM)")
-    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
-                         "position", choices=_OUTPUT_CHOICES)
-    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
-                                  "it was filled", flag="observed-input")
-    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
-                                "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
-    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
-    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
+    output: str = output_option()
+    observed_input: bool = observed_input_option()
+    base_velocity: str = base_velocity_option()
+    pos_scale: float = pos_scale_option()
+    distribution: str = distribution_option()
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 @dataclass
-class CSLSTMConfig:
-    hist_steps: int = spec_field("hist_steps")
-    fut_steps: int = spec_field("fut_steps")
-    embedding: int = option(32, "size of the input embedding (V-LSTM, CS-LSTM)")
-    encoder: int = option(64, "LSTM encoder units (V-LSTM, CS-LSTM)")
+class CSLSTMConfig(VLSTMConfig):
+    """V-LSTM's encoder-decoder and options, plus the social pooling and (CS-LSTM-M) the maneuvers."""
     dynamics: int = option(32, "CS-LSTM: size of the target's own dynamics encoding")
-    decoder: int = option(128, "LSTM decoder units (V-LSTM, CS-LSTM)")
     grid_lon: int = option(13, "CS-LSTM: social grid cells along the road (15 ft each)")
     grid_lat: int = option(3, "CS-LSTM: social grid cells across the road (lanes)")
     use_maneuvers: bool = option(False, "CS-LSTM-M's maneuver classes (the cslstm-m model sets this)",
@@ -84,17 +76,6 @@ class CSLSTMConfig:
     lat_classes: int = option(3, "CS-LSTM-M: lateral maneuver classes (keep, left, right)")
     lon_classes: int = option(2, "CS-LSTM-M: longitudinal maneuver classes (normal, braking)")
     brake_ratio: float = option(0.8, "CS-LSTM-M: braking = mean future speed below this x mean history speed")
-    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
-                         "position", choices=_OUTPUT_CHOICES)
-    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
-                                  "it was filled", flag="observed-input")
-    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual); "
-                                "own-or-neighbours as for GSTCN", choices=BASE_VELOCITIES)
-    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
-    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def encode_histories(embed: nn.Linear, act: nn.Module, encoder: nn.LSTM, hist: torch.Tensor,

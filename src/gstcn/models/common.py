@@ -32,6 +32,36 @@ def spec_field(name: str):
     return field(default=getattr(DEFAULT_SPEC, name), metadata={"spec": name})
 
 
+# The output and input options every learned predictor has. One flag serves all models and shows the first
+# model's help and default, so each is made here once rather than copied into every config.
+OUTPUTS = ("cv_residual", "offset")
+
+
+def output_option():
+    return option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
+                  "position", choices=OUTPUTS)
+
+
+def observed_input_option():
+    return option(False, "one more input channel: 1 where a history point was observed, 0 where it was filled "
+                  "(a vehicle that entered sensor range during the history)", flag="observed-input")
+
+
+def base_velocity_option():
+    return option("own", "velocity of the means' constant-velocity base (cv_residual): the vehicle's own over "
+                  "its last 0.4 s (0 where those points were filled), or own-or-neighbours: over its last "
+                  "observed 0.4 or 0.2 s, and for a vehicle seen only at t0 its neighbours' (reciprocal-distance "
+                  "weighted)", choices=BASE_VELOCITIES)
+
+
+def distribution_option():
+    return option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
+
+
+def pos_scale_option():
+    return option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
+
+
 class StudentDof(nn.Module):
     """Degrees of freedom per future step of a Student-t predictive distribution, learned with the model:
     dof_t = 2 + exp(a_t), a_t clamped to [-3, 6] (dof in 2.05 .. 405; above 2 so that the covariance, what
@@ -87,7 +117,7 @@ def to_params(out: torch.Tensor, hist: torch.Tensor, output: str = "cv_residual"
         steps = torch.arange(1, F + 1, dtype=hist.dtype, device=hist.device).view(1, 1, -1, 1)
         mu = mu + v * steps
     elif output != "offset":
-        raise ValueError(f"unknown output {output!r}; use 'cv_residual' or 'offset'")
+        raise ValueError(f"unknown output {output!r}; use one of {', '.join(OUTPUTS)}")
     sigma = torch.exp(out[..., 2:4].clamp(-6.0, 6.0))
     rho = torch.tanh(out[..., 4:5]) * 0.999
     return torch.cat([mu, sigma, rho], dim=-1)

@@ -28,14 +28,17 @@ from torch import nn
 
 from .common import (
     BASE_VELOCITIES,
-    DISTRIBUTION_HELP,
-    DISTRIBUTIONS,
     TAIL_STEPS,
     HasDof,
     base_tail,
+    base_velocity_option,
     displacements,
+    distribution_option,
     make_dof,
+    observed_input_option,
     option,
+    output_option,
+    pos_scale_option,
     spec_field,
     to_params,
 )
@@ -59,18 +62,11 @@ class GSTCNConfig:
     use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
     inputs: str = option("displacement", "per-step displacements, positions relative to the scene origin, or "
                          "both (4 input channels)", choices=INPUTS)
-    observed_input: bool = option(False, "one more input channel: 1 where a history point was observed, 0 where "
-                                  "it was filled (a vehicle that entered sensor range during the history)",
-                                  flag="observed-input")
-    base_velocity: str = option("own", "velocity of the means' constant-velocity base (cv_residual): the "
-                                "vehicle's own over its last 0.4 s (0 where those points were filled), or "
-                                "own-or-neighbours: over its last observed 0.4 or 0.2 s, and for a vehicle seen "
-                                "only at t0 its neighbours' (reciprocal-distance weighted)",
-                                choices=BASE_VELOCITIES)
-    output: str = option("cv_residual", "means as offsets from a constant-velocity extrapolation or from the last "
-                         "position", choices=("cv_residual", "offset"))
-    distribution: str = option("gaussian", DISTRIBUTION_HELP, choices=DISTRIBUTIONS)
-    pos_scale: float = option(10.0, "metres per unit of the network's mean outputs (and position inputs)")
+    observed_input: bool = observed_input_option()
+    base_velocity: str = base_velocity_option()
+    output: str = output_option()
+    distribution: str = distribution_option()
+    pos_scale: float = pos_scale_option()
     min_distance: float = option(1.0, "m: coincident vehicles get edge weight 1/min_distance, never inf")
 
     def to_dict(self) -> dict:
