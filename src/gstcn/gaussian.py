@@ -326,14 +326,10 @@ def density(params: np.ndarray, gx: np.ndarray, gy: np.ndarray, dof=None) -> np.
     params = np.asarray(params, float)
     if is_axes(dof):
         pairs = np.broadcast_to(np.asarray(dof, float), params.shape[:-1] + (2,)).reshape(-1, 2)
+        grid = torch.from_numpy(np.stack([gx, gy], -1).astype(float))
         dens = np.zeros_like(gx, dtype=float)
-        for (mx, my, sx, sy, r), (va, vb) in zip(params.reshape(-1, 5), pairs):
-            pt = torch.tensor([mx, my, sx, sy, r], dtype=torch.float64)
-            g = torch.from_numpy(np.stack([gx, gy], -1).astype(float))
-            za, zb, half_logdet = whitened(pt, g)
-            logp = -(unit_t_nll(za, torch.tensor(va, dtype=torch.float64))
-                     + unit_t_nll(zb, torch.tensor(vb, dtype=torch.float64)) + half_logdet)
-            dens += np.exp(logp.numpy())
+        for pk, vk in zip(torch.from_numpy(params.reshape(-1, 5)), torch.from_numpy(np.ascontiguousarray(pairs))):
+            dens += np.exp(-axes_t_nll(pk, grid, vk).numpy())
         return dens
     v = np.broadcast_to(np.inf if dof is None else np.asarray(dof, float), params.shape[:-1]).reshape(-1)
     dens = np.zeros_like(gx, dtype=float)

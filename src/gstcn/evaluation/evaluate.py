@@ -188,31 +188,35 @@ def _rows(report: dict, site: str | None) -> list[dict]:
     return rows
 
 
-def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
-    """Per (site,) model and nominal level: the fraction of true positions (all vehicles) inside the
-    predicted ellipse at every horizon, and the NLL. A calibrated model reads the nominal level; below it
-    the model is overconfident (ellipses too small), above it underconfident."""
+def _coverage_rows(report: dict, levels, cells) -> list[dict]:
+    """The walk both calibration tables share: per (site,) model, vehicle group and nominal level, one row for
+    each (columns before, coverage at the horizons, columns after) that ``cells(metrics, level)`` gives."""
     rows = []
     grouped = any("groups" in r for _, rep in _parts(report) for r in rep["results"].values())
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
             for who, m in [("all", r["mean"])] + _observed(r.get("groups", {})):
-                if "coverage" not in m:
-                    continue
                 for p in levels:
-                    cov = m["coverage"].get(f"{p:g}")
-                    if cov is None:
-                        continue
-                    row = ({"site": site} if "sites" in report else {}) | {"model": name}
-                    # with groups, how many vehicles each row stands on (true positions at the last horizon):
-                    # a group of a few dozen moves by several points from sampling alone
-                    row |= ({"vehicles": who, "points": m["vehicle_points_at_horizon"]} if grouped else {})
-                    row |= {"nominal": f"{p:.0%}"}
-                    for h, v in zip(m["horizons_s"], cov):
-                        row[f"inside_{h:g}s"] = f"{v:.1%}"
-                    row["nll"] = round(m["nll"], 3)
-                    rows.append(row)
+                    for before, cov, after in cells(m, p):
+                        row = ({"site": site} if "sites" in report else {}) | {"model": name}
+                        # with groups, how many vehicles each row stands on (true positions at the last
+                        # horizon): a group of a few dozen moves by several points from sampling alone
+                        row |= ({"vehicles": who, "points": m["vehicle_points_at_horizon"]} if grouped else {})
+                        row |= {"nominal": f"{p:.0%}"} | before
+                        for h, v in zip(m["horizons_s"], cov):
+                            row[f"inside_{h:g}s"] = f"{v:.1%}"
+                        rows.append(row | after)
     return rows
+
+
+def calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
+    """Per (site,) model and nominal level: the fraction of true positions (all vehicles) inside the
+    predicted ellipse at every horizon, and the NLL. A calibrated model reads the nominal level; below it
+    the model is overconfident (ellipses too small), above it underconfident."""
+    def cells(m, p):
+        cov = m.get("coverage", {}).get(f"{p:g}")
+        return [] if cov is None else [({}, cov, {"nll": round(m["nll"], 3)})]
+    return _coverage_rows(report, levels, cells)
 
 
 def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
@@ -220,20 +224,9 @@ def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     errors (all vehicles) inside that axis's own interval of the level at every horizon (``metrics.
     AxisCoverage``). Where the ellipse's coverage is off, which axis it is; where it looks right, whether an
     axis too wide and one too narrow hide each other."""
-    rows = []
-    grouped = any("groups" in r for _, rep in _parts(report) for r in rep["results"].values())
-    for site, rep in _parts(report):
-        for name, r in rep["results"].items():
-            for who, m in [("all", r["mean"])] + _observed(r.get("groups", {})):
-                for p in levels:
-                    for axis, cov in m.get("coverage_axes", {}).get(f"{p:g}", {}).items():
-                        row = ({"site": site} if "sites" in report else {}) | {"model": name}
-                        row |= ({"vehicles": who, "points": m["vehicle_points_at_horizon"]} if grouped else {})
-                        row |= {"nominal": f"{p:.0%}", "axis": axis}
-                        for h, v in zip(m["horizons_s"], cov):
-                            row[f"inside_{h:g}s"] = f"{v:.1%}"
-                        rows.append(row)
-    return rows
+    def cells(m, p):
+        return [({"axis": axis}, cov, {}) for axis, cov in m.get("coverage_axes", {}).get(f"{p:g}", {}).items()]
+    return _coverage_rows(report, levels, cells)
 
 
 def format_table(report: dict) -> str:
