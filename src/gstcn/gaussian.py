@@ -271,6 +271,19 @@ def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor, generator) -> torc
     return ((v - 2) / chi2).sqrt().to(params.dtype).to(params.device)
 
 
+def _scaled_draws(params: torch.Tensor, shape: tuple, generator, dof) -> torch.Tensor:
+    """mu + L z for standard-normal z of ``shape`` + (2,) (``shape`` ends in F, or in 1 for one draw shared by
+    a trajectory's steps), with the Student-t factors of ``dof`` from uniforms of the same shape: [F, 2] one
+    per whitened axis, before the Cholesky factor mixes them; [F] one shared by both axes, after it."""
+    z = torch.randn(shape + (2,), generator=generator, dtype=params.dtype, device=params.device)
+    if is_axes(dof):
+        z = z * _t_factor(shape + (2,), params, dof, generator)
+    out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
+    if dof is not None and not is_axes(dof):
+        out = out * _t_factor(shape, params, dof, generator).unsqueeze(-1)
+    return params[..., :2] + out
+
+
 def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
            dof: torch.Tensor | None = None) -> torch.Tensor:
     """k draws per point, each point from its own bivariate normal (or Student-t with ``dof`` [F]):
@@ -278,13 +291,7 @@ def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = Non
 
     Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
     around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
-    z = torch.randn((k,) + params.shape[:-1] + (2,), generator=generator, dtype=params.dtype, device=params.device)
-    if is_axes(dof):  # each whitened axis its own t factor, before the Cholesky factor mixes them
-        z = z * _t_factor((k,) + params.shape[:-1] + (2,), params, dof, generator)
-    out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
-    if dof is not None and not is_axes(dof):
-        out = out * _t_factor((k,) + params.shape[:-1], params, dof, generator).unsqueeze(-1)
-    return params[..., :2] + out
+    return _scaled_draws(params, (k,) + params.shape[:-1], generator, dof)
 
 
 def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
@@ -299,13 +306,7 @@ def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator
     step's sqrt((v_t - 2) / chi2), the chi-square variables of one trajectory sharing one uniform draw
     (``_t_factor``): every step keeps its t marginal, and a trajectory far out in the tail at one step is
     far out at all of them."""
-    z = torch.randn((k,) + params.shape[:-2] + (1, 2), generator=generator, dtype=params.dtype, device=params.device)
-    if is_axes(dof):  # one uniform per trajectory and axis, each step its own t marginal per axis
-        z = z * _t_factor((k,) + params.shape[:-2] + (1, 2), params, dof, generator)
-    out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
-    if dof is not None and not is_axes(dof):
-        out = out * _t_factor((k,) + params.shape[:-2] + (1,), params, dof, generator).unsqueeze(-1)
-    return params[..., :2] + out
+    return _scaled_draws(params, (k,) + params.shape[:-2] + (1,), generator, dof)
 
 
 def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
