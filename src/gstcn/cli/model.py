@@ -6,6 +6,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from ..evaluation.adaptive import METHODS, MIN_POINTS, WINDOW
 from ..models import registry
 from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS, SMOOTH_MODES
 
@@ -83,6 +84,7 @@ def load_ensemble(checkpoints):
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
+        AdaptSpread,
         evaluate_all,
         format_axis_calibration,
         format_calibration,
@@ -97,9 +99,10 @@ def cmd_evaluate(a) -> int:
         from ..experiments.corruption import Entering
 
         transform = Entering(a.entering, a.seed)
+    adapt = AdaptSpread(a.adapt_window, a.adapt_min, a.adapt_method) if a.adapt_spread else None
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
-                       transform=transform, by_speed=a.by_speed)
+                       transform=transform, by_speed=a.by_speed, adapt=adapt)
     rep["data"] = str(a.data)
     if a.entering:
         rep["entering"] = a.entering
@@ -109,6 +112,15 @@ def cmd_evaluate(a) -> int:
     print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
           f"sampled trajectory with the lowest ADE ({a.sampler} samples: {how})")
     print(format_table(rep))
+    if adapt:
+        print(f"\nSpread adapted causally (--adapt-spread: the scenes in time order, per step the latest "
+              f"{adapt.window} errors already resolved; the model's own until every step has {adapt.min_points}):")
+        for name, r in rep["results"].items():
+            log = r["mean"]["adapt_spread"]
+            print(f"  {name}: {log['scenes_adapted']} of {log['scenes']} scenes with the adapted spread" +
+                  ("; at the end scale x" + " / ".join(f"{log['scale'][s - 1]:.2f}" for s in ds.spec.horizon_steps)
+                   + ", dof " + " / ".join(f"{log['dof'][s - 1]:.2f}" for s in ds.spec.horizon_steps)
+                   + " at the horizons" if "scale" in log else ""))
     cal = format_calibration(rep)
     if cal:
         by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history), ("speed", a.by_speed)) if on]
@@ -267,6 +279,18 @@ def register(sub) -> None:
                    help="robustness check: each fully observed vehicle other than the centre one keeps only its "
                         "last 1..15 history points with probability P (as if it entered sensor range; seeded by "
                         "--seed); every model sees the same cut scenes")
+    s.add_argument("--adapt-spread", action="store_true",
+                   help="recalibrate each predictor's spread causally from its own errors seen so far: the scenes "
+                        "in time order, each step's ellipses from the latest --adapt-window errors already resolved "
+                        "(means unchanged; README, Evaluation)")
+    s.add_argument("--adapt-window", type=int, default=WINDOW, metavar="N",
+                   help=f"with --adapt-spread: resolved errors kept per future step (default {WINDOW})")
+    s.add_argument("--adapt-min", type=int, default=MIN_POINTS, metavar="N",
+                   help=f"with --adapt-spread: errors every step needs before the model's own spread is replaced "
+                        f"(default {MIN_POINTS})")
+    s.add_argument("--adapt-method", choices=METHODS, default="quantiles",
+                   help="with --adapt-spread: each step's t from its window's 68%% and 95%% quantiles, or by maximum "
+                        "likelihood")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

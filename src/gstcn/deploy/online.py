@@ -15,6 +15,12 @@ How the rolling history is kept:
     as in the batch path), so vehicles entering the scene, skipping frames or coming back are handled;
   * a vehicle absent from the current frame is not predicted; its history is forgotten once it has been
     absent for more than ``max_gap`` seconds.
+With ``adapt`` (an ``evaluation.adaptive.SpreadAdapter``) the predictor also scores its own earlier
+predictions as the frames that resolve them arrive (each vehicle's position at t_pred + s * dt read off
+between its observation before and at that frame, road frame) and recalibrates its spread from them:
+once every step's window holds enough errors, each step's covariance is scaled and its dof set to the
+t that holds 68% / 95% of them in its 68% / 95% ellipses (README, Evaluation, "Calibration that follows
+the road"). The means are the model's; ``OnlinePrediction.dof`` is then the fitted t's.
 Vehicles are put in the canonical order of ``data/scenes.py`` (by lane, front to rear, when lanes are
 given; front to rear otherwise) and predicted in one pass: the whole frame is one graph. Coordinates are
 the caller's: with ``transform`` (a ``SourceTransform``) positions are mapped onto the road frame the
@@ -23,6 +29,7 @@ model was trained in and the predictions back; without one they are taken to be 
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -34,8 +41,8 @@ import torch
 from ..data.frame import from_model_frame, to_model_frame
 from ..data.scenes import canonical_order
 from ..data.tracks import SourceTransform
-from ..errors import DataError
-from ..gaussian import fixed_dof
+from ..errors import ConfigError, DataError
+from ..gaussian import fixed_dof, is_axes, mahalanobis2
 from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
 
@@ -65,6 +72,15 @@ class OnlinePrediction:
 
 
 @dataclass
+class _Made:
+    """A prediction waiting for the frames that show where its vehicles went (``adapt``)."""
+    t: float
+    ids: np.ndarray  # [n]
+    params: torch.Tensor  # [n, F, 5] the model's own, means in road-frame metres
+    next_step: int = 0  # the first step not yet scored
+
+
+@dataclass
 class _Track:
     times: deque = field(default_factory=deque)
     xs: deque = field(default_factory=deque)  # road frame, metres
@@ -75,9 +91,10 @@ class _Track:
 
 class OnlinePredictor:
     def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
-                 transform: SourceTransform | None = None, order: str | None = None):
+                 transform: SourceTransform | None = None, order: str | None = None, adapt=None):
         """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
-        what its checkpoint or exported file says)."""
+        what its checkpoint or exported file says). ``adapt``: a ``SpreadAdapter`` for the spec's future
+        steps, to recalibrate the spread from the predictor's own errors (module docstring)."""
         self.model = model.eval() if hasattr(model, "eval") else model
         self.spec = spec or spec_of(model)
         self.hist_steps, self.dt, self.max_gap = self.spec.hist_steps, self.spec.dt, max_gap
@@ -88,13 +105,25 @@ class OnlinePredictor:
         self._last_t: float | None = None
         dof = fixed_dof(self.model)
         self.dof = None if dof is None else dof.numpy()
+        if adapt is not None:
+            if dof is not None and is_axes(dof):
+                raise ConfigError("adapt: the spread adapter recalibrates bivariate Gaussians and t's; this model "
+                                  "predicts independent-axes t's (--distribution student-t-axes)")
+            if len(adapt.count) != self.spec.fut_steps:
+                raise ConfigError(f"adapt: the adapter keeps {len(adapt.count)} future steps, the model predicts "
+                                  f"{self.spec.fut_steps}")
+        self.adapt = adapt
+        self._made: deque = deque()  # predictions not yet scored in full (adapt)
 
     @property
     def horizon(self) -> float:
         return (self.hist_steps - 1) * self.dt
 
     def reset(self) -> None:
+        """Forget the tracks and the predictions not yet scored; an adapter keeps its windows (the same
+        road and tracker: give a new one for another)."""
         self.tracks.clear()
+        self._made.clear()
         self._last_t = None
 
     def update(self, t: float, ids, positions, lanes=None, lengths=None, ego=None) -> OnlinePrediction:
@@ -116,6 +145,8 @@ class OnlinePredictor:
             tr.xs.append(float(road[k, 0]))
             tr.ys.append(float(road[k, 1]))
             tr.lane, tr.length = int(lane_arr[k]), float(lens[k])
+        if self.adapt is not None:
+            self._score(t, ids, road)
         self._forget(t)
         if n == 0:
             F = self.spec.fut_steps
@@ -133,12 +164,65 @@ class OnlinePredictor:
              torch.ones(1, n, dtype=torch.bool))
         t_model = time.perf_counter()
         with torch.no_grad():
-            p = self.model(*x)[0].double().numpy()
+            p = self.model(*x)[0].double()
         model_ms = (time.perf_counter() - t_model) * 1e3
-        mu, cov = from_model_frame(p, origin[0], self.transform, lens_o)
+        dof = self.dof
+        if self.adapt is not None:
+            own = p.clone()
+            own[..., :2] += torch.from_numpy(origin[0])
+            self._made.append(_Made(t, ids_o, own))
+            p, d = self.adapt.apply(p, None if dof is None else torch.from_numpy(dof))
+            dof = None if d is None else d.numpy()
+        mu, cov = from_model_frame(p.numpy(), origin[0], self.transform, lens_o)
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
-        return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, self.dof)
+        return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, dof)
+
+    def _score(self, t: float, ids, road) -> None:
+        """Hand the adapter the errors of the earlier predictions whose target times this frame has reached:
+        step s of a prediction made at t_p is due at t_p + (s + 1) dt; each vehicle of the frame is placed
+        there between its observation before this frame and this one (no farther apart than ``max_gap``)."""
+        tol = 1e-6
+        F = self.spec.fut_steps
+        sort = np.argsort(ids, kind="stable")
+        ids_sorted = ids[sort]
+        prev_t = np.full(len(ids), np.nan)
+        prev_xy = np.full((len(ids), 2), np.nan)
+        for k, vid in enumerate(ids.tolist()):
+            tr = self.tracks[vid]
+            if len(tr.times) > 1:
+                prev_t[k], prev_xy[k] = tr.times[-2], (tr.xs[-2], tr.ys[-2])
+        steps, params, truths = [], [], []
+        for made in self._made:
+            # steps next_step.. whose time t_p + (s + 1) dt has come by this frame
+            n_due = min(F, int(math.floor((t + tol - made.t) / self.dt))) - made.next_step
+            if n_due <= 0:
+                continue
+            comparable = made.ids.dtype.kind == ids.dtype.kind or {made.ids.dtype.kind, ids.dtype.kind} <= set("iuf")
+            if len(ids) and comparable:
+                pos = np.searchsorted(ids_sorted, made.ids).clip(max=len(ids) - 1)
+                here = ids_sorted[pos] == made.ids
+                k = sort[pos][here]
+                s_due = np.arange(made.next_step, made.next_step + n_due)
+                tau = made.t + (s_due + 1) * self.dt  # [S]
+                now = np.abs(t - tau) <= tol
+                between = (prev_t[k][None] <= tau[:, None] + tol) & (t - prev_t[k][None] <= self.max_gap + tol)
+                ok = now[:, None] | between  # [S, vehicles here]
+                w = np.where(now[:, None], 1.0, (tau[:, None] - prev_t[k][None]) / np.maximum(t - prev_t[k], tol)[None])
+                truth = np.where(now[:, None, None], road[k][None],
+                                 prev_xy[k][None] + w[..., None] * (road[k] - prev_xy[k])[None])  # [S, V, 2]
+                si, vi = np.nonzero(ok)
+                steps.append(s_due[si])
+                params.append(made.params[np.flatnonzero(here)[vi], s_due[si]])
+                truths.append(truth[si, vi])
+            made.next_step += n_due
+        if steps:
+            steps = np.concatenate(steps)
+            d2 = mahalanobis2(torch.cat(params), torch.from_numpy(np.concatenate(truths))).numpy()
+            for s in np.unique(steps):
+                self.adapt.add(int(s), d2[steps == s])
+        while self._made and (self._made[0].next_step >= F or self._made[0].t < t - F * self.dt - self.max_gap):
+            self._made.popleft()
 
     def _checked(self, t, ids, positions, lanes, lengths, ego):
         """Validate one frame without touching any state; returns (t, ids, positions, lengths, lanes)."""

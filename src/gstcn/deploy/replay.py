@@ -10,9 +10,12 @@ import time
 
 import numpy as np
 import pandas as pd
+import torch
 
 from ..data.sources import load_tracks
 from ..data.tracks import FRAME_DT
+from ..evaluation.metrics import COVERAGE_LEVELS
+from ..gaussian import ellipse_radius2
 from ..spec import spec_of
 from .online import OnlinePredictor
 
@@ -20,7 +23,10 @@ REPORT_HORIZONS_S = (1.0, 3.0)  # seconds after t0 at which replay scores the pr
 
 
 def replay(model, source, recording: str | None = None, seconds: float = 30.0, hz: float = 10.0,
-           realtime: bool = False, start: float | None = None, progress=None) -> dict:
+           realtime: bool = False, start: float | None = None, progress=None, adapt=None) -> dict:
+    """Replay ``seconds`` of one recording at ``hz``; ``adapt``: a ``SpreadAdapter`` handed to the online
+    predictor (its spread recalibrated from its own errors as the replay goes). Returns latencies, the RMSE
+    and the share of true positions inside the 68% / 95% ellipses at the report horizons."""
     tracks = load_tracks([source])
     df = tracks.df
     rec = recording or tracks.recordings[0]
@@ -35,7 +41,7 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
     if len(frames) == 0:
         raise ValueError(f"{source}: recording {rec} has no frames in the requested window")
     tf = tracks.transforms.get(rec)
-    pred = OnlinePredictor(model, transform=tf)
+    pred = OnlinePredictor(model, transform=tf, adapt=adapt)
     spec = spec_of(model)
     horizons = [(h, spec.step_at(h)) for h in REPORT_HORIZONS_S if spec.step_at(h) is not None]
     by_frame = {f: g for f, g in d[d["frame"].isin(frames)].groupby("frame")}
@@ -68,16 +74,25 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
                 if key in truth.index:
                     mu = out.mean[k, i]
                     ln = float(g.loc[g["vehicle_id"] == vid, "length"].iloc[0])
+                    true_road = truth.loc[key].to_numpy(float)
                     mu_road = tf.source_to_road(mu[None], ln)[0] if tf is not None else mu
-                    errs.append((h_s, float(np.hypot(*(mu_road - truth.loc[key].to_numpy(float))))))
+                    # the ellipse in the caller's coordinates, where the predictor gives it
+                    true_src = tf.road_to_source(true_road[None], ln)[0] if tf is not None else true_road
+                    e = true_src - mu
+                    d2 = float(e @ np.linalg.solve(out.cov[k, i], e))
+                    dof = None if out.dof is None else torch.tensor([float(out.dof[i])], dtype=torch.float64)
+                    inside = [d2 <= float(np.asarray(ellipse_radius2(p, dof)).ravel()[0]) for p in COVERAGE_LEVELS]
+                    errs.append((h_s, float(np.hypot(*(mu_road - true_road))), *inside))
         if progress:
             progress(f"t={t:6.1f} s  vehicles={len(out.ids):3d}  latency={out.latency_ms:6.2f} ms")
     lat = np.asarray(latencies)
-    e = pd.DataFrame(errs, columns=["horizon_s", "error_m"])
+    e = pd.DataFrame(errs, columns=["horizon_s", "error_m"] + [f"in_{p:g}" for p in COVERAGE_LEVELS])
     return {"source": str(source), "recording": rec, "frames": len(lat), "hz": hz, "realtime": realtime,
             "vehicles_per_frame": float(np.mean(sizes)), "max_vehicles": int(np.max(sizes)),
             "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                            "max": float(lat.max())},
             "model_ms_median": float(np.median(models_ms)),
             "rmse_m": {f"{h:g}s": float(np.sqrt((g["error_m"] ** 2).mean())) for h, g in e.groupby("horizon_s")},
-            "error_points": len(e)}
+            "inside_ellipse": {f"{p:.0%}": {f"{h:g}s": float(g[f"in_{p:g}"].mean()) for h, g in e.groupby("horizon_s")}
+                               for p in COVERAGE_LEVELS},
+            "error_points": len(e)} | ({"adapt_spread": adapt.record()} if adapt is not None else {})

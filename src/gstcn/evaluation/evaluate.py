@@ -2,27 +2,72 @@
 text/JSON/CSV through ``evaluation/tables.py``."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .. import gaussian
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
+from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
+from .adaptive import MIN_POINTS, WINDOW, PendingErrors, SpreadAdapter, stream_moments
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
+
+
+@dataclass
+class AdaptSpread:
+    """``gstcn evaluate --adapt-spread``: each predictor's spread recalibrated causally from its own errors
+    seen so far on the split (``evaluation/adaptive.py``)."""
+    window: int = WINDOW
+    min_points: int = MIN_POINTS
+    method: str = "quantiles"  # adaptive.METHODS
+
+
+def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, adapt: AdaptSpread | None,
+                 seed: int, log: dict):
+    """(batch, params [B, N, F, 5] float64, dof [F] or None) for the scenes ``indices``: the model's own, or
+    with ``adapt`` the scenes in time order, each moment's spread from the errors seen before it."""
+    dof = gaussian.fixed_dof(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
+    if adapt is None:
+        for b in scene_loader(ds, indices, batch_size, transform=transform):
+            yield b, model(*b.inputs).double(), dof
+        return
+    if dof is not None and gaussian.is_axes(dof):
+        raise ConfigError("--adapt-spread recalibrates bivariate Gaussians and t's; this model predicts "
+                          "independent-axes t's (--distribution student-t-axes)")
+    adapter = SpreadAdapter(ds.spec.fut_steps, adapt.window, adapt.min_points, seed, method=adapt.method)
+    pending = PendingErrors(adapter, ds.config.step)
+    adapted = 0
+    for m in stream_moments(ds, indices):
+        pending.release(m.rank, m.frame)
+        seen = []
+        for b in scene_loader(ds, m.scenes, batch_size, transform=transform):
+            p = model(*b.inputs).double()
+            d2 = gaussian.mahalanobis2(p, b.fut.double())  # under the model's own covariance
+            ok = b.fut_mask & b.veh_mask[..., None]
+            seen.append(torch.where(ok, d2, torch.full_like(d2, float("nan")))[b.veh_mask].numpy())
+            pa, da = adapter.apply(p, dof)
+            adapted += len(b) if adapter.ready else 0
+            yield b, pa, da
+        pending.put(m.rank, m.frame, np.concatenate(seen))
+    log.update(adapter.record(), scenes_adapted=adapted, scenes=int(len(indices)))
 
 
 @torch.no_grad()
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
-                       transform=None, groups=None, sampler: str = "trajectory") -> dict:
+                       transform=None, groups=None, sampler: str = "trajectory",
+                       adapt: AdaptSpread | None = None) -> dict:
     """Deterministic means and best-of-k samples (``sampler``: whole trajectories or each point on its
     own, ``gaussian.draw``), all vehicles and centre vehicle.
 
     ``transform`` alters the gathered scenes before batching (robustness cases); ``groups(batch)`` may
     return {name: vehicle mask [B, N]} to get the metrics of subsets of vehicles as well (under
-    ``"groups"``)."""
+    ``"groups"``); ``adapt``: the spread recalibrated causally as the scenes stream by in time order (what
+    was used is under ``"adapt_spread"``)."""
     if hasattr(model, "eval"):
         model.eval()
     from ..predict import check_spec
@@ -31,10 +76,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     spec = ds.spec
     det, bok = TrajectoryMetrics(spec, RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
-    dof = gaussian.fixed_dof(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
     sub: dict = {}
-    for b in scene_loader(ds, indices, batch_size, transform=transform):
-        p = model(*b.inputs).double()
+    log: dict = {}
+    for b, p, dof in _predictions(model, ds, indices, batch_size, transform, adapt, seed, log):
         fut = b.fut.double()
         det.update(p[..., :2], fut, b.fut_mask, b.centre, p, dof)
         if k > 0:
@@ -44,12 +88,15 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
                 acc = sub.setdefault(name, TrajectoryMetrics(spec))
                 acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p, dof)
     out = {"mean": det.compute()}
+    dof = gaussian.fixed_dof(model)
     if dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
         out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
+    if adapt is not None:  # beside the calibration it made (like the dof above)
+        out["mean"]["adapt_spread"] = log
     return out
 
 
@@ -109,29 +156,35 @@ def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: flo
 
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
                  by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
-                 by_history: bool = False, transform=None, by_speed: bool = False) -> dict:
+                 by_history: bool = False, transform=None, by_speed: bool = False,
+                 adapt: AdaptSpread | None = None) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
     each result's ``"groups"``); with ``by_history`` the same for the vehicles observed over the whole
     history and those first seen during it (``history_groups``); with ``by_speed`` for the vehicles of each
     speed band at t0 (``speed_groups``). ``transform`` alters the gathered scenes
-    first, for every predictor alike (e.g. ``experiments.corruption.Entering``)."""
+    first, for every predictor alike (e.g. ``experiments.corruption.Entering``); ``adapt``: every predictor's
+    spread recalibrated causally (``AdaptSpread``; the means are the same as without)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz)
-    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform)
+    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform,
+                                    adapt=adapt)
            for name, m in predictors.items()}
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
+    if adapt is not None:
+        out["adapt_spread"] = {"method": adapt.method, "window": adapt.window, "min_points": adapt.min_points}
     if by_site:
         out["sites"] = {}
         for site in sorted(set(ds.scene_sites()[idx].tolist())):
             sidx = ds.site_indices(site, split)
             out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
                                   "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler,
-                                                                       groups=groups, transform=transform)
+                                                                       groups=groups, transform=transform,
+                                                                       adapt=adapt)
                                               for name, m in predictors.items()}}
     return out
 
