@@ -282,3 +282,53 @@ def test_refit_every_keeps_the_fit_until_enough_new_points_came():
     assert ad.fit()[0][0] > first[0][0]  # 50: refitted, on a window with larger errors
     with pytest.raises(ConfigError, match="method"):
         SpreadAdapter(1, method="median")
+
+
+def test_evaluation_uses_no_error_before_its_truth_time(tiny_data, monkeypatch):
+    """At every moment of the stream the windows hold exactly the vehicle-points of earlier moments whose
+    step's time has come (frame + s * step <= this moment's frame), counted from the scenes themselves."""
+    import gstcn.evaluation.evaluate as ev
+
+    _, _, ds = tiny_data
+    held = []
+
+    class Spy(SpreadAdapter):
+        def apply(self, params, dof):
+            held.append(self.count.copy())
+            return super().apply(params, dof)
+
+    monkeypatch.setattr(ev, "SpreadAdapter", Spy)
+    idx = ds.indices(None)
+    evaluate_predictor(Overconfident(ds.spec), ds, idx, k=0, batch_size=10_000,
+                       adapt=AdaptSpread(window=10**6, min_points=10**6))
+    moments = stream_moments(ds, idx)
+    assert len(held) == len(moments) > 10  # one batch per moment
+    F, step = ds.spec.fut_steps, ds.config.step
+    counts = []
+    for m in moments:
+        g = ds.gather(m.scenes)
+        counts.append((g["fut_mask"] & g["veh_mask"][..., None]).sum((0, 1)))
+    for j, m in enumerate(moments):
+        want = np.zeros(F, np.int64)
+        for i in range(j):
+            seen = (moments[i].rank < m.rank) | (moments[i].frame + (np.arange(F) + 1) * step <= m.frame)
+            want += np.where(seen, counts[i], 0)
+        np.testing.assert_array_equal(held[j], want)
+
+
+def test_online_a_vehicle_back_as_a_new_track_is_not_scored_against_old_predictions(tiny_data):
+    """String ids; one vehicle leaves for 2.5 s (more than max_gap) and its id comes back 500 m away: the
+    predictions made for the old track are not scored against the new one."""
+    from gstcn.deploy.online import OnlinePredictor
+
+    _, _, ds = tiny_data
+    ad = SpreadAdapter(ds.spec.fut_steps, window=100_000, min_points=100_000)
+    pred = OnlinePredictor(Overconfident(ds.spec), adapt=ad)
+    for t, ids, xy in _frames(hz=10.0):
+        ids = np.array([f"veh-{v}" for v in ids])
+        keep = ~((ids == "veh-1") & (t > 4.0) & (t < 6.5))
+        xy = np.where((ids == "veh-1")[:, None] & (t >= 6.5), xy + [500.0, 0.0], xy)
+        pred.update(t, ids[keep], xy[keep])
+    assert ad.count[0] > 0 and ad.count[-1] > 0  # string ids are scored
+    worst = max(ad.window_of(s).max() for s in range(ds.spec.fut_steps))
+    assert worst < 1e4  # an error of 500 m would be d2 > 1e5 under these sigmas

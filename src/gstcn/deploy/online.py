@@ -82,6 +82,7 @@ class _Made:
 
 @dataclass
 class _Track:
+    born: float  # time of its first observation (a vehicle back after more than max_gap is a new track)
     times: deque = field(default_factory=deque)
     xs: deque = field(default_factory=deque)  # road frame, metres
     ys: deque = field(default_factory=deque)
@@ -140,7 +141,9 @@ class OnlinePredictor:
         # every input has passed its checks: only now does the predictor's state change
         self._last_t = t
         for k, vid in enumerate(ids.tolist()):
-            tr = self.tracks.setdefault(vid, _Track())
+            tr = self.tracks.get(vid)
+            if tr is None:
+                tr = self.tracks[vid] = _Track(t)
             tr.times.append(t)
             tr.xs.append(float(road[k, 0]))
             tr.ys.append(float(road[k, 1]))
@@ -150,8 +153,10 @@ class OnlinePredictor:
         self._forget(t)
         if n == 0:
             F = self.spec.fut_steps
+            fit = self.adapt.fit() if self.adapt is not None else None
             return OnlinePrediction(t, ids, np.zeros((0, F, 2)), np.zeros((0, F, 2, 2)),
-                                    np.zeros((0, self.hist_steps), bool), 0.0, 0.0, self.dof)
+                                    np.zeros((0, self.hist_steps), bool), 0.0, 0.0,
+                                    self.dof if fit is None else fit[1])
         hist, mask = self._history(t, ids)
         order = self.order or ("lane" if lanes is not None else "longitudinal")
         vid_key = np.arange(n) if ids.dtype.kind not in "iu" else ids
@@ -181,15 +186,19 @@ class OnlinePredictor:
     def _score(self, t: float, ids, road) -> None:
         """Hand the adapter the errors of the earlier predictions whose target times this frame has reached:
         step s of a prediction made at t_p is due at t_p + (s + 1) dt; each vehicle of the frame is placed
-        there between its observation before this frame and this one (no farther apart than ``max_gap``)."""
+        there between its observation before this frame and this one (no farther apart than ``max_gap``). A
+        step is scored at the first frame at or after its time only: a vehicle missing from that frame (a
+        detection dropout) gives no error for it."""
         tol = 1e-6
         F = self.spec.fut_steps
         sort = np.argsort(ids, kind="stable")
         ids_sorted = ids[sort]
         prev_t = np.full(len(ids), np.nan)
         prev_xy = np.full((len(ids), 2), np.nan)
+        born = np.empty(len(ids))
         for k, vid in enumerate(ids.tolist()):
             tr = self.tracks[vid]
+            born[k] = tr.born
             if len(tr.times) > 1:
                 prev_t[k], prev_xy[k] = tr.times[-2], (tr.xs[-2], tr.ys[-2])
         steps, params, truths = [], [], []
@@ -201,7 +210,9 @@ class OnlinePredictor:
             comparable = made.ids.dtype.kind == ids.dtype.kind or {made.ids.dtype.kind, ids.dtype.kind} <= set("iuf")
             if len(ids) and comparable:
                 pos = np.searchsorted(ids_sorted, made.ids).clip(max=len(ids) - 1)
-                here = ids_sorted[pos] == made.ids
+                # the same vehicle: its id in this frame, on a track that existed when the prediction was made
+                # (an id back after more than max_gap, or reused, is another track: nothing to score)
+                here = (ids_sorted[pos] == made.ids) & (born[sort[pos]] <= made.t + tol)
                 k = sort[pos][here]
                 s_due = np.arange(made.next_step, made.next_step + n_due)
                 tau = made.t + (s_due + 1) * self.dt  # [S]

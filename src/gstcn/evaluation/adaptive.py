@@ -16,7 +16,9 @@ it. The means are the model's. Points that resolve at the same moment enter the 
 order, so that a full window holds a random part of them rather than the tail of the scene order.
 
 ``stream_moments`` puts a split's scenes in time order for an evaluation that only ever uses truth already
-seen: a prediction made at t0 enters the window of step s at t0 + s steps.
+seen: a prediction made at t0 enters the window of its step s (s = 1..F) at t0 + s steps. It scores every
+vehicle of every scene, as the metrics do, so a vehicle-moment that is a member of several scenes enters a
+window once per scene; online each vehicle-moment enters once per call.
 """
 from __future__ import annotations
 
@@ -42,7 +44,8 @@ def t_radius2(level: float, dof: float) -> float:
 
 
 def _ratio(level_lo: float, level_hi: float, dof):
-    """R_hi / R_lo of the t's two ellipses (``t_radius2``): 45 at dof 2.05 falling to the Gaussian's 2.63."""
+    """R_hi / R_lo of the t's two ellipses (``t_radius2``): for 68% / 95% 8.63 at dof 2.05, falling to 2.64 at
+    dof 405 (the Gaussian's 2.63)."""
     return t_radius2(level_hi, dof) / t_radius2(level_lo, dof)
 
 
