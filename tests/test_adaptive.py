@@ -332,3 +332,32 @@ def test_online_a_vehicle_back_as_a_new_track_is_not_scored_against_old_predicti
     assert ad.count[0] > 0 and ad.count[-1] > 0  # string ids are scored
     worst = max(ad.window_of(s).max() for s in range(ds.spec.fut_steps))
     assert worst < 1e4  # an error of 500 m would be d2 > 1e5 under these sigmas
+
+
+def test_online_a_step_in_a_short_dropout_is_scored_when_the_vehicle_is_back(tiny_data):
+    """Vehicle 1 missing from the frame at t = 5.0 s only: every earlier prediction's step due then is scored
+    at 5.1 s (placed between 4.9 and 5.1 s); the only points lost are those of the prediction it was absent
+    from, of its steps due by the last frame (9 s)."""
+    from gstcn.deploy.online import OnlinePredictor
+
+    _, _, ds = tiny_data
+    F, dt = ds.spec.fut_steps, ds.spec.dt
+    counts = {}
+    for drop in (False, True):
+        ad = SpreadAdapter(F, window=100_000, min_points=100_000)
+        pred = OnlinePredictor(Overconfident(ds.spec), adapt=ad)
+        for t, ids, xy in _frames(hz=10.0):
+            keep = ~((ids == 1) & (abs(t - 5.0) < 1e-9)) if drop else np.ones(len(ids), bool)
+            pred.update(t, ids[keep], xy[keep])
+        counts[drop] = ad.count.copy()
+    lost = np.array([5.0 + (s + 1) * dt <= 9.0 + 1e-9 for s in range(F)], np.int64)
+    np.testing.assert_array_equal(counts[True], counts[False] - lost)
+
+
+def test_window_quantiles_of_unequal_windows_are_numpys():
+    from gstcn.evaluation.adaptive import _row_quantiles
+
+    rng = np.random.default_rng(3)
+    buf, count = rng.exponential(1.0, (4, 50)), np.array([50, 7, 1, 23])
+    want = np.stack([np.quantile(buf[i, :c], (0.68, 0.95)) for i, c in enumerate(count)], 1)
+    np.testing.assert_allclose(_row_quantiles(buf, count, (0.68, 0.95)), want, rtol=1e-12)

@@ -77,7 +77,9 @@ class _Made:
     t: float
     ids: np.ndarray  # [n]
     params: torch.Tensor  # [n, F, 5] the model's own, means in road-frame metres
-    next_step: int = 0  # the first step not yet scored
+    scored: np.ndarray  # [n, F] bool: this vehicle's error at this step handed to the adapter
+    open_from: int = 0  # steps before it are past scoring (all scored, or more than max_gap ago)
+    seen_due: int = 0  # steps due by the last frame it was looked at
 
 
 @dataclass
@@ -139,7 +141,7 @@ class OnlinePredictor:
         if not np.isfinite(road).all():
             raise DataError(f"frame at t={t}: a position maps outside the road frame (non-finite)")
         # every input has passed its checks: only now does the predictor's state change
-        self._last_t = t
+        prev_call, self._last_t = self._last_t, t
         for k, vid in enumerate(ids.tolist()):
             tr = self.tracks.get(vid)
             if tr is None:
@@ -149,7 +151,7 @@ class OnlinePredictor:
             tr.ys.append(float(road[k, 1]))
             tr.lane, tr.length = int(lane_arr[k]), float(lens[k])
         if self.adapt is not None:
-            self._score(t, ids, road)
+            self._score(t, ids, road, prev_call)
         self._forget(t)
         if n == 0:
             F = self.spec.fut_steps
@@ -175,7 +177,7 @@ class OnlinePredictor:
         if self.adapt is not None:
             own = p.clone()
             own[..., :2] += torch.from_numpy(origin[0])
-            self._made.append(_Made(t, ids_o, own))
+            self._made.append(_Made(t, ids_o, own, np.zeros((len(ids_o), self.spec.fut_steps), bool)))
             p, d = self.adapt.apply(p, None if dof is None else torch.from_numpy(dof))
             dof = None if d is None else d.numpy()
         mu, cov = from_model_frame(p.numpy(), origin[0], self.transform, lens_o)
@@ -183,12 +185,13 @@ class OnlinePredictor:
         self.latencies.append(latency)
         return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, dof)
 
-    def _score(self, t: float, ids, road) -> None:
+    def _score(self, t: float, ids, road, prev_call: float | None) -> None:
         """Hand the adapter the errors of the earlier predictions whose target times this frame has reached:
-        step s of a prediction made at t_p is due at t_p + (s + 1) dt; each vehicle of the frame is placed
-        there between its observation before this frame and this one (no farther apart than ``max_gap``). A
-        step is scored at the first frame at or after its time only: a vehicle missing from that frame (a
-        detection dropout) gives no error for it."""
+        step s of a prediction made at t_p is due at tau = t_p + (s + 1) dt; a vehicle of this frame whose
+        error there is not yet scored is placed at tau between its observation before tau and this one (no
+        farther apart than ``max_gap``), so a step that falls in a short detection dropout is scored at the
+        frame the vehicle is back. An id back after more than ``max_gap`` (or reused) is another track:
+        the old track's predictions are not scored against it."""
         tol = 1e-6
         F = self.spec.fut_steps
         sort = np.argsort(ids, kind="stable")
@@ -201,38 +204,47 @@ class OnlinePredictor:
             born[k] = tr.born
             if len(tr.times) > 1:
                 prev_t[k], prev_xy[k] = tr.times[-2], (tr.xs[-2], tr.ys[-2])
+        # a vehicle missing from the last frame and back in this one may fill steps due while it was away;
+        # otherwise only the steps that came due since the last frame have anything to score
+        returning = prev_call is not None and bool((prev_t < prev_call - tol).any())
         steps, params, truths = [], [], []
         for made in self._made:
-            # steps next_step.. whose time t_p + (s + 1) dt has come by this frame
-            n_due = min(F, int(math.floor((t + tol - made.t) / self.dt))) - made.next_step
-            if n_due <= 0:
-                continue
+            # the open steps whose time tau has come by this frame, and the vehicles with one of them unscored
+            due = min(F, int(math.floor((t + tol - made.t) / self.dt)))
             comparable = made.ids.dtype.kind == ids.dtype.kind or {made.ids.dtype.kind, ids.dtype.kind} <= set("iuf")
-            if len(ids) and comparable:
-                pos = np.searchsorted(ids_sorted, made.ids).clip(max=len(ids) - 1)
+            fresh, made.seen_due = due > made.seen_due, due
+            if due > made.open_from and (fresh or returning) and len(ids) and comparable:
+                need = ~made.scored[:, made.open_from:due]  # [n, S]
+                rows = np.flatnonzero(need.any(1))
+                pos = np.searchsorted(ids_sorted, made.ids[rows]).clip(max=len(ids) - 1)
                 # the same vehicle: its id in this frame, on a track that existed when the prediction was made
-                # (an id back after more than max_gap, or reused, is another track: nothing to score)
-                here = (ids_sorted[pos] == made.ids) & (born[sort[pos]] <= made.t + tol)
-                k = sort[pos][here]
-                s_due = np.arange(made.next_step, made.next_step + n_due)
-                tau = made.t + (s_due + 1) * self.dt  # [S]
-                now = np.abs(t - tau) <= tol
-                between = (prev_t[k][None] <= tau[:, None] + tol) & (t - prev_t[k][None] <= self.max_gap + tol)
-                ok = now[:, None] | between  # [S, vehicles here]
-                w = np.where(now[:, None], 1.0, (tau[:, None] - prev_t[k][None]) / np.maximum(t - prev_t[k], tol)[None])
-                truth = np.where(now[:, None, None], road[k][None],
-                                 prev_xy[k][None] + w[..., None] * (road[k] - prev_xy[k])[None])  # [S, V, 2]
-                si, vi = np.nonzero(ok)
-                steps.append(s_due[si])
-                params.append(made.params[np.flatnonzero(here)[vi], s_due[si]])
-                truths.append(truth[si, vi])
-            made.next_step += n_due
+                here = (ids_sorted[pos] == made.ids[rows]) & (born[sort[pos]] <= made.t + tol)
+                rows, k = rows[here], sort[pos][here]
+                if len(rows):
+                    s_due = np.arange(made.open_from, due)
+                    tau = made.t + (s_due + 1) * self.dt  # [S]
+                    now = np.abs(t - tau) <= tol
+                    between = (prev_t[k][None] <= tau[:, None] + tol) & (t - prev_t[k][None] <= self.max_gap + tol)
+                    ok = (now[:, None] | between) & need[rows].T  # [S, vehicles]
+                    w = np.where(now[:, None], 1.0,
+                                 (tau[:, None] - prev_t[k][None]) / np.maximum(t - prev_t[k], tol)[None])
+                    truth = np.where(now[:, None, None], road[k][None],
+                                     prev_xy[k][None] + w[..., None] * (road[k] - prev_xy[k])[None])  # [S, V, 2]
+                    si, vi = np.nonzero(ok)
+                    made.scored[rows[vi], s_due[si]] = True
+                    steps.append(s_due[si])
+                    params.append(made.params[rows[vi], s_due[si]])
+                    truths.append(truth[si, vi])
+            # a step more than max_gap ago can no longer be placed (a later frame is farther than that from any
+            # observation before it): steps j = s + 1 with t_p + j dt < t - max_gap are closed
+            past = math.ceil((t - self.max_gap - tol - made.t) / self.dt) - 1
+            made.open_from = max(made.open_from, min(max(past, 0), F))
         if steps:
             steps = np.concatenate(steps)
             d2 = mahalanobis2(torch.cat(params), torch.from_numpy(np.concatenate(truths))).numpy()
             for s in np.unique(steps):
                 self.adapt.add(int(s), d2[steps == s])
-        while self._made and (self._made[0].next_step >= F or self._made[0].t < t - F * self.dt - self.max_gap):
+        while self._made and self._made[0].open_from >= F:
             self._made.popleft()
 
     def _checked(self, t, ids, positions, lanes, lengths, ego):

@@ -151,10 +151,7 @@ class SpreadAdapter:
             self._last = fits  # the next refit starts from these (the windows move a little between refits)
             self._fit = tuple(np.array(v) for v in zip(*fits))
         else:
-            if (self.count == self.count[0]).all():  # every window as full (always, once they are): one call
-                q = np.quantile(self.buf[:, :self.count[0]], self.levels, axis=1)
-            else:
-                q = np.stack([np.quantile(self.window_of(s), self.levels) for s in range(len(self.buf))], 1)
+            q = _row_quantiles(self.buf, self.count, self.levels)
             q_lo = np.maximum(q[0], 1e-12)
             self._fit = t_from_quantiles(q_lo, np.maximum(q[1], q_lo * (1 + 1e-9)), self.levels)
         return self._fit
@@ -181,6 +178,22 @@ class SpreadAdapter:
             rec["scale"] = np.round(fit[0], 4).tolist()
             rec["dof"] = np.round(fit[1], 4).tolist()
         return rec
+
+
+def _row_quantiles(buf: np.ndarray, count: np.ndarray, levels) -> np.ndarray:
+    """[levels, rows]: each row's quantiles over its first count[row] values, as ``np.quantile`` (linear)
+    gives them, for all rows in one sort."""
+    if (count == count[0]).all():  # every window as full (always, once they are)
+        return np.quantile(buf[:, :count[0]], levels, axis=1)
+    xs = np.sort(np.where(np.arange(buf.shape[1])[None] < count[:, None], buf, np.inf), axis=1)
+    r = np.arange(len(buf))
+    out = []
+    for q in levels:
+        pos = q * (count - 1)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, count - 1)
+        out.append(xs[r, lo] + (pos - lo) * (xs[r, hi] - xs[r, lo]))
+    return np.stack(out)
 
 
 def natural_key(name: str):
