@@ -14,6 +14,7 @@ from gstcn.cli import main
 from gstcn.errors import ConfigError
 from gstcn.evaluation.adaptive import (
     DOF_BOUNDS,
+    AdaptSpread,
     PendingErrors,
     SpreadAdapter,
     natural_key,
@@ -22,7 +23,7 @@ from gstcn.evaluation.adaptive import (
     t_from_quantiles,
     t_radius2,
 )
-from gstcn.evaluation.evaluate import AdaptSpread, evaluate_predictor
+from gstcn.evaluation.evaluate import evaluate_predictor
 from gstcn.evaluation.metrics import Coverage
 from gstcn.models.registry import build_model
 from gstcn.spec import spec_of
@@ -287,7 +288,7 @@ def test_refit_every_keeps_the_fit_until_enough_new_points_came():
 def test_evaluation_uses_no_error_before_its_truth_time(tiny_data, monkeypatch):
     """At every moment of the stream the windows hold exactly the vehicle-points of earlier moments whose
     step's time has come (frame + s * step <= this moment's frame), counted from the scenes themselves."""
-    import gstcn.evaluation.evaluate as ev
+    import gstcn.evaluation.adaptive as adaptive
 
     _, _, ds = tiny_data
     held = []
@@ -297,7 +298,7 @@ def test_evaluation_uses_no_error_before_its_truth_time(tiny_data, monkeypatch):
             held.append(self.count.copy())
             return super().apply(params, dof)
 
-    monkeypatch.setattr(ev, "SpreadAdapter", Spy)
+    monkeypatch.setattr(adaptive, "SpreadAdapter", Spy)  # what AdaptSpread.adapter makes
     idx = ds.indices(None)
     evaluate_predictor(Overconfident(ds.spec), ds, idx, k=0, batch_size=10_000,
                        adapt=AdaptSpread(window=10**6, min_points=10**6))

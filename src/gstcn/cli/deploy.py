@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from ..evaluation.adaptive import METHODS, MIN_POINTS, WINDOW
+from .model import adapt_settings, add_adapt_flags
 
 
 def cmd_export(a) -> int:
@@ -36,6 +36,7 @@ def cmd_replay(a) -> int:
     from ..deploy.export import OnnxPredictor
     from ..deploy.replay import replay
     from ..models.checkpoint import load_model
+    from ..spec import spec_of
 
     if a.workers > 1 and not a.onnx:
         raise SystemExit("--workers splits an ONNX model's per-vehicle stage; give --onnx with it")
@@ -52,13 +53,8 @@ def cmd_replay(a) -> int:
         if not ok:
             raise SystemExit(f"--backend {a.backend} is not available here: {why}")
         model = optimize(load_model(a.checkpoint), a.backend, threads=a.threads)
-    adapt = None
-    if a.adapt_spread:
-        from ..evaluation.adaptive import SpreadAdapter
-        from ..spec import spec_of
-
-        adapt = SpreadAdapter(spec_of(model).fut_steps, a.adapt_window, a.adapt_min, method=a.adapt_method,
-                              refit_every=a.adapt_refit_every)
+    settings = adapt_settings(a)
+    adapt = None if settings is None else settings.adapter(spec_of(model).fut_steps)
     res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
                  progress=print if a.verbose else None, adapt=adapt)
     print(json.dumps(res, indent=2))
@@ -88,18 +84,6 @@ def register(sub) -> None:
     s.add_argument("--hz", type=float, default=10.0, help="frame rate fed to the predictor (10 or 5)")
     s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
     s.add_argument("--verbose", action="store_true", help="print every call's latency")
-    s.add_argument("--adapt-spread", action="store_true",
-                   help="recalibrate the spread from the predictor's own errors as the frames resolve them "
-                        "(evaluation.adaptive; README, Evaluation)")
-    s.add_argument("--adapt-window", type=int, default=WINDOW, metavar="N",
-                   help=f"with --adapt-spread: resolved errors kept per future step (default {WINDOW})")
-    s.add_argument("--adapt-min", type=int, default=MIN_POINTS, metavar="N",
-                   help=f"with --adapt-spread: errors every step needs before the model's own spread is replaced "
-                        f"(default {MIN_POINTS})")
-    s.add_argument("--adapt-method", choices=METHODS, default="quantiles",
-                   help="with --adapt-spread: each step's t from its window's 68%% and 95%% quantiles, or by maximum "
-                        "likelihood")
-    s.add_argument("--adapt-refit-every", type=int, default=0, metavar="N",
-                   help="with --adapt-spread: refit once N new errors (all steps together) have come in (default 0: "
-                        "at every call that brought any)")
+    add_adapt_flags(s, "recalibrate the spread from the predictor's own errors as the frames resolve them "
+                       "(evaluation.adaptive; README, Evaluation)")
     s.set_defaults(fn=cmd_replay)

@@ -84,7 +84,6 @@ def load_ensemble(checkpoints):
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
-        AdaptSpread,
         evaluate_all,
         format_axis_calibration,
         format_calibration,
@@ -99,7 +98,7 @@ def cmd_evaluate(a) -> int:
         from ..experiments.corruption import Entering
 
         transform = Entering(a.entering, a.seed)
-    adapt = AdaptSpread(a.adapt_window, a.adapt_min, a.adapt_method) if a.adapt_spread else None
+    adapt = adapt_settings(a)
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
                        transform=transform, by_speed=a.by_speed, adapt=adapt)
@@ -185,6 +184,30 @@ def add_sampler_flag(s) -> None:
     s.add_argument("--sampler", choices=list(SAMPLERS), default="trajectory",
                    help="trajectory: one normal draw per sampled trajectory, scaled by every step's Cholesky factor "
                         "(default); point: every point drawn on its own")
+
+
+def add_adapt_flags(s, what: str) -> None:
+    """--adapt-spread (help: ``what``) and its settings, for evaluate and replay; ``adapt_settings`` reads them."""
+    s.add_argument("--adapt-spread", action="store_true", help=what)
+    s.add_argument("--adapt-window", type=int, default=WINDOW, metavar="N",
+                   help=f"with --adapt-spread: resolved errors kept per future step (default {WINDOW})")
+    s.add_argument("--adapt-min", type=int, default=MIN_POINTS, metavar="N",
+                   help=f"with --adapt-spread: errors every step needs before the model's own spread is replaced "
+                        f"(default {MIN_POINTS})")
+    s.add_argument("--adapt-method", choices=METHODS, default="quantiles",
+                   help="with --adapt-spread: each step's t from its window's 68%% and 95%% quantiles, or by maximum "
+                        "likelihood")
+    s.add_argument("--adapt-refit-every", type=int, default=0, metavar="N",
+                   help="with --adapt-spread: refit once N new errors (all steps together) have come in (default 0: "
+                        "whenever any has)")
+
+
+def adapt_settings(a):
+    """The ``AdaptSpread`` the flags of ``add_adapt_flags`` ask for, or None without --adapt-spread."""
+    from ..evaluation.adaptive import AdaptSpread
+
+    return (AdaptSpread(a.adapt_window, a.adapt_min, a.adapt_method, a.adapt_refit_every) if a.adapt_spread
+            else None)
 
 
 def register(sub) -> None:
@@ -279,18 +302,9 @@ def register(sub) -> None:
                    help="robustness check: each fully observed vehicle other than the centre one keeps only its "
                         "last 1..15 history points with probability P (as if it entered sensor range; seeded by "
                         "--seed); every model sees the same cut scenes")
-    s.add_argument("--adapt-spread", action="store_true",
-                   help="recalibrate each predictor's spread causally from its own errors seen so far: the scenes "
-                        "in time order, each step's ellipses from the latest --adapt-window errors already resolved "
-                        "(means unchanged; README, Evaluation)")
-    s.add_argument("--adapt-window", type=int, default=WINDOW, metavar="N",
-                   help=f"with --adapt-spread: resolved errors kept per future step (default {WINDOW})")
-    s.add_argument("--adapt-min", type=int, default=MIN_POINTS, metavar="N",
-                   help=f"with --adapt-spread: errors every step needs before the model's own spread is replaced "
-                        f"(default {MIN_POINTS})")
-    s.add_argument("--adapt-method", choices=METHODS, default="quantiles",
-                   help="with --adapt-spread: each step's t from its window's 68%% and 95%% quantiles, or by maximum "
-                        "likelihood")
+    add_adapt_flags(s, "recalibrate each predictor's spread causally from its own errors seen so far: the scenes "
+                       "in time order, each step's ellipses from the latest --adapt-window errors already resolved "
+                       "(means unchanged; README, Evaluation)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

@@ -66,6 +66,10 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
         sizes.append(len(out.ids))
         # error at the report horizons for the vehicles whose history is full, in metres (road frame)
         full = out.observed.all(1)
+        # each level's squared ellipse radius per step, of this call's distribution (the t's, if it has dof)
+        dof = None if out.dof is None else torch.as_tensor(out.dof, dtype=torch.float64)
+        r2 = np.stack([np.broadcast_to(np.asarray(ellipse_radius2(p, dof), float), (spec.fut_steps,))
+                       for p in COVERAGE_LEVELS])
         for k, vid in enumerate(out.ids):
             if not full[k]:
                 continue
@@ -80,8 +84,7 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
                     true_src = tf.road_to_source(true_road[None], ln)[0] if tf is not None else true_road
                     e = true_src - mu
                     d2 = float(e @ np.linalg.solve(out.cov[k, i], e))
-                    dof = None if out.dof is None else torch.tensor([float(out.dof[i])], dtype=torch.float64)
-                    inside = [d2 <= float(np.asarray(ellipse_radius2(p, dof)).ravel()[0]) for p in COVERAGE_LEVELS]
+                    inside = (d2 <= r2[:, i]).tolist()
                     errs.append((h_s, float(np.hypot(*(mu_road - true_road))), *inside))
         if progress:
             progress(f"t={t:6.1f} s  vehicles={len(out.ids):3d}  latency={out.latency_ms:6.2f} ms")

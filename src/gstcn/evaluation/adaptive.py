@@ -196,6 +196,20 @@ def _row_quantiles(buf: np.ndarray, count: np.ndarray, levels) -> np.ndarray:
     return np.stack(out)
 
 
+@dataclass
+class AdaptSpread:
+    """The settings of ``--adapt-spread`` (evaluate and replay): ``adapter`` makes a fresh ``SpreadAdapter``
+    with them for each predictor and stream."""
+    window: int = WINDOW
+    min_points: int = MIN_POINTS
+    method: str = "quantiles"  # METHODS
+    refit_every: int = 0
+
+    def adapter(self, fut_steps: int, seed: int = 0) -> "SpreadAdapter":
+        return SpreadAdapter(fut_steps, self.window, self.min_points, seed, method=self.method,
+                             refit_every=self.refit_every)
+
+
 def natural_key(name: str):
     """'C-DEU_MONAEast-2_80_T-159' before 'C-DEU_MONAEast-2_160_T-239': digits compared as numbers."""
     return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", str(name))]

@@ -2,7 +2,6 @@
 text/JSON/CSV through ``evaluation/tables.py``."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,17 +13,8 @@ from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
-from .adaptive import MIN_POINTS, WINDOW, PendingErrors, SpreadAdapter, stream_moments
+from .adaptive import AdaptSpread, PendingErrors, stream_moments
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
-
-
-@dataclass
-class AdaptSpread:
-    """``gstcn evaluate --adapt-spread``: each predictor's spread recalibrated causally from its own errors
-    seen so far on the split (``evaluation/adaptive.py``)."""
-    window: int = WINDOW
-    min_points: int = MIN_POINTS
-    method: str = "quantiles"  # adaptive.METHODS
 
 
 def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, adapt: AdaptSpread | None,
@@ -39,7 +29,7 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
     if dof is not None and gaussian.is_axes(dof):
         raise ConfigError("--adapt-spread recalibrates bivariate Gaussians and t's; this model predicts "
                           "independent-axes t's (--distribution student-t-axes)")
-    adapter = SpreadAdapter(ds.spec.fut_steps, adapt.window, adapt.min_points, seed, method=adapt.method)
+    adapter = adapt.adapter(ds.spec.fut_steps, seed)
     pending = PendingErrors(adapter, ds.config.step)
     adapted = 0
     for m in stream_moments(ds, indices):
