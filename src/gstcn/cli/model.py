@@ -287,7 +287,8 @@ def register(sub) -> None:
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
     s.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
     s.add_argument("--ensemble", action="store_true",
-                   help="score the checkpoints as one predictor: their Gaussians' equal-weight mixture, moment-matched")
+                   help="score the checkpoints as one predictor: their Gaussians' equal-weight mixture, "
+                        "moment-matched (and the mixture itself, the row '... (mixture)')")
     s.add_argument("--by-site", action="store_true", help="also one table per site of the split (rows with a site)")
     s.add_argument("--by-maneuver", action="store_true",
                    help="also the means and calibration of the vehicles that keep and that change lane (more than "

@@ -15,6 +15,7 @@ from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
+from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
 
 
 def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, adapt: AdaptSpread | None,
@@ -50,14 +51,18 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
 @torch.no_grad()
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
                        transform=None, groups=None, sampler: str = "trajectory",
-                       adapt: AdaptSpread | None = None) -> dict:
+                       adapt: AdaptSpread | None = None, mixture: bool = False) -> dict:
     """Deterministic means and best-of-k samples (``sampler``: whole trajectories or each point on its
     own, ``gaussian.draw``), all vehicles and centre vehicle.
 
     ``transform`` alters the gathered scenes before batching (robustness cases); ``groups(batch)`` may
     return {name: vehicle mask [B, N]} to get the metrics of subsets of vehicles as well (under
     ``"groups"``); ``adapt``: the spread recalibrated causally as the scenes stream by in time order (what
-    was used is under ``"adapt_spread"``)."""
+    was used is under ``"adapt_spread"``); ``mixture``: a predictor with several modes (``mixture.modes_of``:
+    CS-LSTM-M, an ensemble) scored as their mixture (its mean, NLL and highest-density regions, best of k
+    drawn from it; ``evaluation/mixture.py``) instead of by its single ``forward`` distribution."""
+    if mixture:
+        return _evaluate_mixture(model, ds, indices, k, seed, batch_size, transform, groups)
     if hasattr(model, "eval"):
         model.eval()
     from ..predict import check_spec
@@ -87,6 +92,43 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
+    return out
+
+
+@torch.no_grad()
+def _evaluate_mixture(model, ds: SceneDataset, indices, k: int, seed: int, batch_size: int, transform,
+                      groups) -> dict:
+    """``evaluate_predictor`` of a predictor's modes as one mixture per point."""
+    modes = modes_of(model)
+    if modes is None:
+        raise ConfigError(f"{getattr(model, 'arch', type(model).__name__)} predicts one distribution per point: "
+                          "there is no mixture to score")
+    if hasattr(model, "eval"):
+        model.eval()
+    from ..predict import check_spec
+
+    check_spec(model, ds)
+    spec = ds.spec
+    det, bok = MixtureMetrics(spec, RELIABILITY_LEVELS, seed=seed), TrajectoryMetrics(spec)
+    gen = torch.Generator().manual_seed(seed)
+    sub: dict = {}
+    modes_seen = 0
+    for b in scene_loader(ds, indices, batch_size, transform=transform):
+        mix = modes(*b.inputs)
+        modes_seen = len(mix.params)
+        fut, mu = b.fut.double(), mix.mean()
+        det.update(mu, fut, b.fut_mask, b.centre, mix)
+        if k > 0:
+            bok.update(best_of_k_mixture(mix, fut, b.fut_mask, k, gen), fut, b.fut_mask, b.centre)
+        if groups is not None:
+            for name, gm in groups(b).items():
+                acc = sub.setdefault(name, MixtureMetrics(spec, COVERAGE_LEVELS, seed=seed))
+                acc.update(mu, fut, b.fut_mask & gm[..., None], b.centre, mix)
+    out = {"mean": det.compute() | {"modes": modes_seen}}
+    if k > 0:
+        out[f"best_of_{k}"] = bok.compute()
+    if groups is not None:
+        out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     return out
 
 
@@ -160,9 +202,7 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz)
-    res = {name: evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform,
-                                    adapt=adapt)
-           for name, m in predictors.items()}
+    res = _results(predictors, ds, idx, k, seed, sampler, groups, transform, adapt)
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
     if adapt is not None:
@@ -172,11 +212,23 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
         for site in sorted(set(ds.scene_sites()[idx].tolist())):
             sidx = ds.site_indices(site, split)
             out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
-                                  "results": {name: evaluate_predictor(m, ds, sidx, k, seed, sampler=sampler,
-                                                                       groups=groups, transform=transform,
-                                                                       adapt=adapt)
-                                              for name, m in predictors.items()}}
+                                  "results": _results(predictors, ds, sidx, k, seed, sampler, groups, transform,
+                                                      adapt)}
     return out
+
+
+def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, adapt) -> dict:
+    """{name: evaluate_predictor(...)} of every predictor; a predictor with modes (CS-LSTM-M, an ensemble)
+    also as "NAME (mixture)" (not with ``adapt``, which recalibrates one distribution per point)."""
+    res = {}
+    for name, m in predictors.items():
+        res[name] = evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform,
+                                       adapt=adapt)
+        if adapt is None and modes_of(m) is not None:
+            # its best of k draws whole trajectories only: none where the report's sampler is another
+            res[f"{name} (mixture)"] = evaluate_predictor(m, ds, idx, k if sampler == "trajectory" else 0, seed,
+                                                          groups=groups, transform=transform, mixture=True)
+    return res
 
 
 def _parts(report: dict) -> list[tuple[str, dict]]:

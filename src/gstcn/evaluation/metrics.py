@@ -196,7 +196,8 @@ class TrajectoryMetrics(nn.Module):
         if params is not None:
             self.nll.update(params, fut, mask, dof)
             self.coverage.update(params, fut, mask, dof)
-            self.axis_coverage.update(params, fut, mask, dof)
+            if self.axis_coverage is not None:  # None: a mixture (``mixture.MixtureMetrics``)
+                self.axis_coverage.update(params, fut, mask, dof)
             self.has_params = True
         self.scenes.update(mu.shape[0])
         if self.spec.horizon_steps:
@@ -227,9 +228,10 @@ class TrajectoryMetrics(nn.Module):
         if self.has_params:
             cov = self.coverage.compute().reshape(len(self.coverage.levels), -1)
             out["coverage"] = {f"{p:g}": cov[i, idx].tolist() for i, p in enumerate(self.coverage.levels)}
-            ax = self.axis_coverage.compute().reshape(len(self.axis_coverage.levels), 2, -1)
-            out["coverage_axes"] = {f"{p:g}": {name: ax[i, k, idx].tolist() for k, name in enumerate(AXES)}
-                                    for i, p in enumerate(self.axis_coverage.levels)}
+            if self.axis_coverage is not None:
+                ax = self.axis_coverage.compute().reshape(len(self.axis_coverage.levels), 2, -1)
+                out["coverage_axes"] = {f"{p:g}": {name: ax[i, k, idx].tolist() for k, name in enumerate(AXES)}
+                                        for i, p in enumerate(self.axis_coverage.levels)}
         return out
 
 
@@ -237,7 +239,12 @@ def best_of_k(params: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, k: in
               generator: torch.Generator | None = None, sampler: str = "trajectory",
               dof: torch.Tensor | None = None) -> torch.Tensor:
     """The per-vehicle best of k sampled trajectories (lowest ADE over valid points): [B, N, F, 2]."""
-    s = gaussian.draw(params, k, generator, sampler, dof)  # [k, B, N, F, 2]
+    return pick_best(gaussian.draw(params, k, generator, sampler, dof), fut, mask)
+
+
+def pick_best(s: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Of k sampled trajectories s [k, B, N, F, 2], each vehicle's one with the lowest ADE over its valid
+    points: [B, N, F, 2]."""
     e = ((s - fut.unsqueeze(0)) ** 2).sum(-1).sqrt()
     m = mask.unsqueeze(0).to(e.dtype)
     ade = (e * m).sum(-1) / m.sum(-1).clamp(min=1)  # [k, B, N]
