@@ -419,6 +419,8 @@ def _optimized(model, backend: str, onnx_path, threads, calibration):
     if backend == "eager-bf16":
         if not hasattr(model, "scene_stage"):
             raise ValueError("eager-bf16 is a GSTCN path (scene and vehicle stages)")
+        if getattr(model.cfg, "use_maneuvers", False):
+            raise ValueError("eager-bf16 runs the plain GRU decoder: not a model with maneuvers (--maneuvers)")
         return Bf16Predictor(model).eval()
     if backend == "onnx-int8":
         if calibration is None:

@@ -96,6 +96,8 @@ def supports(model) -> tuple[bool, str]:
         return False, "onnx-fused is a GSTCN path (scene and vehicle stages)"
     if not cfg.use_gru:
         return False, "the model has no GRU encoder-decoder (--no-gru)"
+    if getattr(cfg, "use_maneuvers", False):
+        return False, "the kernel's decoder has no maneuver classes (--maneuvers)"
     if cfg.hidden > MAX_HIDDEN or cfg.channels > MAX_INPUT:
         return False, f"hidden {cfg.hidden} / channels {cfg.channels} beyond the kernel's {MAX_HIDDEN} / {MAX_INPUT}"
     if not cfg.min_distance > 0:

@@ -88,6 +88,13 @@ class HasDof:
         return self.student_dof() if self.student_dof is not None else None
 
 
+def has_maneuvers(model) -> bool:
+    """Whether ``model`` predicts maneuver classes (CS-LSTM-M, GSTCN with ``--maneuvers``): it then trains
+    with its own ``training_loss`` (NLL under the true maneuvers + their cross-entropy) and has
+    ``forward_modes``."""
+    return bool(getattr(getattr(model, "cfg", None), "use_maneuvers", False))
+
+
 def make_dof(kind: str, steps: int) -> StudentDof | None:
     """The ``distribution`` option's degrees-of-freedom module (None for Gaussians)."""
     if kind not in DISTRIBUTIONS:

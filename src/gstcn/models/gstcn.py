@@ -68,6 +68,13 @@ class GSTCNConfig:
     distribution: str = distribution_option()
     pos_scale: float = pos_scale_option()
     min_distance: float = option(1.0, "m: coincident vehicles get edge weight 1/min_distance, never inf")
+    use_maneuvers: bool = option(False, "maneuver classes (GSTCN: lateral keep / left / right x longitudinal "
+                                 "normal / braking, as CS-LSTM-M's): the decoder conditioned on them, trained on "
+                                 "the true ones; forward gives the most probable one's trajectory, forward_modes "
+                                 "all with their probabilities (for CS-LSTM: the cslstm-m model)", flag="maneuvers")
+    lat_classes: int = option(3, "maneuvers: lateral classes (keep, left, right)")
+    lon_classes: int = option(2, "maneuvers: longitudinal classes (normal, braking)")
+    brake_ratio: float = option(0.8, "maneuvers: braking = mean future speed below this x mean history speed")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -135,10 +142,17 @@ class GSTCN(HasDof, nn.Module):
         else:  # without TDE the past steps are mapped to the future steps by one linear layer over time
             self.time_map = nn.Linear(T, F)
         h = cfg.hidden
+        if cfg.use_maneuvers and not cfg.use_gru:
+            raise ValueError("maneuvers condition the GRU decoder: not with --no-gru")
         if cfg.use_gru:
             self.encoder = nn.GRU(c, h, batch_first=True)
-            self.decoder = nn.GRU(h, h, batch_first=True)
+            # with maneuvers the decoder also reads the one-hot classes at every step, as CS-LSTM-M's does
+            self.decoder = nn.GRU(h + (cfg.lat_classes + cfg.lon_classes if cfg.use_maneuvers else 0), h,
+                                  batch_first=True)
             out_in = h
+            if cfg.use_maneuvers:  # the classes from the encoder's final state: the vehicle's whole context
+                self.op_lat = nn.Linear(h, cfg.lat_classes)
+                self.op_lon = nn.Linear(h, cfg.lon_classes)
         else:
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
@@ -218,12 +232,74 @@ class GSTCN(HasDof, nn.Module):
 
     def vehicle_stage(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
         """Per vehicle, shared weights: GRU encoder-decoder and output layer. seq [M, F, C] from
-        ``scene_stage``, tail [M, TAIL_STEPS, 2] the vehicles' last history points -> [M, F, 5]."""
-        if self.cfg.use_gru:
-            enc, h = self.encoder(seq)
-            seq, _ = self.decoder(enc, h)
+        ``scene_stage``, tail [M, TAIL_STEPS, 2] the vehicles' last history points -> [M, F, 5] (with
+        maneuvers: the most probable maneuver's)."""
+        if not self.cfg.use_gru:
+            return self._output(seq, tail)
+        enc, h = self.encoder(seq)
+        if not self.cfg.use_maneuvers:
+            return self._output(self.decoder(enc, h)[0], tail)
+        p_lat, p_lon = self.maneuver_probs(h[-1])
+        return self._decode(enc, h, tail, p_lat.argmax(-1), p_lon.argmax(-1))
+
+    def _output(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
         out = self.head(self.drop(seq))
         return to_params(out.unsqueeze(0), tail.unsqueeze(0), self.cfg.output, self.cfg.pos_scale)[0]
+
+    def maneuver_probs(self, h: torch.Tensor):
+        """The encoder's final state [M, H] -> lateral [M, lat_classes] and longitudinal [M, lon_classes]
+        probabilities."""
+        return torch.softmax(self.op_lat(h), -1), torch.softmax(self.op_lon(h), -1)
+
+    def _decode(self, enc, h, tail, lat, lon) -> torch.Tensor:
+        """The decoder and output layer under the maneuvers ``lat``, ``lon`` [M] (class indices) -> [M, F, 5]."""
+        cfg = self.cfg
+        # one-hot as a comparison with the class indices (exports to ONNX as plain Equal / Cast)
+        hot = [(c.unsqueeze(-1) == torch.arange(n, device=c.device)).to(enc.dtype)
+               for c, n in ((lat, cfg.lat_classes), (lon, cfg.lon_classes))]
+        cond = torch.cat(hot, -1).unsqueeze(1).expand(-1, enc.shape[1], -1)
+        return self._output(self.decoder(torch.cat([enc, cond], -1), h)[0], tail)
+
+    def _encoded(self, hist, hist_mask, veh_mask):
+        seq = self.scene_stage(hist, hist_mask, veh_mask)
+        enc, h = self.encoder(seq)
+        return enc, h, self.tail(hist, hist_mask, veh_mask)
+
+    def forward_modes(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor):
+        """Every lateral x longitudinal maneuver: params [M, B, N, F, 5] and probabilities [M, B, N] (M = 6)."""
+        cfg = self.cfg
+        if not cfg.use_maneuvers:
+            raise ValueError("forward_modes needs a GSTCN with maneuvers (--maneuvers)")
+        B, N = hist.shape[:2]
+        enc, h, tail = self._encoded(hist, hist_mask, veh_mask)
+        p_lat, p_lon = self.maneuver_probs(h[-1])
+        params, probs = [], []
+        for i in range(cfg.lat_classes):
+            for j in range(cfg.lon_classes):
+                lat = torch.full((B * N,), i, dtype=torch.long, device=hist.device)
+                params.append(self._decode(enc, h, tail, lat, torch.full_like(lat, j)).reshape(B, N, cfg.fut_steps, 5))
+                probs.append((p_lat[:, i] * p_lon[:, j]).reshape(B, N))
+        return torch.stack(params), torch.stack(probs)
+
+    def training_loss(self, batch) -> torch.Tensor:
+        """With maneuvers, CS-LSTM-M's loss: the NLL of the trajectory decoded under the true maneuvers
+        (``baselines.maneuver_labels``, from the ground-truth future) plus the cross-entropy of both class
+        heads; the plain masked NLL otherwise."""
+        from ..gaussian import dof_of, masked_nll
+        from .baselines import maneuver_labels
+
+        hist, hm, vm = batch.inputs
+        if not self.cfg.use_maneuvers:
+            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask, dof_of(self))
+        B, N = hist.shape[:2]
+        enc, h, tail = self._encoded(hist, hm, vm)
+        lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
+        p = self._decode(enc, h, tail, lat.flatten(), lon.flatten()).reshape(B, N, self.cfg.fut_steps, 5)
+        nll = masked_nll(p, batch.fut, batch.fut_mask, dof_of(self))
+        w = vm.flatten().to(enc.dtype)
+        ce = (nn.functional.cross_entropy(self.op_lat(h[-1]), lat.flatten(), reduction="none")
+              + nn.functional.cross_entropy(self.op_lon(h[-1]), lon.flatten(), reduction="none"))
+        return nll + (ce * w).sum() / w.sum().clamp(min=1)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -79,8 +79,11 @@ def reference_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: f
 
 @torch.no_grad()
 def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
-    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout)."""
+    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout); the paper's model, so not one
+    with maneuvers."""
     cfg = model.cfg
+    if cfg.use_maneuvers:
+        raise ValueError("the reference forward is the paper's GSTCN, which has no maneuver classes")
     B, N, T, _ = hist.shape
     outs = []
     for b in range(B):

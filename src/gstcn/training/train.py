@@ -32,6 +32,7 @@ from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
 from ..gaussian import beta_weighted_nll, dof_of, masked_nll
 from ..models.checkpoint import load_model
+from ..models.common import has_maneuvers
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
 from ..spec import LANE_WIDTH, SceneSpec
@@ -208,7 +209,7 @@ class PredictorModule(L.LightningModule):
         return self.model(hist, hist_mask, veh_mask)
 
     def _loss_and_params(self, batch, beta: float = 0.0):
-        if hasattr(self.model, "training_loss"):  # its own loss (CS-LSTM-M); the metrics read its forward
+        if has_maneuvers(self.model):  # its own loss (CS-LSTM-M, GSTCN-M); the metrics read its forward
             return self.model.training_loss(batch), None
         params, dof = self.model(*batch.inputs), dof_of(self.model)
         if beta:
@@ -569,8 +570,9 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
     if not 0.0 <= train_cfg.beta_nll <= 1.0:
         raise ConfigError(f"--beta-nll {train_cfg.beta_nll!r}: a power in [0, 1] (0: the plain NLL)")
-    if train_cfg.beta_nll and arch == "cslstm-m":
-        raise ConfigError("--beta-nll: CS-LSTM-M trains with its own loss (NLL under the true maneuvers)")
+    if train_cfg.beta_nll and getattr(model_cfg, "use_maneuvers", False):
+        raise ConfigError("--beta-nll: a model with maneuvers trains with its own loss (NLL under the true "
+                          "maneuvers)")
     if not 0.0 <= train_cfg.drop_neighbours <= 1.0:
         raise ConfigError(f"--drop-neighbours {train_cfg.drop_neighbours!r}: a probability in [0, 1] (0: off)")
     if not 0.0 <= train_cfg.smooth <= 1.0:

@@ -1,0 +1,107 @@
+"""GSTCN with maneuver classes (``--maneuvers``, GSTCN-M): CS-LSTM-M's six lateral x longitudinal classes
+on GSTCN's encoder, the decoder conditioned on them."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gstcn.data.batching import collate_scenes
+from gstcn.deploy.export import example_inputs
+from gstcn.models.baselines import maneuver_labels
+from gstcn.models.common import has_maneuvers
+from gstcn.models.gstcn import GSTCN, GSTCNConfig
+from gstcn.models.registry import build_model
+
+
+@pytest.fixture(scope="module")
+def gstcn_m():
+    torch.manual_seed(0)
+    m = GSTCN(GSTCNConfig(use_maneuvers=True, distribution="student-t")).eval()
+    for p in m.parameters():  # larger weights than at init, so that the modes differ
+        p.data.mul_(1.5)
+    return m
+
+
+def test_forward_is_the_most_probable_of_the_six_modes(gstcn_m):
+    hist, hm, vm = example_inputs(11, 3, seed=1)
+    vm[2, 7:] = False
+    with torch.no_grad():
+        params, probs = gstcn_m.forward_modes(hist, hm, vm)
+        out = gstcn_m(hist, hm, vm)
+    assert params.shape == (6, 3, 11, 25, 5) and probs.shape == (6, 3, 11)
+    assert torch.allclose(probs.sum(0), torch.ones(3, 11), atol=1e-6)
+    # mode order: lateral class i, longitudinal j at 2 i + j, as CS-LSTM-M's forward_modes
+    top = probs.argmax(0)
+    picked = params.gather(0, top[None, :, :, None, None].expand(1, *params.shape[1:]))[0]
+    assert torch.allclose(out, picked, atol=1e-6)
+    assert (params[0] - params[2]).abs().max() > 1e-3  # the classes do change the trajectory
+    assert has_maneuvers(gstcn_m) and not has_maneuvers(GSTCN())
+
+
+def test_loss_is_the_nll_under_the_true_maneuvers_plus_their_cross_entropy(gstcn_m, tiny_data):
+    from gstcn.gaussian import dof_of, masked_nll
+
+    _, _, ds = tiny_data
+    b = collate_scenes(ds, ds.indices("train")[:8])
+    hist, hm, vm = b.inputs
+    lat, lon = maneuver_labels(hist, b.fut, b.fut_mask, 0.8, hm)
+    with torch.no_grad():
+        loss = gstcn_m.training_loss(b)
+        params, probs = gstcn_m.forward_modes(hist, hm, vm)
+    true = params.gather(0, (2 * lat + lon)[None, :, :, None, None].expand(1, *params.shape[1:]))[0]
+    nll = masked_nll(true, b.fut, b.fut_mask, dof_of(gstcn_m))
+    p_lat = probs.reshape(3, 2, *probs.shape[1:]).sum(1)  # [3, B, N]
+    p_lon = probs.reshape(3, 2, *probs.shape[1:]).sum(0)
+    ce = -(p_lat.gather(0, lat[None]).log() + p_lon.gather(0, lon[None]).log())[0]
+    assert float(loss) == pytest.approx(float(nll + ce[vm].mean()), rel=1e-5)
+
+
+def test_trains_resumes_and_is_scored_as_a_mixture_from_the_command_line(tiny_data, tmp_path):
+    from gstcn.cli import main
+    from gstcn.models.checkpoint import load_model
+
+    _, npz, _ = tiny_data
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(npz), "--run", str(run), "--epochs", "1", "--patience", "0",
+                 "--batch-size", "16", "--maneuvers"]) == 0
+    assert main(["train", "--data", str(npz), "--run", str(run), "--epochs", "2", "--resume"]) == 0
+    m = load_model(run / "checkpoints" / "last.ckpt")
+    assert isinstance(m, GSTCN) and m.cfg.use_maneuvers
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--data", str(npz),
+                 "--samples", "2", "--no-cv", "--out", str(out)]) == 0
+    import json
+
+    rep = json.loads(out.with_suffix(".json").read_text())
+    assert set(rep["results"]) == {"GSTCN", "GSTCN (mixture)"}
+    assert rep["results"]["GSTCN (mixture)"]["mean"]["modes"] == 6
+
+
+def test_what_does_not_take_maneuvers_says_so():
+    from gstcn.deploy.fused import supports
+    from gstcn.models.reference import reference_forward
+
+    m = GSTCN(GSTCNConfig(use_maneuvers=True)).eval()
+    ok, why = supports(m)
+    assert not ok and "maneuver" in why
+    with pytest.raises(ValueError, match="maneuver"):
+        reference_forward(m, *example_inputs(4, 1))
+    with pytest.raises(ValueError, match="--no-gru"):
+        GSTCN(GSTCNConfig(use_maneuvers=True, use_gru=False))
+    with pytest.raises(ValueError, match="eager-bf16"):
+        from gstcn.deploy.export import _optimized
+
+        _optimized(m, "eager-bf16", None, 1, None)
+    assert build_model("gstcn", {"use_maneuvers": True}).cfg.use_maneuvers
+
+
+def test_onnx_file_of_a_model_with_maneuvers_matches_eager(gstcn_m, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from gstcn.deploy.export import OnnxPredictor, export_onnx
+
+    ort = OnnxPredictor(export_onnx(gstcn_m, tmp_path / "m.onnx"), threads=1)
+    for n, b in ((1, 1), (23, 2)):
+        x = example_inputs(n, b, seed=n)
+        with torch.no_grad():
+            assert np.abs(ort(*(t.numpy() for t in x)) - gstcn_m(*x).numpy()).max() <= 1e-4
