@@ -153,3 +153,25 @@ def test_evaluate_reports_the_mixture_beside_the_most_probable_maneuver(tiny_dat
     assert set(rep["results"]["cs (mixture)"]["groups"]) == {"keeps lane", "changes lane"}
     # the mixture's density is at least the most probable maneuver's weight times that maneuver's density
     assert mix["nll"] <= one["nll"] + math.log(6)
+
+
+def test_predict_samples_a_model_with_modes_from_its_mixture():
+    """`gstcn predict --samples K` of CS-LSTM-M: trajectories from all six maneuvers by their probabilities
+    (their average is the mixture's mean, not the most probable maneuver's), each a whole trajectory."""
+    from gstcn.predict import sampled_trajectories
+
+    torch.manual_seed(0)
+    m = build_model("cslstm-m").eval()
+    for q in m.parameters():
+        q.data.mul_(3.0)  # maneuvers far apart and probabilities well away from one class
+    hist = torch.cumsum(torch.randn(1, 4, 16, 2) * 0.3 + torch.tensor([4.0, 0.0]), 2)
+    hm, vm = torch.ones(1, 4, 16, dtype=torch.bool), torch.ones(1, 4, dtype=torch.bool)
+    with torch.no_grad():
+        mix = modes_of(m)(hist, hm, vm)
+        top = m(hist, hm, vm).double()
+        s = sampled_trajectories(m, (hist, hm, vm), top, 4000, torch.Generator().manual_seed(1))
+    assert s.shape == (4000, 1, 4, 25, 2)
+    spread = (mix.params[..., :2] - mix.mean()).norm(dim=-1).max()
+    err = (s.mean(0) - mix.mean()).norm(dim=-1).max()
+    assert err < 0.05 * spread, (err, spread)
+    assert (s.mean(0) - top[..., :2]).norm(dim=-1).max() > 5 * err  # not the most probable maneuver's draws

@@ -34,7 +34,9 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
     CommonRoad the centre (x, y in metres). With ``samples`` K > 0 a ``sample`` column is added: 0 on the
     rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
-    seeded by ``seed``), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty.
+    seeded by ``seed``; a model with modes draws whole trajectories from its mixture,
+    ``sampled_trajectories``), whose ``mu_*`` columns hold the sampled positions and whose covariances are
+    empty.
     A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
     each step's t, whose mean and covariance are the row's (its samples are drawn from the t); one with
     independent axes (``'student-t-axes'``) ``dof_along`` and ``dof_across`` instead: those of the t of the
@@ -54,7 +56,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     for b in scene_loader(ds, idx, batch_size):
         pt = model(*b.inputs).double()
         p = pt.numpy()
-        draws = draw(pt, samples, gen, sampler, dof).numpy() if samples else None  # [K, B, N, F, 2]
+        draws = sampled_trajectories(model, b.inputs, pt, samples, gen, sampler).numpy() if samples else None
         bi, ni = np.nonzero(b.veh_mask.numpy())
         track = b.track.numpy()[bi, ni]
         prm = p[bi, ni]  # [M, F, 5]
@@ -97,6 +99,20 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     if samples:  # each vehicle's mean, then its samples
         df = df.sort_values(["scene", "vehicle_id", "sample", "step"], kind="stable", ignore_index=True)
     return df
+
+
+def sampled_trajectories(model, inputs, params: torch.Tensor, k: int, generator: torch.Generator,
+                         sampler: str = "trajectory") -> torch.Tensor:
+    """k sampled trajectories [k, B, N, F, 2] of the predictions ``params`` = ``model(*inputs)``: from the
+    model's mixture where it has modes (``evaluation.mixture.modes_of``: a model with maneuvers, whose
+    ``forward`` is the most probable one only; an ensemble's members) and whole trajectories are asked for,
+    else ``gaussian.draw`` from ``params``."""
+    from .evaluation.mixture import modes_of
+
+    modes = modes_of(model) if sampler == "trajectory" else None
+    if modes is not None:
+        return modes(*inputs).sample_trajectories(k, generator)
+    return draw(params, k, generator, sampler, fixed_dof(model))
 
 
 def check_spec(model, ds: SceneDataset) -> None:
