@@ -93,6 +93,8 @@ def test_what_does_not_take_maneuvers_says_so():
         from gstcn.deploy.export import _optimized
 
         _optimized(m, "eager-bf16", None, 1, None)
+    with pytest.raises(ValueError, match="onnx-int8"):
+        _optimized(m, "onnx-int8", None, 1, None)
     assert build_model("gstcn", {"use_maneuvers": True}).cfg.use_maneuvers
 
 

@@ -64,7 +64,8 @@ def test_hand_made_two_lanes():
     assert torch.allclose(nll[:2], torch.full((2,), -math.log(0.5 / (2 * math.pi)), dtype=torch.float64))
     assert nll[2] == pytest.approx(-math.log(math.exp(-12.5) / (2 * math.pi)), abs=1e-9)
     u = mix.outside_mass(y, [0], 2000, torch.Generator().manual_seed(0))[0, :, 0]
-    assert (u[:2] == 0).all() and u[2] > 0.999  # at a mode's centre nothing is denser; half-way, almost all is
+    # at a mode's centre no draw is denser (u is then its randomised rank below 1 / 2001); half-way, almost all
+    assert (u[:2] < 1 / 2001).all() and u[2] > 0.999
     cov = HDRCoverage(1, (0.68, 0.95), [0], draws=500)
     cov.update(mix, y, torch.ones(1, 3, 1, dtype=torch.bool))
     assert cov.compute()[:, 0].tolist() == pytest.approx([2 / 3, 2 / 3])
@@ -72,6 +73,19 @@ def test_hand_made_two_lanes():
 
     moment = mixture_to_gaussian(p[:, 0])  # [3, 1, 5]: sigma across sqrt(26)
     assert gaussian.mahalanobis2(moment, y[0])[2, 0] <= gaussian.ellipse_radius2(0.68)
+
+
+def test_randomised_rank_is_calibrated_for_few_draws():
+    """A calibrated single Gaussian scored with only 16 draws per point: the randomised rank keeps the
+    coverage at nominal, where a plain count c / 16 could only reach 16 / 17 = 94.1% at the 95% and 99%
+    levels."""
+    p = _params(B=500, N=8, F=5, seed=9)
+    y = gaussian.sample(p, 1, torch.Generator().manual_seed(10))[0]
+    mix = Mixture(p[None], torch.ones(1, 500, 8, dtype=torch.float64))
+    cov = HDRCoverage(5, (0.68, 0.95, 0.99), list(range(5)), draws=16)
+    cov.update(mix, y, torch.ones(500, 8, 5, dtype=torch.bool))
+    c = cov.compute().mean(-1)  # 20,000 points per level
+    assert c.tolist() == pytest.approx([0.68, 0.95, 0.99], abs=0.006), c
 
 
 @pytest.mark.parametrize("dof", [None, 3.5])

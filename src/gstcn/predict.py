@@ -34,9 +34,9 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
     CommonRoad the centre (x, y in metres). With ``samples`` K > 0 a ``sample`` column is added: 0 on the
     rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
-    seeded by ``seed``; a model with modes draws whole trajectories from its mixture,
-    ``sampled_trajectories``), whose ``mu_*`` columns hold the sampled positions and whose covariances are
-    empty.
+    seeded by ``seed``; with the trajectory sampler a model with modes draws from its mixture,
+    ``sampled_trajectories``; with ``sampler='point'`` from its ``forward`` distribution), whose ``mu_*``
+    columns hold the sampled positions and whose covariances are empty.
     A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
     each step's t, whose mean and covariance are the row's (its samples are drawn from the t); one with
     independent axes (``'student-t-axes'``) ``dof_along`` and ``dof_across`` instead: those of the t of the

@@ -423,6 +423,9 @@ def _optimized(model, backend: str, onnx_path, threads, calibration):
             raise ValueError("eager-bf16 runs the plain GRU decoder: not a model with maneuvers (--maneuvers)")
         return Bf16Predictor(model).eval()
     if backend == "onnx-int8":
+        if getattr(getattr(model, "cfg", None), "use_maneuvers", False):
+            raise ValueError("onnx-int8 quantizes the maneuver heads ahead of their argmax, which can switch a "
+                             "vehicle's maneuver and its whole trajectory: not a model with maneuvers")
         if calibration is None:
             calibration = [example_inputs(n, 1, spec_of(model), seed=n) for n in (10, 30, 60, 90, 120)]
         out = Path(onnx_path) if onnx_path else Path(tempfile.mkdtemp(prefix="gstcn-onnx-")) / "model-int8.onnx"

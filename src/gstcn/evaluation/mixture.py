@@ -10,9 +10,10 @@ weight). Its metrics here, reported beside the single distribution's as the pred
   * coverage: whether the truth is inside the mixture's highest-density region holding ``level`` of its
     probability (the region where the density exceeds a threshold: two ellipses around two maneuvers
     rather than one wide ellipse around both). The truth y is inside iff u = P(f(X) > f(y)) <= level for X
-    drawn from the mixture. u is estimated by Monte Carlo (``draws`` per mode, each mode's share weighted
-    by w_m), at the report's horizons only; for a single Gaussian or t the region is the ellipse of
-    ``metrics.Coverage`` and u its chi-square / F probability, which the tests check;
+    drawn from the mixture. u is estimated by Monte Carlo, as the randomised rank of the truth among
+    ``draws`` draws of the mixture (exact in expectation for a calibrated model, ``Mixture.outside_mass``), at
+    the report's horizons only; for a single Gaussian or t the region is the ellipse of ``metrics.Coverage``,
+    which the tests check against it;
   * best of K: K whole trajectories drawn from the mixture (each trajectory's mode by the weights, then the
     trajectory from that mode as ``gaussian.sample_trajectories`` draws it).
 No per-axis coverage: a mixture has no one Cholesky factor to whiten by.
@@ -62,22 +63,32 @@ class Mixture:
         return -self.log_density(y)
 
     def outside_mass(self, y: torch.Tensor, steps, draws: int, generator: torch.Generator,
-                     chunk: int = 16) -> torch.Tensor:
-        """[B, N, H]: u = P(f(X) > f(y)) at the steps ``steps`` (H of them), X from the mixture: ``draws``
-        points per mode and step, each mode's fraction weighted by its w_m (stratified by mode, so a
-        mode of small weight is sampled as finely as the others). Computed once per ``y`` and ``steps``: the
-        vehicle groups' metrics of one batch reuse it."""
+                     chunk: int = 64) -> torch.Tensor:
+        """[B, N, H]: an estimate of u = P(f(X) > f(y)) at the steps ``steps`` (H of them), X from the
+        mixture: the randomised rank (c + V) / (D + 1) of the truth among D = ``draws`` draws of the mixture
+        (each draw's mode by the weights), c of them denser than the truth, V uniform on (0, 1). Where y is
+        drawn from the mixture itself, y and the D draws are exchangeable, so this u is exactly uniform and
+        the coverage P(u <= level) exactly ``level`` for any D (a plain count c / D would only take D + 1
+        values: with D = 64 a calibrated model's 95% coverage would read 93.8%). Computed once per ``y`` and
+        ``steps``: the vehicle groups' metrics of one batch reuse it."""
         key = (id(y), y.data_ptr(), tuple(steps), draws)
         if self._outside is not None and self._outside[0] == key:
             return self._outside[1]
         p = self.params[..., steps, :]  # [M, B, N, H, 5]
+        M, B, N = self.weights.shape
         ly = self.log_density(y[..., steps, :].double(), steps)  # [B, N, H]
-        above = torch.zeros(p.shape[:-1], dtype=torch.float64)  # [M, B, N, H]: per mode, fraction above
+        w = self.weights.permute(1, 2, 0).reshape(B * N, M).double().clamp(min=0)
+        w = torch.where(w.sum(-1, keepdim=True) > 0, w, torch.ones_like(w))
+        pick = torch.multinomial(w, draws, replacement=True, generator=generator).T.reshape(draws, 1, B, N, 1, 1)
+        count = torch.zeros(ly.shape, dtype=torch.float64)
         for start in range(0, draws, chunk):
             s = min(chunk, draws - start)
-            x = gaussian.sample(p, s, generator, self._dof(steps))  # [s, M, B, N, H, 2]
-            above += (self.log_density(x, steps) > ly).double().sum(0)
-        u = (self.weights[..., None].double() * above / draws).sum(0)
+            x = gaussian.sample(p, s, generator, self._dof(steps))  # [s, M, B, N, H, 2]: every mode's
+            idx = pick[start:start + s].expand(s, 1, B, N, len(steps), 2)
+            x = x.gather(1, idx)[:, 0]  # [s, B, N, H, 2]: one mixture draw each (its mode by the weights)
+            count += (self.log_density(x, steps) > ly).double().sum(0)
+        v = torch.rand(ly.shape, generator=generator, dtype=torch.float64)
+        u = (count + v) / (draws + 1)
         self._outside = (key, u)
         return u
 
@@ -93,9 +104,11 @@ class Mixture:
 
 
 def modes_of(model):
-    """A function inputs -> :class:`Mixture` for a predictor with several modes (CS-LSTM-M, an ensemble),
-    or None for one with a single distribution per point (and for an ensemble whose members mix Gaussians
-    with t's, or the independent-axes t, which this mixture does not hold)."""
+    """A function inputs -> :class:`Mixture` for a predictor with several modes (CS-LSTM-M, a GSTCN with
+    maneuvers, an ensemble), or None for one with a single distribution per point (and for an ensemble whose
+    members mix Gaussians with t's, or the independent-axes t, which this mixture does not hold). An
+    ensemble's modes are its members' ``forward`` distributions: members with maneuvers enter with their
+    most probable maneuver only."""
     from ..models.ensemble import Ensemble
 
     if isinstance(model, Ensemble):
@@ -133,7 +146,8 @@ class MixtureNLL(Metric):
 
     def update(self, mix: Mixture, fut, mask, dof=None) -> None:
         m = mask.to(torch.float64)
-        self.total += (torch.nan_to_num(mix.nll(fut.double()), posinf=0.0) * m).sum()
+        # only the valid points: a NaN or inf there shows, as in ``metrics.NLL``
+        self.total += torch.where(mask, mix.nll(fut.double()), torch.zeros((), dtype=torch.float64)).sum()
         self.n += m.sum()
 
     def compute(self) -> torch.Tensor:
@@ -142,16 +156,18 @@ class MixtureNLL(Metric):
 
 class HDRCoverage(Metric):
     """Fraction of valid true positions inside the mixture's highest-density region of each level, per future
-    point [L, F]: computed at ``steps`` (the horizons), NaN elsewhere."""
+    point [L, F]: computed at ``steps`` (the horizons), NaN elsewhere. ``draws``: mixture draws per point
+    (``Mixture.outside_mass``)."""
 
     full_state_update = False
 
-    def __init__(self, fut_steps: int, levels, steps, draws: int = 64, seed: int = 0):
+    def __init__(self, fut_steps: int, levels, steps, draws: int = 256, seed: int = 0):
         super().__init__()
         self.levels = tuple(levels)
         self.steps = list(steps)
         self.draws = draws
-        self.generator = torch.Generator().manual_seed(seed)
+        # its own stream, apart from best of K's (evaluate seeds both with the report's seed)
+        self.generator = torch.Generator().manual_seed(seed + 7919)
         self.add_state("inside", torch.zeros(len(self.levels), fut_steps, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("n", torch.zeros(fut_steps, dtype=torch.float64), dist_reduce_fx="sum")
 
@@ -180,7 +196,7 @@ class MixtureMetrics(TrajectoryMetrics):
     """``TrajectoryMetrics`` of a mixture: ``update(mu, ..., params=Mixture)`` scores the mixture's NLL and
     highest-density coverage instead of one distribution's (no per-axis coverage)."""
 
-    def __init__(self, spec, levels, draws: int = 64, seed: int = 0):
+    def __init__(self, spec, levels, draws: int = 256, seed: int = 0):
         super().__init__(spec, levels)
         self.nll = MixtureNLL()
         self.coverage = HDRCoverage(spec.fut_steps, levels, [s - 1 for s in spec.horizon_steps], draws, seed)
