@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ..gaussian import fixed_dof
+from ..models.common import has_maneuvers
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, carry_dof, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
@@ -419,11 +420,11 @@ def _optimized(model, backend: str, onnx_path, threads, calibration):
     if backend == "eager-bf16":
         if not hasattr(model, "scene_stage"):
             raise ValueError("eager-bf16 is a GSTCN path (scene and vehicle stages)")
-        if getattr(model.cfg, "use_maneuvers", False):
+        if has_maneuvers(model):
             raise ValueError("eager-bf16 runs the plain GRU decoder: not a model with maneuvers (--maneuvers)")
         return Bf16Predictor(model).eval()
     if backend == "onnx-int8":
-        if getattr(getattr(model, "cfg", None), "use_maneuvers", False):
+        if has_maneuvers(model):
             raise ValueError("onnx-int8 quantizes the maneuver heads ahead of their argmax, which can switch a "
                              "vehicle's maneuver and its whole trajectory: not a model with maneuvers")
         if calibration is None:

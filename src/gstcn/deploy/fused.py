@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.common import TAIL_STEPS
+from ..models.common import TAIL_STEPS, has_maneuvers
 
 SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
 MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
@@ -96,7 +96,7 @@ def supports(model) -> tuple[bool, str]:
         return False, "onnx-fused is a GSTCN path (scene and vehicle stages)"
     if not cfg.use_gru:
         return False, "the model has no GRU encoder-decoder (--no-gru)"
-    if getattr(cfg, "use_maneuvers", False):
+    if has_maneuvers(model):
         return False, "the kernel's decoder has no maneuver classes (--maneuvers)"
     if cfg.hidden > MAX_HIDDEN or cfg.channels > MAX_INPUT:
         return False, f"hidden {cfg.hidden} / channels {cfg.channels} beyond the kernel's {MAX_HIDDEN} / {MAX_INPUT}"

@@ -26,6 +26,7 @@ import torch
 from torchmetrics import Metric
 
 from .. import gaussian
+from ..models.common import has_maneuvers
 from .metrics import TrajectoryMetrics, pick_best
 
 
@@ -75,11 +76,9 @@ class Mixture:
         if self._outside is not None and self._outside[0] == key:
             return self._outside[1]
         p = self.params[..., steps, :]  # [M, B, N, H, 5]
-        M, B, N = self.weights.shape
+        _, B, N = self.weights.shape
         ly = self.log_density(y[..., steps, :].double(), steps)  # [B, N, H]
-        w = self.weights.permute(1, 2, 0).reshape(B * N, M).double().clamp(min=0)
-        w = torch.where(w.sum(-1, keepdim=True) > 0, w, torch.ones_like(w))
-        pick = torch.multinomial(w, draws, replacement=True, generator=generator).T.reshape(draws, 1, B, N, 1, 1)
+        pick = self._pick_modes(draws, generator).reshape(draws, 1, B, N, 1, 1)
         count = torch.zeros(ly.shape, dtype=torch.float64)
         for start in range(0, draws, chunk):
             s = min(chunk, draws - start)
@@ -92,12 +91,17 @@ class Mixture:
         self._outside = (key, u)
         return u
 
-    def sample_trajectories(self, k: int, generator: torch.Generator) -> torch.Tensor:
-        """[k, B, N, F, 2]: k whole trajectories per vehicle, each from one mode drawn by the weights."""
+    def _pick_modes(self, k: int, generator: torch.Generator) -> torch.Tensor:
+        """[k, B, N]: k mode indices per vehicle, drawn with replacement by the weights."""
         M, B, N = self.weights.shape
         w = self.weights.permute(1, 2, 0).reshape(B * N, M).double().clamp(min=0)
         w = torch.where(w.sum(-1, keepdim=True) > 0, w, torch.ones_like(w))  # masked vehicles: any mode
-        pick = torch.multinomial(w, k, replacement=True, generator=generator).T.reshape(k, B, N)  # [k, B, N]
+        return torch.multinomial(w, k, replacement=True, generator=generator).T.reshape(k, B, N)
+
+    def sample_trajectories(self, k: int, generator: torch.Generator) -> torch.Tensor:
+        """[k, B, N, F, 2]: k whole trajectories per vehicle, each from one mode drawn by the weights."""
+        _, B, N = self.weights.shape
+        pick = self._pick_modes(k, generator)
         s = gaussian.sample_trajectories(self.params, k, generator, self._dof())  # [k, M, B, N, F, 2]
         idx = pick[:, None, :, :, None, None].expand(k, 1, B, N, *s.shape[-2:])
         return s.gather(1, idx)[:, 0]
@@ -122,7 +126,7 @@ def modes_of(model):
             w = torch.full(ps.shape[:3], 1.0 / len(model.members), dtype=torch.float64)
             return Mixture(ps, w, dof)
         return ensemble_modes
-    if not getattr(getattr(model, "cfg", None), "use_maneuvers", False) or not hasattr(model, "forward_modes"):
+    if not has_maneuvers(model) or not hasattr(model, "forward_modes"):
         return None
     dof = gaussian.fixed_dof(model)
     if dof is not None and gaussian.is_axes(dof):

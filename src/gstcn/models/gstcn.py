@@ -282,15 +282,16 @@ class GSTCN(HasDof, nn.Module):
         return torch.stack(params), torch.stack(probs)
 
     def training_loss(self, batch) -> torch.Tensor:
-        """With maneuvers, CS-LSTM-M's loss: the NLL of the trajectory decoded under the true maneuvers
+        """CS-LSTM-M's loss, for a GSTCN with maneuvers (``training.loss`` takes it only then; a plain GSTCN
+        trains with the masked NLL of its forward): the NLL of the trajectory decoded under the true maneuvers
         (``baselines.maneuver_labels``, from the ground-truth future) plus the cross-entropy of both class
-        heads; the plain masked NLL otherwise."""
+        heads."""
         from ..gaussian import dof_of, masked_nll
         from .baselines import maneuver_labels
 
-        hist, hm, vm = batch.inputs
         if not self.cfg.use_maneuvers:
-            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask, dof_of(self))
+            raise ValueError("training_loss is the loss of a GSTCN with maneuvers (--maneuvers)")
+        hist, hm, vm = batch.inputs
         B, N = hist.shape[:2]
         enc, h, tail = self._encoded(hist, hm, vm)
         lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
