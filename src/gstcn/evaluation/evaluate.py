@@ -2,6 +2,7 @@
 text/JSON/CSV through ``evaluation/tables.py``."""
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,18 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
     log.update(adapter.record(), scenes_adapted=adapted, scenes=int(len(indices)))
 
 
+def _mixture_predictions(model, ds: SceneDataset, indices, batch_size: int, transform, log: dict):
+    """(batch, ``Mixture`` of the predictor's modes, None) for the scenes ``indices``."""
+    modes = modes_of(model)
+    if modes is None:
+        raise ConfigError(f"{getattr(model, 'arch', type(model).__name__)} predicts one distribution per point: "
+                          "there is no mixture to score")
+    for b in scene_loader(ds, indices, batch_size, transform=transform):
+        mix = modes(*b.inputs)
+        log["modes"] = len(mix.params)
+        yield b, mix, None
+
+
 @torch.no_grad()
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
                        transform=None, groups=None, sampler: str = "trajectory",
@@ -60,31 +73,43 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     ``"groups"``); ``adapt``: the spread recalibrated causally as the scenes stream by in time order (what
     was used is under ``"adapt_spread"``); ``mixture``: a predictor with several modes (``mixture.modes_of``:
     CS-LSTM-M, an ensemble) scored as their mixture (its mean, NLL and highest-density regions, best of k
-    drawn from it; ``evaluation/mixture.py``) instead of by its single ``forward`` distribution."""
-    if mixture:
-        return _evaluate_mixture(model, ds, indices, k, seed, batch_size, transform, groups)
+    drawn from it as whole trajectories; ``evaluation/mixture.py``) instead of by its single ``forward``
+    distribution."""
+    if mixture and adapt is not None:
+        raise ConfigError("--adapt-spread recalibrates one distribution per point, not a mixture of modes")
     if hasattr(model, "eval"):
         model.eval()
     from ..predict import check_spec
 
     check_spec(model, ds)
     spec = ds.spec
-    det, bok = TrajectoryMetrics(spec, RELIABILITY_LEVELS), TrajectoryMetrics(spec)
+    log: dict = {}
+    if mixture:  # the same loop over either kind of prediction: the metrics and the draws differ
+        stream = _mixture_predictions(model, ds, indices, batch_size, transform, log)
+        metrics = partial(MixtureMetrics, spec, seed=seed)  # metrics(levels)
+    else:
+        stream = _predictions(model, ds, indices, batch_size, transform, adapt, seed, log)
+        metrics = partial(TrajectoryMetrics, spec)
+    det, bok = metrics(RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
-    log: dict = {}
-    for b, p, dof in _predictions(model, ds, indices, batch_size, transform, adapt, seed, log):
+    for b, pred, dof in stream:
         fut = b.fut.double()
-        det.update(p[..., :2], fut, b.fut_mask, b.centre, p, dof)
+        mu = pred.mean() if mixture else pred[..., :2]
+        det.update(mu, fut, b.fut_mask, b.centre, pred, dof)
         if k > 0:
-            bok.update(best_of_k(p, fut, b.fut_mask, k, gen, sampler, dof), fut, b.fut_mask, b.centre)
+            draws = (best_of_k_mixture(pred, fut, b.fut_mask, k, gen) if mixture
+                     else best_of_k(pred, fut, b.fut_mask, k, gen, sampler, dof))
+            bok.update(draws, fut, b.fut_mask, b.centre)
         if groups is not None:
             for name, gm in groups(b).items():
-                acc = sub.setdefault(name, TrajectoryMetrics(spec))
-                acc.update(p[..., :2], fut, b.fut_mask & gm[..., None], b.centre, p, dof)
+                acc = sub.setdefault(name, metrics(COVERAGE_LEVELS))
+                acc.update(mu, fut, b.fut_mask & gm[..., None], b.centre, pred, dof)
     out = {"mean": det.compute()}
     dof = gaussian.fixed_dof(model)
-    if dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
+    if mixture:
+        out["mean"]["modes"] = log.get("modes", 0)
+    elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
         out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
@@ -92,43 +117,6 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
-    return out
-
-
-@torch.no_grad()
-def _evaluate_mixture(model, ds: SceneDataset, indices, k: int, seed: int, batch_size: int, transform,
-                      groups) -> dict:
-    """``evaluate_predictor`` of a predictor's modes as one mixture per point."""
-    modes = modes_of(model)
-    if modes is None:
-        raise ConfigError(f"{getattr(model, 'arch', type(model).__name__)} predicts one distribution per point: "
-                          "there is no mixture to score")
-    if hasattr(model, "eval"):
-        model.eval()
-    from ..predict import check_spec
-
-    check_spec(model, ds)
-    spec = ds.spec
-    det, bok = MixtureMetrics(spec, RELIABILITY_LEVELS, seed=seed), TrajectoryMetrics(spec)
-    gen = torch.Generator().manual_seed(seed)
-    sub: dict = {}
-    modes_seen = 0
-    for b in scene_loader(ds, indices, batch_size, transform=transform):
-        mix = modes(*b.inputs)
-        modes_seen = len(mix.params)
-        fut, mu = b.fut.double(), mix.mean()
-        det.update(mu, fut, b.fut_mask, b.centre, mix)
-        if k > 0:
-            bok.update(best_of_k_mixture(mix, fut, b.fut_mask, k, gen), fut, b.fut_mask, b.centre)
-        if groups is not None:
-            for name, gm in groups(b).items():
-                acc = sub.setdefault(name, MixtureMetrics(spec, COVERAGE_LEVELS, seed=seed))
-                acc.update(mu, fut, b.fut_mask & gm[..., None], b.centre, mix)
-    out = {"mean": det.compute() | {"modes": modes_seen}}
-    if k > 0:
-        out[f"best_of_{k}"] = bok.compute()
-    if groups is not None:
-        out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     return out
 
 
