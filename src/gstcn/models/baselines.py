@@ -37,6 +37,7 @@ from .common import (
     displacements,
     distribution_option,
     make_dof,
+    maneuver_modes,
     observed_input_option,
     option,
     output_option,
@@ -280,21 +281,15 @@ class CSLSTM(HasDof, nn.Module):
         ctx = self.context(hist, hist_mask, veh_mask)
         tail = self.tail(hist, hist_mask, veh_mask)
         p_lat, p_lon = self.maneuver_probs(ctx)
-        params, probs = [], []
-        for i in range(self.cfg.lat_classes):
-            for j in range(self.cfg.lon_classes):
-                lat = torch.full(ctx.shape[:2], i, dtype=torch.long, device=ctx.device)
-                lon = torch.full_like(lat, j)
-                params.append(self.decode(ctx, tail, lat, lon))
-                probs.append(p_lat[..., i] * p_lon[..., j])
-        return torch.stack(params), torch.stack(probs)
+        return maneuver_modes(lambda lat, lon: self.decode(ctx, tail, lat, lon), p_lat, p_lon)
 
     def training_loss(self, batch) -> torch.Tensor:
-        """NLL of the trajectory under the true maneuvers + cross-entropy of the maneuver heads (CS-LSTM-M);
-        plain NLL otherwise."""
-        hist, hm, vm = batch.inputs
+        """CS-LSTM-M's loss (``training.loss`` takes it only for a model with maneuvers; a plain CS-LSTM trains
+        with the masked NLL of its forward): NLL of the trajectory under the true maneuvers + cross-entropy of
+        the maneuver heads."""
         if not self.cfg.use_maneuvers:
-            return masked_nll(self(hist, hm, vm), batch.fut, batch.fut_mask, dof_of(self))
+            raise ValueError("training_loss is the loss of a CS-LSTM with maneuvers (CS-LSTM-M)")
+        hist, hm, vm = batch.inputs
         ctx = self.context(hist, hm, vm)
         lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
         nll = masked_nll(self.decode(ctx, self.tail(hist, hm, vm), lat, lon), batch.fut, batch.fut_mask,

@@ -95,6 +95,20 @@ def has_maneuvers(model) -> bool:
     return bool(getattr(getattr(model, "cfg", None), "use_maneuvers", False))
 
 
+def maneuver_modes(decode, p_lat: torch.Tensor, p_lon: torch.Tensor):
+    """Every lateral x longitudinal maneuver of a model with maneuver classes (CS-LSTM-M, GSTCN-M):
+    ``decode(lat, lon)`` with class indices shaped like ``p_lat[..., 0]`` gives that maneuver's params; the
+    class probabilities p_lat [..., lat_classes], p_lon [..., lon_classes] -> params [M, ...] and
+    probabilities [M, ...] (M = lat_classes x lon_classes, lateral first, as the classes are numbered)."""
+    params, probs = [], []
+    for i in range(p_lat.shape[-1]):
+        for j in range(p_lon.shape[-1]):
+            lat = torch.full(p_lat.shape[:-1], i, dtype=torch.long, device=p_lat.device)
+            params.append(decode(lat, torch.full_like(lat, j)))
+            probs.append(p_lat[..., i] * p_lon[..., j])
+    return torch.stack(params), torch.stack(probs)
+
+
 def make_dof(kind: str, steps: int) -> StudentDof | None:
     """The ``distribution`` option's degrees-of-freedom module (None for Gaussians)."""
     if kind not in DISTRIBUTIONS:

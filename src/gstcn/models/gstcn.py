@@ -35,6 +35,7 @@ from .common import (
     displacements,
     distribution_option,
     make_dof,
+    maneuver_modes,
     observed_input_option,
     option,
     output_option,
@@ -272,14 +273,9 @@ class GSTCN(HasDof, nn.Module):
             raise ValueError("forward_modes needs a GSTCN with maneuvers (--maneuvers)")
         B, N = hist.shape[:2]
         enc, h, tail = self._encoded(hist, hist_mask, veh_mask)
-        p_lat, p_lon = self.maneuver_probs(h[-1])
-        params, probs = [], []
-        for i in range(cfg.lat_classes):
-            for j in range(cfg.lon_classes):
-                lat = torch.full((B * N,), i, dtype=torch.long, device=hist.device)
-                params.append(self._decode(enc, h, tail, lat, torch.full_like(lat, j)).reshape(B, N, cfg.fut_steps, 5))
-                probs.append((p_lat[:, i] * p_lon[:, j]).reshape(B, N))
-        return torch.stack(params), torch.stack(probs)
+        p_lat, p_lon = self.maneuver_probs(h[-1])  # per vehicle [B*N, classes]
+        params, probs = maneuver_modes(lambda lat, lon: self._decode(enc, h, tail, lat, lon), p_lat, p_lon)
+        return params.reshape(-1, B, N, cfg.fut_steps, 5), probs.reshape(-1, B, N)
 
     def training_loss(self, batch) -> torch.Tensor:
         """CS-LSTM-M's loss, for a GSTCN with maneuvers (``training.loss`` takes it only then; a plain GSTCN
