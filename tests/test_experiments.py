@@ -114,6 +114,9 @@ def test_every_experiment_writes_its_report(report, name):
     assert measured
     if name == "calibration":  # coverage per horizon at every level of the reliability figure, every model
         assert {"GSTCN", "V-LSTM", "CS-LSTM", "CS-LSTM-M", "CV (Kalman)", "CV (last 2 points)"} <= set(measured)
+        # CS-LSTM-M also scored as its six maneuvers' mixture (its own row: the most probable maneuver's)
+        assert "CS-LSTM-M (mixture)" in measured and "CS-LSTM-M (mixture)" in md
+        assert measured["CS-LSTM-M (mixture)"]["mean"]["nll"] != measured["CS-LSTM-M"]["mean"]["nll"]
         for modes in measured.values():
             cov = modes["mean"]["coverage"]
             assert {"0.68", "0.95"} <= set(cov) and all(0 <= v <= 1 for c in cov.values() for v in c)

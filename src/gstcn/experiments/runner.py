@@ -200,9 +200,11 @@ class Runner:
         self._models[key] = m
         return m
 
-    def evaluate(self, model, transform=None, groups=None, k: int | None = None) -> dict:
+    def evaluate(self, model, transform=None, groups=None, k: int | None = None, mixture: bool = False) -> dict:
+        """``mixture``: a model with modes (CS-LSTM-M) scored as the mixture of its modes
+        (``evaluate_predictor``)."""
         return evaluate_predictor(model, self.ds, self.test, self.preset.samples if k is None else k, seed=0,
-                                  transform=transform, groups=groups, sampler=self.preset.sampler)
+                                  transform=transform, groups=groups, sampler=self.preset.sampler, mixture=mixture)
 
     def sampled_kind(self) -> str:
         """How the tables name the best-of-K rows, with the sampling method."""

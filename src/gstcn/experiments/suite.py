@@ -10,6 +10,7 @@ import json
 import numpy as np
 
 from ..evaluation import tables
+from ..evaluation.mixture import modes_of
 from ..models import registry
 from . import quoted
 from .corruption import CaseOne, CaseTwo, SameVehiclesAsCaseTwo
@@ -45,12 +46,25 @@ def one_vehicle(r: Runner) -> dict:
     return r.write(t, who="centre")
 
 
+def _mixture_columns(r: Runner) -> list[Column]:
+    """The baselines with modes (CS-LSTM-M's six maneuvers) scored as the mixture they predict: its NLL and
+    highest-density regions (``evaluation/mixture.py``), where their own columns hold the most probable
+    maneuver's, as the paper's RMSE tables do."""
+    cols = []
+    for a in BASELINES:
+        models = [r.model(a, s) for s in r.preset.seeds]
+        if modes_of(models[0]) is not None:
+            cols.append(Column(f"{registry.display(a)} (mixture)", [r.evaluate(m, k=0, mixture=True) for m in models]))
+    return cols
+
+
 def calibration(r: Runner) -> dict:
     """Per horizon, the fraction of true positions inside the predicted 68% / 95% ellipses and the NLL, for
-    GSTCN and every baseline (mean over seeds), and the reliability figure."""
+    GSTCN and every baseline (mean over seeds; a baseline with modes also as its mixture), and the
+    reliability figure."""
     from ..evaluation.figures import plot_reliability
 
-    cols = _main_columns(r)
+    cols = _main_columns(r) + _mixture_columns(r)
     rows, report = [], {"split": "test", "scenes": len(r.test), "results": {}}
     for c in cols:
         ms = [res["mean"] for res in c.results]
@@ -66,8 +80,12 @@ def calibration(r: Runner) -> dict:
             rows.append(row)
     md = ["## Calibration: true positions inside the predicted ellipses (all vehicles)", "",
           "A calibrated model's 68% ellipse holds 68% of the true positions; fewer: overconfident, more: "
-          "underconfident. NLL: mean bivariate Gaussian negative log-likelihood over all valid future points "
-          "(lower is better). Mean over seeds.", "", tables.markdown(rows), "", "![calibration](calibration.png)"]
+          "underconfident. NLL: mean negative log-likelihood of the predicted distribution (bivariate Gaussian "
+          "or Student-t) over all valid future points (lower is better). A row \"(mixture)\" scores a model with "
+          "maneuver modes as the mixture it predicts: its NLL, and the share of true positions inside its "
+          "highest-density region of each level (the ellipse of a single mode); the model's own row is its most "
+          "probable maneuver's, as in the RMSE tables. Mean over seeds.", "", tables.markdown(rows), "",
+          "![calibration](calibration.png)"]
     plot_reliability(report, r.out / "calibration.png")
     js = {"name": "calibration", "measured": report["results"]}
     r._save("calibration", "\n".join(md) + "\n", rows, js)
