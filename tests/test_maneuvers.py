@@ -78,6 +78,28 @@ def test_trains_resumes_and_is_scored_as_a_mixture_from_the_command_line(tiny_da
     assert rep["results"]["GSTCN (mixture)"]["mean"]["modes"] == 6
 
 
+def test_validation_nll_is_that_of_the_predicted_mixture(tiny_data, tmp_path):
+    """A model with maneuvers is selected on what it predicts: val_nll is its mixture's NLL (as `gstcn
+    evaluate` scores it), not its training loss, which decodes under the maneuvers read from the future."""
+    import csv
+    import json
+
+    from gstcn.cli import main
+
+    _, npz, _ = tiny_data
+    run = tmp_path / "run"
+    # one validation batch, so that the epoch's val_nll is the mean over all the split's points
+    assert main(["train", "--data", str(npz), "--run", str(run), "--epochs", "1", "--patience", "0",
+                 "--batch-size", "4096", "--maneuvers", "--distribution", "student-t"]) == 0
+    rows = [r for r in csv.DictReader(open(run / "logs" / "version_0" / "metrics.csv")) if r.get("val_nll")]
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--data", str(npz),
+                 "--split", "val", "--samples", "0", "--no-cv", "--out", str(out)]) == 0
+    res = json.loads(out.with_suffix(".json").read_text())["results"]
+    assert float(rows[-1]["val_nll"]) == pytest.approx(res["GSTCN (mixture)"]["mean"]["nll"], rel=1e-4)
+    assert res["GSTCN (mixture)"]["mean"]["nll"] != pytest.approx(res["GSTCN"]["mean"]["nll"], rel=1e-3)
+
+
 def test_what_does_not_take_maneuvers_says_so():
     from gstcn.deploy.fused import supports
     from gstcn.models.reference import reference_forward

@@ -225,11 +225,18 @@ class PredictorModule(L.LightningModule):
         return loss
 
     def validation_step(self, batch, _):
-        loss, params = self._loss_and_params(batch)
+        if has_maneuvers(self.model):
+            # the NLL of what the model predicts, the mixture of its maneuvers (as ``gstcn evaluate`` scores
+            # it), not its training loss: that decodes under the true maneuvers, read from the future itself
+            from ..evaluation.mixture import modes_of
+
+            per, m = modes_of(self.model)(*batch.inputs).nll(batch.fut), batch.fut_mask
+            loss = torch.where(m, per, torch.zeros((), dtype=per.dtype)).sum() / m.sum().clamp(min=1)
+            params = self.model(*batch.inputs)
+        else:
+            loss, params = self._loss_and_params(batch)
         self.log("val_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
-        if params is None:
-            params = self.model(*batch.inputs)
         self.val_metrics.update(params[..., :2].detach(), batch.fut, batch.fut_mask, batch.centre)
 
     def on_validation_epoch_end(self):
