@@ -98,6 +98,8 @@ def test_validation_nll_is_that_of_the_predicted_mixture(tiny_data, tmp_path):
     res = json.loads(out.with_suffix(".json").read_text())["results"]
     assert float(rows[-1]["val_nll"]) == pytest.approx(res["GSTCN (mixture)"]["mean"]["nll"], rel=1e-4)
     assert res["GSTCN (mixture)"]["mean"]["nll"] != pytest.approx(res["GSTCN"]["mean"]["nll"], rel=1e-3)
+    # and its validation RMSE is that of the most probable maneuver, taken from the same six decoded modes
+    assert float(rows[-1]["val_rmse_avg"]) == pytest.approx(res["GSTCN"]["mean"]["rmse_avg"], rel=1e-5)
 
 
 def test_what_does_not_take_maneuvers_says_so():

@@ -230,9 +230,13 @@ class PredictorModule(L.LightningModule):
             # it), not its training loss: that decodes under the true maneuvers, read from the future itself
             from ..evaluation.mixture import modes_of
 
-            per, m = modes_of(self.model)(*batch.inputs).nll(batch.fut), batch.fut_mask
+            mix = modes_of(self.model)(*batch.inputs)
+            per, m = mix.nll(batch.fut), batch.fut_mask
             loss = torch.where(m, per, torch.zeros((), dtype=per.dtype)).sum() / m.sum().clamp(min=1)
-            params = self.model(*batch.inputs)
+            # the RMSE of the most probable maneuver (what ``forward`` decodes), picked from the modes already
+            # decoded: the weights are p_lat x p_lon, so their argmax is the two heads' argmax (up to ties)
+            best = mix.weights.argmax(0)[None, ..., None, None].expand(1, *mix.params.shape[1:])
+            params = mix.params.gather(0, best)[0].to(batch.fut.dtype)
         else:
             loss, params = self._loss_and_params(batch)
         self.log("val_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
