@@ -317,6 +317,45 @@ def test_speed_groups_band_vehicles_by_their_speed_at_t0():
     assert g10["speed >= 15 m/s"] == [False, False, True, True, False]
 
 
+def test_past_cv_groups_band_vehicles_by_how_well_cv_foresaw_their_own_history():
+    """Eight history points at 5 Hz: one vehicle at constant velocity (CV foresees it exactly), three
+    accelerating with x_t = c t^2, for which the two-point CV made 1 s (5 steps) earlier misses by 30 c at
+    every point (c = 0.01 / 0.02 / 0.05: 0.3 / 0.6 / 1.5 m), one first seen during the history (unknown); a
+    sixth is padding. At 10 Hz 1 s is 10 steps, more than the history holds: every vehicle unknown."""
+    from gstcn.data.batching import SceneBatch
+    from gstcn.evaluation.evaluate import _groups, past_cv_error, past_cv_groups
+
+    B, N, T, F = 1, 5, 8, 2
+    t = torch.arange(T, dtype=torch.float32)
+    along = torch.stack([2.0 * t, 0.01 * t ** 2, 0.02 * t ** 2, 0.05 * t ** 2, 2.0 * t])
+    hist = torch.stack([along, torch.zeros_like(along)], -1)[None]
+    hist[0, 2, :, 1] = hist[0, 2, :, 0]  # one accelerating across the road as much as along it: the norm counts
+    hm = torch.ones(B, N, T, dtype=torch.bool)
+    hm[0, 4, :3] = False
+    hist = torch.cat([hist, hist[:, :1]], 1)  # the padding vehicle
+    hm = torch.cat([hm, hm[:, :1]], 1)
+    veh = torch.tensor([[True] * N + [False]])
+    b = SceneBatch(hist=hist, hist_mask=hm, fut=torch.zeros(B, N + 1, F, 2),
+                   fut_mask=veh[..., None].expand(B, N + 1, F), veh_mask=veh, centre=torch.tensor([0]),
+                   origin=torch.zeros(B, 2, dtype=torch.float64),
+                   track=torch.arange(N + 1)[None], scene=torch.tensor([0]))
+    err, known = past_cv_error(b, hz=5.0)
+    assert known[0].tolist() == [True, True, True, True, False, False]
+    assert err[0, :4].tolist() == pytest.approx([0.0, 0.3, 0.6 * 2 ** 0.5, 1.5], abs=1e-4)
+    g = {k: v[0].tolist() for k, v in past_cv_groups(b, hz=5.0).items()}
+    assert list(g) == ["past CV error < 0.25 m", "past CV error 0.25-0.5 m", "past CV error 0.5-1 m",
+                       "past CV error >= 1 m", "past CV error unknown"]
+    assert g["past CV error < 0.25 m"] == [True, False, False, False, False, False]
+    assert g["past CV error 0.25-0.5 m"] == [False, True, False, False, False, False]
+    assert g["past CV error 0.5-1 m"] == [False, False, True, False, False, False]
+    assert g["past CV error >= 1 m"] == [False, False, False, True, False, False]
+    assert g["past CV error unknown"] == [False, False, False, False, True, False]
+    assert set(_groups(False, False, False, 5.0, True)(b)) == set(g)
+    g10 = {k: v[0].tolist() for k, v in past_cv_groups(b, hz=10.0).items()}
+    assert g10["past CV error unknown"] == [True] * N + [False]
+    assert not any(any(v) for k, v in g10.items() if k != "past CV error unknown")
+
+
 def test_a_maneuver_group_without_vehicles_is_left_out_of_the_tables():
     """No vehicle changed lane: the tables show the lane keepers and no 'changes lane' row of zeros."""
     from gstcn.evaluation.evaluate import axis_calibration_rows, calibration_rows, table_rows

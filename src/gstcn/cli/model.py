@@ -101,7 +101,7 @@ def cmd_evaluate(a) -> int:
     adapt = adapt_settings(a)
     rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
-                       transform=transform, by_speed=a.by_speed, adapt=adapt)
+                       transform=transform, by_speed=a.by_speed, adapt=adapt, by_past_cv=a.by_past_cv)
     rep["data"] = str(a.data)
     if a.entering:
         rep["entering"] = a.entering
@@ -122,7 +122,8 @@ def cmd_evaluate(a) -> int:
                    + " at the horizons" if "scale" in log else ""))
     cal = format_calibration(rep)
     if cal:
-        by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history), ("speed", a.by_speed)) if on]
+        by = [w for w, on in (("maneuver", a.by_maneuver), ("history", a.by_history), ("speed", a.by_speed),
+                              ("past CV error", a.by_past_cv)) if on]
         who = "all vehicles" + (", then by " + " and by ".join(by) if by else "")
         print(f"\nCalibration: true positions ({who}) inside the predicted ellipse of each nominal "
               "probability (below nominal: overconfident)")
@@ -299,6 +300,10 @@ def register(sub) -> None:
     s.add_argument("--by-speed", action="store_true",
                    help="also the means and calibration of the vehicles by their speed at t0 (over the last 0.4 s): "
                         "below 5, 5-10, 10-15 and from 15 m/s, and those without the points to tell")
+    s.add_argument("--by-past-cv", action="store_true",
+                   help="also the means and calibration of the vehicles by how well constant velocity foresaw them "
+                        "1 s ahead within their own history (RMS error): below 0.25, 0.25-0.5, 0.5-1 and from 1 m, "
+                        "and those not observed throughout the history")
     s.add_argument("--entering", type=float, default=0.0, metavar="P",
                    help="robustness check: each fully observed vehicle other than the centre one keeps only its "
                         "last 1..15 history points with probability P (as if it entered sensor range; seeded by "

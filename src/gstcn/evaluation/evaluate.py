@@ -165,10 +165,48 @@ def speed_groups(b, hz: float) -> dict:
     return out
 
 
-def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: float = 5.0):
+PAST_CV_BANDS = (0.25, 0.5, 1.0)  # m: fixed, so that sites compare (US-101's median is about 0.65, MONA-East's 0.2)
+
+
+def past_cv_error(b, hz: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(error [B, N], known [B, N]): how well constant velocity foresaw each vehicle 1 s ahead within its own
+    history, the RMS over its history points t of |x_t - (x_{t-k} + k (x_{t-k} - x_{t-k-1}))| with k the steps
+    in 1 s: the two-point CV's 1 s error, measured where the prediction can already be checked. Known for the
+    vehicles observed at every history point, where the history holds at least k + 2 points."""
+    k = max(1, round(hz))
+    T = b.hist.shape[2]
+    known = b.veh_mask & b.hist_mask.all(-1)
+    if T < k + 2:
+        return torch.zeros(known.shape), torch.zeros_like(known)
+    h = b.hist
+    pred = h[:, :, 1:T - k] + k * (h[:, :, 1:T - k] - h[:, :, :T - k - 1])  # made at t - k for t = k + 1 .. T - 1
+    err = torch.linalg.norm(h[:, :, k + 1:] - pred, dim=-1).pow(2).mean(-1).sqrt()
+    return err, known
+
+
+def past_cv_groups(b, hz: float) -> dict:
+    """{past CV error band: vehicle mask [B, N]}: each vehicle by ``past_cv_error`` in the bands of
+    ``PAST_CV_BANDS``, and those it is unknown for ("past CV error unknown": entered during the history or has a
+    gap). Whether the ellipses follow how quiet and easy to extrapolate a vehicle's own track has been: a site
+    with a quieter tracker than the training scenes' shows as wide ellipses in the low bands."""
+    seen = b.veh_mask & b.fut_mask.any(-1)
+    err, known = past_cv_error(b, hz)
+    edges = (0.0,) + PAST_CV_BANDS + (float("inf"),)
+    out = {}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        name = (f"past CV error < {hi:g} m" if lo == 0 else
+                (f"past CV error >= {lo:g} m" if hi == float("inf") else f"past CV error {lo:g}-{hi:g} m"))
+        out[name] = seen & known & (err >= lo) & (err < hi)
+    out["past CV error unknown"] = seen & ~known
+    return out
+
+
+def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: float = 5.0,
+            by_past_cv: bool = False):
     """The vehicle groups ``evaluate_predictor`` reports besides all vehicles (None: none)."""
     parts = [f for f, on in ((maneuver_groups, by_maneuver), (history_groups, by_history),
-                             (lambda b: speed_groups(b, hz), by_speed)) if on]
+                             (lambda b: speed_groups(b, hz), by_speed),
+                             (lambda b: past_cv_groups(b, hz), by_past_cv)) if on]
     if not parts:
         return None
     return lambda b: {name: m for f in parts for name, m in f(b).items()}
@@ -177,19 +215,20 @@ def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: flo
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
                  by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
                  by_history: bool = False, transform=None, by_speed: bool = False,
-                 adapt: AdaptSpread | None = None) -> dict:
+                 adapt: AdaptSpread | None = None, by_past_cv: bool = False) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
     each result's ``"groups"``); with ``by_history`` the same for the vehicles observed over the whole
     history and those first seen during it (``history_groups``); with ``by_speed`` for the vehicles of each
-    speed band at t0 (``speed_groups``). ``transform`` alters the gathered scenes
+    speed band at t0 (``speed_groups``); with ``by_past_cv`` by how well constant velocity foresaw each
+    vehicle within its own history (``past_cv_groups``). ``transform`` alters the gathered scenes
     first, for every predictor alike (e.g. ``experiments.corruption.Entering``); ``adapt``: every predictor's
     spread recalibrated causally (``AdaptSpread``; the means are the same as without)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
-    groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz)
+    groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz, by_past_cv)
     res = _results(predictors, ds, idx, k, seed, sampler, groups, transform, adapt)
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
