@@ -187,6 +187,17 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
         assert base.observed_input and base.base_velocity == "own-or-neighbours" and base.distribution == "student-t"
         assert not cfg("--model", arch).observed_input
 
+    # the recipe without the per-vehicle rows it was chosen with gets a note on stderr, nothing else does
+    from gstcn.cli.model import recipe_warning
+
+    def note(*extra):
+        a = build_parser().parse_args(["train", "--data", "d.npz", "--run", "r", *extra])
+        return recipe_warning(a.preset, a.extra_data)
+
+    assert "--extra-data" in note("--preset", "recipe")
+    assert note("--preset", "recipe", "--extra-data", "p.npz") is None
+    assert note() is None and note("--preset", "quick") is None
+
     run = tmp_path / "gstcn-s0"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"train": asdict(TrainConfig()), "model": asdict(plain)}))

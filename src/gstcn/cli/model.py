@@ -38,10 +38,24 @@ def model_config(a):
     return registry.config_from_flags(a.model, a)
 
 
+def recipe_warning(preset: str, extra_data) -> str | None:
+    """The stderr note of ``gstcn train --preset recipe`` without ``--extra-data``: the recipe was chosen with
+    the per-vehicle NGSIM rows added, and on the 360 US-101 training scenes alone it is no better than
+    constant velocity (README, Training)."""
+    if preset != "recipe" or extra_data:
+        return None
+    return ("--preset recipe is meant with --extra-data (e.g. the per-vehicle NGSIM rows of "
+            "../shared/data/ngsim-us101-partial, `gstcn prepare` them first): trained on the 360 US-101 scenes "
+            "alone it was measured level with constant velocity on their test split (README, Training)")
+
+
 def cmd_train(a) -> int:
     from ..models.gstcn import count_parameters
     from ..training.train import train
 
+    note = recipe_warning(a.preset, a.extra_data)
+    if note and not a.resume:
+        print(f"note: {note}", file=sys.stderr)
     mcfg = model_config(a)
     n = count_parameters(registry.build_model(a.model, mcfg))
     print(f"{registry.display(a.model)} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
