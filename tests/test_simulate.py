@@ -62,6 +62,17 @@ def test_the_us101_profile_is_slower_and_noisier_than_the_demo(sim_file, tmp_pat
     assert jitter(demo) < 0.005 and 0.02 < jitter(us) < 0.1
     with pytest.raises(ValueError, match="unknown simulation profile 'i80'"):
         sim_config("i80")
+    # --tracker-noise replaces the profile's noise (0 0: SUMO's exact positions, the quiet tracks of
+    # docs/results/quiet-sim); a negative standard deviation is refused by name
+    from gstcn.cli import build_parser
+    from gstcn.cli.data import simulation_config
+
+    parse = lambda *extra: build_parser().parse_args(["simulate", "--profile", "us101", "--out", "x.txt", *extra])
+    quiet = simulation_config(parse("--tracker-noise", "0", "0"))
+    assert (quiet.noise_lon, quiet.noise_lat, quiet.road_speed) == (0.0, 0.0, 17.0)
+    assert (simulation_config(parse()).noise_lon, simulation_config(parse()).noise_lat) == (0.06, 0.03)
+    with pytest.raises(SystemExit, match="--tracker-noise 0.1 -0.5"):
+        simulation_config(parse("--tracker-noise", "0.1", "-0.5"))
 
 
 def test_prepare_simulated_file(sim_file, tmp_path):

@@ -10,11 +10,22 @@ from ..data.scenes import SceneConfig, SplitConfig
 _SCENE, _SPLIT, _CLEAN = SceneConfig(), SplitConfig(), CleanConfig()
 
 
+def simulation_config(a):
+    """The SimConfig of ``gstcn simulate``: the profile's settings, then the flags given."""
+    from ..data.simulate import sim_config
+
+    noise = {} if a.tracker_noise is None else {"noise_lon": a.tracker_noise[0], "noise_lat": a.tracker_noise[1]}
+    if any(v < 0 for v in noise.values()):
+        raise SystemExit(f"gstcn simulate: --tracker-noise {' '.join(map(str, a.tracker_noise))}: standard "
+                         "deviations in metres, each >= 0")
+    return sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed, **noise)
+
+
 def cmd_simulate(a) -> int:
     from ..console import progress_bar
-    from ..data.simulate import sim_config, simulate
+    from ..data.simulate import simulate
 
-    cfg = sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed)
+    cfg = simulation_config(a)
     with progress_bar("simulating (SUMO)") as bar:
         task = bar.add_task("sim", total=1.0)
         info = simulate(a.out, cfg, progress=lambda s, e: bar.update(task, completed=min(s / e, 1.0)))
@@ -102,6 +113,9 @@ def register(sub) -> None:
     s.add_argument("--profile", default="demo", choices=["demo", "us101"],
                    help="traffic settings: demo (stop-and-go congestion) or us101 (closer to NGSIM US-101's "
                         "speeds and constant-velocity errors; data/simulate.py, PROFILES)")
+    s.add_argument("--tracker-noise", type=float, nargs=2, metavar=("LON", "LAT"),
+                   help="white Gaussian noise added to the recorded positions along / across the road (m, "
+                        "standard deviations), instead of the profile's (us101: 0.06 0.03; demo: 0 0)")
     s.add_argument("--out", required=True, help="output file (NGSIM original text layout)")
     s.set_defaults(fn=cmd_simulate)
 
