@@ -316,6 +316,22 @@ def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(
     assert g1["fut_mask"].dtype == bool
     with pytest.raises(ValueError, match="recordings named"):
         ds.concat(ds)
+    # --keep-shared-ids EXTRA: that extra dataset keeps its scenes whatever their ids (another site, a
+    # simulation), the others are still checked; one not among the extras is refused by name
+    import shutil
+
+    from gstcn.errors import ConfigError
+
+    shutil.copy(raw, tmp_path / "sim.txt")  # the same tracks as another recording
+    prepare([tmp_path / "sim.txt"], tmp_path / "sim.npz", split_cfg=SplitConfig(method="vehicle", seed=1))
+    both, rep2 = with_extra_data(ds, [tmp_path / "other.npz", tmp_path / "sim.npz"],
+                                 keep_shared_ids_of=[str(tmp_path / "sim.npz")])
+    assert rep2[str(tmp_path / "other.npz")] == r
+    kept = rep2[str(tmp_path / "sim.npz")]
+    assert kept["added"] == int((ex.split >= 0).sum()) > r["added"] and kept["dropped_sharing_ids_with_val_test"] == 0
+    assert len(both.indices("train")) == len(ds.indices("train")) + r["added"] + kept["added"]
+    with pytest.raises(ConfigError, match="--keep-shared-ids .*elsewhere.npz: not among --extra-data"):
+        with_extra_data(ds, [tmp_path / "other.npz"], keep_shared_ids_of=[tmp_path / "elsewhere.npz"])
 
 
 def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):

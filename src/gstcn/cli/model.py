@@ -21,8 +21,10 @@ def train_config(a):
             setattr(cfg, k, v)
     if a.extra_data:
         cfg.extra_data = tuple(a.extra_data)
-    if a.keep_shared_ids:
+    if a.keep_shared_ids == []:  # the flag alone: every extra dataset
         cfg.exclude_shared_ids = False
+    elif a.keep_shared_ids:
+        cfg.keep_shared_ids_of = tuple(a.keep_shared_ids)
     if a.extra_val:
         cfg.extra_val = True
 
@@ -264,8 +266,9 @@ def register(sub) -> None:
     s.add_argument("--extra-data", nargs="+", metavar="NPZ",
                    help="prepared datasets added to training only (e.g. the per-vehicle NGSIM rows, MONA, SUMO); "
                         "their scenes holding a vehicle id of --data's val/test scenes are dropped")
-    s.add_argument("--keep-shared-ids", action="store_true",
-                   help="keep extra scenes that share vehicle ids with --data's val/test scenes (other sites)")
+    s.add_argument("--keep-shared-ids", nargs="*", metavar="EXTRA",
+                   help="keep extra scenes that share vehicle ids with --data's val/test scenes: of the --extra-data "
+                        "sets named (other sites, simulated traffic), or of all of them when none is named")
     s.add_argument("--extra-val", action="store_true",
                    help="validate on the --extra-data sets' own val time blocks as well (those scenes are not "
                         "trained on; scenes sharing a vehicle id with any --data scene are left out)")

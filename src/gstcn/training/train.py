@@ -55,6 +55,7 @@ class TrainConfig:
     # the recipe's ingredients (README "Training that generalises"); each is recorded in config.json
     extra_data: tuple = ()  # prepared datasets whose scenes are added to training (val / test stay the main one's)
     exclude_shared_ids: bool = True  # drop extra scenes holding a vehicle id of the main val / test scenes
+    keep_shared_ids_of: tuple = ()  # extra datasets exempt from that (other sites, simulated traffic)
     extra_val: bool = False  # validate on the extra datasets' own val time blocks too (not trained on)
     mirror: float = 0.0  # probability of mirroring a training scene across the direction of travel
     speed_scale: float = 0.0  # scale each training scene along the road by 1 +- up to this (speeds and gaps)
@@ -471,13 +472,15 @@ def repeat_main(train_indices, n_main: int, repeat: int) -> np.ndarray:
 
 
 def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, log=None,
-                    extra_val: bool = False) -> tuple[SceneDataset, dict]:
+                    extra_val: bool = False, keep_shared_ids_of=()) -> tuple[SceneDataset, dict]:
     """``ds`` with the scenes of the prepared datasets ``paths`` added to its train split.
 
     With ``exclude_shared_ids`` an extra scene is dropped if any of its vehicles has the id of a vehicle in
     ``ds``'s val or test scenes: NGSIM ids are the vehicle ids of the CommonRoad US-101 files, so the
     per-vehicle NGSIM rows would otherwise bring test vehicles' trajectories into training. (Conservative:
-    ids restart per NGSIM period and site, so some unrelated scenes go too.)
+    ids restart per NGSIM period and site, so some unrelated scenes go too.) The datasets named in
+    ``keep_shared_ids_of`` (each one of ``paths``) are exempt: another site's or a simulation's ids are
+    unrelated to the main dataset's vehicles, and would lose scenes for nothing.
 
     With ``extra_val`` each extra dataset's own val split (its time blocks, prepared as any dataset) joins
     the validation split instead of training: the 25 US-101 validation scenes are too few to choose on
@@ -490,9 +493,16 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
     if extra_val and ds.trk_split is not None:
         raise ConfigError("--extra-val needs a time-split dataset: with a vehicle split (per-track splits) an "
                           "extra scene's tracks have no split of their own")
+    same = lambda q: str(Path(q).resolve())  # a path named two ways is one dataset
+    exempt = {same(k) for k in keep_shared_ids_of}
+    unknown = [str(k) for k in keep_shared_ids_of if same(k) not in {same(p) for p in paths}]
+    if unknown:
+        raise ConfigError(f"--keep-shared-ids {' '.join(unknown)}: not among --extra-data "
+                          f"({' '.join(map(str, paths))})")
     report = {}
     for p in paths:
-        held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude_shared_ids else []
+        exclude = exclude_shared_ids and same(p) not in exempt
+        held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude else []
         anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
         ex = SceneDataset.load(p)
         method = ex.meta.get("split", {}).get("method")
@@ -500,7 +510,7 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
             raise ConfigError(f"{p}: --extra-val needs extra data prepared with the time split (gstcn prepare's "
                               f"default), not {method or 'an unknown'} split: only time blocks keep its val "
                               "scenes apart from its training ones")
-        ok = (~ex.scenes_with_vehicles(held) if exclude_shared_ids else np.ones(len(ex), bool)) & (ex.split >= 0)
+        ok = (~ex.scenes_with_vehicles(held) if exclude else np.ones(len(ex), bool)) & (ex.split >= 0)
         row = {"scenes": int(len(ex))}
         if extra_val:
             own_val = ex.split == SPLITS.index("val")
@@ -573,7 +583,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
-                                           extra_val=train_cfg.extra_val)
+                                           extra_val=train_cfg.extra_val,
+                                           keep_shared_ids_of=train_cfg.keep_shared_ids_of)
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
