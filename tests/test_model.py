@@ -282,25 +282,33 @@ def test_history_groups_split_vehicles_first_seen_during_the_history():
     assert _groups(False, False) is None
 
 
+def _history_batch(hist, hm):
+    """A one-scene SceneBatch of these histories [1, N, T, 2] and masks, with a padding vehicle appended (a
+    copy of the first, not real) and every real vehicle's future observed (zeros)."""
+    from gstcn.data.batching import SceneBatch
+
+    B, N, F = 1, hist.shape[1], 2
+    hist = torch.cat([hist, hist[:, :1]], 1)
+    hm = torch.cat([hm, hm[:, :1]], 1)
+    veh = torch.tensor([[True] * N + [False]])
+    return SceneBatch(hist=hist, hist_mask=hm, fut=torch.zeros(B, N + 1, F, 2),
+                      fut_mask=veh[..., None].expand(B, N + 1, F), veh_mask=veh, centre=torch.tensor([0]),
+                      origin=torch.zeros(B, 2, dtype=torch.float64),
+                      track=torch.arange(N + 1)[None], scene=torch.tensor([0]))
+
+
 def test_speed_groups_band_vehicles_by_their_speed_at_t0():
     """Five vehicles at 5 Hz moving 0.4 / 1.2 / 2.2 / 3.6 m per 0.2 s along the road (2, 6, 11, 18 m/s; one
     also 0.5 m sideways per step, 3.2 m/s in all: speed, not its along-road part) and one first seen at t0
     (no speed to band by); a sixth is padding."""
-    from gstcn.data.batching import SceneBatch
     from gstcn.evaluation.evaluate import _groups, speed_groups
 
-    B, N, T, F = 1, 6, 4, 2
+    B, N, T = 1, 6, 4
     step = torch.tensor([[0.4, 0.0], [1.2, 0.0], [2.2, 0.0], [3.6, 0.0], [0.4, 0.5], [0.0, 0.0]])
     hist = step.view(1, N, 1, 2) * torch.arange(T, dtype=torch.float32).view(1, 1, T, 1)
     hm = torch.ones(B, N, T, dtype=torch.bool)
     hm[0, 5, :-1] = False
-    hist = torch.cat([hist, hist[:, :1]], 1)  # the padding vehicle: a copy of the first, not real
-    hm = torch.cat([hm, hm[:, :1]], 1)
-    veh = torch.tensor([[True] * N + [False]])
-    b = SceneBatch(hist=hist, hist_mask=hm, fut=torch.zeros(B, N + 1, F, 2),
-                   fut_mask=veh[..., None].expand(B, N + 1, F), veh_mask=veh, centre=torch.tensor([0]),
-                   origin=torch.zeros(B, 2, dtype=torch.float64),
-                   track=torch.arange(N + 1)[None], scene=torch.tensor([0]))
+    b = _history_batch(hist, hm)
     g = {k: v[0].tolist() for k, v in speed_groups(b, hz=5.0).items()}
     assert list(g) == ["speed < 5 m/s", "speed 5-10 m/s", "speed 10-15 m/s", "speed >= 15 m/s", "speed unknown"]
     assert g["speed < 5 m/s"] == [True, False, False, False, True, False, False]
@@ -322,23 +330,16 @@ def test_past_cv_groups_band_vehicles_by_how_well_cv_foresaw_their_own_history()
     accelerating with x_t = c t^2, for which the two-point CV made 1 s (5 steps) earlier misses by 30 c at
     every point (c = 0.01 / 0.02 / 0.05: 0.3 / 0.6 / 1.5 m), one first seen during the history (unknown); a
     sixth is padding. At 10 Hz 1 s is 10 steps, more than the history holds: every vehicle unknown."""
-    from gstcn.data.batching import SceneBatch
     from gstcn.evaluation.evaluate import _groups, past_cv_error, past_cv_groups
 
-    B, N, T, F = 1, 5, 8, 2
+    B, N, T = 1, 5, 8
     t = torch.arange(T, dtype=torch.float32)
     along = torch.stack([2.0 * t, 0.01 * t ** 2, 0.02 * t ** 2, 0.05 * t ** 2, 2.0 * t])
     hist = torch.stack([along, torch.zeros_like(along)], -1)[None]
     hist[0, 2, :, 1] = hist[0, 2, :, 0]  # one accelerating across the road as much as along it: the norm counts
     hm = torch.ones(B, N, T, dtype=torch.bool)
     hm[0, 4, :3] = False
-    hist = torch.cat([hist, hist[:, :1]], 1)  # the padding vehicle
-    hm = torch.cat([hm, hm[:, :1]], 1)
-    veh = torch.tensor([[True] * N + [False]])
-    b = SceneBatch(hist=hist, hist_mask=hm, fut=torch.zeros(B, N + 1, F, 2),
-                   fut_mask=veh[..., None].expand(B, N + 1, F), veh_mask=veh, centre=torch.tensor([0]),
-                   origin=torch.zeros(B, 2, dtype=torch.float64),
-                   track=torch.arange(N + 1)[None], scene=torch.tensor([0]))
+    b = _history_batch(hist, hm)
     err, known = past_cv_error(b, hz=5.0)
     assert known[0].tolist() == [True, True, True, True, False, False]
     assert err[0, :4].tolist() == pytest.approx([0.0, 0.3, 0.6 * 2 ** 0.5, 1.5], abs=1e-4)

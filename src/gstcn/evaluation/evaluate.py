@@ -155,13 +155,19 @@ def speed_groups(b, hz: float) -> dict:
     k = min(max(1, round(0.4 * hz)), b.hist.shape[2] - 1)  # history steps in 0.4 s (2 at 5 Hz, 4 at 10 Hz)
     known = b.hist_mask[..., -(k + 1):].all(-1)
     v = torch.linalg.norm(b.hist[:, :, -1] - b.hist[:, :, -1 - k], dim=-1) * hz / k
-    edges = (0.0,) + SPEED_BANDS + (float("inf"),)
+    return _bands(v, known, seen, SPEED_BANDS, "speed", "m/s")
+
+
+def _bands(value, known, seen, bands, what: str, unit: str) -> dict:
+    """{band name: vehicle mask}: the ``seen`` vehicles whose ``value`` is ``known``, by the band edges
+    ``bands`` ("WHAT < a UNIT", "WHAT a-b UNIT", ..., "WHAT >= z UNIT"), then those it is unknown for."""
+    edges = (0.0,) + tuple(bands) + (float("inf"),)
     out = {}
     for lo, hi in zip(edges[:-1], edges[1:]):
-        name = f"speed < {hi:g} m/s" if lo == 0 else (f"speed >= {lo:g} m/s" if hi == float("inf")
-                                                       else f"speed {lo:g}-{hi:g} m/s")
-        out[name] = seen & known & (v >= lo) & (v < hi)
-    out["speed unknown"] = seen & ~known
+        name = f"{what} < {hi:g} {unit}" if lo == 0 else (f"{what} >= {lo:g} {unit}" if hi == float("inf")
+                                                           else f"{what} {lo:g}-{hi:g} {unit}")
+        out[name] = seen & known & (value >= lo) & (value < hi)
+    out[f"{what} unknown"] = seen & ~known
     return out
 
 
@@ -189,16 +195,8 @@ def past_cv_groups(b, hz: float) -> dict:
     ``PAST_CV_BANDS``, and those it is unknown for ("past CV error unknown": entered during the history or has a
     gap). Whether the ellipses follow how quiet and easy to extrapolate a vehicle's own track has been: a site
     with a quieter tracker than the training scenes' shows as wide ellipses in the low bands."""
-    seen = b.veh_mask & b.fut_mask.any(-1)
     err, known = past_cv_error(b, hz)
-    edges = (0.0,) + PAST_CV_BANDS + (float("inf"),)
-    out = {}
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        name = (f"past CV error < {hi:g} m" if lo == 0 else
-                (f"past CV error >= {lo:g} m" if hi == float("inf") else f"past CV error {lo:g}-{hi:g} m"))
-        out[name] = seen & known & (err >= lo) & (err < hi)
-    out["past CV error unknown"] = seen & ~known
-    return out
+    return _bands(err, known, b.veh_mask & b.fut_mask.any(-1), PAST_CV_BANDS, "past CV error", "m")
 
 
 def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: float = 5.0,

@@ -495,7 +495,8 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
                           "extra scene's tracks have no split of their own")
     same = lambda q: str(Path(q).resolve())  # a path named two ways is one dataset
     exempt = {same(k) for k in keep_shared_ids_of}
-    unknown = [str(k) for k in keep_shared_ids_of if same(k) not in {same(p) for p in paths}]
+    named = {same(p) for p in paths}
+    unknown = [str(k) for k in keep_shared_ids_of if same(k) not in named]
     if unknown:
         raise ConfigError(f"--keep-shared-ids {' '.join(unknown)}: not among --extra-data "
                           f"({' '.join(map(str, paths))})")
