@@ -75,6 +75,32 @@ def test_the_us101_profile_is_slower_and_noisier_than_the_demo(sim_file, tmp_pat
         simulation_config(parse("--tracker-noise", "0.1", "-0.5"))
 
 
+def test_lane_wander_moves_quiet_lane_keepers_sideways(tmp_path):
+    """Without tracker noise, SUMO's lane keepers sit exactly on the lane centre (no lateral motion at all,
+    which taught a model trained on it ellipses with no width across the road: docs/results/quiet-sim);
+    --lane-wander (SL2015's lcSigma) lets them drift within the lane by centimetres, as MONA's do."""
+    pytest.importorskip("sumo")
+    from gstcn.cli import build_parser
+    from gstcn.cli.data import simulation_config
+
+    def lateral_steps(*extra):
+        out = tmp_path / f"sim{len(extra)}.txt"
+        assert main(["simulate", "--profile", "us101", "--tracker-noise", "0", "0", "--minutes", "1",
+                     "--warmup", "1.5", "--seed", "3", *extra, "--out", str(out)]) == 0
+        d = read_ngsim(out).df
+        d = d[d.groupby("vehicle_id")["lane"].transform("nunique") == 1]  # vehicles that kept their lane
+        return d.groupby("vehicle_id")["lat"].diff(10).abs().dropna()  # lateral change over 1 s (10 Hz)
+
+    exact, wander = lateral_steps(), lateral_steps("--lane-wander", "0.35")
+    assert exact.quantile(0.68) == 0.0  # most lane-keeping points do not move sideways at all
+    assert 0.01 < wander.median() < 0.3 and wander.quantile(0.68) > 0.02
+    parse = lambda *extra: build_parser().parse_args(["simulate", "--out", "x.txt", *extra])
+    assert simulation_config(parse()).lane_wander == 0.0
+    assert simulation_config(parse("--lane-wander", "0.35")).lane_wander == 0.35
+    with pytest.raises(SystemExit, match="--lane-wander -1.0"):
+        simulation_config(parse("--lane-wander", "-1"))
+
+
 def test_prepare_simulated_file(sim_file, tmp_path):
     ds = prepare([sim_file], tmp_path / "sim.npz")
     s = summarize(ds)

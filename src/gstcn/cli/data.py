@@ -18,6 +18,10 @@ def simulation_config(a):
     if any(v < 0 for v in noise.values()):
         raise SystemExit(f"gstcn simulate: --tracker-noise {' '.join(map(str, a.tracker_noise))}: standard "
                          "deviations in metres, each >= 0")
+    if a.lane_wander is not None:
+        if a.lane_wander < 0:
+            raise SystemExit(f"gstcn simulate: --lane-wander {a.lane_wander}: SUMO's lcSigma, >= 0")
+        noise["lane_wander"] = a.lane_wander
     return sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed, **noise)
 
 
@@ -116,6 +120,9 @@ def register(sub) -> None:
     s.add_argument("--tracker-noise", type=float, nargs=2, metavar=("LON", "LAT"),
                    help="white Gaussian noise added to the recorded positions along / across the road (m, "
                         "standard deviations), instead of the profile's (us101: 0.06 0.03; demo: 0 0)")
+    s.add_argument("--lane-wander", type=float, metavar="SIGMA",
+                   help="cars drift at random within their lane (SUMO's lateral imperfection lcSigma of the "
+                        "sublane model; default 0: lane keepers sit exactly on the lane centre)")
     s.add_argument("--out", required=True, help="output file (NGSIM original text layout)")
     s.set_defaults(fn=cmd_simulate)
 

@@ -43,6 +43,10 @@ class SimConfig:
     car_tau: float = 1.2  # s, desired time headway
     car_sigma: float = 0.3  # driver imperfection (0.1 and 0.2 gave the same traffic statistics with EIDM)
     lc_speed_gain: float = 1.0  # eagerness to change lanes for speed
+    # SL2015's lcSigma: a random lateral drift of a car within its lane (m/s scale). At 0 a lane keeper sits
+    # exactly on the lane centre, so a quiet simulated track has no lateral motion at all, which real drivers
+    # do not do (MONA's lane keepers: a lateral two-point CV error of 2.5-7 cm at 1 s for half the points)
+    lane_wander: float = 0.0
     road_speed: float = 29.1  # m/s, speed limit of the mainline (65 mph)
     # white Gaussian noise added to the recorded positions (m), standing in for a tracker's error:
     # SUMO's positions are exact, while NGSIM's two-point velocities carry the noise of video tracking
@@ -143,7 +147,8 @@ def _write_routes(d: Path, cfg: SimConfig) -> Path:
              f'accel="{cfg.car_accel}" decel="{cfg.car_decel}" carFollowModel="EIDM" tau="{cfg.car_tau}" '
              f'laneChangeModel="SL2015" lcStrategic="1.0" lcCooperative="0.8" lcSpeedGain="{cfg.lc_speed_gain}" '
              'lcKeepRight="0.3" lcSublane="1.0" latAlignment="center" '
-             f'maxSpeedLat="1.0" speedFactor="normc(1.05,0.1,0.75,1.35)" sigma="{cfg.car_sigma}" '
+             f'lcSigma="{cfg.lane_wander}" maxSpeedLat="1.0" speedFactor="normc(1.05,0.1,0.75,1.35)" '
+             f'sigma="{cfg.car_sigma}" '
              'probability="{:.3f}"/>'.format(1 - cfg.truck_share),
              '  <vType id="truck" vClass="truck" length="12.0" width="2.5" minGap="2.5" maxSpeed="28" accel="1.2" '
              'decel="3.5" carFollowModel="EIDM" tau="1.5" laneChangeModel="SL2015" lcStrategic="1.0" '
