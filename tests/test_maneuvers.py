@@ -39,22 +39,36 @@ def test_forward_is_the_most_probable_of_the_six_modes(gstcn_m):
     assert has_maneuvers(gstcn_m) and not has_maneuvers(GSTCN())
 
 
-def test_loss_is_the_nll_under_the_true_maneuvers_plus_their_cross_entropy(gstcn_m, tiny_data):
+@pytest.mark.parametrize("arch", ["gstcn-m", "cslstm-m"])
+def test_loss_is_the_nll_under_the_true_maneuvers_plus_their_cross_entropy(arch, gstcn_m, tiny_data):
+    """... the cross-entropy over the vehicles with a future point only: one without any has no true
+    maneuver, and its placeholder label (keep, normal) must not be taught."""
     from gstcn.gaussian import dof_of, masked_nll
 
+    torch.manual_seed(0)
+    model = gstcn_m
+    if arch == "cslstm-m":
+        model = build_model("cslstm-m").eval()
+        for p in model.parameters():  # as gstcn_m: larger weights, so that the vehicles' class odds differ
+            p.data.mul_(2.0)
     _, _, ds = tiny_data
-    b = collate_scenes(ds, ds.indices("train")[:8])
+    b = collate_scenes(ds, ds.indices("train")[:2])  # few vehicles: one more in the mean shows
     hist, hm, vm = b.inputs
+    i, j = map(int, torch.nonzero(vm & b.fut_mask.any(-1))[-1])
+    b.fut_mask[i, j] = False  # a vehicle that leaves sensor range right after t0
     lat, lon = maneuver_labels(hist, b.fut, b.fut_mask, 0.8, hm)
     with torch.no_grad():
-        loss = gstcn_m.training_loss(b)
-        params, probs = gstcn_m.forward_modes(hist, hm, vm)
+        loss = model.training_loss(b)
+        params, probs = model.forward_modes(hist, hm, vm)
     true = params.gather(0, (2 * lat + lon)[None, :, :, None, None].expand(1, *params.shape[1:]))[0]
-    nll = masked_nll(true, b.fut, b.fut_mask, dof_of(gstcn_m))
+    nll = masked_nll(true, b.fut, b.fut_mask, dof_of(model))
     p_lat = probs.reshape(3, 2, *probs.shape[1:]).sum(1)  # [3, B, N]
     p_lon = probs.reshape(3, 2, *probs.shape[1:]).sum(0)
     ce = -(p_lat.gather(0, lat[None]).log() + p_lon.gather(0, lon[None]).log())[0]
-    assert float(loss) == pytest.approx(float(nll + ce[vm].mean()), rel=1e-5)
+    has_future = vm & b.fut_mask.any(-1)
+    assert not has_future[i, j] and vm[i, j]
+    assert abs(float(loss - (nll + ce[has_future].mean()))) < 1e-5 * float(loss)
+    assert abs(float(loss - (nll + ce[vm].mean()))) > 1e-4 * float(loss)
 
 
 def test_trains_resumes_and_is_scored_as_a_mixture_from_the_command_line(tiny_data, tmp_path):

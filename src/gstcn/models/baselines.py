@@ -149,6 +149,12 @@ def maneuver_labels(hist: torch.Tensor, fut: torch.Tensor, fut_mask: torch.Tenso
     return torch.where(has, lat, 0), torch.where(has, lon, 0)
 
 
+def labelled(veh_mask: torch.Tensor, fut_mask: torch.Tensor) -> torch.Tensor:
+    """[B, N] the vehicles whose maneuver the cross-entropy is taught: those with a future point. One without
+    any has no true maneuver (``maneuver_labels`` gives it keep / normal only as a placeholder)."""
+    return veh_mask & fut_mask.any(-1)
+
+
 class CSLSTM(HasDof, nn.Module):
     def __init__(self, cfg: CSLSTMConfig | None = None):
         super().__init__()
@@ -286,7 +292,7 @@ class CSLSTM(HasDof, nn.Module):
     def training_loss(self, batch) -> torch.Tensor:
         """CS-LSTM-M's loss (``training.loss`` takes it only for a model with maneuvers; a plain CS-LSTM trains
         with the masked NLL of its forward): NLL of the trajectory under the true maneuvers + cross-entropy of
-        the maneuver heads."""
+        the maneuver heads over the vehicles with a future point (``labelled``)."""
         if not self.cfg.use_maneuvers:
             raise ValueError("training_loss is the loss of a CS-LSTM with maneuvers (CS-LSTM-M)")
         hist, hm, vm = batch.inputs
@@ -294,7 +300,7 @@ class CSLSTM(HasDof, nn.Module):
         lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
         nll = masked_nll(self.decode(ctx, self.tail(hist, hm, vm), lat, lon), batch.fut, batch.fut_mask,
                          dof_of(self))
-        w = vm.to(ctx.dtype)
+        w = labelled(vm, batch.fut_mask).to(ctx.dtype)
         ce = (nn.functional.cross_entropy(self.op_lat(ctx).flatten(0, 1), lat.flatten(), reduction="none")
               + nn.functional.cross_entropy(self.op_lon(ctx).flatten(0, 1), lon.flatten(), reduction="none"))
         return nll + (ce * w.flatten()).sum() / w.sum().clamp(min=1)

@@ -281,9 +281,9 @@ class GSTCN(HasDof, nn.Module):
         """CS-LSTM-M's loss, for a GSTCN with maneuvers (``training.loss`` takes it only then; a plain GSTCN
         trains with the masked NLL of its forward): the NLL of the trajectory decoded under the true maneuvers
         (``baselines.maneuver_labels``, from the ground-truth future) plus the cross-entropy of both class
-        heads."""
+        heads over the vehicles with a future point (``baselines.labelled``)."""
         from ..gaussian import dof_of, masked_nll
-        from .baselines import maneuver_labels
+        from .baselines import labelled, maneuver_labels
 
         if not self.cfg.use_maneuvers:
             raise ValueError("training_loss is the loss of a GSTCN with maneuvers (--maneuvers)")
@@ -293,7 +293,7 @@ class GSTCN(HasDof, nn.Module):
         lat, lon = maneuver_labels(hist, batch.fut, batch.fut_mask, self.cfg.brake_ratio, hm)
         p = self._decode(enc, h, tail, lat.flatten(), lon.flatten()).reshape(B, N, self.cfg.fut_steps, 5)
         nll = masked_nll(p, batch.fut, batch.fut_mask, dof_of(self))
-        w = vm.flatten().to(enc.dtype)
+        w = labelled(vm, batch.fut_mask).flatten().to(enc.dtype)
         ce = (nn.functional.cross_entropy(self.op_lat(h[-1]), lat.flatten(), reduction="none")
               + nn.functional.cross_entropy(self.op_lon(h[-1]), lon.flatten(), reduction="none"))
         return nll + (ce * w).sum() / w.sum().clamp(min=1)
