@@ -545,6 +545,27 @@ def test_online_10hz_input_equals_5hz_input(model):
     assert np.abs(a.mean - b.mean).max() < 1e-4
 
 
+@pytest.mark.parametrize("t0", [1.7e9, 5e10])
+def test_online_predictions_do_not_depend_on_the_clocks_origin(model, t0):
+    """Epoch seconds, and a clock that adds its frame period up (t += 0.1), give the predictions of a clock
+    from 0: the frame times drift from the 0.2 s grid by a few float64 spacings, which must not make a vehicle
+    first seen at the oldest grid point unobserved there (it did with a fixed 1e-6 s tolerance: 3 of 48
+    points lost, the means 0.14 m off at 1.7e9 s)."""
+    def run(start, accumulate):
+        pred, t, out = OnlinePredictor(model), start, None
+        for k in range(31):
+            dt = k * 0.1
+            t = t if accumulate else start + dt
+            out = pred.update(t, [7, 8, 9], [(20 * dt, 0.0), (30 + 24 * dt, 3.7), (-25 + 21 * dt, 3.5)])
+            t += 0.1
+        return out
+    ref = run(0.0, False)
+    for accumulate in (False, True):
+        out = run(t0, accumulate)
+        assert (out.observed == ref.observed).all() and out.observed.sum() == 3 * 16
+        assert np.abs(out.mean - ref.mean).max() < 1e-4
+
+
 def test_online_caller_coordinates_round_trip(model):
     tf = SourceTransform(matrix=np.array([[0.0, 1.0], [-1.0, 0.0]]), offset=np.array([5.0, -2.0]))
     road = [[(20 * t, 0.0), (30 + 24 * t, 3.7)] for t in np.arange(16) * 0.2]

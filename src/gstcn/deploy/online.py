@@ -48,6 +48,15 @@ from ..spec import SceneSpec, spec_of
 
 MAX_T = 1e11  # s: beyond it float64 seconds cannot tell the 0.2 s steps apart to the millisecond
 
+
+def time_tolerance(t: float) -> float:
+    """Seconds within which two frame times are the same moment. A caller's clock adds its frame period up
+    (t += 0.1) or converts epoch nanoseconds: within the 3 s history, such times drift from the exact grid by
+    some units of float64's spacing at t (2.4e-7 s at today's epoch seconds, 1.5e-5 s at MAX_T), and a fixed
+    1e-6 s would read a vehicle first seen at the oldest grid point as seen just after it (its first point
+    unobserved). 64 spacings cover 60 such steps; at MAX_T that is 1 ms (3 cm at 30 m/s)."""
+    return 1e-6 + 64 * float(np.spacing(abs(t)))
+
 LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
 
 
@@ -192,7 +201,7 @@ class OnlinePredictor:
         farther apart than ``max_gap``), so a step that falls in a short detection dropout is scored at the
         frame the vehicle is back. An id back after more than ``max_gap`` (or reused) is another track:
         the old track's predictions are not scored against it."""
-        tol = 1e-6
+        tol = time_tolerance(t)
         F = self.spec.fut_steps
         sort = np.argsort(ids, kind="stable")
         ids_sorted = ids[sort]
@@ -329,7 +338,7 @@ class OnlinePredictor:
         ts[rows, cols] = np.fromiter(chain.from_iterable(tr.times for tr in trs), float, total)
         xy[rows, cols, 0] = np.fromiter(chain.from_iterable(tr.xs for tr in trs), float, total)
         xy[rows, cols, 1] = np.fromiter(chain.from_iterable(tr.ys for tr in trs), float, total)
-        tol = 1e-6
+        tol = time_tolerance(t)
         j = (ts[:, None, :] < grid[None, :, None] - tol).sum(-1)  # [n, G] first observation at/after
         cnt = lens[:, None]
         hi = np.minimum(j, cnt - 1)
