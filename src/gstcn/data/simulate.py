@@ -43,9 +43,9 @@ class SimConfig:
     car_tau: float = 1.2  # s, desired time headway
     car_sigma: float = 0.3  # driver imperfection (0.1 and 0.2 gave the same traffic statistics with EIDM)
     lc_speed_gain: float = 1.0  # eagerness to change lanes for speed
-    # SL2015's lcSigma: a random lateral drift of a car within its lane (m/s scale). At 0 a lane keeper sits
-    # exactly on the lane centre, so a quiet simulated track has no lateral motion at all, which real drivers
-    # do not do (MONA's lane keepers: a lateral two-point CV error of 2.5-7 cm at 1 s for half the points)
+    # SL2015's lcSigma, its lateral imperfection: a random drift of a car within its lane. At 0 a lane keeper
+    # sits exactly on the lane centre, so a quiet simulated track has no lateral motion at all, which real
+    # drivers do not do (MONA's lane keepers: a lateral two-point CV error of 2.5-7 cm at 1 s for half the points)
     lane_wander: float = 0.0
     road_speed: float = 29.1  # m/s, speed limit of the mainline (65 mph)
     # white Gaussian noise added to the recorded positions (m), standing in for a tracker's error:

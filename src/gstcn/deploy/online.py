@@ -47,6 +47,7 @@ from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
 
 MAX_T = 1e11  # s: beyond it float64 seconds cannot tell the 0.2 s steps apart to the millisecond
+LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
 
 
 def time_tolerance(t: float) -> float:
@@ -56,8 +57,6 @@ def time_tolerance(t: float) -> float:
     1e-6 s would read a vehicle first seen at the oldest grid point as seen just after it (its first point
     unobserved). 64 spacings cover 60 such steps; at MAX_T that is 1 ms (3 cm at 30 m/s)."""
     return 1e-6 + 64 * float(np.spacing(abs(t)))
-
-LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
 
 
 @dataclass
