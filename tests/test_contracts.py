@@ -74,6 +74,11 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     assert set(cal["nominal"]) == {"68%", "95%"} and "inside_4s" in cal.columns
     assert (d / "ev-reliability.png").stat().st_size > 10_000
     assert "best_of_5 (trajectory samples)" in set(pd.read_csv(d / "ev.csv")["prediction"])
+    assert "best-of-5: per vehicle the sampled trajectory with the lowest ADE" in capsys.readouterr().out
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0", "--no-cv",
+                 "--out", str(d / "ev0")]) == 0
+    assert "means only (--samples 0: no best-of-K)" in capsys.readouterr().out
+    assert set(pd.read_csv(d / "ev0.csv")["prediction"]) == {"mean"}
     # K sampled trajectories next to the means, in the source's coordinates
     assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),
                  "--samples", "3", "--seed", "1"]) == 0

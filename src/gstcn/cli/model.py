@@ -124,8 +124,9 @@ def cmd_evaluate(a) -> int:
     from ..gaussian import SAMPLERS
 
     how = SAMPLERS[a.sampler]
-    print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; best-of-{a.samples}: per vehicle the "
-          f"sampled trajectory with the lowest ADE ({a.sampler} samples: {how})")
+    best = (f"best-of-{a.samples}: per vehicle the sampled trajectory with the lowest ADE ({a.sampler} samples: "
+            f"{how})" if a.samples else "means only (--samples 0: no best-of-K)")
+    print(f"RMSE in metres on {rep['scenes']} {a.split} scenes of {a.data}; {best}")
     print(format_table(rep))
     if adapt:
         print(f"\nSpread adapted causally (--adapt-spread: the scenes in time order, per step the latest "
