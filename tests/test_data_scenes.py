@@ -212,3 +212,46 @@ def test_a_stray_frame_number_costs_no_memory_and_changes_no_scene():
     gap = df[(df["vehicle_id"] != 1) | (df["frame"] < 30) | (df["frame"] > 115)]
     ds = build_scenes(_tracks(gap), SceneConfig())
     assert (ds.trk_vid == 1).sum() == 2
+
+
+def test_track_cv_error_script_measures_the_two_point_cv_error_1s_ahead(tiny_data, capsys):
+    """``scripts/track_cv_error.py`` (the look behind docs/results/lane-wander): a track moving at constant
+    velocity has no error; a lateral step of 0.5 m right after a point shows as 0.5 m across the road 1 s
+    ahead of it; lane keepers are a subset of all points."""
+    import copy
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "track_cv_error.py"
+    spec = importlib.util.spec_from_file_location("track_cv_error", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    _, npz, ds = tiny_data
+    ds = copy.deepcopy(ds)
+    i = int(np.argmax(ds.trk_len))
+    o, n = int(ds.trk_off[i]), int(ds.trk_len[i])
+    ds.valid[o:o + n] = True
+    t = np.arange(n)
+    ds.pos[o:o + n] = np.c_[100.0 + 4.0 * t, np.full(n, 2.0)]  # 20 m/s at 5 Hz, no lateral motion
+    every = script.track_cv_errors(ds)
+    only = script.track_cv_errors(_only_track(ds, i))
+    assert only.shape == (n - 6, 2) and np.abs(only).max() < 1e-9
+    ds.pos[o + 10:o + n, 1] += 0.5  # a lateral step between points 9 and 10
+    stepped = script.track_cv_errors(_only_track(ds, i))
+    # points t = 1 .. n-6 predict t + 5 from (t-1, t): the step falls between t and t + 5 for t = 5 .. 9
+    assert np.allclose(stepped[4:9, 1], 0.5) and np.allclose(stepped[:4, 1], 0.0)
+    assert np.isclose(stepped[9, 1], 2.5) and np.allclose(stepped[10:, 1], 0.0)  # t = 10 reads a 2.5 m/s jump
+    assert np.allclose(stepped[:, 0], 0.0)
+    assert 0 < len(script.track_cv_errors(ds, lane_keepers=True)) <= len(every) and (every >= 0).all()
+    assert script.main([str(npz), "--lane-keepers"]) == 0 and "points; |error| at quantiles" in capsys.readouterr().out
+
+
+def _only_track(ds, i):
+    """The dataset with every track but ``i`` unobserved (so the script reads that one alone)."""
+    import copy
+
+    d = copy.deepcopy(ds)
+    for k in range(len(d.trk_vid)):
+        if k != i:
+            d.valid[d.trk_off[k]:d.trk_off[k] + d.trk_len[k]] = False
+    return d
