@@ -14,15 +14,15 @@ def simulation_config(a):
     """The SimConfig of ``gstcn simulate``: the profile's settings, then the flags given."""
     from ..data.simulate import sim_config
 
-    noise = {} if a.tracker_noise is None else {"noise_lon": a.tracker_noise[0], "noise_lat": a.tracker_noise[1]}
-    if any(v < 0 for v in noise.values()):
+    overrides = {} if a.tracker_noise is None else {"noise_lon": a.tracker_noise[0], "noise_lat": a.tracker_noise[1]}
+    if any(v < 0 for v in overrides.values()):
         raise SystemExit(f"gstcn simulate: --tracker-noise {' '.join(map(str, a.tracker_noise))}: standard "
                          "deviations in metres, each >= 0")
     if a.lane_wander is not None:
         if a.lane_wander < 0:
             raise SystemExit(f"gstcn simulate: --lane-wander {a.lane_wander}: SUMO's lcSigma, >= 0")
-        noise["lane_wander"] = a.lane_wander
-    return sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed, **noise)
+        overrides["lane_wander"] = a.lane_wander
+    return sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed, **overrides)
 
 
 def cmd_simulate(a) -> int:
