@@ -40,7 +40,8 @@ def cmd_simulate(a) -> int:
 
 def scene_config(a) -> SceneConfig:
     return SceneConfig(hist_seconds=a.history, fut_seconds=a.future, stride_seconds=a.stride,
-                       lon_range=a.range, adjacent_lanes=a.adjacent_lanes, order=a.order)
+                       lon_range=a.range, adjacent_lanes=a.adjacent_lanes, order=a.order,
+                       centre_future_seconds=getattr(a, "centre_future", None))
 
 
 def cmd_prepare(a) -> int:
@@ -103,6 +104,10 @@ def add_scene_args(s) -> None:
     s.add_argument("--history", type=float, default=c.hist_seconds, help="history seconds (plus the current point)")
     s.add_argument("--future", type=float, default=c.fut_seconds, help="future seconds")
     s.add_argument("--stride", type=float, default=c.stride_seconds, help="seconds between windows of one recording")
+    s.add_argument("--centre-future", type=float, metavar="SECONDS",
+                   help="a centre vehicle needs only this much of its future observed (default: the whole "
+                        "--future); for training scenes of sites whose tracks are shorter than a window, e.g. "
+                        "MONA-Merge; the loss and metrics count only observed future points")
     s.add_argument("--range", type=float, default=c.lon_range, help="+- metres longitudinally around the centre")
     s.add_argument("--adjacent-lanes", type=int, default=c.adjacent_lanes,
                    help="lanes on each side of the centre's lane")

@@ -3,7 +3,8 @@
 A scene is (recording, t0, centre vehicle, member vehicles in canonical order):
   * t0 is the last observed frame; history = the ``hist_steps`` points up to and including t0 at 5 Hz,
     future = the ``fut_steps`` points after t0 (defaults: 3 s -> 16 points incl. t0, 5 s -> 25 points).
-  * the centre vehicle is observed at every history and future point (so centre RMSE is defined);
+  * the centre vehicle is observed at every history and future point (so centre RMSE is defined), or, with
+    ``centre_future_seconds``, at every history point and the first of its future ones;
   * members are all vehicles present at t0 within +-``lon_range`` m of the centre longitudinally and in the
     centre's own lane or one of the ``adjacent_lanes`` lanes on each side (where a lane is unknown, within
     ``lateral_range`` m laterally). Members may be only partly observed: masks mark missing points.
@@ -44,6 +45,10 @@ class SceneConfig:
     lateral_range: float = 5.5  # used only where a lane id is unknown (0)
     order: str = "lane"
     split_speed: float = MAX_PLAUSIBLE_SPEED  # m/s: a faster step cuts a track in two (prepare: --max-speed)
+    # seconds of its future a centre must be observed for (prepare: --centre-future); None: the whole future.
+    # Shorter makes scenes of sites whose tracks are shorter than a window (MONA-Merge), for training: the
+    # loss and the metrics count only observed future points, and such scenes have no centre RMSE at 5 s
+    centre_future_seconds: float | None = None
 
     def __post_init__(self):
         _positive(self, {"hz": "", "stride_seconds": "--stride", "lon_range": "--range", "lateral_range": "",
@@ -54,6 +59,11 @@ class SceneConfig:
             raise ConfigError(f"--history {self.hist_seconds:g} s / --future {self.fut_seconds:g} s at {self.hz:g} Hz "
                               f"give {self.hist_steps} history and {self.fut_steps} future points; at least 2 and 1 "
                               f"are needed")
+        if self.centre_future_seconds is not None:
+            _positive(self, {"centre_future_seconds": "--centre-future"}, hi=self.fut_seconds)
+            if self.centre_fut_steps < 1:
+                raise ConfigError(f"--centre-future {self.centre_future_seconds:g} s at {self.hz:g} Hz is less "
+                                  f"than one future point")
         if not isinstance(self.adjacent_lanes, (int, np.integer)) or not 0 <= self.adjacent_lanes <= 20:
             raise ConfigError(f"--adjacent-lanes must be a whole number 0..20, got {self.adjacent_lanes!r}")
         if self.order not in ("lane", "longitudinal"):
@@ -73,6 +83,12 @@ class SceneConfig:
     @property
     def fut_steps(self) -> int:
         return int(round(self.fut_seconds * self.hz))
+
+    @property
+    def centre_fut_steps(self) -> int:  # future points a centre is observed at
+        if self.centre_future_seconds is None:
+            return self.fut_steps
+        return int(round(self.centre_future_seconds * self.hz))
 
     def spec(self) -> SceneSpec:
         return SceneSpec(hz=self.hz, hist_steps=self.hist_steps, fut_steps=self.fut_steps, lon_range=self.lon_range)
@@ -427,7 +443,7 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
     each centre the members within its longitudinal range and lanes. Only member track indices are stored;
     ``SceneDataset.gather`` reads the windows from the tracks on demand."""
     cfg = cfg or SceneConfig()
-    step, th, tf = cfg.step, cfg.hist_steps, cfg.fut_steps
+    step, th, tf = cfg.step, cfg.hist_steps, cfg.centre_fut_steps  # tf: the future a centre must have
     recordings = tracks.recordings
     # a run ends where a vehicle is missing for longer than a whole scene window
     window = (cfg.hist_steps + cfg.fut_steps) * step
@@ -455,7 +471,7 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         lon, lat, ln = pos[rw, 0], pos[rw, 1], lane[rw]
         perm = canonical_order(ln, lon, lat, trk["trk_vid"][tr], cfg.order)
         tr, rw, lon, lat, ln = tr[perm], rw[perm], lon[perm], lat[perm], ln[perm]
-        # centre candidates: observed at every point of the window
+        # centre candidates: observed at every point of the window (of its first tf future points)
         lo = rw - (th - 1)
         hi = rw + tf
         inside = (t0 - (th - 1) * step >= trk["trk_start"][tr]) & \
@@ -479,8 +495,9 @@ def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset
         sc_n.append(n_per.astype(np.int32))
         members.append(tr[mj].astype(np.int32))
     if not sc_t0:
+        fut = cfg.fut_seconds if cfg.centre_future_seconds is None else cfg.centre_future_seconds
         raise DataError(f"{tracks.source}: no vehicle is observed for a whole window of "
-                         f"{cfg.hist_seconds} s + {cfg.fut_seconds} s; nothing to predict")
+                         f"{cfg.hist_seconds} s + {fut} s; nothing to predict")
     sc_n_a = np.concatenate(sc_n)
     ds = SceneDataset(**trk, pos=pos, lane=lane, valid=valid, sc_rec=np.concatenate(sc_rec),
                       sc_t0=np.concatenate(sc_t0), sc_centre=np.concatenate(sc_centre),
@@ -498,7 +515,8 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     so what is said of a recording below holds for a group of them.
     time: each group is cut into blocks of ``block_seconds`` of its time axis; blocks are shuffled (seeded)
           and given to the splits by ``fractions``; a window whose span [t0 - history, t0 + future] crosses
-          a block boundary is left out (split -1), so no two windows of different splits share a moment.
+          a block boundary is left out (split -1), so no two windows of different splits share a moment
+          (kept where only one split has a non-zero fraction: all its blocks are one split).
     vehicle: by (group, vehicle id), as CS-LSTM splits by vehicle; a scene takes its centre's split, and a
           member of another split stays an input but its future is not ground truth there (``trk_split``),
           so no (vehicle, time) of the ground truth is in two splits.
@@ -545,7 +563,8 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     if cfg.method == "time":
         key, crosses = ds.time_blocks(cfg.block_seconds)
         split[~held] = to_split(key[~held])
-        split[crosses & ~held] = -1
+        if (fr > 0).sum() > 1:  # with one split (e.g. --fractions 1 0 0) no boundary is between two splits
+            split[crosses & ~held] = -1
     elif cfg.method == "vehicle":
         trk_split = np.full(len(ds.trk_rec), 2, np.int8)
         trk_split[~held_trk] = to_split((group[ds.trk_rec] * (1 << 40) + ds.trk_vid)[~held_trk])
