@@ -119,6 +119,85 @@ def test_no_vehicle_long_enough_is_a_clear_error():
         build_scenes(_tracks(df))
 
 
+def test_centre_future_makes_scenes_of_tracks_shorter_than_a_window():
+    """``--centre-future``: a centre needs its whole history and only the first seconds of its future; the
+    future it lacks is masked (never a made-up point); the default still wants the whole window."""
+    df = synthetic_tracks(n_lanes=1, per_lane=3, seconds=6)  # 6 s tracks: no 3 s + 5 s window fits
+    with pytest.raises(ValueError, match="no vehicle is observed for a whole window of 3.0 s \\+ 5.0 s"):
+        build_scenes(_tracks(df))
+    cfg = SceneConfig(centre_future_seconds=1.0)
+    assert (cfg.centre_fut_steps, cfg.fut_steps, cfg.spec()) == (5, 25, SceneConfig().spec())
+    ds = build_scenes(_tracks(df), cfg)
+    assert set(ds.sc_t0) == {30, 40, 50}  # t0 - 3 s >= 0 and t0 + 1 s <= 6 s, stride 1 s
+    assert (ds.sc_n == 3).all() and len(ds) == 9
+    for i in range(len(ds)):
+        b = ds.gather([i])
+        c, t0 = b["centre"][0], int(ds.sc_t0[i])
+        observed = np.arange(1, 26) * 2 + t0 <= 60  # future samples at t0 + 2k frames that are in the track
+        assert b["hist_mask"][0, c].all()
+        np.testing.assert_array_equal(b["fut_mask"][0, c], observed)
+        assert np.isnan(b["fut"][0, c][~observed]).all() and not np.isnan(b["fut"][0, c][observed]).any()
+    with pytest.raises(ValueError, match="--centre-future"):
+        SceneConfig(centre_future_seconds=6.0)  # more than --future
+    with pytest.raises(ValueError, match="less than one future point"):
+        SceneConfig(centre_future_seconds=0.05)
+
+
+def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_path):
+    df = synthetic_tracks(n_lanes=2, per_lane=2, seconds=6)
+    src = tmp_path / "short.txt"
+    write_ngsim(df, src)
+    out = tmp_path / "short.npz"
+    assert main(["prepare", str(src), "--centre-future", "2", "--fractions", "1", "0", "0",
+                 "--out", str(out)]) == 0
+    ds = SceneDataset.load(out)
+    assert ds.config.centre_future_seconds == 2.0 and len(ds) > 0
+    assert ds.config.centre_fut_steps == 10 and set(np.unique(ds.split)) == {0}
+
+
+def test_with_one_split_windows_across_time_blocks_are_kept():
+    """Blocks of time keep splits apart; with all blocks in one split (--fractions 1 0 0) no window is left out."""
+    df = synthetic_tracks(n_lanes=2, per_lane=2, seconds=100)
+    one = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", fractions=(1, 0, 0), block_seconds=20))
+    assert (one.split == 0).all()
+    three = assign_splits(build_scenes(_tracks(df)), SplitConfig(method="time", block_seconds=20))
+    assert (three.split == -1).any()
+
+
+def test_drop_shared_vehicles_script_drops_every_scene_holding_one_of_the_others_vehicles(tmp_path, capsys):
+    """``scripts/drop_shared_vehicles.py`` (docs/results/mona-merge): a scene goes iff one of its vehicles (centre
+    or member) has an id of the other dataset's scenes (of the site named, with PATH:SITE)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "drop_shared_vehicles.py"
+    spec = importlib.util.spec_from_file_location("drop_shared_vehicles", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    two_lanes = synthetic_tracks(n_lanes=2, per_lane=3, seconds=12, gap=40.0)
+    ds = assign_splits(build_scenes(_tracks(two_lanes), SceneConfig(lon_range=50.0, adjacent_lanes=0)),
+                       SplitConfig(method="time", fractions=(1, 0, 0)))
+    a = ds.save(tmp_path / "a.npz")
+    other = synthetic_tracks(n_lanes=1, per_lane=1, seconds=9).assign(vehicle_id=2)  # shares vehicle 2 only
+    b = assign_splits(build_scenes(_tracks(other)), SplitConfig(method="time", fractions=(1, 0, 0)))
+    b.meta["sites"] = {r: "SITE_B" for r in b.recordings}
+    b = b.save(tmp_path / "b.npz")
+    holds = np.array([2 in ds.trk_vid[ds.members[ds.sc_off[i]:ds.sc_off[i] + ds.sc_n[i]]] for i in range(len(ds))])
+    assert holds.any() and not holds.all()
+    kept, dropped = script.drop_shared(ds, np.array([2]))
+    assert dropped == holds.sum() and len(kept) == (~holds).sum()
+    np.testing.assert_array_equal(kept.sc_t0, ds.sc_t0[~holds])
+    for i in range(len(kept)):
+        assert 2 not in kept.trk_vid[kept.members[kept.sc_off[i]:kept.sc_off[i] + kept.sc_n[i]]]
+    out = tmp_path / "kept.npz"
+    assert script.main([str(a), f"{b}:SITE_B", "--out", str(out)]) == 0
+    again = SceneDataset.load(out)
+    assert len(again) == len(kept) and again.meta["dropped_shared_vehicles"]["scenes_dropped"] == dropped
+    assert f"{dropped} scenes dropped" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no scene of site"):
+        script.main([str(a), f"{b}:ELSEWHERE", "--out", str(out)])
+
+
 def _span(ds, i):
     c = ds.config
     return ds.sc_rec[i], ds.sc_t0[i] - (c.hist_steps - 1) * c.step, ds.sc_t0[i] + c.fut_steps * c.step

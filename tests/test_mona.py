@@ -14,6 +14,7 @@ from gstcn.data.sources import load_tracks
 from gstcn.data.tracks import to_frame_grid
 
 MONA_EAST = SHARED_DATA / "mona-munich-commonroad" / "east"
+MONA_MERGE = SHARED_DATA / "mona-munich-commonroad" / "merge"
 US101_FILE = COMMONROAD_DIR / "USA_US101-13_1_T-1.xml"
 
 
@@ -122,6 +123,25 @@ def test_a_site_can_be_held_out_whole_for_testing(tmp_path):
     assert per_site["USA_US101"]["test"] == 0 and per_site["USA_US101"]["train"] > per_site["USA_US101"]["val"] > 0
     with pytest.raises(ValueError, match="not in the data"):
         prepare([US101_FILE], split_cfg=SplitConfig(test_sites=("nowhere",)))
+
+
+def test_mona_merge_gives_training_scenes_with_a_shorter_centre_future(east):
+    """MONA-Merge's tracks are mostly shorter than 3 s + 5 s (shared/data/README.md): the whole window gives a
+    handful of scenes, a centre future of 1 s hundreds (docs/results/mona-merge). It is the section next to
+    MONA-East, recorded at the same time with one numbering: about a hundred of its vehicles are East's."""
+    need(MONA_MERGE)
+    whole = prepare([MONA_MERGE], split_cfg=SplitConfig(fractions=(1, 0, 0)))
+    short = prepare([MONA_MERGE], scene_cfg=SceneConfig(centre_future_seconds=1.0),
+                    split_cfg=SplitConfig(fractions=(1, 0, 0)))
+    assert len(whole) < 10 and len(short) > 500 and (short.split == 0).all()
+    assert set(short.scene_sites()) == {"C-DEU_MONAMerge"}
+    b = short.gather(np.arange(len(short)))
+    centre = b["centre"]
+    rows = np.arange(len(short))
+    assert b["hist_mask"][rows, centre].all() and b["fut_mask"][rows, centre, :5].all()
+    assert not b["fut_mask"][rows, centre, -1].all()  # many centres leave the section before 5 s
+    shared = np.intersect1d(east.df["vehicle_id"].unique(), short.trk_vid)
+    assert 80 <= len(shared) <= 110
 
 
 def test_lanelets_without_neighbours_or_links_give_one_direction_and_unknown_lanes(tmp_path):
