@@ -1,0 +1,63 @@
+"""Mean +- sd over seeds of one model's `gstcn evaluate --out` reports: the README's "seeds 0-4 (mean ± sd)" rows.
+
+One report per seed (each with one model besides the CV baselines, `--model` picks it, default GSTCN): RMSE of
+the means at 1..5 s and its average, for all vehicles, the centre one and each vehicle group the report holds
+(`--by-history`: full history / entered during history); best of K; NLL; the average as a multiple of each CV
+baseline's (the same scenes in every report); each seed's average; and the 68% / 95% ellipses' coverage range
+over seeds and horizons.
+
+    python scripts/seed_summary.py docs/results/mona-merge/rtm-s{0,1,2,3,4}-eval.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+
+def mean_sd(rows) -> str:
+    a = np.asarray(rows, float)
+    return " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in zip(a.mean(0), a.std(0, ddof=1) if len(a) > 1 else 0 * a[0]))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("reports", nargs="+", help="report.json of `gstcn evaluate --out`, one per seed")
+    ap.add_argument("--model", default="GSTCN", help="the model's name in the reports (default GSTCN)")
+    a = ap.parse_args(argv)
+    reps = [json.load(open(p)) for p in a.reports]
+    models = [r["results"][a.model] for r in reps]
+    best = next((k for k in models[0] if k.startswith("best_of_")), None)
+
+    def row(name, pick):
+        vals = [pick(m) for m in models]
+        print(f"{name:32s} {mean_sd([v + [float(np.mean(v))] for v in vals])}   (1..5 s | avg)")
+
+    print(f"{len(reps)} reports, {reps[0].get('scenes')} {reps[0].get('split')} scenes, model {a.model}")
+    row("mean, all", lambda m: m["mean"]["rmse"])
+    row("mean, centre", lambda m: m["mean"]["rmse_centre"])
+    if best:
+        row(f"{best}, all", lambda m: m[best]["rmse"])
+    for g in models[0].get("groups", {}):
+        if np.isfinite(models[0]["groups"][g]["rmse_avg"]):
+            row(f"mean, {g}", lambda m, g=g: m["groups"][g]["rmse"])
+    nll = [m["mean"]["nll"] for m in models]
+    print(f"{'NLL':32s} {np.mean(nll):.3f} ± {np.std(nll, ddof=1) if len(nll) > 1 else 0:.3f}")
+    avg = [m["mean"]["rmse_avg"] for m in models]
+    print(f"{'each seed, mean avg':32s} " + " / ".join(f"{v:.3f}" for v in avg))
+    for base in (k for k in reps[0]["results"] if k.startswith("CV")):
+        b = reps[0]["results"][base]["mean"]["rmse_avg"]
+        below = all((np.array(m["mean"]["rmse"]) < np.array(reps[0]["results"][base]["mean"]["rmse"])).all()
+                    for m in models)
+        print(f"{'x ' + base:32s} {np.mean(avg) / b:.3f} (its avg {b:.3f} m; per seed "
+              f"{min(avg) / b:.3f}-{max(avg) / b:.3f}); below it at every horizon for every seed: {below}")
+    for level in ("0.68", "0.95"):
+        cov = np.array([m["mean"]["coverage"][level] for m in models]) * 100
+        print(f"{level} ellipses: {cov.min():.1f}-{cov.max():.1f}% over seeds and horizons; mean per horizon "
+              + " / ".join(f"{c:.1f}" for c in cov.mean(0)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

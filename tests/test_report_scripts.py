@@ -1,0 +1,45 @@
+"""The scripts that turn `gstcn evaluate` reports into the README's numbers, on hand-made reports."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _report(path, rmse, cv, nll, cov68):
+    def part(r, **kw):
+        return {"rmse": r, "rmse_avg": float(np.mean(r)), "rmse_centre": [x / 2 for x in r], "nll": nll,
+                "coverage": {"0.68": cov68, "0.95": [0.95] * 5}, **kw}
+    rep = {"split": "test", "scenes": 7, "results": {
+        "GSTCN": {"mean": part(rmse), "best_of_5": part([x * 0.6 for x in rmse])},
+        "CV (last 2 points)": {"mean": part(cv)}}}
+    path.write_text(json.dumps(rep))
+    return str(path)
+
+
+def test_seed_summary_gives_mean_sd_ratios_and_coverage_ranges(tmp_path, capsys):
+    """Two seeds: the per-horizon mean and sample sd, the average's multiple of CV, the coverage range."""
+    cv = [1.0, 2.0, 3.0, 4.0, 5.0]
+    a = _report(tmp_path / "a.json", [0.5, 1.0, 1.5, 2.0, 2.5], cv, 1.0, [0.60, 0.62, 0.64, 0.66, 0.68])
+    b = _report(tmp_path / "b.json", [0.7, 1.2, 1.7, 2.2, 2.7], cv, 2.0, [0.70, 0.70, 0.70, 0.70, 0.70])
+    assert _script("seed_summary").main([a, b]) == 0
+    out = capsys.readouterr().out
+    sd = np.std([0.5, 0.7], ddof=1)  # 0.141
+    assert f"0.600 ± {sd:.3f} | 1.100 ± {sd:.3f}" in out and f"1.600 ± {sd:.3f}   (1..5 s | avg)" in out
+    assert "best_of_5, all                   0.360 ±" in out
+    assert "NLL                              1.500 ± 0.707" in out
+    assert "each seed, mean avg              1.500 / 1.700" in out
+    assert "x CV (last 2 points)             0.533 (its avg 3.000 m; per seed 0.500-0.567)" in out
+    assert "below it at every horizon for every seed: True" in out
+    assert "0.68 ellipses: 60.0-70.0% over seeds and horizons; mean per horizon 65.0 / 66.0 / 67.0 / 68.0 / 69.0" in out
