@@ -79,6 +79,14 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
                  "--out", str(d / "ev0")]) == 0
     assert "means only (--samples 0: no best-of-K)" in capsys.readouterr().out
     assert set(pd.read_csv(d / "ev0.csv")["prediction"]) == {"mean"}
+    # --split all: every scene of the file, those left out at time-block boundaries too, and a warning
+    ds = SceneDataset.load(npz)
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0", "--no-cv",
+                 "--split", "all", "--out", str(d / "evall")]) == 0
+    assert "--split all: every scene of" in capsys.readouterr().err
+    rep_all = json.loads((d / "evall.json").read_text())
+    assert rep_all["split"] == "all" and rep_all["scenes"] == len(ds) > rep["scenes"]
+    np.testing.assert_array_equal(ds.indices("all"), np.arange(len(ds)))
     # K sampled trajectories next to the means, in the source's coordinates
     assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),
                  "--samples", "3", "--seed", "1"]) == 0

@@ -48,7 +48,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     check_spec(model, ds)
     if samples < 0:
         raise ConfigError(f"--samples must be >= 0, got {samples}")
-    idx = ds.indices(split) if split != "all" else np.arange(len(ds))
+    idx = ds.indices(split)
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)
     dof = fixed_dof(model)

@@ -108,6 +108,9 @@ def cmd_evaluate(a) -> int:
     )
 
     ds = SceneDataset.load(a.data)
+    if a.split == "all":
+        print(f"--split all: every scene of {a.data}, its train and val scenes too; a fair score only where the "
+              "models never trained on this file", file=sys.stderr)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     transform = None
     if a.entering:
@@ -300,7 +303,8 @@ def register(sub) -> None:
     s = sub.add_parser("evaluate", help="RMSE table of trained checkpoints (GSTCN or baselines) against CV")
     s.add_argument("--checkpoint", nargs="+", required=True)
     s.add_argument("--data", required=True)
-    s.add_argument("--split", default="test", choices=["train", "val", "test"])
+    s.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
+                   help="the scenes scored (all: every scene of --data, for a file the model never saw)")
     s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
     add_sampler_flag(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed")

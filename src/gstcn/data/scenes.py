@@ -235,6 +235,10 @@ class SceneDataset:
         return group[self.sc_rec] * (1 << 32) + b0, b0 != b1
 
     def indices(self, split: str | None) -> np.ndarray:
+        """Scene indices of a split; None: every scene in a split; "all": every scene, those left out at
+        time-block boundaries (-1) included (to score or predict a file the model never saw as a whole)."""
+        if split == "all":
+            return np.arange(len(self))
         if split is None:
             return np.flatnonzero(self.split >= 0)
         return np.flatnonzero(self.split == SPLITS.index(split))
