@@ -24,11 +24,9 @@ from gstcn.data.scenes import SceneDataset
 def vehicles_of(path: str) -> np.ndarray:
     name, _, site = path.partition(":")
     ds = SceneDataset.load(name)
-    idx = ds.indices(None)
-    if site:
-        idx = idx[ds.scene_sites()[idx] == site]
-        if not len(idx):
-            raise SystemExit(f"{name}: no scene of site {site!r} (sites: {sorted(set(ds.scene_sites()))})")
+    idx = ds.site_indices(site) if site else ds.indices(None)
+    if site and not len(idx):
+        raise SystemExit(f"{name}: no scene of site {site!r} (sites: {sorted(set(ds.scene_sites()))})")
     return np.unique(ds.vehicle_ids(idx))
 
 

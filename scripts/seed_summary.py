@@ -47,9 +47,9 @@ def main(argv=None) -> int:
     avg = [m["mean"]["rmse_avg"] for m in models]
     print(f"{'each seed, mean avg':32s} " + " / ".join(f"{v:.3f}" for v in avg))
     for base in (k for k in reps[0]["results"] if k.startswith("CV")):
-        b = reps[0]["results"][base]["mean"]["rmse_avg"]
-        below = all((np.array(m["mean"]["rmse"]) < np.array(reps[0]["results"][base]["mean"]["rmse"])).all()
-                    for m in models)
+        cv = reps[0]["results"][base]["mean"]
+        b = cv["rmse_avg"]
+        below = all((np.array(m["mean"]["rmse"]) < np.array(cv["rmse"])).all() for m in models)
         print(f"{'x ' + base:32s} {np.mean(avg) / b:.3f} (its avg {b:.3f} m; per seed "
               f"{min(avg) / b:.3f}-{max(avg) / b:.3f}); below it at every horizon for every seed: {below}")
     for level in ("0.68", "0.95"):

@@ -41,7 +41,7 @@ def cmd_simulate(a) -> int:
 def scene_config(a) -> SceneConfig:
     return SceneConfig(hist_seconds=a.history, fut_seconds=a.future, stride_seconds=a.stride,
                        lon_range=a.range, adjacent_lanes=a.adjacent_lanes, order=a.order,
-                       centre_future_seconds=getattr(a, "centre_future", None))
+                       centre_future_seconds=a.centre_future)
 
 
 def cmd_prepare(a) -> int:
