@@ -310,10 +310,13 @@ class OnlinePredictor:
         return arr
 
     def _forget(self, t: float) -> None:
-        keep_after = t - self.horizon - self.max_gap - 1e-9
+        # the margins are _history's tolerance: an absence of max_gap that the frame times stretch by a few
+        # float64 spacings (epoch seconds) is still one that _history bridges, so the track is kept
+        tol = time_tolerance(t)
+        keep_after = t - self.horizon - self.max_gap - tol
         for vid in list(self.tracks):
             tr = self.tracks[vid]
-            if tr.times[-1] < t - self.max_gap - 1e-9:  # absent for too long: a new track if it returns
+            if tr.times[-1] < t - self.max_gap - tol:  # absent for too long: a new track if it returns
                 del self.tracks[vid]
                 continue
             while len(tr.times) > 1 and tr.times[1] <= keep_after:
