@@ -16,6 +16,7 @@ import argparse
 import numpy as np
 
 from gstcn.data.scenes import SceneDataset
+from gstcn.evaluation.metrics import cv_residual_1s, cv_residual_1s_valid
 
 QUANTILES = (0.5, 0.68, 0.9, 0.95)
 
@@ -33,12 +34,10 @@ def track_cv_errors(ds: SceneDataset, site: str | None = None, lane_keepers: boo
         if n < k + 2:
             continue
         p, v, lane = ds.pos[o:o + n], ds.valid[o:o + n], ds.lane[o:o + n]
-        now, before, later = slice(1, n - k), slice(0, n - k - 1), slice(k + 1, n)
-        ok = v[now] & v[before] & v[later]
+        ok = cv_residual_1s_valid(v, k)
         if lane_keepers:
-            ok &= (lane[now] == lane[before]) & (lane[later] == lane[before])
-        pred = p[now] + k * (p[now] - p[before])
-        out.append(np.abs(p[later] - pred)[ok])
+            ok &= (lane[1:n - k] == lane[:n - k - 1]) & (lane[k + 1:] == lane[:n - k - 1])
+        out.append(np.abs(cv_residual_1s(p, k))[ok])
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 

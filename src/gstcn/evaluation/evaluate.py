@@ -15,7 +15,7 @@ from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
-from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k
+from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k, cv_residual_1s
 from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
 
 
@@ -184,9 +184,7 @@ def past_cv_error(b, hz: float) -> tuple[torch.Tensor, torch.Tensor]:
     known = b.veh_mask & b.hist_mask.all(-1)
     if T < k + 2:
         return torch.zeros(known.shape), torch.zeros_like(known)
-    h = b.hist
-    pred = h[:, :, 1:T - k] + k * (h[:, :, 1:T - k] - h[:, :, :T - k - 1])  # made at t - k for t = k + 1 .. T - 1
-    err = torch.linalg.norm(h[:, :, k + 1:] - pred, dim=-1).pow(2).mean(-1).sqrt()
+    err = torch.linalg.norm(cv_residual_1s(b.hist, k), dim=-1).pow(2).mean(-1).sqrt()
     return err, known
 
 
