@@ -8,7 +8,8 @@ shared either way (the sections do not overlap), but the same drivers' other mom
     python scripts/drop_shared_vehicles.py runs/merge.npz runs/mona-east-a.npz:C-DEU_MONAEast \
         runs/mona-east-b.npz:C-DEU_MONAEast --out runs/merge-no-east.npz
 
-``PATH:SITE`` takes the vehicles of one site's scenes only (every scene of PATH otherwise). The ids compared
+``PATH:SITE`` takes the vehicles of one site's scenes only (every scene of PATH otherwise), those left out
+of every split at time-block boundaries included. The ids compared
 are the datasets' own (``trk_vid``), so this is only meaningful between datasets that number vehicles alike
 (the files of one recording campaign, e.g. MONA's sites).
 """
@@ -24,7 +25,8 @@ from gstcn.data.scenes import SceneDataset
 def vehicles_of(path: str) -> np.ndarray:
     name, _, site = path.partition(":")
     ds = SceneDataset.load(name)
-    idx = ds.site_indices(site) if site else ds.indices(None)
+    # every scene, those left out at time-block boundaries too: their drivers are the other dataset's as well
+    idx = ds.site_indices(site, "all") if site else ds.indices("all")
     if site and not len(idx):
         raise SystemExit(f"{name}: no scene of site {site!r} (sites: {sorted(set(ds.scene_sites()))})")
     return np.unique(ds.vehicle_ids(idx))

@@ -196,6 +196,12 @@ def test_drop_shared_vehicles_script_drops_every_scene_holding_one_of_the_others
     assert f"{dropped} scenes dropped" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no scene of site"):
         script.main([str(a), f"{b}:ELSEWHERE", "--out", str(out)])
+    # the other dataset's scenes left out of every split (time-block boundaries) still name its drivers
+    left_out = SceneDataset.load(b)
+    left_out.split[:] = -1
+    left_out = left_out.save(tmp_path / "left-out.npz")
+    assert script.vehicles_of(str(left_out)).tolist() == [2]
+    assert script.vehicles_of(f"{left_out}:SITE_B").tolist() == [2]
 
 
 def _span(ds, i):
