@@ -79,14 +79,38 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
                  "--out", str(d / "ev0")]) == 0
     assert "means only (--samples 0: no best-of-K)" in capsys.readouterr().out
     assert set(pd.read_csv(d / "ev0.csv")["prediction"]) == {"mean"}
-    # --split all: every scene of the file, those left out at time-block boundaries too, and a warning
-    ds = SceneDataset.load(npz)
-    assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0", "--no-cv",
+    # --split all is refused on a file the checkpoint's run trained on (its config.json names it) ...
+    for cmd, out in (("evaluate", d / "evall"), ("predict", d / "pall.csv")):
+        assert main([cmd, "--checkpoint", str(best), "--data", str(npz), "--split", "all", "--out", str(out)]) == 2
+        assert f"was trained on {npz}" in capsys.readouterr().err
+    # ... and on another file scores every scene, those left out at time-block boundaries (split -1) too
+    timed = d / "timed.npz"
+    assert main(["prepare", str(d / "traffic.txt"), "--out", str(timed), "--history", "2", "--future", "4",
+                 "--block", "10"]) == 0
+    ds = SceneDataset.load(timed)
+    assert (ds.split == -1).any()
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(timed), "--samples", "0", "--no-cv",
                  "--split", "all", "--out", str(d / "evall")]) == 0
     assert "--split all: every scene of" in capsys.readouterr().err
     rep_all = json.loads((d / "evall.json").read_text())
-    assert rep_all["split"] == "all" and rep_all["scenes"] == len(ds) > rep["scenes"]
-    np.testing.assert_array_equal(ds.indices("all"), np.arange(len(ds)))
+    assert rep_all["split"] == "all" and rep_all["scenes"] == len(ds) > len(ds.indices(None))
+    assert main(["predict", "--checkpoint", str(best), "--data", str(timed), "--split", "all",
+                 "--out", str(d / "pall.csv")]) == 0
+    assert pd.read_csv(d / "pall.csv")["scene"].nunique() == len(ds)
+    # a vehicle-split file: with --split all every member's future is ground truth, not only its own split's
+    from argparse import Namespace
+
+    from gstcn.cli.model import split_all_guard
+
+    by_vehicle = d / "by-vehicle.npz"
+    assert main(["prepare", str(d / "traffic.txt"), "--out", str(by_vehicle), "--history", "2", "--future", "4",
+                 "--split", "vehicle"]) == 0
+    vs = SceneDataset.load(by_vehicle)
+    assert vs.trk_split is not None
+    before = vs.gather(np.arange(len(vs)))["fut_mask"].sum()
+    after = split_all_guard(vs, Namespace(data=str(by_vehicle), split="all", checkpoint=[str(best)]))
+    assert after.gather(np.arange(len(vs)))["fut_mask"].sum() > before
     # K sampled trajectories next to the means, in the source's coordinates
     assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),
                  "--samples", "3", "--seed", "1"]) == 0

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import replace
 from pathlib import Path
 
+from ..errors import ConfigError
 from ..evaluation.adaptive import METHODS, MIN_POINTS, WINDOW
 from ..models import registry
 from ..training.train import PRESET_MODEL_OPTIONS, PRESETS, SELECT_METRICS, SMOOTH_MODES
@@ -97,6 +99,40 @@ def load_ensemble(checkpoints):
     return Ensemble([load_model(c) for c in checkpoints]).eval()
 
 
+def trained_on(checkpoint) -> list[Path]:
+    """The files a checkpoint's run trained on, from its run folder's config.json (``data``, ``train.
+    extra_data``, every stage's ``data``); relative paths are read from the current folder. [] where the run
+    folder has no config (a checkpoint copied on its own)."""
+    cfg_path = Path(checkpoint).resolve().parent.parent / "config.json"
+    if not cfg_path.exists():
+        return []
+    cfg = json.loads(cfg_path.read_text())
+    files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
+    files += [st.get("data") for st in cfg.get("stages") or []]
+    return [Path(f).resolve() for f in files if f]
+
+
+def split_all_guard(ds, a):
+    """``--split all`` scores every scene of a file the models never saw: refused where a checkpoint's run
+    trained on ``--data`` (its training scenes would be scored), and every vehicle of a vehicle-split file is
+    ground truth then (not only those of the scene's own split). A file prepared with ``--centre-future`` is
+    scored with a warning: its centres leave the section early, so each horizon averages other vehicles."""
+    data = Path(a.data).resolve()
+    if a.split == "all":
+        for c in a.checkpoint:
+            if data in trained_on(c):
+                raise ConfigError(f"--split all: {c} was trained on {a.data}; it would be scored on its own "
+                                  "training scenes (use --split test, or --split train to score them knowingly)")
+        print(f"--split all: every scene of {a.data}, those of its train and val splits too; a fair score only "
+              "where the models never trained on this file (no checkpoint's run config names it)", file=sys.stderr)
+        ds.trk_split = None
+    if ds.config.centre_future_seconds is not None:
+        print(f"warning: {a.data} was prepared with --centre-future {ds.config.centre_future_seconds:g} (a centre "
+              "need not be observed to the end of the future): each horizon's RMSE averages the vehicles still in "
+              "view then, so the horizons are not comparable with each other or with other files", file=sys.stderr)
+    return ds
+
+
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
@@ -107,10 +143,7 @@ def cmd_evaluate(a) -> int:
         write_report,
     )
 
-    ds = SceneDataset.load(a.data)
-    if a.split == "all":
-        print(f"--split all: every scene of {a.data}, its train and val scenes too; a fair score only where the "
-              "models never trained on this file", file=sys.stderr)
+    ds = split_all_guard(SceneDataset.load(a.data), a)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     transform = None
     if a.entering:
@@ -183,7 +216,7 @@ def cmd_predict(a) -> int:
     from ..models.checkpoint import load_model
     from ..predict import predict_dataset, write_predictions
 
-    ds = SceneDataset.load(a.data)
+    ds = split_all_guard(SceneDataset.load(a.data), a)
     model = load_model(a.checkpoint[0]) if len(a.checkpoint) == 1 else load_ensemble(a.checkpoint)
     df = predict_dataset(model, ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
     out = write_predictions(df, a.out)
@@ -304,7 +337,8 @@ def register(sub) -> None:
     s.add_argument("--checkpoint", nargs="+", required=True)
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
-                   help="the scenes scored (all: every scene of --data, for a file the model never saw)")
+                   help="the scenes scored (all: every scene of --data and every vehicle in them, for a file the "
+                        "models never saw; refused where a checkpoint's run config names --data)")
     s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
     add_sampler_flag(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
@@ -352,7 +386,8 @@ def register(sub) -> None:
     s.add_argument("--checkpoint", required=True, nargs="+",
                    help="one checkpoint, or several: predicted as their ensemble (moment-matched mixture)")
     s.add_argument("--data", required=True)
-    s.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
+    s.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
+                   help="the scenes predicted (all: as for evaluate, every scene of a file the models never saw)")
     s.add_argument("--out", required=True, help=".csv or .parquet")
     s.add_argument("--samples", type=int, default=0,
                    help="also K sampled trajectories per vehicle (rows with sample 1..K; the means have sample 0)")
