@@ -139,11 +139,13 @@ def test_centre_future_makes_scenes_of_tracks_shorter_than_a_window():
         assert np.isnan(b["fut"][0, c][~observed]).all() and not np.isnan(b["fut"][0, c][observed]).any()
     with pytest.raises(ValueError, match="--centre-future"):
         SceneConfig(centre_future_seconds=6.0)  # more than --future
-    with pytest.raises(ValueError, match="less than one future point"):
-        SceneConfig(centre_future_seconds=0.05)
+    for seconds in (0.05, 0.5, 1.5):  # 0.25 / 2.5 / 7.5 points: rounding would observe less than asked
+        with pytest.raises(ValueError, match="not a whole number of future points"):
+            SceneConfig(centre_future_seconds=seconds)
+    assert SceneConfig(centre_future_seconds=0.6).centre_fut_steps == 3
 
 
-def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_path):
+def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_path, capsys):
     df = synthetic_tracks(n_lanes=2, per_lane=2, seconds=6)
     src = tmp_path / "short.txt"
     write_ngsim(df, src)
@@ -153,6 +155,14 @@ def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_p
     ds = SceneDataset.load(out)
     assert ds.config.centre_future_seconds == 2.0 and len(ds) > 0
     assert ds.config.centre_fut_steps == 10 and set(np.unique(ds.split)) == {0}
+    # scoring such a file warns: its horizons average different vehicles
+    from argparse import Namespace
+
+    from gstcn.cli.model import split_all_guard
+
+    capsys.readouterr()
+    split_all_guard(ds, Namespace(data=str(out), split="train", checkpoint=[]))
+    assert "prepared with --centre-future 2" in capsys.readouterr().err
 
 
 def test_with_one_split_windows_across_time_blocks_are_kept():

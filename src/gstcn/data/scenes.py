@@ -4,7 +4,7 @@ A scene is (recording, t0, centre vehicle, member vehicles in canonical order):
   * t0 is the last observed frame; history = the ``hist_steps`` points up to and including t0 at 5 Hz,
     future = the ``fut_steps`` points after t0 (defaults: 3 s -> 16 points incl. t0, 5 s -> 25 points).
   * the centre vehicle is observed at every history and future point (so centre RMSE is defined), or, with
-    ``centre_future_seconds``, at every history point and the first of its future ones;
+    ``centre_future_seconds``, at every history point and its first ``centre_fut_steps`` future ones;
   * members are all vehicles present at t0 within +-``lon_range`` m of the centre longitudinally and in the
     centre's own lane or one of the ``adjacent_lanes`` lanes on each side (where a lane is unknown, within
     ``lateral_range`` m laterally). Members may be only partly observed: masks mark missing points.
@@ -61,9 +61,10 @@ class SceneConfig:
                               f"are needed")
         if self.centre_future_seconds is not None:
             _positive(self, {"centre_future_seconds": "--centre-future"}, hi=self.fut_seconds)
-            if self.centre_fut_steps < 1:
-                raise ConfigError(f"--centre-future {self.centre_future_seconds:g} s at {self.hz:g} Hz is less "
-                                  f"than one future point")
+            points = self.centre_future_seconds * self.hz
+            if abs(points - round(points)) > 1e-9:  # a minimum observed time: rounding down would break it
+                raise ConfigError(f"--centre-future {self.centre_future_seconds:g} s at {self.hz:g} Hz is not a "
+                                  f"whole number of future points ({points:g}); use a multiple of {1 / self.hz:g} s")
         if not isinstance(self.adjacent_lanes, (int, np.integer)) or not 0 <= self.adjacent_lanes <= 20:
             raise ConfigError(f"--adjacent-lanes must be a whole number 0..20, got {self.adjacent_lanes!r}")
         if self.order not in ("lane", "longitudinal"):
