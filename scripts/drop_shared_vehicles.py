@@ -16,6 +16,7 @@ are the datasets' own (``trk_vid``), so this is only meaningful between datasets
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
@@ -23,7 +24,9 @@ from gstcn.data.scenes import SceneDataset
 
 
 def vehicles_of(path: str) -> np.ndarray:
-    name, _, site = path.partition(":")
+    name, _, site = path.rpartition(":")
+    if not name or Path(path).exists():  # no site given, or a path that itself holds a colon
+        name, site = path, ""
     ds = SceneDataset.load(name)
     # every scene, those left out at time-block boundaries too: their drivers are the other dataset's as well
     idx = ds.site_indices(site, "all") if site else ds.indices("all")

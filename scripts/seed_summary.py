@@ -21,18 +21,45 @@ def mean_sd(rows) -> str:
     return " | ".join(f"{m:.3f} ± {s:.3f}" for m, s in zip(a.mean(0), a.std(0, ddof=1) if len(a) > 1 else 0 * a[0]))
 
 
+def load(paths, model: str) -> tuple[list[dict], list[dict]]:
+    """(reports, the model's results in each): a clear error naming the file that is unreadable, lacks the
+    model, or scores other scenes than the first (data, split, scene count or the CV baselines' errors)."""
+    reps, models = [], []
+    for p in paths:
+        try:
+            with open(p) as f:
+                rep = json.load(f)
+            results = rep["results"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"{p}: not a `gstcn evaluate` report.json ({exc!r})") from exc
+        if model not in results:
+            raise SystemExit(f"{p}: no model {model!r} (it has {', '.join(results)}; pick one with --model)")
+        if reps:
+            first = reps[0]
+            same = [k for k in ("data", "split", "scenes") if rep.get(k) != first.get(k)]
+            same += [k for k in first["results"] if k.startswith("CV") and k in results
+                     and results[k]["mean"]["rmse"] != first["results"][k]["mean"]["rmse"]]
+            if same:
+                raise SystemExit(f"{p}: scores other scenes than {paths[0]} ({', '.join(same)} differ); seeds are "
+                                 "summed up on one test set")
+        reps.append(rep)
+        models.append(results[model])
+    return reps, models
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("reports", nargs="+", help="report.json of `gstcn evaluate --out`, one per seed")
     ap.add_argument("--model", default="GSTCN", help="the model's name in the reports (default GSTCN)")
     a = ap.parse_args(argv)
-    reps = [json.load(open(p)) for p in a.reports]
-    models = [r["results"][a.model] for r in reps]
+    reps, models = load(a.reports, a.model)
     best = next((k for k in models[0] if k.startswith("best_of_")), None)
+    hs = models[0]["mean"].get("horizons_s") or [1, 2, 3, 4, 5]
+    label = f"({hs[0]:g}..{hs[-1]:g} s | avg)"
 
     def row(name, pick):
         vals = [pick(m) for m in models]
-        print(f"{name:32s} {mean_sd([v + [float(np.mean(v))] for v in vals])}   (1..5 s | avg)")
+        print(f"{name:32s} {mean_sd([v + [float(np.mean(v))] for v in vals])}   {label}")
 
     print(f"{len(reps)} reports, {reps[0].get('scenes')} {reps[0].get('split')} scenes, model {a.model}")
     row("mean, all", lambda m: m["mean"]["rmse"])

@@ -212,6 +212,11 @@ def test_drop_shared_vehicles_script_drops_every_scene_holding_one_of_the_others
     left_out = left_out.save(tmp_path / "left-out.npz")
     assert script.vehicles_of(str(left_out)).tolist() == [2]
     assert script.vehicles_of(f"{left_out}:SITE_B").tolist() == [2]
+    colon = tmp_path / "run:04"  # a folder whose name holds a colon is a path, not PATH:SITE
+    colon.mkdir()
+    in_colon = SceneDataset.load(b).save(colon / "b.npz")
+    assert script.vehicles_of(str(in_colon)).tolist() == [2]
+    assert script.vehicles_of(f"{in_colon}:SITE_B").tolist() == [2]
 
 
 def _span(ds, i):

@@ -567,22 +567,25 @@ def test_online_predictions_do_not_depend_on_the_clocks_origin(model, t0):
 
 
 def test_online_forgetting_does_not_depend_on_the_clocks_origin(model):
-    """A vehicle absent for exactly max_gap is kept (its gap is bridged when it is back), also where epoch
-    nanoseconds in seconds stretch that absence by a float64 spacing (0.3 s read as 0.3 + 1.9e-7 s here):
-    the forgetting uses the history's time tolerance, not a fixed 1e-9 s."""
-    def absent_vehicle_kept(clock):
+    """A vehicle absent for exactly max_gap is kept, so when it is back its earlier observations still fill
+    its history, also where epoch nanoseconds in seconds stretch that absence by a float64 spacing (0.3 s read
+    as 0.3 + 1.9e-7 s here): the forgetting uses the history's time tolerance, not a fixed 1e-9 s."""
+    def run(clock):
         pred = OnlinePredictor(model, max_gap=0.3)
-        kept = []
+        kept, observed = [], None
         for k in range(9):
             ids = [7, 8] if k not in (4, 5, 6) else [7]  # vehicle 8 seen at k = 3, absent 0.3 s at k = 6
-            pred.update(clock(k), ids, [(20 * k * 0.1, 0.0), (30 + 24 * k * 0.1, 3.7)][:len(ids)])
+            out = pred.update(clock(k), ids, [(20 * k * 0.1, 0.0), (30 + 24 * k * 0.1, 3.7)][:len(ids)])
             kept.append(8 in pred.tracks)
-        return kept
+            if k == 7:  # back: its history holds the points up to k = 3 (a new track would hold one point)
+                observed = out.observed[out.ids.tolist().index(8)]
+        return kept, observed
     epoch_ns = 1_700_000_000_123_456_789
     assert (epoch_ns + 600_000_000) / 1e9 - (epoch_ns + 300_000_000) / 1e9 > 0.3 + 1e-9  # the stretched absence
-    ref = absent_vehicle_kept(lambda k: k * 0.1)
-    assert ref == [True] * 9
-    assert absent_vehicle_kept(lambda k: (epoch_ns + k * 100_000_000) / 1e9) == ref
+    kept, observed = run(lambda k: k * 0.1)
+    assert kept == [True] * 9 and observed.sum() == 3  # grid points 0.1, 0.3 and 0.7 s
+    kept_epoch, observed_epoch = run(lambda k: (epoch_ns + k * 100_000_000) / 1e9)
+    assert kept_epoch == kept and (observed_epoch == observed).all()
 
 
 def test_online_caller_coordinates_round_trip(model):

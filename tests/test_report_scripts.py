@@ -43,3 +43,20 @@ def test_seed_summary_gives_mean_sd_ratios_and_coverage_ranges(tmp_path, capsys)
     assert "x CV (last 2 points)             0.533 (its avg 3.000 m; per seed 0.500-0.567)" in out
     assert "below it at every horizon for every seed: True" in out
     assert "0.68 ellipses: 60.0-70.0% over seeds and horizons; mean per horizon 65.0 / 66.0 / 67.0 / 68.0 / 69.0" in out
+
+
+def test_seed_summary_names_the_report_that_does_not_fit(tmp_path):
+    """An unreadable report, one without the model, or one of other scenes: an error naming that file."""
+    import pytest
+
+    cv = [1.0, 2.0, 3.0, 4.0, 5.0]
+    script = _script("seed_summary")
+    a = _report(tmp_path / "a.json", [0.5, 1.0, 1.5, 2.0, 2.5], cv, 1.0, [0.68] * 5)
+    other_cv = _report(tmp_path / "b.json", [0.5, 1.0, 1.5, 2.0, 2.5], [1.1, 2.0, 3.0, 4.0, 5.0], 1.0, [0.68] * 5)
+    with pytest.raises(SystemExit, match=r"b\.json: scores other scenes than .*a\.json \(CV \(last 2 points\)"):
+        script.main([a, other_cv])
+    with pytest.raises(SystemExit, match=r"a\.json: no model 'V-LSTM' \(it has GSTCN, CV"):
+        script.main([a, "--model", "V-LSTM"])
+    (tmp_path / "c.json").write_text("{not json")
+    with pytest.raises(SystemExit, match=r"c\.json: not a `gstcn evaluate` report\.json"):
+        script.main([a, str(tmp_path / "c.json")])
