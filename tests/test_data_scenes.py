@@ -155,6 +155,9 @@ def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_p
     ds = SceneDataset.load(out)
     assert ds.config.centre_future_seconds == 2.0 and len(ds) > 0
     assert ds.config.centre_fut_steps == 10 and set(np.unique(ds.split)) == {0}
+    from gstcn.data.prepare import summarize
+
+    assert (summarize(ds)["centre_future_points"], summarize(ds)["future_points"]) == (10, 25)
     # scoring such a file warns: its horizons average different vehicles
     from argparse import Namespace
 

@@ -78,6 +78,8 @@ def print_summary(s: dict) -> None:
              f"{s['speed_mps']['mean']:.1f}, {s['speed_mps']['p5']:.1f}, {s['speed_mps']['p95']:.1f}"),
             ("lane changes (vehicles changing lane)", f"{s['lane_changes']} ({s['vehicles_changing_lane']})"),
             ("history / future points at Hz", f"{s['history_points']} / {s['future_points']} at {s['hz']:g}")]
+    if s.get("centre_future_points", s["future_points"]) < s["future_points"]:
+        rows.append(("centre observed for (--centre-future)", f"{s['centre_future_points']} future points"))
     for site, n in s.get("scenes_per_site", {}).items():
         rows.append((f"site {site}: scenes train / val / test", f"{n['train']} / {n['val']} / {n['test']}"))
     for k, v in s["preprocessing"].items():

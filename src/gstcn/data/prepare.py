@@ -93,6 +93,7 @@ def summarize(ds: SceneDataset) -> dict:
         "lane_changes": int(lc.sum()),
         "vehicles_changing_lane": int(len(np.unique(np.searchsorted(ds.trk_off, np.flatnonzero(lc), side="right")))),
         "history_points": cfg.hist_steps, "future_points": cfg.fut_steps, "hz": cfg.hz,
+        "centre_future_points": cfg.centre_fut_steps,  # fewer than future_points: prepared with --centre-future
         "preprocessing": ds.meta.get("report", {}),
         "timing": ds.meta.get("timing", {}),
     }
