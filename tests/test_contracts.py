@@ -111,6 +111,16 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     before = vs.gather(np.arange(len(vs)))["fut_mask"].sum()
     after = split_all_guard(vs, Namespace(data=str(by_vehicle), split="all", checkpoint=[str(best)]))
     assert after.gather(np.arange(len(vs)))["fut_mask"].sum() > before
+    # a run config that is not JSON is named, not a bare decoding error
+    import shutil
+
+    broken = d / "broken-run"
+    (broken / "checkpoints").mkdir(parents=True)
+    shutil.copy(best, broken / "checkpoints" / "best.ckpt")
+    (broken / "config.json").write_text("{cut short")
+    assert main(["evaluate", "--checkpoint", str(broken / "checkpoints" / "best.ckpt"), "--data", str(timed),
+                 "--split", "all", "--samples", "0", "--no-cv", "--out", str(d / "evb")]) == 2
+    assert f"{broken / 'config.json'}: the run config of" in capsys.readouterr().err
     # K sampled trajectories next to the means, in the source's coordinates
     assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),
                  "--samples", "3", "--seed", "1"]) == 0

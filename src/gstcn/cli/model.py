@@ -106,7 +106,10 @@ def trained_on(checkpoint) -> list[Path]:
     cfg_path = Path(checkpoint).resolve().parent.parent / "config.json"
     if not cfg_path.exists():
         return []
-    cfg = json.loads(cfg_path.read_text())
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{cfg_path}: the run config of {checkpoint} is not JSON ({exc})") from exc
     files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
     files += [st.get("data") for st in cfg.get("stages") or []]
     return [Path(f).resolve() for f in files if f]
