@@ -257,45 +257,70 @@ SAMPLERS = {"trajectory": "whole trajectories: one normal draw each, scaled by e
             "point": "every point drawn on its own"}
 
 
-def _t_factor(shape, params: torch.Tensor, dof: torch.Tensor, generator) -> torch.Tensor:
-    """The Student-t draws' factor sqrt((v - 2) / chi2_v) per step [..., F] from one uniform u per element
-    of ``shape`` (which ends in F or 1): chi2_v = 2 P^-1(v / 2, u), the inverse of the regularised lower
-    incomplete gamma function (scipy), so that a u shared by a trajectory's steps gives each step its own t
-    marginal, the steps co-moving. (v - 2) E[1 / chi2_v] = 1 keeps the covariance. ``dof`` [F, 2] with a
-    ``shape`` ending in (F or 1, 2) gives a factor per step and axis."""
+def _t_factor(u: torch.Tensor, dof: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+    """The Student-t draws' factor sqrt((v - 2) / chi2_v) from uniforms ``u`` (broadcast against ``dof``):
+    chi2_v = 2 P^-1(v / 2, u), the inverse of the regularised lower incomplete gamma function (scipy), so
+    that a u shared by a trajectory's steps gives each step its own t marginal, the steps co-moving.
+    (v - 2) E[1 / chi2_v] = 1 keeps the covariance. ``dof`` [F, 2] with ``u`` ending in (F or 1, 2) gives a
+    factor per step and axis."""
     from scipy.special import gammaincinv
 
-    u = torch.rand(shape, generator=generator, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
     v = dof.detach().double().cpu()
-    chi2 = 2 * torch.from_numpy(gammaincinv((v / 2).numpy(), u.numpy()))
+    chi2 = 2 * torch.from_numpy(gammaincinv((v / 2).numpy(), u.cpu().numpy()))
     return ((v - 2) / chi2).sqrt().to(params.dtype).to(params.device)
 
 
-def _scaled_draws(params: torch.Tensor, shape: tuple, generator, dof) -> torch.Tensor:
+def _of_mode(t: torch.Tensor, mode: torch.Tensor, shape) -> torch.Tensor:
+    """``t`` broadcast to ``shape`` [k, M, B, N, ...] (draws of M modes): each draw's own mode's entries,
+    ``mode`` [k, B, N] -> [k, B, N, ...]."""
+    t = t.expand(shape)
+    idx = mode.reshape(shape[0], 1, *shape[2:4], *[1] * (len(shape) - 4)).expand(shape[0], 1, *shape[2:])
+    return t.gather(1, idx)[:, 0]
+
+
+def _scaled_draws(params: torch.Tensor, shape: tuple, generator, dof, mode=None) -> torch.Tensor:
     """mu + L z for standard-normal z of ``shape`` + (2,) (``shape`` ends in F, or in 1 for one draw shared by
     a trajectory's steps), with the Student-t factors of ``dof`` from uniforms of the same shape: [F, 2] one
-    per whitened axis, before the Cholesky factor mixes them; [F] one shared by both axes, after it."""
+    per whitened axis, before the Cholesky factor mixes them; [F] one shared by both axes, after it.
+
+    ``mode`` [k, B, N] with params [M, B, N, F, 5] of M modes (``shape`` [k, M, B, N, ...]): only the draw of
+    each draw's own mode is made, [k, B, N, F, 2] out, from the very random numbers that drawing every mode
+    and keeping that one would use (the same values; a sixth of the work for CS-LSTM-M's six modes)."""
     z = torch.randn(shape + (2,), generator=generator, dtype=params.dtype, device=params.device)
+    u = None
+    if dof is not None:  # drawn after z, as one uniform per element (per element and axis for axes t's)
+        u = torch.rand(shape + ((2,) if is_axes(dof) else ()), generator=generator,
+                       dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+    if mode is not None:  # the modes' bivariate t's, dof broadcastable against [M, B, N, F]
+        if is_axes(dof):
+            raise ValueError("drawing one mode per draw holds bivariate t's, not independent-axes ones")
+        full = (shape[0],) + params.shape[:-1]  # [k, M, B, N, F]
+        z = _of_mode(z, mode, shape + (2,))
+        params = _of_mode(params, mode, full + (5,))
+        if dof is not None:
+            u = _of_mode(u, mode, shape)
+            dof = _of_mode(dof, mode, full)
     if is_axes(dof):
-        z = z * _t_factor(shape + (2,), params, dof, generator)
+        z = z * _t_factor(u, dof, params)
     out = (scale_tril(params) @ z.unsqueeze(-1)).squeeze(-1)
     if dof is not None and not is_axes(dof):
-        out = out * _t_factor(shape, params, dof, generator).unsqueeze(-1)
+        out = out * _t_factor(u, dof, params).unsqueeze(-1)
     return params[..., :2] + out
 
 
 def sample(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
-           dof: torch.Tensor | None = None) -> torch.Tensor:
+           dof: torch.Tensor | None = None, mode: torch.Tensor | None = None) -> torch.Tensor:
     """k draws per point, each point from its own bivariate normal (or Student-t with ``dof`` [F]):
     [..., 5] -> [k, ..., 2].
 
     Drawn for a trajectory [..., F, 5], consecutive points are independent: the trajectory is jagged noise
-    around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``)."""
-    return _scaled_draws(params, (k,) + params.shape[:-1], generator, dof)
+    around the mean and its ADE hardly differs between draws (kept as ``sampler='point'``). ``mode`` [k, B, N]
+    with the modes' params [M, B, N, F, 5]: each draw from its own mode only, [k, B, N, F, 2]."""
+    return _scaled_draws(params, (k,) + params.shape[:-1], generator, dof, mode)
 
 
 def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator | None = None,
-                        dof: torch.Tensor | None = None) -> torch.Tensor:
+                        dof: torch.Tensor | None = None, mode: torch.Tensor | None = None) -> torch.Tensor:
     """k whole trajectories per vehicle: params [..., F, 5] -> [k, ..., F, 2].
 
     One standard-normal draw z per sampled trajectory, scaled by every step's Cholesky factor:
@@ -305,8 +330,9 @@ def sample_trajectories(params: torch.Tensor, k: int, generator: torch.Generator
     different futures rather than among noise. With ``dof`` (Student-t steps) z is also scaled by each
     step's sqrt((v_t - 2) / chi2), the chi-square variables of one trajectory sharing one uniform draw
     (``_t_factor``): every step keeps its t marginal, and a trajectory far out in the tail at one step is
-    far out at all of them."""
-    return _scaled_draws(params, (k,) + params.shape[:-2] + (1,), generator, dof)
+    far out at all of them. ``mode`` [k, B, N] with the modes' params [M, B, N, F, 5]: each trajectory from
+    its own mode only, [k, B, N, F, 2]."""
+    return _scaled_draws(params, (k,) + params.shape[:-2] + (1,), generator, dof, mode)
 
 
 def draw(params: torch.Tensor, k: int, generator: torch.Generator | None = None,

@@ -76,15 +76,13 @@ class Mixture:
         if self._outside is not None and self._outside[0] == key:
             return self._outside[1]
         p = self.params[..., steps, :]  # [M, B, N, H, 5]
-        _, B, N = self.weights.shape
         ly = self.log_density(y[..., steps, :].double(), steps)  # [B, N, H]
-        pick = self._pick_modes(draws, generator).reshape(draws, 1, B, N, 1, 1)
+        pick = self._pick_modes(draws, generator)  # [draws, B, N]
         count = torch.zeros(ly.shape, dtype=torch.float64)
         for start in range(0, draws, chunk):
             s = min(chunk, draws - start)
-            x = gaussian.sample(p, s, generator, self._dof(steps))  # [s, M, B, N, H, 2]: every mode's
-            idx = pick[start:start + s].expand(s, 1, B, N, len(steps), 2)
-            x = x.gather(1, idx)[:, 0]  # [s, B, N, H, 2]: one mixture draw each (its mode by the weights)
+            # [s, B, N, H, 2]: one mixture draw each, from its mode picked by the weights
+            x = gaussian.sample(p, s, generator, self._dof(steps), mode=pick[start:start + s])
             count += (self.log_density(x, steps) > ly).double().sum(0)
         v = torch.rand(ly.shape, generator=generator, dtype=torch.float64)
         u = (count + v) / (draws + 1)
@@ -100,11 +98,8 @@ class Mixture:
 
     def sample_trajectories(self, k: int, generator: torch.Generator) -> torch.Tensor:
         """[k, B, N, F, 2]: k whole trajectories per vehicle, each from one mode drawn by the weights."""
-        _, B, N = self.weights.shape
         pick = self._pick_modes(k, generator)
-        s = gaussian.sample_trajectories(self.params, k, generator, self._dof())  # [k, M, B, N, F, 2]
-        idx = pick[:, None, :, :, None, None].expand(k, 1, B, N, *s.shape[-2:])
-        return s.gather(1, idx)[:, 0]
+        return gaussian.sample_trajectories(self.params, k, generator, self._dof(), mode=pick)
 
 
 def modes_of(model):
