@@ -201,3 +201,29 @@ def test_bench_profile_breaks_the_forward_down_by_operator(capsys):
     assert main(["bench", "profile", "--vehicles", "8", "--calls", "2"]) == 0
     text = capsys.readouterr().out
     assert "onnxruntime kernels in total" in text and "GRU" in text and "Conv" in text
+
+
+def test_bench_evaluate_times_every_report_row(tiny_data, tiny_checkpoint, tmp_path, capsys):
+    """One row per row of `gstcn evaluate`'s report, a model with modes twice (its "(mixture)" row too),
+    and the estimate for the whole split from the timed scenes."""
+    import torch
+
+    from gstcn.bench.evaluate import bench_evaluate
+    from gstcn.models.registry import build_model
+
+    _, npz, ds = tiny_data
+    torch.manual_seed(0)
+    res = bench_evaluate({"cs": build_model("cslstm-m", spec=ds.spec), "cv": build_model("cv", spec=ds.spec)}, ds,
+                         scenes=8, k=2, by_history=True)
+    assert [r["model"] for r in res["rows"]] == ["cs", "cs (mixture)", "cv"]
+    n = len(ds.indices("test"))
+    for r in res["rows"]:
+        assert r["scenes"] == min(8, n) and r["s_per_1000_scenes"] > 0 and r["forward_s_per_1000_scenes"] > 0
+        assert 0 <= r["scoring_share"] < 1
+        assert r["split_estimate_min"] == pytest.approx(r["s_per_1000_scenes"] * n / 1000 / 60)
+    out = tmp_path / "be.json"
+    assert main(["bench", "evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--scenes", "4",
+                 "--samples", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| CV (Kalman) |" in text and f"whole test split ({n} scenes)" in text
+    assert len(json.loads(out.read_text())["rows"]) == 3  # GSTCN and the two CVs

@@ -1,4 +1,4 @@
-"""`gstcn bench data | infer | profile | train`: speed and memory are checked here, never by timed tests."""
+"""`gstcn bench data | infer | profile | train | evaluate`: speed and memory are checked here, never by timed tests."""
 from __future__ import annotations
 
 import json
@@ -36,6 +36,25 @@ def cmd_bench_train(a) -> int:
     res = bench_train(a.models, a.batch, a.vehicles, a.steps, data=a.data, threads=a.threads)
     print(f"training steps on {res['machine']['cpu']} ({res['machine']['threads']} threads)")
     print(format_train(res))
+    write_results(res, a.out)
+    return 0
+
+
+def cmd_bench_evaluate(a) -> int:
+    from ..bench.evaluate import bench_evaluate, format_evaluate
+    from ..data.scenes import SceneDataset
+    from .model import predictors
+
+    ds = SceneDataset.load(a.data)
+    untrained = () if a.no_cv else tuple(registry.names(trained=False))
+    res = bench_evaluate(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.scenes, a.samples,
+                         a.by_history, a.threads)
+    res["data"] = str(a.data)
+    m = res["machine"]
+    print(f"gstcn evaluate on the first {res['rows'][0]['scenes']} {a.split} scenes of {a.data} "
+          f"({m['cpu']}, {m['threads']} threads; best of {a.samples}" + (", by history" if a.by_history else "")
+          + ")")
+    print(format_evaluate(res))
     write_results(res, a.out)
     return 0
 
@@ -80,6 +99,19 @@ def register(sub) -> None:
     b.add_argument("--threads", type=int)
     b.add_argument("--out")
     b.set_defaults(fn=cmd_bench_train)
+    b = bsub.add_parser("evaluate", help="seconds of `gstcn evaluate` per 1,000 scenes per report row: forward "
+                                         "passes against scoring")
+    b.add_argument("--checkpoint", nargs="+", required=True)
+    b.add_argument("--data", required=True)
+    b.add_argument("--split", default="test", choices=["train", "val", "test", "all"])
+    b.add_argument("--scenes", type=int, default=200, help="the first N scenes of the split are timed")
+    b.add_argument("--samples", type=int, default=5, help="K for best-of-K, as in `gstcn evaluate`")
+    b.add_argument("--by-history", action="store_true", help="also score the history groups, as "
+                                                             "`gstcn evaluate --by-history` does")
+    b.add_argument("--no-cv", action="store_true", help="leave out the constant-velocity baseline")
+    b.add_argument("--threads", type=int)
+    b.add_argument("--out")
+    b.set_defaults(fn=cmd_bench_evaluate)
 
 
 
