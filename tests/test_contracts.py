@@ -101,7 +101,7 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     # a vehicle-split file: with --split all every member's future is ground truth, not only its own split's
     from argparse import Namespace
 
-    from gstcn.cli.model import split_all_guard
+    from gstcn.cli.model import scoring_checks
 
     by_vehicle = d / "by-vehicle.npz"
     assert main(["prepare", str(d / "traffic.txt"), "--out", str(by_vehicle), "--history", "2", "--future", "4",
@@ -109,7 +109,7 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     vs = SceneDataset.load(by_vehicle)
     assert vs.trk_split is not None
     before = vs.gather(np.arange(len(vs)))["fut_mask"].sum()
-    after = split_all_guard(vs, Namespace(data=str(by_vehicle), split="all", checkpoint=[str(best)]))
+    after = scoring_checks(vs, Namespace(data=str(by_vehicle), split="all", checkpoint=[str(best)]))
     assert after.gather(np.arange(len(vs)))["fut_mask"].sum() > before
     # a run config that is not JSON is named, not a bare decoding error
     import shutil
@@ -120,6 +120,10 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     (broken / "config.json").write_text("{cut short")
     assert main(["evaluate", "--checkpoint", str(broken / "checkpoints" / "best.ckpt"), "--data", str(timed),
                  "--split", "all", "--samples", "0", "--no-cv", "--out", str(d / "evb")]) == 2
+    assert f"{broken / 'config.json'}: the run config of" in capsys.readouterr().err
+    # and so it is where a fine-tuning run reads its pre-training run's stages from it (the same reader)
+    assert main(["train", "--data", str(timed), "--init-from", str(broken / "checkpoints" / "best.ckpt"),
+                 "--epochs", "1", "--run", str(d / "ft-broken")]) == 2
     assert f"{broken / 'config.json'}: the run config of" in capsys.readouterr().err
     # K sampled trajectories next to the means, in the source's coordinates
     assert main(["predict", "--checkpoint", str(best), "--data", str(npz), "--out", str(d / "ps.csv"),

@@ -161,10 +161,10 @@ def test_centre_future_from_the_command_line_round_trips_through_the_cache(tmp_p
     # scoring such a file warns: its horizons average different vehicles
     from argparse import Namespace
 
-    from gstcn.cli.model import split_all_guard
+    from gstcn.cli.model import scoring_checks
 
     capsys.readouterr()
-    split_all_guard(ds, Namespace(data=str(out), split="train", checkpoint=[]))
+    scoring_checks(ds, Namespace(data=str(out), split="train", checkpoint=[]))
     assert "prepared with --centre-future 2" in capsys.readouterr().err
 
 

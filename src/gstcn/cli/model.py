@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -103,19 +102,17 @@ def trained_on(checkpoint) -> list[Path]:
     """The files a checkpoint's run trained on, from its run folder's config.json (``data``, ``train.
     extra_data``, every stage's ``data``); relative paths are read from the current folder. [] where the run
     folder has no config (a checkpoint copied on its own)."""
-    cfg_path = Path(checkpoint).resolve().parent.parent / "config.json"
-    if not cfg_path.exists():
+    from ..models.checkpoint import run_config
+
+    cfg = run_config(checkpoint)
+    if cfg is None:
         return []
-    try:
-        cfg = json.loads(cfg_path.read_text())
-    except ValueError as exc:
-        raise ConfigError(f"{cfg_path}: the run config of {checkpoint} is not JSON ({exc})") from exc
     files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
     files += [st.get("data") for st in cfg.get("stages") or []]
     return [Path(f).resolve() for f in files if f]
 
 
-def split_all_guard(ds, a):
+def scoring_checks(ds, a):
     """``--split all`` scores every scene of a file the models never saw: refused where a checkpoint's run
     trained on ``--data`` (its training scenes would be scored), and every vehicle of a vehicle-split file is
     ground truth then (not only those of the scene's own split). A file prepared with ``--centre-future`` is
@@ -146,7 +143,7 @@ def cmd_evaluate(a) -> int:
         write_report,
     )
 
-    ds = split_all_guard(SceneDataset.load(a.data), a)
+    ds = scoring_checks(SceneDataset.load(a.data), a)
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     transform = None
     if a.entering:
@@ -219,7 +216,7 @@ def cmd_predict(a) -> int:
     from ..models.checkpoint import load_model
     from ..predict import predict_dataset, write_predictions
 
-    ds = split_all_guard(SceneDataset.load(a.data), a)
+    ds = scoring_checks(SceneDataset.load(a.data), a)
     model = load_model(a.checkpoint[0]) if len(a.checkpoint) == 1 else load_ensemble(a.checkpoint)
     df = predict_dataset(model, ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
     out = write_predictions(df, a.out)

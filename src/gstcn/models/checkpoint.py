@@ -7,10 +7,12 @@ model_cfg, spec, ...} and the weights under ``state_dict`` with the prefix ``mod
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
 
+from ..errors import ConfigError
 from ..spec import SceneSpec
 from .registry import build_model
 
@@ -28,6 +30,19 @@ def read_checkpoint(checkpoint: str | Path, map_location="cpu") -> dict:
     if not isinstance(ck, dict) or "hyper_parameters" not in ck or "state_dict" not in ck:
         raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters / state_dict)")
     return ck
+
+
+def run_config(checkpoint: str | Path) -> dict | None:
+    """The config.json of the run that wrote ``checkpoint`` (``training/train.py`` keeps checkpoints in
+    ``<run>/checkpoints/``), or None for a checkpoint copied out of its run folder; a config that is not
+    JSON is named."""
+    path = Path(checkpoint).resolve().parent.parent / "config.json"
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{path}: the run config of {checkpoint} is not JSON ({exc})") from exc
 
 
 def spec_from_hparams(hp: dict) -> SceneSpec:

@@ -31,7 +31,7 @@ from ..data.scenes import SPLITS, SceneDataset
 from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
 from ..gaussian import beta_weighted_nll, dof_of, masked_nll
-from ..models.checkpoint import load_model
+from ..models.checkpoint import load_model, run_config
 from ..models.common import has_maneuvers
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
@@ -633,9 +633,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     if train_cfg.init_from and resume_from is None:
         init = Path(train_cfg.init_from)
         _load_init_weights(module.model, load_model(init).state_dict(), init)
-        prev = init.parent.parent / "config.json"  # the pre-training run's folder
-        if prev.exists():
-            pc = json.loads(prev.read_text())
+        pc = run_config(init)  # the pre-training run's
+        if pc is not None:
             stages = pc.get("stages", []) + [{k: pc.get(k) for k in ("data", "arch", "train", "parameters")}]
     if train_cfg.init_from and not (resume and cfg_path.exists()):
         extra_config = {**(extra_config or {}), "stages": stages + [{"data": str(Path(data).resolve()),
