@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 from gstcn.data.scenes import SceneDataset
-from gstcn.evaluation.metrics import cv_residual_1s, cv_residual_1s_valid
+from gstcn.evaluation.metrics import cv_points, cv_residual_1s, cv_residual_1s_valid
 
 QUANTILES = (0.5, 0.68, 0.9, 0.95)
 
@@ -36,7 +36,8 @@ def track_cv_errors(ds: SceneDataset, site: str | None = None, lane_keepers: boo
         p, v, lane = ds.pos[o:o + n], ds.valid[o:o + n], ds.lane[o:o + n]
         ok = cv_residual_1s_valid(v, k)
         if lane_keepers:
-            ok &= (lane[1:n - k] == lane[:n - k - 1]) & (lane[k + 1:] == lane[:n - k - 1])
+            before, now, later = cv_points(lane, k)
+            ok &= (now == before) & (later == before)
         out.append(np.abs(cv_residual_1s(p, k))[ok])
     return np.concatenate(out) if out else np.zeros((0, 2))
 

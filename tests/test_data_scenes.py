@@ -346,6 +346,11 @@ def test_track_cv_error_script_measures_the_two_point_cv_error_1s_ahead(tiny_dat
     assert np.isclose(stepped[9, 1], 2.5) and np.allclose(stepped[10:, 1], 0.0)  # t = 10 reads a 2.5 m/s jump
     assert np.allclose(stepped[:, 0], 0.0)
     assert 0 < len(script.track_cv_errors(ds, lane_keepers=True)) <= len(every) and (every >= 0).all()
+    # a lane change at point 20 drops exactly the points whose (t - 1, t, t + 5) straddle it: t = 15 .. 20
+    ds.lane[o:o + n] = np.where(t < 20, 1, 2)
+    kept = script.track_cv_errors(_only_track(ds, i), lane_keepers=True)
+    assert len(kept) == n - 6 - 6
+    np.testing.assert_allclose(kept, np.delete(stepped, np.arange(14, 20), axis=0))
     assert script.main([str(npz), "--lane-keepers"]) == 0 and "points; |error| at quantiles" in capsys.readouterr().out
 
 

@@ -235,20 +235,30 @@ class TrajectoryMetrics(nn.Module):
         return out
 
 
+def cv_points(x, k: int, axis: int = -1):
+    """(x_{t-1}, x_t, x_{t+k}) for t = 1 .. T - k - 1 along the time ``axis`` of x (a torch tensor or numpy
+    array): the three points each ``cv_residual_1s`` is made of, aligned, for positions, validity or lanes."""
+    axis = axis % len(x.shape)
+    T = x.shape[axis]
+
+    def at(lo, hi):
+        return x[(slice(None),) * axis + (slice(lo, hi),)]
+    return at(0, T - k - 1), at(1, T - k), at(k + 1, T)
+
+
 def cv_residual_1s(p, k: int):
     """p[..., T, 2] positions at k steps per second (a torch tensor or numpy array) -> [..., T - k - 1, 2]:
     p_{t+k} - (p_t + k (p_t - p_{t-1})) for t = 1 .. T - k - 1, how far the two-point constant velocity made
     at t is off 1 s later. ``cv_residual_1s_valid`` gives where all three points were observed. The one
     formula behind ``evaluate.past_cv_error`` and ``scripts/track_cv_error.py``."""
-    T = p.shape[-2]
-    now = p[..., 1:T - k, :]
-    return p[..., k + 1:, :] - (now + k * (now - p[..., :T - k - 1, :]))
+    before, now, later = cv_points(p, k, axis=-2)
+    return later - (now + k * (now - before))
 
 
 def cv_residual_1s_valid(valid, k: int):
     """valid[..., T] -> [..., T - k - 1]: the points of ``cv_residual_1s`` whose three positions are valid."""
-    T = valid.shape[-1]
-    return valid[..., 1:T - k] & valid[..., :T - k - 1] & valid[..., k + 1:]
+    before, now, later = cv_points(valid, k)
+    return before & now & later
 
 
 def best_of_k(params: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor, k: int = 5,
