@@ -5,7 +5,7 @@ One module per group of verbs; each has ``register(sub)`` that adds its parsers:
   model       train, evaluate, predict, demo
   deploy      export, replay
   experiment  experiment (the paper's section IV)
-  bench       bench data | infer | profile | train
+  bench       bench data | infer | profile | train | evaluate
 """
 from __future__ import annotations
 
