@@ -227,3 +227,5 @@ def test_bench_evaluate_times_every_report_row(tiny_data, tiny_checkpoint, tmp_p
     text = capsys.readouterr().out
     assert "| CV (Kalman) |" in text and f"whole test split ({n} scenes)" in text
     assert len(json.loads(out.read_text())["rows"]) == 3  # GSTCN and the two CVs
+    with pytest.raises(ValueError, match="--scenes 0"):
+        bench_evaluate({"cv": build_model("cv", spec=ds.spec)}, ds, scenes=0)

@@ -194,9 +194,9 @@ def test_predict_samples_a_model_with_modes_from_its_mixture():
 @pytest.mark.parametrize("dof", [None, torch.tensor([2.6, 3.0, 4.0, 7.0, 20.0], dtype=torch.float64)])
 @pytest.mark.parametrize("trajectories", [False, True])
 def test_drawing_only_the_picked_mode_gives_the_draws_of_every_mode_kept_at_it(dof, trajectories):
-    """``mode=``: each draw from its own mode only (what makes evaluating CS-LSTM-M's six-mode t's about six
-    times faster) gives exactly the draws of every mode with the picked one kept, from the same seed, so
-    that reports stay reproducible across the change."""
+    """``mode=``: each draw from its own mode only (a sixth of the Student-t factors for CS-LSTM-M's six
+    modes) gives exactly the draws of every mode with the picked one kept, from the same seed, so that
+    reports stay reproducible across the change; also at a subset of the steps, as ``outside_mass`` draws."""
     M, k = 3, 7
     p = torch.stack([_params(B=4, N=3, seed=s) for s in range(M)])  # [M, B, N, F, 5]
     d = None if dof is None else torch.stack([dof + m for m in range(M)])[:, None, None, :]  # [M, 1, 1, F]
@@ -206,5 +206,10 @@ def test_drawing_only_the_picked_mode_gives_the_draws_of_every_mode_kept_at_it(d
     kept = every.gather(1, pick[:, None, :, :, None, None].expand(k, 1, 4, 3, 5, 2))[:, 0]
     picked = draw(p, k, torch.Generator().manual_seed(5), d, mode=pick)
     assert picked.shape == (k, 4, 3, 5, 2)
-    assert torch.allclose(picked, kept, rtol=0, atol=1e-12)
+    assert torch.equal(picked, kept)
     assert not torch.allclose(picked, every[:, 0])  # the modes differ: the pick matters
+    steps = [1, 4]  # the horizons only, dof [M, 1, 1, H]
+    ds = None if d is None else d[..., steps]
+    every = draw(p[..., steps, :], k, torch.Generator().manual_seed(6), ds)
+    kept = every.gather(1, pick[:, None, :, :, None, None].expand(k, 1, 4, 3, 2, 2))[:, 0]
+    assert torch.equal(draw(p[..., steps, :], k, torch.Generator().manual_seed(6), ds, mode=pick), kept)

@@ -10,6 +10,7 @@ import torch
 
 from ..console import machine
 from ..data.batching import scene_loader
+from ..errors import ConfigError
 from ..evaluation.evaluate import _groups, evaluate_predictor
 from ..evaluation.mixture import modes_of
 
@@ -27,6 +28,8 @@ def bench_evaluate(predictors: dict, ds, split: str = "test", scenes: int = 200,
                    by_history: bool = False, threads: int | None = None, batch_size: int = 128) -> dict:
     """Per row of the report on the first ``scenes`` scenes of ``split``: seconds of the whole evaluation
     and of the forward passes alone, per 1,000 scenes, and the estimate for the whole split."""
+    if scenes < 1:
+        raise ConfigError(f"--scenes {scenes}: time at least one scene")
     if threads:
         torch.set_num_threads(threads)
     every = ds.indices(split)
@@ -40,6 +43,8 @@ def bench_evaluate(predictors: dict, ds, split: str = "test", scenes: int = 200,
             m.eval()
         modes = modes_of(m)
         for mixture in (False, True) if modes is not None else (False,):
+            # one batch first, so that neither timing pays the one-time costs (imports, allocations)
+            evaluate_predictor(m, ds, idx[:min(len(idx), 8)], k, 0, batch_size, groups=groups, mixture=mixture)
             t = time.perf_counter()
             evaluate_predictor(m, ds, idx, k, 0, batch_size, groups=groups, mixture=mixture)
             total = time.perf_counter() - t

@@ -43,9 +43,9 @@ def cmd_bench_train(a) -> int:
 def cmd_bench_evaluate(a) -> int:
     from ..bench.evaluate import bench_evaluate, format_evaluate
     from ..data.scenes import SceneDataset
-    from .model import predictors
+    from .model import predictors, scoring_checks
 
-    ds = SceneDataset.load(a.data)
+    ds = scoring_checks(SceneDataset.load(a.data), a)  # --split all scores what `gstcn evaluate` would
     untrained = () if a.no_cv else tuple(registry.names(trained=False))
     res = bench_evaluate(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.scenes, a.samples,
                          a.by_history, a.threads)
