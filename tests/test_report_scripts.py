@@ -60,3 +60,33 @@ def test_seed_summary_names_the_report_that_does_not_fit(tmp_path):
     (tmp_path / "c.json").write_text("{not json")
     with pytest.raises(SystemExit, match=r"c\.json: not a `gstcn evaluate` report\.json"):
         script.main([a, str(tmp_path / "c.json")])
+
+
+def test_centre_alone_coverage_keeps_the_near_neighbours_closed_up(tiny_data):
+    """``scripts/centre_alone_coverage.py``'s scenes: ``--within R`` keeps the centre and the vehicles within
+    R m of it along the road at t0, closed up in canonical order with the centre index following; alone
+    keeps only the centre; the CV (which reads no neighbours) predicts the centre the same either way."""
+    from gstcn.evaluation.evaluate import evaluate_predictor
+    from gstcn.models.registry import build_model
+
+    script = _script("centre_alone_coverage")
+    _, _, ds = tiny_data
+    idx = ds.indices("test")[:6]
+    g = ds.gather(idx)
+    lon = g["hist"][..., -1, 0]  # every member is observed at t0 in this traffic
+    c = lon[np.arange(len(idx)), g["centre"]]
+    near = script.within(20.0)(g)
+    for b in range(len(idx)):
+        n = int(g["veh_mask"][b].sum())
+        want = [t for t, x in zip(g["track"][b, :n], lon[b, :n]) if abs(x - c[b]) <= 20.0]
+        got = near["track"][b][near["veh_mask"][b]].tolist()
+        assert got == want and 0 < len(got) < n  # the same order, some dropped
+        assert near["track"][b, near["centre"][b]] == g["track"][b, g["centre"][b]]
+        assert not near["veh_mask"][b, len(got):].any() and np.isnan(near["hist"][b, len(got):]).all()
+    alone = script.centre_alone(g)
+    assert (alone["veh_mask"].sum(1) == 1).all() and (alone["centre"] == 0).all()
+    cv = build_model("cv", spec=ds.spec)
+    with_all = evaluate_predictor(cv, ds, idx, k=0, groups=script.centre_group)["groups"]["centre"]
+    by_itself = evaluate_predictor(cv, ds, idx, k=0, transform=script.centre_alone,
+                                   groups=script.centre_group)["groups"]["centre"]
+    np.testing.assert_allclose(with_all["rmse_centre"], by_itself["rmse_centre"], rtol=1e-9)
