@@ -101,8 +101,8 @@ def main() -> None:
             r = evaluate_predictor(m, ds, idx, k=0, transform=transform, groups=groups)["groups"]
             c = {lvl: [round(100 * v, 1) for v in r["centre"]["coverage"][lvl]] for lvl in ("0.68", "0.95")}
             print(f"{ck} on {a.data} ({a.split}, {len(idx)} centre vehicles), {name}: RMSE "
-                  f"{[round(v, 2) for v in r['centre']['rmse_centre']]} m, 68% {c['0.68']}, 95% {c['0.95']}",
-                  flush=True)
+                  f"{[round(v, 2) for v in r['centre']['rmse_centre']]} m (avg {r['centre']['rmse_centre_avg']:.3f}), "
+                  f"68% {c['0.68']}, 95% {c['0.95']}", flush=True)
             for band, g in r.items():
                 if band != "centre":
                     print(f"  {band}: {g['vehicle_points_at_horizon']} centre vehicles at the last horizon, "
