@@ -229,3 +229,35 @@ def test_bench_evaluate_times_every_report_row(tiny_data, tiny_checkpoint, tmp_p
     assert len(json.loads(out.read_text())["rows"]) == 3  # GSTCN and the two CVs
     with pytest.raises(ValueError, match="--scenes 0"):
         bench_evaluate({"cv": build_model("cv", spec=ds.spec)}, ds, scenes=0)
+
+
+def test_a_busy_machine_gets_a_thread_warning_where_the_threads_would_not_fit(monkeypatch, tiny_data, capsys):
+    """Two jobs on torch's default threads each ran up to ten times slower (README, Performance): a long
+    command warns where the load and its threads exceed the cores, and is silent on an idle machine, where
+    its threads fit, or where OMP_NUM_THREADS says what the user chose."""
+    import os
+
+    import torch
+
+    from gstcn.console import busy_cores_hint
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.5, 1.2))
+    hint = busy_cores_hint()
+    assert "load 1.9 on 2 cores" in hint and "OMP_NUM_THREADS=1" in hint
+    _, npz, _ = tiny_data
+    assert main(["evaluate", "--checkpoint", "nope.ckpt", "--data", str(npz)]) == 2  # fails after the warning
+    assert "the machine is busy" in capsys.readouterr().err
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.2, 0.2))
+    assert busy_cores_hint() is None  # idle
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.2, 1.0, 1.0))
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert busy_cores_hint() is None  # the threads fit beside the load
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    assert busy_cores_hint() is None  # chosen
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    assert busy_cores_hint() is None  # one thread shares nothing

@@ -25,8 +25,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# the verbs that run long enough on torch's threads for sharing the cores with another job to matter
+LONG_JOBS = ("train", "evaluate", "predict", "calibrate", "experiment")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.cmd in LONG_JOBS:
+        from ..console import busy_cores_hint
+
+        hint = busy_cores_hint()
+        if hint:
+            print(hint, file=sys.stderr)
     try:
         return args.fn(args) or 0
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
