@@ -3,13 +3,16 @@ removed from the scene): does a model's use of its neighbours narrow its ellipse
 and does it help at all on a site it never saw?
 
     python scripts/centre_alone_coverage.py DATA.npz CHECKPOINT[,CHECKPOINT ...] [--split test] [--by-speed]
-        [--within R [R ...]]
+        [--within R [R ...]] [--shuffle]
 
 Prints, per checkpoint, the centre vehicle's RMSE at 1..5 s and the fraction of its true positions inside
 the predicted 68% and 95% ellipses, for the scenes as they are and for the centre vehicle alone; with
 ``--within R`` also with only the neighbours within R m of it along the road at t0 (their last observed
 history point); with ``--by-speed`` also its average RMSE per speed band at t0 (``evaluate.speed_groups``)
-each way: in which traffic the neighbours help a model, and in which they hurt. Removed vehicles leave the
+each way: in which traffic the neighbours help a model, and in which they hurt; with ``--shuffle`` also with
+every scene's vehicles in a random order (the positions the same: what a model reads from the canonical
+order itself, as GSTCN's TDE does, which convolves over neighbouring vehicle indices; a model that places
+its neighbours by position, as CS-LSTM's grid does, predicts the same). Removed vehicles leave the
 scene and the rest close up in canonical order, as a scene prepared without them would be (GSTCN's TDE
 convolves over neighbouring vehicle indices)."""
 import argparse
@@ -68,6 +71,23 @@ def within(r: float):
     return transform
 
 
+def shuffled(seed: int = 0):
+    """A transform putting every scene's vehicles in a random order (seeded per scene), the centre index
+    following."""
+    def transform(g: dict) -> dict:
+        g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
+        B, N = g["veh_mask"].shape
+        for b in range(B):
+            n = int(g["veh_mask"][b].sum())
+            perm = np.random.default_rng([seed, int(g["scene"][b])]).permutation(n)
+            order = np.r_[perm, np.arange(n, N)]
+            for k in PER_VEHICLE:
+                g[k][b] = g[k][b, order]
+            g["centre"][b] = int(np.flatnonzero(perm == g["centre"][b])[0])
+        return g
+    return transform
+
+
 def centre_group(b) -> dict:
     m = torch.zeros_like(b.veh_mask)
     m[torch.arange(m.shape[0]), b.centre] = True
@@ -90,6 +110,7 @@ def main() -> None:
     ap.add_argument("--by-speed", action="store_true", help="also the centre's RMSE per speed band at t0")
     ap.add_argument("--within", type=float, nargs="+", default=[], metavar="R",
                     help="also with only the neighbours within R m along the road at t0")
+    ap.add_argument("--shuffle", action="store_true", help="also with every scene's vehicles in a random order")
     a = ap.parse_args()
     ds = SceneDataset.load(a.data)
     idx = ds.indices(a.split)
@@ -97,6 +118,7 @@ def main() -> None:
         m = load_model(ck)
         groups = centre_speed_groups(ds.spec.hz) if a.by_speed else centre_group
         cases = [("with its neighbours", None)] + [(f"neighbours within {r:g} m", within(r)) for r in a.within]
+        cases += [("neighbours in a random order", shuffled())] if a.shuffle else []
         for name, transform in cases + [("alone", centre_alone)]:
             r = evaluate_predictor(m, ds, idx, k=0, transform=transform, groups=groups)["groups"]
             c = {lvl: [round(100 * v, 1) for v in r["centre"]["coverage"][lvl]] for lvl in ("0.68", "0.95")}

@@ -65,7 +65,8 @@ def test_seed_summary_names_the_report_that_does_not_fit(tmp_path):
 def test_centre_alone_coverage_keeps_the_near_neighbours_closed_up(tiny_data):
     """``scripts/centre_alone_coverage.py``'s scenes: ``--within R`` keeps the centre and the vehicles within
     R m of it along the road at t0, closed up in canonical order with the centre index following; alone
-    keeps only the centre; the CV (which reads no neighbours) predicts the centre the same either way."""
+    keeps only the centre; the CV (which reads no neighbours) predicts the centre the same either way;
+    ``shuffled`` reorders the vehicles and no more."""
     from gstcn.evaluation.evaluate import evaluate_predictor
     from gstcn.models.registry import build_model
 
@@ -90,3 +91,16 @@ def test_centre_alone_coverage_keeps_the_near_neighbours_closed_up(tiny_data):
     by_itself = evaluate_predictor(cv, ds, idx, k=0, transform=script.centre_alone,
                                    groups=script.centre_group)["groups"]["centre"]
     np.testing.assert_allclose(with_all["rmse_centre"], by_itself["rmse_centre"], rtol=1e-9)
+    # a random order keeps every vehicle and the centre; CS-LSTM, which places its neighbours by position,
+    # predicts the centre the same
+    mixed = script.shuffled(3)(g)
+    for b in range(len(idx)):
+        n = int(g["veh_mask"][b].sum())
+        assert sorted(mixed["track"][b, :n].tolist()) == sorted(g["track"][b, :n].tolist())
+        assert mixed["track"][b, mixed["centre"][b]] == g["track"][b, g["centre"][b]]
+    assert any((mixed["track"][b] != g["track"][b]).any() for b in range(len(idx)))
+    cs = build_model("cslstm", spec=ds.spec)
+    as_is = evaluate_predictor(cs, ds, idx, k=0, groups=script.centre_group)["groups"]["centre"]
+    reordered = evaluate_predictor(cs, ds, idx, k=0, transform=script.shuffled(3),
+                                   groups=script.centre_group)["groups"]["centre"]
+    np.testing.assert_allclose(as_is["rmse_centre"], reordered["rmse_centre"], rtol=1e-5)
