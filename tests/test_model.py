@@ -546,3 +546,21 @@ def test_two_point_cv_extrapolates_the_last_two_points():
     assert torch.allclose(out[0, 0, :, 0], hist[0, 0, -1, 0] + 5.0 * steps)
     kf = ConstantVelocityKF(fut_steps=25, dt=0.2)(hist, hm, torch.ones(1, 2, dtype=torch.bool))
     assert torch.allclose(out[0, 1], kf[0, 1]) and torch.allclose(out[..., 2:], kf[..., 2:])
+
+
+def test_the_no_gcn_ablation_has_no_graph_layers_and_opens_older_checkpoints():
+    """--no-gcn leaves the graph convolution out of the model and so out of its size; a checkpoint written
+    when its unused layers were still built (their weights in the state dict) opens and predicts the same."""
+    full, ablated = GSTCN(GSTCNConfig()), GSTCN(GSTCNConfig(use_gcn=False))
+    c = GSTCNConfig().channels
+    assert count_parameters(full) - count_parameters(ablated) == c * c + c + 1  # 1x1 conv and its PReLU
+    assert not any(n.startswith("gcn") for n, _ in ablated.named_parameters())
+    torch.manual_seed(0)
+    old = GSTCN(GSTCNConfig(use_gcn=True))
+    old.cfg.use_gcn = False  # the old ablation: its graph layers built, never used
+    state = old.state_dict()
+    assert any(k.startswith("gcn.") for k in state)
+    ablated.load_state_dict(state)  # strict: only the unused graph weights are dropped
+    hist = torch.randn(2, 5, 16, 2).cumsum(2)
+    hm, vm = torch.ones(2, 5, 16, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool)
+    torch.testing.assert_close(ablated.eval()(hist, hm, vm), old.eval()(hist, hm, vm))

@@ -125,6 +125,12 @@ def _inv_sqrt_degree(a_hat):
     return torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
 
 
+def _drop_unused_gcn(state_dict, prefix, *_):
+    """--no-gcn checkpoints written before the ablation left its layers out hold their unused weights."""
+    for k in [k for k in state_dict if k.startswith((prefix + "gcn.", prefix + "gcn_act."))]:
+        del state_dict[k]
+
+
 class GSTCN(HasDof, nn.Module):
     def __init__(self, cfg: GSTCNConfig | None = None):
         super().__init__()
@@ -135,8 +141,11 @@ class GSTCN(HasDof, nn.Module):
         if cfg.base_velocity not in BASE_VELOCITIES:
             raise ValueError(f"unknown base_velocity {cfg.base_velocity!r}; use one of {', '.join(BASE_VELOCITIES)}")
         self.embed = nn.Conv2d((4 if cfg.inputs == "both" else 2) + int(cfg.observed_input), c, kernel_size=1)
-        self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(cfg.gcn_layers)])
-        self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.gcn_layers)])
+        gcn_layers = cfg.gcn_layers if cfg.use_gcn else 0  # --no-gcn: no unused layers in the model or its size
+        self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(gcn_layers)])
+        self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(gcn_layers)])
+        if not cfg.use_gcn:
+            self._register_load_state_dict_pre_hook(_drop_unused_gcn)
         if cfg.use_tde:
             self.tde = nn.ModuleList([nn.Conv2d(T if i == 0 else F, F, 3, padding=1) for i in range(cfg.tde_layers)])
             self.tde_act = nn.ModuleList([nn.PReLU() for _ in range(cfg.tde_layers)])
