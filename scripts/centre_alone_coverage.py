@@ -27,25 +27,27 @@ from gstcn.models.checkpoint import load_model
 PER_VEHICLE = ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track")
 
 
+def reordered(g: dict, order: np.ndarray) -> dict:
+    """The gathered scenes with each scene's vehicles in the order ``order`` [B, N] (a permutation per
+    scene; new arrays, ``g`` unchanged); the centre index follows."""
+    rows = np.arange(len(order))[:, None]
+    g = {**g, **{k: g[k][rows, order] for k in PER_VEHICLE}}
+    g["centre"] = np.argmax(order == g["centre"][:, None], axis=1)
+    return g
+
+
 def keep_only(g: dict, keep: np.ndarray) -> dict:
     """The gathered scenes with only the vehicles ``keep`` [B, N] (which hold each centre), closed up in
     their order; the centre index follows."""
-    g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
     keep = keep & g["veh_mask"]
-    B, N = keep.shape
-    order = np.argsort(~keep, axis=1, kind="stable")  # kept vehicles first, each group in its order
-    rows = np.arange(B)[:, None]
-    for k in PER_VEHICLE:
-        g[k] = g[k][rows, order]
-    n = keep.sum(1)
-    gone = np.arange(N)[None, :] >= n[:, None]
+    g = reordered(g, np.argsort(~keep, axis=1, kind="stable"))  # kept vehicles first, each group in its order
+    gone = np.arange(keep.shape[1])[None, :] >= keep.sum(1)[:, None]
     g["veh_mask"] = g["veh_mask"] & ~gone
     for k in ("hist_mask", "fut_mask"):
         g[k] = g[k] & ~gone[..., None]
     for k in ("hist", "fut"):
         g[k] = np.where(gone[..., None, None], np.nan, g[k])
     g["track"] = np.where(gone, -1, g["track"])
-    g["centre"] = np.argmax(order == g["centre"][:, None], axis=1)
     return g
 
 
@@ -75,16 +77,10 @@ def shuffled(seed: int = 0):
     """A transform putting every scene's vehicles in a random order (seeded per scene), the centre index
     following."""
     def transform(g: dict) -> dict:
-        g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
-        B, N = g["veh_mask"].shape
-        for b in range(B):
-            n = int(g["veh_mask"][b].sum())
-            perm = np.random.default_rng([seed, int(g["scene"][b])]).permutation(n)
-            order = np.r_[perm, np.arange(n, N)]
-            for k in PER_VEHICLE:
-                g[k][b] = g[k][b, order]
-            g["centre"][b] = int(np.flatnonzero(perm == g["centre"][b])[0])
-        return g
+        n, N = g["veh_mask"].sum(1), g["veh_mask"].shape[1]
+        order = np.stack([np.r_[np.random.default_rng([seed, int(s)]).permutation(int(k)), np.arange(k, N)]
+                          for s, k in zip(g["scene"], n)])
+        return reordered(g, order)
     return transform
 
 

@@ -38,18 +38,17 @@ def bench_evaluate(predictors: dict, ds, split: str = "test", scenes: int = 200,
     idx = every[:scenes]
     groups = _groups(False, by_history, False, ds.spec.hz, False)
     rows = []
+    per = 1000.0 / len(idx)
     for name, m in predictors.items():
-        if hasattr(m, "eval"):
-            m.eval()
         modes = modes_of(m)
         for mixture in (False, True) if modes is not None else (False,):
-            # one batch first, so that neither timing pays the one-time costs (imports, allocations)
+            # one batch first (which also puts the model in eval mode for the forward-only timing), so that
+            # neither timing pays the one-time costs (imports, allocations)
             evaluate_predictor(m, ds, idx[:min(len(idx), 8)], k, 0, batch_size, groups=groups, mixture=mixture)
             t = time.perf_counter()
             evaluate_predictor(m, ds, idx, k, 0, batch_size, groups=groups, mixture=mixture)
             total = time.perf_counter() - t
             fwd = _forward_s(modes if mixture else m, ds, idx, batch_size)
-            per = 1000.0 / len(idx)
             rows.append({"model": f"{name} (mixture)" if mixture else name, "scenes": int(len(idx)),
                          "s_per_1000_scenes": total * per, "forward_s_per_1000_scenes": fwd * per,
                          "scoring_share": max(0.0, total - fwd) / total if total > 0 else 0.0,

@@ -43,11 +43,10 @@ def cmd_bench_train(a) -> int:
 def cmd_bench_evaluate(a) -> int:
     from ..bench.evaluate import bench_evaluate, format_evaluate
     from ..data.scenes import SceneDataset
-    from .model import predictors, scoring_checks
+    from .model import report_predictors, scoring_checks
 
     ds = scoring_checks(SceneDataset.load(a.data), a)  # --split all scores what `gstcn evaluate` would
-    untrained = () if a.no_cv else tuple(registry.names(trained=False))
-    res = bench_evaluate(predictors(a.checkpoint, ds.spec, untrained), ds, a.split, a.scenes, a.samples,
+    res = bench_evaluate(report_predictors(a.checkpoint, ds.spec, a.no_cv), ds, a.split, a.scenes, a.samples,
                          a.by_history, a.threads)
     res["data"] = str(a.data)
     m = res["machine"]

@@ -70,6 +70,13 @@ def cmd_train(a) -> int:
     return 0
 
 
+def report_predictors(checkpoints, spec, no_cv: bool, ensemble: bool = False) -> dict:
+    """What `gstcn evaluate` (and `gstcn bench evaluate`) score: the checkpoints (as one ensemble with
+    ``ensemble``) and, unless ``no_cv``, every untrained registry model (the CVs)."""
+    untrained = () if no_cv else tuple(registry.names(trained=False))
+    return predictors(checkpoints, spec, untrained, ensemble)
+
+
 def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> dict:
     """{table label: predictor}: the trained checkpoints (with ``ensemble``: one predictor, their moment-
     matched mixture), then the untrained registry models (CV) built for the data's scene spec."""
@@ -144,14 +151,13 @@ def cmd_evaluate(a) -> int:
     )
 
     ds = scoring_checks(SceneDataset.load(a.data), a)
-    untrained = () if a.no_cv else tuple(registry.names(trained=False))
     transform = None
     if a.entering:
         from ..experiments.corruption import Entering
 
         transform = Entering(a.entering, a.seed)
     adapt = adapt_settings(a)
-    rep = evaluate_all(predictors(a.checkpoint, ds.spec, untrained, a.ensemble), ds, a.split, a.samples, a.seed,
+    rep = evaluate_all(report_predictors(a.checkpoint, ds.spec, a.no_cv, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
                        transform=transform, by_speed=a.by_speed, adapt=adapt, by_past_cv=a.by_past_cv)
     rep["data"] = str(a.data)
