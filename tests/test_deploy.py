@@ -35,7 +35,8 @@ def model():
 
 @pytest.mark.parametrize("cfg", [GSTCNConfig(), GSTCNConfig(adjacency="distance", gcn_layers=2),
                                  GSTCNConfig(use_tde=False, adjacency="ones"), GSTCNConfig(use_gru=False),
-                                 GSTCNConfig(inputs="both", observed_input=True, base_velocity="own-or-neighbours")])
+                                 GSTCNConfig(inputs="both", observed_input=True, base_velocity="own-or-neighbours"),
+                                 GSTCNConfig(graph="front-rear", gcn_layers=2, observed_input=True)])
 def test_vectorised_forward_equals_the_literal_reference(cfg):
     torch.manual_seed(1)
     m = GSTCN(cfg).double().eval()
@@ -65,6 +66,17 @@ def test_torchscript_file_matches_eager(model, tmp_path):
     path = export_torchscript(model, tmp_path / "gstcn.pt")
     loaded = load_torchscript(path)
     assert max_mean_difference(model, loaded) <= MEAN_TOLERANCE
+
+
+def test_onnx_file_of_a_front_rear_graph_matches_eager_and_the_kernels_refuse_it(tmp_path):
+    from gstcn.deploy.fused import supports
+
+    torch.manual_seed(5)
+    m = GSTCN(GSTCNConfig(graph="front-rear", observed_input=True)).eval()
+    ort = OnnxPredictor(export_onnx(m, tmp_path / "fr.onnx"), threads=1)
+    assert max_mean_difference(m, ort, sizes=(1, 37)) <= MEAN_TOLERANCE
+    ok, why = supports(m)
+    assert not ok and "front-rear" in why
 
 
 def test_onnx_file_matches_eager_for_any_batch_and_vehicle_count(model, tmp_path):

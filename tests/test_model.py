@@ -88,6 +88,42 @@ def test_position_inputs_tell_a_neighbour_ahead_from_one_behind():
         assert (not torch.allclose(ahead, behind, atol=1e-5)) == differs, inputs
 
 
+def test_front_rear_graph_tells_a_neighbour_ahead_from_one_behind_with_displacement_inputs():
+    """As above, the neighbour 15 m ahead or behind, with displacement inputs, here drifting across its lane
+    (so that its features differ from vehicle 0's; its distances are the same either way): the paper's
+    graph cannot tell the two scenes apart; ``graph='front-rear'`` can, through the graph alone (the
+    model without the TDE, which would otherwise read the vehicle order)."""
+    t = torch.arange(16, dtype=torch.float32)
+
+    def scene(gap):
+        own = torch.stack([t * 2.0, torch.zeros(16)], -1)
+        other = torch.stack([t * 2.0 + gap, 3.66 + 0.1 * t], -1)
+        seen = torch.ones(1, 2, 16, dtype=torch.bool)
+        return torch.stack([own, other])[None], seen, torch.ones(1, 2, dtype=torch.bool)
+
+    for graph, differs in [("undirected", False), ("front-rear", True)]:
+        torch.manual_seed(0)
+        m = GSTCN(GSTCNConfig(graph=graph, use_tde=False)).eval()
+        ahead, behind = m(*scene(15.0))[0, 0], m(*scene(-15.0))[0, 0]
+        assert (not torch.allclose(ahead, behind, atol=1e-5)) == differs, graph
+
+
+def test_front_rear_adjacencies_are_row_means_over_each_side():
+    from gstcn.models.gstcn import _weights, front_rear
+
+    lon = torch.tensor([[[0.0, 10.0, -5.0, 20.0]]])  # one time step, four vehicles, the last one padding
+    pos = torch.stack([lon, torch.zeros_like(lon)], -1)
+    valid = torch.tensor([[[True, True, True, False]]])
+    front, rear = front_rear(_weights(pos, valid, "reciprocal", 1.0), lon)
+    f, r = front[0, 0], rear[0, 0]
+    # vehicle 0: ahead of it vehicle 1 (10 m, weight 0.1) and itself (1); behind it vehicle 2 (0.2) and itself
+    assert torch.allclose(f[0], torch.tensor([1 / 1.1, 0.1 / 1.1, 0.0, 0.0]))
+    assert torch.allclose(r[0], torch.tensor([1 / 1.2, 0.0, 0.2 / 1.2, 0.0]))
+    assert torch.allclose(f[1], torch.tensor([0.0, 1.0, 0.0, 0.0]))  # the leader: no one ahead
+    assert torch.allclose(f[:3].sum(-1), torch.ones(3)) and torch.allclose(r[:3].sum(-1), torch.ones(3))
+    assert (f[3] == 0).all() and (r[3] == 0).all() and (f[:, 3] == 0).all()  # padding takes no part
+
+
 def test_observed_input_tells_a_vehicle_that_just_appeared_from_a_stopped_one():
     """A vehicle seen only at t0 is filled as standing still over the history; with ``observed_input`` the
     model is told which points were observed, so the two cases can get different predictions."""

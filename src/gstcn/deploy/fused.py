@@ -98,6 +98,8 @@ def supports(model) -> tuple[bool, str]:
         return False, "the model has no GRU encoder-decoder (--no-gru)"
     if has_maneuvers(model):
         return False, "the kernel's decoder has no maneuver classes (--maneuvers)"
+    if getattr(cfg, "graph", "undirected") != "undirected":
+        return False, f"the kernel's graph convolution is the paper's undirected one, not {cfg.graph!r}"
     if cfg.hidden > MAX_HIDDEN or cfg.channels > MAX_INPUT:
         return False, f"hidden {cfg.hidden} / channels {cfg.channels} beyond the kernel's {MAX_HIDDEN} / {MAX_INPUT}"
     if not cfg.min_distance > 0:

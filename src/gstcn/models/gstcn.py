@@ -45,6 +45,7 @@ from .common import (
 )
 
 INPUTS = ("displacement", "position", "both")
+GRAPHS = ("undirected", "front-rear")
 
 
 @dataclass
@@ -58,6 +59,9 @@ class GSTCNConfig:
     dropout: float = option(0.5, "dropout before the output layer")
     adjacency: str = option("reciprocal", "edge weights: reciprocal distance (paper), distance or ones (ablation)",
                             choices=("reciprocal", "distance", "ones"))
+    graph: str = option("undirected", "graph convolution over every vehicle at once (undirected: the paper's) or "
+                        "over the vehicles ahead and those behind separately (front-rear: two row-normalised "
+                        "adjacencies, their outputs side by side into the layer)", choices=GRAPHS)
     use_gcn: bool = option(True, "the graph convolution (--no-gcn: ablation)", flag="gcn")
     use_tde: bool = option(True, "the temporal dependency extractor (--no-tde: ablation)", flag="tde")
     use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
@@ -120,6 +124,28 @@ def _weights(pos, valid, kind, min_distance):
     return (w * (1.0 - eye) + eye) * (v.unsqueeze(-1) * v.unsqueeze(-2))
 
 
+def front_rear(a_hat: torch.Tensor, lon: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``graph='front-rear'``: A_hat [B, T, N, N] split into the vehicles ahead (lon_j > lon_i) and the rest
+    (behind, level with), each with the self loop and row-normalised: row i of each is a weighted mean over
+    vehicle i and its neighbours on that side. lon [B, T, N] (m, along the road).
+
+    With the paper's one undirected graph a vehicle's graph feature is the same whether a neighbour is
+    ahead or behind (the weights depend on distance only), so only the TDE, which reads neighbouring vehicle
+    indices, can tell the leader from the follower; here the graph itself can."""
+    n = a_hat.shape[-1]
+    ar = torch.arange(n, device=a_hat.device)
+    eye = (ar.unsqueeze(-1) == ar.unsqueeze(0)).to(a_hat.dtype)
+    ahead = (lon.unsqueeze(-2) > lon.unsqueeze(-1)).to(a_hat.dtype)  # [.., i, j]: j ahead of i
+    off = a_hat * (1.0 - eye)
+    diag = a_hat * eye
+    out = []
+    for side in (off * ahead, off * (1.0 - ahead)):
+        a = side + diag
+        deg = a.sum(-1, keepdim=True)
+        out.append(torch.where(deg > 0, a / deg.clamp(min=1e-12), torch.zeros_like(a)))
+    return out[0], out[1]
+
+
 def _inv_sqrt_degree(a_hat):
     deg = a_hat.sum(-1)
     return torch.where(deg > 0, deg.clamp(min=1e-12).rsqrt(), torch.zeros_like(deg))
@@ -138,11 +164,14 @@ class GSTCN(HasDof, nn.Module):
         c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
         if cfg.inputs not in INPUTS:
             raise ValueError(f"unknown inputs {cfg.inputs!r}; use one of {', '.join(INPUTS)}")
+        if cfg.graph not in GRAPHS:
+            raise ValueError(f"unknown graph {cfg.graph!r}; use one of {', '.join(GRAPHS)}")
         if cfg.base_velocity not in BASE_VELOCITIES:
             raise ValueError(f"unknown base_velocity {cfg.base_velocity!r}; use one of {', '.join(BASE_VELOCITIES)}")
         self.embed = nn.Conv2d((4 if cfg.inputs == "both" else 2) + int(cfg.observed_input), c, kernel_size=1)
         gcn_layers = cfg.gcn_layers if cfg.use_gcn else 0  # --no-gcn: no unused layers in the model or its size
-        self.gcn = nn.ModuleList([nn.Conv2d(c, c, kernel_size=1) for _ in range(gcn_layers)])
+        sides = 2 if cfg.graph == "front-rear" else 1  # front-rear: the two sides' features side by side
+        self.gcn = nn.ModuleList([nn.Conv2d(sides * c, c, kernel_size=1) for _ in range(gcn_layers)])
         self.gcn_act = nn.ModuleList([nn.PReLU() for _ in range(gcn_layers)])
         if not cfg.use_gcn:
             self._register_load_state_dict_pre_hook(_drop_unused_gcn)
@@ -225,9 +254,17 @@ class GSTCN(HasDof, nn.Module):
         keep = veh_mask.to(hist.dtype).view(B, 1, 1, N)
         x = self.embed(self.features(hist, hist_mask)) * keep  # [B, C, T, N]
         if cfg.use_gcn:
+            pos = hist.transpose(1, 2)  # [B, T, N, 2]
+            a_hat = _weights(pos, valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
+            if cfg.graph == "front-rear":
+                sides = [a.transpose(-1, -2) for a in front_rear(a_hat, pos[..., 0])]
+                for conv, act in zip(self.gcn, self.gcn_act):
+                    xt = x.transpose(1, 2)  # [B, T, C, N]
+                    ax = torch.cat([torch.matmul(xt, a).transpose(1, 2) for a in sides], dim=1)
+                    x = act(conv(ax)) * keep
+                return x.transpose(1, 2)
             # Lambda^-1/2 A_hat Lambda^-1/2 X computed as inv * (A_hat @ (inv * X)): the normalised
             # matrix is never materialised
-            a_hat = _weights(hist.transpose(1, 2), valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
             inv = _inv_sqrt_degree(a_hat).unsqueeze(1)  # [B, 1, T, N]
             for conv, act in zip(self.gcn, self.gcn_act):
                 ax = torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv

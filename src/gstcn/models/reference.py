@@ -16,8 +16,8 @@ from .common import to_params
 from .gstcn import GSTCN
 
 
-def reference_adjacency(pos, valid, kind: str = "reciprocal", min_distance: float = 1.0) -> torch.Tensor:
-    """One time step: pos [N, 2], valid [N] -> normalised A_hat [N, N] (double loop, Python floats)."""
+def _edge_weights(pos, valid, kind: str, min_distance: float) -> list[list[float]]:
+    """One time step: A + I as nested lists (double loop, Python floats)."""
     n = pos.shape[0]
     p = pos.tolist()
     ok = valid.tolist()
@@ -36,12 +36,35 @@ def reference_adjacency(pos, valid, kind: str = "reciprocal", min_distance: floa
                 a[i][j] = d
             else:
                 a[i][j] = 1.0
+    return a
+
+
+def reference_adjacency(pos, valid, kind: str = "reciprocal", min_distance: float = 1.0) -> torch.Tensor:
+    """One time step: pos [N, 2], valid [N] -> normalised A_hat [N, N] (double loop, Python floats)."""
+    n = pos.shape[0]
+    a = _edge_weights(pos, valid, kind, min_distance)
     deg = [sum(row) for row in a]
     for i in range(n):
         for j in range(n):
             if a[i][j] != 0.0:
                 a[i][j] /= math.sqrt(deg[i] * deg[j])
     return torch.tensor(a, dtype=pos.dtype)
+
+
+def reference_front_rear(pos, valid, kind: str = "reciprocal", min_distance: float = 1.0) -> list[torch.Tensor]:
+    """One time step, ``graph='front-rear'``: [A_front, A_rear] [N, N], each vehicle and its neighbours
+    ahead (lon_j > lon_i) or not ahead, every row divided by its sum (double loop, Python floats)."""
+    n = pos.shape[0]
+    a = _edge_weights(pos, valid, kind, min_distance)
+    lon = pos[:, 0].tolist()
+    out = []
+    for front in (True, False):
+        s = [[a[i][j] if i == j or (lon[j] > lon[i]) == front else 0.0 for j in range(n)] for i in range(n)]
+        for row in s:
+            total = sum(row)
+            row[:] = [w / total if total > 0 else 0.0 for w in row]
+        out.append(torch.tensor(s, dtype=pos.dtype))
+    return out
 
 
 def reference_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: float = 1.0) -> torch.Tensor:
@@ -95,10 +118,15 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
         x = model.embed(model.features(hist[b:b + 1], hist_mask[b:b + 1])) * keep  # [1, C, T, N]
         if cfg.use_gcn:
             for conv, act in zip(model.gcn, model.gcn_act):
-                y = torch.zeros_like(x)
+                sides = 2 if cfg.graph == "front-rear" else 1
+                y = torch.zeros(1, sides * x.shape[1], *x.shape[2:], dtype=x.dtype)
                 for t in range(T):
-                    a = reference_adjacency(h[:, t], hm[:, t], cfg.adjacency, cfg.min_distance)
-                    y[0, :, t, idx] = x[0, :, t, idx] @ a.T  # V'_t = A_t V_t, vehicles as columns
+                    if sides == 2:
+                        adj = reference_front_rear(h[:, t], hm[:, t], cfg.adjacency, cfg.min_distance)
+                    else:
+                        adj = [reference_adjacency(h[:, t], hm[:, t], cfg.adjacency, cfg.min_distance)]
+                    for k, a in enumerate(adj):  # V'_t = A_t V_t, vehicles as columns; the sides stacked
+                        y[0, k * x.shape[1]:(k + 1) * x.shape[1], t, idx] = x[0, :, t, idx] @ a.T
                 x = act(conv(y)) * keep
         x = model.temporal(x.transpose(1, 2), keep)  # the convolutions have no per-vehicle loop to undo
         raw = torch.zeros(1, N, cfg.fut_steps, 5, dtype=hist.dtype)
