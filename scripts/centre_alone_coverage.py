@@ -20,42 +20,16 @@ import argparse
 import numpy as np
 import torch
 
-from gstcn.data.scenes import SceneDataset
+from gstcn.data.scenes import SceneDataset, keep_vehicles, reorder_vehicles
 from gstcn.evaluation.evaluate import evaluate_predictor, speed_groups
 from gstcn.models.checkpoint import load_model
-
-PER_VEHICLE = ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track")
-
-
-def reordered(g: dict, order: np.ndarray) -> dict:
-    """The gathered scenes with each scene's vehicles in the order ``order`` [B, N] (a permutation per
-    scene; new arrays, ``g`` unchanged); the centre index follows."""
-    rows = np.arange(len(order))[:, None]
-    g = {**g, **{k: g[k][rows, order] for k in PER_VEHICLE}}
-    g["centre"] = np.argmax(order == g["centre"][:, None], axis=1)
-    return g
-
-
-def keep_only(g: dict, keep: np.ndarray) -> dict:
-    """The gathered scenes with only the vehicles ``keep`` [B, N] (which hold each centre), closed up in
-    their order; the centre index follows."""
-    keep = keep & g["veh_mask"]
-    g = reordered(g, np.argsort(~keep, axis=1, kind="stable"))  # kept vehicles first, each group in its order
-    gone = np.arange(keep.shape[1])[None, :] >= keep.sum(1)[:, None]
-    g["veh_mask"] = g["veh_mask"] & ~gone
-    for k in ("hist_mask", "fut_mask"):
-        g[k] = g[k] & ~gone[..., None]
-    for k in ("hist", "fut"):
-        g[k] = np.where(gone[..., None, None], np.nan, g[k])
-    g["track"] = np.where(gone, -1, g["track"])
-    return g
 
 
 def centre_alone(g: dict) -> dict:
     """The gathered scenes with every vehicle but the centre one removed."""
     keep = np.zeros(g["veh_mask"].shape, bool)
     keep[np.arange(len(keep)), g["centre"]] = True
-    return keep_only(g, keep)
+    return keep_vehicles(g, keep)
 
 
 def within(r: float):
@@ -69,7 +43,7 @@ def within(r: float):
         c = lon[np.arange(len(lon)), g["centre"]][:, None]
         keep = np.abs(lon - c) <= r
         keep[np.arange(len(keep)), g["centre"]] = True
-        return keep_only(g, keep)
+        return keep_vehicles(g, keep)
     return transform
 
 
@@ -80,7 +54,7 @@ def shuffled(seed: int = 0):
         n, N = g["veh_mask"].sum(1), g["veh_mask"].shape[1]
         order = np.stack([np.r_[np.random.default_rng([seed, int(s)]).permutation(int(k)), np.arange(k, N)]
                           for s, k in zip(g["scene"], n)])
-        return reordered(g, order)
+        return reorder_vehicles(g, order)
     return transform
 
 

@@ -10,7 +10,15 @@ from gstcn.cli import main
 from gstcn.data.clean import CleanConfig, clean_tracks, fill_gaps, remove_implausible
 from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare, summarize
-from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
+from gstcn.data.scenes import (
+    SceneConfig,
+    SceneDataset,
+    SplitConfig,
+    assign_splits,
+    build_scenes,
+    keep_vehicles,
+    reorder_vehicles,
+)
 from gstcn.data.tracks import Tracks
 
 
@@ -99,6 +107,32 @@ def test_membership_range_lanes_and_canonical_order():
     b = ds2.gather([0])
     ids = ds2.trk_vid[b["track"][0][b["veh_mask"][0]]]
     assert pos_at.loc[ids, "lon"].is_monotonic_decreasing
+
+
+def test_keep_vehicles_closes_up_in_order_and_the_centre_follows():
+    df = synthetic_tracks(n_lanes=3, per_lane=4, seconds=9, gap=30.0)
+    ds = build_scenes(_tracks(df), SceneConfig(lon_range=100.0, adjacent_lanes=1))
+    g0 = ds.gather(np.arange(len(ds)))
+    rng = np.random.default_rng(0)
+    keep = rng.random(g0["veh_mask"].shape) < 0.5
+    keep[np.arange(len(keep)), g0["centre"]] = True
+    g = keep_vehicles(g0, keep)
+    for i in range(len(ds)):
+        kept = np.flatnonzero(keep[i] & g0["veh_mask"][i])
+        n = len(kept)
+        np.testing.assert_array_equal(g["track"][i, :n], g0["track"][i, kept])
+        np.testing.assert_array_equal(g["hist"][i, :n], g0["hist"][i, kept])
+        assert g["track"][i, g["centre"][i]] == g0["track"][i, g0["centre"][i]]
+        assert not g["veh_mask"][i, n:].any() and not g["fut_mask"][i, n:].any() and (g["track"][i, n:] == -1).all()
+    fresh = ds.gather(np.arange(len(ds)))
+    for k in ("track", "veh_mask", "hist_mask", "centre"):  # g0 itself unchanged
+        assert np.array_equal(g0[k], fresh[k])
+    rows = np.arange(len(ds))
+    flipped = reorder_vehicles(g0, np.argsort(-np.arange(g0["veh_mask"].shape[1]))[None].repeat(len(ds), 0))
+    assert (flipped["track"][rows, flipped["centre"]] == g0["track"][rows, g0["centre"]]).all()
+    keep[:, :] = False
+    with pytest.raises(ValueError, match="centre"):
+        keep_vehicles(g0, keep)
 
 
 def test_single_vehicle_and_coincident_vehicles_are_valid_scenes():

@@ -87,6 +87,17 @@ def test_case_two_removes_one_non_centre_vehicle_per_scene(tiny_data):
         assert b.track[i, b.centre[i]] == b0.track[i, b0.centre[i]]
         kept = set(b.track[i][b.veh_mask[i]].tolist())
         assert kept == set(b0.track[i][b0.veh_mask[i]].tolist()) - {c.removed.get(int(test[i]), -5)}
+    # the others keep their order and their data, closed up; the removed one is padding
+    g0 = ds.gather(test)
+    g = c(g0)
+    for i, s in enumerate(test.tolist()):
+        n = int(g0["veh_mask"][i].sum())
+        kept = [j for j in range(n) if g0["track"][i, j] != c.removed.get(s, -5)]
+        for k in ("hist", "fut", "hist_mask", "fut_mask", "track"):
+            np.testing.assert_array_equal(g[k][i, :len(kept)], g0[k][i, kept])
+        assert g["centre"][i] == kept.index(int(g0["centre"][i]))
+        assert not g["veh_mask"][i, len(kept):].any() and (g["track"][i, len(kept):] == -1).all()
+        assert np.isnan(g["hist"][i, len(kept):]).all()
     # the comparison set scores exactly the vehicles Case II keeps
     s = collate_scenes(ds, test, SameVehiclesAsCaseTwo(seed=0))
     assert int(s.fut_mask.any(-1).sum()) == int(b.fut_mask.any(-1).sum())

@@ -429,6 +429,36 @@ def _dense_tracks(df: pd.DataFrame, recordings: list[str], step: int, split_gap:
     return trk, pos, lane, valid, (rec_code, frame, g, rows)
 
 
+GATHERED_PER_VEHICLE = ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track")  # gather's [B, N, ...]
+
+
+def reorder_vehicles(g: dict, order: np.ndarray) -> dict:
+    """Gathered scenes (``SceneDataset.gather``) with each scene's vehicles in the order ``order`` [B, N] (a
+    permutation per scene; new arrays, ``g`` unchanged); the centre index follows."""
+    rows = np.arange(len(order))[:, None]
+    g = {**g, **{k: g[k][rows, order] for k in GATHERED_PER_VEHICLE}}
+    g["centre"] = np.argmax(order == g["centre"][:, None], axis=1)
+    return g
+
+
+def keep_vehicles(g: dict, keep: np.ndarray) -> dict:
+    """Gathered scenes with only the vehicles ``keep`` [B, N] (which must hold each centre), closed up in
+    their order as a scene prepared without the others would be (GSTCN's TDE convolves over neighbouring
+    vehicle indices); the removed ones become padding. New arrays, ``g`` unchanged."""
+    keep = keep & g["veh_mask"]
+    if not keep[np.arange(len(keep)), g["centre"]].all():
+        raise ValueError("keep_vehicles: every scene's centre vehicle must be kept")
+    g = reorder_vehicles(g, np.argsort(~keep, axis=1, kind="stable"))  # kept first, each group in its order
+    gone = np.arange(keep.shape[1])[None, :] >= keep.sum(1)[:, None]
+    g["veh_mask"] = g["veh_mask"] & ~gone
+    for k in ("hist_mask", "fut_mask"):
+        g[k] = g[k] & ~gone[..., None]
+    for k in ("hist", "fut"):
+        g[k] = np.where(gone[..., None, None], np.nan, g[k])
+    g["track"] = np.where(gone, -1, g["track"])
+    return g
+
+
 def canonical_order(lane: np.ndarray, lon: np.ndarray, lat: np.ndarray, vid: np.ndarray, order: str) -> np.ndarray:
     """Permutation putting vehicles in the canonical order (see module docstring)."""
     if order == "lane":

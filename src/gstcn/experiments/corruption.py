@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
+from ..data.scenes import keep_vehicles
+
 
 class CaseOne:
     def __init__(self, sc_n: np.ndarray, indices, seed: int = 0, sequences: float = 0.5, points: float = 0.2):
@@ -70,26 +72,13 @@ class CaseTwo:
         self.removed = {}  # scene -> track id removed
 
     def __call__(self, g: dict) -> dict:
-        g = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in g.items()}
-        B, N = g["veh_mask"].shape
+        keep = g["veh_mask"].copy()
         for b, s in enumerate(g["scene"].tolist()):
-            c = int(g["centre"][b])
-            r = removed_vehicle(self.seed, s, int(g["veh_mask"][b].sum()), c)
-            if r is None:
-                continue
-            self.removed[s] = int(g["track"][b, r])
-            keep = [i for i in range(N) if i != r] + [r]  # removed vehicle moves to the padding
-            for key in ("hist", "fut", "hist_mask", "fut_mask", "veh_mask", "track"):
-                g[key][b] = g[key][b, keep]
-            g["veh_mask"][b, N - 1] = False
-            g["hist_mask"][b, N - 1] = False
-            g["fut_mask"][b, N - 1] = False
-            g["hist"][b, N - 1] = np.nan
-            g["fut"][b, N - 1] = np.nan
-            g["track"][b, N - 1] = -1
-            if r < c:
-                g["centre"][b] = c - 1
-        return g
+            r = removed_vehicle(self.seed, s, int(g["veh_mask"][b].sum()), int(g["centre"][b]))
+            if r is not None:
+                self.removed[s] = int(g["track"][b, r])
+                keep[b, r] = False
+        return keep_vehicles(g, keep)  # the others close up in their order, the removed one is padding
 
 
 class SameVehiclesAsCaseTwo:
