@@ -124,6 +124,33 @@ def test_front_rear_adjacencies_are_row_means_over_each_side():
     assert (f[3] == 0).all() and (r[3] == 0).all() and (f[:, 3] == 0).all()  # padding takes no part
 
 
+def test_edge_dropout_drops_pairs_in_training_only():
+    from gstcn.models.gstcn import _weights, drop_edges
+
+    torch.manual_seed(0)
+    pos = torch.randn(3, 16, 9, 2) * 30
+    valid = torch.ones(3, 16, 9, dtype=torch.bool)
+    a = _weights(pos, valid, "reciprocal", 1.0)
+    d = drop_edges(a, 0.3)
+    eye = torch.eye(9, dtype=torch.bool)
+    assert torch.equal(d, d.transpose(-1, -2)) and torch.equal(d[..., eye], a[..., eye])  # undirected, loops kept
+    kept = (d[..., ~eye] != 0).float().mean()
+    assert 0.62 < kept < 0.78 and torch.equal(d[d != 0], a[d != 0])  # ~70% of the edges, unchanged weights
+    # the model: in eval mode the same as without it; in training, the graph changes from draw to draw
+    hist = torch.randn(2, 7, 16, 2).cumsum(2)
+    hm, vm = torch.ones(2, 7, 16, dtype=torch.bool), torch.ones(2, 7, dtype=torch.bool)
+    torch.manual_seed(1)
+    m = GSTCN(GSTCNConfig(edge_dropout=0.3, dropout=0.0))
+    plain = GSTCN(GSTCNConfig(dropout=0.0))
+    plain.load_state_dict(m.state_dict())
+    with torch.no_grad():
+        assert torch.equal(m.eval()(hist, hm, vm), plain.eval()(hist, hm, vm))
+        m.train()
+        assert not torch.allclose(m(hist, hm, vm), m(hist, hm, vm))
+    with pytest.raises(ValueError, match="edge_dropout"):
+        GSTCN(GSTCNConfig(edge_dropout=1.0))
+
+
 def test_observed_input_tells_a_vehicle_that_just_appeared_from_a_stopped_one():
     """A vehicle seen only at t0 is filled as standing still over the history; with ``observed_input`` the
     model is told which points were observed, so the two cases can get different predictions."""

@@ -63,6 +63,10 @@ class GSTCNConfig:
                         "over the vehicles ahead and those behind separately (front-rear: two row-normalised "
                         "adjacencies, their outputs side by side into the layer)", choices=GRAPHS)
     use_gcn: bool = option(True, "the graph convolution (--no-gcn: ablation)", flag="gcn")
+    edge_dropout: float = option(0.0, "in training only: each edge of the graph (a pair of vehicles at one history "
+                                 "step, both directions) dropped with this probability before the degree "
+                                 "normalisation (DropEdge), so the graph cannot learn a scene's exact neighbour "
+                                 "configuration; prediction unchanged")
     use_tde: bool = option(True, "the temporal dependency extractor (--no-tde: ablation)", flag="tde")
     use_gru: bool = option(True, "the GRU encoder-decoder (--no-gru: ablation)", flag="gru")
     inputs: str = option("displacement", "per-step displacements, positions relative to the scene origin, or "
@@ -124,6 +128,15 @@ def _weights(pos, valid, kind, min_distance):
     return (w * (1.0 - eye) + eye) * (v.unsqueeze(-1) * v.unsqueeze(-2))
 
 
+def drop_edges(a_hat: torch.Tensor, p: float) -> torch.Tensor:
+    """``edge_dropout``: A_hat [B, T, N, N] with each off-diagonal pair {i, j} zeroed with probability ``p``
+    (one draw per pair and step, so the graph stays undirected); the self loops are kept."""
+    n = a_hat.shape[-1]
+    keep = (torch.rand(a_hat.shape, device=a_hat.device) >= p).triu(1)
+    keep = keep | keep.transpose(-1, -2) | torch.eye(n, dtype=torch.bool, device=a_hat.device)
+    return a_hat * keep.to(a_hat.dtype)
+
+
 def front_rear(a_hat: torch.Tensor, lon: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``graph='front-rear'``: A_hat [B, T, N, N] split into the vehicles ahead (lon_j > lon_i) and the rest
     (behind, level with), each with the self loop and row-normalised: row i of each is a weighted mean over
@@ -164,6 +177,8 @@ class GSTCN(HasDof, nn.Module):
         c, T, F = cfg.channels, cfg.hist_steps, cfg.fut_steps
         if cfg.inputs not in INPUTS:
             raise ValueError(f"unknown inputs {cfg.inputs!r}; use one of {', '.join(INPUTS)}")
+        if not 0.0 <= cfg.edge_dropout < 1.0:
+            raise ValueError(f"edge_dropout {cfg.edge_dropout}: a probability in [0, 1)")
         if cfg.graph not in GRAPHS:
             raise ValueError(f"unknown graph {cfg.graph!r}; use one of {', '.join(GRAPHS)}")
         if cfg.base_velocity not in BASE_VELOCITIES:
@@ -256,6 +271,8 @@ class GSTCN(HasDof, nn.Module):
         if cfg.use_gcn:
             pos = hist.transpose(1, 2)  # [B, T, N, 2]
             a_hat = _weights(pos, valid.transpose(1, 2), cfg.adjacency, cfg.min_distance)
+            if self.training and cfg.edge_dropout > 0:
+                a_hat = drop_edges(a_hat, cfg.edge_dropout)
             if cfg.graph == "front-rear":
                 sides = [a.transpose(-1, -2) for a in front_rear(a_hat, pos[..., 0])]
                 for conv, act in zip(self.gcn, self.gcn_act):
