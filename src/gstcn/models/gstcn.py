@@ -119,13 +119,16 @@ def _weights(pos, valid, kind, min_distance):
     else:
         raise ValueError(f"unknown adjacency {kind!r}; use 'reciprocal', 'distance' or 'ones'")
     v = valid.to(pos.dtype)
-    n = pos.shape[-2]
-    ar = torch.arange(n, device=pos.device)
-    eye = ar.unsqueeze(-1) == ar.unsqueeze(0)  # (not torch.eye: onnxruntime has no boolean EyeLike)
+    eye = _eye(pos.shape[-2], pos)
     # off-diagonal weights between present vehicles, 1 on the diagonal of present vehicles (arithmetic
     # rather than masked_fill: the same values, and onnxruntime's broadcast Where took 0.2 ms at N = 120)
-    eye = eye.to(pos.dtype)
     return (w * (1.0 - eye) + eye) * (v.unsqueeze(-1) * v.unsqueeze(-2))
+
+
+def _eye(n: int, like: torch.Tensor) -> torch.Tensor:
+    """The N x N identity in ``like``'s dtype and device (not torch.eye: onnxruntime has no boolean EyeLike)."""
+    ar = torch.arange(n, device=like.device)
+    return (ar.unsqueeze(-1) == ar.unsqueeze(0)).to(like.dtype)
 
 
 def drop_edges(a_hat: torch.Tensor, p: float) -> torch.Tensor:
@@ -145,15 +148,10 @@ def front_rear(a_hat: torch.Tensor, lon: torch.Tensor) -> tuple[torch.Tensor, to
     With the paper's one undirected graph a vehicle's graph feature is the same whether a neighbour is
     ahead or behind (the weights depend on distance only), so only the TDE, which reads neighbouring vehicle
     indices, can tell the leader from the follower; here the graph itself can."""
-    n = a_hat.shape[-1]
-    ar = torch.arange(n, device=a_hat.device)
-    eye = (ar.unsqueeze(-1) == ar.unsqueeze(0)).to(a_hat.dtype)
-    ahead = (lon.unsqueeze(-2) > lon.unsqueeze(-1)).to(a_hat.dtype)  # [.., i, j]: j ahead of i
-    off = a_hat * (1.0 - eye)
-    diag = a_hat * eye
+    ahead = (lon.unsqueeze(-2) > lon.unsqueeze(-1)).to(a_hat.dtype)  # [.., i, j]: j ahead of i (never i itself)
     out = []
-    for side in (off * ahead, off * (1.0 - ahead)):
-        a = side + diag
+    for side in (ahead + _eye(a_hat.shape[-1], a_hat), 1.0 - ahead):  # each with the self loop
+        a = a_hat * side
         deg = a.sum(-1, keepdim=True)
         out.append(torch.where(deg > 0, a / deg.clamp(min=1e-12), torch.zeros_like(a)))
     return out[0], out[1]
@@ -275,17 +273,18 @@ class GSTCN(HasDof, nn.Module):
                 a_hat = drop_edges(a_hat, cfg.edge_dropout)
             if cfg.graph == "front-rear":
                 sides = [a.transpose(-1, -2) for a in front_rear(a_hat, pos[..., 0])]
-                for conv, act in zip(self.gcn, self.gcn_act):
-                    xt = x.transpose(1, 2)  # [B, T, C, N]
-                    ax = torch.cat([torch.matmul(xt, a).transpose(1, 2) for a in sides], dim=1)
-                    x = act(conv(ax)) * keep
-                return x.transpose(1, 2)
-            # Lambda^-1/2 A_hat Lambda^-1/2 X computed as inv * (A_hat @ (inv * X)): the normalised
-            # matrix is never materialised
-            inv = _inv_sqrt_degree(a_hat).unsqueeze(1)  # [B, 1, T, N]
+
+                def aggregate(x):  # the two sides' weighted means, side by side as channels
+                    return torch.cat([torch.matmul(x.transpose(1, 2), a).transpose(1, 2) for a in sides], dim=1)
+            else:
+                # Lambda^-1/2 A_hat Lambda^-1/2 X computed as inv * (A_hat @ (inv * X)): the normalised
+                # matrix is never materialised
+                inv = _inv_sqrt_degree(a_hat).unsqueeze(1)  # [B, 1, T, N]
+
+                def aggregate(x):
+                    return torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv
             for conv, act in zip(self.gcn, self.gcn_act):
-                ax = torch.matmul((x * inv).transpose(1, 2), a_hat.transpose(-1, -2)).transpose(1, 2) * inv
-                x = act(conv(ax)) * keep
+                x = act(conv(aggregate(x))) * keep
         return x.transpose(1, 2)
 
     def temporal_stage(self, x: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
