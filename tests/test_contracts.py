@@ -192,6 +192,44 @@ def test_a_model_refuses_scenes_of_another_spec(short_spec_run, tiny_data):
         evaluate_all({"short": m}, default_ds, "test", k=0)
 
 
+def test_the_vehicle_order_is_part_of_the_spec(short_spec_run, capsys):
+    """GSTCN's TDE reads neighbouring vehicle indices, so the canonical order a model was trained in is part
+    of its scene contract: `prepare --order` writes it, training carries it into the checkpoint and the
+    exported file, and data in another order is refused by name (evaluate, predict, joining extra data)."""
+    from gstcn.deploy.export import OnnxPredictor
+    from gstcn.models.checkpoint import load_model
+    from gstcn.predict import predict_dataset
+
+    d, raw, npz, best = short_spec_run
+    assert SceneDataset.load(npz).spec.order == "lane" and load_model(best).spec.order == "lane"
+    across = d / "longitudinal.npz"
+    assert main(["prepare", str(raw), "--out", str(across), "--history", "2", "--future", "4", "--split", "random",
+                 "--order", "longitudinal"]) == 0
+    ds = SceneDataset.load(across)
+    assert ds.spec == SceneSpec(hz=5.0, hist_steps=11, fut_steps=20, order="longitudinal")
+    with pytest.raises(ValueError, match="trained on scenes with their vehicles in 'lane' order, this dataset has "
+                                         "them in 'longitudinal' order"):
+        predict_dataset(load_model(best), ds)
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(across), "--samples", "0", "--no-cv",
+                 "--out", str(d / "ev-across")]) == 2
+    assert "prepare the data with --order lane" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="different scene specs"):
+        SceneDataset.load(npz).concat(ds, split="train")
+    assert main(["train", "--data", str(across), "--run", str(d / "run-across"), "--epochs", "1", "--patience", "0",
+                 "--batch-size", "16", "--mirror", "0.5"]) == 0
+    trained = d / "run-across" / "checkpoints" / "best.ckpt"
+    assert load_model(trained).spec.order == "longitudinal"
+    assert main(["export", "--checkpoint", str(trained), "--out", str(d / "across.onnx")]) == 0
+    assert OnnxPredictor(d / "across.onnx").spec.order == "longitudinal"
+    assert len(predict_dataset(load_model(trained), ds)) > 0
+    # a spec from before the order was recorded reads as the lane order, the only one prepared by default
+    old = {k: v for k, v in SHORT.to_dict().items() if k != "order"}
+    assert SceneSpec.from_dict(old).order == "lane"
+    with pytest.raises(ValueError, match="unknown vehicle order 'diagonal'"):
+        SceneSpec(order="diagonal")
+
+
 def test_the_cv_filter_takes_its_horizon_and_step_from_the_spec():
     from gstcn.models.registry import build_model
 

@@ -1,6 +1,8 @@
 """Optimised / exported inference paths and the online predictor."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -22,6 +24,7 @@ from gstcn.deploy.export import (
 from gstcn.deploy.online import OnlinePredictor
 from gstcn.models.gstcn import GSTCN, GSTCNConfig
 from gstcn.models.reference import reference_forward
+from gstcn.spec import spec_of
 
 
 @pytest.fixture(scope="module")
@@ -469,8 +472,9 @@ def _scene_data():
     return build_scenes(Tracks(df.reset_index(drop=True), {}, source="test"), SceneConfig())
 
 
-def _feed_scene(pred, ds, scene, hz=5):
-    """Replay the members of one scene through the online predictor up to its t0."""
+def _feed_scene(pred, ds, scene, hz=5, with_lanes=True):
+    """Replay the members of one scene through the online predictor up to its t0 (with their lanes, or
+    without any)."""
     g = ds.gather([scene])
     tr = g["track"][0]
     vids = ds.trk_vid[tr]
@@ -480,7 +484,7 @@ def _feed_scene(pred, ds, scene, hz=5):
     out = None
     for k in range(ds.config.hist_steps):
         ok = g["hist_mask"][0, :, k]
-        out = pred.update(k * 0.2, vids[ok], g["hist"][0, ok, k], lanes=lanes[ok],
+        out = pred.update(k * 0.2, vids[ok], g["hist"][0, ok, k], lanes=lanes[ok] if with_lanes else None,
                           ego=vids[g["centre"][0]])
     return out, vids
 
@@ -499,6 +503,30 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     assert np.allclose(out.cov[..., 0, 0], p[..., 2] ** 2, rtol=1e-5)
     assert (out.observed == b.hist_mask[0].numpy()).all()
     assert out.latency_ms > 0 and out.model_ms > 0
+
+
+def test_online_predictor_orders_vehicles_as_the_model_was_trained_without_lanes_too(model):
+    """A model trained in the lane order (every model prepared by default; its spec says so) gets a frame
+    without lanes in the lane order too, each vehicle's lane from its lateral position as data preparation
+    takes it: the batch path's order and predictions. (Until 2026-12-24 such a frame went front to rear
+    across lanes, which the recipe's model reads 13% worse on the US-101 test split.) An explicit ``order``
+    still overrides, and a model trained front to rear is fed front to rear."""
+    from gstcn.models.registry import build_model
+
+    assert spec_of(model).order == "lane"
+    ds = _scene_data()
+    scene = next(s for s in range(len(ds)) if not ds.gather([s])["hist_mask"].all())
+    with_lanes, vids = _feed_scene(OnlinePredictor(model), ds, scene)
+    without, _ = _feed_scene(OnlinePredictor(model), ds, scene, with_lanes=False)
+    assert list(without.ids) == list(with_lanes.ids) == list(vids)
+    np.testing.assert_array_equal(without.mean, with_lanes.mean)
+    across, _ = _feed_scene(OnlinePredictor(model, order="longitudinal"), ds, scene)
+    assert sorted(across.ids) == sorted(vids) and list(across.ids) != list(vids)
+    lon = dict(zip(vids, ds.gather([scene])["hist"][0, :, -1, 0]))  # at t0
+    assert all(lon[a] >= lon[b] for a, b in zip(across.ids[:-1], across.ids[1:]))  # front to rear
+    front_to_rear = build_model("gstcn", spec=replace(spec_of(model), order="longitudinal")).eval()
+    own, _ = _feed_scene(OnlinePredictor(front_to_rear), ds, scene, with_lanes=False)
+    assert list(own.ids) == list(across.ids)
 
 
 @pytest.mark.parametrize("backend", ["onnx-fused", "fused"])

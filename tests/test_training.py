@@ -221,6 +221,17 @@ def test_augmentation_mirrors_with_canonical_order_and_scales_along_the_road(ngs
         lane = torch.round(pos[:, 1] / 3.66)
         key = lane * 1e5 - pos[:, 0]
         assert (key[1:] >= key[:-1]).all()
+    # data prepared front to rear across lanes (its spec's order) stays so when mirrored
+    torch.manual_seed(0)
+    f = augment(b, mirror=1.0, order="longitudinal")
+    for i in range(len(b)):
+        n = int(b.veh_mask[i].sum())
+        lon, lat = f.hist[i, :n, -1, 0], f.hist[i, :n, -1, 1]
+        assert (lon[1:] <= lon[:-1]).all() and not f.veh_mask[i, n:].any()
+        tie = lon[1:] == lon[:-1]
+        assert (lat[1:][tie] >= lat[:-1][tie]).all()
+        assert sorted(f.track[i, :n].tolist()) == sorted(b.track[i, :n].tolist())
+        assert f.track[i, f.centre[i]] == b.track[i, b.centre[i]]
     assert torch.equal(augment(b, mirror=0.0).hist, b.hist)  # off: unchanged
     s = augment(b, speed_scale=0.1)
     ratio = s.hist[..., 0][b.hist[..., 0].abs() > 1] / b.hist[..., 0][b.hist[..., 0].abs() > 1]

@@ -122,6 +122,10 @@ def check_spec(model, ds: SceneDataset) -> None:
         raise DataError(f"the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
                          f"points at {ms.hz:g} Hz, this dataset has {dsp.hist_steps} / {dsp.fut_steps} at "
                          f"{dsp.hz:g} Hz; prepare the data with the model's --history / --future")
+    if ms.order != dsp.order:
+        raise DataError(f"the model was trained on scenes with their vehicles in {ms.order!r} order, this dataset "
+                         f"has them in {dsp.order!r} order (GSTCN reads neighbouring vehicle indices); prepare the "
+                         f"data with --order {ms.order}")
 
 
 def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
@@ -151,7 +155,8 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     point at t0 (NaN or ``mask`` False where missing; every vehicle must be observed at t0). With
     ``transform`` the positions are in the source's coordinates (e.g. NGSIM feet, front bumper, with
     ``lengths`` in metres) and so are the results; otherwise road frame metres. The vehicles should be in
-    the canonical order (see data.scenes). Returns mean [N, F, 2] and covariance [N, F, 2, 2].
+    the canonical order the model was trained in (``spec_of(model).order``, ``data.scenes.canonical_order``).
+    Returns mean [N, F, 2] and covariance [N, F, 2, 2].
     """
     h = np.asarray(history, float)
     spec = spec_of(model)

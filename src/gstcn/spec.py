@@ -17,6 +17,10 @@ MODEL_FRAME = "road-centre-t0"  # metres; x along the direction of travel (lon),
 #                                 origin = the scene's centre vehicle at t0
 OUTPUT_PARAMS = "mu_x,mu_y,sigma_x,sigma_y,rho"  # per vehicle and future point, metres (rho unitless)
 LANE_WIDTH = 3.66  # m (12 ft, the NGSIM lanes): where a lane must be assumed (grids, lane changes, figures)
+# A scene's vehicles in canonical order (``data.scenes.canonical_order``): GSTCN's TDE convolves over
+# neighbouring vehicle indices, so a model reads them in the order it was trained in (13% worse on the
+# US-101 test split front to rear across lanes when trained by lane: docs/results/vehicle-order/).
+ORDERS = ("lane", "longitudinal")
 
 
 @dataclass(frozen=True)
@@ -25,6 +29,7 @@ class SceneSpec:
     hist_steps: int = 16  # history points, the last one at t0 (3 s + t0 at 5 Hz)
     fut_steps: int = 25  # future points after t0 (5 s at 5 Hz)
     lon_range: float = 100.0  # m: a scene's members lie within +- this of the centre vehicle at t0
+    order: str = "lane"  # the canonical vehicle order (ORDERS); specs written before it existed were "lane"
     frame: str = MODEL_FRAME
     params: str = OUTPUT_PARAMS
 
@@ -36,6 +41,8 @@ class SceneSpec:
                              f"got {self.hist_steps}")
         if self.fut_steps < 1:
             raise ValueError(f"scene spec: at least 1 future point is needed, got {self.fut_steps}")
+        if self.order not in ORDERS:
+            raise ValueError(f"scene spec: unknown vehicle order {self.order!r}; use one of {', '.join(ORDERS)}")
         if self.frame != MODEL_FRAME or self.params != OUTPUT_PARAMS:
             raise ValueError(f"scene spec: frame {self.frame!r} / outputs {self.params!r} are not the ones this "
                              f"version of gstcn uses ({MODEL_FRAME!r} / {OUTPUT_PARAMS!r})")

@@ -6,6 +6,7 @@ import sys
 
 from ..data.clean import CleanConfig
 from ..data.scenes import SceneConfig, SplitConfig
+from ..spec import ORDERS
 
 _SCENE, _SPLIT, _CLEAN = SceneConfig(), SplitConfig(), CleanConfig()
 
@@ -113,7 +114,8 @@ def add_scene_args(s) -> None:
     s.add_argument("--range", type=float, default=c.lon_range, help="+- metres longitudinally around the centre")
     s.add_argument("--adjacent-lanes", type=int, default=c.adjacent_lanes,
                    help="lanes on each side of the centre's lane")
-    s.add_argument("--order", choices=["lane", "longitudinal"], default=c.order, help="canonical vehicle order")
+    s.add_argument("--order", choices=list(ORDERS), default=c.order,
+                   help="canonical vehicle order (part of the scene spec: a model reads the order it was trained in)")
 
 
 def register(sub) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ConfigError, DataError
-from ..spec import DEFAULT_SPEC, SceneSpec
+from ..spec import DEFAULT_SPEC, ORDERS, SceneSpec
 from .clean import MAX_PLAUSIBLE_SPEED
 from .tracks import FRAME_DT, SourceTransform, Tracks, transform_from_dict
 
@@ -67,8 +67,8 @@ class SceneConfig:
                                   f"whole number of future points ({points:g}); use a multiple of {1 / self.hz:g} s")
         if not isinstance(self.adjacent_lanes, (int, np.integer)) or not 0 <= self.adjacent_lanes <= 20:
             raise ConfigError(f"--adjacent-lanes must be a whole number 0..20, got {self.adjacent_lanes!r}")
-        if self.order not in ("lane", "longitudinal"):
-            raise ConfigError(f"unknown vehicle order {self.order!r}; use 'lane' or 'longitudinal'")
+        if self.order not in ORDERS:
+            raise ConfigError(f"unknown vehicle order {self.order!r}; use one of {', '.join(ORDERS)}")
 
     @property
     def step(self) -> int:  # raw 10 Hz frames per sample
@@ -92,7 +92,8 @@ class SceneConfig:
         return int(round(self.centre_future_seconds * self.hz))
 
     def spec(self) -> SceneSpec:
-        return SceneSpec(hz=self.hz, hist_steps=self.hist_steps, fut_steps=self.fut_steps, lon_range=self.lon_range)
+        return SceneSpec(hz=self.hz, hist_steps=self.hist_steps, fut_steps=self.fut_steps, lon_range=self.lon_range,
+                         order=self.order)
 
 
 @dataclass
@@ -466,7 +467,7 @@ def canonical_order(lane: np.ndarray, lon: np.ndarray, lat: np.ndarray, vid: np.
         return np.lexsort((vid, -lon, lane_key))
     if order == "longitudinal":
         return np.lexsort((vid, lat, -lon))
-    raise ValueError(f"unknown vehicle order {order!r}; use 'lane' or 'longitudinal'")
+    raise ValueError(f"unknown vehicle order {order!r}; use one of {', '.join(ORDERS)}")
 
 
 def build_scenes(tracks: Tracks, cfg: SceneConfig | None = None) -> SceneDataset:

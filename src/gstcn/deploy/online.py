@@ -21,8 +21,12 @@ between its observation before and at that frame, road frame) and recalibrates i
 once every step's window holds enough errors, each step's covariance is scaled and its dof set to the
 t that holds 68% / 95% of them in its 68% / 95% ellipses (README, Evaluation, "Calibration that follows
 the road"). The means are the model's; ``OnlinePrediction.dof`` is then the fitted t's.
-Vehicles are put in the canonical order of ``data/scenes.py`` (by lane, front to rear, when lanes are
-given; front to rear otherwise) and predicted in one pass: the whole frame is one graph. Coordinates are
+Vehicles are put in the canonical order the model was trained in (its spec's ``order``, ``data/scenes.py``:
+by lane, front to rear within a lane, for every model trained on data prepared by default; a vehicle whose
+lane is not given, 0, is placed by its lateral position in 3.66 m lanes from lat 0, as data preparation
+places it) and predicted in one pass: the whole frame is one graph. (Until 2026-12-24 a frame without lanes
+was ordered front to rear across lanes, which a model trained in lane order reads about 13% worse:
+docs/results/vehicle-order/.) Coordinates are
 the caller's: with ``transform`` (a ``SourceTransform``) positions are mapped onto the road frame the
 model was trained in and the predictions back; without one they are taken to be road-frame metres
 (x along the direction of travel, y to the right).
@@ -104,7 +108,8 @@ class OnlinePredictor:
     def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
                  transform: SourceTransform | None = None, order: str | None = None, adapt=None):
         """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
-        what its checkpoint or exported file says). ``adapt``: a ``SpreadAdapter`` for the spec's future
+        what its checkpoint or exported file says). ``order``: the canonical vehicle order, by default the
+        spec's (the one the model was trained in). ``adapt``: a ``SpreadAdapter`` for the spec's future
         steps, to recalibrate the spread from the predictor's own errors (module docstring)."""
         self.model = model.eval() if hasattr(model, "eval") else model
         self.spec = spec or spec_of(model)
@@ -168,7 +173,8 @@ class OnlinePredictor:
                                     np.zeros((0, self.hist_steps), bool), 0.0, 0.0,
                                     self.dof if fit is None else fit[1])
         hist, mask = self._history(t, ids)
-        order = self.order or ("lane" if lanes is not None else "longitudinal")
+        # the order the model was trained in (its spec); without lanes the lane order takes them from lat
+        order = self.order or self.spec.order
         vid_key = np.arange(n) if ids.dtype.kind not in "iu" else ids
         perm = canonical_order(lane_arr, road[:, 0], road[:, 1], vid_key, order)
         hist, mask, ids_o, lens_o = hist[perm], mask[perm], ids[perm], lens[perm]

@@ -219,7 +219,7 @@ class PredictorModule(L.LightningModule):
 
     def training_step(self, batch, _):
         batch = augment(batch, self.tcfg.mirror, self.tcfg.speed_scale, self.tcfg.truncate,
-                        self.tcfg.drop_neighbours, self.tcfg.smooth, self.tcfg.smooth_mode)
+                        self.tcfg.drop_neighbours, self.tcfg.smooth, self.tcfg.smooth_mode, self.spec.order)
         loss, _ = self._loss_and_params(batch, self.tcfg.beta_nll)  # (validation: the plain NLL)
         self.log("train_nll", loss, prog_bar=True, on_step=False, on_epoch=True, batch_size=len(batch),
                  sync_dist=True)
@@ -283,13 +283,14 @@ def validation_warning(n_val: int) -> str | None:
 
 
 def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: float = 0.0,
-            drop_neighbours: float = 0.0, smooth: float = 0.0, smooth_mode: str = "apart"):
+            drop_neighbours: float = 0.0, smooth: float = 0.0, smooth_mode: str = "apart", order: str = "lane"):
     """Training-time changes of a batch that keep it a possible road scene (model frame, metres, relative
     to the centre vehicle at t0; torch's global RNG, seeded by the run):
 
     * ``mirror``: with this probability a scene is mirrored across the direction of travel (lat -> -lat);
-      its vehicles are re-ordered so that the canonical order (lanes left to right, front to back within a
-      lane, ``data.scenes.canonical_order``) holds for the mirrored lanes;
+      its vehicles are re-ordered so that the data's canonical order (``order``, the scene spec's: lanes left
+      to right, front to back within a lane, or front to back across lanes; ``data.scenes.canonical_order``)
+      holds for the mirrored scene;
     * ``speed_scale``: every scene is stretched along the road by a factor drawn from 1 +- speed_scale, so
       speeds, accelerations and gaps scale together (lateral motion unchanged);
     * ``truncate``: with this probability a vehicle other than the centre one, observed at every history
@@ -332,7 +333,7 @@ def augment(batch, mirror: float = 0.0, speed_scale: float = 0.0, truncate: floa
         if flip.any():
             hist[flip, ..., 1] *= -1
             fut[flip, ..., 1] *= -1
-            out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip)
+            out = _reorder_mirrored(replace(out, hist=hist, fut=fut), flip, order)
     return out
 
 
@@ -427,15 +428,24 @@ def truncate_histories(batch, p: float):
     return replace(batch, hist=torch.where(gone.unsqueeze(-1), start, batch.hist), hist_mask=batch.hist_mask & ~gone)
 
 
-def _reorder_mirrored(batch, flip):
-    """Canonical vehicle order of the mirrored scenes: lane (from lat at t0, 3.66 m lanes centred on the
-    centre vehicle's), then front to back; padding stays last."""
+def _reorder_mirrored(batch, flip, order: str = "lane"):
+    """The mirrored scenes' vehicles in the canonical order of the data (its spec's ``order``): ``lane``:
+    lane (from lat at t0, 3.66 m lanes centred on the centre vehicle's), then front to back; ``longitudinal``:
+    front to back, then left to right. Padding stays last."""
     pos = batch.hist[:, :, -1]
-    lane = torch.round(pos[..., 1] / LANE_WIDTH)
-    key = lane * 1e5 - pos[..., 0].clamp(-4e4, 4e4)
-    key = torch.where(batch.veh_mask, key, torch.full_like(key, float("inf")))
-    ar = torch.arange(key.shape[1], device=key.device).expand_as(key)
-    perm = torch.where(flip[:, None], torch.argsort(key, dim=1, stable=True), ar)
+    inf = torch.full_like(pos[..., 0], float("inf"))
+    if order == "lane":
+        lane = torch.round(pos[..., 1] / LANE_WIDTH)
+        key = torch.where(batch.veh_mask, lane * 1e5 - pos[..., 0].clamp(-4e4, 4e4), inf)
+        perm = torch.argsort(key, dim=1, stable=True)
+    elif order == "longitudinal":  # by lat, then stably by -lon: front to back, ties left to right
+        by_lat = torch.argsort(pos[..., 1], dim=1, stable=True)
+        key = torch.where(batch.veh_mask, -pos[..., 0], inf).gather(1, by_lat)
+        perm = by_lat.gather(1, torch.argsort(key, dim=1, stable=True))
+    else:
+        raise ValueError(f"unknown vehicle order {order!r}")
+    ar = torch.arange(perm.shape[1], device=perm.device).expand_as(perm)
+    perm = torch.where(flip[:, None], perm, ar)
     take = lambda t: t.gather(1, perm.view(*perm.shape, *([1] * (t.dim() - 2))).expand_as(t))
     centre = torch.argsort(perm, dim=1).gather(1, batch.centre[:, None])[:, 0]
     return replace(batch, hist=take(batch.hist), hist_mask=take(batch.hist_mask), fut=take(batch.fut),
