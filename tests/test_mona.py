@@ -159,6 +159,44 @@ def test_lanelets_without_neighbours_or_links_give_one_direction_and_unknown_lan
     assert len(build_scenes(t, SceneConfig())) > 0
 
 
+def _label_jumps(df) -> int:
+    """Consecutive samples of one vehicle whose lane labels differ by more than one lane (no driver does)."""
+    df = df.sort_values(["recording", "vehicle_id", "frame"])
+    same = (df["recording"].to_numpy()[1:] == df["recording"].to_numpy()[:-1]) & \
+           (df["vehicle_id"].to_numpy()[1:] == df["vehicle_id"].to_numpy()[:-1])
+    lane = df["lane"].to_numpy()
+    known = same & (lane[1:] > 0) & (lane[:-1] > 0)
+    return int((known & (np.abs(np.diff(lane)) > 1)).sum())
+
+
+def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path):
+    """``lanes='geometry'`` numbers a point by the lanelets' left bounds at its lon in the road frame: on a
+    US-101 file whose lanelets are linked it gives their numbers, with every link removed still the same
+    numbers (the lanelets' own numbering then knows no lane), and on MONA, whose automatically labelled
+    lanelets lack links along whole lanes and overlap, labels that do not jump lanes from one sample to the
+    next where the lanelets' numbering does (docs/results/README.md, "The vehicle order")."""
+    linked = read_commonroad(need(US101_FILE))
+    geo = read_commonroad(US101_FILE, lanes="geometry")
+    assert (geo.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
+    tree = ET.parse(US101_FILE)
+    for ll in tree.getroot().iter("lanelet"):
+        for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
+            for e in ll.findall(tag):
+                ll.remove(e)
+    tree.write(tmp_path / "bare.xml")
+    bare = read_commonroad(tmp_path / "bare.xml", lanes="geometry")
+    assert (bare.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
+    assert set(bare.df["lane"].unique()) == set(range(1, 7))
+    files = sorted(need(MONA_EAST).glob("*.xml"))[:5]
+    by_lanelets = load_tracks(files)
+    ds = prepare(files, split_cfg=SplitConfig(fractions=(1, 0, 0)), lanes="geometry")
+    by_geometry = load_tracks(files, lanes="geometry")
+    assert _label_jumps(by_lanelets.df) > 100 and _label_jumps(by_geometry.df) <= 5
+    assert ds.meta["lanes"] == "geometry" and len(ds) > 0
+    with pytest.raises(ValueError, match="unknown lane numbering 'nearest'"):
+        read_commonroad(US101_FILE, lanes="nearest")
+
+
 def test_several_sources_in_one_dataset_keep_their_sites(tmp_path, capsys):
     from conftest import weaving_tracks
     from gstcn.cli import main

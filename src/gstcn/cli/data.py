@@ -52,7 +52,7 @@ def cmd_prepare(a) -> int:
                         test_sites=tuple(a.test_sites or ()))
     clean = CleanConfig(max_speed=a.max_speed, max_accel=a.max_accel, max_gap=a.max_gap)
     ds = prepare(a.inputs, a.out, scene_config(a), split, clean, location=a.location, clean=not a.no_clean,
-                 log=lambda m: print(m, file=sys.stderr), road_frame=a.road_frame)
+                 log=lambda m: print(m, file=sys.stderr), road_frame=a.road_frame, lanes=a.lanes)
     print_summary(summarize(ds))
     return 0
 
@@ -141,6 +141,10 @@ def register(sub) -> None:
     s.add_argument("--location", help="NGSIM US DOT CSV: keep only this Location (e.g. us-101, i-80)")
     s.add_argument("--road-frame", choices=["frenet", "rigid"], default="frenet",
                    help="CommonRoad: lon/lat along the lanes (frenet, default) or one rotation (rigid)")
+    s.add_argument("--lanes", choices=["lanelets", "geometry"], default="lanelets",
+                   help="CommonRoad: a lanelet's lane is 1 + its left neighbours (lanelets, default) or every point's "
+                        "lane comes from where the lanelets' left bounds lie at its position (geometry; for networks "
+                        "whose lanelets lack neighbour links or overlap, e.g. MONA's)")
     add_scene_args(s)
     s.add_argument("--split", choices=["time", "vehicle", "random"], default=_SPLIT.method,
                    help="time blocks (no leakage, default), centre vehicle id, or random windows (the paper)")

@@ -14,8 +14,10 @@ the road. Per file:
     lane-aligned on curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean
     lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
     have lat = 0 on the leftmost lane boundary.
-    Lanes come from the lanelet network (1 + same-direction left neighbours; isolated ramp lanelets are the
-    lane right of the rightmost).
+    Lanes (``lanes``): ``lanelets`` (default) numbers a lanelet 1 + its same-direction left neighbours
+    (isolated ramp lanelets: the lane right of the rightmost); ``geometry`` numbers every point by the
+    lanelets' left bounds at its lon in the road frame (``_lanes_from_geometry``), which holds on networks
+    whose lanelets lack neighbour links or overlap (MONA's).
   * **Consecutive files of one recording** (MONA's ``<site>-<n>_<a>_T-<b>``: global steps ending at b, vehicle
     ids persisting) are named alike and shifted onto the global time steps, and ``load_tracks`` joins them
     into one recording.
@@ -30,10 +32,14 @@ import numpy as np
 import pandas as pd
 
 from ..errors import DataError
-from .frenet import lane_frame
+from ..spec import LANE_WIDTH
+from .frenet import densify, lane_frame
 from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
 
 ROAD_FRAMES = ("frenet", "rigid")
+LANE_SOURCES = ("lanelets", "geometry")  # how lanes are numbered (read_commonroad's ``lanes``)
+MIN_LANE_WIDTH = 1.5  # m: where a lanelet is narrower it is no lane
+SAME_BOUNDARY = 1.0  # m: lane boundaries closer than this at one lon are one (overlapping lanelets)
 
 _NAME = re.compile(r"^(?P<site>.+?)-(?P<config>\d+)_(?P<a>\d+)_T-(?P<b>\d+)$")
 _VCLASS = {"motorcycle": 1, "bicycle": 1, "truck": 3, "bus": 3}  # NGSIM v_Class: 1 motorcycle, 2 auto, 3 truck
@@ -55,6 +61,38 @@ def _lane_numbers(lanelet_network) -> dict[int, int]:
     for lid in isolated:  # on-/off-ramp lanelets: numbered as the auxiliary lane to the right
         lanes[lid] = (max(chained) + 1) if chained else 0
     return lanes
+
+
+def _lanes_from_geometry(lanelets: list, tf: SourceTransform, road: np.ndarray) -> np.ndarray:
+    """Lane numbers (1 = leftmost) of road-frame points [P, 2] of one direction of travel from where the
+    lanelets lie at each point's lon: 1 + the number of distinct lane boundaries left of the point, the
+    leftmost not counted. A lanelet's boundaries at a point are its left bound and, where it is wider than
+    a lane there, those of the round(width / LANE_WIDTH) equal lanes it spans (one narrower than
+    ``MIN_LANE_WIDTH`` has none); bounds within ``SAME_BOUNDARY`` of each other (overlapping lanelets) are
+    one. Unlike counting a lanelet's left neighbours, this holds where a network has lanelets without
+    neighbour links along whole lanes or several lanelets over one point (MONA's automatically labelled
+    ones: docs/results/README.md, "The vehicle order")."""
+    bounds = []
+    for ll in lanelets:
+        left, right = (_lat_at(tf, b, road[:, 0]) for b in (ll.left_vertices, ll.right_vertices))
+        width = right - left  # across the lanes at each point (vertex pairs need not face each other)
+        n = np.where(width >= MIN_LANE_WIDTH, np.maximum(np.round(width / LANE_WIDTH), 1), 0)
+        for k in range(int(np.nanmax(n, initial=0))):
+            bounds.append(np.where(k < n, left + width * k / np.maximum(n, 1), np.nan))
+    if not bounds:
+        return np.zeros(len(road), np.int64)
+    b = np.sort(np.stack(bounds, axis=1), axis=1)  # [P, boundaries], NaN (no lanelet at that lon) last
+    distinct = np.isfinite(b)
+    distinct[:, 1:] &= ~(np.diff(b, axis=1) <= SAME_BOUNDARY)
+    lane = np.maximum((distinct & (b <= road[:, 1:2] + 1e-9)).sum(axis=1), 1)
+    return np.where(distinct.any(axis=1), lane, 0).astype(np.int64)
+
+
+def _lat_at(tf: SourceTransform, bound: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """A lanelet bound's lat in the road frame at each of ``lon`` (NaN beyond its ends)."""
+    b = tf.source_to_road(densify(bound, 1.0))  # densified: the frame bends between far vertices
+    b = b[np.argsort(b[:, 0], kind="stable")]
+    return np.interp(lon, b[:, 0], b[:, 1], left=np.nan, right=np.nan)
 
 
 def _road_direction(lanelets: list, disp: np.ndarray) -> tuple[float, float]:
@@ -114,10 +152,12 @@ def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
     return path.stem, m["site"], 0
 
 
-def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
+def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = "lanelets") -> Tracks:
     """Read one CommonRoad XML scenario file (see the module docstring)."""
     if road_frame not in ROAD_FRAMES:
         raise ValueError(f"unknown road frame {road_frame!r}; use {' or '.join(ROAD_FRAMES)}")
+    if lanes not in LANE_SOURCES:
+        raise ValueError(f"unknown lane numbering {lanes!r}; use {' or '.join(LANE_SOURCES)}")
     from commonroad.common.file_reader import CommonRoadFileReader
 
     path = Path(path)
@@ -168,6 +208,7 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
     direction_of = _directions(net)
     found = net.find_lanelet_by_position([p for p in xy])
     lane = np.array([lane_of.get(ids[0], 0) if len(ids) else 0 for ids in found], dtype=np.int64)
+    on_lanelet = np.array([len(ids) > 0 for ids in found])
     point_dir = np.array([direction_of[ids[0]] if len(ids) else -1 for ids in found])
     directions = sorted(set(direction_of.values()))
     vehicle_dir = _vehicle_directions(vid, frame, xy, point_dir, net, direction_of)
@@ -188,8 +229,11 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet") -> Tracks:
         else:
             tf = _frame_for(lls, vid[sel], frame[sel], xy[sel], path)
         road = tf.source_to_road(xy[sel])
+        lane_d = lane[sel]
+        if lanes == "geometry":  # points off every lanelet stay unknown (0), as with the lanelets' numbers
+            lane_d = np.where(on_lanelet[sel], _lanes_from_geometry(lls, tf, road), 0)
         parts.append(pd.DataFrame({"recording": rec, "vehicle_id": vid[sel], "frame": frame[sel], "lon": road[:, 0],
-                                   "lat": road[:, 1], "lane": lane[sel], "length": attrs[sel, 0],
+                                   "lat": road[:, 1], "lane": lane_d, "length": attrs[sel, 0],
                                    "width": attrs[sel, 1], "vclass": attrs[sel, 2].astype(np.int64)}))
         transforms[rec], sites[rec] = tf, site
     df = pd.concat(parts, ignore_index=True)

@@ -137,7 +137,8 @@ class FrenetTransform:
                    float(d.get("lat_offset", 0.0)))
 
 
-def _densify(line: np.ndarray, step: float = 0.5) -> np.ndarray:
+def densify(line: np.ndarray, step: float = 0.5) -> np.ndarray:
+    """The polyline ``line`` [P, 2] resampled evenly along its length, at most ``step`` apart."""
     line = np.asarray(line, float)
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))]
     at = np.linspace(0.0, s[-1], max(2, int(np.ceil(s[-1] / step)) + 1))
@@ -176,9 +177,9 @@ def longest_lane(lanelets) -> np.ndarray:
 def lane_frame(lanelets, bounds: list) -> FrenetTransform:
     """The lane-aligned frame along the longest lane (``longest_lane``), lat shifted so the leftmost lane
     boundary's smallest offset is 0."""
-    line = _densify(longest_lane(lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
+    line = densify(longest_lane(lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
     if np.linalg.norm(np.diff(line, axis=0), axis=1).sum() < 1e-6:
         raise ValueError("the lanes have no length; cannot build a road frame along them")
-    tf = FrenetTransform(_densify(line, KNOT))
-    tf.lat_offset = -float(tf.source_to_road(np.concatenate([_densify(b) for b in bounds]))[:, 1].min())
+    tf = FrenetTransform(densify(line, KNOT))
+    tf.lat_offset = -float(tf.source_to_road(np.concatenate([densify(b) for b in bounds]))[:, 1].min())
     return tf

@@ -15,12 +15,13 @@ from .sources import load_tracks
 
 def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None = None,
             split_cfg: SplitConfig | None = None, clean_cfg: CleanConfig | None = None,
-            location: str | None = None, clean: bool = True, log=None, road_frame: str = "frenet") -> SceneDataset:
+            location: str | None = None, clean: bool = True, log=None, road_frame: str = "frenet",
+            lanes: str = "lanelets") -> SceneDataset:
     log = log or (lambda msg: None)
     if clean_cfg is not None:  # one speed limit: isolated spikes above it are removed, jumps above it cut tracks
         scene_cfg = replace(scene_cfg or SceneConfig(), split_speed=clean_cfg.max_speed)
     t = time.perf_counter()
-    tracks = load_tracks(paths, location=location, road_frame=road_frame)
+    tracks = load_tracks(paths, location=location, road_frame=road_frame, lanes=lanes)
     t_read = time.perf_counter() - t
     log(f"read {len(tracks):,} rows from {tracks.source} in {t_read:.1f} s")
     links = find_links(tracks)  # recordings that hold the same vehicle-moments, before anything alters them
@@ -44,6 +45,7 @@ def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None 
     ds.meta["clean"] = {"enabled": clean, **(vars(clean_cfg) if clean_cfg else vars(CleanConfig()))}
     ds.meta["location"] = location
     ds.meta["road_frame"] = road_frame
+    ds.meta["lanes"] = lanes
     log(f"built {len(ds):,} scenes in {elapsed:.1f} s ({len(tracks) / max(elapsed, 1e-9):,.0f} rows/s)")
     if out is not None:
         ds.save(out)

@@ -27,10 +27,10 @@ class Reader:
         return path.name.lower().endswith(self.suffixes)
 
 
-def _read_commonroad(path, road_frame: str = "frenet", **_):
+def _read_commonroad(path, road_frame: str = "frenet", lanes: str = "lanelets", **_):
     from .commonroad import read_commonroad
 
-    return read_commonroad(path, road_frame=road_frame)
+    return read_commonroad(path, road_frame=road_frame, lanes=lanes)
 
 
 def _read_ngsim(path, location: str | None = None, **_):
@@ -71,14 +71,16 @@ def expand_paths(paths) -> list[Path]:
     return out
 
 
-def read_file(path: Path, location: str | None = None, road_frame: str = "frenet") -> Tracks:
-    return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame)
+def read_file(path: Path, location: str | None = None, road_frame: str = "frenet", lanes: str = "lanelets") -> Tracks:
+    return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame, lanes=lanes)
 
 
-def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = "frenet") -> Tracks:
+def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = "frenet",
+                lanes: str = "lanelets") -> Tracks:
     """Read every file (folders expanded) into one Tracks.
 
-    ``road_frame`` (frenet or rigid) is for readers of sources with lane geometry (CommonRoad); NGSIM files
+    ``road_frame`` (frenet or rigid) and ``lanes`` (lanelets or geometry: how lanes are numbered) are for
+    readers of sources with lane geometry (CommonRoad); NGSIM files
     are straight by construction (Local_X / Local_Y) and keep their own frame. Parts with the same recording
     name are joined into one recording where their reader says they are consecutive pieces of it
     (``Tracks.stitchable``: MONA's files) and their transforms agree; otherwise (e.g. two copies of one
@@ -86,7 +88,7 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
     files = expand_paths(paths)
     parts = []
     for f in files:
-        parts.append(read_file(f, location, road_frame))
+        parts.append(read_file(f, location, road_frame, lanes))
         if progress:
             progress(f)
     if len(parts) == 1:
