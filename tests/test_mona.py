@@ -115,8 +115,8 @@ def test_bad_commonroad_rates_and_roads_are_clear_errors(tmp_path):
 
 def test_a_site_can_be_held_out_whole_for_testing(tmp_path):
     need(MONA_EAST)
-    ds = prepare([COMMONROAD_DIR, sorted(MONA_EAST.glob("*.xml"))[0]],
-                 split_cfg=SplitConfig(test_sites=("C-DEU_MONAEast",)))
+    us101 = sorted(need(COMMONROAD_DIR).glob("*.xml"))[:6]  # enough for train > val > 0, a third of the time of 18
+    ds = prepare(us101 + [sorted(MONA_EAST.glob("*.xml"))[0]], split_cfg=SplitConfig(test_sites=("C-DEU_MONAEast",)))
     per_site = summarize(ds)["scenes_per_site"]
     assert per_site["C-DEU_MONAEast"]["train"] == per_site["C-DEU_MONAEast"]["val"] == 0
     assert per_site["C-DEU_MONAEast"]["test"] > 0
