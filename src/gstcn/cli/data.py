@@ -6,6 +6,7 @@ import sys
 
 from ..data.clean import CleanConfig
 from ..data.scenes import SceneConfig, SplitConfig
+from ..data.tracks import LANE_NUMBERINGS
 from ..spec import ORDERS
 
 _SCENE, _SPLIT, _CLEAN = SceneConfig(), SplitConfig(), CleanConfig()
@@ -141,7 +142,7 @@ def register(sub) -> None:
     s.add_argument("--location", help="NGSIM US DOT CSV: keep only this Location (e.g. us-101, i-80)")
     s.add_argument("--road-frame", choices=["frenet", "rigid"], default="frenet",
                    help="CommonRoad: lon/lat along the lanes (frenet, default) or one rotation (rigid)")
-    s.add_argument("--lanes", choices=["lanelets", "geometry"], default="lanelets",
+    s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
                    help="CommonRoad: a lanelet's lane is 1 + its left neighbours (lanelets, default) or every point's "
                         "lane comes from where the lanelets' left bounds lie at its position (geometry; for networks "
                         "whose lanelets lack neighbour links or overlap, e.g. MONA's)")

@@ -34,10 +34,9 @@ import pandas as pd
 from ..errors import DataError
 from ..spec import LANE_WIDTH
 from .frenet import densify, lane_frame
-from .tracks import SourceTransform, Tracks, finalize_tracks, to_frame_grid
+from .tracks import LANE_NUMBERINGS, SourceTransform, Tracks, finalize_tracks, to_frame_grid
 
 ROAD_FRAMES = ("frenet", "rigid")
-LANE_SOURCES = ("lanelets", "geometry")  # how lanes are numbered (read_commonroad's ``lanes``)
 MIN_LANE_WIDTH = 1.5  # m: where a lanelet is narrower it is no lane
 SAME_BOUNDARY = 1.0  # m: lane boundaries closer than this at one lon are one (overlapping lanelets)
 
@@ -152,12 +151,12 @@ def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
     return path.stem, m["site"], 0
 
 
-def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = "lanelets") -> Tracks:
+def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read one CommonRoad XML scenario file (see the module docstring)."""
     if road_frame not in ROAD_FRAMES:
         raise ValueError(f"unknown road frame {road_frame!r}; use {' or '.join(ROAD_FRAMES)}")
-    if lanes not in LANE_SOURCES:
-        raise ValueError(f"unknown lane numbering {lanes!r}; use {' or '.join(LANE_SOURCES)}")
+    if lanes not in LANE_NUMBERINGS:
+        raise ValueError(f"unknown lane numbering {lanes!r}; use {' or '.join(LANE_NUMBERINGS)}")
     from commonroad.common.file_reader import CommonRoadFileReader
 
     path = Path(path)

@@ -13,7 +13,7 @@ from typing import Callable
 import pandas as pd
 
 from ..errors import DataError
-from .tracks import Tracks
+from .tracks import LANE_NUMBERINGS, Tracks
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Reader:
         return path.name.lower().endswith(self.suffixes)
 
 
-def _read_commonroad(path, road_frame: str = "frenet", lanes: str = "lanelets", **_):
+def _read_commonroad(path, road_frame: str = "frenet", lanes: str = LANE_NUMBERINGS[0], **_):
     from .commonroad import read_commonroad
 
     return read_commonroad(path, road_frame=road_frame, lanes=lanes)
@@ -71,12 +71,13 @@ def expand_paths(paths) -> list[Path]:
     return out
 
 
-def read_file(path: Path, location: str | None = None, road_frame: str = "frenet", lanes: str = "lanelets") -> Tracks:
+def read_file(path: Path, location: str | None = None, road_frame: str = "frenet",
+              lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame, lanes=lanes)
 
 
 def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = "frenet",
-                lanes: str = "lanelets") -> Tracks:
+                lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read every file (folders expanded) into one Tracks.
 
     ``road_frame`` (frenet or rigid) and ``lanes`` (lanelets or geometry: how lanes are numbered) are for

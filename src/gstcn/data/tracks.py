@@ -19,6 +19,9 @@ from ..errors import DataError
 FEET = 0.3048  # metres per foot
 FRAME_DT = 0.1  # seconds per frame of the tracks table: every source is brought to this 10 Hz grid
 
+# How a reader with lane geometry (CommonRoad) numbers lanes; the first is the default everywhere
+# (``gstcn prepare --lanes``, ``load_tracks``, replay): data/commonroad.py says what each does.
+LANE_NUMBERINGS = ("lanelets", "geometry")
 TRACK_COLUMNS = ["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width", "vclass"]
 
 
