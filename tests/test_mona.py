@@ -146,15 +146,16 @@ def test_mona_merge_gives_training_scenes_with_a_shorter_centre_future(east):
 
 def test_lanelets_without_neighbours_or_links_give_one_direction_and_unknown_lanes(tmp_path):
     """Documented behaviour for a road whose lanelets carry no adjacency or successor information: every
-    lanelet runs with the traffic, so there is one direction; lanes are unknown (0) and scene membership
-    falls back to the lateral distance."""
+    lanelet runs with the traffic, so there is one direction; numbered by their links (``lanes='lanelets'``)
+    the lanes are unknown (0) and scene membership falls back to the lateral distance (by their geometry, the
+    default, they are the lanes: the next test)."""
     tree = ET.parse(need(US101_FILE))
     for ll in tree.getroot().iter("lanelet"):
         for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
             for e in ll.findall(tag):
                 ll.remove(e)
     tree.write(tmp_path / "bare.xml")
-    t = read_commonroad(tmp_path / "bare.xml")
+    t = read_commonroad(tmp_path / "bare.xml", lanes="lanelets")
     assert t.recordings == ["bare"] and (t.df["lane"] == 0).all()
     assert len(build_scenes(t, SceneConfig())) > 0
 
@@ -175,8 +176,8 @@ def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path
     numbers (the lanelets' own numbering then knows no lane), and on MONA, whose automatically labelled
     lanelets lack links along whole lanes and overlap, labels that do not jump lanes from one sample to the
     next where the lanelets' numbering does (docs/results/README.md, "The vehicle order")."""
-    linked = read_commonroad(need(US101_FILE))
-    geo = read_commonroad(US101_FILE, lanes="geometry")
+    linked = read_commonroad(need(US101_FILE), lanes="lanelets")
+    geo = read_commonroad(US101_FILE)  # the default
     assert (geo.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
     tree = ET.parse(US101_FILE)
     for ll in tree.getroot().iter("lanelet"):
@@ -188,9 +189,9 @@ def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path
     assert (bare.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
     assert set(bare.df["lane"].unique()) == set(range(1, 7))
     files = sorted(need(MONA_EAST).glob("*.xml"))[:5]
-    by_lanelets = load_tracks(files)
-    ds = prepare(files, split_cfg=SplitConfig(fractions=(1, 0, 0)), lanes="geometry")
-    by_geometry = load_tracks(files, lanes="geometry")
+    by_lanelets = load_tracks(files, lanes="lanelets")
+    ds = prepare(files, split_cfg=SplitConfig(fractions=(1, 0, 0)))
+    by_geometry = load_tracks(files)
     assert _label_jumps(by_lanelets.df) > 100 and _label_jumps(by_geometry.df) <= 5
     assert ds.meta["lanes"] == "geometry" and len(ds) > 0
     with pytest.raises(ValueError, match="unknown lane numbering 'nearest'"):

@@ -143,9 +143,10 @@ def register(sub) -> None:
     s.add_argument("--road-frame", choices=["frenet", "rigid"], default="frenet",
                    help="CommonRoad: lon/lat along the lanes (frenet, default) or one rotation (rigid)")
     s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
-                   help="CommonRoad: a lanelet's lane is 1 + its left neighbours (lanelets, default) or every point's "
-                        "lane comes from where the lanelets' left bounds lie at its position (geometry; for networks "
-                        "whose lanelets lack neighbour links or overlap, e.g. MONA's)")
+                   help="CommonRoad: every point's lane from where the lanelets' left bounds lie at its position "
+                        "(geometry, default), or a lanelet's lane as 1 + its left neighbours (lanelets, the default "
+                        "before 2026-12-24; wrong on networks whose lanelets lack neighbour links or overlap, e.g. "
+                        "MONA's)")
     add_scene_args(s)
     s.add_argument("--split", choices=["time", "vehicle", "random"], default=_SPLIT.method,
                    help="time blocks (no leakage, default), centre vehicle id, or random windows (the paper)")

@@ -14,10 +14,10 @@ the road. Per file:
     lane-aligned on curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean
     lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
     have lat = 0 on the leftmost lane boundary.
-    Lanes (``lanes``): ``lanelets`` (default) numbers a lanelet 1 + its same-direction left neighbours
-    (isolated ramp lanelets: the lane right of the rightmost); ``geometry`` numbers every point by the
-    lanelets' left bounds at its lon in the road frame (``_lanes_from_geometry``), which holds on networks
-    whose lanelets lack neighbour links or overlap (MONA's).
+    Lanes (``lanes``): ``geometry`` (default since 2026-12-24) numbers every point by the lanelets' left
+    bounds at its lon in the road frame (``_lanes_from_geometry``), which holds on networks whose lanelets
+    lack neighbour links or overlap (MONA's); ``lanelets`` (the default before) numbers a lanelet 1 + its
+    same-direction left neighbours (isolated ramp lanelets: the lane right of the rightmost).
   * **Consecutive files of one recording** (MONA's ``<site>-<n>_<a>_T-<b>``: global steps ending at b, vehicle
     ids persisting) are named alike and shifted onto the global time steps, and ``load_tracks`` joins them
     into one recording.

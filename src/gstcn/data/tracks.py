@@ -21,7 +21,7 @@ FRAME_DT = 0.1  # seconds per frame of the tracks table: every source is brought
 
 # How a reader with lane geometry (CommonRoad) numbers lanes; the first is the default everywhere
 # (``gstcn prepare --lanes``, ``load_tracks``, replay): data/commonroad.py says what each does.
-LANE_NUMBERINGS = ("lanelets", "geometry")
+LANE_NUMBERINGS = ("geometry", "lanelets")
 TRACK_COLUMNS = ["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width", "vclass"]
 
 
