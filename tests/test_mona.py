@@ -144,18 +144,23 @@ def test_mona_merge_gives_training_scenes_with_a_shorter_centre_future(east):
     assert 80 <= len(shared) <= 110
 
 
+def _without_links(src, dst):
+    """A copy of a CommonRoad file whose lanelets carry no adjacency or successor information."""
+    tree = ET.parse(src)
+    for ll in tree.getroot().iter("lanelet"):
+        for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
+            for e in ll.findall(tag):
+                ll.remove(e)
+    tree.write(dst)
+    return dst
+
+
 def test_lanelets_without_neighbours_or_links_give_one_direction_and_unknown_lanes(tmp_path):
     """Documented behaviour for a road whose lanelets carry no adjacency or successor information: every
     lanelet runs with the traffic, so there is one direction; numbered by their links (``lanes='lanelets'``)
     the lanes are unknown (0) and scene membership falls back to the lateral distance (by their geometry, the
     default, they are the lanes: the next test)."""
-    tree = ET.parse(need(US101_FILE))
-    for ll in tree.getroot().iter("lanelet"):
-        for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
-            for e in ll.findall(tag):
-                ll.remove(e)
-    tree.write(tmp_path / "bare.xml")
-    t = read_commonroad(tmp_path / "bare.xml", lanes="lanelets")
+    t = read_commonroad(_without_links(need(US101_FILE), tmp_path / "bare.xml"), lanes="lanelets")
     assert t.recordings == ["bare"] and (t.df["lane"] == 0).all()
     assert len(build_scenes(t, SceneConfig())) > 0
 
@@ -179,13 +184,7 @@ def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path
     linked = read_commonroad(need(US101_FILE), lanes="lanelets")
     geo = read_commonroad(US101_FILE)  # the default
     assert (geo.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
-    tree = ET.parse(US101_FILE)
-    for ll in tree.getroot().iter("lanelet"):
-        for tag in ("adjacentLeft", "adjacentRight", "successor", "predecessor"):
-            for e in ll.findall(tag):
-                ll.remove(e)
-    tree.write(tmp_path / "bare.xml")
-    bare = read_commonroad(tmp_path / "bare.xml", lanes="geometry")
+    bare = read_commonroad(_without_links(US101_FILE, tmp_path / "bare.xml"), lanes="geometry")
     assert (bare.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
     assert set(bare.df["lane"].unique()) == set(range(1, 7))
     files = sorted(need(MONA_EAST).glob("*.xml"))[:5]
