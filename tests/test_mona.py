@@ -185,6 +185,8 @@ def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path
     geo = read_commonroad(US101_FILE)  # the default
     assert (geo.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
     bare = read_commonroad(_without_links(US101_FILE, tmp_path / "bare.xml"), lanes="geometry")
+    # a point is outside the lanelets by where it lies, not by whether its lanelet got a number
+    assert bare.report["points_outside_lanelets"] == linked.report["points_outside_lanelets"] < 10
     assert (bare.df["lane"].to_numpy() == linked.df["lane"].to_numpy()).mean() > 0.99
     assert set(bare.df["lane"].unique()) == set(range(1, 7))
     files = sorted(need(MONA_EAST).glob("*.xml"))[:5]

@@ -236,7 +236,7 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = L
                                    "width": attrs[sel, 1], "vclass": attrs[sel, 2].astype(np.int64)}))
         transforms[rec], sites[rec] = tf, site
     df = pd.concat(parts, ignore_index=True)
-    report = {"layout": "commonroad", "rows_read": int(len(arr)), "points_outside_lanelets": int((lane == 0).sum()),
+    report = {"layout": "commonroad", "rows_read": int(len(arr)), "points_outside_lanelets": int((~on_lanelet).sum()),
               "source_time_step_s": float(scenario.dt)}
     df = finalize_tracks(df, str(path), report)
     return Tracks(df, transforms, source=f"commonroad:{path}", report=report, sites=sites,
