@@ -85,3 +85,51 @@ def test_missing_points_stay_missing_through_the_frame():
     assert np.isfinite(rel).all() and np.isfinite(origin).all()
     np.testing.assert_allclose(rel[0, 1, :4], np.broadcast_to(rel[0, 1, 3], (4, 2)))  # back-filled
     assert np.isnan(f.source_to_road(np.array([[np.nan, 1.0], [5.0, -2.0]]))[0]).all()
+
+
+def _lanelet(lid: int, x: np.ndarray, centre_y: np.ndarray):
+    from commonroad.scenario.lanelet import Lanelet
+
+    c = np.stack([x, centre_y], -1)
+    return Lanelet(c + [0.0, 1.75], c, c - [0.0, 1.75], lid)  # 3.5 m wide, travel along +x, left = +y
+
+
+def test_the_frame_follows_the_lane_the_others_run_parallel_to_not_the_longest():
+    """Three mainline lanes that shift 4 m sideways over 100 m and a straight auxiliary lane beside them
+    that starts 2 m earlier (the longest, as on 8 of the shared US-101 files): along the longest lane a
+    mainline driver would show 4 m of lateral motion; along the lane the others run parallel to (the
+    default frame) none, and only the auxiliary lane's bounds run against the frame."""
+    from gstcn.data.frenet import densify, lane_frame, longest_lane, misalignment, parallel_lane
+
+    x = np.linspace(0.0, 200.0, 201)
+    shift = 2.0 * (1 + np.tanh((x - 100.0) / 25.0))  # 0 -> 4 m, most of it between x = 50 and 150
+    main = [_lanelet(k + 1, x, -1.75 - 3.5 * k + shift) for k in range(3)]
+    aux = _lanelet(9, np.linspace(-2.0, 200.0, 203), np.full(203, -1.75 - 3.5 * 3 - 1.0))
+    lanelets = main + [aux]
+    assert longest_lane(lanelets)[0, 0] == pytest.approx(-2.0)  # the auxiliary lane is the longest
+    assert any(np.allclose(parallel_lane(lanelets), m.center_vertices) for m in main)
+    frames = {ref: lane_frame(lanelets, [main[0].left_vertices], ref) for ref in ("longest", "parallel")}
+    for ref, tf in frames.items():
+        lat = [np.ptp(tf.source_to_road(densify(m.left_vertices, 1.0))[:, 1]) for m in main]
+        if ref == "longest":
+            assert min(lat) > 3.5, lat  # the mainline bounds move 4 m across this frame
+        else:
+            assert max(lat) < 0.05, lat
+            assert tf.source_to_road(main[0].left_vertices)[:, 1].min() == pytest.approx(0.0, abs=1e-3)
+    assert misalignment(frames["parallel"], lanelets) < misalignment(frames["longest"], lanelets) / 2
+
+
+def test_the_default_frame_takes_the_lane_keepers_lateral_motion_out_on_us101():
+    """USA_US101-13: the longest lane is the auxiliary one, which the mainline lanes bend against by ~2.5 m
+    over the first 100 m: a vehicle that keeps its lane moves 3.4 m sideways between lon 0-40 and 100-140 m in
+    that frame (median over the 6 such vehicles), 0.8 m along the lane the others run parallel to."""
+    moves = {}
+    for frame in ("frenet-longest", "frenet"):
+        df = read_commonroad(need(US101_FILE), road_frame=frame).df
+        d = df[(df.groupby("vehicle_id")["lane"].transform("nunique") == 1) & (df["lane"] > 0)]
+        early = d[d["lon"].between(0, 40)].groupby("vehicle_id")["lat"].median()
+        late = d[d["lon"].between(100, 140)].groupby("vehicle_id")["lat"].median()
+        both = early.index.intersection(late.index)
+        assert len(both) >= 5
+        moves[frame] = float(np.median(np.abs(late[both] - early[both])))
+    assert moves["frenet-longest"] > 2.5 and moves["frenet"] < 0.4 * moves["frenet-longest"], moves

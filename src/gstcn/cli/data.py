@@ -6,7 +6,7 @@ import sys
 
 from ..data.clean import CleanConfig
 from ..data.scenes import SceneConfig, SplitConfig
-from ..data.tracks import LANE_NUMBERINGS
+from ..data.tracks import LANE_NUMBERINGS, ROAD_FRAMES
 from ..spec import ORDERS
 
 _SCENE, _SPLIT, _CLEAN = SceneConfig(), SplitConfig(), CleanConfig()
@@ -140,8 +140,10 @@ def register(sub) -> None:
     s.add_argument("inputs", nargs="+", help="files or folders: NGSIM .txt/.csv, CommonRoad .xml")
     s.add_argument("--out", required=True, help="output .npz")
     s.add_argument("--location", help="NGSIM US DOT CSV: keep only this Location (e.g. us-101, i-80)")
-    s.add_argument("--road-frame", choices=["frenet", "rigid"], default="frenet",
-                   help="CommonRoad: lon/lat along the lanes (frenet, default) or one rotation (rigid)")
+    s.add_argument("--road-frame", choices=list(ROAD_FRAMES), default=ROAD_FRAMES[0],
+                   help=f"CommonRoad: lon/lat along the lane the others run parallel to (frenet), along the longest "
+                        f"lane (frenet-longest; often an auxiliary lane that bends against the others), or one "
+                        f"rotation (rigid); default {ROAD_FRAMES[0]}")
     s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
                    help="CommonRoad: every point's lane from where the lanelets' left bounds lie at its position "
                         "(geometry, default), or a lanelet's lane as 1 + its left neighbours (lanelets, the default "

@@ -9,9 +9,11 @@ the road. Per file:
     other direction of travel. Each direction of a file with both (MONA) is its own recording
     (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
     carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
-  * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the centre
-    line of the direction's longest lane, lat = signed offset to its right (``data/frenet.py``:
-    lane-aligned on curved roads, exactly invertible); ``rigid``: one rotation onto the direction's mean
+  * **Road frame** per recording (``road_frame``): ``frenet`` lon = arc length along the centre line
+    of the lane of the direction that the others run parallel to, lat = signed offset to its right
+    (``data/frenet.py``: lane-aligned on curved roads, exactly invertible); ``frenet-longest`` the same
+    along the direction's longest lane (often an auxiliary lane that bends against the mainline: lane
+    keepers there show metres of lateral motion); ``rigid``: one rotation onto the direction's mean
     lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
     have lat = 0 on the leftmost lane boundary.
     Lanes (``lanes``): ``geometry`` (default since 2026-12-24) numbers every point by the lanelets' left
@@ -34,9 +36,8 @@ import pandas as pd
 from ..errors import DataError
 from ..spec import LANE_WIDTH
 from .frenet import densify, lane_frame
-from .tracks import LANE_NUMBERINGS, SourceTransform, Tracks, finalize_tracks, to_frame_grid
+from .tracks import LANE_NUMBERINGS, ROAD_FRAMES, SourceTransform, Tracks, finalize_tracks, to_frame_grid
 
-ROAD_FRAMES = ("frenet", "rigid")
 MIN_LANE_WIDTH = 1.5  # m: where a lanelet is narrower it is no lane
 SAME_BOUNDARY = 1.0  # m: lane boundaries closer than this at one lon are one (overlapping lanelets)
 
@@ -151,7 +152,7 @@ def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
     return path.stem, m["site"], 0
 
 
-def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
+def read_commonroad(path: str | Path, road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read one CommonRoad XML scenario file (see the module docstring)."""
     if road_frame not in ROAD_FRAMES:
         raise ValueError(f"unknown road frame {road_frame!r}; use {' or '.join(ROAD_FRAMES)}")
@@ -219,9 +220,9 @@ def read_commonroad(path: str | Path, road_frame: str = "frenet", lanes: str = L
             continue
         rec = base if len(directions) == 1 else f"{base}#{d}"
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
-        if road_frame == "frenet":
+        if road_frame != "rigid":
             try:
-                tf = lane_frame(lls, _left_edges(lls))
+                tf = lane_frame(lls, _left_edges(lls), "longest" if road_frame == "frenet-longest" else "parallel")
             except ValueError as exc:
                 raise DataError(f"{path}: no lane-aligned road frame along the lanelets of direction {d}: "
                                 f"{exc}") from None

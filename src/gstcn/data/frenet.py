@@ -1,8 +1,9 @@
 """A lane-aligned road frame for curved roads (Frenet): lon = arc length along the road, lat = signed
 offset to its right, exactly invertible back to the source coordinates.
 
-The reference line of one direction of travel is the centre line of its longest lane (``lane_frame``:
-the longest chain of lanelets that follow each other, straightest at forks), interpolated by a cubic
+The reference line of one direction of travel is the centre line of one of its lanes (``lane_frame``: a
+chain of lanelets that follow each other, straightest at forks; of the near-longest chains the one the
+other lanes run parallel to, ``parallel_lane``, or the longest, ``longest_lane``), interpolated by a cubic
 spline through knots every ``KNOT`` metres (parameter = arc length of the knot polyline, so lon is metres
 along the road up to the spline's tiny deviation from its chords). Beyond the ends the line goes on
 straight along the end tangents. lat is shifted (``lat_offset``) so that the leftmost lane boundary's
@@ -145,17 +146,17 @@ def densify(line: np.ndarray, step: float = 0.5) -> np.ndarray:
     return np.stack([np.interp(at, s, line[:, 0]), np.interp(at, s, line[:, 1])], -1)
 
 
-def longest_lane(lanelets) -> np.ndarray:
-    """Centre line [P, 2] of the longest chain of lanelets that follow each other (successor links, taking
-    at every fork the successor that continues straightest): one real lane, drawn smooth by the map, so the
-    lanes beside it keep their offset along it."""
+def lane_chains(lanelets) -> list[np.ndarray]:
+    """Centre lines [P, 2] of the chains of lanelets that follow each other (successor links, taking at every
+    fork the successor that continues straightest), one from every lanelet without a predecessor: each one
+    real lane, drawn smooth by the map."""
     by_id = {ll.lanelet_id: ll for ll in lanelets}
 
     def heading(line, end):
         d = line[-1] - line[-2] if end else line[1] - line[0]
         return d / max(np.linalg.norm(d), 1e-12)
 
-    best, best_len = None, -1.0
+    lines = []
     starts = sorted(k for k, ll in by_id.items() if not any(p in by_id for p in ll.predecessor)) or [min(by_id)]
     for start in starts:  # (a ring of lanelets has no start: it is followed from its smallest id)
         chain, seen = [by_id[start]], {start}
@@ -167,17 +168,52 @@ def longest_lane(lanelets) -> np.ndarray:
             step = max(nxt, key=lambda ll: float(np.dot(h, heading(ll.center_vertices, False))))
             chain.append(step)
             seen.add(step.lanelet_id)
-        line = np.concatenate([c.center_vertices if i == 0 else c.center_vertices[1:] for i, c in enumerate(chain)])
-        length = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
-        if length > best_len:
-            best, best_len = line, length
-    return best
+        lines.append(np.concatenate([c.center_vertices if i == 0 else c.center_vertices[1:]
+                                     for i, c in enumerate(chain)]))
+    return lines
 
 
-def lane_frame(lanelets, bounds: list) -> FrenetTransform:
-    """The lane-aligned frame along the longest lane (``longest_lane``), lat shifted so the leftmost lane
-    boundary's smallest offset is 0."""
-    line = densify(longest_lane(lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
+def _length(line: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+
+
+def longest_lane(lanelets) -> np.ndarray:
+    """Centre line [P, 2] of the longest chain of lanelets (``lane_chains``)."""
+    return max(lane_chains(lanelets), key=_length)
+
+
+def misalignment(tf: FrenetTransform, lanelets) -> float:
+    """How far the lanelet bounds (left and right of every lanelet) run against the frame ``tf``: the mean
+    |d lat / d lon| along them, weighted by length. ~0 where the lanes run beside the reference line;
+    a lane that really bends away (a ramp) adds the same to every frame."""
+    lat = lon = 0.0
+    for ll in lanelets:
+        for bound in (ll.left_vertices, ll.right_vertices):
+            step = np.abs(np.diff(tf.source_to_road(densify(bound, 1.0)), axis=0))
+            lon, lat = lon + step[:, 0].sum(), lat + step[:, 1].sum()
+    return float(lat / max(lon, 1e-12))
+
+
+def parallel_lane(lanelets, min_share: float = 0.9) -> np.ndarray:
+    """Centre line [P, 2] of the chain the other lanes run parallel to best: of the chains at least
+    ``min_share`` as long as the longest, the one of least ``misalignment``. The longest chain is often an
+    auxiliary lane a metre longer than the mainline lanes but not parallel to them (NGSIM US-101: 8 of the
+    18 shared files; MONA-East), so in its frame a driver who keeps a mainline lane shows a lateral motion
+    of metres."""
+    lines = lane_chains(lanelets)
+    longest = max(_length(line) for line in lines)
+    candidates = [line for line in lines if _length(line) >= min_share * longest]
+    return min(candidates, key=lambda line: misalignment(FrenetTransform(densify(densify(line, 1.0), KNOT)),
+                                                         lanelets))
+
+
+REFERENCES = {"parallel": parallel_lane, "longest": longest_lane}
+
+
+def lane_frame(lanelets, bounds: list, reference: str = "parallel") -> FrenetTransform:
+    """The lane-aligned frame along a reference lane (``parallel_lane`` or ``longest_lane``), lat shifted so
+    the leftmost lane boundary's smallest offset is 0."""
+    line = densify(REFERENCES[reference](lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
     if np.linalg.norm(np.diff(line, axis=0), axis=1).sum() < 1e-6:
         raise ValueError("the lanes have no length; cannot build a road frame along them")
     tf = FrenetTransform(densify(line, KNOT))

@@ -11,12 +11,12 @@ from .clean import CleanConfig, clean_tracks
 from .overlap import find_links, group_recordings
 from .scenes import SPLITS, SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
 from .sources import load_tracks
-from .tracks import LANE_NUMBERINGS
+from .tracks import LANE_NUMBERINGS, ROAD_FRAMES
 
 
 def prepare(paths, out: str | Path | None = None, scene_cfg: SceneConfig | None = None,
             split_cfg: SplitConfig | None = None, clean_cfg: CleanConfig | None = None,
-            location: str | None = None, clean: bool = True, log=None, road_frame: str = "frenet",
+            location: str | None = None, clean: bool = True, log=None, road_frame: str = ROAD_FRAMES[0],
             lanes: str = LANE_NUMBERINGS[0]) -> SceneDataset:
     log = log or (lambda msg: None)
     if clean_cfg is not None:  # one speed limit: isolated spikes above it are removed, jumps above it cut tracks

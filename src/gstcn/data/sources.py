@@ -13,7 +13,7 @@ from typing import Callable
 import pandas as pd
 
 from ..errors import DataError
-from .tracks import LANE_NUMBERINGS, Tracks
+from .tracks import LANE_NUMBERINGS, ROAD_FRAMES, Tracks
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Reader:
         return path.name.lower().endswith(self.suffixes)
 
 
-def _read_commonroad(path, road_frame: str = "frenet", lanes: str = LANE_NUMBERINGS[0], **_):
+def _read_commonroad(path, road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0], **_):
     from .commonroad import read_commonroad
 
     return read_commonroad(path, road_frame=road_frame, lanes=lanes)
@@ -71,16 +71,16 @@ def expand_paths(paths) -> list[Path]:
     return out
 
 
-def read_file(path: Path, location: str | None = None, road_frame: str = "frenet",
+def read_file(path: Path, location: str | None = None, road_frame: str = ROAD_FRAMES[0],
               lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame, lanes=lanes)
 
 
-def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = "frenet",
+def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = ROAD_FRAMES[0],
                 lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read every file (folders expanded) into one Tracks.
 
-    ``road_frame`` (frenet or rigid) and ``lanes`` (lanelets or geometry: how lanes are numbered) are for
+    ``road_frame`` (one of tracks.ROAD_FRAMES) and ``lanes`` (lanelets or geometry: how lanes are numbered) are for
     readers of sources with lane geometry (CommonRoad); NGSIM files
     are straight by construction (Local_X / Local_Y) and keep their own frame. Parts with the same recording
     name are joined into one recording where their reader says they are consecutive pieces of it
