@@ -261,3 +261,22 @@ def test_a_busy_machine_gets_a_thread_warning_where_the_threads_would_not_fit(mo
     monkeypatch.delenv("OMP_NUM_THREADS")
     monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
     assert busy_cores_hint() is None  # one thread shares nothing
+
+
+def test_replay_reads_a_commonroad_file_as_prepare_would(tiny_checkpoint, capsys):
+    """replay takes prepare's --road-frame / --lanes, so a model is replayed in its training data's frame:
+    the frame's lanes (and so the truth the errors are scored against) follow the flag, and the output
+    says how the file was read."""
+    from conftest import COMMONROAD_DIR, need
+
+    path = need(COMMONROAD_DIR / "USA_US101-13_1_T-1.xml")
+    out = {}
+    for frame in ("frenet", "rigid"):
+        assert main(["replay", str(path), "--checkpoint", str(tiny_checkpoint), "--seconds", "4", "--hz", "5",
+                     "--road-frame", frame, "--lanes", "lanelets"]) == 0
+        out[frame] = json.loads(capsys.readouterr().out)
+        assert out[frame]["road_frame"] == frame and out[frame]["lanes"] == "lanelets"
+        assert out[frame]["frames"] == 20 and np.isfinite(out[frame]["rmse_m"]["1s"])
+    assert out["frenet"]["vehicles_per_frame"] == out["rigid"]["vehicles_per_frame"]  # the same vehicles
+    with pytest.raises(SystemExit):
+        main(["replay", str(path), "--checkpoint", str(tiny_checkpoint), "--road-frame", "curvy"])

@@ -119,6 +119,20 @@ def add_scene_args(s) -> None:
                    help="canonical vehicle order (part of the scene spec: a model reads the order it was trained in)")
 
 
+def add_commonroad_args(s) -> None:
+    """How a CommonRoad file is read (road frame, lane numbers): for prepare, and replay, which reads files
+    the same way."""
+    s.add_argument("--road-frame", choices=list(ROAD_FRAMES), default=ROAD_FRAMES[0],
+                   help=f"CommonRoad: lon/lat along the lane the others run parallel to (frenet), along the longest "
+                        f"lane (frenet-longest; often an auxiliary lane that bends against the others), or one "
+                        f"rotation (rigid); default {ROAD_FRAMES[0]}")
+    s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
+                   help="CommonRoad: every point's lane from where the lanelets' left bounds lie at its position "
+                        "(geometry, default), or a lanelet's lane as 1 + its left neighbours (lanelets, the default "
+                        "before 2026-12-24; wrong on networks whose lanelets lack neighbour links or overlap, e.g. "
+                        "MONA's)")
+
+
 def register(sub) -> None:
     s = sub.add_parser("simulate", help="generate freeway traffic with SUMO, written as an NGSIM text file")
     s.add_argument("--minutes", type=float, default=5.0, help="recorded minutes (after the warm-up)")
@@ -140,15 +154,7 @@ def register(sub) -> None:
     s.add_argument("inputs", nargs="+", help="files or folders: NGSIM .txt/.csv, CommonRoad .xml")
     s.add_argument("--out", required=True, help="output .npz")
     s.add_argument("--location", help="NGSIM US DOT CSV: keep only this Location (e.g. us-101, i-80)")
-    s.add_argument("--road-frame", choices=list(ROAD_FRAMES), default=ROAD_FRAMES[0],
-                   help=f"CommonRoad: lon/lat along the lane the others run parallel to (frenet), along the longest "
-                        f"lane (frenet-longest; often an auxiliary lane that bends against the others), or one "
-                        f"rotation (rigid); default {ROAD_FRAMES[0]}")
-    s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
-                   help="CommonRoad: every point's lane from where the lanelets' left bounds lie at its position "
-                        "(geometry, default), or a lanelet's lane as 1 + its left neighbours (lanelets, the default "
-                        "before 2026-12-24; wrong on networks whose lanelets lack neighbour links or overlap, e.g. "
-                        "MONA's)")
+    add_commonroad_args(s)
     add_scene_args(s)
     s.add_argument("--split", choices=["time", "vehicle", "random"], default=_SPLIT.method,
                    help="time blocks (no leakage, default), centre vehicle id, or random windows (the paper)")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+from .data import add_commonroad_args
 from .model import adapt_settings, add_adapt_flags
 
 
@@ -56,7 +57,7 @@ def cmd_replay(a) -> int:
     settings = adapt_settings(a)
     adapt = None if settings is None else settings.adapter(spec_of(model).fut_steps)
     res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
-                 progress=print if a.verbose else None, adapt=adapt)
+                 progress=print if a.verbose else None, adapt=adapt, road_frame=a.road_frame, lanes=a.lanes)
     print(json.dumps(res, indent=2))
     return 0
 
@@ -84,6 +85,7 @@ def register(sub) -> None:
     s.add_argument("--hz", type=float, default=10.0, help="frame rate fed to the predictor (10 or 5)")
     s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
     s.add_argument("--verbose", action="store_true", help="print every call's latency")
+    add_commonroad_args(s)
     add_adapt_flags(s, "recalibrate the spread from the predictor's own errors as the frames resolve them "
                        "(evaluation.adaptive; README, Evaluation)")
     s.set_defaults(fn=cmd_replay)

@@ -13,7 +13,7 @@ import pandas as pd
 import torch
 
 from ..data.sources import load_tracks
-from ..data.tracks import FRAME_DT
+from ..data.tracks import FRAME_DT, LANE_NUMBERINGS, ROAD_FRAMES
 from ..evaluation.metrics import COVERAGE_LEVELS
 from ..gaussian import ellipse_radius2
 from ..spec import spec_of
@@ -23,11 +23,13 @@ REPORT_HORIZONS_S = (1.0, 3.0)  # seconds after t0 at which replay scores the pr
 
 
 def replay(model, source, recording: str | None = None, seconds: float = 30.0, hz: float = 10.0,
-           realtime: bool = False, start: float | None = None, progress=None, adapt=None) -> dict:
+           realtime: bool = False, start: float | None = None, progress=None, adapt=None,
+           road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0]) -> dict:
     """Replay ``seconds`` of one recording at ``hz``; ``adapt``: a ``SpreadAdapter`` handed to the online
-    predictor (its spread recalibrated from its own errors as the replay goes). Returns latencies, the RMSE
-    and the share of true positions inside the 68% / 95% ellipses at the report horizons."""
-    tracks = load_tracks([source])
+    predictor (its spread recalibrated from its own errors as the replay goes); ``road_frame`` / ``lanes``:
+    how a CommonRoad file is read (as ``gstcn prepare``'s flags; the model's training data's). Returns
+    latencies, the RMSE and the share of true positions inside the 68% / 95% ellipses at the report horizons."""
+    tracks = load_tracks([source], road_frame=road_frame, lanes=lanes)
     df = tracks.df
     rec = recording or tracks.recordings[0]
     if rec not in tracks.recordings:
@@ -98,4 +100,5 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
             "rmse_m": {f"{h:g}s": float(np.sqrt((g["error_m"] ** 2).mean())) for h, g in e.groupby("horizon_s")},
             "inside_ellipse": {f"{p:.0%}": {f"{h:g}s": float(g[f"in_{p:g}"].mean()) for h, g in e.groupby("horizon_s")}
                                for p in COVERAGE_LEVELS},
-            "error_points": len(e)} | ({"adapt_spread": adapt.record()} if adapt is not None else {})
+            "error_points": len(e)} | ({"adapt_spread": adapt.record()} if adapt is not None else {}) \
+        | ({"road_frame": road_frame, "lanes": lanes} if "commonroad" in tracks.source else {})
