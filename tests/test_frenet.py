@@ -96,9 +96,9 @@ def _lanelet(lid: int, x: np.ndarray, centre_y: np.ndarray):
 
 def test_the_frame_follows_the_lane_the_others_run_parallel_to_not_the_longest():
     """Three mainline lanes that shift 4 m sideways over 100 m and a straight auxiliary lane beside them
-    that starts 2 m earlier (the longest, as on 8 of the shared US-101 files): along the longest lane a
-    mainline driver would show 4 m of lateral motion; along the lane the others run parallel to (the
-    default frame) none, and only the auxiliary lane's bounds run against the frame."""
+    that starts 2 m earlier (the longest, as on USA_US101-13 and -15): along the longest lane a
+    mainline driver would show 4 m of lateral motion; along the lane the others run parallel to
+    (``--road-frame frenet-parallel``) none, and only the auxiliary lane's bounds run against the frame."""
     from gstcn.data.frenet import densify, lane_frame, longest_lane, misalignment, parallel_lane
 
     x = np.linspace(0.0, 200.0, 201)
@@ -119,12 +119,12 @@ def test_the_frame_follows_the_lane_the_others_run_parallel_to_not_the_longest()
     assert misalignment(frames["parallel"], lanelets) < misalignment(frames["longest"], lanelets) / 2
 
 
-def test_the_default_frame_takes_the_lane_keepers_lateral_motion_out_on_us101():
+def test_the_parallel_lane_frame_takes_the_lane_keepers_lateral_motion_out_on_us101():
     """USA_US101-13: the longest lane is the auxiliary one, which the mainline lanes bend against by ~2.5 m
     over the first 100 m: a vehicle that keeps its lane moves 3.4 m sideways between lon 0-40 and 100-140 m in
     that frame (median over the 6 such vehicles), 0.8 m along the lane the others run parallel to."""
     moves = {}
-    for frame in ("frenet-longest", "frenet"):
+    for frame in ("frenet", "frenet-parallel"):
         df = read_commonroad(need(US101_FILE), road_frame=frame).df
         d = df[(df.groupby("vehicle_id")["lane"].transform("nunique") == 1) & (df["lane"] > 0)]
         early = d[d["lon"].between(0, 40)].groupby("vehicle_id")["lat"].median()
@@ -132,4 +132,4 @@ def test_the_default_frame_takes_the_lane_keepers_lateral_motion_out_on_us101():
         both = early.index.intersection(late.index)
         assert len(both) >= 5
         moves[frame] = float(np.median(np.abs(late[both] - early[both])))
-    assert moves["frenet-longest"] > 2.5 and moves["frenet"] < 0.4 * moves["frenet-longest"], moves
+    assert moves["frenet"] > 2.5 and moves["frenet-parallel"] < 0.4 * moves["frenet"], moves

@@ -1,10 +1,12 @@
 """How lane-aligned each CommonRoad road frame is, per file and direction of travel, for ``--road-frame
-frenet-longest`` (along the longest lane) and ``frenet`` (along the lane the others run parallel to):
+frenet`` (along the longest lane, the default) and ``frenet-parallel`` (along the lane the others run
+parallel to):
 
 - the lanelet bounds' ``frenet.misalignment`` (mean |d lat / d lon| along them, in per mille; ~0 where the
   lanes run beside the reference line), and
 - the lane keepers' lateral motion: the median and mean lat range (max - min, m) over each 8 s window
-  (a scene's history and future) in which a vehicle's lane number stays one.
+  (a scene's history and future) in which a vehicle's lane number stays one (per file: MONA's files are 8 s
+  long, so they hold one window per vehicle at most).
 
     python docs/results/frame-reference/lateral_drift.py ../shared/data/ngsim-us101-commonroad \
         ../shared/data/mona-munich-commonroad/east ../shared/data/mona-munich-commonroad/merge
@@ -19,7 +21,7 @@ from gstcn.data.commonroad import _directions, read_commonroad
 from gstcn.data.frenet import misalignment
 
 WINDOW = 80  # frames (10 Hz): 8 s
-FRAMES = ("frenet-longest", "frenet")
+FRAMES = ("frenet", "frenet-parallel")
 
 
 def keeper_ranges(df) -> np.ndarray:
@@ -32,6 +34,7 @@ def keeper_ranges(df) -> np.ndarray:
             if lane[i] > 0 and (lane[i:i + WINDOW] == lane[i]).all():
                 out.append(np.ptp(lat[i:i + WINDOW]))
     return np.array(out)
+
 
 def main(folders):
     files = sorted(f for d in folders for f in Path(d).glob("*.xml"))

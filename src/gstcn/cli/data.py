@@ -123,9 +123,9 @@ def add_commonroad_args(s) -> None:
     """How a CommonRoad file is read (road frame, lane numbers): for prepare, and replay, which reads files
     the same way."""
     s.add_argument("--road-frame", choices=list(ROAD_FRAMES), default=ROAD_FRAMES[0],
-                   help=f"CommonRoad: lon/lat along the lane the others run parallel to (frenet), along the longest "
-                        f"lane (frenet-longest; often an auxiliary lane that bends against the others), or one "
-                        f"rotation (rigid); default {ROAD_FRAMES[0]}")
+                   help=f"CommonRoad: lon/lat along the longest lane (frenet), along the lane the others run "
+                        f"parallel to (frenet-parallel; the longest is often an auxiliary lane that bends against "
+                        f"the others), or one rotation (rigid); default {ROAD_FRAMES[0]}")
     s.add_argument("--lanes", choices=list(LANE_NUMBERINGS), default=LANE_NUMBERINGS[0],
                    help="CommonRoad: every point's lane from where the lanelets' left bounds lie at its position "
                         "(geometry, default), or a lanelet's lane as 1 + its left neighbours (lanelets, the default "

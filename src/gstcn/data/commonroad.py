@@ -9,11 +9,12 @@ the road. Per file:
     other direction of travel. Each direction of a file with both (MONA) is its own recording
     (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
     carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
-  * **Road frame** per recording (``road_frame``): ``frenet`` lon = arc length along the centre line
-    of the lane of the direction that the others run parallel to, lat = signed offset to its right
-    (``data/frenet.py``: lane-aligned on curved roads, exactly invertible); ``frenet-longest`` the same
-    along the direction's longest lane (often an auxiliary lane that bends against the mainline: lane
-    keepers there show metres of lateral motion); ``rigid``: one rotation onto the direction's mean
+  * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the centre
+    line of the direction's longest lane, lat = signed offset to its right (``data/frenet.py``:
+    lane-aligned on curved roads, exactly invertible); ``frenet-parallel`` the same along the lane the
+    others run parallel to (the longest is often an auxiliary lane that bends against the mainline, and
+    lane keepers there show metres of lateral motion; not the default: docs/results/frame-reference);
+    ``rigid``: one rotation onto the direction's mean
     lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
     have lat = 0 on the leftmost lane boundary.
     Lanes (``lanes``): ``geometry`` (default since 2026-12-24) numbers every point by the lanelets' left
@@ -222,7 +223,7 @@ def read_commonroad(path: str | Path, road_frame: str = ROAD_FRAMES[0], lanes: s
         lls = [ll for ll in net.lanelets if direction_of[ll.lanelet_id] == d]
         if road_frame != "rigid":
             try:
-                tf = lane_frame(lls, _left_edges(lls), "longest" if road_frame == "frenet-longest" else "parallel")
+                tf = lane_frame(lls, _left_edges(lls), "parallel" if road_frame == "frenet-parallel" else "longest")
             except ValueError as exc:
                 raise DataError(f"{path}: no lane-aligned road frame along the lanelets of direction {d}: "
                                 f"{exc}") from None

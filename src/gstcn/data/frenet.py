@@ -197,9 +197,9 @@ def misalignment(tf: FrenetTransform, lanelets) -> float:
 def parallel_lane(lanelets, min_share: float = 0.9) -> np.ndarray:
     """Centre line [P, 2] of the chain the other lanes run parallel to best: of the chains at least
     ``min_share`` as long as the longest, the one of least ``misalignment``. The longest chain is often an
-    auxiliary lane a metre longer than the mainline lanes but not parallel to them (NGSIM US-101: 8 of the
-    18 shared files; MONA-East), so in its frame a driver who keeps a mainline lane shows a lateral motion
-    of metres."""
+    auxiliary lane a metre longer than the mainline lanes but not parallel to them (on 7 of the 18 shared
+    NGSIM US-101 files the bounds run twice as much against it as against the best other chain), so in its
+    frame a driver who keeps a mainline lane shows a lateral motion of metres."""
     lines = lane_chains(lanelets)
     longest = max(_length(line) for line in lines)
     candidates = [line for line in lines if _length(line) >= min_share * longest]
@@ -210,7 +210,7 @@ def parallel_lane(lanelets, min_share: float = 0.9) -> np.ndarray:
 REFERENCES = {"parallel": parallel_lane, "longest": longest_lane}
 
 
-def lane_frame(lanelets, bounds: list, reference: str = "parallel") -> FrenetTransform:
+def lane_frame(lanelets, bounds: list, reference: str = "longest") -> FrenetTransform:
     """The lane-aligned frame along a reference lane (``parallel_lane`` or ``longest_lane``), lat shifted so
     the leftmost lane boundary's smallest offset is 0."""
     line = densify(REFERENCES[reference](lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
