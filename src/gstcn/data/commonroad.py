@@ -15,7 +15,7 @@ the road. Per file:
     others run parallel to (the longest is often an auxiliary lane that bends against the mainline, and
     lane keepers there show metres of lateral motion; not the default: docs/results/frame-reference);
     ``rigid``: one rotation onto the direction's mean
-    lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). Both
+    lane direction (lat drifts on curves: 10.8 m median for lane-keeping vehicles on MONA-East). All
     have lat = 0 on the leftmost lane boundary.
     Lanes (``lanes``): ``geometry`` (default since 2026-12-24) numbers every point by the lanelets' left
     bounds at its lon in the road frame (``_lanes_from_geometry``), which holds on networks whose lanelets

@@ -23,7 +23,7 @@ FRAME_DT = 0.1  # seconds per frame of the tracks table: every source is brought
 # (``gstcn prepare --lanes``, ``load_tracks``, replay): data/commonroad.py says what each does.
 LANE_NUMBERINGS = ("geometry", "lanelets")
 # CommonRoad road frames, the default first: lon/lat along the longest lane (frenet), along the lane the
-# others run parallel to (frenet-parallel; not the default: docs/results/frame-reference), or one rotation
+# others run parallel to (frenet-parallel; not the default: docs/results/frame-reference), or one rotation (rigid)
 ROAD_FRAMES = ("frenet", "frenet-parallel", "rigid")
 TRACK_COLUMNS = ["recording", "vehicle_id", "frame", "lon", "lat", "lane", "length", "width", "vclass"]
 
