@@ -203,8 +203,15 @@ def parallel_lane(lanelets, min_share: float = 0.9) -> np.ndarray:
     lines = lane_chains(lanelets)
     longest = max(_length(line) for line in lines)
     candidates = [line for line in lines if _length(line) >= min_share * longest]
-    return min(candidates, key=lambda line: misalignment(FrenetTransform(densify(densify(line, 1.0), KNOT)),
-                                                         lanelets))
+    return min(candidates, key=lambda line: misalignment(_frame_along(line), lanelets))
+
+
+def _frame_along(line: np.ndarray) -> FrenetTransform:
+    """The frame (lat offset 0) whose reference line is the centre line ``line`` [P, 2]."""
+    if _length(line) < 1e-6:
+        raise ValueError("the lanes have no length; cannot build a road frame along them")
+    # evenly spaced first, so the knots are evenly spaced too
+    return FrenetTransform(densify(densify(line, 1.0), KNOT))
 
 
 REFERENCES = {"parallel": parallel_lane, "longest": longest_lane}
@@ -213,9 +220,6 @@ REFERENCES = {"parallel": parallel_lane, "longest": longest_lane}
 def lane_frame(lanelets, bounds: list, reference: str = "longest") -> FrenetTransform:
     """The lane-aligned frame along a reference lane (``parallel_lane`` or ``longest_lane``), lat shifted so
     the leftmost lane boundary's smallest offset is 0."""
-    line = densify(REFERENCES[reference](lanelets), 1.0)  # evenly spaced: the knots below are evenly spaced too
-    if np.linalg.norm(np.diff(line, axis=0), axis=1).sum() < 1e-6:
-        raise ValueError("the lanes have no length; cannot build a road frame along them")
-    tf = FrenetTransform(densify(line, KNOT))
+    tf = _frame_along(REFERENCES[reference](lanelets))
     tf.lat_offset = -float(tf.source_to_road(np.concatenate([densify(b) for b in bounds]))[:, 1].min())
     return tf
