@@ -10,8 +10,8 @@ from conftest import COMMONROAD_DIR, SHARED_DATA, need
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.prepare import prepare, summarize
 from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, build_scenes
-from gstcn.data.sources import load_tracks
-from gstcn.data.tracks import to_frame_grid
+from gstcn.data.sources import load_tracks, reads_lanelets
+from gstcn.data.tracks import LANE_NUMBERINGS, ROAD_FRAMES, to_frame_grid
 
 MONA_EAST = SHARED_DATA / "mona-munich-commonroad" / "east"
 MONA_MERGE = SHARED_DATA / "mona-munich-commonroad" / "merge"
@@ -210,6 +210,8 @@ def test_several_sources_in_one_dataset_keep_their_sites(tmp_path, capsys):
     s = summarize(SceneDataset.load(tmp_path / "d.npz"))
     assert set(s["scenes_per_site"]) == {"simulated", "USA_US101"}
     assert s["scenes_per_site"]["USA_US101"]["train"] == 0 and s["scenes_per_site"]["simulated"]["test"] == 0
+    # part of it came through the CommonRoad reader: the summary says how its lanelets were read
+    assert (s["road_frame"], s["lanes"]) == (ROAD_FRAMES[0], LANE_NUMBERINGS[0])
     assert main(["train", "--data", str(tmp_path / "d.npz"), "--run", str(tmp_path / "r"), "--epochs", "1",
                  "--patience", "0"]) == 0
     capsys.readouterr()
@@ -217,3 +219,9 @@ def test_several_sources_in_one_dataset_keep_their_sites(tmp_path, capsys):
                  str(tmp_path / "d.npz"), "--by-site", "--samples", "0"]) == 0
     out = capsys.readouterr().out
     assert "| USA_US101 | GSTCN | mean | all |" in out and "| all | CV (Kalman) | mean | all |" in out
+
+
+def test_reads_lanelets_names_the_commonroad_reader_among_the_sources():
+    assert reads_lanelets("commonroad") and reads_lanelets("commonroad:/data/a.xml")
+    assert reads_lanelets("commonroad;ngsim-txt")  # several readers joined by load_tracks
+    assert not reads_lanelets("ngsim-txt;ngsim-csv") and not reads_lanelets(None) and not reads_lanelets("")

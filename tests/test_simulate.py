@@ -106,6 +106,7 @@ def test_prepare_simulated_file(sim_file, tmp_path):
     s = summarize(ds)
     assert s["scenes"] > 200 and s["vehicles_per_scene"]["mean"] > 5
     assert s["preprocessing"]["points_removed_implausible"] == 0  # simulated data has no jumps
+    assert "road_frame" not in s and "lanes" not in s  # NGSIM-format lanes: nothing of the lanelets' options
 
 
 def test_bench_data_command_runs(sim_file, capsys):

@@ -80,6 +80,8 @@ def print_summary(s: dict) -> None:
              f"{s['speed_mps']['mean']:.1f}, {s['speed_mps']['p5']:.1f}, {s['speed_mps']['p95']:.1f}"),
             ("lane changes (vehicles changing lane)", f"{s['lane_changes']} ({s['vehicles_changing_lane']})"),
             ("history / future points at Hz", f"{s['history_points']} / {s['future_points']} at {s['hz']:g}")]
+    if "road_frame" in s:  # CommonRoad sources
+        rows.append(("lanelets read as (--road-frame; --lanes)", f"{s['road_frame']}; {s['lanes']}"))
     if s.get("centre_future_points", s["future_points"]) < s["future_points"]:
         rows.append(("centre observed for (--centre-future)", f"{s['centre_future_points']} future points"))
     for site, n in s.get("scenes_per_site", {}).items():

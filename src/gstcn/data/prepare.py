@@ -10,7 +10,7 @@ import numpy as np
 from .clean import CleanConfig, clean_tracks
 from .overlap import find_links, group_recordings
 from .scenes import SPLITS, SceneConfig, SceneDataset, SplitConfig, assign_splits, build_scenes
-from .sources import load_tracks
+from .sources import load_tracks, reads_lanelets
 from .tracks import LANE_NUMBERINGS, ROAD_FRAMES
 
 
@@ -97,6 +97,9 @@ def summarize(ds: SceneDataset) -> dict:
         "vehicles_changing_lane": int(len(np.unique(np.searchsorted(ds.trk_off, np.flatnonzero(lc), side="right")))),
         "history_points": cfg.hist_steps, "future_points": cfg.fut_steps, "hz": cfg.hz,
         "centre_future_points": cfg.centre_fut_steps,  # fewer than future_points: prepared with --centre-future
+        # how lanelets became the road frame and the lane numbers (gstcn prepare's --road-frame / --lanes)
+        **({"road_frame": ds.meta.get("road_frame"), "lanes": ds.meta.get("lanes")}
+           if reads_lanelets(ds.meta.get("source")) else {}),
         "preprocessing": ds.meta.get("report", {}),
         "timing": ds.meta.get("timing", {}),
     }

@@ -45,6 +45,12 @@ READERS: tuple[Reader, ...] = (
 )
 
 
+def reads_lanelets(source: str | None) -> bool:
+    """Whether data whose ``Tracks.source`` is ``source`` ("kind[:path][;kind...]", the readers that made it)
+    came, at least in part, through the CommonRoad reader: the one ``road_frame`` and ``lanes`` apply to."""
+    return "commonroad" in {part.split(":", 1)[0] for part in (source or "").split(";")}
+
+
 def reader_for(path: Path) -> Reader:
     for r in READERS:
         if r.can_read(path):

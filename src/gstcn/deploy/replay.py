@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ..data.sources import load_tracks
+from ..data.sources import load_tracks, reads_lanelets
 from ..data.tracks import FRAME_DT, LANE_NUMBERINGS, ROAD_FRAMES
 from ..evaluation.metrics import COVERAGE_LEVELS
 from ..gaussian import ellipse_radius2
@@ -101,4 +101,4 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
             "inside_ellipse": {f"{p:.0%}": {f"{h:g}s": float(g[f"in_{p:g}"].mean()) for h, g in e.groupby("horizon_s")}
                                for p in COVERAGE_LEVELS},
             "error_points": len(e)} | ({"adapt_spread": adapt.record()} if adapt is not None else {}) \
-        | ({"road_frame": road_frame, "lanes": lanes} if "commonroad" in tracks.source else {})
+        | ({"road_frame": road_frame, "lanes": lanes} if reads_lanelets(tracks.source) else {})
