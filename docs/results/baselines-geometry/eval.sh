@@ -1,6 +1,7 @@
+# Baseline checkpoints scored on the US-101 leak-free test split and all of MONA-East:
+#   bash docs/results/baselines-geometry/eval.sh NAME CHECKPOINT...   (writes runs/NAME-us101.* and runs/NAME-mona.*)
 set -e
-G=.venv/bin/gstcn
-B="runs/rtgb-cslstm/checkpoints/best.ckpt runs/rtgb-cslstm-m/checkpoints/best.ckpt"
-$G evaluate --checkpoint $B --data runs/g-us101-lf.npz --out runs/rtgb-us101 > runs/rtgb-us101.txt
-$G evaluate --checkpoint $B --data runs/g-cross-mona.npz --out runs/rtgb-mona > runs/rtgb-mona.txt
-echo done
+[ $# -ge 2 ] || { echo "usage: eval.sh NAME CHECKPOINT..." >&2; exit 2; }
+name=$1; shift
+.venv/bin/gstcn evaluate --checkpoint "$@" --data runs/g-us101-lf.npz --out runs/$name-us101 > runs/$name-us101.txt
+.venv/bin/gstcn evaluate --checkpoint "$@" --data runs/g-cross-mona.npz --out runs/$name-mona > runs/$name-mona.txt

@@ -1,7 +1,7 @@
-# The baselines under the recipe on today's default data (the same data and flags as GSTCN's runs/rtg-sS),
-# two side by side with one thread each on the 2-core AMD EPYC. V-LSTM: train-seeds.sh; CS-LSTM-M seed 1: train-cslstm-m-s1.sh.
-export OMP_NUM_THREADS=1
-common="--data runs/g-us101-lf.npz --extra-data runs/partial.npz runs/g-merge-no-east.npz --preset recipe --keep-shared-ids runs/g-merge-no-east.npz --seed 0"
-.venv/bin/gstcn train $common --model cslstm-m --run runs/rtgb-cslstm-m > runs/rtgb-cslstm-m.log 2>&1 &
-.venv/bin/gstcn train $common --model cslstm --run runs/rtgb-cslstm > runs/rtgb-cslstm.log 2>&1 &
-wait
+# One baseline under the recipe on today's default data (the same data and flags as GSTCN's runs/rtg-sS):
+#   bash docs/results/baselines-geometry/train.sh MODEL SEED RUN     (log in RUN.log)
+# Threads are the caller's: OMP_NUM_THREADS=1 for two runs side by side on the 2-core AMD EPYC (README beside).
+set -e
+[ $# -eq 3 ] || { echo "usage: train.sh MODEL SEED RUN" >&2; exit 2; }
+.venv/bin/gstcn train --data runs/g-us101-lf.npz --extra-data runs/partial.npz runs/g-merge-no-east.npz \
+  --preset recipe --keep-shared-ids runs/g-merge-no-east.npz --model "$1" --seed "$2" --run "$3" > "$3.log" 2>&1
