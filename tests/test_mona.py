@@ -195,6 +195,7 @@ def test_lanes_from_the_lanelets_geometry_hold_where_their_links_do_not(tmp_path
     by_geometry = load_tracks(files)
     assert _label_jumps(by_lanelets.df) > 100 and _label_jumps(by_geometry.df) <= 5
     assert ds.meta["lanes"] == "geometry" and len(ds) > 0
+    assert summarize(ds)["lanes"] == "geometry"  # several CommonRoad files: the summary still says so
     with pytest.raises(ValueError, match="unknown lane numbering 'nearest'"):
         read_commonroad(US101_FILE, lanes="nearest")
 
@@ -223,5 +224,6 @@ def test_several_sources_in_one_dataset_keep_their_sites(tmp_path, capsys):
 
 def test_reads_lanelets_names_the_commonroad_reader_among_the_sources():
     assert reads_lanelets("commonroad") and reads_lanelets("commonroad:/data/a.xml")
-    assert reads_lanelets("commonroad;ngsim-txt")  # several readers joined by load_tracks
+    assert reads_lanelets("commonroad;ngsim-txt (2 files)")  # several files, as load_tracks joins them
+    assert reads_lanelets("commonroad (18 files)") and reads_lanelets("ngsim-txt;commonroad (3 files)")
     assert not reads_lanelets("ngsim-txt;ngsim-csv") and not reads_lanelets(None) and not reads_lanelets("")

@@ -6,6 +6,7 @@ metres, 10 Hz frames, a transform back to the source per recording) and add a :c
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -46,9 +47,14 @@ READERS: tuple[Reader, ...] = (
 
 
 def reads_lanelets(source: str | None) -> bool:
-    """Whether data whose ``Tracks.source`` is ``source`` ("kind[:path][;kind...]", the readers that made it)
-    came, at least in part, through the CommonRoad reader: the one ``road_frame`` and ``lanes`` apply to."""
-    return "commonroad" in {part.split(":", 1)[0] for part in (source or "").split(";")}
+    """Whether data whose ``Tracks.source`` is ``source`` ("kind:path" from one file, "kind[;kind...] (N files)"
+    from several, as ``load_tracks`` joins them) came, at least in part, through the CommonRoad reader: the
+    one ``road_frame`` and ``lanes`` apply to."""
+    kinds = _FILES_SUFFIX.sub("", source or "")
+    return "commonroad" in {part.split(":", 1)[0] for part in kinds.split(";")}
+
+
+_FILES_SUFFIX = re.compile(r" \(\d+ files\)$")  # load_tracks's suffix on the source of several files
 
 
 def reader_for(path: Path) -> Reader:
