@@ -1,7 +1,7 @@
 """The recipe's five seeds on the geometry-prepared test sets (five-seeds.txt): mean +- sd of the means and
 best of 5, the ratio to the two-point CV, the calibration ranges. Reads the `gstcn evaluate` reports of
-eval-geometry-record.sh (seeds 0, 1), eval-seeds-2-4.sh and eval-baselines-g.sh (for CV), run from the
-repository root."""
+eval-geometry-record.sh (seeds 0, 1), eval-seeds-2-4.sh, eval-baselines-g.sh (for CV) and eval-mona-b.sh,
+run from the repository root."""
 import json
 
 import numpy as np
@@ -11,10 +11,18 @@ def gstcn_rows(path):
     return [(r["mean"], r.get("best_of_5", {})) for n, r in json.load(open(path))["results"].items() if "GSTCN" in n]
 
 
+def seeds(tag):
+    """The five seeds' reports on one test set (seeds 0 and 1 in one report, then 2, 3, 4)."""
+    return [f"runs/rtg{s}-{tag}.json" for s in ("", "2", "3", "4")]
+
+
 def main() -> None:
-    for site, tag, cv_report in (("US-101 test split", "us101", "runs/base-on-g-us101.json"),
-                                 ("MONA-East (all)", "mona", "runs/base-on-g-mona.json")):
-        rows = sum((gstcn_rows(f"runs/rtg{s}-{tag}.json") for s in ("", "2", "3", "4")), [])
+    for site, reports, cv_report in (("US-101 test split", seeds("us101"), "runs/base-on-g-us101.json"),
+                                     ("MONA-East (all)", seeds("mona"), "runs/base-on-g-mona.json"),
+                                     # the 20 files no rule read (eval-mona-b.sh: the five seeds and CV in one)
+                                     ("MONA-East (other 20 files)", ["runs/rtg5-mona-b.json"],
+                                      "runs/rtg5-mona-b.json")):
+        rows = sum((gstcn_rows(r) for r in reports), [])
         cv = json.load(open(cv_report))["results"]["CV (last 2 points)"]["mean"]
         m = np.array([a["rmse_avg"] for a, _ in rows])
         b = np.array([bb["rmse_avg"] for _, bb in rows])
