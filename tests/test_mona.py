@@ -10,7 +10,7 @@ from conftest import COMMONROAD_DIR, SHARED_DATA, need
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.prepare import prepare, summarize
 from gstcn.data.scenes import SceneConfig, SceneDataset, SplitConfig, build_scenes
-from gstcn.data.sources import load_tracks, reads_lanelets
+from gstcn.data.sources import joined_source, load_tracks, reads_lanelets, source_kinds
 from gstcn.data.tracks import LANE_NUMBERINGS, ROAD_FRAMES, to_frame_grid
 
 MONA_EAST = SHARED_DATA / "mona-munich-commonroad" / "east"
@@ -227,3 +227,7 @@ def test_reads_lanelets_names_the_commonroad_reader_among_the_sources():
     assert reads_lanelets("commonroad;ngsim-txt (2 files)")  # several files, as load_tracks joins them
     assert reads_lanelets("commonroad (18 files)") and reads_lanelets("ngsim-txt;commonroad (3 files)")
     assert not reads_lanelets("ngsim-txt;ngsim-csv") and not reads_lanelets(None) and not reads_lanelets("")
+    # the writer of the joined form and its reader agree
+    assert joined_source(["commonroad:/d/a.xml", "ngsim-txt:/d/b.txt", "commonroad:/d/c.xml"]) \
+        == "commonroad;ngsim-txt (3 files)"
+    assert source_kinds(joined_source(["commonroad:/d/a.xml", "commonroad:/d/c.xml"])) == {"commonroad"}

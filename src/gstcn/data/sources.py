@@ -46,15 +46,24 @@ READERS: tuple[Reader, ...] = (
 )
 
 
+# ``Tracks.source``: "kind:path" from one file, "kind[;kind...] (N files)" from several (joined_source)
+_FILES_SUFFIX = re.compile(r" \(\d+ files\)$")
+
+
+def source_kinds(source: str | None) -> set[str]:
+    """The readers (``Reader.name``) that made data whose ``Tracks.source`` is ``source``."""
+    return {part.split(":", 1)[0] for part in _FILES_SUFFIX.sub("", source or "").split(";") if part}
+
+
+def joined_source(sources: list[str]) -> str:
+    """``Tracks.source`` of the tracks of several files, from each file's own."""
+    return ";".join(sorted(set().union(*map(source_kinds, sources)))) + f" ({len(sources)} files)"
+
+
 def reads_lanelets(source: str | None) -> bool:
-    """Whether data whose ``Tracks.source`` is ``source`` ("kind:path" from one file, "kind[;kind...] (N files)"
-    from several, as ``load_tracks`` joins them) came, at least in part, through the CommonRoad reader: the
-    one ``road_frame`` and ``lanes`` apply to."""
-    kinds = _FILES_SUFFIX.sub("", source or "")
-    return "commonroad" in {part.split(":", 1)[0] for part in kinds.split(";")}
-
-
-_FILES_SUFFIX = re.compile(r" \(\d+ files\)$")  # load_tracks's suffix on the source of several files
+    """Whether data whose ``Tracks.source`` is ``source`` came, at least in part, through the CommonRoad
+    reader: the one ``road_frame`` and ``lanes`` apply to."""
+    return "commonroad" in source_kinds(source)
 
 
 def reader_for(path: Path) -> Reader:
@@ -137,6 +146,5 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
         from .tracks import finalize_tracks
 
         df = finalize_tracks(df, "joined recordings", report)
-    return Tracks(df, transforms, source=";".join(sorted({t.source.split(":", 1)[0] for t in parts}))
-                  + f" ({len(parts)} files)", report=report, sites=sites)
+    return Tracks(df, transforms, source=joined_source([t.source for t in parts]), report=report, sites=sites)
 
