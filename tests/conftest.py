@@ -79,9 +79,10 @@ def random_params(n: int = 40, seed: int = 1):
                       torch.rand(n, 1, generator=g) * 1.9 - 0.95], -1).double()
 
 
-def two_epoch_run(d: Path, distribution: str) -> tuple[Path, Path, Path]:
+def two_epoch_run(d: Path, distribution: str, lr: float = 0.02) -> tuple[Path, Path, Path]:
     """Two epochs of GSTCN with ``--distribution`` on 40 s of synthetic traffic, through the CLI, in folder
-    ``d``: (d, the prepared .npz, the run's last.ckpt)."""
+    ``d``: (d, the prepared .npz, the run's last.ckpt). (At the default ``lr`` the network's outputs come
+    out alike for every vehicle; a test of what differs between vehicles takes a smaller one.)"""
     from gstcn.cli import main
     from gstcn.data.ngsim import write_ngsim
 
@@ -89,7 +90,7 @@ def two_epoch_run(d: Path, distribution: str) -> tuple[Path, Path, Path]:
     write_ngsim(weaving_tracks(seconds=40.0), raw, layout="txt")
     assert main(["prepare", str(raw), "--out", str(d / "s.npz"), "--split", "random"]) == 0
     assert main(["train", "--data", str(d / "s.npz"), "--run", str(d / "run"), "--epochs", "2", "--patience", "0",
-                 "--batch-size", "8", "--distribution", distribution, "--lr", "0.02"]) == 0
+                 "--batch-size", "8", "--distribution", distribution, "--lr", str(lr)]) == 0
     return d, d / "s.npz", d / "run" / "checkpoints" / "last.ckpt"
 
 

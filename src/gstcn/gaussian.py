@@ -74,6 +74,22 @@ def dof_of(model) -> torch.Tensor | None:
     return f() if callable(f) else None
 
 
+def per_vehicle_dof(model) -> bool:
+    """Whether ``model`` predicts its degrees of freedom per vehicle and step with each prediction
+    (``distribution='student-t-vehicle'``): then ``predict_with_dof`` gives them and ``dof_of`` raises."""
+    d = getattr(model, "student_dof", None)
+    return bool(getattr(d, "per_vehicle", False))
+
+
+def predict_with_dof(model, *inputs) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The prediction and the degrees of freedom it is read with: params [B, N, F, 5] and dof [B, N, F] of
+    a per-vehicle model (``per_vehicle_dof``), the model's own [F] / [F, 2] (or None) otherwise. Every
+    function here takes either: a per-vehicle dof broadcasts against params[..., 0]."""
+    if per_vehicle_dof(model):
+        return model.forward_dof(*inputs)
+    return model(*inputs), dof_of(model)
+
+
 def fixed_dof(model) -> torch.Tensor | None:
     """``dof_of`` as numbers: float64 on the CPU, no gradient (for scoring, sampling, drawing and exporting;
     training reads ``dof_of``, whose gradient it needs)."""
@@ -119,7 +135,8 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
 
 
 def is_axes(dof) -> bool:
-    """Whether ``dof`` is of the independent-axes family ([F, 2]) rather than the bivariate t ([F])."""
+    """Whether ``dof`` is of the independent-axes family ([F, 2]) rather than the bivariate t ([F]; per vehicle
+    and step [B, N, F])."""
     return dof is not None and np.ndim(dof) == 2
 
 
@@ -214,7 +231,7 @@ def axis_interval(level: float, dof: torch.Tensor | None = None, steps: int = 1)
     if dof is None:
         return torch.full((steps, 2), float(norm.ppf(p)), dtype=torch.float64)
     v = torch.as_tensor(dof, dtype=torch.float64).detach().cpu()
-    v = v if is_axes(v) else v.unsqueeze(-1).expand(-1, 2)
+    v = v if is_axes(v) else v.unsqueeze(-1).expand(*v.shape, 2)  # [..., F] -> [..., F, 2]
     q = t_dist.ppf(p, v.numpy()) * np.sqrt((v.numpy() - 2) / v.numpy())
     return torch.from_numpy(np.asarray(q, dtype=np.float64))
 

@@ -12,15 +12,18 @@ from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
 from .data.tracks import SourceTransform
 from .errors import ConfigError, DataError
-from .gaussian import covariance, draw, fixed_dof
+from .gaussian import covariance, draw, fixed_dof, per_vehicle_dof, predict_with_dof
 from .spec import spec_of
 
 
-def _dof_columns(dof, m: int) -> dict:
-    """The Student-t columns of ``m`` vehicles' rows (every step's dof, repeated per vehicle)."""
+def _dof_columns(dof, m: int, per_vehicle: bool = False) -> dict:
+    """The Student-t columns of ``m`` vehicles' rows (every step's dof, repeated per vehicle; ``per_vehicle``:
+    ``dof`` [m, F], each vehicle's own)."""
     if dof is None:
         return {}
     d = dof.numpy()
+    if per_vehicle:
+        return {"dof": d.ravel()}
     if d.ndim == 2:
         return {"dof_along": np.tile(d[:, 0], m), "dof_across": np.tile(d[:, 1], m)}
     return {"dof": np.tile(d, m)}
@@ -38,7 +41,8 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     ``sampled_trajectories``; with ``sampler='point'`` from its ``forward`` distribution), whose ``mu_*``
     columns hold the sampled positions and whose covariances are empty.
     A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
-    each step's t, whose mean and covariance are the row's (its samples are drawn from the t); one with
+    each step's t, whose mean and covariance are the row's (its samples are drawn from the t; with
+    ``'student-t-vehicle'`` each vehicle's own); one with
     independent axes (``'student-t-axes'``) ``dof_along`` and ``dof_across`` instead: those of the t of the
     error along the model frame's first axis (along the lanes in the road frame) and of the t of the error
     across given it (``gaussian.py``). That family is defined by the model frame's Cholesky factor and, unlike
@@ -51,13 +55,17 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
     idx = ds.indices(split)
     step = ds.config.step
     gen = torch.Generator().manual_seed(seed)
-    dof = fixed_dof(model)
+    per_vehicle = per_vehicle_dof(model)
     parts = []
     for b in scene_loader(ds, idx, batch_size):
-        pt = model(*b.inputs).double()
+        pt, dof = predict_with_dof(model, *b.inputs)
+        pt = pt.double()
+        dof = None if dof is None else dof.detach().double().cpu()
         p = pt.numpy()
-        draws = sampled_trajectories(model, b.inputs, pt, samples, gen, sampler).numpy() if samples else None
+        draws = sampled_trajectories(model, b.inputs, pt, samples, gen, sampler, dof).numpy() if samples else None
         bi, ni = np.nonzero(b.veh_mask.numpy())
+        if per_vehicle:
+            dof = dof[bi, ni]  # [M, F], the rows' vehicles
         track = b.track.numpy()[bi, ni]
         prm = p[bi, ni]  # [M, F, 5]
         origin = b.origin.numpy()[bi]
@@ -85,7 +93,7 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
                 f"cov_{tf.axes[0]}{tf.axes[0]}": cov_src[..., 0, 0].ravel(),
                 f"cov_{tf.axes[0]}{tf.axes[1]}": cov_src[..., 0, 1].ravel(),
                 f"cov_{tf.axes[1]}{tf.axes[1]}": cov_src[..., 1, 1].ravel(), "units": tf.units,
-            } | _dof_columns(dof, m)))
+            } | _dof_columns(dof[sel] if per_vehicle else dof, m, per_vehicle)))
             for k in range(samples):
                 # a sampled trajectory is a set of positions: mapped like means (its covariance is not used)
                 sp = prm[sel].copy()
@@ -102,17 +110,18 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
 
 
 def sampled_trajectories(model, inputs, params: torch.Tensor, k: int, generator: torch.Generator,
-                         sampler: str = "trajectory") -> torch.Tensor:
+                         sampler: str = "trajectory", dof: torch.Tensor | None = None) -> torch.Tensor:
     """k sampled trajectories [k, B, N, F, 2] of the predictions ``params`` = ``model(*inputs)``: from the
     model's mixture where it has modes (``evaluation.mixture.modes_of``: a model with maneuvers, whose
     ``forward`` is the most probable one only; an ensemble's members) and whole trajectories are asked for,
-    else ``gaussian.draw`` from ``params``."""
+    else ``gaussian.draw`` from ``params`` (with ``dof``, the prediction's own of a per-vehicle model, else
+    the model's)."""
     from .evaluation.mixture import modes_of
 
     modes = modes_of(model) if sampler == "trajectory" else None
     if modes is not None:
         return modes(*inputs).sample_trajectories(k, generator)
-    return draw(params, k, generator, sampler, fixed_dof(model))
+    return draw(params, k, generator, sampler, dof if per_vehicle_dof(model) else fixed_dof(model))
 
 
 def check_spec(model, ds: SceneDataset) -> None:

@@ -71,6 +71,7 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     spec = spec_of(model)
+    dof = _dof_json(model)  # first: a model whose dof come per vehicle is refused before the export
     if hasattr(model, "scene_stage"):
         proto = _staged_graph(model, opset)
     else:
@@ -78,7 +79,6 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
         proto = _trace_onnx(model, example_inputs(12, spec=spec), INPUT_NAMES, ["params"], dyn, opset)
     props = {p.key: p.value for p in proto.metadata_props}
     props |= {SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")}
-    dof = _dof_json(model)
     if dof:
         props[DOF_KEY] = dof
     helper.set_model_props(proto, props)
@@ -279,12 +279,13 @@ class OnnxPredictor:
 def export_torchscript(model, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    dof = _dof_json(model)  # first: a model whose dof come per vehicle is refused before the trace
     traced = trace(model)
     tmp = path.with_name(f".{path.name}.tmp")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated but still the
         torch.jit.save(traced, str(tmp),                      # format C++ stacks load without Python
-                       _extra_files={SPEC_FILE: spec_of(model).to_json(), DOF_FILE: _dof_json(model)})
+                       _extra_files={SPEC_FILE: spec_of(model).to_json(), DOF_FILE: dof})
     tmp.replace(path)
     return path
 
@@ -412,7 +413,8 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
         raise RuntimeError(f"backend {backend} is not available here: {why}")
     if backend == "eager":
         return model
-    return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), fixed_dof(model))
+    dof = fixed_dof(model)  # first: a model whose dof come per vehicle is refused before any build
+    return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), dof)
 
 
 def _optimized(model, backend: str, onnx_path, threads, calibration):

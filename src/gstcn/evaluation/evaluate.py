@@ -23,11 +23,15 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
                  seed: int, log: dict):
     """(batch, params [B, N, F, 5] float64, dof [F] or None) for the scenes ``indices``: the model's own, or
     with ``adapt`` the scenes in time order, each moment's spread from the errors seen before it."""
-    dof = gaussian.fixed_dof(model)  # a Student-t predictor's degrees of freedom per step, None for Gaussians
-    if adapt is None:
+    if adapt is None:  # dof: a Student-t predictor's per step [F] (or per vehicle and step), None for Gaussians
         for b in scene_loader(ds, indices, batch_size, transform=transform):
-            yield b, model(*b.inputs).double(), dof
+            p, dof = gaussian.predict_with_dof(model, *b.inputs)
+            yield b, p.double(), None if dof is None else dof.detach().double()
         return
+    if gaussian.per_vehicle_dof(model):
+        raise ConfigError("--adapt-spread refits one t per step; this model predicts its degrees of freedom per "
+                          "vehicle (--distribution student-t-vehicle)")
+    dof = gaussian.fixed_dof(model)
     if dof is not None and gaussian.is_axes(dof):
         raise ConfigError("--adapt-spread recalibrates bivariate Gaussians and t's; this model predicts "
                           "independent-axes t's (--distribution student-t-axes)")
@@ -93,9 +97,12 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     det, bok = metrics(RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
+    vehicle_dof = [] if gaussian.per_vehicle_dof(model) else None  # [points, horizons] per batch
     for b, pred, dof in stream:
         fut = b.fut.double()
         mu = pred.mean() if mixture else pred[..., :2]
+        if vehicle_dof is not None:
+            vehicle_dof.append(dof[b.veh_mask][:, [s - 1 for s in spec.horizon_steps]].numpy())
         det.update(mu, fut, b.fut_mask, b.centre, pred, dof)
         if k > 0:
             draws = (best_of_k_mixture(pred, fut, b.fut_mask, k, gen) if mixture
@@ -106,9 +113,13 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
                 acc = sub.setdefault(name, metrics(COVERAGE_LEVELS))
                 acc.update(mu, fut, b.fut_mask & gm[..., None], b.centre, pred, dof)
     out = {"mean": det.compute()}
-    dof = gaussian.fixed_dof(model)
+    dof = None if vehicle_dof is not None else gaussian.fixed_dof(model)
     if mixture:
         out["mean"]["modes"] = log.get("modes", 0)
+    elif vehicle_dof is not None and vehicle_dof:  # per vehicle: their median and 10th / 90th percentiles
+        q = np.percentile(np.concatenate(vehicle_dof), [10, 50, 90], axis=0)
+        out["mean"]["dof"] = q[1].tolist()
+        out["mean"]["dof_per_vehicle"] = {"p10": q[0].tolist(), "median": q[1].tolist(), "p90": q[2].tolist()}
     elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
         out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
     if k > 0:

@@ -114,9 +114,10 @@ class Coverage(Metric):
         d2 = gaussian.mahalanobis2(params.double(), fut.double())  # [..., F]
         if dof is None:
             r2 = self.radius2.view(-1, *([1] * d2.dim()))
-        else:  # the Student-t's radius per level and step [L, F]
+        else:  # the Student-t's radius per level and step [L, F] (per level and point [L, ..., F])
             r2 = torch.stack([gaussian.ellipse_radius2(p, _double(dof)) for p in self.levels]).to(d2.device)
-            r2 = r2.view(len(self.levels), *([1] * (d2.dim() - 1)), -1)
+            if r2.dim() == 2:
+                r2 = r2.view(len(self.levels), *([1] * (d2.dim() - 1)), -1)
         hit = (d2.unsqueeze(0) <= r2).to(torch.float64) * m
         self.inside += hit.reshape(len(self.levels), -1, d2.shape[-1]).sum(1)
         self.n += m.reshape(-1, m.shape[-1]).sum(0)
@@ -143,7 +144,7 @@ class AxisCoverage(Metric):
         z = torch.stack([za, zb], -1).abs()  # [..., F, 2]
         F = z.shape[-2]
         for i, p in enumerate(self.levels):
-            q = gaussian.axis_interval(p, _double(dof), F).to(z.device)  # [F, 2]
+            q = gaussian.axis_interval(p, _double(dof), F).to(z.device)  # [F, 2] (or [..., F, 2] per point)
             hit = (z <= q).to(torch.float64) * m.unsqueeze(-1)
             self.inside[i] += hit.reshape(-1, F, 2).sum(0).T
         self.n += m.reshape(-1, m.shape[-1]).sum(0)
@@ -187,7 +188,8 @@ class TrajectoryMetrics(nn.Module):
 
     def update(self, mu, fut, mask, centre, params=None, dof=None) -> None:
         """mu [B, N, F, 2] (predicted means or samples), fut [B, N, F, 2], mask [B, N, F] (valid future
-        points), centre [B]; ``params`` [B, N, F, 5] for NLL and coverage (``dof`` [F]: of Student-t steps)."""
+        points), centre [B]; ``params`` [B, N, F, 5] for NLL and coverage (``dof`` [F]: of Student-t steps; [B, N, F]
+        per vehicle and step)."""
         b = torch.arange(mu.shape[0], device=mu.device)
         self.rmse.update(mu, fut, mask)
         self.rmse_centre.update(mu[b, centre], fut[b, centre], mask[b, centre])

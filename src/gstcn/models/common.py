@@ -11,14 +11,17 @@ from dataclasses import field
 import torch
 from torch import nn
 
+from ..errors import ConfigError
 from ..spec import DEFAULT_SPEC
 
-DISTRIBUTIONS = ("gaussian", "student-t", "student-t-axes")
+DISTRIBUTIONS = ("gaussian", "student-t", "student-t-axes", "student-t-vehicle")
 DISTRIBUTION_HELP = ("the predictive distribution at each future step: the bivariate Gaussian of the five outputs, "
               "the Student-t with that mean and covariance and learned degrees of freedom per step (heavier "
               "tails: a core narrower than the Gaussian's where the errors have outliers), or student-t-axes: "
               "the same mean and covariance with independent t's along and across (the whitened axes), each "
-              "with its own learned degrees of freedom per step (gaussian.py)")
+              "with its own learned degrees of freedom per step, or student-t-vehicle (GSTCN only): the bivariate "
+              "t with degrees of freedom predicted per vehicle and step, a per-step learned base plus an offset "
+              "from the decoder's features (gaussian.py)")
 
 
 def option(default, help: str, choices=None, flag: str | None = None):
@@ -65,27 +68,43 @@ def pos_scale_option():
 class StudentDof(nn.Module):
     """Degrees of freedom per future step of a Student-t predictive distribution, learned with the model:
     dof_t = 2 + exp(a_t), a_t clamped to [-3, 6] (dof in 2.05 .. 405; above 2 so that the covariance, what
-    the five outputs give, exists), starting at dof 10. One number per step rather than per vehicle: the
-    tails' weight is a property of the traffic (how often drivers do what their past does not say), the
-    per-vehicle spread is the sigmas'. (The clamp stops the gradient outside its bounds; the recipe learns
-    dof 2.7-4.2, far inside them.)"""
+    the five outputs give, exists), starting at dof 10. One number per step by default: the tails' weight as
+    a property of the traffic (how often drivers do what their past does not say), the per-vehicle spread
+    being the sigmas'. With ``per_vehicle`` (``distribution='student-t-vehicle'``) the model adds an offset
+    per vehicle and step to a_t (``forward(offset)``), so that the tails can differ between, say, a vehicle
+    among all its neighbours and one whose neighbours are sparse. (The clamp stops the gradient outside its
+    bounds; the recipe learns dof 2.7-4.2, far inside them.)"""
 
-    def __init__(self, steps: int, init: float = 10.0, axes: int = 1):
+    def __init__(self, steps: int, init: float = 10.0, axes: int = 1, per_vehicle: bool = False):
         super().__init__()
         # [F] for the bivariate t, [F, 2] for the independent-axes t (one per whitened axis)
         self.raw = nn.Parameter(torch.full((steps,) if axes == 1 else (steps, axes), math.log(init - 2.0)))
+        self.per_vehicle = per_vehicle
 
-    def forward(self) -> torch.Tensor:
-        return 2.0 + self.raw.clamp(-3.0, 6.0).exp()
+    def forward(self, offset: torch.Tensor | None = None) -> torch.Tensor:
+        """[F] (or [F, 2]); with ``offset`` [..., F] of a per-vehicle model, [..., F]."""
+        raw = self.raw if offset is None else self.raw + offset
+        return 2.0 + raw.clamp(-3.0, 6.0).exp()
 
 
 class HasDof:
     """For predictors with the ``distribution`` option: ``dof()`` [F] of a Student-t model ([F, 2] with
     independent axes) (read through
-    ``gaussian.dof_of``), None for Gaussians. The model sets ``self.student_dof = make_dof(...)``."""
+    ``gaussian.dof_of``), None for Gaussians. The model sets ``self.student_dof = make_dof(...)``. A model
+    whose dof come per vehicle with each prediction (``forward_dof``) has no ``dof()`` to give: it raises,
+    naming the option, so that no path silently treats its predictions as of one t per step."""
 
     def dof(self) -> torch.Tensor | None:
+        if self.student_dof is not None and self.student_dof.per_vehicle:
+            raise ConfigError(PER_VEHICLE_UNSUPPORTED)
         return self.student_dof() if self.student_dof is not None else None
+
+
+PER_VEHICLE_UNSUPPORTED = (
+    "this model predicts its Student-t degrees of freedom per vehicle and step (--distribution "
+    "student-t-vehicle): training, gstcn evaluate and gstcn experiment read them with each prediction "
+    "(gaussian.predict_with_dof), this path reads one set per model and supports --distribution student-t "
+    "and student-t-axes only")
 
 
 def has_maneuvers(model) -> bool:
@@ -109,10 +128,16 @@ def maneuver_modes(decode, p_lat: torch.Tensor, p_lon: torch.Tensor):
     return torch.stack(params), torch.stack(probs)
 
 
-def make_dof(kind: str, steps: int) -> StudentDof | None:
-    """The ``distribution`` option's degrees-of-freedom module (None for Gaussians)."""
+def make_dof(kind: str, steps: int, per_vehicle_ok: bool = False) -> StudentDof | None:
+    """The ``distribution`` option's degrees-of-freedom module (None for Gaussians); ``per_vehicle_ok``: the
+    model predicts the per-vehicle offsets of ``student-t-vehicle`` (GSTCN)."""
     if kind not in DISTRIBUTIONS:
         raise ValueError(f"unknown distribution {kind!r}; use one of {', '.join(DISTRIBUTIONS)}")
+    if kind == "student-t-vehicle":
+        if not per_vehicle_ok:
+            raise ConfigError("--distribution student-t-vehicle: degrees of freedom per vehicle are GSTCN's "
+                              "(--model gstcn); this model takes gaussian, student-t or student-t-axes")
+        return StudentDof(steps, per_vehicle=True)
     if kind == "student-t-axes":
         return StudentDof(steps, axes=2)
     return StudentDof(steps) if kind == "student-t" else None

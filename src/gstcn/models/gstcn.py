@@ -209,7 +209,16 @@ class GSTCN(HasDof, nn.Module):
             out_in = c
         self.drop = nn.Dropout(cfg.dropout)
         self.head = nn.Linear(out_in, 5)
-        self.student_dof = make_dof(cfg.distribution, F)  # Student-t degrees of freedom (HasDof.dof)
+        self.student_dof = make_dof(cfg.distribution, F, per_vehicle_ok=True)  # Student-t dof (HasDof.dof)
+        if self.student_dof is not None and self.student_dof.per_vehicle:
+            if cfg.use_maneuvers:
+                raise ValueError("--distribution student-t-vehicle: not with --maneuvers (one dof per vehicle "
+                                 "and step, not per maneuver)")
+            # the offset of each vehicle-step's log(dof - 2) from the step's learned base, read from the same
+            # decoder features as the five outputs; zero at the start, so training starts from one t per step
+            self.dof_head = nn.Linear(out_in, 1)
+            nn.init.zeros_(self.dof_head.weight)
+            nn.init.zeros_(self.dof_head.bias)
 
     def features(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin, hist_mask [B, N, T] -> V [B, C_in, T, N]."""
@@ -237,8 +246,22 @@ class GSTCN(HasDof, nn.Module):
         """hist [B, N, T, 2] (m, relative to the scene origin), hist_mask [B, N, T], veh_mask [B, N]
         -> [B, N, F, 5]: mu_x, mu_y (m, same frame as hist), sigma_x, sigma_y (m), rho."""
         B, N = hist.shape[:2]
+        if self.student_dof is not None and self.student_dof.per_vehicle:
+            return self.forward_dof(hist, hist_mask, veh_mask)[0]
         out = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.tail(hist, hist_mask, veh_mask))
         return out.reshape(B, N, self.cfg.fut_steps, 5)
+
+    def forward_dof(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor):
+        """A ``student-t-vehicle`` model's prediction: params [B, N, F, 5] as ``forward`` and the degrees of
+        freedom of each vehicle and step [B, N, F] (``gaussian.predict_with_dof`` calls it)."""
+        if self.student_dof is None or not self.student_dof.per_vehicle:
+            raise ValueError("forward_dof needs a GSTCN with --distribution student-t-vehicle")
+        B, N = hist.shape[:2]
+        seq = self.scene_stage(hist, hist_mask, veh_mask)
+        dec = self.decoder(*self.encoder(seq))[0] if self.cfg.use_gru else seq
+        params = self._output(dec, self.tail(hist, hist_mask, veh_mask))
+        dof = self.student_dof(self.dof_head(self.drop(dec)).squeeze(-1))
+        return params.reshape(B, N, self.cfg.fut_steps, 5), dof.reshape(B, N, self.cfg.fut_steps)
 
     def tail(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """The per-vehicle input of ``vehicle_stage`` besides the features: [B*N, TAIL_STEPS, 2], the last

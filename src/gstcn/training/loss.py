@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from ..data.batching import SceneBatch
-from ..gaussian import dof_of, masked_nll
+from ..gaussian import masked_nll, predict_with_dof
 from ..models.common import has_maneuvers
 
 
@@ -16,4 +16,5 @@ def training_loss(model, batch: SceneBatch) -> torch.Tensor:
     otherwise."""
     if has_maneuvers(model):
         return model.training_loss(batch)
-    return masked_nll(model(batch.hist, batch.hist_mask, batch.veh_mask), batch.fut, batch.fut_mask, dof_of(model))
+    params, dof = predict_with_dof(model, batch.hist, batch.hist_mask, batch.veh_mask)
+    return masked_nll(params, batch.fut, batch.fut_mask, dof)

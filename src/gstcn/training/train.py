@@ -30,7 +30,7 @@ from ..data.batching import scene_loader
 from ..data.scenes import SPLITS, SceneDataset
 from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
-from ..gaussian import beta_weighted_nll, dof_of, masked_nll
+from ..gaussian import beta_weighted_nll, masked_nll, predict_with_dof
 from ..models.checkpoint import load_model, run_config
 from ..models.common import has_maneuvers
 from ..models.gstcn import count_parameters
@@ -212,7 +212,7 @@ class PredictorModule(L.LightningModule):
     def _loss_and_params(self, batch, beta: float = 0.0):
         if has_maneuvers(self.model):  # its own loss (CS-LSTM-M, GSTCN-M); the metrics read its forward
             return self.model.training_loss(batch), None
-        params, dof = self.model(*batch.inputs), dof_of(self.model)
+        params, dof = predict_with_dof(self.model, *batch.inputs)
         if beta:
             return beta_weighted_nll(params, batch.fut, batch.fut_mask, beta, dof), params
         return masked_nll(params, batch.fut, batch.fut_mask, dof), params
