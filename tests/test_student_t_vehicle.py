@@ -80,6 +80,26 @@ def test_a_new_per_vehicle_model_is_the_per_step_t_and_only_gstcn_without_maneuv
         build_model("gstcn", {"distribution": "student-t-vehicle", "use_maneuvers": True})
 
 
+def test_init_from_a_per_step_t_starts_a_per_vehicle_run_as_that_t(tmp_path, capsys):
+    from gstcn.training.train import _load_init_weights
+
+    torch.manual_seed(1)
+    t = build_model("gstcn", {"distribution": "student-t"})
+    with torch.no_grad():
+        t.student_dof.raw.add_(torch.linspace(-1, 1, 25))  # dof unlike the initial ones
+    v = build_model("gstcn", {"distribution": "student-t-vehicle"})  # its offsets built at zero
+    _load_init_weights(v, t.state_dict(), tmp_path / "t.ckpt")
+    assert "per-vehicle dof offsets start at zero" in capsys.readouterr().err
+    hist = torch.randn(2, 3, 16, 2).cumsum(2)
+    masks = torch.ones(2, 3, 16, dtype=torch.bool), torch.ones(2, 3, dtype=torch.bool)
+    with torch.no_grad():
+        params, dof = gaussian.predict_with_dof(v.eval(), hist, *masks)
+        torch.testing.assert_close(params, t.eval()(hist, *masks))
+        torch.testing.assert_close(dof, t.dof().expand(2, 3, 25))  # the checkpoint's per-step dof, per vehicle
+    with pytest.raises(ValueError, match="unexpected.*dof_head"):  # the other way round: its offsets would be lost
+        _load_init_weights(build_model("gstcn", {"distribution": "student-t"}), v.state_dict(), tmp_path / "v.ckpt")
+
+
 @pytest.fixture(scope="module")
 def vehicle_run(tmp_path_factory):
     """Two epochs of GSTCN with --distribution student-t-vehicle on 40 s of synthetic traffic."""
@@ -102,7 +122,7 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
     with torch.no_grad():
         params, dof = gaussian.predict_with_dof(model, *b.inputs)
     v = dof[b.veh_mask]  # [vehicles, F]
-    assert (v > 2).all() and float(model.dof_head.weight.abs().max()) > 0  # the offsets were learned
+    assert (v > 2).all() and float(model.dof_head.weight.detach().abs().max()) > 0  # the offsets were learned
     assert float(v.std(0).max()) > 1e-3  # and differ between vehicles
     assert main(["evaluate", "--checkpoint", str(ck), "--data", str(npz), "--samples", "3", "--no-cv",
                  "--out", str(d / "ev")]) == 0
@@ -110,7 +130,13 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
     spread = g["mean"]["dof_per_vehicle"]
     h = [4, 9, 14, 19, 24]
     np.testing.assert_allclose(spread["median"], np.median(v[:, h].numpy(), 0), rtol=1e-6)
-    assert g["mean"]["dof"] == spread["median"] and all(a <= c for a, c in zip(spread["p10"], spread["p90"]))
+    for key, q in (("p10", 10), ("p90", 90)):
+        np.testing.assert_allclose(spread[key], np.percentile(v[:, h].numpy(), q, 0), rtol=1e-6)
+    # the report's NLL is the per-vehicle t's, told apart from that of the per-step base t's
+    def mean_nll(d):
+        return float((gaussian.nll(params.double(), b.fut.double(), d.double()) * b.fut_mask).sum() / b.fut_mask.sum())
+    nll_vehicle, nll_base = mean_nll(dof), mean_nll(model.student_dof())
+    assert abs(g["mean"]["nll"] - nll_vehicle) < 0.1 * abs(nll_vehicle - nll_base)
     # the report's coverage is the per-vehicle t's (recomputed here from the model's outputs)
     d2 = gaussian.mahalanobis2(params.double(), b.fut.double())
     inside = (d2 <= gaussian.ellipse_radius2(0.68, dof.double())) & b.fut_mask

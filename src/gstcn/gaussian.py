@@ -84,7 +84,9 @@ def per_vehicle_dof(model) -> bool:
 def predict_with_dof(model, *inputs) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The prediction and the degrees of freedom it is read with: params [B, N, F, 5] and dof [B, N, F] of
     a per-vehicle model (``per_vehicle_dof``), the model's own [F] / [F, 2] (or None) otherwise. Every
-    function here takes either: a per-vehicle dof broadcasts against params[..., 0]."""
+    function here takes either: a per-vehicle dof broadcasts against params[..., 0]. Pass it on as [B, N, F]:
+    flattened to [vehicles, F] it has the independent-axes family's ndim and would be read as such
+    (``is_axes``)."""
     if per_vehicle_dof(model):
         return model.forward_dof(*inputs)
     return model(*inputs), dof_of(model)

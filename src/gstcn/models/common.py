@@ -102,9 +102,9 @@ class HasDof:
 
 PER_VEHICLE_UNSUPPORTED = (
     "this model predicts its Student-t degrees of freedom per vehicle and step (--distribution "
-    "student-t-vehicle): training, gstcn evaluate and gstcn experiment read them with each prediction "
-    "(gaussian.predict_with_dof), this path reads one set per model and supports --distribution student-t "
-    "and student-t-axes only")
+    "student-t-vehicle): training, gstcn evaluate and gstcn predict read them with each prediction "
+    "(gaussian.predict_with_dof); this path (export, optimize, the online predictor, calibrate, ensembles, "
+    "the scene figures) reads one set per model and supports --distribution student-t and student-t-axes only")
 
 
 def has_maneuvers(model) -> bool:

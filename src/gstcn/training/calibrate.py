@@ -29,6 +29,7 @@ from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
+from ..models.common import PER_VEHICLE_UNSUPPORTED
 from ..predict import check_spec
 from .train import AtomicCheckpointIO
 
@@ -128,6 +129,8 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     if ck["state_dict"][DOF_KEY].dim() != 1:
         raise ConfigError(f"{checkpoint}: predicts independent-axes t's (--distribution student-t-axes); calibrate "
                           "refits the bivariate Student-t's degrees of freedom only")
+    if any(k.startswith(STATE_PREFIX + "dof_head.") for k in ck["state_dict"]):  # before a pass over the split, not after
+        raise ConfigError(f"{checkpoint}: {PER_VEHICLE_UNSUPPORTED}")
     if out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
     model = load_model(checkpoint)

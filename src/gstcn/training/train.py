@@ -456,7 +456,8 @@ def _reorder_mirrored(batch, flip, order: str = "lane"):
 def _load_init_weights(model, weights: dict, init: Path) -> None:
     """``--init-from``: the weights of the same arch and config, or a clear error; a Gaussian model's weights
     may start a Student-t run (its degrees of freedom, which the Gaussian has none of, start at their
-    initial value and are learned in this run)."""
+    initial value and are learned in this run), and a per-step t's (or a Gaussian's) a ``student-t-vehicle``
+    run (its per-vehicle offsets start at zero, so the run starts as the checkpoint's per-step t)."""
     own = model.state_dict()
     for k, w in weights.items():  # the dof's shape says which t: [F] bivariate, [F, 2] independent axes
         if k.startswith("student_dof.") and k in own and tuple(w.shape) != tuple(own[k].shape):
@@ -464,14 +465,18 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
                              f"model's {tuple(own[k].shape)} (--distribution student-t is [F], student-t-axes [F, 2]); "
                              "train with the checkpoint's --distribution (its config.json)")
     missing, unexpected = model.load_state_dict(weights, strict=False)  # another shape mismatch still raises
-    dof_only = [k for k in missing if k.startswith("student_dof.")]
-    if unexpected or len(dof_only) < len(missing):
+    fresh = [k for k in missing if k.startswith(("student_dof.", "dof_head."))]
+    if unexpected or len(fresh) < len(missing):
         raise ValueError(f"--init-from {init}: its weights do not fit this model (missing "
-                         f"{[k for k in missing if k not in dof_only]}, unexpected {list(unexpected)}); train with "
+                         f"{[k for k in missing if k not in fresh]}, unexpected {list(unexpected)}); train with "
                          "the same model options as the checkpoint (its config.json)")
-    if dof_only:
+    if any(k.startswith("student_dof.") for k in fresh):
         print(f"--init-from {init}: a Gaussian model's weights; the Student-t degrees of freedom start at "
-              f"{float(model.dof().flatten()[0].detach()):g} and are learned in this run", file=sys.stderr)
+              f"{float(model.student_dof.raw.flatten()[0].detach().exp() + 2):g} and are learned in this run",
+              file=sys.stderr)
+    if any(k.startswith("dof_head.") for k in fresh):
+        print(f"--init-from {init}: a per-step model's weights; the per-vehicle dof offsets start at zero and are "
+              "learned in this run", file=sys.stderr)
 
 
 def repeat_main(train_indices, n_main: int, repeat: int) -> np.ndarray:
