@@ -109,7 +109,9 @@ def vehicle_run(tmp_path_factory):
 def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest_refuse(vehicle_run, capsys):
     from gstcn.data.batching import scene_loader
     from gstcn.data.scenes import SceneDataset
+    from gstcn.deploy.export import optimize
     from gstcn.deploy.online import OnlinePredictor
+    from gstcn.evaluation.figures import plot_scene
     from gstcn.models.checkpoint import load_model
     from gstcn.models.ensemble import Ensemble
 
@@ -134,7 +136,8 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
         np.testing.assert_allclose(spread[key], np.percentile(v[:, h].numpy(), q, 0), rtol=1e-6)
     # the report's NLL is the per-vehicle t's, told apart from that of the per-step base t's
     def mean_nll(d):
-        return float((gaussian.nll(params.double(), b.fut.double(), d.double()) * b.fut_mask).sum() / b.fut_mask.sum())
+        per_point = gaussian.nll(params.double(), b.fut.double(), d.detach().double())
+        return float((per_point * b.fut_mask).sum() / b.fut_mask.sum())
     nll_vehicle, nll_base = mean_nll(dof), mean_nll(model.student_dof())
     assert abs(g["mean"]["nll"] - nll_vehicle) < 0.1 * abs(nll_vehicle - nll_base)
     # the report's coverage is the per-vehicle t's (recomputed here from the model's outputs)
@@ -157,6 +160,10 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
     assert "student-t-vehicle" in capsys.readouterr().err and not (d / "m.onnx").exists()
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(d / "c.ckpt")]) == 2
     assert "student-t-vehicle" in capsys.readouterr().err
-    for make in (lambda: OnlinePredictor(model), lambda: gaussian.dof_of(Ensemble([model, model]))):
+    assert main(["evaluate", "--checkpoint", str(ck), "--data", str(npz), "--adapt-spread", "--samples", "0",
+                 "--no-cv", "--out", str(d / "ad")]) == 2
+    assert "student-t-vehicle" in capsys.readouterr().err and not (d / "ad.json").exists()
+    for make in (lambda: OnlinePredictor(model), lambda: gaussian.dof_of(Ensemble([model, model])),
+                 lambda: optimize(model, "torchscript"), lambda: plot_scene(model, ds, int(b.scene[0]), d / "s.png")):
         with pytest.raises(ConfigError, match="student-t-vehicle"):
             make()

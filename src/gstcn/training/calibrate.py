@@ -129,7 +129,7 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     if ck["state_dict"][DOF_KEY].dim() != 1:
         raise ConfigError(f"{checkpoint}: predicts independent-axes t's (--distribution student-t-axes); calibrate "
                           "refits the bivariate Student-t's degrees of freedom only")
-    if any(k.startswith(STATE_PREFIX + "dof_head.") for k in ck["state_dict"]):  # before a pass over the split, not after
+    if any(k.startswith(STATE_PREFIX + "dof_head.") for k in ck["state_dict"]):  # before the pass over the split
         raise ConfigError(f"{checkpoint}: {PER_VEHICLE_UNSUPPORTED}")
     if out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
