@@ -13,6 +13,7 @@ import sys
 import torch
 from torch import nn
 
+from gstcn import gaussian
 from gstcn.data.scenes import SceneDataset
 from gstcn.evaluation.evaluate import evaluate_all, format_calibration, format_table
 from gstcn.models.checkpoint import load_model
@@ -22,7 +23,9 @@ from gstcn.training.train import LANE_WIDTH
 
 
 class Mirrored(nn.Module):
-    """A predictor applied to the scene mirrored across the road, its Gaussians mirrored back."""
+    """A predictor applied to the scene mirrored across the road, its Gaussians mirrored back; a Student-t
+    model's degrees of freedom carried as they are (the mirror changes neither axis's tails), so that it is
+    scored as its t rather than as the Gaussian of the same covariance."""
 
     def __init__(self, model):
         super().__init__()
@@ -43,12 +46,23 @@ class Mirrored(nn.Module):
         p[..., 4] = -p[..., 4]  # rho
         return p
 
+    def dof(self):
+        return gaussian.dof_of(self.model)  # a per-vehicle model's raises, naming its option
 
-data, checkpoints = sys.argv[1], sys.argv[2:]
-ds = SceneDataset.load(data)
-models = [load_model(c).eval() for c in checkpoints]
-preds = {"as is": Ensemble(models).eval(), "mirrored": Ensemble([Mirrored(m) for m in models]).eval(),
-         "both averaged": Ensemble(models + [Mirrored(m) for m in models]).eval()}
-rep = evaluate_all(preds, ds, "test", 5, 0)
-print("\n".join(line for line in format_table(rep).splitlines() if "CV" not in line))
-print("\n".join(line for line in format_calibration(rep).splitlines() if "CV" not in line))
+
+def predictors(models) -> dict:
+    return {"as is": Ensemble(models).eval(), "mirrored": Ensemble([Mirrored(m) for m in models]).eval(),
+            "both averaged": Ensemble(models + [Mirrored(m) for m in models]).eval()}
+
+
+def main(argv) -> int:
+    data, checkpoints = argv[0], argv[1:]
+    ds = SceneDataset.load(data)
+    rep = evaluate_all(predictors([load_model(c).eval() for c in checkpoints]), ds, "test", 5, 0)
+    print("\n".join(line for line in format_table(rep).splitlines() if "CV" not in line))
+    print("\n".join(line for line in format_calibration(rep).splitlines() if "CV" not in line))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

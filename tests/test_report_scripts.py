@@ -104,3 +104,34 @@ def test_centre_alone_coverage_keeps_the_near_neighbours_closed_up(tiny_data):
     reordered = evaluate_predictor(cs, ds, idx, k=0, transform=script.shuffled(3),
                                    groups=script.centre_group)["groups"]["centre"]
     np.testing.assert_allclose(as_is["rmse_centre"], reordered["rmse_centre"], rtol=1e-5)
+
+
+def test_mirror_average_scores_a_student_t_model_as_its_t(tiny_data):
+    """``scripts/mirror_average.py``'s mirrored predictor carries its model's degrees of freedom, so a t
+    checkpoint is scored as its t in every column (before, the mirrored and averaged columns were scored as
+    Gaussians of the same covariance); a per-vehicle model is refused by name."""
+    import pytest
+    import torch
+
+    from gstcn import gaussian
+    from gstcn.errors import ConfigError
+    from gstcn.evaluation.evaluate import evaluate_predictor
+    from gstcn.models.registry import build_model
+
+    script = _script("mirror_average")  # defines, does not run: its main is behind __name__
+    _, _, ds = tiny_data
+    torch.manual_seed(0)
+    m = build_model("gstcn", {"distribution": "student-t"}, spec=ds.spec).eval()
+    with torch.no_grad():
+        m.student_dof.raw.add_(torch.linspace(-1.5, 0.5, ds.spec.fut_steps))
+    preds = script.predictors([m])
+    for name, p in preds.items():
+        torch.testing.assert_close(gaussian.fixed_dof(p), gaussian.fixed_dof(m), msg=name)
+    idx = ds.indices("test")[:8]
+    own = evaluate_predictor(m, ds, idx, k=0)["mean"]
+    as_is = evaluate_predictor(preds["as is"], ds, idx, k=0)["mean"]
+    assert as_is["nll"] == pytest.approx(own["nll"], rel=1e-6) and as_is["dof"] == pytest.approx(own["dof"])
+    mirrored = evaluate_predictor(preds["mirrored"], ds, idx, k=0)["mean"]
+    assert mirrored["dof"] == pytest.approx(own["dof"]) and np.isfinite(mirrored["nll"])
+    with pytest.raises(ConfigError, match="student-t-vehicle"):
+        script.Mirrored(build_model("gstcn", {"distribution": "student-t-vehicle"}, spec=ds.spec)).dof()
