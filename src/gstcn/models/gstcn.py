@@ -257,8 +257,7 @@ class GSTCN(HasDof, nn.Module):
         if self.student_dof is None or not self.student_dof.per_vehicle:
             raise ValueError("forward_dof needs a GSTCN with --distribution student-t-vehicle")
         B, N = hist.shape[:2]
-        seq = self.scene_stage(hist, hist_mask, veh_mask)
-        dec = self.decoder(*self.encoder(seq))[0] if self.cfg.use_gru else seq
+        dec = self._decoded(self.scene_stage(hist, hist_mask, veh_mask))
         params = self._output(dec, self.tail(hist, hist_mask, veh_mask))
         dof = self.student_dof(self.dof_head(self.drop(dec)).squeeze(-1))
         return params.reshape(B, N, self.cfg.fut_steps, 5), dof.reshape(B, N, self.cfg.fut_steps)
@@ -320,13 +319,16 @@ class GSTCN(HasDof, nn.Module):
         """Per vehicle, shared weights: GRU encoder-decoder and output layer. seq [M, F, C] from
         ``scene_stage``, tail [M, TAIL_STEPS, 2] the vehicles' last history points -> [M, F, 5] (with
         maneuvers: the most probable maneuver's)."""
-        if not self.cfg.use_gru:
-            return self._output(seq, tail)
+        if not self.cfg.use_gru or not self.cfg.use_maneuvers:
+            return self._output(self._decoded(seq), tail)
         enc, h = self.encoder(seq)
-        if not self.cfg.use_maneuvers:
-            return self._output(self.decoder(enc, h)[0], tail)
         p_lat, p_lon = self.maneuver_probs(h[-1])
         return self._decode(enc, h, tail, p_lat.argmax(-1), p_lon.argmax(-1))
+
+    def _decoded(self, seq: torch.Tensor) -> torch.Tensor:
+        """The features the output layer reads, of a model without maneuvers: the GRU decoder's [M, F, H], or
+        ``seq`` itself without the GRU (what the per-vehicle dof head reads too)."""
+        return self.decoder(*self.encoder(seq))[0] if self.cfg.use_gru else seq
 
     def _output(self, seq: torch.Tensor, tail: torch.Tensor) -> torch.Tensor:
         out = self.head(self.drop(seq))

@@ -472,7 +472,7 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
                          "the same model options as the checkpoint (its config.json)")
     if any(k.startswith("student_dof.") for k in fresh):
         print(f"--init-from {init}: a Gaussian model's weights; the Student-t degrees of freedom start at "
-              f"{float(model.student_dof.raw.flatten()[0].detach().exp() + 2):g} and are learned in this run",
+              f"{float(model.student_dof().flatten()[0].detach()):g} and are learned in this run",
               file=sys.stderr)
     if any(k.startswith("dof_head.") for k in fresh):
         print(f"--init-from {init}: a per-step model's weights; the per-vehicle dof offsets start at zero and are "
