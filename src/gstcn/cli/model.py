@@ -144,11 +144,14 @@ def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
         evaluate_all,
+        fewest_blocks,
         format_axis_calibration,
         format_calibration,
+        format_intervals,
         format_table,
         write_report,
     )
+    from ..evaluation.intervals import FEW_BLOCKS, Bootstrap
 
     ds = scoring_checks(SceneDataset.load(a.data), a)
     transform = None
@@ -157,9 +160,14 @@ def cmd_evaluate(a) -> int:
 
         transform = Entering(a.entering, a.seed)
     adapt = adapt_settings(a)
+    try:
+        boot = Bootstrap(a.bootstrap, a.bootstrap_block, a.seed)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     rep = evaluate_all(report_predictors(a.checkpoint, ds.spec, a.no_cv, a.ensemble), ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
-                       transform=transform, by_speed=a.by_speed, adapt=adapt, by_past_cv=a.by_past_cv)
+                       transform=transform, by_speed=a.by_speed, adapt=adapt, by_past_cv=a.by_past_cv,
+                       bootstrap=boot)
     rep["data"] = str(a.data)
     if a.entering:
         rep["entering"] = a.entering
@@ -190,6 +198,17 @@ def cmd_evaluate(a) -> int:
         print("\nPer axis of the error whitened by the predicted covariance (along the lanes; across them, given "
               "the error along): inside that axis's own interval")
         print(format_axis_calibration(rep))
+    iv = format_intervals(rep)
+    if iv:
+        print(f"\n{boot.level:.0%} intervals of the means' numbers: {boot.resamples} resamples of the scored scenes' "
+              f"{boot.block_seconds:g} s blocks of time (the unit the leak-free split draws), every model with the "
+              "same draws")
+        print(iv)
+        few = fewest_blocks(rep)
+        if few is not None and few < FEW_BLOCKS:
+            print(f"warning: only {few} block(s) of time in the scored scenes: a bootstrap of so few cannot say how "
+                  "much the numbers would move on other traffic (its intervals are then far too narrow); the split "
+                  "holds that few independent stretches of traffic", file=sys.stderr)
     if a.out:
         print("wrote " + ", ".join(map(str, write_report(rep, a.out))))
     return 0
@@ -373,6 +392,12 @@ def register(sub) -> None:
     add_adapt_flags(s, "recalibrate each predictor's spread causally from its own errors seen so far: the scenes "
                        "in time order, each step's ellipses from the latest --adapt-window errors already resolved "
                        "(means unchanged; README, Evaluation)")
+    s.add_argument("--bootstrap", type=int, default=0, metavar="R",
+                   help="also 95%% intervals of the means' RMSE, ellipse coverage and NLL from R resamples of the "
+                        "scenes' blocks of time (e.g. 1000; 0: none; seeded by --seed)")
+    s.add_argument("--bootstrap-block", type=float, default=60.0, metavar="S",
+                   help="with --bootstrap: seconds per block of a recording's time axis, the unit resampled "
+                        "(default 60, the time split's --block)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

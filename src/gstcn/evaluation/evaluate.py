@@ -15,6 +15,7 @@ from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
+from .intervals import BlockSums, Bootstrap
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k, cv_residual_1s
 from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
 
@@ -68,7 +69,8 @@ def _mixture_predictions(model, ds: SceneDataset, indices, batch_size: int, tran
 @torch.no_grad()
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
                        transform=None, groups=None, sampler: str = "trajectory",
-                       adapt: AdaptSpread | None = None, mixture: bool = False) -> dict:
+                       adapt: AdaptSpread | None = None, mixture: bool = False,
+                       bootstrap: Bootstrap | None = None) -> dict:
     """Deterministic means and best-of-k samples (``sampler``: whole trajectories or each point on its
     own, ``gaussian.draw``), all vehicles and centre vehicle.
 
@@ -78,7 +80,8 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     was used is under ``"adapt_spread"``); ``mixture``: a predictor with several modes (``mixture.modes_of``:
     CS-LSTM-M, an ensemble) scored as their mixture (its mean, NLL and highest-density regions, best of k
     drawn from it as whole trajectories; ``evaluation/mixture.py``) instead of by its single ``forward``
-    distribution."""
+    distribution; ``bootstrap``: also the means' intervals by a bootstrap over blocks of time (under
+    ``"mean"]["intervals"``; ``evaluation/intervals.py``; not for a mixture, whose regions are not ellipses)."""
     if mixture and adapt is not None:
         raise ConfigError("--adapt-spread recalibrates one distribution per point, not a mixture of modes")
     if hasattr(model, "eval"):
@@ -98,12 +101,16 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
     vehicle_dof = [] if gaussian.per_vehicle_dof(model) else None  # [points, horizons] per batch
+    sums = (BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples and not mixture
+            else None)
     for b, pred, dof in stream:
         fut = b.fut.double()
         mu = pred.mean() if mixture else pred[..., :2]
         if vehicle_dof is not None:
             vehicle_dof.append(dof[b.veh_mask][:, [s - 1 for s in spec.horizon_steps]].numpy())
         det.update(mu, fut, b.fut_mask, b.centre, pred, dof)
+        if sums is not None:
+            sums.update(b.scene, mu, fut, b.fut_mask, b.centre, pred, dof)
         if k > 0:
             draws = (best_of_k_mixture(pred, fut, b.fut_mask, k, gen) if mixture
                      else best_of_k(pred, fut, b.fut_mask, k, gen, sampler, dof))
@@ -128,6 +135,8 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
+    if sums is not None:
+        out["mean"]["intervals"] = sums.intervals(bootstrap)
     return out
 
 
@@ -222,7 +231,8 @@ def _groups(by_maneuver: bool, by_history: bool, by_speed: bool = False, hz: flo
 def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int = 5, seed: int = 0,
                  by_site: bool = False, sampler: str = "trajectory", by_maneuver: bool = False,
                  by_history: bool = False, transform=None, by_speed: bool = False,
-                 adapt: AdaptSpread | None = None, by_past_cv: bool = False) -> dict:
+                 adapt: AdaptSpread | None = None, by_past_cv: bool = False,
+                 bootstrap: Bootstrap | None = None) -> dict:
     """Every predictor on the split's scenes; with ``by_site`` also on each site's scenes alone
     (``report["sites"][site]`` has the same layout as the report); with ``by_maneuver`` also the means'
     metrics and calibration of the vehicles that keep and that change lane (``maneuver_groups``, under
@@ -231,14 +241,17 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
     speed band at t0 (``speed_groups``); with ``by_past_cv`` by how well constant velocity foresaw each
     vehicle within its own history (``past_cv_groups``). ``transform`` alters the gathered scenes
     first, for every predictor alike (e.g. ``experiments.corruption.Entering``); ``adapt``: every predictor's
-    spread recalibrated causally (``AdaptSpread``; the means are the same as without)."""
+    spread recalibrated causally (``AdaptSpread``; the means are the same as without); ``bootstrap``: the
+    means' RMSE, coverage and NLL also as intervals over resampled blocks of time (``Bootstrap``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
     groups = _groups(by_maneuver, by_history, by_speed, ds.spec.hz, by_past_cv)
-    res = _results(predictors, ds, idx, k, seed, sampler, groups, transform, adapt)
+    res = _results(predictors, ds, idx, k, seed, sampler, groups, transform, adapt, bootstrap)
     out = {"split": split, "scenes": int(len(idx)), "k": k, "sampler": sampler, "seed": seed,
            "spec": ds.spec.to_dict(), "results": res}
+    if bootstrap is not None and bootstrap.resamples:
+        out["bootstrap"] = bootstrap.to_dict()
     if adapt is not None:
         out["adapt_spread"] = {"method": adapt.method, "window": adapt.window, "min_points": adapt.min_points}
     if by_site:
@@ -247,17 +260,17 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
             sidx = ds.site_indices(site, split)
             out["sites"][site] = {"split": split, "scenes": int(len(sidx)), "k": k, "sampler": sampler, "seed": seed,
                                   "results": _results(predictors, ds, sidx, k, seed, sampler, groups, transform,
-                                                      adapt)}
+                                                      adapt, bootstrap)}
     return out
 
 
-def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, adapt) -> dict:
+def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, adapt, bootstrap=None) -> dict:
     """{name: evaluate_predictor(...)} of every predictor; a predictor with modes (CS-LSTM-M, an ensemble)
     also as "NAME (mixture)" (not with ``adapt``, which recalibrates one distribution per point)."""
     res = {}
     for name, m in predictors.items():
         res[name] = evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform,
-                                       adapt=adapt)
+                                       adapt=adapt, bootstrap=bootstrap)
         if adapt is None and modes_of(m) is not None:
             # its best of k draws whole trajectories only: none where the report's sampler is another
             res[f"{name} (mixture)"] = evaluate_predictor(m, ds, idx, k if sampler == "trajectory" else 0, seed,
@@ -358,6 +371,44 @@ def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
     return _coverage_rows(report, levels, cells)
 
 
+def interval_rows(report: dict) -> list[dict]:
+    """Per (site,) model: the bootstrap intervals of the means' RMSE (all vehicles, centre), coverage of the
+    68% and 95% ellipses and NLL, one row per quantity, "lo-hi" at every horizon (``evaluation/intervals.py``)."""
+    rows = []
+    for site, rep in _parts(report):
+        for name, r in rep["results"].items():
+            iv = r["mean"].get("intervals")
+            if not iv:
+                continue
+            head = ({"site": site} if "sites" in report else {}) | {"model": name, "blocks": iv["blocks"]}
+            hs = r["mean"]["horizons_s"]
+            for what, key in (("RMSE all (m)", "rmse"), ("RMSE centre (m)", "rmse_centre")):
+                row = head | {"quantity": what}
+                row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, iv[key])}
+                lo, hi = iv[key + "_avg"]
+                rows.append(row | {"avg": f"{lo:.3f}-{hi:.3f}"})
+            for p, band in iv.get("coverage", {}).items():
+                row = head | {"quantity": f"{float(p):.0%} ellipse holds"}
+                rows.append(row | {f"{h:g}s": f"{100 * lo:.1f}-{100 * hi:.1f}%" for h, (lo, hi) in zip(hs, band)}
+                            | {"avg": ""})
+            if "nll" in iv:
+                rows.append(head | {"quantity": "NLL"} | {f"{h:g}s": "" for h in hs}
+                            | {"avg": f"{iv['nll'][0]:.3f}-{iv['nll'][1]:.3f}"})
+    return rows
+
+
+def fewest_blocks(report: dict) -> int | None:
+    """The fewest blocks of time any of the report's intervals was resampled from (None: no intervals)."""
+    n = [r["mean"]["intervals"]["blocks"] for _, rep in _parts(report) for r in rep["results"].values()
+         if r["mean"].get("intervals")]
+    return min(n) if n else None
+
+
+def format_intervals(report: dict) -> str:
+    rows = interval_rows(report)
+    return tables.markdown(rows) if rows else ""
+
+
 def format_table(report: dict) -> str:
     """Markdown table: one row per model / prediction mode / vehicle set."""
     return tables.markdown(table_rows(report))
@@ -375,13 +426,16 @@ def format_axis_calibration(report: dict) -> str:
 
 def write_report(report: dict, out: str | Path) -> tuple[Path, ...]:
     """OUT.json (everything), OUT.csv (RMSE table), OUT-calibration.csv, OUT-calibration-axes.csv (per
-    whitened axis) and the reliability figure OUT-reliability.png (observed against nominal coverage per
-    model and horizon)."""
+    whitened axis), OUT-intervals.csv (with a bootstrap) and the reliability figure OUT-reliability.png
+    (observed against nominal coverage per model and horizon)."""
     from .figures import plot_reliability
 
     out = Path(out)
     paths = [tables.write_json(out.with_suffix(".json"), report),
              tables.write_csv(out.with_suffix(".csv"), table_rows(report))]
+    iv = interval_rows(report)
+    if iv:
+        paths.append(tables.write_csv(out.with_name(out.name + "-intervals.csv"), iv))
     cal = calibration_rows(report)
     if cal:
         paths.append(tables.write_csv(out.with_name(out.name + "-calibration.csv"), cal))

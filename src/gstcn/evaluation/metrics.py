@@ -96,6 +96,22 @@ class NLL(ADE):
         return self.total / self.n if self.n > 0 else torch.tensor(float("nan"), dtype=torch.float64)
 
 
+def inside_ellipse(params, fut, levels, dof=None, radius2=None) -> torch.Tensor:
+    """1.0 where the true position is inside the predicted ellipse of each of ``levels``, else 0.0:
+    [L, ..., F] for params [..., F, 5], fut [..., F, 2] (a Student-t's ellipses for a ``dof`` [F], or [..., F]
+    per vehicle and step; ``radius2``: the Gaussian's squared radii [L], if already computed)."""
+    d2 = gaussian.mahalanobis2(params.double(), fut.double())  # [..., F]
+    if dof is None:
+        r2 = radius2 if radius2 is not None else torch.tensor([gaussian.ellipse_radius2(p) for p in levels],
+                                                              dtype=torch.float64)
+        r2 = r2.to(d2.device).view(-1, *([1] * d2.dim()))
+    else:  # the Student-t's radius per level and step [L, F] (per level and point [L, ..., F])
+        r2 = torch.stack([gaussian.ellipse_radius2(p, _double(dof)) for p in levels]).to(d2.device)
+        if r2.dim() == 2:
+            r2 = r2.view(len(levels), *([1] * (d2.dim() - 1)), -1)
+    return (d2.unsqueeze(0) <= r2).to(torch.float64)
+
+
 class Coverage(Metric):
     """Fraction of valid true positions inside the predicted ``level`` ellipse, per future point [L, F]."""
 
@@ -111,15 +127,8 @@ class Coverage(Metric):
 
     def update(self, params, fut, mask, dof=None) -> None:
         m = mask.to(torch.float64)
-        d2 = gaussian.mahalanobis2(params.double(), fut.double())  # [..., F]
-        if dof is None:
-            r2 = self.radius2.view(-1, *([1] * d2.dim()))
-        else:  # the Student-t's radius per level and step [L, F] (per level and point [L, ..., F])
-            r2 = torch.stack([gaussian.ellipse_radius2(p, _double(dof)) for p in self.levels]).to(d2.device)
-            if r2.dim() == 2:
-                r2 = r2.view(len(self.levels), *([1] * (d2.dim() - 1)), -1)
-        hit = (d2.unsqueeze(0) <= r2).to(torch.float64) * m
-        self.inside += hit.reshape(len(self.levels), -1, d2.shape[-1]).sum(1)
+        hit = inside_ellipse(params, fut, self.levels, dof, self.radius2) * m
+        self.inside += hit.reshape(len(self.levels), -1, hit.shape[-1]).sum(1)
         self.n += m.reshape(-1, m.shape[-1]).sum(0)
 
     def compute(self) -> torch.Tensor:

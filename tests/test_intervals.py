@@ -1,0 +1,119 @@
+"""The bootstrap intervals of `gstcn evaluate --bootstrap`: the block sums give exactly what resampling the
+raw errors of whole blocks gives, and the command reports them for every model with the same blocks."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from gstcn import gaussian
+from gstcn.evaluation.intervals import BlockSums, Bootstrap
+from gstcn.spec import SceneSpec
+
+
+def _scenes(S=30, N=4, seed=0):
+    """S scenes of N vehicles: unit Gaussians (identity covariance) around random means, the truth drawn
+    from them 1.5 to 2.5 times as wide, wider for later scenes, and a fifth of the points missing."""
+    spec = SceneSpec()
+    F = spec.fut_steps
+    g = torch.Generator().manual_seed(seed)
+    mu = torch.randn(S, N, F, 2, generator=g, dtype=torch.float64) * 3
+    spread = torch.linspace(1.5, 2.5, S, dtype=torch.float64).view(S, 1, 1, 1)
+    fut = mu + spread * torch.randn(S, N, F, 2, generator=g, dtype=torch.float64)
+    mask = torch.rand(S, N, F, generator=g) > 0.2
+    params = torch.cat([mu, torch.ones(S, N, F, 2, dtype=torch.float64), torch.zeros(S, N, F, 1, dtype=torch.float64)],
+                       -1)
+    centre = torch.randint(0, N, (S,), generator=g)
+    return spec, mu, fut, mask, params, centre
+
+
+def test_block_sums_give_what_resampling_the_raw_errors_of_whole_blocks_gives():
+    spec, mu, fut, mask, params, centre = _scenes()
+    S = mu.shape[0]
+    block_of_scene = np.repeat(np.array([7, 3, 11, 5, 2, 9]), S // 6)  # six blocks of five scenes, keys unordered
+    sums = BlockSums(spec, block_of_scene)
+    for lo in range(0, S, 8):  # in batches, as evaluate feeds it
+        sl = slice(lo, lo + 8)
+        sums.update(np.arange(S)[sl], mu[sl], fut[sl], mask[sl], centre[sl], params[sl])
+    boot = Bootstrap(resamples=300, seed=4)
+    got = sums.intervals(boot)
+    assert got["blocks"] == 6
+
+    # by hand: the same draws of blocks (np.unique order), every drawn block's scenes pooled with multiplicity
+    blocks = np.unique(block_of_scene)
+    draws = np.random.default_rng(4).integers(0, len(blocks), (300, len(blocks)))
+    idx = [s - 1 for s in spec.horizon_steps]
+    m = mask.double()
+    err2 = ((mu - fut) ** 2).sum(-1) * m
+    d2 = gaussian.mahalanobis2(params, fut)
+    r68 = gaussian.ellipse_radius2(0.68)
+    nll = gaussian.nll(params, fut) * m
+    rmse, rmse_c, cov68, nlls = [], [], [], []
+    b = torch.arange(S)
+    for row in draws:
+        sc = np.concatenate([np.flatnonzero(block_of_scene == blocks[k]) for k in row])
+        rmse.append(np.sqrt(err2[sc].sum((0, 1))[idx].numpy() / m[sc].sum((0, 1))[idx].numpy()))
+        rmse_c.append(np.sqrt(err2[b, centre][sc].sum(0)[idx].numpy() / m[b, centre][sc].sum(0)[idx].numpy()))
+        cov68.append((((d2[sc] <= r68).double() * m[sc]).sum((0, 1)) / m[sc].sum((0, 1)))[idx].numpy())
+        nlls.append(float(nll[sc].sum() / m[sc].sum()))
+    rmse, rmse_c, cov68 = map(np.array, (rmse, rmse_c, cov68))
+
+    def band(x):
+        return np.moveaxis(np.percentile(x, [2.5, 97.5], axis=0), 0, -1)
+
+    np.testing.assert_allclose(got["rmse"], band(rmse), atol=1e-5)
+    np.testing.assert_allclose(got["rmse_avg"], band(rmse.mean(1)), atol=1e-5)
+    np.testing.assert_allclose(got["rmse_centre"], band(rmse_c), atol=1e-5)
+    np.testing.assert_allclose(got["coverage"]["0.68"], band(cov68), atol=1e-5)
+    np.testing.assert_allclose(got["nll"], band(np.array(nlls)), atol=1e-5)
+    # the truth was drawn wider than the unit Gaussians: the 68% ellipses hold too few (17-40%), and
+    # the interval says so at every horizon
+    assert all(lo < hi < 0.5 for lo, hi in got["coverage"]["0.68"])
+
+
+def test_one_block_gives_no_spread_and_a_bad_setting_is_refused():
+    spec, mu, fut, mask, params, centre = _scenes(S=6)
+    sums = BlockSums(spec, np.zeros(6, int))
+    sums.update(np.arange(6), mu, fut, mask, centre, params)
+    got = sums.intervals(Bootstrap(resamples=50))
+    m = mask.double()
+    point = ((((mu - fut) ** 2).sum(-1) * m).sum((0, 1)) / m.sum((0, 1))).sqrt()[[s - 1 for s in spec.horizon_steps]]
+    assert got["blocks"] == 1
+    np.testing.assert_allclose(np.array(got["rmse"])[:, 0], point.numpy(), atol=1e-5)
+    np.testing.assert_allclose(np.array(got["rmse"])[:, 1], point.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="--bootstrap must be 0"):
+        Bootstrap(resamples=-1)
+    with pytest.raises(ValueError, match="--bootstrap-block"):
+        Bootstrap(resamples=10, block_seconds=0)
+
+
+def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tiny_data, tiny_checkpoint, tmp_path,
+                                                                             capsys):
+    from gstcn.cli import main
+
+    _, npz, ds = tiny_data
+    out = tmp_path / "rep"
+    assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0",
+                 "--bootstrap", "200", "--bootstrap-block", "5", "--out", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "intervals of the means' numbers: 200 resamples" in printed.out
+    rep = json.loads(out.with_suffix(".json").read_text())
+    assert rep["bootstrap"] == {"resamples": 200, "block_s": 5.0, "seed": 0, "level": 0.95}
+    want_blocks = len(np.unique(ds.time_blocks(5.0)[0][ds.indices("test")]))
+    assert want_blocks >= 3
+    for name, r in rep["results"].items():
+        iv, m = r["mean"]["intervals"], r["mean"]
+        assert iv["blocks"] == want_blocks, name
+        for (lo, hi), point in zip(iv["rmse"], m["rmse"]):
+            assert 0 < lo <= hi and lo < 2 * point and hi > point / 2, name
+        lo, hi = iv["rmse_avg"]
+        assert lo <= hi and lo < 2 * m["rmse_avg"] and hi > m["rmse_avg"] / 2, name
+        for p in ("0.68", "0.95"):
+            assert all(0 <= lo <= hi <= 1 for lo, hi in iv["coverage"][p]), name
+    rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
+    assert rows[0].startswith("model,blocks,quantity") and len(rows) == 1 + 5 * len(rep["results"])
+    if want_blocks < 10:
+        assert "warning: only" in printed.err
+    assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0",
+                 "--bootstrap", "-3"]) != 0
+    assert "--bootstrap must be 0" in capsys.readouterr().err
