@@ -110,8 +110,18 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
         assert lo <= hi and lo < 2 * m["rmse_avg"] and hi > m["rmse_avg"] / 2, name
         for p in ("0.68", "0.95"):
             assert all(0 <= lo <= hi <= 1 for lo, hi in iv["coverage"][p]), name
+    # every model's RMSE over each CV's, from the same draws: paired, so the CVs' ratios to each other are
+    # each other's reciprocals (up to the percentiles' interpolation)
+    res = rep["results"]
+    assert set(res["GSTCN"]["mean"]["intervals"]["ratio_to"]) == {"CV (Kalman)", "CV (last 2 points)"}
+    kf_over_2 = res["CV (Kalman)"]["mean"]["intervals"]["ratio_to"]["CV (last 2 points)"]["rmse_avg"]
+    two_over_kf = res["CV (last 2 points)"]["mean"]["intervals"]["ratio_to"]["CV (Kalman)"]["rmse_avg"]
+    np.testing.assert_allclose(kf_over_2, 1 / np.array(two_over_kf)[::-1], rtol=0.02)
+    assert "_replicates" not in json.dumps(rep)
     rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
-    assert rows[0].startswith("model,blocks,quantity") and len(rows) == 1 + 5 * len(rep["results"])
+    per_model = [5 + len(r["mean"]["intervals"].get("ratio_to", {})) for r in res.values()]
+    assert rows[0].startswith("model,blocks,quantity") and len(rows) == 1 + sum(per_model)
+    assert any(",RMSE / CV (last 2 points)," in row for row in rows)
     if want_blocks < 10:
         assert "warning: only" in printed.err
     assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0",

@@ -15,7 +15,7 @@ from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
-from .intervals import BlockSums, Bootstrap
+from .intervals import BlockSums, Bootstrap, paired_ratios
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k, cv_residual_1s
 from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
 
@@ -275,6 +275,10 @@ def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, ada
             # its best of k draws whole trajectories only: none where the report's sampler is another
             res[f"{name} (mixture)"] = evaluate_predictor(m, ds, idx, k if sampler == "trajectory" else 0, seed,
                                                           groups=groups, transform=transform, mixture=True)
+    if bootstrap is not None and bootstrap.resamples:
+        from ..models import registry
+
+        paired_ratios(res, [registry.display(a) for a in registry.names(trained=False)], bootstrap.level)
     return res
 
 
@@ -387,6 +391,10 @@ def interval_rows(report: dict) -> list[dict]:
                 row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, iv[key])}
                 lo, hi = iv[key + "_avg"]
                 rows.append(row | {"avg": f"{lo:.3f}-{hi:.3f}"})
+            for ref, rr in iv.get("ratio_to", {}).items():  # paired: the same draws of blocks for both
+                row = head | {"quantity": f"RMSE / {ref}"}
+                row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, rr["rmse"])}
+                rows.append(row | {"avg": f"{rr['rmse_avg'][0]:.3f}-{rr['rmse_avg'][1]:.3f}"})
             for p, band in iv.get("coverage", {}).items():
                 row = head | {"quantity": f"{float(p):.0%} ellipse holds"}
                 rows.append(row | {f"{h:g}s": f"{100 * lo:.1f}-{100 * hi:.1f}%" for h, (lo, hi) in zip(hs, band)}

@@ -16,6 +16,7 @@ intervals are paired: where two models' intervals overlap, their difference may 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -25,6 +26,36 @@ from ..spec import SceneSpec
 from .metrics import COVERAGE_LEVELS, inside_ellipse
 
 FEW_BLOCKS = 10  # fewer blocks of time than this: a percentile bootstrap over them says little
+
+
+REPLICATES = "_replicates"  # a result's resampled RMSE [R, H] until ``paired_ratios`` has used it
+
+
+def percentile_band(x: np.ndarray, level: float = 0.95) -> list:
+    """[R, ...] resampled values -> [..., 2]: the central ``level`` share (percentile interval)."""
+    with np.errstate(all="ignore"):
+        q = np.nanpercentile(x, [50 * (1 - level), 50 * (1 + level)], axis=0)
+    return np.moveaxis(q, 0, -1).round(6).tolist()
+
+
+def paired_ratios(results: dict, references, level: float = 0.95) -> None:
+    """In place: every result with intervals gets ``intervals["ratio_to"][ref]`` = the interval of its RMSE
+    divided by the reference predictor's, per horizon and of the averages ("rmse", "rmse_avg"), for each
+    name of ``references`` among ``results`` (the CV baselines). The two were resampled with the same draws of
+    the same blocks, so this is the paired bootstrap of the ratio that targets such as "0.80x CV" are
+    stated in. Then the replicates are dropped (the report is JSON)."""
+    iv = {name: r["mean"]["intervals"] for name, r in results.items() if (r.get("mean") or {}).get("intervals")}
+    for name, a in iv.items():
+        for ref in references:
+            b = iv.get(ref)
+            if ref == name or b is None or b["blocks"] != a["blocks"]:
+                continue
+            with np.errstate(all="ignore"):
+                ra, rb = a[REPLICATES], b[REPLICATES]
+                a.setdefault("ratio_to", {})[ref] = {"rmse": percentile_band(ra / rb, level),
+                                                     "rmse_avg": percentile_band(ra.mean(1) / rb.mean(1), level)}
+    for a in iv.values():
+        a.pop(REPLICATES, None)
 
 
 @dataclass(frozen=True)
@@ -101,12 +132,7 @@ class BlockSums:
         rng = np.random.default_rng(boot.seed)
         weights = np.zeros((boot.resamples, C))  # how often each block is drawn in each resample
         np.add.at(weights, (np.arange(boot.resamples)[:, None], rng.integers(0, C, (boot.resamples, C))), 1)
-        lo_q, hi_q = 50 * (1 - boot.level), 50 * (1 + boot.level)
-
-        def band(x):  # [R, ...] -> [..., 2] percentile interval, rounded as the report's numbers are
-            with np.errstate(all="ignore"):
-                q = np.nanpercentile(x, [lo_q, hi_q], axis=0)
-            return np.moveaxis(q, 0, -1).round(6).tolist()
+        band = partial(percentile_band, level=boot.level)
 
         def ratio(num, den):
             with np.errstate(all="ignore"):
@@ -117,6 +143,8 @@ class BlockSums:
             r = np.sqrt(ratio(weights @ pooled(se), weights @ pooled(n)))  # [R, H]
             out[name] = band(r)
             out[name + "_avg"] = band(r.mean(1))
+            if name == "rmse":  # kept for ``paired_ratios`` (and removed there)
+                out[REPLICATES] = r
         if self.parts["inside"]:
             inside = np.einsum("rc,clh->rlh", weights, pooled("inside"))
             cov = ratio(inside, (weights @ pooled("n"))[:, None, :])
