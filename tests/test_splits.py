@@ -36,6 +36,20 @@ def test_the_listed_overlapping_files_are_found_and_no_others(us101):
     assert s == {"groups": 11, "recordings_sharing_moments": 11, "linked_pairs": 8}
 
 
+def test_summary_says_how_little_independent_traffic_the_us101_splits_hold(us101):
+    """The 18 crops are mostly one 8 s window each: the time split's 590 windows start at a few dozen
+    moments of 11 recording groups, and `gstcn summary` says so per split (a split's windows that start at
+    one moment of one crop are one snapshot of traffic, however many vehicles are its centres)."""
+    t = summarize(us101)["traffic_per_split"]
+    group, offset = us101.recording_groups()
+    for name in SPLITS:
+        idx = us101.indices(name)
+        moments = set(zip(group[us101.sc_rec[idx]].tolist(), (us101.sc_t0 + offset[us101.sc_rec])[idx].tolist()))
+        assert t[name] == {"groups": len(set(group[us101.sc_rec[idx]].tolist())), "moments": len(moments)}
+        assert t[name]["moments"] < len(idx) / 10  # every moment is the centre of many windows
+    assert sum(v["groups"] for v in t.values()) <= 11
+
+
 def _moments(ds, split: int, future_only: bool) -> set:
     """(group, vehicle id, moment on the group's time axis) of every valid point of the split's scenes."""
     group, offset = ds.recording_groups()

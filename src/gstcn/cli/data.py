@@ -76,6 +76,8 @@ def print_summary(s: dict) -> None:
              f"{vps['mean']:.1f} / {vps['min']} / {vps['median']:.0f} / {vps['max']}"),
             (f"windows per split ({s['split_method']})",
              " / ".join(f"{k} {v}" for k, v in s["windows_per_split"].items())),
+            ("distinct moments (window starts) / recording groups per split",
+             " / ".join(f"{k} {v['moments']} / {v['groups']}" for k, v in s.get("traffic_per_split", {}).items())),
             ("speed m/s (mean, p5, p95)",
              f"{s['speed_mps']['mean']:.1f}, {s['speed_mps']['p5']:.1f}, {s['speed_mps']['p95']:.1f}"),
             ("lane changes (vehicles changing lane)", f"{s['lane_changes']} ({s['vehicles_changing_lane']})"),

@@ -72,8 +72,14 @@ def summarize(ds: SceneDataset) -> dict:
     lc = ok & (lanes[:-1] > 0) & (lanes[1:] > 0) & (lanes[:-1] != lanes[1:])
     splits = {s: int((ds.split == i).sum()) for i, s in enumerate(SPLITS)}
     splits["left_out"] = int((ds.split < 0).sum())
+    # how much independent traffic each split holds: its windows' distinct start moments and recording groups
+    # (a split of many windows from one crop is one stretch of traffic; a bootstrap or a rule decided on it
+    # says little about other traffic)
+    group, offset = ds.recording_groups()
+    moment = group[ds.sc_rec].astype(np.int64) * (1 << 32) + ds.sc_t0 + offset[ds.sc_rec]
+    spread = {s: {"groups": int(len(np.unique(group[ds.sc_rec][ds.split == i]))),
+                  "moments": int(len(np.unique(moment[ds.split == i])))} for i, s in enumerate(SPLITS)}
     n = ds.sc_n
-    group, _ = ds.recording_groups()
     sites = ds.scene_sites()
     sizes = np.bincount(group) if len(group) else np.zeros(0, int)
     return {
@@ -87,6 +93,7 @@ def summarize(ds: SceneDataset) -> dict:
         "vehicles_per_scene": {"mean": float(n.mean()), "min": int(n.min()), "median": float(np.median(n)),
                                "max": int(n.max())},
         "windows_per_split": splits,
+        "traffic_per_split": spread,
         "scenes_per_site": {site: {k: int(((sites == site) & (ds.split == i)).sum()) for i, k in enumerate(SPLITS)}
                             for site in sorted(set(sites.tolist()))},
         "split_method": ds.meta.get("split", {}).get("method"),
