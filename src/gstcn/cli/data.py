@@ -50,7 +50,7 @@ def cmd_prepare(a) -> int:
     from ..data.prepare import prepare, summarize
 
     split = SplitConfig(method=a.split, fractions=tuple(a.fractions), block_seconds=a.block, seed=a.seed,
-                        test_sites=tuple(a.test_sites or ()))
+                        test_sites=tuple(a.test_sites or ()), folds=a.folds, fold=a.fold)
     clean = CleanConfig(max_speed=a.max_speed, max_accel=a.max_accel, max_gap=a.max_gap)
     ds = prepare(a.inputs, a.out, scene_config(a), split, clean, location=a.location, clean=not a.no_clean,
                  log=lambda m: print(m, file=sys.stderr), road_frame=a.road_frame, lanes=a.lanes)
@@ -165,6 +165,11 @@ def register(sub) -> None:
     s.add_argument("--fractions", type=float, nargs=3, default=list(_SPLIT.fractions), help="train val test")
     s.add_argument("--block", type=float, default=_SPLIT.block_seconds, help="time-block length in s for --split time")
     s.add_argument("--seed", type=int, default=_SPLIT.seed, help="split seed")
+    s.add_argument("--folds", type=int, default=0, metavar="K",
+                   help="cross-validation: the split's keys (time blocks; vehicles; windows) dealt into K folds by "
+                        "--seed, fold --fold the test split and the others train and val by --fractions' first two "
+                        "(K files with --fold 0..K-1 test every key once; `gstcn evaluate --cross-fitted` pools them)")
+    s.add_argument("--fold", type=int, default=0, help="with --folds: the fold that is the test split")
     s.add_argument("--test-sites", nargs="+", metavar="SITE",
                    help="hold these sites out whole as the test split (cross-site evaluation; `gstcn summary` "
                         "lists the sites, e.g. USA_US101, C-DEU_MONAEast); the rest is split into train and val")

@@ -140,6 +140,19 @@ def scoring_checks(ds, a):
     return ds
 
 
+def cross_fitted_predictors(a, ds) -> dict:
+    """``--cross-fitted``: the checkpoints as one predictor, each window of ``ds`` from the checkpoint whose
+    training file held it out as test (``ds``'s split becomes those windows), and the CVs on the same windows."""
+    from ..evaluation.crossfit import cross_fitted
+
+    if a.ensemble or a.split != "test":
+        raise ConfigError("--cross-fitted scores the folds' test windows, each by its own fold's model: not with "
+                          "--ensemble or another --split")
+    model, _ = cross_fitted(a.checkpoint, ds, a.data)
+    untrained = () if a.no_cv else tuple(registry.names(trained=False))
+    return {model.name: model} | {registry.display(u): registry.build_model(u, spec=ds.spec) for u in untrained}
+
+
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
@@ -164,11 +177,17 @@ def cmd_evaluate(a) -> int:
         boot = Bootstrap(a.bootstrap, a.bootstrap_block, a.seed)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    rep = evaluate_all(report_predictors(a.checkpoint, ds.spec, a.no_cv, a.ensemble), ds, a.split, a.samples, a.seed,
+    if a.cross_fitted:
+        preds = cross_fitted_predictors(a, ds)
+    else:
+        preds = report_predictors(a.checkpoint, ds.spec, a.no_cv, a.ensemble)
+    rep = evaluate_all(preds, ds, a.split, a.samples, a.seed,
                        a.by_site, sampler=a.sampler, by_maneuver=a.by_maneuver, by_history=a.by_history,
                        transform=transform, by_speed=a.by_speed, adapt=adapt, by_past_cv=a.by_past_cv,
                        bootstrap=boot)
     rep["data"] = str(a.data)
+    if a.cross_fitted:
+        rep["cross_fitted"] = {"checkpoints": [str(c) for c in a.checkpoint]}
     if a.entering:
         rep["entering"] = a.entering
     from ..gaussian import SAMPLERS
@@ -392,6 +411,10 @@ def register(sub) -> None:
     add_adapt_flags(s, "recalibrate each predictor's spread causally from its own errors seen so far: the scenes "
                        "in time order, each step's ellipses from the latest --adapt-window errors already resolved "
                        "(means unchanged; README, Evaluation)")
+    s.add_argument("--cross-fitted", action="store_true",
+                   help="the checkpoints are one run per fold (gstcn prepare --folds K --fold k): score them as one "
+                        "predictor on every fold's test windows, each window by the model that did not train on it "
+                        "(its fold from the run's config.json; --data: any of the fold files)")
     s.add_argument("--bootstrap", type=int, default=0, metavar="R",
                    help="also 95%% intervals of the means' RMSE, ellipse coverage and NLL from R resamples of the "
                         "scenes' blocks of time (e.g. 1000; 0: none; seeded by --seed)")

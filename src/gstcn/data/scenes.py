@@ -103,10 +103,20 @@ class SplitConfig:
     block_seconds: float = 60.0
     seed: int = 0
     test_sites: tuple[str, ...] = ()  # sites held out whole for testing (cross-site evaluation)
+    # cross-validation: the keys (time blocks, vehicles, windows) dealt into ``folds`` folds, ``fold`` the test
+    # split, the rest train and val by the first two fractions (0: no folds, --fractions alone)
+    folds: int = 0
+    fold: int = 0
 
     def __post_init__(self):
         if self.method not in ("time", "vehicle", "random"):
             raise ConfigError(f"unknown split method {self.method!r}; use 'time', 'vehicle' or 'random'")
+        if self.folds == 1 or self.folds < 0 or (self.folds and not 0 <= self.fold < self.folds):
+            raise ConfigError(f"--folds must be 0 (none) or at least 2, and --fold one of 0..folds-1; got --folds "
+                              f"{self.folds} --fold {self.fold}")
+        if self.folds and self.test_sites:
+            raise ConfigError("--folds takes the test split from the folds; --test-sites holds sites out as the test "
+                              "split: give one of them")
         _positive(self, {"block_seconds": "--block"})
         f = np.asarray(self.fractions, float)
         if f.shape != (3,) or not np.isfinite(f).all() or (f < 0).any() or f.sum() <= 0:
@@ -579,6 +589,8 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     def to_split(keys: np.ndarray) -> np.ndarray:
         uk, inv = np.unique(keys, return_inverse=True)
         perm = rng.permutation(len(uk))
+        if cfg.folds:
+            return folded(perm)[inv]
         counts = np.diff(np.r_[0, np.round(np.cumsum(fr) * len(uk)).astype(int)])
         # with few keys (a handful of recording groups) rounding can leave a split empty: every split with a
         # non-zero fraction gets at least one key, taken from the largest (no change when keys are many)
@@ -592,6 +604,20 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         out[perm] = lab
         return out[inv]
 
+    def folded(perm: np.ndarray) -> np.ndarray:
+        """Keys dealt in the shuffled order ``perm`` into the folds (every seed's folds partition the keys):
+        fold ``cfg.fold`` test, of the others the first share (the val fraction of train + val) val."""
+        out = np.zeros(len(perm), np.int8)
+        fold_of = np.empty(len(perm), int)
+        fold_of[perm] = np.arange(len(perm)) % cfg.folds
+        out[fold_of == cfg.fold] = 2
+        rest = perm[fold_of[perm] != cfg.fold]  # the other folds' keys, still in the shuffled order
+        n_val = int(round(fr[1] / max(fr[0] + fr[1], 1e-12) * len(rest)))
+        if fr[1] > 0 and len(rest) > 1:
+            n_val = min(max(n_val, 1), len(rest) - 1)
+        out[rest[:n_val]] = 1
+        return out
+
     group, _ = ds.recording_groups()
     held_trk = np.isin(ds.recording_sites()[ds.trk_rec], list(cfg.test_sites))
     ds.trk_split = None
@@ -599,7 +625,7 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     if cfg.method == "time":
         key, crosses = ds.time_blocks(cfg.block_seconds)
         split[~held] = to_split(key[~held])
-        if (fr > 0).sum() > 1:  # with one split (e.g. --fractions 1 0 0) no boundary is between two splits
+        if (fr > 0).sum() > 1 or cfg.folds:  # with one split (--fractions 1 0 0) no boundary is between two
             split[crosses & ~held] = -1
     elif cfg.method == "vehicle":
         trk_split = np.full(len(ds.trk_rec), 2, np.int8)

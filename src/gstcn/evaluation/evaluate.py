@@ -15,6 +15,7 @@ from ..errors import ConfigError
 from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
+from .crossfit import CrossFitted
 from .intervals import BlockSums, Bootstrap, paired_ratios
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k, cv_residual_1s
 from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
@@ -24,6 +25,15 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
                  seed: int, log: dict):
     """(batch, params [B, N, F, 5] float64, dof [F] or None) for the scenes ``indices``: the model's own, or
     with ``adapt`` the scenes in time order, each moment's spread from the errors seen before it."""
+    if isinstance(model, CrossFitted):  # each scene from the member that did not train on it
+        if adapt is not None:
+            raise ConfigError("--adapt-spread streams one predictor's scenes in time order; a cross-fitted predictor "
+                              "is several")
+        for member, sub in model.parts(indices):
+            for b in scene_loader(ds, sub, batch_size, transform=transform):
+                p, dof = gaussian.predict_with_dof(member, *b.inputs)
+                yield b, p.double(), None if dof is None else dof.detach().double()
+        return
     if adapt is None:  # dof: a Student-t predictor's per step [F] (or per vehicle and step), None for Gaussians
         for b in scene_loader(ds, indices, batch_size, transform=transform):
             p, dof = gaussian.predict_with_dof(model, *b.inputs)
@@ -88,7 +98,8 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         model.eval()
     from ..predict import check_spec
 
-    check_spec(model, ds)
+    for m in model.members if isinstance(model, CrossFitted) else [model]:
+        check_spec(m, ds)
     spec = ds.spec
     log: dict = {}
     if mixture:  # the same loop over either kind of prediction: the metrics and the draws differ

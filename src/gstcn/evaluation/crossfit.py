@@ -1,0 +1,92 @@
+"""Cross-fitted scoring: K models, each trained with one fold of the same windows as its test split
+(`gstcn prepare --folds K --fold k`), scored together as one predictor on all the windows, every window by
+the one model that did not train on it (`gstcn evaluate --cross-fitted`).
+
+Why: a leak-free test split of a small source can be a few stretches of traffic (the 18 US-101 crops: 205
+test windows at 11 moments of two crops). Cross-fitting scores every window of the source once, so the
+numbers rest on all of its traffic; they estimate how the training recipe does on scenes it never saw
+(K models, not one).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..data.scenes import SPLITS, SceneDataset
+from ..errors import ConfigError
+from ..spec import spec_of
+
+TEST = SPLITS.index("test")
+
+
+class CrossFitted:
+    """``members[k]`` predicts the scenes whose ``fold_of`` is k (the test split of its own training file);
+    -1: a scene no fold held out (not scored)."""
+
+    def __init__(self, members: list, fold_of: np.ndarray, name: str = "GSTCN"):
+        self.members = list(members)
+        self.fold_of = np.asarray(fold_of)
+        self.arch = getattr(self.members[0], "arch", "gstcn")
+        self.spec = spec_of(self.members[0])
+        self.name = name
+
+    def eval(self):
+        for m in self.members:
+            m.eval()
+        return self
+
+    def parts(self, indices) -> list[tuple[object, np.ndarray]]:
+        """(member, the scenes of ``indices`` it predicts) for every member."""
+        idx = np.asarray(indices)
+        return [(m, idx[self.fold_of[idx] == k]) for k, m in enumerate(self.members)]
+
+
+def _same_windows(a: SceneDataset, b: SceneDataset) -> bool:
+    return (len(a) == len(b) and list(a.recordings) == list(b.recordings)
+            and all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("sc_rec", "sc_t0", "sc_centre", "sc_n")))
+
+
+def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossFitted, SceneDataset]:
+    """The checkpoints as one ``CrossFitted`` predictor, and ``ds`` with its split replaced (in place) by the
+    folds' test splits pooled: those windows test, the rest left out. Each checkpoint's fold is the test
+    split of the file its run trained on (its run folder's config.json ``data``), which must hold exactly
+    the windows of ``ds``; the folds' test splits must not overlap."""
+    from ..models.checkpoint import load_model, run_config
+
+    if len(checkpoints) < 2:
+        raise ConfigError("--cross-fitted scores several checkpoints, one per fold (gstcn prepare --folds K --fold k "
+                          "for k = 0..K-1, one training run on each)")
+    fold_of = np.full(len(ds), -1, np.int64)
+    members = []
+    for k, c in enumerate(checkpoints):
+        cfg = run_config(c)
+        if cfg is None or not cfg.get("data"):
+            raise ConfigError(f"--cross-fitted: {c} has no run config naming its training data (config.json in its "
+                              "run folder): its fold is unknown")
+        data = Path(cfg["data"])
+        if not data.exists():
+            raise ConfigError(f"--cross-fitted: {c} was trained on {data}, which is not here (paths in a run's "
+                              "config are read from the current folder)")
+        fold = SceneDataset.load(data)
+        if not _same_windows(fold, ds):
+            raise ConfigError(f"--cross-fitted: {c} was trained on {data}, whose windows are not those of "
+                              f"{data_label} (prepare every fold from the same files with the same options)")
+        if fold.trk_split is not None:
+            raise ConfigError(f"--cross-fitted: {data} has a vehicle split (ground truth per track); folds of the "
+                              "time or random split only")
+        test = fold.split == TEST
+        clash = test & (fold_of >= 0)
+        if clash.any():
+            other = checkpoints[int(fold_of[np.flatnonzero(clash)[0]])]
+            raise ConfigError(f"--cross-fitted: {int(clash.sum())} test windows of {c}'s fold ({data}) are test "
+                              f"windows of {other}'s too: the folds must not overlap (one --seed, --fold 0..K-1)")
+        fold_of[test] = k
+        members.append(load_model(c))
+    from ..models import registry
+
+    ds.split = np.where(fold_of >= 0, TEST, -1).astype(np.int8)
+    ds.trk_split = None
+    arch = getattr(members[0], "arch", "gstcn")
+    label = registry.display(arch) if arch in registry.REGISTRY else arch
+    return CrossFitted(members, fold_of, f"{label} (cross-fitted, {len(members)} folds)"), ds

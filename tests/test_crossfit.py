@@ -1,0 +1,95 @@
+"""Folds of a split (`gstcn prepare --folds K --fold k`) and their models scored as one (`gstcn evaluate
+--cross-fitted`): the folds' test splits partition the windows, and the pooled score is exactly each fold's
+own score added up."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import weaving_tracks
+from gstcn.data.scenes import SPLITS, SplitConfig, assign_splits
+from gstcn.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def folds(tmp_path_factory):
+    """Two fold files of 60 s of synthetic traffic in 10 s blocks, and a one-epoch GSTCN run on each."""
+    from gstcn.cli import main
+    from gstcn.data.ngsim import write_ngsim
+
+    d = tmp_path_factory.mktemp("folds")
+    raw = d / "traffic.txt"
+    write_ngsim(weaving_tracks(seconds=60.0), raw, layout="txt")
+    files, ckpts = [], []
+    for k in (0, 1):
+        f = d / f"f{k}.npz"
+        assert main(["prepare", str(raw), "--out", str(f), "--block", "10", "--folds", "2", "--fold", str(k)]) == 0
+        assert main(["train", "--data", str(f), "--run", str(d / f"run{k}"), "--epochs", "1", "--patience", "0",
+                     "--batch-size", "16"]) == 0
+        files.append(f)
+        ckpts.append(d / f"run{k}" / "checkpoints" / "last.ckpt")
+    return d, files, ckpts
+
+
+def test_folds_partition_the_blocks_and_each_fold_keeps_its_splits_apart(tiny_data):
+    from gstcn.data.scenes import SceneDataset
+
+    ds = SceneDataset.load(tiny_data[1])  # a copy: the fixture's dataset is shared
+    key, crosses = ds.time_blocks(10.0)
+    tests = []
+    for k in range(3):
+        assign_splits(ds, SplitConfig(method="time", block_seconds=10.0, folds=3, fold=k, seed=2))
+        for i in range(len(SPLITS)):  # no block in two splits of one fold
+            for j in range(i + 1, len(SPLITS)):
+                assert not set(key[ds.split == i].tolist()) & set(key[ds.split == j].tolist())
+        assert (ds.split[crosses] == -1).all()
+        assert (ds.split == 1).any() and (ds.split == 0).any()
+        tests.append(ds.split == 2)
+    tests = np.array(tests)
+    assert (tests.sum(0) == (~crosses).astype(int)).all()  # every window not across a boundary: test in one fold
+    with pytest.raises(ConfigError, match="--folds must be 0"):
+        SplitConfig(folds=1)
+    with pytest.raises(ConfigError, match="--fold one of"):
+        SplitConfig(folds=3, fold=3)
+    with pytest.raises(ConfigError, match="--test-sites"):
+        SplitConfig(folds=3, test_sites=("X",))
+
+
+def test_cross_fitted_score_is_the_folds_own_scores_pooled(folds, capsys):
+    from gstcn.cli import main
+    from gstcn.data.scenes import SceneDataset
+
+    d, files, ckpts = folds
+    n_test = [int((SceneDataset.load(f).split == 2).sum()) for f in files]
+    own = []
+    for k in (0, 1):
+        assert main(["evaluate", "--checkpoint", str(ckpts[k]), "--data", str(files[k]), "--samples", "0", "--no-cv",
+                     "--out", str(d / f"own{k}")]) == 0
+        own.append(json.loads((d / f"own{k}.json").read_text())["results"]["GSTCN"]["mean"])
+    assert main(["evaluate", "--checkpoint", *map(str, ckpts), "--data", str(files[0]), "--cross-fitted",
+                 "--samples", "0", "--bootstrap", "100", "--bootstrap-block", "10", "--out", str(d / "cf")]) == 0
+    rep = json.loads((d / "cf.json").read_text())
+    assert rep["scenes"] == sum(n_test) and rep["cross_fitted"]["checkpoints"] == list(map(str, ckpts))
+    cf = rep["results"]["GSTCN (cross-fitted, 2 folds)"]["mean"]
+    # at the last horizon the report counts the points, so the pooled RMSE and coverage follow from the folds'
+    n = np.array([m["vehicle_points_at_horizon"] for m in own])
+    assert cf["vehicle_points_at_horizon"] == n.sum()
+    r = np.array([m["rmse"][-1] for m in own])
+    assert cf["rmse"][-1] == pytest.approx(np.sqrt((n * r ** 2).sum() / n.sum()), rel=1e-6)
+    c = np.array([m["coverage"]["0.68"][-1] for m in own])
+    assert cf["coverage"]["0.68"][-1] == pytest.approx((n * c).sum() / n.sum(), rel=1e-6)
+    # the CVs are scored on the same windows, and the intervals pair them
+    assert "CV (last 2 points)" in rep["results"] and "CV (last 2 points)" in cf["intervals"]["ratio_to"]
+    assert "cross-fitted, 2 folds" in capsys.readouterr().out
+
+
+def test_cross_fitted_refuses_folds_that_overlap_or_another_split(folds, capsys):
+    from gstcn.cli import main
+
+    _, files, ckpts = folds
+    assert main(["evaluate", "--checkpoint", str(ckpts[0]), str(ckpts[0]), "--data", str(files[0]),
+                 "--cross-fitted", "--samples", "0"]) != 0
+    assert "must not overlap" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", *map(str, ckpts), "--data", str(files[0]), "--cross-fitted",
+                 "--split", "val", "--samples", "0"]) != 0
+    assert "not with --ensemble or another --split" in capsys.readouterr().err
