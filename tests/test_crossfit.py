@@ -53,6 +53,10 @@ def test_folds_partition_the_blocks_and_each_fold_keeps_its_splits_apart(tiny_da
         SplitConfig(folds=3, fold=3)
     with pytest.raises(ConfigError, match="--test-sites"):
         SplitConfig(folds=3, test_sites=("X",))
+    with pytest.raises(ConfigError, match="--fold one of"):
+        SplitConfig(fold=2)  # a fold without --folds
+    with pytest.raises(ConfigError, match="only 4 keys"):
+        assign_splits(ds, SplitConfig(method="time", block_seconds=10.0, folds=5))
 
 
 def test_cross_fitted_score_is_the_folds_own_scores_pooled(folds, capsys):
@@ -93,3 +97,45 @@ def test_cross_fitted_refuses_folds_that_overlap_or_another_split(folds, capsys)
     assert main(["evaluate", "--checkpoint", *map(str, ckpts), "--data", str(files[0]), "--cross-fitted",
                  "--split", "val", "--samples", "0"]) != 0
     assert "not with --ensemble or another --split" in capsys.readouterr().err
+
+
+def _copied_run(src_ckpt, d, name, **config):
+    """A copy of a run folder whose config.json says ``config`` (e.g. another ``data``), for the refusals."""
+    import shutil
+
+    run = src_ckpt.parent.parent
+    dst = d / name
+    shutil.copytree(run, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    for k, v in config.items():
+        if k == "extra_data":
+            cfg["train"]["extra_data"] = v
+        else:
+            cfg[k] = v
+    (dst / "config.json").write_text(json.dumps(cfg))
+    return dst / "checkpoints" / "last.ckpt"
+
+
+def test_cross_fitted_refuses_missing_or_mismatched_folds_and_leaks(folds, capsys):
+    from gstcn.cli import main
+
+    d, files, ckpts = folds
+    raw = d / "traffic.txt"
+    three = d / "three.npz"
+    plain = d / "plain.npz"
+    assert main(["prepare", str(raw), "--out", str(three), "--block", "10", "--folds", "3", "--fold", "1"]) == 0
+    assert main(["prepare", str(raw), "--out", str(plain), "--block", "10"]) == 0
+    capsys.readouterr()
+    cases = [
+        (_copied_run(ckpts[1], d, "r-three", data=str(three)), "is not that of the first fold's"),
+        (_copied_run(ckpts[1], d, "r-plain", data=str(plain)), "was not prepared as a fold"),
+        (_copied_run(ckpts[1], d, "r-leak", extra_data=[str(files[0])]), "also trained on"),
+    ]
+    for second, message in cases:
+        assert main(["evaluate", "--checkpoint", str(ckpts[0]), str(second), "--data", str(files[0]),
+                     "--cross-fitted", "--samples", "0", "--no-cv"]) != 0
+        assert message in capsys.readouterr().err, message
+    # a fold missing: fold 1 of 2 given as if it were a third fold's partner
+    assert main(["evaluate", "--checkpoint", str(ckpts[0]), "--data", str(files[0]), "--cross-fitted",
+                 "--samples", "0"]) != 0
+    assert "several checkpoints" in capsys.readouterr().err

@@ -127,3 +127,38 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
     assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0",
                  "--bootstrap", "-3"]) != 0
     assert "--bootstrap must be 0" in capsys.readouterr().err
+
+
+def test_one_block_of_a_student_t_gives_the_metrics_own_coverage_and_nll():
+    """A Student-t per step (dof [F]): a single block's interval is the point value, and that is what the
+    metrics themselves give (``TrajectoryMetrics``) for the same predictions."""
+    from gstcn.evaluation.metrics import TrajectoryMetrics
+
+    spec, mu, fut, mask, params, centre = _scenes(S=8)
+    dof = torch.linspace(2.5, 6.0, spec.fut_steps, dtype=torch.float64)
+    sums = BlockSums(spec, np.zeros(8, int))
+    sums.update(np.arange(8), mu, fut, mask, centre, params, dof)
+    got = sums.intervals(Bootstrap(resamples=20))
+    tm = TrajectoryMetrics(spec)
+    tm.update(mu, fut, mask, centre, params, dof)
+    ref = tm.compute()
+    for p in ("0.68", "0.95"):
+        np.testing.assert_allclose(np.array(got["coverage"][p]), np.array([ref["coverage"][p]] * 2).T, atol=1e-5)
+    np.testing.assert_allclose(got["nll"], [ref["nll"]] * 2, atol=1e-5)
+    np.testing.assert_allclose(np.array(got["rmse_centre"]), np.array([ref["rmse_centre"]] * 2).T, atol=1e-5)
+    assert got["resamples_without_points"] == 0
+
+
+def test_results_of_other_blocks_are_not_paired():
+    from gstcn.evaluation.intervals import REPLICATES, paired_ratios
+
+    spec, mu, fut, mask, params, centre = _scenes(S=12)
+    results = {}
+    for name, keys in (("A", [0, 1, 2]), ("B", [0, 1, 2]), ("C", [0, 1, 5])):
+        s = BlockSums(spec, np.repeat(keys, 4))
+        s.update(np.arange(12), mu * (1.1 if name == "B" else 1.0), fut, mask, centre, params)
+        results[name] = {"mean": {"intervals": s.intervals(Bootstrap(resamples=30))}}
+    paired_ratios(results, ["B", "C"])
+    a = results["A"]["mean"]["intervals"]
+    assert set(a["ratio_to"]) == {"B"}  # C: the same number of blocks, but other ones
+    assert all(REPLICATES not in r["mean"]["intervals"] for r in results.values())

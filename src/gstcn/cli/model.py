@@ -173,8 +173,15 @@ def cmd_evaluate(a) -> int:
 
         transform = Entering(a.entering, a.seed)
     adapt = adapt_settings(a)
+    split_meta = ds.meta.get("split", {}) if isinstance(ds.meta.get("split"), dict) else {}
+    file_block = split_meta.get("block_seconds") if split_meta.get("method") == "time" else None
+    block = a.bootstrap_block if a.bootstrap_block is not None else (file_block or 60.0)
+    if a.bootstrap and file_block and block < file_block:
+        print(f"warning: --bootstrap-block {block:g} s is shorter than the {file_block:g} s blocks {a.data}'s time "
+              "split was cut in: neighbouring blocks share traffic, so the intervals come out too narrow",
+              file=sys.stderr)
     try:
-        boot = Bootstrap(a.bootstrap, a.bootstrap_block, a.seed)
+        boot = Bootstrap(a.bootstrap, block, a.seed)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     if a.cross_fitted:
@@ -418,9 +425,9 @@ def register(sub) -> None:
     s.add_argument("--bootstrap", type=int, default=0, metavar="R",
                    help="also 95%% intervals of the means' RMSE, ellipse coverage and NLL from R resamples of the "
                         "scenes' blocks of time (e.g. 1000; 0: none; seeded by --seed)")
-    s.add_argument("--bootstrap-block", type=float, default=60.0, metavar="S",
+    s.add_argument("--bootstrap-block", type=float, default=None, metavar="S",
                    help="with --bootstrap: seconds per block of a recording's time axis, the unit resampled "
-                        "(default 60, the time split's --block)")
+                        "(default: the --block the file's time split was cut in, else 60)")
     s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
     s.set_defaults(fn=cmd_evaluate)
 

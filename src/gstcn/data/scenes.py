@@ -111,7 +111,8 @@ class SplitConfig:
     def __post_init__(self):
         if self.method not in ("time", "vehicle", "random"):
             raise ConfigError(f"unknown split method {self.method!r}; use 'time', 'vehicle' or 'random'")
-        if self.folds == 1 or self.folds < 0 or (self.folds and not 0 <= self.fold < self.folds):
+        if self.folds == 1 or self.folds < 0 or (self.folds and not 0 <= self.fold < self.folds) \
+                or (not self.folds and self.fold):
             raise ConfigError(f"--folds must be 0 (none) or at least 2, and --fold one of 0..folds-1; got --folds "
                               f"{self.folds} --fold {self.fold}")
         if self.folds and self.test_sites:
@@ -607,6 +608,9 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
     def folded(perm: np.ndarray) -> np.ndarray:
         """Keys dealt in the shuffled order ``perm`` into the folds (every seed's folds partition the keys):
         fold ``cfg.fold`` test, of the others the first share (the val fraction of train + val) val."""
+        if len(perm) < cfg.folds:
+            raise ConfigError(f"--folds {cfg.folds}: the data hold only {len(perm)} keys to deal ({cfg.method} split: "
+                              "time blocks, vehicles or windows); give fewer folds (or a shorter --block)")
         out = np.zeros(len(perm), np.int8)
         fold_of = np.empty(len(perm), int)
         fold_of[perm] = np.arange(len(perm)) % cfg.folds
@@ -615,6 +619,9 @@ def assign_splits(ds: SceneDataset, cfg: SplitConfig | None = None) -> SceneData
         n_val = int(round(fr[1] / max(fr[0] + fr[1], 1e-12) * len(rest)))
         if fr[1] > 0 and len(rest) > 1:
             n_val = min(max(n_val, 1), len(rest) - 1)
+        if n_val >= len(rest):
+            raise ConfigError(f"--folds {cfg.folds} --fold {cfg.fold}: {len(rest)} key(s) outside the test fold, none "
+                              "left to train on; give fewer folds or --fractions with no val share")
         out[rest[:n_val]] = 1
         return out
 

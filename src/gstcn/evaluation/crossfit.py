@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import gaussian
 from ..data.scenes import SPLITS, SceneDataset
 from ..errors import ConfigError
 from ..spec import spec_of
@@ -42,6 +43,19 @@ class CrossFitted:
         return [(m, idx[self.fold_of[idx] == k]) for k, m in enumerate(self.members)]
 
 
+def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
+    """Every file a checkpoint's run trained on (``cli.model.trained_on``: its data first), and those of the
+    run whose weights it started from (``--init-from``), recursively."""
+    from ..cli.model import trained_on
+    from ..models.checkpoint import run_config
+
+    files = trained_on(checkpoint)
+    init = ((run_config(checkpoint) or {}).get("train") or {}).get("init_from")
+    if init and depth < 8 and Path(init).exists():
+        files += _trained_on(init, depth + 1)
+    return files
+
+
 def _same_windows(a: SceneDataset, b: SceneDataset) -> bool:
     return (len(a) == len(b) and list(a.recordings) == list(b.recordings)
             and all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("sc_rec", "sc_t0", "sc_centre", "sc_n")))
@@ -58,7 +72,7 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
         raise ConfigError("--cross-fitted scores several checkpoints, one per fold (gstcn prepare --folds K --fold k "
                           "for k = 0..K-1, one training run on each)")
     fold_of = np.full(len(ds), -1, np.int64)
-    members = []
+    members, settings, seen_folds = [], None, []
     for k, c in enumerate(checkpoints):
         cfg = run_config(c)
         if cfg is None or not cfg.get("data"):
@@ -75,6 +89,19 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
         if fold.trk_split is not None:
             raise ConfigError(f"--cross-fitted: {data} has a vehicle split (ground truth per track); folds of the "
                               "time or random split only")
+        split = dict(fold.meta.get("split") or {})
+        if not split.get("folds"):
+            raise ConfigError(f"--cross-fitted: {data} was not prepared as a fold (gstcn prepare --folds K --fold k)")
+        seen_folds.append(int(split.pop("fold")))
+        if settings is None:
+            settings = split
+        elif split != settings:
+            raise ConfigError(f"--cross-fitted: {data}'s split ({split}) is not that of the first fold's ({settings}): "
+                              "every fold from one --folds, --seed, --block and --fractions")
+        for other in _trained_on(c)[1:]:  # extra data, pre-training: none may hold these windows
+            if other.exists() and _same_windows(SceneDataset.load(other), ds):
+                raise ConfigError(f"--cross-fitted: {c} also trained on {other}, which holds the windows of "
+                                  f"{data_label}: its fold's test windows were in its training")
         test = fold.split == TEST
         clash = test & (fold_of >= 0)
         if clash.any():
@@ -83,6 +110,17 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
                               f"windows of {other}'s too: the folds must not overlap (one --seed, --fold 0..K-1)")
         fold_of[test] = k
         members.append(load_model(c))
+    if sorted(seen_folds) != list(range(int(settings["folds"]))):
+        raise ConfigError(f"--cross-fitted: the checkpoints' folds are {sorted(seen_folds)}, not "
+                          f"0..{settings['folds'] - 1} once each: give one run per fold, every fold")
+
+    def kind(m):  # (model, predictive family): a per-vehicle t has no fixed dof to ask for
+        per_vehicle = gaussian.per_vehicle_dof(m)
+        return getattr(m, "arch", "?"), per_vehicle, per_vehicle or gaussian.fixed_dof(m) is None
+    kinds = {kind(m) for m in members}
+    if len(kinds) > 1:
+        raise ConfigError("--cross-fitted scores one recipe's models: these differ in model or predictive "
+                          f"distribution ({sorted(map(str, kinds))})")
     from ..models import registry
 
     ds.split = np.where(fold_of >= 0, TEST, -1).astype(np.int8)

@@ -16,7 +16,7 @@ from ..spec import LANE_WIDTH
 from . import tables
 from .adaptive import AdaptSpread, PendingErrors, stream_moments
 from .crossfit import CrossFitted
-from .intervals import BlockSums, Bootstrap, paired_ratios
+from .intervals import REPLICATES, BlockSums, Bootstrap, paired_ratios
 from .metrics import COVERAGE_LEVELS, RELIABILITY_LEVELS, TrajectoryMetrics, best_of_k, cv_residual_1s
 from .mixture import MixtureMetrics, best_of_k_mixture, modes_of
 
@@ -80,7 +80,7 @@ def _mixture_predictions(model, ds: SceneDataset, indices, batch_size: int, tran
 def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int = 0, batch_size: int = 128,
                        transform=None, groups=None, sampler: str = "trajectory",
                        adapt: AdaptSpread | None = None, mixture: bool = False,
-                       bootstrap: Bootstrap | None = None) -> dict:
+                       bootstrap: Bootstrap | None = None, keep_replicates: bool = False) -> dict:
     """Deterministic means and best-of-k samples (``sampler``: whole trajectories or each point on its
     own, ``gaussian.draw``), all vehicles and centre vehicle.
 
@@ -147,7 +147,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
     if sums is not None:
-        out["mean"]["intervals"] = sums.intervals(bootstrap)
+        out["mean"]["intervals"] = iv = sums.intervals(bootstrap)
+        if not keep_replicates and iv:  # kept only for ``paired_ratios``, which drops them (the report is JSON)
+            iv.pop(REPLICATES, None)
     return out
 
 
@@ -281,7 +283,7 @@ def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, ada
     res = {}
     for name, m in predictors.items():
         res[name] = evaluate_predictor(m, ds, idx, k, seed, sampler=sampler, groups=groups, transform=transform,
-                                       adapt=adapt, bootstrap=bootstrap)
+                                       adapt=adapt, bootstrap=bootstrap, keep_replicates=True)
         if adapt is None and modes_of(m) is not None:
             # its best of k draws whole trajectories only: none where the report's sampler is another
             res[f"{name} (mixture)"] = evaluate_predictor(m, ds, idx, k if sampler == "trajectory" else 0, seed,

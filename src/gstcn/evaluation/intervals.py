@@ -31,6 +31,13 @@ FEW_BLOCKS = 10  # fewer blocks of time than this: a percentile bootstrap over t
 REPLICATES = "_replicates"  # a result's resampled RMSE [R, H] until ``paired_ratios`` has used it
 
 
+def _blocks_id(blocks: np.ndarray) -> str:
+    """A short fingerprint of a sorted set of block keys (JSON-safe)."""
+    import hashlib
+
+    return hashlib.sha1(np.ascontiguousarray(blocks, dtype=np.int64).tobytes()).hexdigest()[:16]
+
+
 def percentile_band(x: np.ndarray, level: float = 0.95) -> list:
     """[R, ...] resampled values -> [..., 2]: the central ``level`` share (percentile interval)."""
     with np.errstate(all="ignore"):
@@ -48,7 +55,7 @@ def paired_ratios(results: dict, references, level: float = 0.95) -> None:
     for name, a in iv.items():
         for ref in references:
             b = iv.get(ref)
-            if ref == name or b is None or b["blocks"] != a["blocks"]:
+            if ref == name or b is None or b["blocks_id"] != a["blocks_id"] or b["seed"] != a["seed"]:
                 continue
             with np.errstate(all="ignore"):
                 ra, rb = a[REPLICATES], b[REPLICATES]
@@ -138,9 +145,12 @@ class BlockSums:
             with np.errstate(all="ignore"):
                 return np.where(den > 0, num / np.where(den > 0, den, 1), np.nan)
 
-        out = {"blocks": int(C)} | boot.to_dict()
+        # which blocks (not only how many): ``paired_ratios`` pairs only results of the same blocks
+        out = {"blocks": int(C), "blocks_id": _blocks_id(blocks)} | boot.to_dict()
         for name, se, n in (("rmse", "se", "n"), ("rmse_centre", "se_c", "n_c")):
             r = np.sqrt(ratio(weights @ pooled(se), weights @ pooled(n)))  # [R, H]
+            if name == "rmse":  # a draw without a point at some horizon (few blocks) is left out, and counted
+                out["resamples_without_points"] = int(np.isnan(r).any(1).sum())
             out[name] = band(r)
             out[name + "_avg"] = band(r.mean(1))
             if name == "rmse":  # kept for ``paired_ratios`` (and removed there)
