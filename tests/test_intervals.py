@@ -118,6 +118,20 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
     two_over_kf = res["CV (last 2 points)"]["mean"]["intervals"]["ratio_to"]["CV (Kalman)"]["rmse_avg"]
     np.testing.assert_allclose(kf_over_2, 1 / np.array(two_over_kf)[::-1], rtol=0.02)
     assert "_replicates" not in json.dumps(rep)
+    # two checkpoints (the same weights under another run's name): the second against the first as well, paired
+    import shutil
+
+    copy = tmp_path / "other" / "checkpoints" / "last.ckpt"
+    copy.parent.mkdir(parents=True)
+    shutil.copy(tiny_checkpoint, copy)
+    assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), str(copy), "--data", str(npz),
+                 "--samples", "0", "--no-cv", "--bootstrap", "50", "--bootstrap-block", "5",
+                 "--out", str(tmp_path / "two")]) == 0
+    two = json.loads((tmp_path / "two.json").read_text())["results"]
+    names = list(two)
+    same = two[names[1]]["mean"]["intervals"]["ratio_to"][names[0]]
+    np.testing.assert_allclose(same["rmse_avg"], [1.0, 1.0])  # the same model: every draw's ratio is 1
+    assert "ratio_to" not in two[names[0]]["mean"]["intervals"]
     rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
     per_model = [5 + len(r["mean"]["intervals"].get("ratio_to", {})) for r in res.values()]
     assert rows[0].startswith("model,blocks,quantity") and len(rows) == 1 + sum(per_model)

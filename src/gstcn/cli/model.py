@@ -105,25 +105,13 @@ def load_ensemble(checkpoints):
     return Ensemble([load_model(c) for c in checkpoints]).eval()
 
 
-def trained_on(checkpoint) -> list[Path]:
-    """The files a checkpoint's run trained on, from its run folder's config.json (``data``, ``train.
-    extra_data``, every stage's ``data``); relative paths are read from the current folder. [] where the run
-    folder has no config (a checkpoint copied on its own)."""
-    from ..models.checkpoint import run_config
-
-    cfg = run_config(checkpoint)
-    if cfg is None:
-        return []
-    files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
-    files += [st.get("data") for st in cfg.get("stages") or []]
-    return [Path(f).resolve() for f in files if f]
-
-
 def scoring_checks(ds, a):
     """``--split all`` scores every scene of a file the models never saw: refused where a checkpoint's run
     trained on ``--data`` (its training scenes would be scored), and every vehicle of a vehicle-split file is
     ground truth then (not only those of the scene's own split). A file prepared with ``--centre-future`` is
     scored with a warning: its centres leave the section early, so each horizon averages other vehicles."""
+    from ..models.checkpoint import trained_on
+
     data = Path(a.data).resolve()
     if a.split == "all":
         for c in a.checkpoint:

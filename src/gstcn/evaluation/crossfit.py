@@ -44,10 +44,9 @@ class CrossFitted:
 
 
 def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
-    """Every file a checkpoint's run trained on (``cli.model.trained_on``: its data first), and those of the
-    run whose weights it started from (``--init-from``), recursively."""
-    from ..cli.model import trained_on
-    from ..models.checkpoint import run_config
+    """Every file a checkpoint's run trained on (``models.checkpoint.trained_on``: its data first), and those
+    of the run whose weights it started from (``--init-from``), recursively."""
+    from ..models.checkpoint import run_config, trained_on
 
     files = trained_on(checkpoint)
     init = ((run_config(checkpoint) or {}).get("train") or {}).get("init_from")

@@ -291,7 +291,9 @@ def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, ada
     if bootstrap is not None and bootstrap.resamples:
         from ..models import registry
 
-        paired_ratios(res, [registry.display(a) for a in registry.names(trained=False)], bootstrap.level)
+        cvs = [registry.display(a) for a in registry.names(trained=False)]
+        first = next((name for name in predictors if name not in cvs), None)  # the others against it too
+        paired_ratios(res, cvs, bootstrap.level, first)
     return res
 
 

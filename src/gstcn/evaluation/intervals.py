@@ -45,15 +45,17 @@ def percentile_band(x: np.ndarray, level: float = 0.95) -> list:
     return np.moveaxis(q, 0, -1).round(6).tolist()
 
 
-def paired_ratios(results: dict, references, level: float = 0.95) -> None:
+def paired_ratios(results: dict, references, level: float = 0.95, first_model: str | None = None) -> None:
     """In place: every result with intervals gets ``intervals["ratio_to"][ref]`` = the interval of its RMSE
     divided by the reference predictor's, per horizon and of the averages ("rmse", "rmse_avg"), for each
-    name of ``references`` among ``results`` (the CV baselines). The two were resampled with the same draws of
-    the same blocks, so this is the paired bootstrap of the ratio that targets such as "0.80x CV" are
-    stated in. Then the replicates are dropped (the report is JSON)."""
+    name of ``references`` among ``results`` (the CV baselines), and every result not among them also over
+    ``first_model``'s (the first trained model). The two were resampled with the same draws of the same
+    blocks, so this is the paired bootstrap of the ratio that targets such as "0.80x CV" are stated in.
+    Then the replicates are dropped (the report is JSON)."""
     iv = {name: r["mean"]["intervals"] for name, r in results.items() if (r.get("mean") or {}).get("intervals")}
     for name, a in iv.items():
-        for ref in references:
+        refs = list(references) + ([first_model] if first_model and name not in references else [])
+        for ref in refs:
             b = iv.get(ref)
             if ref == name or b is None or b["blocks_id"] != a["blocks_id"] or b["seed"] != a["seed"]:
                 continue

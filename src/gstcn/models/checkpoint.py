@@ -65,3 +65,15 @@ def load_model(checkpoint: str | Path, map_location="cpu"):
     except RuntimeError as exc:
         raise ValueError(f"{checkpoint}: weights do not fit the model its config describes: {exc}") from exc
     return model.eval()
+
+
+def trained_on(checkpoint) -> list[Path]:
+    """The files a checkpoint's run trained on, from its run folder's config.json (``data``, ``train.
+    extra_data``, every stage's ``data``); relative paths are read from the current folder. [] where the run
+    folder has no config (a checkpoint copied on its own)."""
+    cfg = run_config(checkpoint)
+    if cfg is None:
+        return []
+    files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
+    files += [st.get("data") for st in cfg.get("stages") or []]
+    return [Path(f).resolve() for f in files if f]
