@@ -131,9 +131,23 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
     g = json.loads((d / "ev.json").read_text())["results"]["GSTCN"]
     spread = g["mean"]["dof_per_vehicle"]
     h = [4, 9, 14, 19, 24]
-    np.testing.assert_allclose(spread["median"], np.median(v[:, h].numpy(), 0), rtol=1e-6)
+    seen = [dof[..., s][b.veh_mask].numpy() for s in h]  # (every vehicle here has a truth at every horizon)
+    np.testing.assert_allclose(spread["median"], [np.median(x) for x in seen], rtol=1e-6)
     for key, q in (("p10", 10), ("p90", 90)):
-        np.testing.assert_allclose(spread[key], np.percentile(v[:, h].numpy(), q, 0), rtol=1e-6)
+        np.testing.assert_allclose(spread[key], [np.percentile(x, q) for x in seen], rtol=1e-6)
+    # at each horizon over the vehicles with a true position there, the ones its calibration scores: with the
+    # odd vehicles' futures cut after 2 s, the later horizons' percentiles are of the even ones only
+    from gstcn.evaluation.evaluate import evaluate_predictor
+
+    def cut(g):
+        m = g["fut_mask"].copy()
+        m[:, 1::2, 10:] = False
+        return g | {"fut_mask": m}
+    cut_rep = evaluate_predictor(model, ds, ds.indices("test"), k=0, transform=cut)["mean"]["dof_per_vehicle"]
+    even = (torch.arange(b.veh_mask.shape[1]) % 2 == 0)[None, :] & b.veh_mask
+    for j, s in enumerate(h):
+        who = b.veh_mask if s < 10 else even
+        assert cut_rep["median"][j] == pytest.approx(float(np.median(dof[..., s][who].numpy())), rel=1e-6)
     # the report's NLL is the per-vehicle t's, told apart from that of the per-step base t's
     def mean_nll(d):
         per_point = gaussian.nll(params.double(), b.fut.double(), d.detach().double())

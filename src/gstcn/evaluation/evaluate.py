@@ -111,14 +111,16 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     det, bok = metrics(RELIABILITY_LEVELS), TrajectoryMetrics(spec)
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
-    vehicle_dof = [] if gaussian.per_vehicle_dof(model) else None  # [points, horizons] per batch
+    # per horizon, the dof of the vehicles with a true position there (those the calibration beside it scores)
+    vehicle_dof = [[] for _ in spec.horizon_steps] if gaussian.per_vehicle_dof(model) else None
     sums = (BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples and not mixture
             else None)
     for b, pred, dof in stream:
         fut = b.fut.double()
         mu = pred.mean() if mixture else pred[..., :2]
         if vehicle_dof is not None:
-            vehicle_dof.append(dof[b.veh_mask][:, [s - 1 for s in spec.horizon_steps]].numpy())
+            for acc, s in zip(vehicle_dof, spec.horizon_steps):
+                acc.append(dof[..., s - 1][b.veh_mask & b.fut_mask[..., s - 1]].numpy())
         det.update(mu, fut, b.fut_mask, b.centre, pred, dof)
         if sums is not None:
             sums.update(b.scene, mu, fut, b.fut_mask, b.centre, pred, dof)
@@ -134,8 +136,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     dof = None if vehicle_dof is not None else gaussian.fixed_dof(model)
     if mixture:
         out["mean"]["modes"] = log.get("modes", 0)
-    elif vehicle_dof is not None and vehicle_dof:  # per vehicle: their median and 10th / 90th percentiles
-        q = np.percentile(np.concatenate(vehicle_dof), [10, 50, 90], axis=0)
+    elif vehicle_dof is not None and all(len(np.concatenate(a)) for a in vehicle_dof if a):
+        # per vehicle: their median and 10th / 90th percentiles at each horizon [3, horizons]
+        q = np.stack([np.percentile(np.concatenate(a), [10, 50, 90]) for a in vehicle_dof], axis=1)
         out["mean"]["dof"] = q[1].tolist()
         out["mean"]["dof_per_vehicle"] = {"p10": q[0].tolist(), "median": q[1].tolist(), "p90": q[2].tolist()}
     elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
