@@ -98,7 +98,10 @@ def main(record: bool) -> None:
     us = SceneDataset.load("runs/g-us101-lf.npz")  # the recipe's own split: its test windows' crops
     from gstcn.evaluation.crossfit import _same_windows
 
-    assert _same_windows(us, SceneDataset.load("runs/g-us101-f4-0.npz")), "the fold files' windows differ"
+    for k in range(FOLDS):
+        assert _same_windows(us, SceneDataset.load(f"runs/g-us101-f4-{k}.npz")), f"fold {k}'s windows differ"
+    scored = np.concatenate([np.unique(f[3]) for f in folds])
+    assert len(scored) == len(np.unique(scored)) == len(us), "the folds' test windows do not partition the crops"
     g, _ = us.recording_groups()
     test_groups = set(g[us.sc_rec[us.indices("test")]].tolist())
     outside = np.concatenate([f[2][~np.isin(g[us.sc_rec[f[3]]], list(test_groups))] for f in folds])

@@ -136,9 +136,11 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     dof = None if vehicle_dof is not None else gaussian.fixed_dof(model)
     if mixture:
         out["mean"]["modes"] = log.get("modes", 0)
-    elif vehicle_dof is not None and all(len(np.concatenate(a)) for a in vehicle_dof if a):
-        # per vehicle: their median and 10th / 90th percentiles at each horizon [3, horizons]
-        q = np.stack([np.percentile(np.concatenate(a), [10, 50, 90]) for a in vehicle_dof], axis=1)
+    elif vehicle_dof is not None and any(sum(map(len, a)) for a in vehicle_dof):
+        # per vehicle: their median and 10th / 90th percentiles at each horizon [3, horizons] (NaN: a horizon
+        # without any true position)
+        q = np.stack([np.percentile(np.concatenate(a), [10, 50, 90]) if sum(map(len, a)) else np.full(3, np.nan)
+                      for a in vehicle_dof], axis=1)
         out["mean"]["dof"] = q[1].tolist()
         out["mean"]["dof_per_vehicle"] = {"p10": q[0].tolist(), "median": q[1].tolist(), "p90": q[2].tolist()}
     elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
