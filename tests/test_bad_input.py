@@ -244,3 +244,27 @@ def test_commonroad_bad_values_are_named(tmp_path, edit, expect):
     with pytest.raises(DataError, match=expect) as e:
         read_commonroad(p)
     assert "bad.xml" in str(e.value)
+
+
+def test_evaluate_tells_two_checkpoints_of_one_run_apart_and_refuses_one_given_twice(tiny_data, tiny_checkpoint,
+                                                                                      tmp_path, capsys):
+    """best.ckpt and last.ckpt of one run are two rows named by their files (they once shared a label, the
+    second replacing the first); the same file twice is refused by name."""
+    import json
+    from pathlib import Path
+
+    from gstcn.cli import main
+
+    _, npz, _ = tiny_data
+    ckdir = Path(tiny_checkpoint).parent
+    both = [ckdir / "best.ckpt", ckdir / "last.ckpt"]
+    assert all(p.exists() for p in both)
+    run = ckdir.parent.name
+    assert main(["evaluate", "--checkpoint", *map(str, both), "--data", str(npz), "--samples", "0", "--no-cv",
+                 "--out", str(tmp_path / "r")]) == 0
+    assert set(json.loads((tmp_path / "r.json").read_text())["results"]) == {f"GSTCN ({run}, best)",
+                                                                              f"GSTCN ({run}, last)"}
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(both[0]), str(both[0]), "--data", str(npz), "--samples", "0",
+                 "--no-cv"]) != 0
+    assert "is given twice" in capsys.readouterr().err

@@ -77,6 +77,11 @@ def report_predictors(checkpoints, spec, no_cv: bool, ensemble: bool = False) ->
     return predictors(checkpoints, spec, untrained, ensemble)
 
 
+def checkpoint_name(c) -> str:
+    """A checkpoint's name in a report: its run folder's (``<run>/checkpoints/X.ckpt``), else its file's."""
+    return Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
+
+
 def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> dict:
     """{table label: predictor}: the trained checkpoints (with ``ensemble``: one predictor, their moment-
     matched mixture), then the untrained registry models (CV) built for the data's scene spec."""
@@ -88,11 +93,17 @@ def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> 
         preds[f"{registry.display(m.arch) if m.arch in registry.REGISTRY else m.arch} "
               f"(ensemble of {len(checkpoints)})"] = m
         checkpoints = []
-    for c in checkpoints:
-        name = Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
+    names = [checkpoint_name(c) for c in checkpoints]
+    for c, name in zip(checkpoints, names):
+        if names.count(name) > 1:  # two checkpoints of one run (best and last): the file tells them apart
+            name = f"{name}, {Path(c).stem}"
         m = load_model(c)
-        label = registry.display(getattr(m, "arch", "gstcn"))
-        preds[f"{label} ({name})" if len(checkpoints) > 1 else label] = m
+        label = f"{registry.display(getattr(m, 'arch', 'gstcn'))} ({name})" if len(checkpoints) > 1 else \
+            registry.display(getattr(m, "arch", "gstcn"))
+        if label in preds:
+            raise ConfigError(f"--checkpoint {c} is given twice (or two files share its run and name): each "
+                              "checkpoint once")
+        preds[label] = m
     for arch in untrained:
         preds[registry.display(arch)] = registry.build_model(arch, spec=spec)
     return preds
