@@ -268,3 +268,16 @@ def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_pat
     assert "predicts Gaussians" in capsys.readouterr().err
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(ck)]) == 2
     assert "must not replace" in capsys.readouterr().err
+
+
+def test_predict_arrays_gives_a_per_step_ts_dof_to_every_vehicle(t_run):
+    from gstcn.models.checkpoint import load_model
+    from gstcn.predict import predict_arrays
+
+    _, _, ck = t_run
+    model = load_model(ck).eval()
+    hist = np.cumsum(np.full((3, model.spec.hist_steps, 2), [2.0, 0.0]), axis=1) + np.array([[0, 0], [10, 3.7],
+                                                                                            [-12, -3.7]])[:, None]
+    mean, cov, dof = predict_arrays(model, hist, return_dof=True)
+    assert dof.shape == (3, model.spec.fut_steps)
+    np.testing.assert_allclose(dof, np.broadcast_to(gaussian.fixed_dof(model).numpy(), dof.shape), rtol=1e-6)

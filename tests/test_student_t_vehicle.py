@@ -181,3 +181,28 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
                  lambda: optimize(model, "torchscript"), lambda: plot_scene(model, ds, int(b.scene[0]), d / "s.png")):
         with pytest.raises(ConfigError, match="student-t-vehicle"):
             make()
+
+
+def test_predict_arrays_returns_the_dof_each_point_is_read_with(vehicle_run, tiny_checkpoint):
+    """``predict_arrays(..., return_dof=True)``: a per-vehicle t's own dof per vehicle and step (those of
+    ``forward_dof``), a Gaussian's None; without it the two arrays as before."""
+    from gstcn.data.batching import scene_loader
+    from gstcn.data.scenes import SceneDataset
+    from gstcn.models.checkpoint import load_model
+    from gstcn.predict import predict_arrays
+
+    d, npz, ck = vehicle_run
+    model = load_model(ck).eval()
+    ds = SceneDataset.load(npz)
+    b = next(iter(scene_loader(ds, ds.indices("test")[:1], 1)))
+    n = int(b.veh_mask[0].sum())
+    hist = b.hist[0, :n].numpy().copy()
+    hist[~b.hist_mask[0, :n].numpy()] = np.nan
+    mean, cov, dof = predict_arrays(model, hist, centre=int(b.centre[0]), return_dof=True)
+    with torch.no_grad():
+        want = gaussian.predict_with_dof(model, *b.inputs)[1][0, :n].double().numpy()
+    assert dof.shape == mean.shape[:2] and float(np.ptp(dof)) > 0
+    np.testing.assert_allclose(dof, want, rtol=1e-5)  # the scene's own frame: the same inputs as the batch's
+    assert len(predict_arrays(model, hist, centre=int(b.centre[0]))) == 2
+    g = load_model(tiny_checkpoint).eval()
+    assert predict_arrays(g, hist, centre=int(b.centre[0]), return_dof=True)[2] is None

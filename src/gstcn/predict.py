@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from . import gaussian
 from .data.batching import scene_loader
 from .data.frame import from_model_frame, to_model_frame
 from .data.scenes import SPLITS, SceneDataset
@@ -157,7 +158,7 @@ MAX_COORD = 1e7  # |coordinate| of any input point, in the caller's units; beyon
 @torch.no_grad()
 def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
                    transform: SourceTransform | None = None, lengths: np.ndarray | None = None,
-                   centre: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                   centre: int = 0, return_dof: bool = False) -> tuple[np.ndarray, ...]:
     """Predict one scene given in memory.
 
     history [N, T, 2]: past positions at the model's rate (``spec_of(model)``: T = hist_steps), the last
@@ -165,7 +166,10 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     ``transform`` the positions are in the source's coordinates (e.g. NGSIM feet, front bumper, with
     ``lengths`` in metres) and so are the results; otherwise road frame metres. The vehicles should be in
     the canonical order the model was trained in (``spec_of(model).order``, ``data.scenes.canonical_order``).
-    Returns mean [N, F, 2] and covariance [N, F, 2, 2].
+    Returns mean [N, F, 2] and covariance [N, F, 2, 2]; with ``return_dof`` also the Student-t's degrees of
+    freedom each point is read with, [N, F] (a per-step t's dof for every vehicle, a per-vehicle t's own;
+    [N, F, 2] along / across for the independent-axes t), or None for a Gaussian predictor: the mean and
+    covariance alone do not say how heavy a t's tails are.
     """
     h = np.asarray(history, float)
     spec = spec_of(model)
@@ -192,9 +196,17 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
                          f"{int(np.flatnonzero(~m[:, -1])[0])} is not")
     lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
     rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])
-    p = model(torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
-              torch.ones(1, len(h), dtype=torch.bool))[0].double().numpy()
-    return from_model_frame(p, origin[0], transform, lengths)
+    with torch.no_grad():
+        p, dof = gaussian.predict_with_dof(model, torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
+                                           torch.ones(1, len(h), dtype=torch.bool))
+    mean, cov = from_model_frame(p[0].double().numpy(), origin[0], transform, lengths)
+    if not return_dof:
+        return mean, cov
+    if dof is None:
+        return mean, cov, None
+    d = dof.detach().double().cpu().numpy()
+    d = d[0] if d.ndim == 3 else np.broadcast_to(d, (len(h),) + d.shape).copy()  # per vehicle, or per step
+    return mean, cov, d
 
 
 __all__ = ["SPLITS", "covariance", "predict_arrays", "predict_dataset", "write_predictions"]
