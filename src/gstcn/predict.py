@@ -196,9 +196,8 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
                          f"{int(np.flatnonzero(~m[:, -1])[0])} is not")
     lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
     rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])
-    with torch.no_grad():
-        p, dof = gaussian.predict_with_dof(model, torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
-                                           torch.ones(1, len(h), dtype=torch.bool))
+    p, dof = gaussian.predict_with_dof(model, torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
+                                       torch.ones(1, len(h), dtype=torch.bool))
     mean, cov = from_model_frame(p[0].double().numpy(), origin[0], transform, lengths)
     if not return_dof:
         return mean, cov

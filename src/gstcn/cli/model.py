@@ -90,16 +90,15 @@ def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> 
     preds = {}
     if ensemble:
         m = load_ensemble(checkpoints)
-        preds[f"{registry.display(m.arch) if m.arch in registry.REGISTRY else m.arch} "
-              f"(ensemble of {len(checkpoints)})"] = m
+        preds[f"{registry.label(m.arch)} (ensemble of {len(checkpoints)})"] = m
         checkpoints = []
     names = [checkpoint_name(c) for c in checkpoints]
     for c, name in zip(checkpoints, names):
         if names.count(name) > 1:  # two checkpoints of one run (best and last): the file tells them apart
             name = f"{name}, {Path(c).stem}"
         m = load_model(c)
-        label = f"{registry.display(getattr(m, 'arch', 'gstcn'))} ({name})" if len(checkpoints) > 1 else \
-            registry.display(getattr(m, "arch", "gstcn"))
+        label = registry.display(getattr(m, "arch", "gstcn"))
+        label = f"{label} ({name})" if len(checkpoints) > 1 else label
         if label in preds:
             raise ConfigError(f"--checkpoint {c} is given twice (or two files share its run and name): each "
                               "checkpoint once")

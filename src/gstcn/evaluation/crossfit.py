@@ -72,6 +72,7 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
                           "for k = 0..K-1, one training run on each)")
     fold_of = np.full(len(ds), -1, np.int64)
     members, settings, seen_folds = [], None, []
+    holds_windows: dict[Path, bool] = {}  # per extra training file, whether it holds ds's windows (read once)
     for k, c in enumerate(checkpoints):
         cfg = run_config(c)
         if cfg is None or not cfg.get("data"):
@@ -98,7 +99,9 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
             raise ConfigError(f"--cross-fitted: {data}'s split ({split}) is not that of the first fold's ({settings}): "
                               "every fold from one --folds, --seed, --block and --fractions")
         for other in _trained_on(c)[1:]:  # extra data, pre-training: none may hold these windows
-            if other.exists() and _same_windows(SceneDataset.load(other), ds):
+            if other not in holds_windows:  # the fold runs share their extra data: each file loaded once
+                holds_windows[other] = other.exists() and _same_windows(SceneDataset.load(other), ds)
+            if holds_windows[other]:
                 raise ConfigError(f"--cross-fitted: {c} also trained on {other}, which holds the windows of "
                                   f"{data_label}: its fold's test windows were in its training")
         test = fold.split == TEST
@@ -124,6 +127,5 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
 
     ds.split = np.where(fold_of >= 0, TEST, -1).astype(np.int8)
     ds.trk_split = None
-    arch = getattr(members[0], "arch", "gstcn")
-    label = registry.display(arch) if arch in registry.REGISTRY else arch
+    label = registry.label(getattr(members[0], "arch", "gstcn"))
     return CrossFitted(members, fold_of, f"{label} (cross-fitted, {len(members)} folds)"), ds

@@ -58,6 +58,11 @@ def display(name: str) -> str:
     return entry(name).display
 
 
+def label(arch: str) -> str:
+    """A model's name in a report: its registry display name, or ``arch`` itself where it is not registered."""
+    return display(arch) if arch in REGISTRY else arch
+
+
 def make_config(arch: str, spec: SceneSpec | None = None, **overrides):
     """The config of ``arch`` with its defaults, ``overrides`` and (where given) the scene spec's fields."""
     e = entry(arch)
