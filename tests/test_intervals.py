@@ -96,7 +96,7 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
     assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0",
                  "--bootstrap", "200", "--bootstrap-block", "5", "--out", str(out)]) == 0
     printed = capsys.readouterr()
-    assert "intervals of the means' numbers: 200 resamples" in printed.out
+    assert "intervals (means; best of K: RMSE): 200 resamples" in printed.out
     rep = json.loads(out.with_suffix(".json").read_text())
     assert rep["bootstrap"] == {"resamples": 200, "block_s": 5.0, "seed": 0, "level": 0.95}
     want_blocks = len(np.unique(ds.time_blocks(5.0)[0][ds.indices("test")]))
@@ -134,7 +134,7 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
     assert "ratio_to" not in two[names[0]]["mean"]["intervals"]
     rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
     per_model = [5 + len(r["mean"]["intervals"].get("ratio_to", {})) for r in res.values()]
-    assert rows[0].startswith("model,blocks,quantity") and len(rows) == 1 + sum(per_model)
+    assert rows[0].startswith("model,prediction,blocks,quantity") and len(rows) == 1 + sum(per_model)
     assert any(",RMSE / CV (last 2 points)," in row for row in rows)
     if want_blocks < 10:
         assert "warning: only" in printed.err
@@ -176,3 +176,41 @@ def test_results_of_other_blocks_are_not_paired():
     a = results["A"]["mean"]["intervals"]
     assert set(a["ratio_to"]) == {"B"}  # C: the same number of blocks, but other ones
     assert all(REPLICATES not in r["mean"]["intervals"] for r in results.values())
+
+
+def test_best_of_k_and_the_mixture_get_intervals_from_the_same_draws(tiny_data, tiny_checkpoint, tmp_path):
+    """With --samples K the best of K gets RMSE intervals (and its ratio over each CV's means, paired with
+    the same blocks), and an ensemble's mixture row its means' RMSE intervals (no ellipses: no coverage)."""
+    import shutil
+
+    from gstcn.cli import main
+
+    _, npz, ds = tiny_data
+    copy = tmp_path / "other" / "checkpoints" / "last.ckpt"
+    copy.parent.mkdir(parents=True)
+    shutil.copy(tiny_checkpoint, copy)
+    out = tmp_path / "rep"
+    assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), str(copy), "--ensemble", "--data", str(npz),
+                 "--samples", "5", "--bootstrap", "100", "--bootstrap-block", "5", "--out", str(out)]) == 0
+    rep = json.loads(out.with_suffix(".json").read_text())
+    res = rep["results"]
+    want_blocks = len(np.unique(ds.time_blocks(5.0)[0][ds.indices("test")]))
+    mixture = [n for n in res if n.endswith("(mixture)")]
+    assert len(mixture) == 1
+    for name, r in res.items():
+        iv, m = r["best_of_5"]["intervals"], r["best_of_5"]
+        assert iv["blocks"] == want_blocks and "coverage" not in iv, name
+        for (lo, hi), point in zip(iv["rmse"], m["rmse"]):
+            assert 0 < lo <= hi and lo < 2 * point and hi > point / 2, name
+        # the best of 5 over a CV's means: the same draws of blocks as the CV's own means' intervals
+        ratio = iv["ratio_to"]["CV (last 2 points)"]["rmse_avg"] if name != "CV (last 2 points)" else None
+        if ratio is not None:
+            point = m["rmse_avg"] / res["CV (last 2 points)"]["mean"]["rmse_avg"]
+            assert ratio[0] <= ratio[1] and ratio[0] < 1.5 * point and ratio[1] > point / 1.5, name
+    mix = res[mixture[0]]["mean"]["intervals"]
+    assert "coverage" not in mix and "nll" not in mix and mix["blocks"] == want_blocks
+    assert mix["rmse_avg"][0] <= res[mixture[0]]["mean"]["rmse_avg"] * 1.5
+    rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
+    assert any(",best_of_5 (trajectory samples)," in row and "RMSE / CV (last 2 points) means" in row
+               for row in rows)
+    assert "_replicates" not in json.dumps(rep)

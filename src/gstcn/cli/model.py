@@ -224,9 +224,9 @@ def cmd_evaluate(a) -> int:
         print(format_axis_calibration(rep))
     iv = format_intervals(rep)
     if iv:
-        print(f"\n{boot.level:.0%} intervals of the means' numbers: {boot.resamples} resamples of the scored scenes' "
-              f"{boot.block_seconds:g} s blocks of time (the unit the leak-free split draws), every model with the "
-              "same draws")
+        print(f"\n{boot.level:.0%} intervals (means; best of K: RMSE): {boot.resamples} resamples of the scored "
+              f"scenes' {boot.block_seconds:g} s blocks of time (the unit the leak-free split draws), every model "
+              "with the same draws")
         print(iv)
         few = fewest_blocks(rep)
         if few is not None and few < FEW_BLOCKS:
@@ -421,8 +421,9 @@ def register(sub) -> None:
                         "predictor on every fold's test windows, each window by the model that did not train on it "
                         "(its fold from the run's config.json; --data: any of the fold files)")
     s.add_argument("--bootstrap", type=int, default=0, metavar="R",
-                   help="also 95%% intervals of the means' RMSE, ellipse coverage and NLL from R resamples of the "
-                        "scenes' blocks of time (e.g. 1000; 0: none; seeded by --seed)")
+                   help="also 95%% intervals of the means' RMSE, ellipse coverage and NLL and of the best of K's "
+                        "RMSE (each over every CV's means too, paired) from R resamples of the scenes' blocks of time "
+                        "(e.g. 1000; 0: none; seeded by --seed)")
     s.add_argument("--bootstrap-block", type=float, default=None, metavar="S",
                    help="with --bootstrap: seconds per block of a recording's time axis, the unit resampled "
                         "(default: the --block the file's time split was cut in, else 60)")

@@ -90,8 +90,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     was used is under ``"adapt_spread"``); ``mixture``: a predictor with several modes (``mixture.modes_of``:
     CS-LSTM-M, an ensemble) scored as their mixture (its mean, NLL and highest-density regions, best of k
     drawn from it as whole trajectories; ``evaluation/mixture.py``) instead of by its single ``forward``
-    distribution; ``bootstrap``: also the means' intervals by a bootstrap over blocks of time (under
-    ``"mean"]["intervals"``; ``evaluation/intervals.py``; not for a mixture, whose regions are not ellipses)."""
+    distribution; ``bootstrap``: also intervals by a bootstrap over blocks of time (``evaluation/intervals.py``)
+    of the means (under ``["mean"]["intervals"]``: RMSE, coverage and NLL; a mixture's RMSE alone, its regions
+    not being ellipses) and of the best of k (``["best_of_K"]["intervals"]``: RMSE, from the same draws)."""
     if mixture and adapt is not None:
         raise ConfigError("--adapt-spread recalibrates one distribution per point, not a mixture of modes")
     if hasattr(model, "eval"):
@@ -113,8 +114,8 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     sub: dict = {}
     # per horizon, the dof of the vehicles with a true position there (those the calibration beside it scores)
     vehicle_dof = [[] for _ in spec.horizon_steps] if gaussian.per_vehicle_dof(model) else None
-    sums = (BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples and not mixture
-            else None)
+    sums = BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples else None
+    bok_sums = BlockSums(spec, sums.block_of_scene) if sums is not None and k > 0 else None
     for b, pred, dof in stream:
         fut = b.fut.double()
         mu = pred.mean() if mixture else pred[..., :2]
@@ -123,11 +124,13 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
                 acc.append(dof[..., s - 1][b.veh_mask & b.fut_mask[..., s - 1]].numpy())
         det.update(mu, fut, b.fut_mask, b.centre, pred, dof)
         if sums is not None:
-            sums.update(b.scene, mu, fut, b.fut_mask, b.centre, pred, dof)
+            sums.update(b.scene, mu, fut, b.fut_mask, b.centre, None if mixture else pred, dof)
         if k > 0:
             draws = (best_of_k_mixture(pred, fut, b.fut_mask, k, gen) if mixture
                      else best_of_k(pred, fut, b.fut_mask, k, gen, sampler, dof))
             bok.update(draws, fut, b.fut_mask, b.centre)
+            if bok_sums is not None:
+                bok_sums.update(b.scene, draws, fut, b.fut_mask, b.centre)
         if groups is not None:
             for name, gm in groups(b).items():
                 acc = sub.setdefault(name, metrics(COVERAGE_LEVELS))
@@ -151,10 +154,11 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
-    if sums is not None:
-        out["mean"]["intervals"] = iv = sums.intervals(bootstrap)
-        if not keep_replicates and iv:  # kept only for ``paired_ratios``, which drops them (the report is JSON)
-            iv.pop(REPLICATES, None)
+    for mode, acc in (("mean", sums), (f"best_of_{k}", bok_sums)):
+        if acc is not None:
+            out[mode]["intervals"] = iv = acc.intervals(bootstrap)
+            if not keep_replicates and iv:  # kept only for ``paired_ratios``, which drops them (the report is JSON)
+                iv.pop(REPLICATES, None)
     return out
 
 
@@ -292,7 +296,8 @@ def _results(predictors: dict, ds, idx, k, seed, sampler, groups, transform, ada
         if adapt is None and modes_of(m) is not None:
             # its best of k draws whole trajectories only: none where the report's sampler is another
             res[f"{name} (mixture)"] = evaluate_predictor(m, ds, idx, k if sampler == "trajectory" else 0, seed,
-                                                          groups=groups, transform=transform, mixture=True)
+                                                          groups=groups, transform=transform, mixture=True,
+                                                          bootstrap=bootstrap, keep_replicates=True)
     if bootstrap is not None and bootstrap.resamples:
         from ..models import registry
 
@@ -397,38 +402,42 @@ def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
 
 def interval_rows(report: dict) -> list[dict]:
     """Per (site,) model: the bootstrap intervals of the means' RMSE (all vehicles, centre), coverage of the
-    68% and 95% ellipses and NLL, one row per quantity, "lo-hi" at every horizon (``evaluation/intervals.py``)."""
+    68% and 95% ellipses and NLL, then of its best of k's RMSE, one row per quantity, "lo-hi" at every
+    horizon (``evaluation/intervals.py``); a ratio row of a best of k is over the reference's means."""
     rows = []
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
-            iv = r["mean"].get("intervals")
-            if not iv:
-                continue
-            head = ({"site": site} if "sites" in report else {}) | {"model": name, "blocks": iv["blocks"]}
-            hs = r["mean"]["horizons_s"]
-            for what, key in (("RMSE all (m)", "rmse"), ("RMSE centre (m)", "rmse_centre")):
-                row = head | {"quantity": what}
-                row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, iv[key])}
-                lo, hi = iv[key + "_avg"]
-                rows.append(row | {"avg": f"{lo:.3f}-{hi:.3f}"})
-            for ref, rr in iv.get("ratio_to", {}).items():  # paired: the same draws of blocks for both
-                row = head | {"quantity": f"RMSE / {ref}"}
-                row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, rr["rmse"])}
-                rows.append(row | {"avg": f"{rr['rmse_avg'][0]:.3f}-{rr['rmse_avg'][1]:.3f}"})
-            for p, band in iv.get("coverage", {}).items():
-                row = head | {"quantity": f"{float(p):.0%} ellipse holds"}
-                rows.append(row | {f"{h:g}s": f"{100 * lo:.1f}-{100 * hi:.1f}%" for h, (lo, hi) in zip(hs, band)}
-                            | {"avg": ""})
-            if "nll" in iv:
-                rows.append(head | {"quantity": "NLL"} | {f"{h:g}s": "" for h in hs}
-                            | {"avg": f"{iv['nll'][0]:.3f}-{iv['nll'][1]:.3f}"})
+            for mode in [m for m in r if m == "mean" or m.startswith("best_of_")]:
+                iv = r[mode].get("intervals")
+                if not iv:
+                    continue
+                head = (({"site": site} if "sites" in report else {})
+                        | {"model": name, "prediction": prediction_label(mode, report.get("sampler")),
+                           "blocks": iv["blocks"]})
+                hs = r[mode]["horizons_s"]
+                for what, key in (("RMSE all (m)", "rmse"), ("RMSE centre (m)", "rmse_centre")):
+                    row = head | {"quantity": what}
+                    row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, iv[key])}
+                    lo, hi = iv[key + "_avg"]
+                    rows.append(row | {"avg": f"{lo:.3f}-{hi:.3f}"})
+                for ref, rr in iv.get("ratio_to", {}).items():  # paired: the same draws of blocks for both
+                    row = head | {"quantity": f"RMSE / {ref}" + (" means" if mode != "mean" else "")}
+                    row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, rr["rmse"])}
+                    rows.append(row | {"avg": f"{rr['rmse_avg'][0]:.3f}-{rr['rmse_avg'][1]:.3f}"})
+                for p, band in iv.get("coverage", {}).items():
+                    row = head | {"quantity": f"{float(p):.0%} ellipse holds"}
+                    rows.append(row | {f"{h:g}s": f"{100 * lo:.1f}-{100 * hi:.1f}%" for h, (lo, hi) in zip(hs, band)}
+                                | {"avg": ""})
+                if "nll" in iv:
+                    rows.append(head | {"quantity": "NLL"} | {f"{h:g}s": "" for h in hs}
+                                | {"avg": f"{iv['nll'][0]:.3f}-{iv['nll'][1]:.3f}"})
     return rows
 
 
 def fewest_blocks(report: dict) -> int | None:
     """The fewest blocks of time any of the report's intervals was resampled from (None: no intervals)."""
-    n = [r["mean"]["intervals"]["blocks"] for _, rep in _parts(report) for r in rep["results"].values()
-         if r["mean"].get("intervals")]
+    n = [v["intervals"]["blocks"] for _, rep in _parts(report) for r in rep["results"].values()
+         for v in r.values() if isinstance(v, dict) and v.get("intervals")]
     return min(n) if n else None
 
 

@@ -46,25 +46,36 @@ def percentile_band(x: np.ndarray, level: float = 0.95) -> list:
 
 
 def paired_ratios(results: dict, references, level: float = 0.95, first_model: str | None = None) -> None:
-    """In place: every result with intervals gets ``intervals["ratio_to"][ref]`` = the interval of its RMSE
-    divided by the reference predictor's, per horizon and of the averages ("rmse", "rmse_avg"), for each
-    name of ``references`` among ``results`` (the CV baselines), and every result not among them also over
-    ``first_model``'s (the first trained model). The two were resampled with the same draws of the same
-    blocks, so this is the paired bootstrap of the ratio that targets such as "0.80x CV" are stated in.
+    """In place: every result with intervals of its means gets ``intervals["ratio_to"][ref]`` = the interval
+    of its RMSE divided by the reference predictor's, per horizon and of the averages ("rmse", "rmse_avg"),
+    for each name of ``references`` among ``results`` (the CV baselines), and every result not among them
+    also over ``first_model``'s (the first trained model). Its best of k (``best_of_K`` with intervals) gets
+    the same over each reference's means: the ratio the field states best-of-k targets in ("0.60x CV").
+    Both were resampled with the same draws of the same blocks, so this is the paired bootstrap of the ratio.
     Then the replicates are dropped (the report is JSON)."""
-    iv = {name: r["mean"]["intervals"] for name, r in results.items() if (r.get("mean") or {}).get("intervals")}
-    for name, a in iv.items():
-        refs = list(references) + ([first_model] if first_model and name not in references else [])
-        for ref in refs:
-            b = iv.get(ref)
-            if ref == name or b is None or b["blocks_id"] != a["blocks_id"] or b["seed"] != a["seed"]:
+    def of(name, mode):
+        return ((results.get(name) or {}).get(mode) or {}).get("intervals")
+
+    for name, r in results.items():
+        for mode in [m for m in r if m == "mean" or m.startswith("best_of_")]:
+            a = of(name, mode)
+            if not a:
                 continue
-            with np.errstate(all="ignore"):
-                ra, rb = a[REPLICATES], b[REPLICATES]
-                a.setdefault("ratio_to", {})[ref] = {"rmse": percentile_band(ra / rb, level),
-                                                     "rmse_avg": percentile_band(ra.mean(1) / rb.mean(1), level)}
-    for a in iv.values():
-        a.pop(REPLICATES, None)
+            refs = list(references) + ([first_model] if mode == "mean" and first_model
+                                       and name not in references else [])
+            for ref in refs:
+                b = of(ref, "mean")
+                if ref == name or b is None or b["blocks_id"] != a["blocks_id"] \
+                        or b["seed"] != a["seed"]:
+                    continue
+                with np.errstate(all="ignore"):
+                    ra, rb = a[REPLICATES], b[REPLICATES]
+                    a.setdefault("ratio_to", {})[ref] = {"rmse": percentile_band(ra / rb, level),
+                                                         "rmse_avg": percentile_band(ra.mean(1) / rb.mean(1), level)}
+    for r in results.values():
+        for v in r.values():
+            if isinstance(v, dict) and isinstance(v.get("intervals"), dict):
+                v["intervals"].pop(REPLICATES, None)
 
 
 @dataclass(frozen=True)
