@@ -13,7 +13,8 @@ from gstcn.errors import ConfigError
 
 @pytest.fixture(scope="module")
 def folds(tmp_path_factory):
-    """Two fold files of 60 s of synthetic traffic in 10 s blocks, and a one-epoch GSTCN run on each."""
+    """Two fold files of 60 s of synthetic traffic in 10 s blocks, and a one-epoch GSTCN run on each (a
+    Student-t per step, so that each fold run has dof of its own)."""
     from gstcn.cli import main
     from gstcn.data.ngsim import write_ngsim
 
@@ -25,7 +26,7 @@ def folds(tmp_path_factory):
         f = d / f"f{k}.npz"
         assert main(["prepare", str(raw), "--out", str(f), "--block", "10", "--folds", "2", "--fold", str(k)]) == 0
         assert main(["train", "--data", str(f), "--run", str(d / f"run{k}"), "--epochs", "1", "--patience", "0",
-                     "--batch-size", "16"]) == 0
+                     "--batch-size", "16", "--distribution", "student-t"]) == 0
         files.append(f)
         ckpts.append(d / f"run{k}" / "checkpoints" / "last.ckpt")
     return d, files, ckpts
@@ -82,6 +83,9 @@ def test_cross_fitted_score_is_the_folds_own_scores_pooled(folds, capsys):
     assert cf["rmse"][-1] == pytest.approx(np.sqrt((n * r ** 2).sum() / n.sum()), rel=1e-6)
     c = np.array([m["coverage"]["0.68"][-1] for m in own])
     assert cf["coverage"]["0.68"][-1] == pytest.approx((n * c).sum() / n.sum(), rel=1e-6)
+    # each fold run's own dof, in fold order (no single "dof": the runs learned different ones)
+    assert "dof" not in cf and cf["dof_per_fold"] == [m["dof"] for m in own]
+    assert cf["dof_per_fold"][0] != cf["dof_per_fold"][1]
     # the CVs are scored on the same windows, and the intervals pair them
     assert "CV (last 2 points)" in rep["results"] and "CV (last 2 points)" in cf["intervals"]["ratio_to"]
     assert "cross-fitted, 2 folds" in capsys.readouterr().out

@@ -113,7 +113,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     gen = torch.Generator().manual_seed(seed)
     sub: dict = {}
     # per horizon, the dof of the vehicles with a true position there (those the calibration beside it scores)
-    vehicle_dof = [[] for _ in spec.horizon_steps] if gaussian.per_vehicle_dof(model) else None
+    # (a cross-fitted predictor's members are of one family: crossfit.cross_fitted refuses a mix)
+    members = model.members if isinstance(model, CrossFitted) else [model]
+    vehicle_dof = [[] for _ in spec.horizon_steps] if gaussian.per_vehicle_dof(members[0]) else None
     sums = BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples else None
     bok_sums = BlockSums(spec, sums.block_of_scene) if sums is not None and k > 0 else None
     for b, pred, dof in stream:
@@ -148,6 +150,10 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["mean"]["dof_per_vehicle"] = {"p10": q[0].tolist(), "median": q[1].tolist(), "p90": q[2].tolist()}
     elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
         out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
+    elif isinstance(model, CrossFitted) and all(gaussian.fixed_dof(m) is not None for m in members):
+        # each fold run learned its own: one list per fold (the run of fold k scored fold k's windows)
+        out["mean"]["dof_per_fold"] = [[d[s - 1].tolist() for s in spec.horizon_steps]
+                                       for d in map(gaussian.fixed_dof, members)]
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:
