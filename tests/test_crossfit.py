@@ -143,3 +143,34 @@ def test_cross_fitted_refuses_missing_or_mismatched_folds_and_leaks(folds, capsy
     assert main(["evaluate", "--checkpoint", str(ckpts[0]), "--data", str(files[0]), "--cross-fitted",
                  "--samples", "0"]) != 0
     assert "several checkpoints" in capsys.readouterr().err
+
+
+def test_cross_fitted_per_vehicle_dof_percentiles_come_from_every_fold(tiny_data):
+    """Per-vehicle dof members (``student-t-vehicle``): the percentiles are over the vehicles of every fold,
+    each read with its own member's dof (the family is the members', the wrapper has none)."""
+    import torch
+
+    from gstcn.evaluation.crossfit import CrossFitted
+    from gstcn.evaluation.evaluate import evaluate_predictor
+    from gstcn.models.registry import build_model
+
+    _, _, ds = tiny_data
+    members = []
+    for offset in (-2.0, 2.0):  # log(dof - 2) shifted: about 2.3 and 9.2 at every step
+        torch.manual_seed(0)
+        m = build_model("gstcn", {"distribution": "student-t-vehicle"}).eval()
+        with torch.no_grad():
+            m.dof_head.weight.zero_()
+            m.dof_head.bias.fill_(offset)
+        members.append(m)
+    idx = ds.indices("test")
+    fold_of = np.full(len(ds), -1)
+    fold_of[idx] = np.arange(len(idx)) % 2
+    cf = CrossFitted(members, fold_of)
+    out = evaluate_predictor(cf, ds, idx, k=0)["mean"]
+    low, high = (evaluate_predictor(m, ds, idx[fold_of[idx] == j], k=0)["mean"]["dof_per_vehicle"]["median"]
+                 for j, m in enumerate(members))
+    q = out["dof_per_vehicle"]
+    assert max(low) < min(high)  # the two members' dof are far apart
+    for lo_, hi_, p10, p90 in zip(low, high, q["p10"], q["p90"]):
+        assert p10 == pytest.approx(lo_, rel=0.2) and p90 == pytest.approx(hi_, rel=0.2)
