@@ -178,7 +178,9 @@ def test_per_vehicle_dof_are_learned_and_reach_evaluate_and_predict_and_the_rest
                  "--no-cv", "--out", str(d / "ad")]) == 2
     assert "student-t-vehicle" in capsys.readouterr().err and not (d / "ad.json").exists()
     for make in (lambda: OnlinePredictor(model), lambda: gaussian.dof_of(Ensemble([model, model])),
-                 lambda: optimize(model, "torchscript"), lambda: plot_scene(model, ds, int(b.scene[0]), d / "s.png")):
+                 lambda: optimize(model, "torchscript"), lambda: plot_scene(model, ds, int(b.scene[0]), d / "s.png"),
+                 # refused for its dof before the backend's availability (no AMX on most CPUs: not "unavailable")
+                 lambda: optimize(model, "fused-amx"), lambda: optimize(model, "eager-bf16")):
         with pytest.raises(ConfigError, match="student-t-vehicle"):
             make()
 

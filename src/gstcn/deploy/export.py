@@ -408,12 +408,14 @@ def optimize(model, backend: str = "eager", onnx_path: str | Path | None = None,
     ``onnx-fused`` (``deploy.fused``) keeps its small TDE graph in memory and ``fused`` has none, so
     ``onnx_path`` does not apply to them."""
     model = model.eval()
+    # a model whose dof come per vehicle runs eagerly only: refused before the backend's availability, which
+    # would send its user to a machine that has the backend only to be refused there
+    dof = fixed_dof(model) if backend != "eager" else None
     ok, why = available(backend) if backend in BACKENDS else (True, "")
     if not ok:
         raise RuntimeError(f"backend {backend} is not available here: {why}")
     if backend == "eager":
         return model
-    dof = fixed_dof(model)  # first: a model whose dof come per vehicle is refused before any build
     return carry_dof(_optimized(model, backend, onnx_path, threads, calibration), dof)
 
 
