@@ -210,3 +210,16 @@ def test_axes_dof_are_learned_and_travel_to_evaluate_predict_export_and_online(a
     capsys.readouterr()
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(tmp_path / "c.ckpt")]) == 2
     assert "independent-axes" in capsys.readouterr().err
+
+
+def test_a_flattened_per_vehicle_dof_is_refused_not_read_as_axis_pairs():
+    """[F, 2] is the independent-axes family, [F] and [B, N, F] the bivariate t; [vehicles, F] (a per-vehicle
+    dof flattened) has the axes family's ndim and is refused by shape instead of read as pairs."""
+    f = 25
+    assert gaussian.is_axes(torch.full((f, 2), 3.0)) and not gaussian.is_axes(torch.full((f,), 3.0))
+    assert not gaussian.is_axes(torch.full((2, 4, f), 3.0)) and not gaussian.is_axes(None)
+    with pytest.raises(ValueError, match="must not be flattened"):
+        gaussian.is_axes(torch.full((8, f), 3.0))
+    params = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0]).expand(8, f, 5)
+    with pytest.raises(ValueError, match="shape \\(8, 25\\)"):
+        gaussian.nll(params, torch.zeros(8, f, 2), torch.full((8, f), 3.0))

@@ -138,8 +138,14 @@ def student_t_nll(params: torch.Tensor, target: torch.Tensor, dof: torch.Tensor)
 
 def is_axes(dof) -> bool:
     """Whether ``dof`` is of the independent-axes family ([F, 2]) rather than the bivariate t ([F]; per vehicle
-    and step [B, N, F])."""
-    return dof is not None and np.ndim(dof) == 2
+    and step [B, N, F]). A two-dimensional dof whose last axis is not 2 is neither (e.g. a per-vehicle one
+    flattened to [vehicles, F]) and is refused rather than read as pairs."""
+    if dof is None or np.ndim(dof) != 2:
+        return False
+    if np.shape(dof)[-1] != 2:
+        raise ValueError(f"degrees of freedom of shape {tuple(np.shape(dof))}: [F, 2] is the independent-axes t, "
+                         "[F] or [B, N, F] the bivariate one (a per-vehicle [B, N, F] must not be flattened)")
+    return True
 
 
 def whitened(params: torch.Tensor, target: torch.Tensor):
