@@ -83,9 +83,14 @@ def test_cross_fitted_score_is_the_folds_own_scores_pooled(folds, capsys):
     assert cf["rmse"][-1] == pytest.approx(np.sqrt((n * r ** 2).sum() / n.sum()), rel=1e-6)
     c = np.array([m["coverage"]["0.68"][-1] for m in own])
     assert cf["coverage"]["0.68"][-1] == pytest.approx((n * c).sum() / n.sum(), rel=1e-6)
-    # each fold run's own dof, in fold order (no single "dof": the runs learned different ones)
-    assert "dof" not in cf and cf["dof_per_fold"] == [m["dof"] for m in own]
-    assert cf["dof_per_fold"][0] != cf["dof_per_fold"][1]
+    # each fold run's own dof by its fold (no single "dof": the runs learned different ones), also when the
+    # checkpoints come in another order
+    assert "dof" not in cf and cf["dof_per_fold"] == {"0": own[0]["dof"], "1": own[1]["dof"]}
+    assert cf["dof_per_fold"]["0"] != cf["dof_per_fold"]["1"]
+    assert main(["evaluate", "--checkpoint", *map(str, ckpts[::-1]), "--data", str(files[0]), "--cross-fitted",
+                 "--samples", "0", "--no-cv", "--out", str(d / "cf-rev")]) == 0
+    rev = json.loads((d / "cf-rev.json").read_text())["results"]["GSTCN (cross-fitted, 2 folds)"]["mean"]
+    assert rev["dof_per_fold"] == cf["dof_per_fold"] and rev["rmse"] == pytest.approx(cf["rmse"])
     # the CVs are scored on the same windows, and the intervals pair them
     assert "CV (last 2 points)" in rep["results"] and "CV (last 2 points)" in cf["intervals"]["ratio_to"]
     assert "cross-fitted, 2 folds" in capsys.readouterr().out
@@ -174,3 +179,19 @@ def test_cross_fitted_per_vehicle_dof_percentiles_come_from_every_fold(tiny_data
     assert max(low) < min(high)  # the two members' dof are far apart
     for lo_, hi_, p10, p90 in zip(low, high, q["p10"], q["p90"]):
         assert p10 == pytest.approx(lo_, rel=0.2) and p90 == pytest.approx(hi_, rel=0.2)
+
+
+def test_cross_fitted_refuses_fold_runs_of_two_t_families(folds, monkeypatch):
+    """A bivariate t and an independent-axes t are two predictive families (their dof [F] and [F, 2]): fold
+    runs of both are not one recipe's models, and are refused by name."""
+    from gstcn.data.scenes import SceneDataset
+    from gstcn.evaluation import crossfit
+    from gstcn.models import checkpoint
+    from gstcn.models.registry import build_model
+
+    d, files, ckpts = folds
+    real = checkpoint.load_model
+    monkeypatch.setattr(checkpoint, "load_model", lambda c: build_model("gstcn", {"distribution": "student-t-axes"})
+                        if str(c) == str(ckpts[1]) else real(c))
+    with pytest.raises(ConfigError, match="differ in model or predictive distribution.*student-t-axes"):
+        crossfit.cross_fitted([str(c) for c in ckpts], SceneDataset.load(files[0]), str(files[0]))

@@ -25,8 +25,10 @@ class CrossFitted:
     """``members[k]`` predicts the scenes whose ``fold_of`` is k (the test split of its own training file);
     -1: a scene no fold held out (not scored)."""
 
-    def __init__(self, members: list, fold_of: np.ndarray, name: str = "GSTCN"):
+    def __init__(self, members: list, fold_of: np.ndarray, name: str = "GSTCN", folds=None):
         self.members = list(members)
+        # the --fold each member's run held out (members are in --checkpoint order, not necessarily 0..K-1)
+        self.folds = list(range(len(self.members))) if folds is None else [int(f) for f in folds]
         self.fold_of = np.asarray(fold_of)
         self.arch = getattr(self.members[0], "arch", "gstcn")
         self.spec = spec_of(self.members[0])
@@ -117,8 +119,11 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
                           f"0..{settings['folds'] - 1} once each: give one run per fold, every fold")
 
     def kind(m):  # (model, predictive family): a per-vehicle t has no fixed dof to ask for
-        per_vehicle = gaussian.per_vehicle_dof(m)
-        return getattr(m, "arch", "?"), per_vehicle, per_vehicle or gaussian.fixed_dof(m) is None
+        if gaussian.per_vehicle_dof(m):
+            return getattr(m, "arch", "?"), "student-t-vehicle"
+        dof = gaussian.fixed_dof(m)
+        family = "gaussian" if dof is None else "student-t-axes" if gaussian.is_axes(dof) else "student-t"
+        return getattr(m, "arch", "?"), family
     kinds = {kind(m) for m in members}
     if len(kinds) > 1:
         raise ConfigError("--cross-fitted scores one recipe's models: these differ in model or predictive "
@@ -128,4 +133,4 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
     ds.split = np.where(fold_of >= 0, TEST, -1).astype(np.int8)
     ds.trk_split = None
     label = registry.label(getattr(members[0], "arch", "gstcn"))
-    return CrossFitted(members, fold_of, f"{label} (cross-fitted, {len(members)} folds)"), ds
+    return CrossFitted(members, fold_of, f"{label} (cross-fitted, {len(members)} folds)", seen_folds), ds

@@ -150,10 +150,11 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out["mean"]["dof_per_vehicle"] = {"p10": q[0].tolist(), "median": q[1].tolist(), "p90": q[2].tolist()}
     elif dof is not None:  # the t's degrees of freedom at the horizons, beside the calibration they explain
         out["mean"]["dof"] = [dof[s - 1].tolist() for s in spec.horizon_steps]  # a pair per step with independent axes
-    elif isinstance(model, CrossFitted) and all(gaussian.fixed_dof(m) is not None for m in members):
-        # each fold run learned its own: one list per fold (the run of fold k scored fold k's windows)
-        out["mean"]["dof_per_fold"] = [[d[s - 1].tolist() for s in spec.horizon_steps]
-                                       for d in map(gaussian.fixed_dof, members)]
+    elif vehicle_dof is None and isinstance(model, CrossFitted) and all(gaussian.fixed_dof(m) is not None
+                                                                         for m in members):
+        # each fold run learned its own: {fold: dof at the horizons} (the run of fold k scored fold k's windows)
+        out["mean"]["dof_per_fold"] = {str(f): [d[s - 1].tolist() for s in spec.horizon_steps]
+                                       for f, d in zip(model.folds, map(gaussian.fixed_dof, members))}
     if k > 0:
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:
