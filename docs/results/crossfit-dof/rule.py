@@ -42,6 +42,20 @@ def pooled(parts):
     return share(hits, d2s), nll
 
 
+def decide(own_cov, own_nll, cand_cov, cand_nll, misses, nlls) -> bool:
+    """Prints the four checks (US-101's mean miss and NLL; MONA-East's seeds' mean changes ``misses`` and
+    ``nlls``) and the decision."""
+    c1, c2 = mean_miss(cand_cov) < mean_miss(own_cov), cand_nll <= own_nll
+    c3, c4 = float(np.mean(misses)) <= 0.5, float(np.mean(nlls)) <= 0.01
+    print(f"check 1 (US-101 mean miss smaller): {'held' if c1 else 'FAILED'} "
+          f"({mean_miss(own_cov):.2f} -> {mean_miss(cand_cov):.2f})")
+    print(f"check 2 (US-101 NLL not higher): {'held' if c2 else 'FAILED'} ({cand_nll - own_nll:+.4f})")
+    print(f"check 3 (MONA-East mean miss at most +0.5): {'held' if c3 else 'FAILED'} ({np.mean(misses):+.2f})")
+    print(f"check 4 (MONA-East NLL at most +0.01): {'held' if c4 else 'FAILED'} ({np.mean(nlls):+.4f})")
+    print("decision:", "ACCEPTED" if c1 and c2 and c3 and c4 else "REJECTED")
+    return c1 and c2 and c3 and c4
+
+
 def main(record: bool) -> None:
     folds = []  # (model, own dof, d2 of its fold's test windows, those windows' scene indices)
     for k in range(FOLDS):
@@ -61,8 +75,6 @@ def main(record: bool) -> None:
     cand_cov, cand_nll = pooled(nested)
     print(f"  own dof:    {fmt(own_cov)}; mean miss {mean_miss(own_cov):.2f}; NLL (dof part) {own_nll:.4f}")
     print(f"  refitted:   {fmt(cand_cov)}; mean miss {mean_miss(cand_cov):.2f}; NLL (dof part) {cand_nll:.4f}")
-    c1 = mean_miss(cand_cov) < mean_miss(own_cov)
-    c2 = cand_nll <= own_nll
     all_d2 = np.concatenate([f[2] for f in folds])
     dof_all = fit_dof(all_d2)
     print(f"  dof fitted on all 590 windows: {' / '.join(f'{v:.2f}' for v in dof_all[HORIZONS])}")
@@ -84,14 +96,7 @@ def main(record: bool) -> None:
         print(f"  seed {s} refitted: {fmt(cc)}; mean miss {mean_miss(cc):.2f}; NLL (dof part) {nc:.4f}")
         misses.append(mean_miss(cc) - mean_miss(co))
         nlls.append(nc - no)
-    c3 = float(np.mean(misses)) <= 0.5
-    c4 = float(np.mean(nlls)) <= 0.01
-    print(f"check 1 (US-101 mean miss smaller): {'held' if c1 else 'FAILED'} "
-          f"({mean_miss(own_cov):.2f} -> {mean_miss(cand_cov):.2f})")
-    print(f"check 2 (US-101 NLL not higher): {'held' if c2 else 'FAILED'} ({cand_nll - own_nll:+.4f})")
-    print(f"check 3 (MONA-East mean miss at most +0.5): {'held' if c3 else 'FAILED'} ({np.mean(misses):+.2f})")
-    print(f"check 4 (MONA-East NLL at most +0.01): {'held' if c4 else 'FAILED'} ({np.mean(nlls):+.4f})")
-    print("decision:", "ACCEPTED" if c1 and c2 and c3 and c4 else "REJECTED")
+    decide(own_cov, own_nll, cand_cov, cand_nll, misses, nlls)
     if not record:
         return
     print("\nFor the record, after the decision")
