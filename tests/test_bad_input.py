@@ -268,3 +268,15 @@ def test_evaluate_tells_two_checkpoints_of_one_run_apart_and_refuses_one_given_t
     assert main(["evaluate", "--checkpoint", str(both[0]), str(both[0]), "--data", str(npz), "--samples", "0",
                  "--no-cv"]) != 0
     assert "is given twice" in capsys.readouterr().err
+    # files beside their runs' folders (a calibrated checkpoint: <run>/calibrated.ckpt) of two runs: two rows
+    import shutil
+
+    outside = []
+    for r in ("run-a", "run-b"):
+        (tmp_path / r).mkdir()
+        outside.append(tmp_path / r / "calibrated.ckpt")
+        shutil.copy(both[0], outside[-1])
+    assert main(["evaluate", "--checkpoint", *map(str, outside), "--data", str(npz), "--samples", "0", "--no-cv",
+                 "--out", str(tmp_path / "o")]) == 0
+    assert set(json.loads((tmp_path / "o.json").read_text())["results"]) == {"GSTCN (run-a, calibrated)",
+                                                                              "GSTCN (run-b, calibrated)"}

@@ -78,8 +78,12 @@ def report_predictors(checkpoints, spec, no_cv: bool, ensemble: bool = False) ->
 
 
 def checkpoint_name(c) -> str:
-    """A checkpoint's name in a report: its run folder's (``<run>/checkpoints/X.ckpt``), else its file's."""
-    return Path(c).parent.parent.name if Path(c).parent.name == "checkpoints" else Path(c).stem
+    """A checkpoint's name in a report: its run folder's (``<run>/checkpoints/X.ckpt``), else its folder's and
+    file's (``<run>/calibrated.ckpt``: "<run>, calibrated"; a file in the current folder: its own)."""
+    p = Path(c)
+    if p.parent.name == "checkpoints":
+        return p.parent.parent.name
+    return f"{p.parent.name}, {p.stem}" if p.parent.name else p.stem
 
 
 def predictors(checkpoints, spec, untrained=("cv",), ensemble: bool = False) -> dict:
@@ -241,12 +245,41 @@ def cmd_evaluate(a) -> int:
 def cmd_calibrate(a) -> int:
     import numpy as np
 
-    from ..training.calibrate import calibrate_checkpoint, largest_miss
+    from ..training.calibrate import calibrate_checkpoint, calibrate_on_held_out, largest_miss
 
-    rec = calibrate_checkpoint(a.checkpoint, a.data, a.out, a.split, a.folds)
+    if (a.data is None) == (a.held_out is None):
+        raise ConfigError("calibrate: give --data (fit on its --split with the checkpoint's own predictions) or "
+                          "--held-out RUN.ckpt:DATA.npz ... (fit on other runs' held-out windows), one of the two")
     dof = lambda key: " / ".join(f"{v:.2f}" for v in rec[key])
     pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * c:.1f}" for c in row)
                                 for p, row in zip(rec["levels"], cov))
+    if a.held_out is not None:
+        if a.folds:
+            raise ConfigError("calibrate: --folds cross-fits the --data fit; --held-out windows are held out already")
+        pairs = []
+        for item in a.held_out:
+            run, sep, data = item.rpartition(":")
+            if not sep or not run or not data:
+                raise ConfigError(f"--held-out {item}: give RUN.ckpt:DATA.npz (a run's checkpoint, a colon, the "
+                                  "prepared file whose test split the run did not train on)")
+            pairs.append((run, data))
+        rec = calibrate_on_held_out(a.checkpoint, pairs, a.out)
+        at = [s - 1 for s in rec["horizon_steps"]]  # printed at the report's horizons (the record has every step)
+        dof = lambda key: " / ".join(f"{rec[key][i]:.2f}" for i in at)
+        pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * row[i]:.1f}" for i in at)
+                                    for p, row in zip(rec["levels"], cov))
+        print(f"at {' / '.join(f'{h:g}' for h in rec['horizons_s'])} s:")
+        print(f"degrees of freedom per step refitted on {rec['vehicles']:,} held-out vehicles of {len(pairs)} "
+              f"run(s) (means and covariances of {a.checkpoint} unchanged)")
+        for r in rec["held_out"]:
+            print(f"  {r['checkpoint']} on the {r['scenes']} test scenes of {r['data']}: ellipses hold "
+                  f"{pct(r['coverage_own'])}% with its own dof, {pct(r['coverage_after'])}% with the fitted ones")
+        print(f"  dof before: {dof('dof_before')}\n  dof after:  {dof('dof_after')}")
+        print(f"  pooled: ellipses hold {pct(rec['coverage_own'])}% with the runs' own dof, "
+              f"{pct(rec['coverage_after'])}% fitted; NLL {rec['nll_gain_over_own']:.4f} lower")
+        print(f"wrote {a.out}")
+        return 0
+    rec = calibrate_checkpoint(a.checkpoint, a.data, a.out, a.split, a.folds)
     print(f"degrees of freedom per step refitted on {rec['vehicles']:,} vehicles of {rec['scenes']} {a.split} scenes "
           f"of {a.data} (means and covariances unchanged)")
     print(f"  dof before: {dof('dof_before')}\n  dof after:  {dof('dof_after')}")
@@ -433,7 +466,12 @@ def register(sub) -> None:
     s = sub.add_parser("calibrate", help="refit a Student-t model's degrees of freedom per step on held-out scenes "
                                          "(a new checkpoint; the network unchanged)")
     s.add_argument("--checkpoint", required=True)
-    s.add_argument("--data", required=True, help="prepared .npz whose --split scenes the dof are fitted on")
+    s.add_argument("--data", help="prepared .npz whose --split scenes the dof are fitted on (with the "
+                                  "checkpoint's own predictions)")
+    s.add_argument("--held-out", nargs="+", metavar="RUN.ckpt:DATA.npz",
+                   help="instead of --data: fit on other runs' held-out windows, each run's predictions on the test "
+                        "split of its file (e.g. cross-validation fold runs of each training source, gstcn prepare "
+                        "--folds K --fold k); refused where a run trained on any of them")
     s.add_argument("--split", default="val", choices=["train", "val", "test"],
                    help="the scenes to fit on (default val: scenes neither trained on nor tested on)")
     s.add_argument("--folds", type=int, default=0,
