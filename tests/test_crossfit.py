@@ -195,3 +195,54 @@ def test_cross_fitted_refuses_fold_runs_of_two_t_families(folds, monkeypatch):
                         if str(c) == str(ckpts[1]) else real(c))
     with pytest.raises(ConfigError, match="differ in model or predictive distribution.*student-t-axes"):
         crossfit.cross_fitted([str(c) for c in ckpts], SceneDataset.load(files[0]), str(files[0]))
+
+
+def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_seen_ones(folds, tmp_path, capsys):
+    """``gstcn calibrate --held-out RUN:DATA ...``: the dof fitted on every pair's test windows under its own
+    run's predictions, pooled (the same as fitting by hand on those distances), given to the target
+    checkpoint with its network unchanged; a pair whose run trained on those windows is refused by name."""
+    import torch
+
+    from gstcn import gaussian
+    from gstcn.cli import main
+    from gstcn.data.batching import scene_loader
+    from gstcn.data.scenes import SceneDataset
+    from gstcn.models.checkpoint import load_model, read_checkpoint
+    from gstcn.training.calibrate import fit_dof, squared_distances
+
+    d, files, ckpts = folds
+    out = tmp_path / "cal.ckpt"
+    pairs = [f"{c}:{f}" for c, f in zip(ckpts, files)]
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "held-out vehicles of 2 run(s)" in printed and "at 1 / 2 / 3 / 4 / 5 s" in printed
+    d2 = []
+    for c, f in zip(ckpts, files):
+        ds = SceneDataset.load(f)
+        d2.append(squared_distances(load_model(c).eval(), ds, ds.indices("test"))[0])
+    want = fit_dof(np.concatenate(d2))
+    np.testing.assert_allclose(gaussian.fixed_dof(load_model(out)).numpy(), want, rtol=1e-5)
+    rec = read_checkpoint(out)["calibration"]
+    assert [r["vehicles"] for r in rec["held_out"]] == [len(x) for x in d2]
+    assert rec["vehicles"] == sum(map(len, d2)) and np.array(rec["coverage_after"]).shape == (2, 25)
+    before, after = load_model(ckpts[0]).eval(), load_model(out).eval()
+    ds0 = SceneDataset.load(files[0])
+    b = next(iter(scene_loader(ds0, ds0.indices("test"), 16)))
+    with torch.no_grad():
+        torch.testing.assert_close(after(*b.inputs), before(*b.inputs))
+    # run 0 trained on fold 1's windows (its train split is the other fold): not held out from it
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[1]}",
+                 "--out", str(tmp_path / "leak.ckpt")]) == 2
+    err = capsys.readouterr().err
+    assert "trained on" in err and "not held out" in err and not (tmp_path / "leak.ckpt").exists()
+    # one of --data / --held-out; a pair needs its colon; a run without its config cannot be checked
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--out", str(tmp_path / "x.ckpt")]) == 2
+    assert "one of the two" in capsys.readouterr().err
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", str(ckpts[0]),
+                 "--out", str(tmp_path / "x.ckpt")]) == 2
+    assert "RUN.ckpt:DATA.npz" in capsys.readouterr().err
+    alone = tmp_path / "alone.ckpt"
+    alone.write_bytes(ckpts[1].read_bytes())
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{alone}:{files[1]}",
+                 "--out", str(tmp_path / "x.ckpt")]) == 2
+    assert "no config.json" in capsys.readouterr().err

@@ -116,12 +116,9 @@ def cross_fitted_coverage(d2: np.ndarray, scene: np.ndarray, folds: int) -> np.n
     return share(held_out, d2)
 
 
-def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int = 0) -> dict:
-    """Refit the dof of ``checkpoint`` (a Student-t model) on ``split`` of the prepared ``data`` and write
-    the result to ``out``. Returns the record kept in the new checkpoint (``ck["calibration"]``): data,
-    split, scenes, vehicles, the dof before and after, the split's coverage and NLL with each and, with
-    ``folds``, its cross-fitted coverage."""
-    checkpoint, out = Path(checkpoint), Path(out)
+def _student_t_checkpoint(checkpoint: Path, out: Path | None = None) -> dict:
+    """The checkpoint's contents, refused by name unless it is a bivariate Student-t with dof per step (and,
+    with ``out``, unless ``out`` would replace it)."""
     ck = read_checkpoint(checkpoint)
     if DOF_KEY not in ck["state_dict"]:
         raise ConfigError(f"{checkpoint}: predicts Gaussians; calibrate refits a Student-t's degrees of freedom "
@@ -131,8 +128,28 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
                           "refits the bivariate Student-t's degrees of freedom only")
     if any(k.startswith(STATE_PREFIX + "dof_head.") for k in ck["state_dict"]):  # before the pass over the split
         raise ConfigError(f"{checkpoint}: {PER_VEHICLE_UNSUPPORTED}")
-    if out.resolve() == checkpoint.resolve():
+    if out is not None and out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
+    return ck
+
+
+def _write_calibrated(ck: dict, dof: np.ndarray, rec: dict, out: Path) -> None:
+    state = dict(ck["state_dict"])
+    state[DOF_KEY] = torch.log(torch.as_tensor(dof, dtype=state[DOF_KEY].dtype) - 2).clamp(*RAW_BOUNDS)
+    # a model to use, not a run to resume: the optimizer, loop and callback states (EMA's raw weights among
+    # them, which hold the old dof) are left out, so nothing can bring the old dof back
+    ck = {k: v for k, v in ck.items() if k not in RESUME_ONLY}
+    ck.update(state_dict=state, calibration=rec)
+    AtomicCheckpointIO().save_checkpoint(ck, out)  # the project's one checkpoint writer (temporary + rename)
+
+
+def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int = 0) -> dict:
+    """Refit the dof of ``checkpoint`` (a Student-t model) on ``split`` of the prepared ``data`` and write
+    the result to ``out``. Returns the record kept in the new checkpoint (``ck["calibration"]``): data,
+    split, scenes, vehicles, the dof before and after, the split's coverage and NLL with each and, with
+    ``folds``, its cross-fitted coverage."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    ck = _student_t_checkpoint(checkpoint, out)
     model = load_model(checkpoint)
     ds = SceneDataset.load(data)
     check_spec(model, ds)
@@ -152,11 +169,94 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     if folds:
         rec["folds"] = folds
         rec["coverage_cross_fitted"] = cross_fitted_coverage(d2, scene, folds).round(4).tolist()
-    state = dict(ck["state_dict"])
-    state[DOF_KEY] = torch.log(torch.as_tensor(after, dtype=state[DOF_KEY].dtype) - 2).clamp(*RAW_BOUNDS)
-    # a model to use, not a run to resume: the optimizer, loop and callback states (EMA's raw weights among
-    # them, which hold the old dof) are left out, so nothing can bring the old dof back
-    ck = {k: v for k, v in ck.items() if k not in RESUME_ONLY}
-    ck.update(state_dict=state, calibration=rec)
-    AtomicCheckpointIO().save_checkpoint(ck, out)  # the project's one checkpoint writer (temporary + rename)
+    _write_calibrated(ck, after, rec, out)
+    return rec
+
+
+def window_keys(ds: SceneDataset, idx) -> set:
+    """(recording, t0, centre vehicle id) of the scenes ``idx``: a window's identity across prepared files
+    (a fold file and a subset of it number their scenes differently, but not these)."""
+    idx = np.asarray(idx, dtype=np.int64)
+    vid = ds.trk_vid[ds.members[ds.sc_off[idx] + ds.sc_centre[idx]]]
+    rec = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
+    return set(zip(rec.tolist(), ds.sc_t0[idx].tolist(), vid.tolist()))
+
+
+def held_out_distances(run, data, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
+    ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
+    Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
+    split, or anywhere in its extra data or in what its ``--init-from`` run trained on (read from the runs'
+    config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is not there to say."""
+    from ..evaluation.crossfit import _trained_on
+
+    run, data = Path(run), Path(data)
+    cache = {} if cache is None else cache
+    load = lambda p: cache.setdefault(str(Path(p).resolve()), SceneDataset.load(p) if Path(p).exists() else None)
+    _student_t_checkpoint(run)
+    model = load_model(run)
+    ds = load(data)
+    if ds is None:
+        raise ConfigError(f"--held-out {run}:{data}: {data} does not exist")
+    check_spec(model, ds)
+    idx = ds.indices("test")
+    if len(idx) == 0:
+        raise ValueError(f"--held-out {run}:{data}: {data}'s test split is empty (the run's held-out windows)")
+    files = _trained_on(run)
+    if not files:
+        raise ConfigError(f"--held-out {run}: no config.json beside its run folder says what it trained on, so "
+                          "its windows cannot be shown to be held out")
+    test = window_keys(ds, idx)
+    for i, f in enumerate(files):
+        other = load(f)
+        if other is None:
+            raise ConfigError(f"--held-out {run}: it trained on {f}, which is not there to check against {data}")
+        # its own --data: the train and val splits (the others': every scene, as --extra-data adds them)
+        seen = other.indices("train").tolist() + other.indices("val").tolist() if i == 0 else other.indices(None)
+        shared = test & window_keys(other, seen)
+        if shared:
+            raise ConfigError(f"--held-out {run}:{data}: the run trained on {len(shared)} of {data}'s "
+                              f"{len(test)} test windows (through {f}): they are not held out from it")
+    d2, _ = squared_distances(model, ds, idx)
+    own = gaussian.fixed_dof(model).numpy()
+    rec = {"checkpoint": str(run), "data": str(data), "scenes": int(len(idx)), "vehicles": int(len(d2)),
+           "points": int((~np.isnan(d2)).sum()), "dof_own": own.round(4).tolist()}
+    return d2, own, rec
+
+
+def calibrate_on_held_out(checkpoint, pairs, out) -> dict:
+    """Refit the dof of ``checkpoint`` on the held-out windows of other runs of its recipe: ``pairs`` of
+    (run checkpoint, the prepared file whose test split that run did not train on), e.g. cross-validation
+    fold runs (``gstcn prepare --folds K --fold k``) of each source the recipe trains on. Every pair's d2 under
+    its own run's predictions are pooled (by points) and one set of dof per step fitted to them; ``checkpoint``
+    gets those dof (its network unchanged) in ``out``. The record: each pair's scenes, vehicles and coverage
+    with its run's own dof and with the fitted ones, the pooled coverage and NLL gain over the runs' own dof."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    ck = _student_t_checkpoint(checkpoint, out)
+    if not pairs:
+        raise ConfigError("--held-out: give at least one RUN.ckpt:DATA.npz pair")
+    target = load_model(checkpoint)
+    cache: dict = {}
+    parts = [held_out_distances(run, data, cache) for run, data in pairs]
+    for _, own, r in parts:
+        if len(own) != target.spec.fut_steps:
+            raise ConfigError(f"--held-out {r['checkpoint']}: {len(own)} future steps, {checkpoint} has "
+                              f"{target.spec.fut_steps}")
+    after = fit_dof(np.concatenate([d2 for d2, _, _ in parts]))
+    for d2, own, r in parts:
+        r["coverage_own"] = coverage(d2, own).round(4).tolist()
+        r["coverage_after"] = coverage(d2, after).round(4).tolist()
+    pts = [r["points"] for _, _, r in parts]
+    nll_own = sum(nll_points(d2, own) * n for (d2, own, _), n in zip(parts, pts)) / sum(pts)
+    nll_after = sum(nll_points(d2, after) * n for (d2, _, _), n in zip(parts, pts)) / sum(pts)
+    hits = lambda dofs: np.concatenate([inside(d2, v) for (d2, _, _), v in zip(parts, dofs)], axis=1)
+    pooled_d2 = np.concatenate([d2 for d2, _, _ in parts])
+    rec = {"held_out": [r for _, _, r in parts], "from": str(checkpoint), "levels": list(LEVELS),
+           "horizon_steps": list(target.spec.horizon_steps), "horizons_s": list(target.spec.horizons_s),
+           "vehicles": int(len(pooled_d2)), "points": int(sum(pts)),
+           "dof_before": gaussian.fixed_dof(target).numpy().round(4).tolist(), "dof_after": after.round(4).tolist(),
+           "coverage_own": share(hits([own for _, own, _ in parts]), pooled_d2).round(4).tolist(),
+           "coverage_after": share(hits([after] * len(parts)), pooled_d2).round(4).tolist(),
+           "nll_gain_over_own": round(nll_own - nll_after, 4)}
+    _write_calibrated(ck, after, rec, out)
     return rec
