@@ -197,7 +197,8 @@ def test_cross_fitted_refuses_fold_runs_of_two_t_families(folds, monkeypatch):
         crossfit.cross_fitted([str(c) for c in ckpts], SceneDataset.load(files[0]), str(files[0]))
 
 
-def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_seen_ones(folds, tmp_path, capsys):
+def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_seen_ones(folds, tiny_data, tmp_path,
+                                                                                         capsys):
     """``gstcn calibrate --held-out RUN:DATA ...``: the dof fitted on every pair's test windows under its own
     run's predictions, pooled (the same as fitting by hand on those distances), given to the target
     checkpoint with its network unchanged; a pair whose run trained on those windows is refused by name."""
@@ -230,6 +231,17 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     b = next(iter(scene_loader(ds0, ds0.indices("test"), 16)))
     with torch.no_grad():
         torch.testing.assert_close(after(*b.inputs), before(*b.inputs))
+    # --not-on: the held-out windows of that file's test traffic (here the one recording of every fold) are
+    # left out; another recording's file leaves none out
+    capsys.readouterr()
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--not-on", str(files[0]),
+                 "--out", str(tmp_path / "none.ckpt")]) == 2
+    assert "no held-out window is left" in capsys.readouterr().err
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--not-on", str(tiny_data[1]),
+                 "--out", str(tmp_path / "other.ckpt")]) == 0
+    other = read_checkpoint(tmp_path / "other.ckpt")["calibration"]
+    assert other["not_on"]["recordings_left_out"] and other["dof_after"] == rec["dof_after"]
+    assert not set(other["not_on"]["recordings_left_out"]) & set(SceneDataset.load(files[0]).recordings)
     # run 0 trained on fold 1's windows (its train split is the other fold): not held out from it
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[1]}",
                  "--out", str(tmp_path / "leak.ckpt")]) == 2

@@ -397,3 +397,25 @@ def _only_track(ds, i):
         if k != i:
             d.valid[d.trk_off[k]:d.trk_off[k] + d.trk_len[k]] = False
     return d
+
+
+def test_keep_split_script_keeps_one_split_as_a_training_file(tiny_data, tmp_path):
+    """``scripts/keep_split.py``: a fold file's training split as a file of its own (every scene train), so a
+    fold run of an extra source (`--extra-data` adds every split) does not train on the file's test fold."""
+    import importlib.util
+    from pathlib import Path
+
+    from gstcn.data.scenes import SPLITS
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "keep_split.py"
+    spec = importlib.util.spec_from_file_location("keep_split", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    _, npz, ds = tiny_data
+    out = tmp_path / "train-only.npz"
+    assert script.main([str(npz), "--split", "test", "--out", str(out)]) == 0
+    kept = SceneDataset.load(out)
+    test = ds.indices("test")
+    assert len(kept) == len(test) and (kept.split == SPLITS.index("train")).all()
+    np.testing.assert_array_equal(kept.sc_t0, ds.sc_t0[test])
+    np.testing.assert_array_equal(kept.sc_centre, ds.sc_centre[test])

@@ -253,9 +253,11 @@ def cmd_calibrate(a) -> int:
     dof = lambda key: " / ".join(f"{v:.2f}" for v in rec[key])
     pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * c:.1f}" for c in row)
                                 for p, row in zip(rec["levels"], cov))
+    if a.held_out is not None and a.folds:
+        raise ConfigError("calibrate: --folds cross-fits the --data fit; --held-out windows are held out already")
+    if a.held_out is None and a.not_on:
+        raise ConfigError("calibrate: --not-on leaves windows out of a --held-out fit; give --held-out")
     if a.held_out is not None:
-        if a.folds:
-            raise ConfigError("calibrate: --folds cross-fits the --data fit; --held-out windows are held out already")
         pairs = []
         for item in a.held_out:
             run, sep, data = item.rpartition(":")
@@ -263,14 +265,17 @@ def cmd_calibrate(a) -> int:
                 raise ConfigError(f"--held-out {item}: give RUN.ckpt:DATA.npz (a run's checkpoint, a colon, the "
                                   "prepared file whose test split the run did not train on)")
             pairs.append((run, data))
-        rec = calibrate_on_held_out(a.checkpoint, pairs, a.out)
+        rec = calibrate_on_held_out(a.checkpoint, pairs, a.out, a.not_on)
         at = [s - 1 for s in rec["horizon_steps"]]  # printed at the report's horizons (the record has every step)
         dof = lambda key: " / ".join(f"{rec[key][i]:.2f}" for i in at)
         pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * row[i]:.1f}" for i in at)
                                     for p, row in zip(rec["levels"], cov))
-        print(f"at {' / '.join(f'{h:g}' for h in rec['horizons_s'])} s:")
         print(f"degrees of freedom per step refitted on {rec['vehicles']:,} held-out vehicles of {len(pairs)} "
-              f"run(s) (means and covariances of {a.checkpoint} unchanged)")
+              f"run(s) (means and covariances of {a.checkpoint} unchanged); at "
+              f"{' / '.join(f'{h:g}' for h in rec['horizons_s'])} s:")
+        if "not_on" in rec:
+            print(f"  left out: the windows of {', '.join(rec['not_on']['recordings_left_out'])} (the test "
+                  f"traffic of {a.not_on})")
         for r in rec["held_out"]:
             print(f"  {r['checkpoint']} on the {r['scenes']} test scenes of {r['data']}: ellipses hold "
                   f"{pct(r['coverage_own'])}% with its own dof, {pct(r['coverage_after'])}% with the fitted ones")
@@ -472,6 +477,9 @@ def register(sub) -> None:
                    help="instead of --data: fit on other runs' held-out windows, each run's predictions on the test "
                         "split of its file (e.g. cross-validation fold runs of each training source, gstcn prepare "
                         "--folds K --fold k); refused where a run trained on any of them")
+    s.add_argument("--not-on", metavar="DATA.npz",
+                   help="with --held-out: leave out the held-out windows of this file's test-split traffic (its "
+                        "recording groups), to score the calibrated model on that split without dof fitted on it")
     s.add_argument("--split", default="val", choices=["train", "val", "test"],
                    help="the scenes to fit on (default val: scenes neither trained on nor tested on)")
     s.add_argument("--folds", type=int, default=0,

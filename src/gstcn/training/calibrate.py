@@ -182,7 +182,18 @@ def window_keys(ds: SceneDataset, idx) -> set:
     return set(zip(rec.tolist(), ds.sc_t0[idx].tolist(), vid.tolist()))
 
 
-def held_out_distances(run, data, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+def test_traffic(data) -> set:
+    """The recordings whose traffic ``data``'s test split is of: every recording of a recording group that
+    holds one of its test scenes (files that repeat each other's vehicle-moments are one group)."""
+    ds = SceneDataset.load(data)
+    g, _ = ds.recording_groups()
+    key = [gr if gr >= 0 else ("recording", r) for r, gr in zip(ds.recordings, g)]  # -1: a group of its own
+    held = {key[i] for i in np.unique(ds.sc_rec[ds.indices("test")])}
+    return {r for r, k in zip(ds.recordings, key) if k in held}
+
+
+def held_out_distances(run, data, cache: dict | None = None,
+                       leave_out: set = frozenset()) -> tuple[np.ndarray, np.ndarray, dict]:
     """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
     ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
     Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
@@ -217,27 +228,39 @@ def held_out_distances(run, data, cache: dict | None = None) -> tuple[np.ndarray
         if shared:
             raise ConfigError(f"--held-out {run}:{data}: the run trained on {len(shared)} of {data}'s "
                               f"{len(test)} test windows (through {f}): they are not held out from it")
-    d2, _ = squared_distances(model, ds, idx)
+    rec_names = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
+    keep = np.array([r not in leave_out for r in rec_names], bool)
+    d2, row_scene = squared_distances(model, ds, idx[keep]) if keep.any() else (np.zeros((0, ds.spec.fut_steps)),
+                                                                               None)
     own = gaussian.fixed_dof(model).numpy()
-    rec = {"checkpoint": str(run), "data": str(data), "scenes": int(len(idx)), "vehicles": int(len(d2)),
+    rec = {"checkpoint": str(run), "data": str(data), "scenes": int(keep.sum()), "vehicles": int(len(d2)),
            "points": int((~np.isnan(d2)).sum()), "dof_own": own.round(4).tolist()}
+    if not keep.all():
+        rec["scenes_left_out"] = int((~keep).sum())
     return d2, own, rec
 
 
-def calibrate_on_held_out(checkpoint, pairs, out) -> dict:
+def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
     """Refit the dof of ``checkpoint`` on the held-out windows of other runs of its recipe: ``pairs`` of
     (run checkpoint, the prepared file whose test split that run did not train on), e.g. cross-validation
     fold runs (``gstcn prepare --folds K --fold k``) of each source the recipe trains on. Every pair's d2 under
     its own run's predictions are pooled (by points) and one set of dof per step fitted to them; ``checkpoint``
     gets those dof (its network unchanged) in ``out``. The record: each pair's scenes, vehicles and coverage
-    with its run's own dof and with the fitted ones, the pooled coverage and NLL gain over the runs' own dof."""
+    with its run's own dof and with the fitted ones, the pooled coverage and NLL gain over the runs' own dof.
+
+    ``not_on``: a prepared file the calibrated model is to be scored on; the held-out windows of its test
+    split's traffic (``test_traffic``) are left out of the fit, so that score is not of dof fitted on it."""
     checkpoint, out = Path(checkpoint), Path(out)
     ck = _student_t_checkpoint(checkpoint, out)
     if not pairs:
         raise ConfigError("--held-out: give at least one RUN.ckpt:DATA.npz pair")
     target = load_model(checkpoint)
     cache: dict = {}
-    parts = [held_out_distances(run, data, cache) for run, data in pairs]
+    leave_out = test_traffic(not_on) if not_on else set()
+    parts = [held_out_distances(run, data, cache, leave_out) for run, data in pairs]
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        raise ConfigError(f"--held-out: no held-out window is left outside the test traffic of {not_on}")
     for _, own, r in parts:
         if len(own) != target.spec.fut_steps:
             raise ConfigError(f"--held-out {r['checkpoint']}: {len(own)} future steps, {checkpoint} has "
@@ -258,5 +281,7 @@ def calibrate_on_held_out(checkpoint, pairs, out) -> dict:
            "coverage_own": share(hits([own for _, own, _ in parts]), pooled_d2).round(4).tolist(),
            "coverage_after": share(hits([after] * len(parts)), pooled_d2).round(4).tolist(),
            "nll_gain_over_own": round(nll_own - nll_after, 4)}
+    if not_on:
+        rec["not_on"] = {"data": str(not_on), "recordings_left_out": sorted(leave_out)}
     _write_calibrated(ck, after, rec, out)
     return rec
