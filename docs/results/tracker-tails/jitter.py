@@ -20,3 +20,23 @@ def scene_jitter(ds, idx, batch: int = 256) -> np.ndarray:
             v = d2[i][ok[i]]
             out.append(float(v.median()) if len(v) else float("nan"))
     return np.array(out)
+
+
+if __name__ == "__main__":
+    # the numbers of prereg.md's dropped first idea: per recording group, the median of its scenes' jitter
+    #   python docs/results/tracker-tails/jitter.py runs/partial.npz:train runs/g-merge-no-east.npz:train \
+    #       runs/g-us101-lf.npz:all
+    import sys
+
+    from gstcn.data.scenes import SceneDataset
+
+    for item in sys.argv[1:]:
+        path, _, split = item.rpartition(":")
+        ds = SceneDataset.load(path)
+        idx = ds.indices(split)
+        j = scene_jitter(ds, idx)
+        g, _ = ds.recording_groups()
+        grp = g[ds.sc_rec[idx]]
+        meds = sorted(float(np.median(j[grp == q])) for q in np.unique(grp))
+        print(f"{item}: {len(idx)} scenes, {len(meds)} recording groups, median jitter per group (m): "
+              + " / ".join(f"{m:.4f}" for m in meds))
