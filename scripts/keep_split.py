@@ -23,6 +23,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     ds = SceneDataset.load(a.data)
+    if ds.trk_split is not None:  # --extra-data makes every track's future ground truth: the test vehicles' too
+        raise SystemExit(f"{a.data}: split by vehicle (--split vehicle); its scenes hold vehicles of every split, "
+                         "so no split of it can be kept apart from the others")
     idx = ds.indices(a.split)
     if not len(idx):
         raise SystemExit(f"{a.data}: its {a.split} split is empty")

@@ -258,3 +258,44 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{alone}:{files[1]}",
                  "--out", str(tmp_path / "x.ckpt")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_held_out_reads_a_fine_tuned_runs_stages(folds, tmp_path, capsys):
+    """A run fine-tuned from another (``--init-from``): its config's stages name the pre-training run's data
+    and extra data and, last, its own data again. Its own data is checked as its own (train and val), once;
+    a stage's extra file holding the windows refuses the pair; a missing --init-from checkpoint with no
+    stages recorded cannot be checked and is refused."""
+    from gstcn.cli import main
+    from gstcn.models.checkpoint import trained_on
+
+    d, files, ckpts = folds
+    own = str(files[0].resolve())
+    fine = _copied_run(ckpts[0], d, "r-fine", stages=[{"data": str(files[0]), "train": {"extra_data": []}},
+                                                      {"data": own, "init_from": "gone.ckpt"}])
+    cfg_path = fine.parent.parent / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["train"]["init_from"] = str(d / "gone.ckpt")
+    cfg_path.write_text(json.dumps(cfg))
+    assert trained_on(fine).count(files[0].resolve()) == 1
+    capsys.readouterr()
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
+                 "--out", str(tmp_path / "fine.ckpt")]) == 0
+    # the pre-training stage also trained on the other fold's file, whose training split is this fold's test
+    cfg["stages"][0]["train"]["extra_data"] = [str(files[1])]
+    cfg_path.write_text(json.dumps(cfg))
+    capsys.readouterr()
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
+                 "--out", str(tmp_path / "leak.ckpt")]) == 2
+    assert "not held out" in capsys.readouterr().err
+    del cfg["stages"]
+    cfg_path.write_text(json.dumps(cfg))
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
+                 "--out", str(tmp_path / "gone.ckpt")]) == 2
+    assert "cannot be checked" in capsys.readouterr().err
+    # the same pair twice, and --split with --held-out, are refused
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[0]}",
+                 f"{ckpts[0]}:{files[0]}", "--out", str(tmp_path / "twice.ckpt")]) == 2
+    assert "given twice" in capsys.readouterr().err
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[0]}",
+                 "--split", "test", "--out", str(tmp_path / "split.ckpt")]) == 2
+    assert "--split and --folds" in capsys.readouterr().err

@@ -419,3 +419,8 @@ def test_keep_split_script_keeps_one_split_as_a_training_file(tiny_data, tmp_pat
     assert len(kept) == len(test) and (kept.split == SPLITS.index("train")).all()
     np.testing.assert_array_equal(kept.sc_t0, ds.sc_t0[test])
     np.testing.assert_array_equal(kept.sc_centre, ds.sc_centre[test])
+    # a vehicle-split file: its scenes hold vehicles of every split, so no split of it can be kept apart
+    by_vehicle = assign_splits(SceneDataset.load(npz), SplitConfig(method="vehicle"))
+    vfile = by_vehicle.save(tmp_path / "by-vehicle.npz")
+    with pytest.raises(SystemExit, match="split by vehicle"):
+        script.main([str(vfile), "--split", "train", "--out", str(tmp_path / "v.npz")])

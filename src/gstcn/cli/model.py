@@ -253,8 +253,9 @@ def cmd_calibrate(a) -> int:
     dof = lambda key: " / ".join(f"{v:.2f}" for v in rec[key])
     pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * c:.1f}" for c in row)
                                 for p, row in zip(rec["levels"], cov))
-    if a.held_out is not None and a.folds:
-        raise ConfigError("calibrate: --folds cross-fits the --data fit; --held-out windows are held out already")
+    if a.held_out is not None and (a.folds or a.split is not None):
+        raise ConfigError("calibrate: --split and --folds choose and cross-fit the --data fit's scenes; --held-out "
+                          "fits on each pair's test split, held out already")
     if a.held_out is None and a.not_on:
         raise ConfigError("calibrate: --not-on leaves windows out of a --held-out fit; give --held-out")
     if a.held_out is not None:
@@ -284,8 +285,9 @@ def cmd_calibrate(a) -> int:
               f"{pct(rec['coverage_after'])}% fitted; NLL {rec['nll_gain_over_own']:.4f} lower")
         print(f"wrote {a.out}")
         return 0
-    rec = calibrate_checkpoint(a.checkpoint, a.data, a.out, a.split, a.folds)
-    print(f"degrees of freedom per step refitted on {rec['vehicles']:,} vehicles of {rec['scenes']} {a.split} scenes "
+    split = a.split or "val"
+    rec = calibrate_checkpoint(a.checkpoint, a.data, a.out, split, a.folds)
+    print(f"degrees of freedom per step refitted on {rec['vehicles']:,} vehicles of {rec['scenes']} {split} scenes "
           f"of {a.data} (means and covariances unchanged)")
     print(f"  dof before: {dof('dof_before')}\n  dof after:  {dof('dof_after')}")
     print(f"  NLL on those scenes {rec['nll_gain']:.4f} lower")
@@ -480,8 +482,8 @@ def register(sub) -> None:
     s.add_argument("--not-on", metavar="DATA.npz",
                    help="with --held-out: leave out the held-out windows of this file's test-split traffic (its "
                         "recording groups), to score the calibrated model on that split without dof fitted on it")
-    s.add_argument("--split", default="val", choices=["train", "val", "test"],
-                   help="the scenes to fit on (default val: scenes neither trained on nor tested on)")
+    s.add_argument("--split", default=None, choices=["train", "val", "test"],
+                   help="with --data: the scenes to fit on (default val: scenes neither trained on nor tested on)")
     s.add_argument("--folds", type=int, default=0,
                    help="also the split's coverage cross-fitted over this many folds of its scenes (each fold "
                         "scored with the dof fitted on the others): the gain on scenes the fit did not see")

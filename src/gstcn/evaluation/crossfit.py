@@ -51,9 +51,14 @@ def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
     from ..models.checkpoint import run_config, trained_on
 
     files = trained_on(checkpoint)
-    init = ((run_config(checkpoint) or {}).get("train") or {}).get("init_from")
-    if init and depth < 8 and Path(init).exists():
-        files += _trained_on(init, depth + 1)
+    cfg = run_config(checkpoint) or {}
+    init = (cfg.get("train") or {}).get("init_from")
+    if init and depth < 8:
+        if Path(init).exists():
+            files += [f for f in _trained_on(init, depth + 1) if f not in files]
+        elif not cfg.get("stages"):  # (a run's stages record what its pre-training trained on)
+            raise ConfigError(f"{checkpoint}: it started from {init} (--init-from), which is not there, and its "
+                              "config records no stages: what that run trained on cannot be checked")
     return files
 
 

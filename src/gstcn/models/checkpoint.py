@@ -68,12 +68,18 @@ def load_model(checkpoint: str | Path, map_location="cpu"):
 
 
 def trained_on(checkpoint) -> list[Path]:
-    """The files a checkpoint's run trained on, from its run folder's config.json (``data``, ``train.
-    extra_data``, every stage's ``data``); relative paths are read from the current folder. [] where the run
-    folder has no config (a checkpoint copied on its own)."""
+    """The files a checkpoint's run trained on, from its run folder's config.json (``data`` first, ``train.
+    extra_data``, every stage's ``data`` and ``train.extra_data``: a pre-training run's), each once; relative
+    paths are read from the current folder. [] where the run folder has no config (a checkpoint copied on its
+    own)."""
     cfg = run_config(checkpoint)
     if cfg is None:
         return []
     files = [cfg.get("data")] + list((cfg.get("train") or {}).get("extra_data") or [])
-    files += [st.get("data") for st in cfg.get("stages") or []]
-    return [Path(f).resolve() for f in files if f]
+    for st in cfg.get("stages") or []:  # the last stage is this run itself (its data again): kept once
+        files += [st.get("data")] + list((st.get("train") or {}).get("extra_data") or [])
+    out: list[Path] = []
+    for f in files:
+        if f and Path(f).resolve() not in out:
+            out.append(Path(f).resolve())
+    return out

@@ -31,6 +31,7 @@ from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
 from ..models.common import PER_VEHICLE_UNSUPPORTED
 from ..predict import check_spec
+from ..spec import spec_of
 from .train import AtomicCheckpointIO
 
 DOF_KEY = STATE_PREFIX + "student_dof.raw"
@@ -187,9 +188,8 @@ def test_traffic(data) -> set:
     holds one of its test scenes (files that repeat each other's vehicle-moments are one group)."""
     ds = SceneDataset.load(data)
     g, _ = ds.recording_groups()
-    key = [gr if gr >= 0 else ("recording", r) for r, gr in zip(ds.recordings, g)]  # -1: a group of its own
-    held = {key[i] for i in np.unique(ds.sc_rec[ds.indices("test")])}
-    return {r for r, k in zip(ds.recordings, key) if k in held}
+    held = set(g[np.unique(ds.sc_rec[ds.indices("test")])].tolist())
+    return {r for r, k in zip(ds.recordings, g.tolist()) if k in held}
 
 
 def held_out_distances(run, data, cache: dict | None = None,
@@ -200,6 +200,7 @@ def held_out_distances(run, data, cache: dict | None = None,
     split, or anywhere in its extra data or in what its ``--init-from`` run trained on (read from the runs'
     config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is not there to say."""
     from ..evaluation.crossfit import _trained_on
+    from ..models.checkpoint import run_config
 
     run, data = Path(run), Path(data)
     cache = {} if cache is None else cache
@@ -218,12 +219,14 @@ def held_out_distances(run, data, cache: dict | None = None,
         raise ConfigError(f"--held-out {run}: no config.json beside its run folder says what it trained on, so "
                           "its windows cannot be shown to be held out")
     test = window_keys(ds, idx)
-    for i, f in enumerate(files):
+    own = (run_config(run) or {}).get("data")
+    own = Path(own).resolve() if own else None
+    for f in files:
         other = load(f)
         if other is None:
             raise ConfigError(f"--held-out {run}: it trained on {f}, which is not there to check against {data}")
         # its own --data: the train and val splits (the others': every scene, as --extra-data adds them)
-        seen = other.indices("train").tolist() + other.indices("val").tolist() if i == 0 else other.indices(None)
+        seen = other.indices("train").tolist() + other.indices("val").tolist() if f == own else other.indices(None)
         shared = test & window_keys(other, seen)
         if shared:
             raise ConfigError(f"--held-out {run}:{data}: the run trained on {len(shared)} of {data}'s "
@@ -254,17 +257,22 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
     ck = _student_t_checkpoint(checkpoint, out)
     if not pairs:
         raise ConfigError("--held-out: give at least one RUN.ckpt:DATA.npz pair")
+    named = [(str(Path(r).resolve()), str(Path(d).resolve())) for r, d in pairs]
+    if len(set(named)) < len(named):
+        raise ConfigError("--held-out: a RUN.ckpt:DATA.npz pair is given twice (its windows would count twice)")
     target = load_model(checkpoint)
     cache: dict = {}
     leave_out = test_traffic(not_on) if not_on else set()
     parts = [held_out_distances(run, data, cache, leave_out) for run, data in pairs]
+    for _, _, r in parts:
+        run_spec = spec_of(load_model(r["checkpoint"]))
+        if run_spec != target.spec:
+            raise ConfigError(f"--held-out {r['checkpoint']}: its scene spec ({run_spec}) is not that of "
+                              f"{checkpoint} ({target.spec}): its windows say nothing of that model's tails")
+    emptied = [r for d2, _, r in parts if not len(d2)]  # every window of its file's test split left out
     parts = [p for p in parts if len(p[0])]
     if not parts:
         raise ConfigError(f"--held-out: no held-out window is left outside the test traffic of {not_on}")
-    for _, own, r in parts:
-        if len(own) != target.spec.fut_steps:
-            raise ConfigError(f"--held-out {r['checkpoint']}: {len(own)} future steps, {checkpoint} has "
-                              f"{target.spec.fut_steps}")
     after = fit_dof(np.concatenate([d2 for d2, _, _ in parts]))
     for d2, own, r in parts:
         r["coverage_own"] = coverage(d2, own).round(4).tolist()
@@ -282,6 +290,7 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
            "coverage_after": share(hits([after] * len(parts)), pooled_d2).round(4).tolist(),
            "nll_gain_over_own": round(nll_own - nll_after, 4)}
     if not_on:
-        rec["not_on"] = {"data": str(not_on), "recordings_left_out": sorted(leave_out)}
+        rec["not_on"] = {"data": str(not_on), "recordings_left_out": sorted(leave_out),
+                         "pairs_left_out_whole": [f"{r['checkpoint']}:{r['data']}" for r in emptied]}
     _write_calibrated(ck, after, rec, out)
     return rec
