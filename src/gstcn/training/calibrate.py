@@ -197,8 +197,10 @@ def held_out_distances(run, data, cache: dict | None = None,
     """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
     ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
     Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
-    split, or anywhere in its extra data or in what its ``--init-from`` run trained on (read from the runs'
-    config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is not there to say."""
+    split, or anywhere in its extra data or in what its pre-training stages or ``--init-from`` run trained on
+    (read from the runs' config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is
+    not there to say. ``leave_out``: recordings whose windows are not scored (``calibrate_on_held_out``'s
+    ``not_on``)."""
     from ..evaluation.crossfit import _trained_on
     from ..models.checkpoint import run_config
 
@@ -233,8 +235,7 @@ def held_out_distances(run, data, cache: dict | None = None,
                               f"{len(test)} test windows (through {f}): they are not held out from it")
     rec_names = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
     keep = np.array([r not in leave_out for r in rec_names], bool)
-    d2, row_scene = squared_distances(model, ds, idx[keep]) if keep.any() else (np.zeros((0, ds.spec.fut_steps)),
-                                                                               None)
+    d2 = squared_distances(model, ds, idx[keep])[0] if keep.any() else np.zeros((0, ds.spec.fut_steps))
     own = gaussian.fixed_dof(model).numpy()
     rec = {"checkpoint": str(run), "data": str(data), "scenes": int(keep.sum()), "vehicles": int(len(d2)),
            "points": int((~np.isnan(d2)).sum()), "dof_own": own.round(4).tolist()}
