@@ -134,7 +134,7 @@ def test_evaluate_cli_reports_intervals_for_every_model_over_the_same_blocks(tin
     assert "ratio_to" not in two[names[0]]["mean"]["intervals"]
     rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
     per_model = [5 + len(r["mean"]["intervals"].get("ratio_to", {})) for r in res.values()]
-    assert rows[0].startswith("model,prediction,blocks,quantity") and len(rows) == 1 + sum(per_model)
+    assert rows[0].startswith("model,prediction,vehicles,blocks,quantity") and len(rows) == 1 + sum(per_model)
     assert any(",RMSE / CV (last 2 points)," in row for row in rows)
     if want_blocks < 10:
         assert "warning: only" in printed.err
@@ -214,3 +214,25 @@ def test_best_of_k_and_the_mixture_get_intervals_from_the_same_draws(tiny_data, 
     assert any(",best_of_5 (trajectory samples)," in row and "RMSE / CV (last 2 points) means" in row
                for row in rows)
     assert "_replicates" not in json.dumps(rep)
+
+
+def test_vehicle_groups_get_their_own_intervals(tiny_data, tiny_checkpoint, tmp_path):
+    """With --by-maneuver (any --by-*) each observed group's means get intervals over the same blocks, their
+    rows named by the group; a group's interval brackets its own point estimate's neighbourhood."""
+    from gstcn.cli import main
+
+    _, npz, ds = tiny_data
+    out = tmp_path / "rep"
+    assert main(["evaluate", "--checkpoint", str(tiny_checkpoint), "--data", str(npz), "--samples", "0", "--no-cv",
+                 "--by-maneuver", "--bootstrap", "100", "--bootstrap-block", "5", "--out", str(out)]) == 0
+    rep = json.loads(out.with_suffix(".json").read_text())
+    r = rep["results"]["GSTCN"]
+    keep = r["groups"]["keeps lane"]
+    iv = keep["intervals"]
+    assert iv["blocks"] == r["mean"]["intervals"]["blocks"] and "ratio_to" not in iv
+    for (lo, hi), point in zip(iv["rmse"], keep["rmse"]):
+        assert 0 < lo <= hi and lo < 2 * point and hi > point / 2
+    assert all(0 <= lo <= hi <= 1 for lo, hi in iv["coverage"]["0.68"])
+    rows = (tmp_path / "rep-intervals.csv").read_text().splitlines()
+    assert any(",keeps lane," in row and "68% ellipse holds" in row for row in rows)
+    assert any(",all," in row for row in rows)

@@ -118,6 +118,7 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
     vehicle_dof = [[] for _ in spec.horizon_steps] if gaussian.per_vehicle_dof(members[0]) else None
     sums = BlockSums(spec, bootstrap.blocks(ds)) if bootstrap is not None and bootstrap.resamples else None
     bok_sums = BlockSums(spec, sums.block_of_scene) if sums is not None and k > 0 else None
+    sub_sums: dict = {}
     for b, pred, dof in stream:
         fut = b.fut.double()
         mu = pred.mean() if mixture else pred[..., :2]
@@ -137,6 +138,9 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
             for name, gm in groups(b).items():
                 acc = sub.setdefault(name, metrics(COVERAGE_LEVELS))
                 acc.update(mu, fut, b.fut_mask & gm[..., None], b.centre, pred, dof)
+                if sums is not None:  # the group's own intervals, over the same blocks (not paired)
+                    sub_sums.setdefault(name, BlockSums(spec, sums.block_of_scene)).update(
+                        b.scene, mu, fut, b.fut_mask & gm[..., None], b.centre, None if mixture else pred, dof)
     out = {"mean": det.compute()}
     dof = None if vehicle_dof is not None else gaussian.fixed_dof(model)
     if mixture:
@@ -159,6 +163,11 @@ def evaluate_predictor(model, ds: SceneDataset, indices, k: int = 5, seed: int =
         out[f"best_of_{k}"] = bok.compute()
     if groups is not None:
         out["groups"] = {name: acc.compute() for name, acc in sub.items()}
+        for name, acc in sub_sums.items():
+            iv = acc.intervals(bootstrap)
+            if iv:
+                iv.pop(REPLICATES, None)
+                out["groups"][name]["intervals"] = iv
     if adapt is not None:  # beside the calibration it made (like the dof above)
         out["mean"]["adapt_spread"] = log
     for mode, acc in (("mean", sums), (f"best_of_{k}", bok_sums)):
@@ -409,19 +418,22 @@ def axis_calibration_rows(report: dict, levels=COVERAGE_LEVELS) -> list[dict]:
 
 def interval_rows(report: dict) -> list[dict]:
     """Per (site,) model: the bootstrap intervals of the means' RMSE (all vehicles, centre), coverage of the
-    68% and 95% ellipses and NLL, then of its best of k's RMSE, one row per quantity, "lo-hi" at every
-    horizon (``evaluation/intervals.py``); a ratio row of a best of k is over the reference's means."""
+    68% and 95% ellipses and NLL, then of its best of k's RMSE, then of each vehicle group's means (``--by-*``),
+    one row per quantity, "lo-hi" at every horizon (``evaluation/intervals.py``); a ratio row of a best of k is
+    over the reference's means."""
     rows = []
     for site, rep in _parts(report):
         for name, r in rep["results"].items():
-            for mode in [m for m in r if m == "mean" or m.startswith("best_of_")]:
-                iv = r[mode].get("intervals")
+            parts = [(m, "all", r[m]) for m in r if m == "mean" or m.startswith("best_of_")]
+            parts += [("mean", who, g) for who, g in _observed(r.get("groups", {}))]
+            for mode, who, part in parts:
+                iv = part.get("intervals")
                 if not iv:
                     continue
                 head = (({"site": site} if "sites" in report else {})
                         | {"model": name, "prediction": prediction_label(mode, report.get("sampler")),
-                           "blocks": iv["blocks"]})
-                hs = r[mode]["horizons_s"]
+                           "vehicles": who, "blocks": iv["blocks"]})
+                hs = part["horizons_s"]
                 for what, key in (("RMSE all (m)", "rmse"), ("RMSE centre (m)", "rmse_centre")):
                     row = head | {"quantity": what}
                     row |= {f"{h:g}s": f"{lo:.2f}-{hi:.2f}" for h, (lo, hi) in zip(hs, iv[key])}
