@@ -299,3 +299,32 @@ def test_held_out_reads_a_fine_tuned_runs_stages(folds, tmp_path, capsys):
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[0]}",
                  "--split", "test", "--out", str(tmp_path / "split.ckpt")]) == 2
     assert "--split and --folds" in capsys.readouterr().err
+
+
+def test_a_fold_file_as_extra_data_is_refused_unless_its_training_split_alone(folds, tiny_data, tmp_path, capsys):
+    """--extra-data adds every split of an extra file: a fold file's test fold would be trained on, so such a
+    file is refused by name (with the way out), and its training split kept alone (scripts/keep_split.py) is
+    taken."""
+    import importlib.util
+    from pathlib import Path
+
+    from gstcn.cli import main
+    from gstcn.data.scenes import SceneDataset
+
+    d, files, _ = folds
+    capsys.readouterr()
+    assert main(["train", "--data", str(files[0]), "--extra-data", str(files[1]), "--run", str(tmp_path / "r"),
+                 "--epochs", "1", "--batch-size", "16"]) == 2
+    err = capsys.readouterr().err
+    assert str(files[1]) in err and "keep_split.py" in err and not (tmp_path / "r" / "config.json").exists()
+    spec = importlib.util.spec_from_file_location("keep_split", Path(__file__).resolve().parents[1] / "scripts"
+                                                  / "keep_split.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    alone = tmp_path / "f1-train.npz"
+    assert script.main([str(files[1]), "--split", "train", "--out", str(alone)]) == 0
+    # (another recording as --data: one recording cannot be in both; the synthetic ids are unrelated)
+    assert main(["train", "--data", str(tiny_data[1]), "--extra-data", str(alone), "--keep-shared-ids", str(alone),
+                 "--run", str(tmp_path / "r2"), "--epochs", "1", "--batch-size", "16"]) == 0
+    added = json.loads((tmp_path / "r2" / "config.json").read_text())["extra_data_added"][str(alone)]["added"]
+    assert added == int((SceneDataset.load(files[1]).split == 0).sum())

@@ -522,6 +522,10 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
         anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
         ex = SceneDataset.load(p)
         method = ex.meta.get("split", {}).get("method")
+        if ex.meta.get("split", {}).get("folds") and (ex.split == SPLITS.index("test")).any():
+            raise ConfigError(f"{p}: a cross-validation fold file (gstcn prepare --folds K --fold k) whose test "
+                              "fold --extra-data would train on (it adds every split of an extra file); give its "
+                              "training split alone: python scripts/keep_split.py FILE --split train --out F.npz")
         if extra_val and (ex.trk_split is not None or method != "time"):
             raise ConfigError(f"{p}: --extra-val needs extra data prepared with the time split (gstcn prepare's "
                               f"default), not {method or 'an unknown'} split: only time blocks keep its val "
