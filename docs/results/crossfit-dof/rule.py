@@ -56,37 +56,45 @@ def decide(own_cov, own_nll, cand_cov, cand_nll, misses, nlls) -> bool:
     return c1 and c2 and c3 and c4
 
 
-def main(record: bool) -> None:
-    folds = []  # (model, own dof, d2 of its fold's test windows, those windows' scene indices)
+def us101_folds() -> list:
+    """Per fold k: (run cf4-k's own dof, d2 of its fold's test windows, those windows' scene indices)."""
+    folds = []
     for k in range(FOLDS):
         m = load_model(f"runs/cf4-{k}/checkpoints/best.ckpt").eval()
         ds = SceneDataset.load(f"runs/g-us101-f4-{k}.npz")
         idx = ds.indices("test")
         d2, row_scene = squared_distances(m, ds, idx)
-        folds.append((m, gaussian.fixed_dof(m).numpy(), d2, idx[row_scene]))
+        folds.append((gaussian.fixed_dof(m).numpy(), d2, idx[row_scene]))
+    return folds
+
+
+def site(path, split="test") -> list:
+    """(d2, own dof) of the recipe's seeds 0 and 1 (runs/rtg-sS) on ``split`` of ``path``."""
+    ds = SceneDataset.load(path)
+    rows = []
+    for s in (0, 1):
+        m = load_model(f"runs/rtg-s{s}/checkpoints/best.ckpt").eval()
+        d2, _ = squared_distances(m, ds, ds.indices(split))
+        rows.append((d2, gaussian.fixed_dof(m).numpy()))
+    return rows
+
+
+def main(record: bool) -> None:
+    folds = us101_folds()
     print("US-101, the 590 cross-fitted windows (each fold's windows by the model that did not train on them)")
-    own_cov, own_nll = pooled([(d2, dof) for _, dof, d2, _ in folds])
+    own_cov, own_nll = pooled([(d2, dof) for dof, d2, _ in folds])
     nested = []
-    for k, (_, _, d2, _) in enumerate(folds):
-        fitted = fit_dof(np.concatenate([f[2] for j, f in enumerate(folds) if j != k]))
-        print(f"  fold {k}: own dof {' / '.join(f'{v:.2f}' for v in folds[k][1][HORIZONS])}, fitted on the "
+    for k, (_, d2, _) in enumerate(folds):
+        fitted = fit_dof(np.concatenate([f[1] for j, f in enumerate(folds) if j != k]))
+        print(f"  fold {k}: own dof {' / '.join(f'{v:.2f}' for v in folds[k][0][HORIZONS])}, fitted on the "
               f"other folds {' / '.join(f'{v:.2f}' for v in fitted[HORIZONS])}")
         nested.append((d2, fitted))
     cand_cov, cand_nll = pooled(nested)
     print(f"  own dof:    {fmt(own_cov)}; mean miss {mean_miss(own_cov):.2f}; NLL (dof part) {own_nll:.4f}")
     print(f"  refitted:   {fmt(cand_cov)}; mean miss {mean_miss(cand_cov):.2f}; NLL (dof part) {cand_nll:.4f}")
-    all_d2 = np.concatenate([f[2] for f in folds])
+    all_d2 = np.concatenate([f[1] for f in folds])
     dof_all = fit_dof(all_d2)
     print(f"  dof fitted on all 590 windows: {' / '.join(f'{v:.2f}' for v in dof_all[HORIZONS])}")
-
-    def site(path, split="test"):
-        ds = SceneDataset.load(path)
-        rows = []
-        for s in (0, 1):
-            m = load_model(f"runs/rtg-s{s}/checkpoints/best.ckpt").eval()
-            d2, _ = squared_distances(m, ds, ds.indices(split))
-            rows.append((d2, gaussian.fixed_dof(m).numpy()))
-        return rows
 
     print("MONA-East's first 10 files, the recipe's seeds 0 and 1 (runs/rtg-sS)")
     misses, nlls = [], []
@@ -105,11 +113,11 @@ def main(record: bool) -> None:
 
     for k in range(FOLDS):
         assert _same_windows(us, SceneDataset.load(f"runs/g-us101-f4-{k}.npz")), f"fold {k}'s windows differ"
-    scored = np.concatenate([np.unique(f[3]) for f in folds])
+    scored = np.concatenate([np.unique(f[2]) for f in folds])
     assert len(scored) == len(np.unique(scored)) == len(us), "the folds' test windows do not partition the crops"
     g, _ = us.recording_groups()
     test_groups = set(g[us.sc_rec[us.indices("test")]].tolist())
-    outside = np.concatenate([f[2][~np.isin(g[us.sc_rec[f[3]]], list(test_groups))] for f in folds])
+    outside = np.concatenate([f[1][~np.isin(g[us.sc_rec[f[2]]], list(test_groups))] for f in folds])
     dof_out = fit_dof(outside)
     print(f"  dof fitted on the {len(outside)} cross-fitted vehicles outside the test split's crops: "
           f"{' / '.join(f'{v:.2f}' for v in dof_out[HORIZONS])}")

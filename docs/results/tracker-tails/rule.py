@@ -25,7 +25,7 @@ _spec = importlib.util.spec_from_file_location(
     "crossfit_dof_rule", Path(__file__).resolve().parents[1] / "crossfit-dof" / "rule.py")
 cd = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(cd)
-HORIZONS, mean_miss, fmt, pooled = cd.HORIZONS, cd.mean_miss, cd.fmt, cd.pooled
+HORIZONS, mean_miss, fmt, pooled, site = cd.HORIZONS, cd.mean_miss, cd.fmt, cd.pooled, cd.site
 
 
 def dofs(v: np.ndarray) -> str:
@@ -38,13 +38,7 @@ def cells68(cov: np.ndarray) -> str:
 
 
 def main(record: bool) -> None:
-    us = []  # (own dof, d2, scene index in the full crops file) per US-101 fold
-    for k in range(cd.FOLDS):
-        m = load_model(f"runs/cf4-{k}/checkpoints/best.ckpt").eval()
-        ds = SceneDataset.load(f"runs/g-us101-f4-{k}.npz")
-        idx = ds.indices("test")
-        d2, row_scene = squared_distances(m, ds, idx)
-        us.append((gaussian.fixed_dof(m).numpy(), d2, idx[row_scene]))
+    us = cd.us101_folds()  # (own dof, d2, scene index in the full crops file) per US-101 fold
     merge = []
     for k in range(2):
         m = load_model(f"runs/mf2-{k}/checkpoints/best.ckpt").eval()
@@ -82,15 +76,6 @@ def main(record: bool) -> None:
     dof_all = fit_dof(np.concatenate([us_all, merge_d2]))
     print(f"  dof fitted on all 590 US-101 windows + MONA-Merge's held-out: {dofs(dof_all)} "
           f"(US-101 alone: {dofs(fit_dof(us_all))})")
-
-    def site(path, split="test"):
-        ds = SceneDataset.load(path)
-        out = []
-        for s in (0, 1):
-            m = load_model(f"runs/rtg-s{s}/checkpoints/best.ckpt").eval()
-            d2, _ = squared_distances(m, ds, ds.indices(split))
-            out.append((d2, gaussian.fixed_dof(m).numpy()))
-        return out
 
     print("MONA-East's first 10 files, the recipe's seeds 0 and 1 (runs/rtg-sS)")
     misses, nlls = [], []
