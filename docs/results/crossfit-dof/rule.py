@@ -79,6 +79,21 @@ def site(path, split="test") -> list:
     return rows
 
 
+def outside_test_crops(folds) -> np.ndarray:
+    """The d2 rows of ``us101_folds()`` whose crops are outside the recipe's own test split (its recording
+    groups), after checking that every fold file has the crops' windows and that the folds partition them."""
+    from gstcn.evaluation.crossfit import _same_windows
+
+    us = SceneDataset.load("runs/g-us101-lf.npz")  # the recipe's own split: its test windows' crops
+    for k in range(FOLDS):
+        assert _same_windows(us, SceneDataset.load(f"runs/g-us101-f4-{k}.npz")), f"fold {k}'s windows differ"
+    scored = np.concatenate([np.unique(f[2]) for f in folds])
+    assert len(scored) == len(np.unique(scored)) == len(us), "the folds' test windows do not partition the crops"
+    g, _ = us.recording_groups()
+    test_groups = set(g[us.sc_rec[us.indices("test")]].tolist())
+    return np.concatenate([f[1][~np.isin(g[us.sc_rec[f[2]]], list(test_groups))] for f in folds])
+
+
 def main(record: bool) -> None:
     folds = us101_folds()
     print("US-101, the 590 cross-fitted windows (each fold's windows by the model that did not train on them)")
@@ -108,16 +123,7 @@ def main(record: bool) -> None:
     if not record:
         return
     print("\nFor the record, after the decision")
-    us = SceneDataset.load("runs/g-us101-lf.npz")  # the recipe's own split: its test windows' crops
-    from gstcn.evaluation.crossfit import _same_windows
-
-    for k in range(FOLDS):
-        assert _same_windows(us, SceneDataset.load(f"runs/g-us101-f4-{k}.npz")), f"fold {k}'s windows differ"
-    scored = np.concatenate([np.unique(f[2]) for f in folds])
-    assert len(scored) == len(np.unique(scored)) == len(us), "the folds' test windows do not partition the crops"
-    g, _ = us.recording_groups()
-    test_groups = set(g[us.sc_rec[us.indices("test")]].tolist())
-    outside = np.concatenate([f[1][~np.isin(g[us.sc_rec[f[2]]], list(test_groups))] for f in folds])
+    outside = outside_test_crops(folds)
     dof_out = fit_dof(outside)
     print(f"  dof fitted on the {len(outside)} cross-fitted vehicles outside the test split's crops: "
           f"{' / '.join(f'{v:.2f}' for v in dof_out[HORIZONS])}")

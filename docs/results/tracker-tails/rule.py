@@ -17,7 +17,6 @@ import numpy as np
 
 from gstcn import gaussian
 from gstcn.data.scenes import SceneDataset
-from gstcn.evaluation.crossfit import _same_windows
 from gstcn.models.checkpoint import load_model
 from gstcn.training.calibrate import LEVELS, fit_dof, squared_distances
 
@@ -89,12 +88,7 @@ def main(record: bool) -> None:
     if not record:
         return
     print("\nFor the record, after the decision")
-    crops = SceneDataset.load("runs/g-us101-lf.npz")  # the recipe's own split: its test windows' crops
-    for k in range(cd.FOLDS):
-        assert _same_windows(crops, SceneDataset.load(f"runs/g-us101-f4-{k}.npz")), f"fold {k}'s windows differ"
-    g, _ = crops.recording_groups()
-    test_groups = list(set(g[crops.sc_rec[crops.indices("test")]].tolist()))
-    outside = np.concatenate([d2[~np.isin(g[crops.sc_rec[sc]], test_groups)] for _, d2, sc in us])
+    outside = cd.outside_test_crops(us)
     dof_out = fit_dof(np.concatenate([outside, merge_d2]))
     print(f"  dof fitted on the {len(outside)} cross-fitted US-101 vehicles outside the test split's crops + "
           f"MONA-Merge's held-out: {dofs(dof_out)}")
