@@ -192,15 +192,15 @@ def test_traffic(data) -> set:
     return {r for r, k in zip(ds.recordings, g.tolist()) if k in held}
 
 
-def held_out_distances(run, data, cache: dict | None = None,
-                       leave_out: set = frozenset()) -> tuple[np.ndarray, np.ndarray, dict]:
+def held_out_distances(run, data, cache: dict | None = None, leave_out: set = frozenset(),
+                       spec=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
     ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
     Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
     split, or anywhere in its extra data or in what its pre-training stages or ``--init-from`` run trained on
     (read from the runs' config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is
     not there to say. ``leave_out``: recordings whose windows are not scored (``calibrate_on_held_out``'s
-    ``not_on``)."""
+    ``not_on``); ``spec``: the scene spec the run must have (that of the model to be calibrated)."""
     from ..evaluation.crossfit import _trained_on
     from ..models.checkpoint import run_config
 
@@ -209,6 +209,9 @@ def held_out_distances(run, data, cache: dict | None = None,
     load = lambda p: cache.setdefault(str(Path(p).resolve()), SceneDataset.load(p) if Path(p).exists() else None)
     _student_t_checkpoint(run)
     model = load_model(run)
+    if spec is not None and spec_of(model) != spec:
+        raise ConfigError(f"--held-out {run}: its scene spec ({spec_of(model)}) is not that of the model to "
+                          f"calibrate ({spec}): its windows say nothing of that model's tails")
     ds = load(data)
     if ds is None:
         raise ConfigError(f"--held-out {run}:{data}: {data} does not exist")
@@ -264,12 +267,7 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
     target = load_model(checkpoint)
     cache: dict = {}
     leave_out = test_traffic(not_on) if not_on else set()
-    parts = [held_out_distances(run, data, cache, leave_out) for run, data in pairs]
-    for _, _, r in parts:
-        run_spec = spec_of(load_model(r["checkpoint"]))
-        if run_spec != target.spec:
-            raise ConfigError(f"--held-out {r['checkpoint']}: its scene spec ({run_spec}) is not that of "
-                              f"{checkpoint} ({target.spec}): its windows say nothing of that model's tails")
+    parts = [held_out_distances(run, data, cache, leave_out, target.spec) for run, data in pairs]
     emptied = [r for d2, _, r in parts if not len(d2)]  # every window of its file's test split left out
     parts = [p for p in parts if len(p[0])]
     if not parts:
