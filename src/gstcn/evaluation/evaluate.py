@@ -30,9 +30,7 @@ def _predictions(model, ds: SceneDataset, indices, batch_size: int, transform, a
             raise ConfigError("--adapt-spread streams one predictor's scenes in time order; a cross-fitted predictor "
                               "is several")
         for member, sub in model.parts(indices):
-            for b in scene_loader(ds, sub, batch_size, transform=transform):
-                p, dof = gaussian.predict_with_dof(member, *b.inputs)
-                yield b, p.double(), None if dof is None else dof.detach().double()
+            yield from _predictions(member, ds, sub, batch_size, transform, None, seed, log)
         return
     if adapt is None:  # dof: a Student-t predictor's per step [F] (or per vehicle and step), None for Gaussians
         for b in scene_loader(ds, indices, batch_size, transform=transform):
@@ -280,7 +278,8 @@ def evaluate_all(predictors: dict, ds: SceneDataset, split: str = "test", k: int
     vehicle within its own history (``past_cv_groups``). ``transform`` alters the gathered scenes
     first, for every predictor alike (e.g. ``experiments.corruption.Entering``); ``adapt``: every predictor's
     spread recalibrated causally (``AdaptSpread``; the means are the same as without); ``bootstrap``: the
-    means' RMSE, coverage and NLL also as intervals over resampled blocks of time (``Bootstrap``)."""
+    means' RMSE, coverage and NLL, the best of k's RMSE and each group's means also as intervals over
+    resampled blocks of time (``Bootstrap``; ``evaluate_predictor``)."""
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"the {split} split of this dataset is empty")
