@@ -62,6 +62,45 @@ def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
     return files
 
 
+def window_keys(ds: SceneDataset, idx) -> set:
+    """(recording, t0, centre vehicle id) of the scenes ``idx``: a window's identity across prepared files
+    (a fold file and a subset of it number their scenes differently, but not these)."""
+    idx = np.asarray(idx, dtype=np.int64)
+    vid = ds.trk_vid[ds.members[ds.sc_off[idx] + ds.sc_centre[idx]]]
+    rec = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
+    return set(zip(rec.tolist(), ds.sc_t0[idx].tolist(), vid.tolist()))
+
+
+def trained_on_windows(checkpoint, ds: SceneDataset, idx, cache: dict | None = None) -> tuple[Path, int] | None:
+    """(the first file, how many) where ``checkpoint``'s run trained on any of the windows ``idx`` of ``ds``,
+    or None: its own ``--data`` through its train and val splits, every other file it or its pre-training
+    trained on (``_trained_on``) through every scene in a split, as ``--extra-data`` adds them. Refused where
+    no config says what it trained on or such a file is not there. ``cache``: {path: its window keys}, for
+    runs that share their extra data."""
+    from ..models.checkpoint import run_config
+
+    files = _trained_on(checkpoint)
+    if not files:
+        raise ConfigError(f"{checkpoint}: no config.json beside its run folder says what it trained on, so "
+                          "its windows cannot be shown to be held out")
+    cache = {} if cache is None else cache
+    own = (run_config(checkpoint) or {}).get("data")
+    own = Path(own).resolve() if own else None
+    wanted = window_keys(ds, idx)
+    for f in files:
+        key = (str(f), f == own)
+        if key not in cache:
+            if not f.exists():
+                raise ConfigError(f"{checkpoint}: it trained on {f}, which is not there to check against")
+            other = SceneDataset.load(f)
+            seen = np.r_[other.indices("train"), other.indices("val")] if f == own else other.indices(None)
+            cache[key] = window_keys(other, seen)
+        shared = wanted & cache[key]
+        if shared:
+            return f, len(shared)
+    return None
+
+
 def _same_windows(a: SceneDataset, b: SceneDataset) -> bool:
     return (len(a) == len(b) and list(a.recordings) == list(b.recordings)
             and all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("sc_rec", "sc_t0", "sc_centre", "sc_n")))
@@ -79,7 +118,7 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
                           "for k = 0..K-1, one training run on each)")
     fold_of = np.full(len(ds), -1, np.int64)
     members, settings, seen_folds = [], None, []
-    holds_windows: dict[Path, bool] = {}  # per extra training file, whether it holds ds's windows (read once)
+    keys: dict = {}  # per training file, the window keys it trained on (the fold runs share their extra data)
     for k, c in enumerate(checkpoints):
         cfg = run_config(c)
         if cfg is None or not cfg.get("data"):
@@ -105,13 +144,12 @@ def cross_fitted(checkpoints, ds: SceneDataset, data_label: str) -> tuple[CrossF
         elif split != settings:
             raise ConfigError(f"--cross-fitted: {data}'s split ({split}) is not that of the first fold's ({settings}): "
                               "every fold from one --folds, --seed, --block and --fractions")
-        for other in _trained_on(c)[1:]:  # extra data, pre-training: none may hold these windows
-            if other not in holds_windows:  # the fold runs share their extra data: each file loaded once
-                holds_windows[other] = other.exists() and _same_windows(SceneDataset.load(other), ds)
-            if holds_windows[other]:
-                raise ConfigError(f"--cross-fitted: {c} also trained on {other}, which holds the windows of "
-                                  f"{data_label}: its fold's test windows were in its training")
         test = fold.split == TEST
+        # its own fold file's train and val, its extra data, its pre-training: none may hold its test windows
+        leak = trained_on_windows(c, fold, np.flatnonzero(test), keys)
+        if leak:
+            raise ConfigError(f"--cross-fitted: {c} also trained on {leak[0]}, which holds {leak[1]} of the windows "
+                              f"of {data_label}: its fold's test windows were in its training")
         clash = test & (fold_of >= 0)
         if clash.any():
             other = checkpoints[int(fold_of[np.flatnonzero(clash)[0]])]

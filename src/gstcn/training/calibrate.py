@@ -174,15 +174,6 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     return rec
 
 
-def window_keys(ds: SceneDataset, idx) -> set:
-    """(recording, t0, centre vehicle id) of the scenes ``idx``: a window's identity across prepared files
-    (a fold file and a subset of it number their scenes differently, but not these)."""
-    idx = np.asarray(idx, dtype=np.int64)
-    vid = ds.trk_vid[ds.members[ds.sc_off[idx] + ds.sc_centre[idx]]]
-    rec = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
-    return set(zip(rec.tolist(), ds.sc_t0[idx].tolist(), vid.tolist()))
-
-
 def test_traffic(data) -> set:
     """The recordings whose traffic ``data``'s test split is of: every recording of a recording group that
     holds one of its test scenes (files that repeat each other's vehicle-moments are one group)."""
@@ -193,16 +184,16 @@ def test_traffic(data) -> set:
 
 
 def held_out_distances(run, data, cache: dict | None = None, leave_out: set = frozenset(),
-                       spec=None) -> tuple[np.ndarray, np.ndarray, dict]:
+                       spec=None, keys: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
     ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
     Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
     split, or anywhere in its extra data or in what its pre-training stages or ``--init-from`` run trained on
     (read from the runs' config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is
     not there to say. ``leave_out``: recordings whose windows are not scored (``calibrate_on_held_out``'s
-    ``not_on``); ``spec``: the scene spec the run must have (that of the model to be calibrated)."""
-    from ..evaluation.crossfit import _trained_on
-    from ..models.checkpoint import run_config
+    ``not_on``); ``spec``: the scene spec the run must have (that of the model to be calibrated); ``cache`` /
+    ``keys``: the datasets / training files' window keys already read (runs that share their data)."""
+    from ..evaluation.crossfit import trained_on_windows
 
     run, data = Path(run), Path(data)
     cache = {} if cache is None else cache
@@ -219,23 +210,13 @@ def held_out_distances(run, data, cache: dict | None = None, leave_out: set = fr
     idx = ds.indices("test")
     if len(idx) == 0:
         raise ValueError(f"--held-out {run}:{data}: {data}'s test split is empty (the run's held-out windows)")
-    files = _trained_on(run)
-    if not files:
-        raise ConfigError(f"--held-out {run}: no config.json beside its run folder says what it trained on, so "
-                          "its windows cannot be shown to be held out")
-    test = window_keys(ds, idx)
-    own = (run_config(run) or {}).get("data")
-    own = Path(own).resolve() if own else None
-    for f in files:
-        other = load(f)
-        if other is None:
-            raise ConfigError(f"--held-out {run}: it trained on {f}, which is not there to check against {data}")
-        # its own --data: the train and val splits (the others': every scene, as --extra-data adds them)
-        seen = other.indices("train").tolist() + other.indices("val").tolist() if f == own else other.indices(None)
-        shared = test & window_keys(other, seen)
-        if shared:
-            raise ConfigError(f"--held-out {run}:{data}: the run trained on {len(shared)} of {data}'s "
-                              f"{len(test)} test windows (through {f}): they are not held out from it")
+    try:
+        leak = trained_on_windows(run, ds, idx, keys)
+    except ConfigError as e:
+        raise ConfigError(f"--held-out {e}") from None
+    if leak:
+        raise ConfigError(f"--held-out {run}:{data}: the run trained on {leak[1]} of {data}'s {len(idx)} test "
+                          f"windows (through {leak[0]}): they are not held out from it")
     rec_names = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
     keep = np.array([r not in leave_out for r in rec_names], bool)
     d2 = squared_distances(model, ds, idx[keep])[0] if keep.any() else np.zeros((0, ds.spec.fut_steps))
@@ -265,9 +246,9 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
     if len(set(named)) < len(named):
         raise ConfigError("--held-out: a RUN.ckpt:DATA.npz pair is given twice (its windows would count twice)")
     target = load_model(checkpoint)
-    cache: dict = {}
+    cache, keys = {}, {}
     leave_out = test_traffic(not_on) if not_on else set()
-    parts = [held_out_distances(run, data, cache, leave_out, target.spec) for run, data in pairs]
+    parts = [held_out_distances(run, data, cache, leave_out, target.spec, keys) for run, data in pairs]
     emptied = [r for d2, _, r in parts if not len(d2)]  # every window of its file's test split left out
     parts = [p for p in parts if len(p[0])]
     if not parts:
