@@ -141,6 +141,34 @@ def test_among_many_recordings_that_share_step_values_only_the_copy_is_linked():
     links = find_links(_tracks(df, {f"r{r:02d}": tf for r in range(60)}))
     assert [(ln.a, ln.b, ln.frame_offset, ln.vehicles) for ln in links] == [("r07", "r41", 15, 6)]
 
+
+def test_recordings_with_equal_steps_by_chance_are_not_joined_pair_by_pair(monkeypatch):
+    """highD-like recordings (ids 1..30 restarting in every file, positions with 2 decimals, smooth speeds)
+    share many (vehicle id, step) keys by chance, at scattered time offsets: only a pair with enough
+    vehicles equal at one offset is joined (the copy), not every pair sharing keys (quadratic in files)."""
+    from gstcn.data import overlap
+
+    rng = np.random.default_rng(0)
+    parts = []
+    for r in range(40):
+        for v in range(1, 31):
+            speed = rng.uniform(20, 35) + np.cumsum(rng.normal(0, 0.05, 200))
+            parts.append(pd.DataFrame({
+                "recording": f"r{r:02d}", "vehicle_id": v, "frame": np.arange(200),
+                "lon": np.round(np.cumsum(speed * 0.1), 2),
+                "lat": np.round(3.5 * (v % 3) + np.cumsum(rng.normal(0, 0.003, 200)), 2),
+                "lane": 1, "length": 4.5, "width": 1.8, "vclass": 2}))
+    df = pd.concat(parts, ignore_index=True)
+    copy = df[(df["recording"] == "r03") & (df["frame"] >= 40)].assign(recording="r30", frame=lambda d: d["frame"] - 40)
+    df = pd.concat([df[df["recording"] != "r30"], copy], ignore_index=True)
+    joined = []
+    real_link = overlap._link
+    monkeypatch.setattr(overlap, "_link", lambda m, a, b, *rest: joined.append((a, b)) or real_link(m, a, b, *rest))
+    tf = SourceTransform(np.eye(2), np.zeros(2))
+    links = find_links(_tracks(df, {f"r{r:02d}": tf for r in range(40)}))
+    assert [(ln.a, ln.b, ln.frame_offset) for ln in links] == [("r03", "r30", 40)] and links[0].vehicles > 20
+    assert joined == [("r03", "r30")]
+
 def test_recordings_sampled_at_5hz_are_linked_too():
     a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
     a["lon"] += 0.3 * np.sin(a["frame"] * 0.37 + a["vehicle_id"])

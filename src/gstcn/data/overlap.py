@@ -86,7 +86,7 @@ def find_links(tracks: Tracks, min_run: int = 10, min_vehicles: int = 2, tol: fl
     s = s[s.groupby(["vid", "qx", "qy"], sort=False)["rec"].transform("nunique") > 1]
     by_rec = {r: g for r, g in s.groupby("rec", sort=True)}
     links = []
-    for a, b in _candidate_pairs(s, -(-min_run // 2), min_vehicles):
+    for a, b in _candidate_pairs(s, min_run, min_vehicles):
         # one join per candidate pair of recordings: memory follows one pair's matches
         ln = _link(by_rec[a].merge(by_rec[b], on=["vid", "qx", "qy"], suffixes=("_a", "_b")), a, b,
                    min_run, min_vehicles, tol)
@@ -96,31 +96,44 @@ def find_links(tracks: Tracks, min_run: int = 10, min_vehicles: int = 2, tol: fl
     return links
 
 
-def _candidate_pairs(s: pd.DataFrame, min_keys: int, min_vehicles: int) -> list[tuple[str, str]]:
-    """The pairs of recordings, in name order, in which at least ``min_vehicles`` vehicle ids share at least
-    ``min_keys`` distinct steps each: a link needs ``min_vehicles`` vehicles with ``min_run`` equal steps at one
-    offset, and a step (seen at most twice per recording) gives at most two of them, so no other pair can
-    link. Counted from the distinct (vehicle, step, recording) rows, the pairs of each step's recordings as
-    integer codes, instead of joining every pair of recordings (quadratic: 200 recordings took 82 s, 1,000
-    would take half an hour)."""
+def _candidate_pairs(s: pd.DataFrame, min_run: int, min_vehicles: int) -> list[tuple[str, str]]:
+    """The pairs of recordings, in name order, that hold ``min_vehicles`` vehicle ids each with ``min_run``
+    or more equal steps at one and the same time offset: a link needs that (and a translation they agree
+    on, which ``_link`` finds), so no other pair can link. Counted over all recordings at once from each
+    step key's rows: the (pair, vehicle, offset) of every two rows of a key in two recordings, which are
+    exactly the rows that joining the pair would give. Instead of joining every pair of recordings
+    (quadratic: 200 recordings took 82 s) or every pair sharing a few keys (on highD-like recordings, ids
+    restarting per file and positions with 2 decimals, most pairs share some by chance; chance equal steps
+    scatter over offsets, a copy's line up on one)."""
     names, rec = np.unique(s["rec"].to_numpy().astype(str), return_inverse=True)
     vids, vid = np.unique(s["vid"].to_numpy(), return_inverse=True)
     key = s.groupby(["vid", "qx", "qy"], sort=False).ngroup().to_numpy()
-    # distinct (step key, recording, its vehicle), sorted by key (the key holds the vehicle: one per key)
-    kr = np.unique(np.stack([key, rec, vid], -1), axis=0)
-    start = np.flatnonzero(np.r_[True, kr[1:, 0] != kr[:-1, 0]])
-    size = np.diff(np.r_[start, len(kr)])
-    R, codes = len(names), []
-    for k in np.unique(size[size > 1]):  # the keys held by k recordings: their k (k - 1) / 2 pairs at once
+    frame = s["frame"].to_numpy(np.int64)
+    order = np.lexsort((frame, rec, key))  # rows sorted by key, then recording (the key holds the vehicle)
+    key, rec, vid, frame = key[order], rec[order], vid[order], frame[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    size = np.diff(np.r_[start, len(key)])
+    # each (pair, vehicle, offset) as one integer: pair and vehicle codes times the span of offsets
+    R, V, span = len(names), len(vids), 2 * int(frame.max() - frame.min()) + 1
+    if (R * R * V) * span >= 2 ** 62:
+        raise ValueError(f"{R} recordings of {V} vehicle ids over {span // 2} frames: too many to look for "
+                         "overlaps between them at once")
+    low, codes = int(frame.min() - frame.max()), []
+    for k in np.unique(size[size > 1]):  # the keys of k rows: their k (k - 1) / 2 pairs of rows at once
         rows = start[size == k][:, None] + np.arange(k)
-        recs = kr[rows, 1]  # [keys, k], each row ascending
         i, j = np.triu_indices(k, 1)
-        codes.append(((recs[:, i].astype(np.int64) * R + recs[:, j]) * len(vids) + kr[rows[:, :1], 2]).ravel())
+        ri, rj = rows[:, i].ravel(), rows[:, j].ravel()  # rec[ri] <= rec[rj]: sorted by recording
+        other = rec[ri] != rec[rj]
+        ri, rj = ri[other], rj[other]
+        # frame in a = frame in b + offset, a the first by name
+        codes.append(((rec[ri].astype(np.int64) * R + rec[rj]) * V + vid[ri]) * span + (frame[ri] - frame[rj] - low))
     if not codes:
         return []
-    pv, n = np.unique(np.concatenate(codes), return_counts=True)  # (pair, vehicle): its shared steps
-    pair, nv = np.unique(pv[n >= min_keys] // len(vids), return_counts=True)
-    pair = pair[nv >= min_vehicles]
+    code, n = np.unique(np.concatenate(codes), return_counts=True)
+    code = code[n >= min_run]  # (pair, vehicle, offset) with enough equal steps
+    pair, off = code // (V * span), code % span
+    po, nv = np.unique(pair * span + off, return_counts=True)  # vehicles per (pair, offset)
+    pair = np.unique(po[nv >= min_vehicles] // span)
     return [(str(names[c // R]), str(names[c % R])) for c in pair]
 
 
