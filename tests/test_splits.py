@@ -169,6 +169,15 @@ def test_recordings_with_equal_steps_by_chance_are_not_joined_pair_by_pair(monke
     assert [(ln.a, ln.b, ln.frame_offset) for ln in links] == [("r03", "r30", 40)] and links[0].vehicles > 20
     assert joined == [("r03", "r30")]
 
+def test_recordings_that_share_no_step_have_no_link():
+    """Two sites' files (no vehicle id in both, as MONA-East and MONA-Merge read together): nothing to join."""
+    a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
+    a["lon"] += 0.3 * np.sin(a["frame"] * 0.37 + a["vehicle_id"])
+    b = a.assign(recording="b", vehicle_id=a["vehicle_id"] + 100)
+    tf = SourceTransform(np.eye(2), np.zeros(2))
+    assert find_links(_tracks(pd.concat([a, b]), {"a": tf, "b": tf})) == []
+
+
 def test_recordings_sampled_at_5hz_are_linked_too():
     a = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10, recording="a")
     a["lon"] += 0.3 * np.sin(a["frame"] * 0.37 + a["vehicle_id"])

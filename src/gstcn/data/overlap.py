@@ -105,6 +105,8 @@ def _candidate_pairs(s: pd.DataFrame, min_run: int, min_vehicles: int) -> list[t
     (quadratic: 200 recordings took 82 s) or every pair sharing a few keys (on highD-like recordings, ids
     restarting per file and positions with 2 decimals, most pairs share some by chance; chance equal steps
     scatter over offsets, a copy's line up on one)."""
+    if s.empty:  # no step in two recordings
+        return []
     names, rec = np.unique(s["rec"].to_numpy().astype(str), return_inverse=True)
     vids, vid = np.unique(s["vid"].to_numpy(), return_inverse=True)
     key = s.groupby(["vid", "qx", "qy"], sort=False).ngroup().to_numpy()
