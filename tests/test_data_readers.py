@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import partial_tracks, weaving_tracks
+from conftest import partial_tracks, synthetic_tracks, weaving_tracks
 from gstcn.cli import main
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.ngsim import TXT_COLUMNS, detect_layout, read_ngsim, write_ngsim
@@ -222,6 +222,29 @@ def test_compressed_bom_quoted_header_and_blank_lines_are_read_like_the_plain_fi
     d.mkdir()
     (d / "a.txt.gz").write_bytes((tmp_path / "a.txt.gz").read_bytes())
     assert expand_paths([d]) == [d / "a.txt.gz"]
+
+
+def test_a_folder_is_searched_with_its_subfolders(tmp_path):
+    """A dataset's root (MONA's holds one folder per site) reads every file below it, in path order; hidden
+    folders and files (a .git, an editor's checkpoints) and files no reader takes are left out."""
+    from gstcn.data.sources import expand_paths, load_tracks
+    from gstcn.errors import DataError
+
+    df = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10)
+    for sub in ("site-b", "site-a", "site-a/late", ".hidden"):
+        (tmp_path / sub).mkdir()
+    write_ngsim(df, tmp_path / "site-b" / "x.txt", layout="txt")
+    write_ngsim(df.assign(vehicle_id=df["vehicle_id"] + 100), tmp_path / "site-a" / "y.txt", layout="txt")
+    write_ngsim(df, tmp_path / "site-a" / "late" / "z.txt", layout="txt")
+    write_ngsim(df, tmp_path / ".hidden" / "w.txt", layout="txt")
+    write_ngsim(df, tmp_path / "site-b" / ".v.txt", layout="txt")
+    (tmp_path / "site-a" / "notes.md").write_text("not data")
+    assert expand_paths([tmp_path]) == [tmp_path / "site-a" / "late" / "z.txt", tmp_path / "site-a" / "y.txt",
+                                        tmp_path / "site-b" / "x.txt"]
+    assert set(load_tracks([tmp_path]).sites.values()) == {"x", "y", "z"}
+    (tmp_path / "empty" / "deeper").mkdir(parents=True)
+    with pytest.raises(DataError, match="empty: folder .* holds no file a reader takes"):
+        expand_paths([tmp_path / "empty"])
 
 
 

@@ -155,7 +155,8 @@ def register(sub) -> None:
     s.set_defaults(fn=cmd_simulate)
 
     s = sub.add_parser("prepare", help="NGSIM / CommonRoad / simulated files -> cached training scenes")
-    s.add_argument("inputs", nargs="+", help="files or folders: NGSIM .txt/.csv, CommonRoad .xml")
+    s.add_argument("inputs", nargs="+",
+                   help="files or folders (searched with their subfolders): NGSIM .txt/.csv, CommonRoad .xml")
     s.add_argument("--out", required=True, help="output .npz")
     s.add_argument("--location", help="NGSIM US DOT CSV: keep only this Location (e.g. us-101, i-80)")
     add_commonroad_args(s)

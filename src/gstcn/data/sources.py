@@ -77,13 +77,27 @@ def _kinds() -> str:
     return "; ".join(f"{r.name}: {', '.join(r.suffixes)}" for r in READERS)
 
 
+def _folder_files(folder: Path) -> list[Path]:
+    """The files a reader takes in ``folder`` and its subfolders (a dataset's root, e.g. MONA's with one
+    folder per site), by path; hidden files and folders (``.git``, ``.ipynb_checkpoints``) left out."""
+    files = []
+    for f in folder.rglob("*"):
+        rel = f.relative_to(folder).parts
+        if any(part.startswith(".") for part in rel) or not f.is_file():
+            continue
+        if any(r.can_read(f) for r in READERS):
+            files.append(f)
+    return sorted(files)
+
+
 def expand_paths(paths) -> list[Path]:
+    """The files of ``paths``: files as given, folders searched with their subfolders."""
     out: list[Path] = []
     for p in map(Path, [paths] if isinstance(paths, (str, Path)) else paths):
         if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.is_file() and any(r.can_read(f) for r in READERS))
+            files = _folder_files(p)
             if not files:
-                raise DataError(f"{p}: folder holds no file a reader takes ({_kinds()})")
+                raise DataError(f"{p}: folder (with its subfolders) holds no file a reader takes ({_kinds()})")
             out += files
         elif p.exists():
             out.append(p)
