@@ -10,6 +10,7 @@ from gstcn.data.overlap import Link, find_links, group_recordings
 from gstcn.data.prepare import prepare, summarize
 from gstcn.data.scenes import SPLITS, SplitConfig, assign_splits
 from gstcn.data.tracks import SourceTransform, Tracks
+from gstcn.errors import DataError
 
 # pairs listed in ../shared/data/README.md (file numbers) that are both in the folder (file 7 is not)
 OVERLAPPING = {(4, 18), (4, 27), (13, 24), (14, 24), (15, 28), (18, 27), (21, 22), (25, 28)}
@@ -101,7 +102,7 @@ def test_two_files_that_disagree_on_a_shared_moment_are_an_error():
     b.loc[(b["vehicle_id"] == 2) & (b["frame"] == 50), "lon"] += 3.0  # vehicle 2 elsewhere at one moment
     tf = SourceTransform(np.eye(2), np.zeros(2))
     tr = _tracks(pd.concat([a, b]), {"a": tf, "b": tf})
-    with pytest.raises(ValueError, match=r"a and b hold the same moments .* disagree on vehicle 2 at frame 50"):
+    with pytest.raises(DataError, match=r"a and b hold the same moments .* disagree on vehicle 2 at frame 50"):
         find_links(tr, min_step=0.0)
 
 

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
+from ..errors import DataError
 from .tracks import FEET, Tracks
 
 
@@ -118,7 +119,7 @@ def _candidate_pairs(s: pd.DataFrame, min_run: int, min_vehicles: int) -> list[t
     # each (pair, vehicle, offset) as one integer: pair and vehicle codes times the span of offsets
     R, V, span = len(names), len(vids), 2 * int(frame.max() - frame.min()) + 1
     if (R * R * V) * span >= 2 ** 62:
-        raise ValueError(f"{R} recordings of {V} vehicle ids over {span // 2} frames: too many to look for "
+        raise DataError(f"{R} recordings of {V} vehicle ids over {span // 2} frames: too many to look for "
                          "overlaps between them at once")
     low, codes = int(frame.min() - frame.max()), []
     for k in np.unique(size[size > 1]):  # the keys of k rows: their k (k - 1) / 2 pairs of rows at once
@@ -177,7 +178,7 @@ def _check_agreement(tracks: Tracks, links: list[Link], tol_m: float) -> None:
         if (gap > tol_m).any():
             i = int(np.argmax(gap))
             r = both.iloc[i]
-            raise ValueError(
+            raise DataError(
                 f"{ln.a} and {ln.b} hold the same moments (offset {ln.frame_offset} frames, shown by "
                 f"{ln.vehicles} vehicles) but disagree on vehicle {int(r['vehicle_id'])} at frame "
                 f"{int(r['frame'])} of {ln.a}: positions {gap[i]:.3f} m apart ({int((gap > tol_m).sum())} such "
@@ -207,7 +208,7 @@ def group_recordings(recordings: list[str], links: list[Link]) -> dict[str, tupl
                 off = base - delta
                 if other in out:
                     if out[other][1] != off:
-                        raise ValueError(f"recordings {r} and {other}: their links give contradicting time "
+                        raise DataError(f"recordings {r} and {other}: their links give contradicting time "
                                          f"offsets ({out[other][1]} and {off} frames)")
                     continue
                 out[other] = (group, off)
