@@ -10,6 +10,7 @@ from gstcn.cli import main
 from gstcn.data.commonroad import read_commonroad
 from gstcn.data.ngsim import TXT_COLUMNS, detect_layout, read_ngsim, write_ngsim
 from gstcn.data.tracks import FEET
+from gstcn.errors import DataError
 
 
 def _txt_line(vid=1, frame=100, local_x=6.0, local_y=100.0, length=15.0, lane=1, gt0=1118846980000):
@@ -228,7 +229,6 @@ def test_a_folder_is_searched_with_its_subfolders(tmp_path):
     """A dataset's root (MONA's holds one folder per site) reads every file below it, in path order; hidden
     folders and files (a .git, an editor's checkpoints) and files no reader takes are left out."""
     from gstcn.data.sources import expand_paths, load_tracks
-    from gstcn.errors import DataError
 
     df = synthetic_tracks(n_lanes=2, per_lane=3, seconds=10)
     for sub in ("site-b", "site-a", "site-a/late", ".hidden"):
@@ -353,6 +353,37 @@ def test_files_read_in_chunks_give_the_same_tracks_and_name_the_right_line(tmp_p
     (tmp_path / "bad.csv").write_text("\n".join(bad) + "\n")
     with pytest.raises(ValueError, match=rf"bad\.csv: line {n}: field Local_X is not a number: 'oops'"):
         read_ngsim(tmp_path / "bad.csv", location="us-101")
+
+
+def test_files_streamed_in_small_blocks_read_and_name_lines_as_in_one_block(tmp_path, monkeypatch):
+    """The readers stream the file (gunzipped, byte order mark and blank lines dropped) in blocks of
+    BLOCK_BYTES instead of holding it whole: blocks that end inside a line, inside a run of blank lines or
+    inside the byte order mark give the same tracks, and errors name the same line, as one block."""
+    import gzip
+
+    import gstcn.data.ngsim as ngsim
+
+    write_ngsim(weaving_tracks(seconds=8), tmp_path / "a.csv", layout="csv", location="us-101")
+    head, *rows = (tmp_path / "a.csv").read_text().splitlines()
+    messy = [head, "", *rows[:40], "  \t", "", *rows[40:90], " ", *rows[90:]]
+    text = "\ufeff" + "\r\n".join(messy)  # CRLF line ends, the last line without one
+    (tmp_path / "m.csv").write_bytes(text.encode())
+    (tmp_path / "m.csv.gz").write_bytes(gzip.compress(text.encode()))
+    bad = list(messy)
+    bad[len(bad) - 3] = bad[len(bad) - 3].replace(",", ",oops", 1)  # Frame_ID of a late line
+    (tmp_path / "bad.csv").write_bytes("\r\n".join(bad).encode())
+    ragged = list(messy)
+    ragged[60] += ",1,2"
+    (tmp_path / "ragged.csv").write_text("\n".join(ragged) + "\n")
+    whole = read_ngsim(tmp_path / "a.csv").df
+    for block in (ngsim.BLOCK_BYTES, 2, 7, 64, 1000):
+        monkeypatch.setattr(ngsim, "BLOCK_BYTES", block)
+        for f in ("m.csv", "m.csv.gz"):
+            pd.testing.assert_frame_equal(read_ngsim(tmp_path / f).df, whole)
+        with pytest.raises(DataError, match=rf"bad\.csv: line {len(bad) - 2}: field Frame_ID is not a number"):
+            read_ngsim(tmp_path / "bad.csv")
+        with pytest.raises(DataError, match=r"ragged\.csv: malformed line: .*line 61, saw 27"):
+            read_ngsim(tmp_path / "ragged.csv")
 
 
 def test_the_original_columns_with_a_header_row_read_as_the_text_file(tmp_path):

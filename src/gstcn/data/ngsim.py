@@ -56,84 +56,132 @@ def _stem(path: Path) -> str:
     return Path(name).stem
 
 
-_BLANK = re.compile(rb"(?m)^[ \t\r\f\v]*(?:\n|\Z)")  # a line holding nothing but whitespace
+# a line holding nothing but whitespace: the first of a block, and any after a newline (a search for the
+# newline first: a pattern starting with ^ is tried at every byte, ten times slower)
+_BLANK_FIRST = re.compile(rb"[ \t\r\f\v]*(?=\n|\Z)")
+_BLANK_NEXT = re.compile(rb"\n[ \t\r\f\v]*(?=\n|\Z)")
+BLOCK_BYTES = 1 << 23  # bytes read from the file at a time
 
 
-def _raw_bytes(path: Path) -> bytes:
-    """The file's bytes: gunzipped where compressed, without a UTF-8 byte order mark, bare-CR line ends
-    (classic Mac) made newlines."""
-    import gzip
+class _CleanLines(io.RawIOBase):
+    """The file's bytes as a stream: gunzipped where compressed, without a UTF-8 byte order mark, bare-CR
+    line ends (classic Mac) made newlines, lines holding only whitespace dropped; read block by block, so a
+    whole US DOT CSV (1.5 GB) is never held. ``blank`` collects the file's line numbers (1-based) of the
+    dropped lines as the reader goes, ``lines`` counts the lines seen."""
 
-    with open(path, "rb") as fh:
-        data = fh.read()
-    if data[:2] == b"\x1f\x8b":
+    def __init__(self, path: Path):
+        import gzip
+
+        self.path = path
+        self.fh = open(path, "rb")
+        if self.fh.read(2) == b"\x1f\x8b":
+            self.fh.close()
+            self.fh = gzip.open(path, "rb")
+        else:
+            self.fh.seek(0)
+        self.first, self.cr_only, self.eof = True, False, False
+        self.tail = b""  # the start of a line not ended yet
+        self.out, self.pos, self.end = b"", 0, 0  # cleaned bytes; out[pos:end] not handed out yet
+        self.blank: list[int] = []
+        self.lines = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def _fill(self) -> None:
         try:
-            data = gzip.decompress(data)
+            block = self.fh.read(BLOCK_BYTES)
         except (OSError, EOFError) as exc:
-            raise DataError(f"{path}: damaged gzip file: {exc}") from None
-    if data.startswith(b"\xef\xbb\xbf"):
-        data = data[3:]
-    if b"\n" not in data and b"\r" in data:
-        data = data.replace(b"\r", b"\n")
-    return data
+            raise DataError(f"{self.path}: damaged gzip file: {exc}") from None
+        if self.first:
+            self.first = False
+            if block.startswith(b"\xef\xbb\xbf"):
+                block = block[3:]
+            self.cr_only = b"\n" not in block and b"\r" in block
+        if self.cr_only:
+            block = block.replace(b"\r", b"\n")
+        data = self.tail + block
+        end = data.rfind(b"\n") + 1 if block else len(data)  # hold back the last line until its end is read
+        self.tail, self.eof = (data[end:], False) if block else (b"", True)
+        first = _BLANK_FIRST.match(data, 0, end) if end else None
+        spans = ([(0, min(first.end() + 1, end))] if first else []) + [
+            (m.start() + 1, min(m.end() + 1, end)) for m in _BLANK_NEXT.finditer(data, 0, end) if m.start() + 1 < end]
+        pieces, prev, line = [], 0, self.lines + 1  # prev: the end of the last blank line; line: prev's line
+        for a, b in spans:  # (the end after the final newline is no line)
+            line += data.count(b"\n", prev, a)
+            self.blank.append(line)
+            pieces.append(data[prev:a])
+            prev = b
+            line += 1
+        self.lines += data.count(b"\n", 0, end) + (1 if self.eof and data and not data.endswith(b"\n") else 0)
+        if pieces:
+            pieces.append(data[prev:end])
+            self.out = b"".join(pieces)
+            self.end = len(self.out)
+        else:  # the block as read (no copy)
+            self.out, self.end = data, end
+        self.pos = 0
+
+    def readinto(self, b) -> int:
+        while self.pos >= self.end:
+            if self.eof:
+                return 0
+            self._fill()
+        n = min(len(b), self.end - self.pos)
+        b[:n] = memoryview(self.out)[self.pos:self.pos + n]
+        self.pos += n
+        return n
+
+    def close(self) -> None:
+        self.fh.close()
+        super().close()
+
+    def file_line(self, k) -> np.ndarray:
+        """The file's line number of the k-th line handed out (1-based, blank lines skipped)."""
+        blank = np.asarray(self.blank, np.int64)
+        return np.asarray(k, np.int64) + np.searchsorted(blank - np.arange(len(blank)), k, side="right")
 
 
 CHUNK_ROWS = 200_000  # rows parsed at a time (25 columns of them: about 40 MB)
 
 
 def _table(path: Path, header: bool, select=None, **kw) -> pd.DataFrame:
-    """pandas.read_csv on the file's bytes (``_raw_bytes``; undecodable bytes replaced, the numeric checks
-    then name the line); lines holding only whitespace are dropped; a malformed line is an error naming the
-    file and line. Column ``_line`` holds each row's line number in the file, for the errors of later checks.
-    ``select`` (chunk -> chunk) cuts every chunk of ``CHUNK_ROWS`` rows as it is parsed (columns, rows of
-    one site). Memory stays about the file's bytes plus what is kept: the bytes are parsed in place unless
-    blank lines must go first."""
-    data = _raw_bytes(path)
-    n_lines = data.count(b"\n") + (0 if data.endswith(b"\n") or not data else 1)
-    blank, pieces, prev, line = [], [], 0, 1
-    for m in _BLANK.finditer(data):
-        if m.start() >= len(data):
-            break  # the end after the final newline is no line
-        line += data.count(b"\n", prev, m.start())
-        blank.append(line)
-        pieces.append(data[prev:m.start()])
-        prev = m.end()
-        line += 1
-    if blank:  # parse without them (one copy of the data)
-        pieces.append(data[prev:])
-        data = b"".join(pieces)
-    del pieces
-    keep = np.delete(np.arange(1, n_lines + 1, dtype=np.int64), np.asarray(blank, np.int64) - 1)
-    lines = keep[1:] if header else keep  # the file's line of each data row, in order
+    """pandas.read_csv on the file's cleaned bytes (``_CleanLines``: streamed, undecodable bytes replaced,
+    the numeric checks then name the line); a malformed line is an error naming the file and line. Column
+    ``_line`` holds each row's line number in the file, for the errors of later checks. ``select`` (chunk
+    -> chunk) cuts every chunk of ``CHUNK_ROWS`` rows as it is parsed (columns, rows of one site), so memory
+    follows what is kept, not the file."""
     parts, done = [], 0
+    src = _CleanLines(path)
     try:
         with warnings.catch_warnings():
             # a column of mixed types in a chunk is the numeric checks' to name by line, not pandas' DtypeWarning
             warnings.simplefilter("ignore", pd.errors.DtypeWarning)
             # in chunks, each cut to what ``select`` keeps before the next is parsed: a whole US DOT CSV (25
-            # columns, 11.8 M rows) as one frame would take GBs beside its bytes
-            for chunk in pd.read_csv(io.BytesIO(data), engine="c", skip_blank_lines=True, chunksize=CHUNK_ROWS,
-                                     header=0 if header else None, encoding="utf-8", encoding_errors="replace", **kw):
+            # columns, 11.8 M rows) as one frame would take GBs
+            for chunk in pd.read_csv(io.BufferedReader(src, BLOCK_BYTES), engine="c", skip_blank_lines=True,
+                                     chunksize=CHUNK_ROWS, header=0 if header else None, encoding="utf-8",
+                                     encoding_errors="replace", **kw):
                 n = len(chunk)
-                if done + n > len(lines):
-                    raise DataError(f"{path}: could not map the rows read to lines of the file (more than "
-                                    f"{len(lines)} rows, {len(lines)} non-empty lines)")
                 some = chunk.notna().any(axis=1).to_numpy()  # (before _line: a row of NaNs alone, ",,,", is no row)
-                chunk["_line"] = lines[done:done + n]
+                # the k-th non-blank line (the header the first) is the chunk's row k - 1 - header - done
+                chunk["_line"] = src.file_line(np.arange(done + 1, done + n + 1) + (1 if header else 0))
                 done += n
                 chunk = chunk[some] if not some.all() else chunk
                 parts.append(select(chunk) if select is not None else chunk)
     except pd.errors.ParserError as exc:
         # pandas counts the lines it was given; name the file's own line (blank lines were taken out)
-        msg = re.sub(r"line (\d+)", lambda m: f"line {keep[int(m[1]) - 1]}" if 0 < int(m[1]) <= len(keep)
+        msg = re.sub(r"line (\d+)", lambda m: f"line {int(src.file_line(int(m[1])))}" if int(m[1]) > 0
                      else m[0], str(exc))
         raise DataError(f"{path}: malformed line: {msg}") from None
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: no data rows") from None
-    del data
-    if done != len(lines):
+    finally:
+        src.close()
+    n_rows = src.lines - len(src.blank) - (1 if header else 0)  # the non-blank lines after the header
+    if done != n_rows and done:
         raise DataError(f"{path}: could not map the rows read to lines of the file ({done} rows, "
-                        f"{len(lines)} non-empty lines)")
+                        f"{n_rows} non-empty lines)")
     if not parts or not sum(map(len, parts)):
         raise DataError(f"{path}: no data rows")
     return pd.concat(parts, ignore_index=True)
