@@ -138,6 +138,15 @@ def test_replay_feeds_a_file_through_the_online_predictor(tiny_data, tiny_checkp
     assert two["rmse_m"] == pytest.approx(one["rmse_m"], abs=1e-4)
     with pytest.raises(SystemExit, match="give --onnx"):
         main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--workers", "2"])
+    # a rate that is not the tracks' 10 Hz or a whole fraction of it is refused, not fed at another
+    for hz in ("0", "-5", "20", "3"):
+        assert main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--seconds", "2", "--hz", hz]) == 2
+        assert f"--hz {float(hz):g}: frames are fed at the tracks' 10 Hz or a whole fraction" in capsys.readouterr().err
+    # the whole frame as one graph: the same frames, reported as such
+    assert main(["replay", str(raw), "--checkpoint", str(tiny_checkpoint), "--seconds", "2", "--hz", "2.5",
+                 "--neighbourhood", "frame"]) == 0
+    graph = json.loads(capsys.readouterr().out)
+    assert graph["neighbourhood"] == "frame" and graph["hz"] == 2.5 and graph["frames"] == 5
     # a checkpoint on another inference path: the fused kernels give the eager model's errors
     from gstcn.deploy.export import available
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import synthetic_tracks
+from conftest import synthetic_tracks, weaving_tracks
 from gstcn.data.batching import collate_scenes
 from gstcn.data.scenes import SceneConfig, build_scenes
 from gstcn.data.tracks import SourceTransform, Tracks
@@ -22,6 +22,7 @@ from gstcn.deploy.export import (
     optimize,
 )
 from gstcn.deploy.online import OnlinePredictor
+from gstcn.errors import ConfigError
 from gstcn.models.gstcn import GSTCN, GSTCNConfig
 from gstcn.models.reference import reference_forward
 from gstcn.spec import spec_of
@@ -505,6 +506,39 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     assert out.latency_ms > 0 and out.model_ms > 0
 
 
+def test_online_predictor_predicts_each_vehicle_as_the_centre_of_its_own_scene(model):
+    """A frame of a road longer than a scene (4 lanes, vehicles over 150 m): every vehicle is predicted as
+    ``gstcn prepare`` made it a scene's centre (members within +-100 m and one lane each side), which is
+    what the model was trained and evaluated on: each centre of the batch path's scenes at that moment gets
+    the batch path's prediction. The whole frame as one graph (``neighbourhood="frame"``) does not."""
+    df = weaving_tracks(seconds=12, n_lanes=4, per_lane=6)
+    tracks = Tracks(df, {}, source="test")
+    ds = build_scenes(tracks, SceneConfig())
+    t0 = int(np.bincount(ds.sc_t0).argmax())  # the moment with the most scenes
+    scenes = np.flatnonzero(ds.sc_t0 == t0)
+    assert len(scenes) == 24 and (ds.sc_n[scenes] < 24).all()  # every vehicle a centre, none sees all
+    frames = t0 - 2 * np.arange(ds.config.hist_steps)[::-1]
+    online = {mode: OnlinePredictor(model, neighbourhood=mode) for mode in ("scene", "frame")}
+    for f in frames:
+        g = df[df["frame"] == f]
+        outs = {mode: pred.update(f * 0.1, g["vehicle_id"].to_numpy(), g[["lon", "lat"]].to_numpy(),
+                                  lanes=g["lane"].to_numpy()) for mode, pred in online.items()}
+    b = collate_scenes(ds, scenes)
+    with torch.no_grad():
+        p = model(*b.inputs).double().numpy()
+    gap = {"scene": 0.0, "frame": 0.0}
+    for k, s in enumerate(scenes):
+        c = int(b.centre[k])
+        vid = ds.trk_vid[ds.members[ds.sc_off[s] + c]]
+        batch_mean = p[k, c, :, :2] + b.origin[k].numpy()
+        for mode, out in outs.items():
+            gap[mode] = max(gap[mode], float(np.abs(out.by_id(vid)[0] - batch_mean).max()))
+    assert gap["scene"] < 1e-4
+    assert gap["frame"] > 1e-2
+    with pytest.raises(ConfigError, match="neighbourhood"):
+        OnlinePredictor(model, neighbourhood="graph")
+
+
 def test_online_predictor_orders_vehicles_as_the_model_was_trained_without_lanes_too(model):
     """A model trained in the lane order (every model prepared by default; its spec says so) gets a frame
     without lanes in the lane order too, each vehicle's lane from its lateral position as data preparation
@@ -644,6 +678,9 @@ def test_online_rejects_bad_frames(model):
     pred.update(0.0, [1], [(0.0, 0.0)])
     with pytest.raises(ValueError, match="increasing time"):
         pred.update(0.0, [1], [(0.0, 0.0)])
+    # within the frame times' tolerance of the last: the same moment, whose positions would never be read
+    with pytest.raises(ValueError, match=r"increasing time.*the same moment"):
+        pred.update(5e-7, [1], [(10.0, 0.0)])
     with pytest.raises(ValueError, match="duplicate"):
         pred.update(0.2, [1, 1], [(0.0, 0.0), (1.0, 0.0)])
     with pytest.raises(ValueError, match=r"\[n, 2\]"):

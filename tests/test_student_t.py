@@ -185,6 +185,8 @@ def test_dof_is_learned_and_travels_through_checkpoint_evaluate_predict_export_a
     for k in range(16):
         out = online.update(k * 0.2, [1, 2], [(20 * k * 0.2, 1.8), (30 + 22 * k * 0.2, 5.5)])
     np.testing.assert_allclose(out.dof, dof.numpy(), rtol=1e-6)
+    out.dof[:] = 100.0  # the caller's copy: the next call's dof are the model's still
+    np.testing.assert_allclose(online.update(16 * 0.2, [1, 2], [(64.0, 1.8), (100.4, 5.5)]).dof, dof.numpy(), rtol=1e-6)
 
 
 def test_an_ensemble_of_t_models_is_a_t_and_init_from_a_gaussian_model_starts_a_t_run(tmp_path):

@@ -57,7 +57,8 @@ def cmd_replay(a) -> int:
     settings = adapt_settings(a)
     adapt = None if settings is None else settings.adapter(spec_of(model).fut_steps)
     res = replay(model, a.source, a.recording, a.seconds, a.hz, a.realtime, a.start,
-                 progress=print if a.verbose else None, adapt=adapt, road_frame=a.road_frame, lanes=a.lanes)
+                 progress=print if a.verbose else None, adapt=adapt, road_frame=a.road_frame, lanes=a.lanes,
+                 neighbourhood=a.neighbourhood)
     print(json.dumps(res, indent=2))
     return 0
 
@@ -82,7 +83,11 @@ def register(sub) -> None:
     s.add_argument("--recording", help="which recording of the file (default: the first)")
     s.add_argument("--seconds", type=float, default=30.0)
     s.add_argument("--start", type=float, help="seconds into the recording")
-    s.add_argument("--hz", type=float, default=10.0, help="frame rate fed to the predictor (10 or 5)")
+    s.add_argument("--hz", type=float, default=10.0,
+                   help="frame rate fed to the predictor: the tracks' 10 Hz or a whole fraction (5, 2.5, ...)")
+    s.add_argument("--neighbourhood", choices=["scene", "frame"], default="scene",
+                   help="scene: each vehicle predicted as the centre of its own scene, as trained (default); "
+                        "frame: the whole frame as one graph (one cheaper pass)")
     s.add_argument("--realtime", action="store_true", help="wait between frames as a live stack would")
     s.add_argument("--verbose", action="store_true", help="print every call's latency")
     add_commonroad_args(s)

@@ -24,7 +24,12 @@ the road"). The means are the model's; ``OnlinePrediction.dof`` is then the fitt
 Vehicles are put in the canonical order the model was trained in (its spec's ``order``, ``data/scenes.py``:
 by lane, front to rear within a lane, for every model trained on data prepared by default; a vehicle whose
 lane is not given, 0, is placed by its lateral position in 3.66 m lanes from lat 0, as data preparation
-places it) and predicted in one pass: the whole frame is one graph. (Until 2026-12-24 a frame without lanes
+places it). Each vehicle is predicted as the centre of its own scene, as the model was trained and evaluated:
+the vehicles within +-``lon_range`` m of it (the spec's) in its lane or the ``adjacent_lanes`` on each side
+(within ``lateral_range`` m where a lane is unknown), all of the frame's scenes in one batched pass
+(``neighbourhood="scene"``, the default). ``neighbourhood="frame"`` predicts the whole frame as one graph
+instead, a cheaper pass that the model never saw in training (the default until 2026-12-25: on the US-101
+test split's moments its 5 s errors were 4.6% larger). (Until 2026-12-24 a frame without lanes
 was ordered front to rear across lanes, which a model trained in lane order reads about 13% worse:
 docs/results/vehicle-order/.) Coordinates are
 the caller's: with ``transform`` (a ``SourceTransform``) positions are mapped onto the road frame the
@@ -43,7 +48,7 @@ import numpy as np
 import torch
 
 from ..data.frame import from_model_frame, to_model_frame
-from ..data.scenes import canonical_order
+from ..data.scenes import SceneConfig, canonical_order
 from ..data.tracks import SourceTransform
 from ..errors import ConfigError, DataError
 from ..gaussian import fixed_dof, is_axes, mahalanobis2
@@ -52,6 +57,7 @@ from ..spec import SceneSpec, spec_of
 
 MAX_T = 1e11  # s: beyond it float64 seconds cannot tell the 0.2 s steps apart to the millisecond
 LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
+NEIGHBOURHOODS = ("scene", "frame")  # what each vehicle is predicted with (module docstring)
 
 
 def time_tolerance(t: float) -> float:
@@ -106,11 +112,22 @@ class _Track:
 
 class OnlinePredictor:
     def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
-                 transform: SourceTransform | None = None, order: str | None = None, adapt=None):
+                 transform: SourceTransform | None = None, order: str | None = None, adapt=None,
+                 neighbourhood: str = "scene", adjacent_lanes: int = SceneConfig.adjacent_lanes,
+                 lateral_range: float = SceneConfig.lateral_range):
         """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
         what its checkpoint or exported file says). ``order``: the canonical vehicle order, by default the
         spec's (the one the model was trained in). ``adapt``: a ``SpreadAdapter`` for the spec's future
-        steps, to recalibrate the spread from the predictor's own errors (module docstring)."""
+        steps, to recalibrate the spread from the predictor's own errors (module docstring).
+        ``neighbourhood``: "scene" (each vehicle the centre of its own scene: the spec's ``lon_range``,
+        ``adjacent_lanes`` lanes each side, ``lateral_range`` m where a lane is unknown; the defaults are
+        ``gstcn prepare``'s) or "frame" (the whole frame one graph)."""
+        if neighbourhood not in NEIGHBOURHOODS:
+            raise ConfigError(f"neighbourhood: {neighbourhood!r}; use one of {', '.join(NEIGHBOURHOODS)}")
+        if not (adjacent_lanes >= 0 and lateral_range > 0):
+            raise ConfigError(f"adjacent_lanes must be >= 0 and lateral_range > 0, got {adjacent_lanes}, "
+                              f"{lateral_range}")
+        self.neighbourhood, self.adjacent_lanes, self.lateral_range = neighbourhood, adjacent_lanes, lateral_range
         self.model = model.eval() if hasattr(model, "eval") else model
         self.spec = spec or spec_of(model)
         self.hist_steps, self.dt, self.max_gap = self.spec.hist_steps, self.spec.dt, max_gap
@@ -171,33 +188,59 @@ class OnlinePredictor:
             fit = self.adapt.fit() if self.adapt is not None else None
             return OnlinePrediction(t, ids, np.zeros((0, F, 2)), np.zeros((0, F, 2, 2)),
                                     np.zeros((0, self.hist_steps), bool), 0.0, 0.0,
-                                    self.dof if fit is None else fit[1])
+                                    (None if self.dof is None else self.dof.copy()) if fit is None else fit[1])
         hist, mask = self._history(t, ids)
         # the order the model was trained in (its spec); without lanes the lane order takes them from lat
         order = self.order or self.spec.order
         vid_key = np.arange(n) if ids.dtype.kind not in "iu" else ids
         perm = canonical_order(lane_arr, road[:, 0], road[:, 1], vid_key, order)
         hist, mask, ids_o, lens_o = hist[perm], mask[perm], ids[perm], lens[perm]
-        centre = 0 if ego is None else int(np.flatnonzero(ids_o == ego)[0])
+        if self.neighbourhood == "frame":  # one scene of every vehicle, its origin the ego's
+            members = np.arange(n)[None]
+            centre = np.array([0 if ego is None else int(np.flatnonzero(ids_o == ego)[0])])
+            veh = np.ones((1, n), bool)
+        else:  # a scene per vehicle, its members in canonical order (padded), it their centre
+            members, centre, veh = self._scenes(road[perm], lane_arr[perm])
         # the histories are road-frame metres already (converted as they were stored)
-        rel, origin = to_model_frame(hist[None], mask[None], np.array([centre]))
-        x = (torch.tensor(rel, dtype=torch.float32), torch.from_numpy(mask[None]),
-             torch.ones(1, n, dtype=torch.bool))
+        hm = mask[members] & veh[..., None]
+        rel, origin = to_model_frame(hist[members], hm, centre)
+        x = (torch.tensor(rel, dtype=torch.float32), torch.from_numpy(hm), torch.from_numpy(veh))
         t_model = time.perf_counter()
         with torch.no_grad():
-            p = self.model(*x)[0].double()
+            out = self.model(*x).double()
         model_ms = (time.perf_counter() - t_model) * 1e3
-        dof = self.dof
+        if self.neighbourhood == "frame":
+            p, origin = out[0], np.broadcast_to(origin[0], (n, 2))
+        else:
+            p = out[np.arange(n), centre]  # [n, F, 5]: each vehicle as its own scene's centre
+        dof = None if self.dof is None else self.dof.copy()  # the caller's to change
         if self.adapt is not None:
             own = p.clone()
-            own[..., :2] += torch.from_numpy(origin[0])
+            own[..., :2] += torch.from_numpy(np.ascontiguousarray(origin))[:, None]
             self._made.append(_Made(t, ids_o, own, np.zeros((len(ids_o), self.spec.fut_steps), bool)))
             p, d = self.adapt.apply(p, None if dof is None else torch.from_numpy(dof))
             dof = None if d is None else d.numpy()
-        mu, cov = from_model_frame(p.numpy(), origin[0], self.transform, lens_o)
+        mu, cov = from_model_frame(p.numpy(), origin, self.transform, lens_o)
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
         return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, dof)
+
+    def _scenes(self, road: np.ndarray, lane: np.ndarray):
+        """Every vehicle's scene, as ``gstcn prepare`` cuts them (``data/scenes.build_scenes``): for vehicles
+        in canonical order with road positions [n, 2] and lanes [n] (0 unknown), members [n, M] (indices,
+        padded), each scene's centre index among its members [n] and the members' mask [n, M]."""
+        lon, lat = road[:, 0], road[:, 1]
+        near = np.abs(lon[None, :] - lon[:, None]) <= self.spec.lon_range
+        known = (lane[None, :] > 0) & (lane[:, None] > 0)
+        lane_ok = np.where(known, np.abs(lane[None, :] - lane[:, None]) <= self.adjacent_lanes,
+                           np.abs(lat[None, :] - lat[:, None]) <= self.lateral_range)
+        m = near & lane_ok  # [centres, vehicles]; the diagonal holds
+        count = m.sum(1)
+        veh = np.arange(count.max())[None, :] < count[:, None]
+        members = np.zeros(veh.shape, np.int64)
+        members[veh] = np.nonzero(m)[1]  # row-major: each row's members in canonical order
+        centre = np.cumsum(m, axis=1)[np.arange(len(m)), np.arange(len(m))] - 1
+        return members, centre, veh
 
     def _score(self, t: float, ids, road, prev_call: float | None) -> None:
         """Hand the adapter the errors of the earlier predictions whose target times this frame has reached:
@@ -269,8 +312,10 @@ class OnlinePredictor:
         if not np.isfinite(t) or abs(t) > MAX_T:
             raise DataError(f"t must be a finite number of seconds within +-{MAX_T:g} (epoch seconds are fine), "
                             f"got {t}")
-        if self._last_t is not None and t <= self._last_t:
-            raise DataError(f"frames must come in increasing time: t={t} after t={self._last_t}")
+        if self._last_t is not None and t <= self._last_t + time_tolerance(t):
+            # (a frame within the tolerance of the last is the same moment: its positions would never be read)
+            raise DataError(f"frames must come in increasing time: t={t} after t={self._last_t}"
+                            + (" (the same moment, within the frame times' tolerance)" if t > self._last_t else ""))
         ids = np.asarray(ids)
         if ids.ndim != 1:
             raise DataError(f"frame at t={t}: ids must be one-dimensional, got shape {ids.shape}")

@@ -14,6 +14,7 @@ import torch
 
 from ..data.sources import load_tracks, reads_lanelets
 from ..data.tracks import FRAME_DT, LANE_NUMBERINGS, ROAD_FRAMES
+from ..errors import ConfigError
 from ..evaluation.metrics import COVERAGE_LEVELS
 from ..gaussian import ellipse_radius2
 from ..spec import spec_of
@@ -24,26 +25,32 @@ REPORT_HORIZONS_S = (1.0, 3.0)  # seconds after t0 at which replay scores the pr
 
 def replay(model, source, recording: str | None = None, seconds: float = 30.0, hz: float = 10.0,
            realtime: bool = False, start: float | None = None, progress=None, adapt=None,
-           road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0]) -> dict:
-    """Replay ``seconds`` of one recording at ``hz``; ``adapt``: a ``SpreadAdapter`` handed to the online
-    predictor (its spread recalibrated from its own errors as the replay goes); ``road_frame`` / ``lanes``:
-    how a CommonRoad file is read (as ``gstcn prepare``'s flags; the model's training data's). Returns
+           road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0],
+           neighbourhood: str = "scene") -> dict:
+    """Replay ``seconds`` of one recording at ``hz`` (the tracks' 10 Hz or a whole fraction of it: 5, 2.5,
+    2); ``adapt``: a ``SpreadAdapter`` handed to the online predictor (its spread recalibrated from its own
+    errors as the replay goes); ``road_frame`` / ``lanes``: how a CommonRoad file is read (as ``gstcn
+    prepare``'s flags; the model's training data's); ``neighbourhood``: the online predictor's. Returns
     latencies, the RMSE and the share of true positions inside the 68% / 95% ellipses at the report horizons."""
+    per_s = int(round(1 / FRAME_DT))  # track frames per second
+    step = per_s / hz if hz > 0 else 0.0
+    if not (step >= 1 and abs(step - round(step)) < 1e-9):
+        raise ConfigError(f"--hz {hz:g}: frames are fed at the tracks' {per_s} Hz or a whole fraction of it "
+                          f"({per_s}, {per_s / 2:g}, {per_s / 3:g}, ... Hz)")
+    step = int(round(step))
     tracks = load_tracks([source], road_frame=road_frame, lanes=lanes)
     df = tracks.df
     rec = recording or tracks.recordings[0]
     if rec not in tracks.recordings:
         raise ValueError(f"{source}: no recording {rec!r}; it has {', '.join(tracks.recordings)}")
     d = df[df["recording"] == rec]
-    per_s = int(round(1 / FRAME_DT))  # source frames per second
-    step = max(1, int(round(per_s / hz)))
     frames = np.sort(d["frame"].unique())
     f0 = frames[0] if start is None else frames[0] + int(start * per_s)
     frames = frames[(frames >= f0) & (frames < f0 + seconds * per_s) & ((frames - f0) % step == 0)]
     if len(frames) == 0:
         raise ValueError(f"{source}: recording {rec} has no frames in the requested window")
     tf = tracks.transforms.get(rec)
-    pred = OnlinePredictor(model, transform=tf, adapt=adapt)
+    pred = OnlinePredictor(model, transform=tf, adapt=adapt, neighbourhood=neighbourhood)
     spec = spec_of(model)
     horizons = [(h, spec.step_at(h)) for h in REPORT_HORIZONS_S if spec.step_at(h) is not None]
     by_frame = {f: g for f, g in d[d["frame"].isin(frames)].groupby("frame")}
@@ -92,7 +99,8 @@ def replay(model, source, recording: str | None = None, seconds: float = 30.0, h
             progress(f"t={t:6.1f} s  vehicles={len(out.ids):3d}  latency={out.latency_ms:6.2f} ms")
     lat = np.asarray(latencies)
     e = pd.DataFrame(errs, columns=["horizon_s", "error_m"] + [f"in_{p:g}" for p in COVERAGE_LEVELS])
-    return {"source": str(source), "recording": rec, "frames": len(lat), "hz": hz, "realtime": realtime,
+    return {"source": str(source), "recording": rec, "frames": len(lat), "hz": per_s / step, "realtime": realtime,
+            "neighbourhood": neighbourhood,
             "vehicles_per_frame": float(np.mean(sizes)), "max_vehicles": int(np.max(sizes)),
             "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
                            "max": float(lat.max())},
