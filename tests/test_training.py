@@ -17,6 +17,7 @@ from gstcn.cli import main
 from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare
 from gstcn.data.scenes import SceneDataset, SplitConfig
+from gstcn.errors import ConfigError
 from gstcn.evaluation.evaluate import evaluate_all
 from gstcn.models.gstcn import GSTCNConfig
 from gstcn.models.registry import build_model
@@ -594,6 +595,40 @@ def test_last_checkpoint_every_epoch_damaged_last_falls_back_and_resume_extends(
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
     (run / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match="config.json: the run's config is unreadable"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+
+
+def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_config(ngsim_data, tmp_path, capsys):
+    """--resume goes on with the run's own settings and data: other scenes under --data (the run would train
+    and select its best epoch on them while its config names the first), --epochs below the epochs done
+    (the config was rewritten before Lightning refused, and every later resume failed) and checkpoints
+    without config.json (the settings would be today's options, the optimizer the old run's) are refused,
+    leaving the run as it was; the same data moved elsewhere is taken, and recorded."""
+    import shutil
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    run = tmp_path / "run"
+    train(data, run, GSTCNConfig(), TrainConfig(epochs=2, batch_size=16, patience=0), progress=False,
+          train_indices=tr, val_indices=va)
+    before = (run / "config.json").read_text()
+    with pytest.raises(ConfigError, match=r"--epochs 1 on resume, but the run has done 2 epochs"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=1)
+    other = ds.subset(np.arange(len(ds) // 2))
+    other.save(tmp_path / "other.npz")
+    with pytest.raises(ConfigError, match=r"--data .*other\.npz holds other scenes"):
+        train(tmp_path / "other.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    assert (run / "config.json").read_text() == before
+    capsys.readouterr()
+    shutil.copyfile(data, tmp_path / "moved.npz")
+    train(tmp_path / "moved.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=3)
+    err = capsys.readouterr().err
+    assert "with its own settings" in err and "read from" in err and "moved.npz" in err
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["data"] == str((tmp_path / "moved.npz").resolve()) and saved["train"]["epochs"] == 3
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 2
+    (run / "config.json").unlink()
+    with pytest.raises(ConfigError, match="no config.json"):
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
 
 

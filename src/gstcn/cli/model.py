@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -60,9 +61,18 @@ def cmd_train(a) -> int:
     if note and not a.resume:
         print(f"note: {note}", file=sys.stderr)
     mcfg = model_config(a)
-    n = count_parameters(registry.build_model(a.model, mcfg))
-    print(f"{registry.display(a.model)} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
-                                                              if a.model == "gstcn" else ""), file=sys.stderr)
+    saved = Path(a.run) / "config.json"
+    if a.resume and saved.exists():  # the run goes on with its own model, not the one today's options make
+        try:
+            run = json.loads(saved.read_text())
+            print(f"{registry.display(run.get('arch', 'gstcn'))} parameters: {run['parameters']:,} (the run's)",
+                  file=sys.stderr)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # train() names an unreadable config
+    else:
+        n = count_parameters(registry.build_model(a.model, mcfg))
+        print(f"{registry.display(a.model)} parameters: {n:,}" + (" (the paper reports 48.9K; README explains)"
+                                                                  if a.model == "gstcn" else ""), file=sys.stderr)
     best = train(a.data, a.run, mcfg, train_config(a), resume=a.resume, devices=a.devices,
                  accelerator=a.accelerator, strategy=a.strategy, num_nodes=a.num_nodes, max_time=a.max_time,
                  arch=a.model, epochs=a.epochs if a.resume else None)

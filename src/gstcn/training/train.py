@@ -185,6 +185,12 @@ def resumable_checkpoint(ckpt_dir: Path, log=None) -> Path:
     raise ValueError("cannot resume: " + "; ".join(problems))
 
 
+def epochs_done(checkpoint: Path) -> int:
+    """The epochs a training checkpoint has reached: Lightning stores the index of the epoch it was saved in
+    (at its end, by the run's ModelCheckpoint), and a resumed run goes on after it."""
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["epoch"]) + 1
+
+
 def read_run_config(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
@@ -581,25 +587,40 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     ckpt_dir = run_dir / "checkpoints"
     last = ckpt_dir / LAST
     cfg_path = run_dir / "config.json"
-    if resume and cfg_path.exists():
-        saved = read_run_config(cfg_path)
+    has_run = last.exists() or (ckpt_dir / PREVIOUS).exists()
+    if has_run and not resume:
+        raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
+    if resume and has_run and not cfg_path.exists():
+        # the optimizer state would come back from the checkpoint and the settings from today's options
+        raise ConfigError(f"{run_dir}: holds checkpoints but no config.json, the record of the run's model and "
+                          "training settings; it cannot be resumed without it (start a new run, --init-from "
+                          "its checkpoint)")
+    saved = read_run_config(cfg_path) if resume and cfg_path.exists() else None
+    clean_stale_temporaries(ckpt_dir)
+    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run \
+        else None
+    if saved is not None:
         arch = saved.get("arch", "gstcn")
-        model_cfg = make_config(arch, **saved["model"])
-        train_cfg = TrainConfig(**saved["train"])
+        try:
+            model_cfg = make_config(arch, **saved["model"])
+            train_cfg = TrainConfig(**saved["train"])
+        except (TypeError, KeyError) as exc:
+            raise ConfigError(f"{cfg_path}: not a config this version of gstcn can resume ({exc})") from None
+        print(f"resuming {run_dir} with its own settings ({cfg_path}); options given now other than --epochs "
+              "are not applied", file=sys.stderr)
         if epochs is not None and epochs != train_cfg.epochs:  # extend (or shorten) a run when resuming it
             if train_cfg.cosine:  # the restored scheduler keeps its own length: the rate would restart from 0
                 raise ConfigError(f"{run_dir}: a run with a cosine learning rate cannot change its epochs on "
                                   f"resume ({train_cfg.epochs} -> {epochs}); its rate is planned over "
                                   f"{train_cfg.epochs} epochs. Start a new run (--init-from its checkpoint) instead")
+            done = epochs_done(resume_from) if resume_from is not None else 0
+            if epochs < done:
+                raise ConfigError(f"{run_dir}: --epochs {epochs} on resume, but the run has done {done} epochs "
+                                  f"({resume_from.name}); give at least {done}")
             train_cfg.epochs = epochs
             saved["train"]["epochs"] = epochs
-            _write_json_atomic(cfg_path, saved)
-    has_run = last.exists() or (ckpt_dir / PREVIOUS).exists()
-    if has_run and not resume:
-        raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
-    clean_stale_temporaries(ckpt_dir)
-    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run \
-        else None
+    elif resume:
+        print(f"note: {run_dir} holds no run to resume; starting a new one", file=sys.stderr)
     ds = dataset if dataset is not None else SceneDataset.load(data)
     n_main = len(ds)  # with_extra_data appends the extra scenes after --data's
     extra_report = {}
@@ -607,6 +628,16 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
                                            extra_val=train_cfg.extra_val,
                                            keep_shared_ids_of=train_cfg.keep_shared_ids_of)
+    if saved is not None and str(Path(data).resolve()) != saved.get("data"):
+        # a run resumed on other scenes would go on training (and selecting its best epoch) on them while
+        # its config names the first: only the same data, moved, is taken
+        if json.loads(json.dumps(summarize(ds))) != saved.get("data_summary"):
+            raise ConfigError(f"{run_dir} trained on {saved.get('data')}; --data {data} holds other scenes. "
+                              "Resume with the run's own data, or start a new run (--init-from its checkpoint)")
+        print(f"note: {run_dir}: its data {saved.get('data')} read from {data} (the same scenes)", file=sys.stderr)
+        saved["data"] = str(Path(data).resolve())
+    if saved is not None:
+        _write_json_atomic(cfg_path, saved)
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
