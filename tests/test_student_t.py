@@ -270,6 +270,10 @@ def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_pat
     assert "predicts Gaussians" in capsys.readouterr().err
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(ck)]) == 2
     assert "must not replace" in capsys.readouterr().err
+    # nor a run's own files (a calibrated last.ckpt, holding no training state, broke --resume)
+    assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out",
+                 str(ck.parent / ("best.ckpt" if ck.name == "last.ckpt" else "last.ckpt"))]) == 2
+    assert "a training run's own checkpoint" in capsys.readouterr().err
 
 
 def test_predict_arrays_gives_a_per_step_ts_dof_to_every_vehicle(t_run):

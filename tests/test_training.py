@@ -632,6 +632,18 @@ def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
 
 
+def test_resume_passes_over_a_checkpoint_without_training_state(tmp_path):
+    """A model-only file where last.ckpt should be (a calibrated checkpoint written over it) cannot go on
+    training: the previous epoch's checkpoint is resumed from instead, and the reason named."""
+    from gstcn.training.train import resumable_checkpoint
+
+    torch.save({"state_dict": {}, "epoch": 3}, tmp_path / "last.ckpt")
+    torch.save({"state_dict": {}, "epoch": 2, "optimizer_states": [], "loops": {}}, tmp_path / "previous.ckpt")
+    said = []
+    assert resumable_checkpoint(tmp_path, log=said.append) == tmp_path / "previous.ckpt"
+    assert "last.ckpt: unreadable" in said[0] and "optimizer and loop states" in said[0]
+
+
 KILLER = r'''
 """Runs `gstcn train` and SIGKILLs itself at the point named in $GSTCN_TEST_KILL (a test driver)."""
 import os, signal, sys

@@ -131,6 +131,10 @@ def _student_t_checkpoint(checkpoint: Path, out: Path | None = None) -> dict:
         raise ConfigError(f"{checkpoint}: {PER_VEHICLE_UNSUPPORTED}")
     if out is not None and out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
+    if out is not None and out.parent.name == "checkpoints" and out.name in ("last.ckpt", "previous.ckpt", "best.ckpt"):
+        # a model to use written over a run's own files: its resume state (or its best epoch) would be gone
+        raise ConfigError(f"{out}: a training run's own checkpoint; write the calibrated one beside the run "
+                          f"instead (e.g. {out.parent.parent / 'calibrated.ckpt'})")
     return ck
 
 

@@ -174,8 +174,9 @@ def resumable_checkpoint(ckpt_dir: Path, log=None) -> Path:
             continue
         try:
             ck = torch.load(p, map_location="cpu", weights_only=True)
-            if not isinstance(ck, dict) or "state_dict" not in ck or "epoch" not in ck:
-                raise ValueError("not a training checkpoint (no state_dict / epoch)")
+            if not isinstance(ck, dict) or not {"state_dict", "epoch", "optimizer_states", "loops"} <= set(ck):
+                # (a model without its training state, e.g. a calibrated one, cannot go on training)
+                raise ValueError("not a training checkpoint (no state_dict / epoch / optimizer and loop states)")
         except Exception as exc:  # truncated, zero bytes, not a checkpoint
             problems.append(f"{p}: unreadable ({type(exc).__name__}: {exc})")
             continue
