@@ -644,6 +644,21 @@ def test_resume_passes_over_a_checkpoint_without_training_state(tmp_path):
     assert "last.ckpt: unreadable" in said[0] and "optimizer and loop states" in said[0]
 
 
+def test_a_moved_run_folder_resumes_keeping_its_best_epoch(ngsim_data, tmp_path):
+    """A run folder moved (or copied) elsewhere and resumed is the same run: its best score so far comes
+    with it, so best.ckpt stays the best epoch (Lightning dropped the score where the folder differed, and
+    the next epoch became best.ckpt, better or not). lr 0: no later epoch improves on epoch 0."""
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    train(data, tmp_path / "run", GSTCNConfig(), TrainConfig(epochs=1, batch_size=16, patience=0, lr=0.0),
+          progress=False, train_indices=tr, val_indices=va)
+    (tmp_path / "run").rename(tmp_path / "moved")
+    best = train(data, tmp_path / "moved", resume=True, progress=False, train_indices=tr, val_indices=va, epochs=2)
+    assert best == tmp_path / "moved" / "checkpoints" / "best.ckpt"
+    assert torch.load(best, weights_only=True)["epoch"] == 0
+    assert torch.load(best.with_name("last.ckpt"), weights_only=True)["epoch"] == 1
+
+
 KILLER = r'''
 """Runs `gstcn train` and SIGKILLs itself at the point named in $GSTCN_TEST_KILL (a test driver)."""
 import os, signal, sys

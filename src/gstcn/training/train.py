@@ -135,6 +135,28 @@ class EmaWeights(WeightAveraging):
         super().__init__(avg_fn=get_ema_avg_fn(decay))
 
 
+class RunCheckpoint(ModelCheckpoint):
+    """Lightning's ModelCheckpoint, for a run folder that may have been moved or copied: the paths of the
+    state it resumes are re-rooted at the folder it is in now. (Lightning drops the best score so far when
+    the folder differs, so a moved run's best.ckpt became the next epoch's, better or not.)"""
+
+    @property
+    def state_key(self) -> str:  # ModelCheckpoint's, so runs saved before this class resume their state
+        return super().state_key.replace(type(self).__qualname__, ModelCheckpoint.__qualname__, 1)
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        old = state_dict.get("dirpath")
+        if old and self.dirpath and old != self.dirpath:
+            def here(p):
+                return os.path.join(self.dirpath, os.path.basename(p)) if p else p
+
+            state_dict = {**state_dict, "dirpath": self.dirpath,
+                          **{k: here(state_dict.get(k)) for k in ("best_model_path", "kth_best_model_path",
+                                                                 "last_model_path")},
+                          "best_k_models": {here(k): v for k, v in (state_dict.get("best_k_models") or {}).items()}}
+        super().load_state_dict(state_dict)
+
+
 class RandomState(L.Callback):
     """Keeps the random generators' states in every checkpoint and restores them on resume, so a resumed
     run draws the same dropout masks and augmentations as the uninterrupted run (the loader's order is
@@ -703,12 +725,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     callbacks = [
         # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
         # which left the final epoch off the disk and made --resume of a finished run retrain it)
-        ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, every_n_epochs=1,
-                        enable_version_counter=False),
+        RunCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1, every_n_epochs=1,
+                      enable_version_counter=False),
     ]
     if train_cfg.select != "last":  # (with 'last', best.ckpt is copied from last.ckpt when the run ends)
-        callbacks.insert(0, ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min",
-                                            save_top_k=1, enable_version_counter=False))
+        callbacks.insert(0, RunCheckpoint(dirpath=ckpt_dir, filename="best", monitor=train_cfg.select, mode="min",
+                                          save_top_k=1, enable_version_counter=False))
     if train_cfg.ema:
         callbacks.append(EmaWeights(train_cfg.ema))
     callbacks += [RandomState()] + list(extra_callbacks or [])
