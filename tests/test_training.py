@@ -659,6 +659,28 @@ def test_a_moved_run_folder_resumes_keeping_its_best_epoch(ngsim_data, tmp_path)
     assert torch.load(best.with_name("last.ckpt"), weights_only=True)["epoch"] == 1
 
 
+def test_max_time_stops_at_an_epoch_end_and_resume_goes_on_without_skipping(ngsim_data, tmp_path, capsys):
+    """--max-time stops the run at the end of an epoch (Lightning's limit stopped inside one and saved it
+    as finished, so the resumed run skipped the rest of its batches); a resumed run gets its own budget."""
+    from gstcn.training.train import budget_seconds
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    steps_per_epoch = int(np.ceil(len(tr) / 16))
+    run = tmp_path / "run"
+    cfg = TrainConfig(epochs=4, batch_size=16, patience=0)
+    train(data, run, GSTCNConfig(), cfg, progress=False, train_indices=tr, val_indices=va, max_time="00:00:00:00")
+    assert "--max-time: stopping after epoch 1" in capsys.readouterr().err
+    ck = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ck["epoch"] == 0 and ck["global_step"] == steps_per_epoch  # one whole epoch
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, max_time="00:01:00:00")
+    ck = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ck["epoch"] == 3 and ck["global_step"] == 4 * steps_per_epoch  # nothing skipped
+    assert budget_seconds("00:01:30:05") == 5405 and budget_seconds({"minutes": 2}) == 120
+    with pytest.raises(ConfigError, match="DD:HH:MM:SS"):
+        budget_seconds("90 minutes")
+
+
 KILLER = r'''
 """Runs `gstcn train` and SIGKILLs itself at the point named in $GSTCN_TEST_KILL (a test driver)."""
 import os, signal, sys

@@ -428,7 +428,8 @@ def register(sub) -> None:
     s.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")
     s.add_argument("--strategy", default="auto", help="e.g. ddp for multi-GPU / multi-process data parallel")
     s.add_argument("--num-nodes", type=int, default=1)
-    s.add_argument("--max-time", help="stop after DD:HH:MM:SS (a checkpoint is kept)")
+    s.add_argument("--max-time", help="stop at an epoch's end, before one that would end past DD:HH:MM:SS of this "
+                                      "call (checkpoints kept; --resume goes on)")
     registry.add_model_flags(s, trained)
     s.set_defaults(fn=cmd_train)
 

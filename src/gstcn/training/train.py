@@ -12,10 +12,12 @@ early-stopping state, so an interrupted run loses at most the epoch in progress.
 """
 from __future__ import annotations
 
+import datetime as dt
 import json
 import os
 import shutil
 import sys
+import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -155,6 +157,44 @@ class RunCheckpoint(ModelCheckpoint):
                                                                  "last_model_path")},
                           "best_k_models": {here(k): v for k, v in (state_dict.get("best_k_models") or {}).items()}}
         super().load_state_dict(state_dict)
+
+
+def budget_seconds(max_time) -> float:
+    """``--max-time`` (Lightning's forms: "DD:HH:MM:SS", a timedelta or a dict of its fields) in seconds."""
+    if isinstance(max_time, dt.timedelta):
+        return max_time.total_seconds()
+    if isinstance(max_time, dict):
+        return dt.timedelta(**max_time).total_seconds()
+    parts = str(max_time).split(":")
+    try:
+        d, h, m, sec = (float(x) for x in parts)
+    except ValueError:
+        raise ConfigError(f"--max-time {max_time!r}: give DD:HH:MM:SS, e.g. 00:01:30:00") from None
+    if min(d, h, m, sec) < 0:
+        raise ConfigError(f"--max-time {max_time!r}: a duration, DD:HH:MM:SS")
+    return dt.timedelta(days=d, hours=h, minutes=m, seconds=sec).total_seconds()
+
+
+class TimeBudget(L.Callback):
+    """``--max-time``: the run stops at the end of an epoch, before one that would end past the budget (at
+    the mean epoch time of this call), counted from this call's start (a resumed run gets its own budget).
+    Lightning's own time limit stops inside an epoch and saves that epoch as finished, so a resumed run
+    skipped the rest of it. The first epoch always runs."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.start, self.epochs = None, 0
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        self.start, self.epochs = time.monotonic(), 0
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self.epochs += 1
+        spent = time.monotonic() - self.start
+        if spent + spent / self.epochs > self.seconds and not trainer.should_stop:
+            trainer.should_stop = True
+            print(f"--max-time: stopping after epoch {trainer.current_epoch + 1} ({spent:.0f} s of "
+                  f"{self.seconds:.0f} s; another epoch would end past it); --resume goes on", file=sys.stderr)
 
 
 class RandomState(L.Callback):
@@ -736,6 +776,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     callbacks += [RandomState()] + list(extra_callbacks or [])
     if train_cfg.patience > 0:
         callbacks.append(EarlyStopping(monitor="val_nll", mode="min", patience=train_cfg.patience))
+    if max_time is not None:  # at epoch ends (TimeBudget), not Lightning's limit inside an epoch
+        callbacks.append(TimeBudget(budget_seconds(max_time)))
     trainer = L.Trainer(
         default_root_dir=run_dir, max_epochs=train_cfg.epochs, accelerator=accelerator, devices=devices,
         strategy=strategy, num_nodes=num_nodes, gradient_clip_val=train_cfg.grad_clip or None,
@@ -743,7 +785,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         # a resumed run logs into the next version folder: the metrics written before the interruption stay
         logger=L.pytorch.loggers.CSVLogger(run_dir, name="logs", version=len(list((run_dir / "logs").glob("version_*")))
                                            if (run_dir / "logs").exists() else 0), log_every_n_steps=1,
-        enable_model_summary=False, deterministic=False, max_time=max_time)
+        enable_model_summary=False, deterministic=False)
     train_loader = scene_loader(ds, tr, train_cfg.batch_size, shuffle=True, seed=train_cfg.seed,
                                 num_workers=train_cfg.num_workers)
     val_loader = scene_loader(ds, va, 256)
