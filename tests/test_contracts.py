@@ -75,6 +75,10 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     assert (d / "ev-reliability.png").stat().st_size > 10_000
     assert "best_of_5 (trajectory samples)" in set(pd.read_csv(d / "ev.csv")["prediction"])
     assert "best-of-5: per vehicle the sampled trajectory with the lowest ADE" in capsys.readouterr().out
+    # an --out naming no format is refused before anything is read or predicted (the data here is missing)
+    assert main(["predict", "--checkpoint", str(best), "--data", str(d / "missing.npz"), "--out",
+                 str(d / "p.txt")]) == 2
+    assert "p.txt: use a .csv or .parquet file name" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(best), "--data", str(npz), "--samples", "0", "--no-cv",
                  "--out", str(d / "ev0")]) == 0
     assert "means only (--samples 0: no best-of-K)" in capsys.readouterr().out

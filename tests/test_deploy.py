@@ -737,3 +737,11 @@ def test_predict_arrays_refuses_infinite_points_no_vehicles_and_bad_centres(mode
         predict_arrays(model, h, centre=3)
     mu, cov = predict_arrays(model, h, centre=2)
     assert np.isfinite(mu).all() and np.isfinite(cov).all()
+    # lengths (front-bumper sources): one per vehicle or one for all, finite and >= 0 (a NaN one was taken,
+    # its vehicle's history became 0 while its mask stayed on, and the other vehicles' predictions moved)
+    for bad, match in (([4.5, np.nan, 4.5], "vehicle 1's is nan"), ([4.5, 4.5, -1.0], "vehicle 2's is -1"),
+                       ([4.5] * 6, r"one number per vehicle \(3\)")):
+        with pytest.raises(ValueError, match=match):
+            predict_arrays(model, h, centre=2, lengths=bad)
+    np.testing.assert_array_equal(predict_arrays(model, h, centre=2, lengths=4.5)[0],
+                                  predict_arrays(model, h, centre=2, lengths=[4.5] * 3)[0])

@@ -138,16 +138,25 @@ def check_spec(model, ds: SceneDataset) -> None:
                          f"data with --order {ms.order}")
 
 
-def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
+PREDICTION_FORMATS = (".csv", ".parquet")
+
+
+def check_predictions_path(out: str | Path) -> Path:
+    """The file ``write_predictions`` will write, refused before any work where it names no format."""
     out = Path(out)
+    if out.suffix.lower() not in PREDICTION_FORMATS:
+        raise ConfigError(f"{out}: use a .csv or .parquet file name")
+    return out
+
+
+def write_predictions(df: pd.DataFrame, out: str | Path) -> Path:
+    out = check_predictions_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     if out.suffix.lower() == ".parquet":
         df.to_parquet(tmp, index=False)
-    elif out.suffix.lower() == ".csv":
-        df.to_csv(tmp, index=False)
     else:
-        raise ConfigError(f"{out}: use a .csv or .parquet file name")
+        df.to_csv(tmp, index=False)
     tmp.replace(out)
     return out
 
@@ -194,7 +203,18 @@ def predict_arrays(model, history: np.ndarray, mask: np.ndarray | None = None,
     if not m[:, -1].all():
         raise DataError(f"every vehicle must be observed at the last history point (t0); vehicle "
                          f"{int(np.flatnonzero(~m[:, -1])[0])} is not")
-    lengths = np.zeros(len(h)) if lengths is None else np.asarray(lengths, float)
+    if lengths is None:
+        lengths = np.zeros(len(h))
+    else:
+        try:
+            lengths = np.broadcast_to(np.asarray(lengths, float), (len(h),)).copy()  # one per vehicle, or one
+        except (TypeError, ValueError):
+            raise DataError(f"lengths must be one number per vehicle ({len(h)}) or one for all, got "
+                            f"{np.shape(lengths)}") from None
+        bad = ~(np.isfinite(lengths) & (lengths >= 0))
+        if bad.any():  # a NaN length made its history 0 while its mask stayed on, moving the others
+            raise DataError(f"lengths must be finite and >= 0 metres; vehicle {int(np.flatnonzero(bad)[0])}'s "
+                            f"is {lengths[bad][0]}")
     rel, origin = to_model_frame(h[None], m[None], np.array([centre]), transform, lengths[None])
     p, dof = gaussian.predict_with_dof(model, torch.tensor(rel, dtype=torch.float32), torch.tensor(m[None]),
                                        torch.ones(1, len(h), dtype=torch.bool))

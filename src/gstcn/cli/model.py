@@ -313,8 +313,9 @@ def cmd_calibrate(a) -> int:
 def cmd_predict(a) -> int:
     from ..data.scenes import SceneDataset
     from ..models.checkpoint import load_model
-    from ..predict import predict_dataset, write_predictions
+    from ..predict import check_predictions_path, predict_dataset, write_predictions
 
+    check_predictions_path(a.out)  # before the predictions, not after
     ds = scoring_checks(SceneDataset.load(a.data), a)
     model = load_model(a.checkpoint[0]) if len(a.checkpoint) == 1 else load_ensemble(a.checkpoint)
     df = predict_dataset(model, ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
