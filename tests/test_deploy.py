@@ -695,7 +695,9 @@ def test_online_rejects_bad_frames(model):
     (dict(t="0.4"), TypeError, "number of seconds"),
     (dict(ego=99), ValueError, "ego vehicle 99"),
     (dict(lanes=[1]), ValueError, "lanes must be one value per vehicle"),
-    (dict(lanes=[1, -2]), ValueError, "whole numbers >= 0"),
+    (dict(lanes=[1, -2]), ValueError, "whole numbers from 0"),
+    (dict(lanes=[1, 1e30]), ValueError, "whole numbers from 0 .* to 100"),
+    (dict(ids=[1, None]), ValueError, r"all integers or all strings, got \['NoneType', 'int'\]"),
     (dict(lengths=[4.5, np.nan]), ValueError, "lengths must be finite"),
     (dict(ids=[1.0, np.nan]), ValueError, "NaN"),
     (dict(positions=[(0.0, "a"), (1.0, 0.0)]), ValueError, "not numbers"),
@@ -712,6 +714,22 @@ def test_online_predictor_validates_a_frame_before_changing_state(model, frame, 
     assert {v: list(tr.times) for v, tr in pred.tracks.items()} == before and pred._last_t == 0.0
     out = pred.update(0.2, [1, 2], [(4.0, 0.0), (24.0, 3.6)], ego=2)
     assert np.isfinite(out.mean).all()
+
+
+def test_online_an_empty_frame_as_lists_and_a_reused_id_starts_a_new_track(model):
+    """An empty frame may come as plain lists; an id that jumps farther than a vehicle can drive (prepare's
+    --max-speed, 50 m/s) since its last observation is another vehicle: its history starts anew instead of
+    becoming motion (330 m in 0.6 s read as 16 observed points of a fast car)."""
+    pred = OnlinePredictor(model)
+    assert len(pred.update(-0.2, [], []).ids) == 0
+    for k in range(16):
+        out = pred.update(0.2 * k, [5, 6], [(20.0 * 0.2 * k, 0.0), (30 + 20.0 * 0.2 * k, 3.6)])
+    assert out.observed.all()
+    out = pred.update(3.6, [5, 6], [(400.0, 0.0), (30 + 20.0 * 3.6, 3.6)])
+    seen = dict(zip(out.ids.tolist(), out.observed))
+    assert seen[5].sum() == 1 and seen[5][-1] and seen[6].all()
+    # mixed integer types from a Python list are integers
+    assert sorted(pred.update(3.8, np.array([5, np.int64(6)], dtype=object), [(404.0, 0.0), (106.0, 3.6)]).ids) == [5, 6]
 
 
 def test_online_latency_log_is_bounded(model):

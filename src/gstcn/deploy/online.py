@@ -57,6 +57,7 @@ from ..spec import SceneSpec, spec_of
 
 MAX_T = 1e11  # s: beyond it float64 seconds cannot tell the 0.2 s steps apart to the millisecond
 LATENCY_WINDOW = 10_000  # calls whose latency is kept (``OnlinePredictor.latencies``)
+MAX_LANE = 100  # a lane number beyond it is a corrupt field (NGSIM's widest freeway has 8)
 NEIGHBOURHOODS = ("scene", "frame")  # what each vehicle is predicted with (module docstring)
 
 
@@ -114,20 +115,23 @@ class OnlinePredictor:
     def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
                  transform: SourceTransform | None = None, order: str | None = None, adapt=None,
                  neighbourhood: str = "scene", adjacent_lanes: int = SceneConfig.adjacent_lanes,
-                 lateral_range: float = SceneConfig.lateral_range):
+                 lateral_range: float = SceneConfig.lateral_range, max_speed: float = SceneConfig.split_speed):
         """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
         what its checkpoint or exported file says). ``order``: the canonical vehicle order, by default the
         spec's (the one the model was trained in). ``adapt``: a ``SpreadAdapter`` for the spec's future
         steps, to recalibrate the spread from the predictor's own errors (module docstring).
         ``neighbourhood``: "scene" (each vehicle the centre of its own scene: the spec's ``lon_range``,
         ``adjacent_lanes`` lanes each side, ``lateral_range`` m where a lane is unknown; the defaults are
-        ``gstcn prepare``'s) or "frame" (the whole frame one graph)."""
+        ``gstcn prepare``'s) or "frame" (the whole frame one graph). ``max_speed`` (m/s, prepare's
+        ``--max-speed``): a vehicle that moved faster since its last observation starts a new track (an id
+        reused for another vehicle, or a tracker's jump), as data preparation cuts its tracks."""
         if neighbourhood not in NEIGHBOURHOODS:
             raise ConfigError(f"neighbourhood: {neighbourhood!r}; use one of {', '.join(NEIGHBOURHOODS)}")
         if not (adjacent_lanes >= 0 and lateral_range > 0):
             raise ConfigError(f"adjacent_lanes must be >= 0 and lateral_range > 0, got {adjacent_lanes}, "
                               f"{lateral_range}")
         self.neighbourhood, self.adjacent_lanes, self.lateral_range = neighbourhood, adjacent_lanes, lateral_range
+        self.max_speed = max_speed
         self.model = model.eval() if hasattr(model, "eval") else model
         self.spec = spec or spec_of(model)
         self.hist_steps, self.dt, self.max_gap = self.spec.hist_steps, self.spec.dt, max_gap
@@ -174,6 +178,9 @@ class OnlinePredictor:
         prev_call, self._last_t = self._last_t, t
         for k, vid in enumerate(ids.tolist()):
             tr = self.tracks.get(vid)
+            if tr is not None and math.hypot(road[k, 0] - tr.xs[-1], road[k, 1] - tr.ys[-1]) > \
+                    self.max_speed * (t - tr.times[-1]):
+                tr = None  # an id handed to another vehicle (or a track jump): a new track, as prepare cuts one
             if tr is None:
                 tr = self.tracks[vid] = _Track(t)
             tr.times.append(t)
@@ -324,10 +331,20 @@ class OnlinePredictor:
             raise DataError(f"frame at t={t}: vehicle ids must not be NaN or infinite")
         if ids.dtype.kind not in "iufUSO":
             raise TypeError(f"frame at t={t}: vehicle ids must be integers or strings, got {ids.dtype}")
+        if ids.dtype.kind == "O":  # a list of Python objects: all integers or all strings, else no order
+            if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in ids):
+                ids = ids.astype(np.int64)
+            elif all(isinstance(v, str) for v in ids):
+                ids = ids.astype(str)
+            else:
+                kinds = sorted({type(v).__name__ for v in ids})
+                raise DataError(f"frame at t={t}: vehicle ids must be all integers or all strings, got {kinds}")
         try:
             pos = np.asarray(positions, float)
         except (TypeError, ValueError) as exc:
             raise DataError(f"frame at t={t}: positions are not numbers: {exc}") from exc
+        if n == 0 and pos.size == 0:
+            pos = pos.reshape(0, 2)  # an empty frame given as []
         if pos.shape != (n, 2):
             raise DataError(f"frame at t={t}: positions must be [n, 2] for {n} ids, got {pos.shape}")
         if len(np.unique(ids)) != n:
@@ -342,8 +359,8 @@ class OnlinePredictor:
             raise DataError(f"frame at t={t}: lengths must be finite and >= 0 metres")
         lane_arr = self._per_vehicle(lanes, n, "lanes", t, float, np.zeros(n))
         if lanes is not None and not (np.isfinite(lane_arr).all() and (lane_arr == np.round(lane_arr)).all()
-                                      and (lane_arr >= 0).all()):
-            raise DataError(f"frame at t={t}: lanes must be whole numbers >= 0 (0: unknown)")
+                                      and (lane_arr >= 0).all() and (lane_arr <= MAX_LANE).all()):
+            raise DataError(f"frame at t={t}: lanes must be whole numbers from 0 (unknown) to {MAX_LANE}")
         if ego is not None and not (ids == ego).any():
             raise DataError(f"frame at t={t}: the ego vehicle {ego!r} is not among the frame's ids")
         return t, ids, pos, lens, lane_arr.astype(int)
