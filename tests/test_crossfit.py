@@ -292,6 +292,21 @@ def test_held_out_reads_a_fine_tuned_runs_stages(folds, tmp_path, capsys):
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
                  "--out", str(tmp_path / "gone.ckpt")]) == 2
     assert "cannot be checked" in capsys.readouterr().err
+    # an --init-from checkpoint that is there but was copied out of its run folder (no config.json): what
+    # it trained on cannot be checked either (it was taken as having trained on nothing); and a run that
+    # recorded its pre-training as unknown (gstcn train does, for such a checkpoint) is refused the same way
+    copied = d / "copied.ckpt"
+    copied.write_bytes(ckpts[1].read_bytes())
+    cfg["train"]["init_from"] = str(copied)
+    cfg_path.write_text(json.dumps(cfg))
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
+                 "--out", str(tmp_path / "copied.ckpt")]) == 2
+    assert "copied.ckpt (--init-from), which has no config.json" in capsys.readouterr().err
+    cfg["stages"] = [{"init_from": str(copied), "trained_on": "unknown"}, {"data": own, "init_from": str(copied)}]
+    cfg_path.write_text(json.dumps(cfg))
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{fine}:{files[0]}",
+                 "--out", str(tmp_path / "unknown.ckpt")]) == 2
+    assert "a checkpoint without its run's config" in capsys.readouterr().err
     # the same pair twice, and --split with --held-out, are refused
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[0]}",
                  f"{ckpts[0]}:{files[0]}", "--out", str(tmp_path / "twice.ckpt")]) == 2

@@ -729,7 +729,8 @@ def test_online_an_empty_frame_as_lists_and_a_reused_id_starts_a_new_track(model
     seen = dict(zip(out.ids.tolist(), out.observed))
     assert seen[5].sum() == 1 and seen[5][-1] and seen[6].all()
     # mixed integer types from a Python list are integers
-    assert sorted(pred.update(3.8, np.array([5, np.int64(6)], dtype=object), [(404.0, 0.0), (106.0, 3.6)]).ids) == [5, 6]
+    ids = np.array([5, np.int64(6)], dtype=object)
+    assert sorted(pred.update(3.8, ids, [(404.0, 0.0), (106.0, 3.6)]).ids) == [5, 6]
 
 
 def test_online_latency_log_is_bounded(model):

@@ -121,6 +121,7 @@ def test_sim_pretraining_then_real_fine_tuning_resumes_and_records_both_stages(s
     """Pre-train on SUMO traffic, fine-tune on real NGSIM rows from those weights; the fine-tuning run is
     interrupted, resumed to its last epoch, and its config names both stages."""
     import json
+    from dataclasses import replace
 
     import lightning as L
     import torch
@@ -163,6 +164,15 @@ def test_sim_pretraining_then_real_fine_tuning_resumes_and_records_both_stages(s
     stages = c["stages"]
     assert len(stages) == 2 and stages[0]["data"] == str((tmp_path / "sim.npz").resolve())
     assert stages[0]["train"]["epochs"] == 1 and stages[1]["data"] == str((tmp_path / "real.npz").resolve())
+    # from the pre-trained checkpoint copied out of its run folder, the pre-training is recorded as unknown
+    # (it was left out, and the held-out checks then took the run as having trained on its own data only)
+    copied = tmp_path / "pre-copy.ckpt"
+    copied.write_bytes(pre.read_bytes())
+    run2 = tmp_path / "fine-from-copy"
+    train(tmp_path / "real.npz", run2, train_cfg=replace(cfg, epochs=1, init_from=str(copied)), progress=False,
+          train_indices=tr, val_indices=va)
+    stages = json.loads((run2 / "config.json").read_text())["stages"]
+    assert stages[0] == {"init_from": str(copied), "trained_on": "unknown"} and len(stages) == 2
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -270,6 +271,10 @@ def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_pat
     assert "predicts Gaussians" in capsys.readouterr().err
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out", str(ck)]) == 2
     assert "must not replace" in capsys.readouterr().err
+    # nor fitted on scenes the run trained on (accepted before, recorded as if held out)
+    assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--split", "train", "--out",
+                 str(tmp_path / "t.ckpt")]) == 2
+    assert re.search(r"its run trained on (\d+) of the \1 train windows", capsys.readouterr().err)
     # nor a run's own files (a calibrated last.ckpt, holding no training state, broke --resume)
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out",
                  str(ck.parent / ("best.ckpt" if ck.name == "last.ckpt" else "last.ckpt"))]) == 2

@@ -52,8 +52,15 @@ def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
 
     files = trained_on(checkpoint)
     cfg = run_config(checkpoint) or {}
+    unknown = [st.get("init_from") for st in cfg.get("stages") or [] if st.get("trained_on") == "unknown"]
+    if unknown:
+        raise ConfigError(f"{checkpoint}: its run started from {unknown[0]}, a checkpoint without its run's "
+                          "config: what that pre-training trained on cannot be checked")
     init = (cfg.get("train") or {}).get("init_from")
     if init and depth < 8:
+        if Path(init).exists() and run_config(init) is None:
+            raise ConfigError(f"{checkpoint}: it started from {init} (--init-from), which has no config.json "
+                              "beside its run folder: what that run trained on cannot be checked")
         if Path(init).exists():
             files += [f for f in _trained_on(init, depth + 1) if f not in files]
         elif not cfg.get("stages"):  # (a run's stages record what its pre-training trained on)
@@ -71,10 +78,12 @@ def window_keys(ds: SceneDataset, idx) -> set:
     return set(zip(rec.tolist(), ds.sc_t0[idx].tolist(), vid.tolist()))
 
 
-def trained_on_windows(checkpoint, ds: SceneDataset, idx, cache: dict | None = None) -> tuple[Path, int] | None:
+def trained_on_windows(checkpoint, ds: SceneDataset, idx, cache: dict | None = None,
+                       own_splits: tuple[str, ...] = ("train", "val")) -> tuple[Path, int] | None:
     """(the first file, how many) where ``checkpoint``'s run trained on any of the windows ``idx`` of ``ds``,
     or None: its own ``--data`` through its train and val splits, every other file it or its pre-training
-    trained on (``_trained_on``) through every scene in a split, as ``--extra-data`` adds them. Refused where
+    trained on (``_trained_on``) through every scene in a split, as ``--extra-data`` adds them (``own_splits``:
+    the splits of its own data counted as seen; the validation split chose its best epoch). Refused where
     no config says what it trained on or such a file is not there. ``cache``: {path: its window keys}, for
     runs that share their extra data."""
     from ..models.checkpoint import run_config
@@ -88,12 +97,12 @@ def trained_on_windows(checkpoint, ds: SceneDataset, idx, cache: dict | None = N
     own = Path(own).resolve() if own else None
     wanted = window_keys(ds, idx)
     for f in files:
-        key = (str(f), f == own)
+        key = (str(f), own_splits if f == own else None)
         if key not in cache:
             if not f.exists():
                 raise ConfigError(f"{checkpoint}: it trained on {f}, which is not there to check against")
             other = SceneDataset.load(f)
-            seen = np.r_[other.indices("train"), other.indices("val")] if f == own else other.indices(None)
+            seen = np.concatenate([other.indices(sp) for sp in own_splits]) if f == own else other.indices(None)
             cache[key] = window_keys(other, seen)
         shared = wanted & cache[key]
         if shared:

@@ -18,6 +18,7 @@ the fit did not see.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +139,25 @@ def _student_t_checkpoint(checkpoint: Path, out: Path | None = None) -> dict:
     return ck
 
 
+def _check_held_out(checkpoint: Path, data, split: str, ds, idx) -> None:
+    """The scenes fitted on must be held out from the checkpoint's training: refused where its run (or its
+    pre-training) trained on any of them (a fit on training scenes is overconfident's mirror: tails fitted
+    to errors the model learnt to make small); a checkpoint without its run folder's config cannot be
+    checked, which is said."""
+    from ..evaluation.crossfit import trained_on_windows
+    from ..models.checkpoint import run_config
+
+    if run_config(checkpoint) is None:
+        print(f"warning: {checkpoint}: no config.json beside its run folder says what it trained on; that the "
+              f"{split} scenes of {data} are held out from it is not checked", file=sys.stderr)
+        return
+    seen = trained_on_windows(checkpoint, ds, idx, own_splits=("train",))  # (its val split is the default here)
+    if seen is not None:
+        f, n = seen
+        raise ConfigError(f"{checkpoint}: its run trained on {n} of the {len(idx)} {split} windows of {data} "
+                          f"(through {f}); calibrate fits on scenes the model has not seen")
+
+
 def _write_calibrated(ck: dict, dof: np.ndarray, rec: dict, out: Path) -> None:
     state = dict(ck["state_dict"])
     state[DOF_KEY] = torch.log(torch.as_tensor(dof, dtype=state[DOF_KEY].dtype) - 2).clamp(*RAW_BOUNDS)
@@ -161,6 +181,7 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"{data}: its {split} split is empty; calibrate fits on held-out scenes")
+    _check_held_out(checkpoint, data, split, ds, idx)
     d2, scene = squared_distances(model, ds, idx)
     before = gaussian.fixed_dof(model).numpy()
     after = fit_dof(d2)

@@ -751,6 +751,10 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         pc = run_config(init)  # the pre-training run's
         if pc is not None:
             stages = pc.get("stages", []) + [{k: pc.get(k) for k in ("data", "arch", "train", "parameters")}]
+        else:  # a checkpoint copied out of its run folder: what it trained on is not known, and is said so
+            print(f"warning: --init-from {init}: no config.json beside its run folder says what it trained on; "
+                  "the run records its pre-training as unknown", file=sys.stderr)
+            stages = [{"init_from": str(init), "trained_on": "unknown"}]
     if train_cfg.init_from and not (resume and cfg_path.exists()):
         extra_config = {**(extra_config or {}), "stages": stages + [{"data": str(Path(data).resolve()),
                                                                       "init_from": str(train_cfg.init_from)}]}
