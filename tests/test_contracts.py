@@ -220,6 +220,11 @@ def test_the_vehicle_order_is_part_of_the_spec(short_spec_run, capsys):
     assert "prepare the data with --order lane" in capsys.readouterr().err
     with pytest.raises(ValueError, match="different scene specs"):
         SceneDataset.load(npz).concat(ds, split="train")
+    # as --extra-data, and to calibrate on: refused naming the file
+    capsys.readouterr()
+    assert main(["train", "--data", str(npz), "--extra-data", str(across), "--run", str(d / "run-mixed"),
+                 "--epochs", "1"]) == 2
+    assert f"{across}: --extra-data prepared with another scene spec than --data" in capsys.readouterr().err
     assert main(["train", "--data", str(across), "--run", str(d / "run-across"), "--epochs", "1", "--patience", "0",
                  "--batch-size", "16", "--mirror", "0.5"]) == 0
     trained = d / "run-across" / "checkpoints" / "best.ckpt"

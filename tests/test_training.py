@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -679,6 +680,29 @@ def test_max_time_stops_at_an_epoch_end_and_resume_goes_on_without_skipping(ngsi
     assert budget_seconds("00:01:30:05") == 5405 and budget_seconds({"minutes": 2}) == 120
     with pytest.raises(ConfigError, match="DD:HH:MM:SS"):
         budget_seconds("90 minutes")
+
+
+def test_a_checkpoint_that_cannot_be_written_is_named_and_leaves_no_temporary(tmp_path, monkeypatch):
+    """A full disk or a read-only folder: the error names the checkpoint (torch's said 'enforce fail at
+    inline_container.cc'), the half-written temporary is removed, the earlier checkpoint stays; a run folder
+    where nothing can be written is refused before an epoch is trained."""
+    from gstcn.training import train as tr
+
+    io = tr.AtomicCheckpointIO()
+    io.save_checkpoint({"epoch": 0}, tmp_path / "last.ckpt")
+
+    def full(obj, f):
+        Path(f).write_bytes(b"half")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 395136 vs 395060")
+
+    monkeypatch.setattr(tr.torch, "save", full)
+    with pytest.raises(OSError, match=r"last\.ckpt: the checkpoint could not be written .*unexpected pos"):
+        io.save_checkpoint({"epoch": 1}, tmp_path / "last.ckpt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
+    assert torch.load(tmp_path / "last.ckpt", weights_only=True)["epoch"] == 0
+    (tmp_path / "run").write_text("a file where the run folder should be")
+    with pytest.raises(OSError, match="checkpoints cannot be written there"):
+        tr._check_writable(tmp_path / "run" / "checkpoints")
 
 
 KILLER = r'''

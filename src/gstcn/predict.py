@@ -125,17 +125,19 @@ def sampled_trajectories(model, inputs, params: torch.Tensor, k: int, generator:
     return draw(params, k, generator, sampler, dof if per_vehicle_dof(model) else fixed_dof(model))
 
 
-def check_spec(model, ds: SceneDataset) -> None:
-    """A model reads exactly the history its spec names and writes its future: refuse other scenes."""
+def check_spec(model, ds: SceneDataset, data=None) -> None:
+    """A model reads exactly the history its spec names and writes its future: refuse other scenes (``data``:
+    the dataset's file, to name in the message)."""
     ms, dsp = spec_of(model), ds.spec
+    where = f"{data}: " if data is not None else ""
     if (ms.hz, ms.hist_steps, ms.fut_steps) != (dsp.hz, dsp.hist_steps, dsp.fut_steps):
-        raise DataError(f"the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
+        raise DataError(f"{where}the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
                          f"points at {ms.hz:g} Hz, this dataset has {dsp.hist_steps} / {dsp.fut_steps} at "
                          f"{dsp.hz:g} Hz; prepare the data with the model's --history / --future")
     if ms.order != dsp.order:
-        raise DataError(f"the model was trained on scenes with their vehicles in {ms.order!r} order, this dataset "
-                         f"has them in {dsp.order!r} order (GSTCN reads neighbouring vehicle indices); prepare the "
-                         f"data with --order {ms.order}")
+        raise DataError(f"{where}the model was trained on scenes with their vehicles in {ms.order!r} order, this "
+                         f"dataset has them in {dsp.order!r} order (GSTCN reads neighbouring vehicle indices); "
+                         f"prepare the data with --order {ms.order}")
 
 
 PREDICTION_FORMATS = (".csv", ".parquet")

@@ -39,7 +39,7 @@ def main(argv=None) -> int:
             print(hint, file=sys.stderr)
     try:
         return args.fn(args) or 0
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:  # (OSError: a file not found, not writable, a full disk)
         print(f"gstcn {args.cmd}: error: {exc}", file=sys.stderr)
         return 2
 

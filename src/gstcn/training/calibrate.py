@@ -177,7 +177,7 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     ck = _student_t_checkpoint(checkpoint, out)
     model = load_model(checkpoint)
     ds = SceneDataset.load(data)
-    check_spec(model, ds)
+    check_spec(model, ds, data)
     idx = ds.indices(split)
     if len(idx) == 0:
         raise ValueError(f"{data}: its {split} split is empty; calibrate fits on held-out scenes")
@@ -231,7 +231,7 @@ def held_out_distances(run, data, cache: dict | None = None, leave_out: set = fr
     ds = load(data)
     if ds is None:
         raise ConfigError(f"--held-out {run}:{data}: {data} does not exist")
-    check_spec(model, ds)
+    check_spec(model, ds, data)
     idx = ds.indices("test")
     if len(idx) == 0:
         raise ValueError(f"--held-out {run}:{data}: {data}'s test split is empty (the run's held-out windows)")

@@ -118,13 +118,28 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        torch.save(checkpoint, tmp)
+        try:
+            torch.save(checkpoint, tmp)
+        except (OSError, RuntimeError) as exc:  # disk full, read-only folder: name the file, leave no half of it
+            tmp.unlink(missing_ok=True)
+            raise OSError(f"{path}: the checkpoint could not be written ({exc}); the run's earlier checkpoints "
+                          "are as they were (free space or permissions, then --resume)") from exc
         if path.name == LAST and path.exists():  # the previous epoch's stays as the fallback of a damaged last
             os.replace(path, path.with_name(PREVIOUS))
         os.replace(tmp, path)
 
 
 LAST, PREVIOUS = "last.ckpt", "previous.ckpt"
+
+
+def _check_writable(folder: Path) -> None:
+    probe = folder / f".write-test-{os.getpid()}"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OSError(f"{folder}: checkpoints cannot be written there ({exc.strerror or exc})") from None
 
 
 class EmaWeights(WeightAveraging):
@@ -592,6 +607,9 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
         held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude else []
         anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
         ex = SceneDataset.load(p)
+        if ex.spec != ds.spec or ex.config.step != ds.config.step:
+            raise ConfigError(f"{p}: --extra-data prepared with another scene spec than --data ({ex.spec} against "
+                              f"{ds.spec}); prepare it with the same --history / --future / --hz / --range / --order")
         method = ex.meta.get("split", {}).get("method")
         if ex.meta.get("split", {}).get("folds") and (ex.split == SPLITS.index("test")).any():
             raise ConfigError(f"{p}: a cross-validation fold file (gstcn prepare --folds K --fold k) whose test "
@@ -743,6 +761,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         extra_config = {**(extra_config or {}), "warnings": [small_val]}
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
+    _check_writable(ckpt_dir)  # before an epoch is trained, not when its checkpoint cannot be written
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
     stages = []
     if train_cfg.init_from and resume_from is None:
