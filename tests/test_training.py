@@ -134,10 +134,13 @@ def test_in_memory_api_matches_the_dataset_path(ngsim_data):
 
 
 def test_ddp_on_cpu_with_two_processes(ngsim_data, tmp_path):
+    """Two processes, each half the data; --max-time (spent at once) stops both after their first epoch
+    together (one stopping alone would leave the other waiting)."""
     _, data, _ = ngsim_data
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     r = subprocess.run([sys.executable, "-m", "gstcn.cli", "train", "--data", str(data), "--run", str(tmp_path / "ddp"),
-                        "--epochs", "1", "--accelerator", "cpu", "--devices", "2", "--strategy", "ddp"],
+                        "--epochs", "3", "--max-time", "00:00:00:00", "--accelerator", "cpu", "--devices", "2",
+                        "--strategy", "ddp"],
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "ddp" / "checkpoints" / "last.ckpt").exists()

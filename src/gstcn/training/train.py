@@ -206,7 +206,9 @@ class TimeBudget(L.Callback):
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         self.epochs += 1
         spent = time.monotonic() - self.start
-        if spent + spent / self.epochs > self.seconds and not trainer.should_stop:
+        # every process decides together (DDP: one stopping alone would leave the others waiting for it)
+        stop = trainer.strategy.reduce_boolean_decision(spent + spent / self.epochs > self.seconds, all=False)
+        if stop and not trainer.should_stop:
             trainer.should_stop = True
             print(f"--max-time: stopping after epoch {trainer.current_epoch + 1} ({spent:.0f} s of "
                   f"{self.seconds:.0f} s; another epoch would end past it); --resume goes on", file=sys.stderr)
