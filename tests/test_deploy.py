@@ -537,6 +537,26 @@ def test_online_predictor_predicts_each_vehicle_as_the_centre_of_its_own_scene(m
     assert gap["frame"] > 1e-2
     with pytest.raises(ConfigError, match="neighbourhood"):
         OnlinePredictor(model, neighbourhood="graph")
+    # a model of data prepared with other neighbourhoods (--adjacent-lanes 0: own lane only) carries them in
+    # its spec, and the online predictor cuts its scenes so
+    from gstcn.models.registry import build_model
+
+    own_lane = build_scenes(tracks, SceneConfig(adjacent_lanes=0))
+    assert own_lane.spec.adjacent_lanes == 0
+    narrow = build_model("gstcn", spec=own_lane.spec).eval()
+    narrow.load_state_dict(model.state_dict())
+    pred = OnlinePredictor(narrow)
+    for f in frames:
+        g = df[df["frame"] == f]
+        out = pred.update(f * 0.1, g["vehicle_id"].to_numpy(), g[["lon", "lat"]].to_numpy(), lanes=g["lane"].to_numpy())
+    scenes = np.flatnonzero(own_lane.sc_t0 == t0)
+    b = collate_scenes(own_lane, scenes)
+    with torch.no_grad():
+        p = narrow(*b.inputs).double().numpy()
+    for k, s in enumerate(scenes):
+        c = int(b.centre[k])
+        vid = own_lane.trk_vid[own_lane.members[own_lane.sc_off[s] + c]]
+        assert np.abs(out.by_id(vid)[0] - (p[k, c, :, :2] + b.origin[k].numpy())).max() < 1e-4
 
 
 def test_online_predictor_orders_vehicles_as_the_model_was_trained_without_lanes_too(model):
@@ -731,6 +751,8 @@ def test_online_an_empty_frame_as_lists_and_a_reused_id_starts_a_new_track(model
     # mixed integer types from a Python list are integers
     ids = np.array([5, np.int64(6)], dtype=object)
     assert sorted(pred.update(3.8, ids, [(404.0, 0.0), (106.0, 3.6)]).ids) == [5, 6]
+    big = [2 ** 64 + 1, 2 ** 64 + 2]  # beyond int64: taken as they are
+    assert sorted(pred.update(4.0, big, [(408.0, 0.0), (110.0, 3.6)]).ids) == big
 
 
 def test_online_latency_log_is_bounded(model):

@@ -275,6 +275,18 @@ def test_calibrate_refits_only_the_dof_and_every_reader_sees_them(t_run, tmp_pat
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--split", "train", "--out",
                  str(tmp_path / "t.ckpt")]) == 2
     assert re.search(r"its run trained on (\d+) of the \1 train windows", capsys.readouterr().err)
+    # a run (and its data) moved elsewhere: the file its config names is gone, so the check cannot be made
+    # and is said to be skipped, as for a checkpoint without a config (it was refused)
+    import shutil
+
+    moved = tmp_path / "moved-run"
+    shutil.copytree(ck.parent.parent, moved)
+    cfg = json.loads((moved / "config.json").read_text())
+    cfg["data"] = str(tmp_path / "gone.npz")
+    (moved / "config.json").write_text(json.dumps(cfg))
+    assert main(["calibrate", "--checkpoint", str(moved / "checkpoints" / ck.name), "--data", str(npz), "--out",
+                 str(tmp_path / "m.ckpt")]) == 0
+    assert "is not checked" in capsys.readouterr().err
     # nor a run's own files (a calibrated last.ckpt, holding no training state, broke --resume)
     assert main(["calibrate", "--checkpoint", str(ck), "--data", str(npz), "--out",
                  str(ck.parent / ("best.ckpt" if ck.name == "last.ckpt" else "last.ckpt"))]) == 2

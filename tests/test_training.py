@@ -623,6 +623,16 @@ def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_
     with pytest.raises(ConfigError, match=r"--data .*other\.npz holds other scenes"):
         train(tmp_path / "other.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va)
     assert (run / "config.json").read_text() == before
+    # the run's own file prepared again with other scenes, under the same path
+    own = tmp_path / "own.npz"
+    shutil.copyfile(data, own)
+    cfg = json.loads(before)
+    cfg["data"] = str(own.resolve())
+    (run / "config.json").write_text(json.dumps(cfg))
+    other.save(own)
+    with pytest.raises(ConfigError, match=r"holds other scenes now \(prepared again since\?\)"):
+        train(own, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    (run / "config.json").write_text(before)
     capsys.readouterr()
     shutil.copyfile(data, tmp_path / "moved.npz")
     train(tmp_path / "moved.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=3)

@@ -29,6 +29,8 @@ class SceneSpec:
     hist_steps: int = 16  # history points, the last one at t0 (3 s + t0 at 5 Hz)
     fut_steps: int = 25  # future points after t0 (5 s at 5 Hz)
     lon_range: float = 100.0  # m: a scene's members lie within +- this of the centre vehicle at t0
+    adjacent_lanes: int = 1  # ... and in its lane or this many on each side (specs written before: 1)
+    lateral_range: float = 5.5  # m: ... or within this laterally where a lane is unknown (0)
     order: str = "lane"  # the canonical vehicle order (ORDERS); specs written before it existed were "lane"
     frame: str = MODEL_FRAME
     params: str = OUTPUT_PARAMS

@@ -41,8 +41,8 @@ class SceneConfig:
     hz: float = DEFAULT_SPEC.hz
     stride_seconds: float = 1.0  # between consecutive t0 of one recording
     lon_range: float = DEFAULT_SPEC.lon_range
-    adjacent_lanes: int = 1
-    lateral_range: float = 5.5  # used only where a lane id is unknown (0)
+    adjacent_lanes: int = DEFAULT_SPEC.adjacent_lanes
+    lateral_range: float = DEFAULT_SPEC.lateral_range  # used only where a lane id is unknown (0)
     order: str = "lane"
     split_speed: float = MAX_PLAUSIBLE_SPEED  # m/s: a faster step cuts a track in two (prepare: --max-speed)
     # seconds of its future a centre must be observed for (prepare: --centre-future); None: the whole future.
@@ -93,7 +93,7 @@ class SceneConfig:
 
     def spec(self) -> SceneSpec:
         return SceneSpec(hz=self.hz, hist_steps=self.hist_steps, fut_steps=self.fut_steps, lon_range=self.lon_range,
-                         order=self.order)
+                         adjacent_lanes=self.adjacent_lanes, lateral_range=self.lateral_range, order=self.order)
 
 
 @dataclass

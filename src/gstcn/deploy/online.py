@@ -114,26 +114,29 @@ class _Track:
 class OnlinePredictor:
     def __init__(self, model, spec: SceneSpec | None = None, max_gap: float = 1.0,
                  transform: SourceTransform | None = None, order: str | None = None, adapt=None,
-                 neighbourhood: str = "scene", adjacent_lanes: int = SceneConfig.adjacent_lanes,
-                 lateral_range: float = SceneConfig.lateral_range, max_speed: float = SceneConfig.split_speed):
+                 neighbourhood: str = "scene", adjacent_lanes: int | None = None,
+                 lateral_range: float | None = None, max_speed: float = SceneConfig.split_speed):
         """``spec``: the scene contract to read histories by; by default the model's own (``spec_of``:
         what its checkpoint or exported file says). ``order``: the canonical vehicle order, by default the
         spec's (the one the model was trained in). ``adapt``: a ``SpreadAdapter`` for the spec's future
         steps, to recalibrate the spread from the predictor's own errors (module docstring).
         ``neighbourhood``: "scene" (each vehicle the centre of its own scene: the spec's ``lon_range``,
-        ``adjacent_lanes`` lanes each side, ``lateral_range`` m where a lane is unknown; the defaults are
-        ``gstcn prepare``'s) or "frame" (the whole frame one graph). ``max_speed`` (m/s, prepare's
-        ``--max-speed``): a vehicle that moved faster since its last observation starts a new track (an id
-        reused for another vehicle, or a tracker's jump), as data preparation cuts its tracks."""
+        ``adjacent_lanes`` lanes each side, ``lateral_range`` m where a lane is unknown, by default the
+        spec's: what the model's data was prepared with) or "frame" (the whole frame one graph).
+        ``max_speed`` (m/s, prepare's ``--max-speed``): a vehicle that moved faster since its last
+        observation starts a new track (an id reused for another vehicle, or a tracker's jump), as data
+        preparation cuts its tracks."""
         if neighbourhood not in NEIGHBOURHOODS:
             raise ConfigError(f"neighbourhood: {neighbourhood!r}; use one of {', '.join(NEIGHBOURHOODS)}")
+        self.model = model.eval() if hasattr(model, "eval") else model
+        self.spec = spec or spec_of(model)
+        adjacent_lanes = self.spec.adjacent_lanes if adjacent_lanes is None else adjacent_lanes
+        lateral_range = self.spec.lateral_range if lateral_range is None else lateral_range
         if not (adjacent_lanes >= 0 and lateral_range > 0):
             raise ConfigError(f"adjacent_lanes must be >= 0 and lateral_range > 0, got {adjacent_lanes}, "
                               f"{lateral_range}")
         self.neighbourhood, self.adjacent_lanes, self.lateral_range = neighbourhood, adjacent_lanes, lateral_range
         self.max_speed = max_speed
-        self.model = model.eval() if hasattr(model, "eval") else model
-        self.spec = spec or spec_of(model)
         self.hist_steps, self.dt, self.max_gap = self.spec.hist_steps, self.spec.dt, max_gap
         self.transform = transform
         self.order = order
@@ -333,7 +336,10 @@ class OnlinePredictor:
             raise TypeError(f"frame at t={t}: vehicle ids must be integers or strings, got {ids.dtype}")
         if ids.dtype.kind == "O":  # a list of Python objects: all integers or all strings, else no order
             if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in ids):
-                ids = ids.astype(np.int64)
+                try:
+                    ids = ids.astype(np.int64)
+                except OverflowError:
+                    pass  # integers beyond int64 (a 128-bit tracker id): kept as Python ints, still ordered
             elif all(isinstance(v, str) for v in ids):
                 ids = ids.astype(str)
             else:

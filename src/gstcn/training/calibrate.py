@@ -151,7 +151,12 @@ def _check_held_out(checkpoint: Path, data, split: str, ds, idx) -> None:
         print(f"warning: {checkpoint}: no config.json beside its run folder says what it trained on; that the "
               f"{split} scenes of {data} are held out from it is not checked", file=sys.stderr)
         return
-    seen = trained_on_windows(checkpoint, ds, idx, own_splits=("train",))  # (its val split is the default here)
+    try:
+        seen = trained_on_windows(checkpoint, ds, idx, own_splits=("train",))  # (its val split: the default here)
+    except ConfigError as exc:  # a file it trained on moved, a pre-training unknown: said, as without a config
+        print(f"warning: that the {split} scenes of {data} are held out from {checkpoint} is not checked: {exc}",
+              file=sys.stderr)
+        return
     if seen is not None:
         f, n = seen
         raise ConfigError(f"{checkpoint}: its run trained on {n} of the {len(idx)} {split} windows of {data} "

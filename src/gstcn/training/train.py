@@ -711,14 +711,20 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
                                            extra_val=train_cfg.extra_val,
                                            keep_shared_ids_of=train_cfg.keep_shared_ids_of)
-    if saved is not None and str(Path(data).resolve()) != saved.get("data"):
-        # a run resumed on other scenes would go on training (and selecting its best epoch) on them while
-        # its config names the first: only the same data, moved, is taken
-        if json.loads(json.dumps(summarize(ds))) != saved.get("data_summary"):
-            raise ConfigError(f"{run_dir} trained on {saved.get('data')}; --data {data} holds other scenes. "
-                              "Resume with the run's own data, or start a new run (--init-from its checkpoint)")
-        print(f"note: {run_dir}: its data {saved.get('data')} read from {data} (the same scenes)", file=sys.stderr)
-        saved["data"] = str(Path(data).resolve())
+    if saved is not None and saved.get("data_summary") is not None:
+        # a run resumed on other scenes (another file, or its file prepared again) would go on training and
+        # selecting its best epoch on them while its config names the first: only the same scenes are taken
+        now, then = json.loads(json.dumps(summarize(ds))), saved["data_summary"]
+        common = set(now) & set(then)  # (a run saved by another version may summarise with other keys)
+        if not common or any(now[k] != then[k] for k in common):
+            moved = str(Path(data).resolve()) != saved.get("data")
+            raise ConfigError(f"{run_dir} trained on {saved.get('data')}; --data {data} holds other scenes"
+                              + ("" if moved else " now (prepared again since?)") + ". Resume with the run's own "
+                              "data, or start a new run (--init-from its checkpoint)")
+        if str(Path(data).resolve()) != saved.get("data"):
+            print(f"note: {run_dir}: its data {saved.get('data')} read from {data} (the same scenes)",
+                  file=sys.stderr)
+            saved["data"] = str(Path(data).resolve())
     if saved is not None:
         _write_json_atomic(cfg_path, saved)
     spec = ds.spec
