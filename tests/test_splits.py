@@ -169,6 +169,11 @@ def test_recordings_with_equal_steps_by_chance_are_not_joined_pair_by_pair(monke
     links = find_links(_tracks(df, {f"r{r:02d}": tf for r in range(40)}))
     assert [(ln.a, ln.b, ln.frame_offset) for ln in links] == [("r03", "r30", 40)] and links[0].vehicles > 20
     assert joined == [("r03", "r30")]
+    # counted in chunks of a few pairs of rows (memory follows the chunk): the same pairs
+    monkeypatch.setattr(overlap, "CANDIDATE_CHUNK", 7)
+    joined.clear()
+    again = find_links(_tracks(df, {f"r{r:02d}": tf for r in range(40)}))
+    assert [ln.to_dict() for ln in again] == [ln.to_dict() for ln in links] and joined == [("r03", "r30")]
 
 def test_recordings_that_share_no_step_have_no_link():
     """Two sites' files (no vehicle id in both, as MONA-East and MONA-Merge read together): nothing to join."""

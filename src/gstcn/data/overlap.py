@@ -97,6 +97,9 @@ def find_links(tracks: Tracks, min_run: int = 10, min_vehicles: int = 2, tol: fl
     return links
 
 
+CANDIDATE_CHUNK = 4_000_000  # pairs of rows coded at a time by _candidate_pairs (32 MB of codes)
+
+
 def _candidate_pairs(s: pd.DataFrame, min_run: int, min_vehicles: int) -> list[tuple[str, str]]:
     """The pairs of recordings, in name order, that hold ``min_vehicles`` vehicle ids each with ``min_run``
     or more equal steps at one and the same time offset: a link needs that (and a translation they agree
@@ -121,18 +124,25 @@ def _candidate_pairs(s: pd.DataFrame, min_run: int, min_vehicles: int) -> list[t
     if (R * R * V) * span >= 2 ** 62:
         raise DataError(f"{R} recordings of {V} vehicle ids over {span // 2} frames: too many to look for "
                          "overlaps between them at once")
-    low, codes = int(frame.min() - frame.max()), []
+    low, codes, counts = int(frame.min() - frame.max()), [], []
     for k in np.unique(size[size > 1]):  # the keys of k rows: their k (k - 1) / 2 pairs of rows at once
-        rows = start[size == k][:, None] + np.arange(k)
         i, j = np.triu_indices(k, 1)
-        ri, rj = rows[:, i].ravel(), rows[:, j].ravel()  # rec[ri] <= rec[rj]: sorted by recording
-        other = rec[ri] != rec[rj]
-        ri, rj = ri[other], rj[other]
-        # frame in a = frame in b + offset, a the first by name
-        codes.append(((rec[ri].astype(np.int64) * R + rec[rj]) * V + vid[ri]) * span + (frame[ri] - frame[rj] - low))
+        first = start[size == k]
+        per = max(1, CANDIDATE_CHUNK // len(i))  # keys per chunk: memory follows the chunk, not all pairs
+        for c in range(0, len(first), per):
+            rows = first[c:c + per, None] + np.arange(k)
+            ri, rj = rows[:, i].ravel(), rows[:, j].ravel()  # rec[ri] <= rec[rj]: sorted by recording
+            other = rec[ri] != rec[rj]
+            ri, rj = ri[other], rj[other]
+            # frame in a = frame in b + offset, a the first by name
+            u, n = np.unique(((rec[ri].astype(np.int64) * R + rec[rj]) * V + vid[ri]) * span
+                             + (frame[ri] - frame[rj] - low), return_counts=True)
+            codes.append(u)
+            counts.append(n)
     if not codes:
         return []
-    code, n = np.unique(np.concatenate(codes), return_counts=True)
+    code, inv = np.unique(np.concatenate(codes), return_inverse=True)  # the chunks' counts merged
+    n = np.bincount(inv, weights=np.concatenate(counts)).astype(np.int64)
     code = code[n >= min_run]  # (pair, vehicle, offset) with enough equal steps
     pair, off = code // (V * span), code % span
     po, nv = np.unique(pair * span + off, return_counts=True)  # vehicles per (pair, offset)
