@@ -369,6 +369,7 @@ def test_files_streamed_in_small_blocks_read_and_name_lines_as_in_one_block(tmp_
     text = "\ufeff" + "\r\n".join(messy)  # CRLF line ends, the last line without one
     (tmp_path / "m.csv").write_bytes(text.encode())
     (tmp_path / "m.csv.gz").write_bytes(gzip.compress(text.encode()))
+    (tmp_path / "mac.csv").write_bytes(("\ufeff" + "\r".join(messy)).encode())  # bare CR, its first line long
     bad = list(messy)
     bad[len(bad) - 3] = bad[len(bad) - 3].replace(",", ",oops", 1)  # Frame_ID of a late line
     (tmp_path / "bad.csv").write_bytes("\r\n".join(bad).encode())
@@ -376,9 +377,9 @@ def test_files_streamed_in_small_blocks_read_and_name_lines_as_in_one_block(tmp_
     ragged[60] += ",1,2"
     (tmp_path / "ragged.csv").write_text("\n".join(ragged) + "\n")
     whole = read_ngsim(tmp_path / "a.csv").df
-    for block in (ngsim.BLOCK_BYTES, 2, 7, 64, 1000):
+    for block in (ngsim.BLOCK_BYTES, 1, 2, 3, 7, 64, 1000):  # (3: a block of the byte order mark alone)
         monkeypatch.setattr(ngsim, "BLOCK_BYTES", block)
-        for f in ("m.csv", "m.csv.gz"):
+        for f in ("m.csv", "m.csv.gz", "mac.csv"):
             pd.testing.assert_frame_equal(read_ngsim(tmp_path / f).df, whole)
         with pytest.raises(DataError, match=rf"bad\.csv: line {len(bad) - 2}: field Frame_ID is not a number"):
             read_ngsim(tmp_path / "bad.csv")

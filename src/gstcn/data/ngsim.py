@@ -79,8 +79,13 @@ class _CleanLines(io.RawIOBase):
             self.fh = gzip.open(path, "rb")
         else:
             self.fh.seek(0)
-        self.first, self.cr_only, self.eof = True, False, False
-        self.tail = b""  # the start of a line not ended yet
+        try:
+            head = self.fh.read(3)
+        except (OSError, EOFError) as exc:
+            raise DataError(f"{self.path}: damaged gzip file: {exc}") from None
+        # cr_only: None until a line end shows which (bare CR, classic Mac: no newline, a CR inside a block)
+        self.cr_only, self.eof = None, False
+        self.tail = head[3:] if head.startswith(b"\xef\xbb\xbf") else head  # the start of a line not ended yet
         self.out, self.pos, self.end = b"", 0, 0  # cleaned bytes; out[pos:end] not handed out yet
         self.blank: list[int] = []
         self.lines = 0
@@ -93,14 +98,14 @@ class _CleanLines(io.RawIOBase):
             block = self.fh.read(BLOCK_BYTES)
         except (OSError, EOFError) as exc:
             raise DataError(f"{self.path}: damaged gzip file: {exc}") from None
-        if self.first:
-            self.first = False
-            if block.startswith(b"\xef\xbb\xbf"):
-                block = block[3:]
-            self.cr_only = b"\n" not in block and b"\r" in block
-        if self.cr_only:
-            block = block.replace(b"\r", b"\n")
         data = self.tail + block
+        if self.cr_only is None:  # (a CR at the very end of what is read may be half of a CRLF)
+            if b"\n" in data:
+                self.cr_only = False
+            elif b"\r" in (data if not block else data[:-1]):
+                self.cr_only = True
+        if self.cr_only:
+            data = data.replace(b"\r", b"\n")
         end = data.rfind(b"\n") + 1 if block else len(data)  # hold back the last line until its end is read
         self.tail, self.eof = (data[end:], False) if block else (b"", True)
         first = _BLANK_FIRST.match(data, 0, end) if end else None
