@@ -70,6 +70,14 @@ def time_tolerance(t: float) -> float:
     return 1e-6 + 64 * float(np.spacing(abs(t)))
 
 
+def _stages_of(model) -> bool:
+    """Whether ``model`` is an eager GSTCN whose per-vehicle stage can run on some vehicles alone (what it
+    predicts for a vehicle then equals its forward pass's): not a per-vehicle-dof t, whose forward differs."""
+    dof = getattr(model, "student_dof", None)
+    return all(hasattr(model, a) for a in ("scene_stage", "vehicle_stage", "tail")) and not (
+        dof is not None and getattr(dof, "per_vehicle", False))
+
+
 @dataclass
 class OnlinePrediction:
     t: float
@@ -217,12 +225,14 @@ class OnlinePredictor:
         x = (torch.tensor(rel, dtype=torch.float32), torch.from_numpy(hm), torch.from_numpy(veh))
         t_model = time.perf_counter()
         with torch.no_grad():
-            out = self.model(*x).double()
+            if self.neighbourhood == "frame":
+                p, origin = self.model(*x)[0].double(), np.broadcast_to(origin[0], (n, 2))
+            elif _stages_of(self.model):  # the per-vehicle stage of each scene's centre only (its GRUs)
+                rows = torch.from_numpy(np.arange(n) * members.shape[1] + centre)
+                p = self.model.vehicle_stage(self.model.scene_stage(*x)[rows], self.model.tail(*x)[rows]).double()
+            else:
+                p = self.model(*x).double()[np.arange(n), centre]  # [n, F, 5]: each vehicle as its scene's centre
         model_ms = (time.perf_counter() - t_model) * 1e3
-        if self.neighbourhood == "frame":
-            p, origin = out[0], np.broadcast_to(origin[0], (n, 2))
-        else:
-            p = out[np.arange(n), centre]  # [n, F, 5]: each vehicle as its own scene's centre
         dof = None if self.dof is None else self.dof.copy()  # the caller's to change
         if self.adapt is not None:
             own = p.clone()
