@@ -38,16 +38,19 @@ def ngsim_transform() -> SourceTransform:
                            units="ft", axes=("Local_X", "Local_Y"))
 
 
-def open_text(path: Path):
-    """The file as text: gzip-compressed where it is (NGSIM ships ``.txt.gz`` / ``.csv.gz``), a UTF-8 byte
-    order mark dropped, undecodable bytes replaced (the numeric checks then name the line)."""
+def _open_bytes(path: Path):
+    """The file's bytes, gunzipped where it is compressed (NGSIM ships ``.txt.gz`` / ``.csv.gz``)."""
     import gzip
 
     with open(path, "rb") as fh:
         gz = fh.read(2) == b"\x1f\x8b"
-    if gz:
-        return gzip.open(path, "rt", encoding="utf-8-sig", errors="replace")
-    return open(path, "r", encoding="utf-8-sig", errors="replace")
+    return gzip.open(path, "rb") if gz else open(path, "rb")
+
+
+def open_text(path: Path):
+    """The file as text (``_open_bytes``), a UTF-8 byte order mark dropped, undecodable bytes replaced (the
+    numeric checks then name the line)."""
+    return io.TextIOWrapper(_open_bytes(path), encoding="utf-8-sig", errors="replace")
 
 
 def _stem(path: Path) -> str:
@@ -70,15 +73,8 @@ class _CleanLines(io.RawIOBase):
     dropped lines as the reader goes, ``lines`` counts the lines seen."""
 
     def __init__(self, path: Path):
-        import gzip
-
         self.path = path
-        self.fh = open(path, "rb")
-        if self.fh.read(2) == b"\x1f\x8b":
-            self.fh.close()
-            self.fh = gzip.open(path, "rb")
-        else:
-            self.fh.seek(0)
+        self.fh = _open_bytes(path)
         try:
             head = self.fh.read(3)
         except (OSError, EOFError) as exc:

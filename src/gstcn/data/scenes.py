@@ -357,10 +357,14 @@ class SceneDataset:
                             meta=dict(self.meta), trk_split=self.trk_split)
 
 
+    def same_spec(self, other: "SceneDataset") -> bool:
+        """Whether ``other``'s scenes are cut as these are (spec and raw frame step): what ``concat`` needs."""
+        return other.spec == self.spec and other.config.step == self.config.step
+
     def concat(self, other: "SceneDataset", split: str | None = None) -> "SceneDataset":
         """These scenes and ``other``'s in one dataset (the scene configs must agree); with ``split`` every
         scene of ``other`` is put into that split (training on extra data: ``split='train'``)."""
-        if other.spec != self.spec or other.config.step != self.config.step:
+        if not self.same_spec(other):
             raise ValueError(f"cannot join datasets of different scene specs: {self.spec} and {other.spec}")
         clash = set(self.recordings) & set(other.recordings)
         if clash:

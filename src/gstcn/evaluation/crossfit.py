@@ -58,10 +58,10 @@ def _trained_on(checkpoint, depth: int = 0) -> list[Path]:
                           "config: what that pre-training trained on cannot be checked")
     init = (cfg.get("train") or {}).get("init_from")
     if init and depth < 8:
-        if Path(init).exists() and run_config(init) is None:
-            raise ConfigError(f"{checkpoint}: it started from {init} (--init-from), which has no config.json "
-                              "beside its run folder: what that run trained on cannot be checked")
         if Path(init).exists():
+            if run_config(init) is None:
+                raise ConfigError(f"{checkpoint}: it started from {init} (--init-from), which has no config.json "
+                                  "beside its run folder: what that run trained on cannot be checked")
             files += [f for f in _trained_on(init, depth + 1) if f not in files]
         elif not cfg.get("stages"):  # (a run's stages record what its pre-training trained on)
             raise ConfigError(f"{checkpoint}: it started from {init} (--init-from), which is not there, and its "

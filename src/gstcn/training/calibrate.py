@@ -33,7 +33,7 @@ from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
 from ..models.common import PER_VEHICLE_UNSUPPORTED
 from ..predict import check_spec
 from ..spec import spec_of
-from .train import AtomicCheckpointIO
+from .train import LAST, PREVIOUS, AtomicCheckpointIO
 
 DOF_KEY = STATE_PREFIX + "student_dof.raw"
 RAW_BOUNDS = (-3.0, 6.0)  # StudentDof's clamp of log(dof - 2): dof in 2.05 .. 405
@@ -132,7 +132,7 @@ def _student_t_checkpoint(checkpoint: Path, out: Path | None = None) -> dict:
         raise ConfigError(f"{checkpoint}: {PER_VEHICLE_UNSUPPORTED}")
     if out is not None and out.resolve() == checkpoint.resolve():
         raise ConfigError(f"{out}: the calibrated checkpoint must not replace the one it was made from")
-    if out is not None and out.parent.name == "checkpoints" and out.name in ("last.ckpt", "previous.ckpt", "best.ckpt"):
+    if out is not None and out.parent.name == "checkpoints" and out.name in (LAST, PREVIOUS, "best.ckpt"):
         # a model to use written over a run's own files: its resume state (or its best epoch) would be gone
         raise ConfigError(f"{out}: a training run's own checkpoint; write the calibrated one beside the run "
                           f"instead (e.g. {out.parent.parent / 'calibrated.ckpt'})")
@@ -143,17 +143,12 @@ def _check_held_out(checkpoint: Path, data, split: str, ds, idx) -> None:
     """The scenes fitted on must be held out from the checkpoint's training: refused where its run (or its
     pre-training) trained on any of them (a fit on training scenes is overconfident's mirror: tails fitted
     to errors the model learnt to make small); a checkpoint without its run folder's config cannot be
-    checked, which is said."""
+    checked (no config.json, a file it trained on moved, a pre-training unknown), which is said."""
     from ..evaluation.crossfit import trained_on_windows
-    from ..models.checkpoint import run_config
 
-    if run_config(checkpoint) is None:
-        print(f"warning: {checkpoint}: no config.json beside its run folder says what it trained on; that the "
-              f"{split} scenes of {data} are held out from it is not checked", file=sys.stderr)
-        return
     try:
         seen = trained_on_windows(checkpoint, ds, idx, own_splits=("train",))  # (its val split: the default here)
-    except ConfigError as exc:  # a file it trained on moved, a pre-training unknown: said, as without a config
+    except ConfigError as exc:  # trained_on_windows refuses where it cannot check: here that is a warning
         print(f"warning: that the {split} scenes of {data} are held out from {checkpoint} is not checked: {exc}",
               file=sys.stderr)
         return

@@ -609,7 +609,7 @@ def with_extra_data(ds: SceneDataset, paths, exclude_shared_ids: bool = True, lo
         held = ds.vehicle_ids(np.r_[ds.indices("val"), ds.indices("test")]) if exclude else []
         anywhere = ds.vehicle_ids(ds.indices(None)) if extra_val else []
         ex = SceneDataset.load(p)
-        if ex.spec != ds.spec or ex.config.step != ds.config.step:
+        if not ds.same_spec(ex):  # (concat would refuse it too, without naming the file)
             raise ConfigError(f"{p}: --extra-data prepared with another scene spec than --data ({ex.spec} against "
                               f"{ds.spec}); prepare it with the same --history / --future / --hz / --range / --order")
         method = ex.meta.get("split", {}).get("method")
@@ -716,12 +716,12 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         # selecting its best epoch on them while its config names the first: only the same scenes are taken
         now, then = json.loads(json.dumps(summarize(ds))), saved["data_summary"]
         common = set(now) & set(then)  # (a run saved by another version may summarise with other keys)
+        moved = str(Path(data).resolve()) != saved.get("data")
         if not common or any(now[k] != then[k] for k in common):
-            moved = str(Path(data).resolve()) != saved.get("data")
             raise ConfigError(f"{run_dir} trained on {saved.get('data')}; --data {data} holds other scenes"
                               + ("" if moved else " now (prepared again since?)") + ". Resume with the run's own "
                               "data, or start a new run (--init-from its checkpoint)")
-        if str(Path(data).resolve()) != saved.get("data"):
+        if moved:
             print(f"note: {run_dir}: its data {saved.get('data')} read from {data} (the same scenes)",
                   file=sys.stderr)
             saved["data"] = str(Path(data).resolve())
