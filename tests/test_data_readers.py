@@ -414,3 +414,26 @@ def test_a_ragged_line_is_an_error_naming_the_file(tmp_path):
     p.write_text("\n".join(lines))
     with pytest.raises(ValueError, match=r"r\.csv: malformed line"):
         read_ngsim(p)
+
+
+def test_per_vehicle_files_with_jittered_start_times_are_one_recording(tmp_path):
+    """The per-vehicle layout names its recording by the original file's start time (Global_Time - 100 ms x
+    Frame_ID) too: a millisecond of jitter within a file must not deal its rows into several recordings, nor
+    one between two files of the same 15 minutes keep their vehicles apart (they are each other's traffic)."""
+    from conftest import PARTIAL_DIR, need
+    from gstcn.data.sources import load_tracks
+
+    files = sorted(need(PARTIAL_DIR).glob("*.csv"))[:3]
+    for f in files:
+        (tmp_path / "ok").mkdir(exist_ok=True)
+        (tmp_path / "ok" / f.name).write_bytes(f.read_bytes())
+    rng = np.random.default_rng(0)
+    (tmp_path / "jitter").mkdir()
+    for k, f in enumerate(files):
+        df = pd.read_csv(f)
+        gt = df["Global_Time"] + (rng.integers(-1, 2, len(df)) if k == 0 else k)  # rows jitter; files offset 1, 2 ms
+        df.assign(Global_Time=gt).to_csv(tmp_path / "jitter" / f.name, index=False)
+    a, b = load_tracks([tmp_path / "ok"]).df, load_tracks([tmp_path / "jitter"]).df
+    assert a["recording"].nunique() == 1
+    assert b["recording"].nunique() == 1 and len(b) == len(a)
+    np.testing.assert_allclose(b[["lon", "lat"]], a[["lon", "lat"]])

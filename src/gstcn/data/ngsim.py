@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import DataError
-from .tracks import FEET, SourceTransform, Tracks, finalize_tracks
+from .tracks import FEET, START_TOLERANCE_MS, SourceTransform, Tracks, finalize_tracks
 
 TXT_COLUMNS = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
                "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
@@ -297,7 +297,6 @@ def _check_frame_spread(df: pd.DataFrame, path: Path) -> None:
 
 FRAME_MS = 100  # the NGSIM layouts' frames: 10 Hz, Global_Time in ms
 MIN_MEDIAN_LENGTH_FT = 6.0  # a median vehicle under 6 ft long is a file in metres: cars 14-16 ft, motorcycles 7
-START_TOLERANCE_MS = 1000  # recording start times closer than this are one recording (NGSIM's are minutes apart)
 ARTERIALS = ("lankershim", "peachtree")  # the US DOT CSV's arterial sites: two-way, with intersections
 
 
@@ -426,20 +425,21 @@ def _read_partial(path: Path) -> pd.DataFrame:
                         f"puts the vehicle in lane {df['Lane_ID'].iat[i]} (12 ft lanes); at most "
                         f"{PARTIAL_MAX_LANE} ({int(far.sum())} such rows)")
     start = df["Global_Time"].to_numpy(np.int64) - 100 * df["Frame_ID"].to_numpy(np.int64)
-    # every file starts its own recording name from the original file's start time, so the vehicle files of
-    # one 15-minute period share a name and are joined by load_tracks (one vehicle per file: no clashes)
-    df["recording"] = np.array([f"{PARTIAL_SITE}@{u}" for u in start], dtype=object)
+    # every file names its recording by the original file's start time, so the vehicle files of one 15-minute
+    # period are joined by load_tracks (one vehicle per file: no clashes; starts a jitter apart: Tracks.starts)
+    df["recording"] = _recording_names(PARTIAL_SITE, start, always_dated=True)
     return df
 
 
-def _recording_names(prefix: str, start_ms: np.ndarray) -> np.ndarray:
+def _recording_names(prefix: str, start_ms: np.ndarray, always_dated: bool = False) -> np.ndarray:
     """One recording per original file start time (Global_Time - 100 ms x Frame_ID, ms since the epoch),
     named by its earliest start; starts within ``START_TOLERANCE_MS`` of each other are one (a Global_Time
     written with a millisecond of jitter would otherwise deal one vehicle's rows into several recordings,
-    each track rebuilt from a third of its points and the copies split apart as if they were other traffic)."""
+    each track rebuilt from a third of its points and the copies split apart as if they were other traffic).
+    One recording is named ``prefix`` alone unless ``always_dated`` (files that are pieces of a recording)."""
     uniq, inv = np.unique(start_ms, return_inverse=True)
     group = np.concatenate([[0], np.cumsum(np.diff(uniq) > START_TOLERANCE_MS)])
-    if group[-1] == 0:
+    if group[-1] == 0 and not always_dated:
         return np.full(len(start_ms), prefix, dtype=object)
     first = uniq[np.r_[0, np.flatnonzero(np.diff(group)) + 1]]
     names = np.array([f"{prefix}@{u}" for u in first], dtype=object)
@@ -480,8 +480,9 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     # the site is the Location (US DOT CSV) or the file name (text files are one site each); recordings are
     # named "<site>" or "<site>@<start time>"
     sites = {rec: str(rec).split("@", 1)[0] for rec in transforms}
+    starts = {rec: int(str(rec).split("@", 1)[1]) for rec in transforms if "@" in str(rec)}
     return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report, sites=sites,
-                  stitchable=layout == "partial")
+                  stitchable=layout == "partial", starts=starts)
 
 
 def write_ngsim(tracks_df: pd.DataFrame, path: str | Path, layout: str = "txt", location: str = "us-101",

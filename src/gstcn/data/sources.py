@@ -14,7 +14,7 @@ from typing import Callable
 import pandas as pd
 
 from ..errors import DataError
-from .tracks import LANE_NUMBERINGS, ROAD_FRAMES, Tracks
+from .tracks import LANE_NUMBERINGS, ROAD_FRAMES, START_TOLERANCE_MS, Tracks
 
 
 @dataclass(frozen=True)
@@ -111,6 +111,22 @@ def read_file(path: Path, location: str | None = None, road_frame: str = ROAD_FR
     return reader_for(Path(path)).read(Path(path), location=location, road_frame=road_frame, lanes=lanes)
 
 
+def _rename_to_known_starts(t: Tracks, starts: dict[str, int], sites: dict[str, str]) -> None:
+    """Name each recording of ``t`` as an earlier part's recording of its site that started within
+    START_TOLERANCE_MS of it (per-vehicle NGSIM files of one period whose Global_Time has a millisecond of
+    jitter: their names, from their own earliest start, differ by that millisecond)."""
+    rename = {}
+    for rec, s in t.starts.items():
+        near = [k for k, s0 in starts.items() if sites.get(k) == t.sites.get(rec) and abs(s0 - s) <= START_TOLERANCE_MS]
+        if near and rec not in near:
+            rename[rec] = min(near, key=lambda k: abs(starts[k] - s))
+    if rename:
+        t.df = t.df.assign(recording=t.df["recording"].map(lambda r: rename.get(r, r)))
+        for d in (t.transforms, t.sites, t.starts):
+            for old, new in rename.items():
+                d[new] = d.pop(old)
+
+
 def load_tracks(paths, location: str | None = None, progress=None, road_frame: str = ROAD_FRAMES[0],
                 lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read every file (folders expanded) into one Tracks.
@@ -129,9 +145,11 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
             progress(f)
     if len(parts) == 1:
         return parts[0]
-    frames, transforms, sites, report = [], {}, {}, {"files": len(parts)}
+    frames, transforms, sites, starts, report = [], {}, {}, {}, {"files": len(parts)}
     stitched: set[str] = set()
     for t in parts:
+        if t.stitchable and t.starts:
+            _rename_to_known_starts(t, starts, sites)
         df = t.df
         clash = set(df["recording"].unique()) & set(transforms)
         joinable = t.stitchable and all(transforms[r].same_as(t.transforms[r]) for r in clash)
@@ -144,11 +162,14 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
             df = df.assign(recording=src + "/" + df["recording"])
             t.transforms = {src + "/" + k: v for k, v in t.transforms.items()}
             t.sites = {src + "/" + k: v for k, v in t.sites.items()}
+            t.starts = {src + "/" + k: v for k, v in t.starts.items()}
         frames.append(df)
         for k, v in t.transforms.items():
             transforms.setdefault(k, v)
         for k, v in t.sites.items():
             sites.setdefault(k, v)
+        for k, v in t.starts.items():
+            starts.setdefault(k, v)
         for k, v in t.report.items():
             if isinstance(v, (int, float)) and not isinstance(v, bool) and not k.endswith("_s"):
                 report[k] = report.get(k, 0) + v
@@ -160,5 +181,6 @@ def load_tracks(paths, location: str | None = None, progress=None, road_frame: s
         from .tracks import finalize_tracks
 
         df = finalize_tracks(df, "joined recordings", report)
-    return Tracks(df, transforms, source=joined_source([t.source for t in parts]), report=report, sites=sites)
+    return Tracks(df, transforms, source=joined_source([t.source for t in parts]), report=report, sites=sites,
+                  starts=starts)
 

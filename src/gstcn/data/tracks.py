@@ -93,6 +93,9 @@ def transform_from_dict(d: dict):
     return SourceTransform.from_dict(d)
 
 
+START_TOLERANCE_MS = 1000  # recording start times closer than this are one recording (NGSIM's are minutes apart)
+
+
 @dataclass
 class Tracks:
     """All trajectories of one data set: a DataFrame with TRACK_COLUMNS plus per-recording transforms."""
@@ -105,6 +108,9 @@ class Tracks:
     # the reader's word that parts with the same recording name (consecutive files of one recording) are
     # pieces of one recording to be joined, not different recordings that happen to share a name
     stitchable: bool = False
+    # recording -> its start time (ms since the epoch) where the reader knows one (NGSIM): parts of stitchable
+    # readers whose starts are within START_TOLERANCE_MS are one recording, whatever their names say
+    starts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self):
         missing = [c for c in TRACK_COLUMNS if c not in self.df.columns]
