@@ -133,3 +133,36 @@ def test_the_parallel_lane_frame_takes_the_lane_keepers_lateral_motion_out_on_us
         assert len(both) >= 5
         moves[frame] = float(np.median(np.abs(late[both] - early[both])))
     assert moves["frenet"] > 2.5 and moves["frenet-parallel"] < 0.4 * moves["frenet"], moves
+
+
+def test_a_link_that_turns_back_does_not_join_the_two_carriageways():
+    """A two-way road: two lanes along +x, two drawn along -x above them. A successor link between the
+    carriageways, drawn straight from one to the other (a map error) or through a connector lanelet that
+    turns back (a U-turn), must not make them one direction of travel: the vehicles of the other
+    carriageway would become neighbours, driving backwards in the road frame."""
+    from commonroad.scenario.lanelet import Lanelet, LaneletNetwork
+
+    from gstcn.data.commonroad import _directions
+
+    x = np.linspace(0.0, 200.0, 101)
+
+    def lane(lid, y, back=False, **links):
+        c = np.stack([x[::-1] if back else x, np.full(len(x), y)], -1)
+        side = np.array([0.0, -1.75 if back else 1.75])
+        return Lanelet(c + side, c, c - side, lid, **links)
+
+    def network(*extra, links1=(), links3=()):
+        lls = [lane(1, -1.75, successor=list(links1), adjacent_left=2, adjacent_left_same_direction=True),
+               lane(2, 1.75 - 3.5, adjacent_right=1, adjacent_right_same_direction=True),
+               lane(3, 5.25, back=True, predecessor=list(links3), adjacent_left=4, adjacent_left_same_direction=True),
+               lane(4, 8.75, back=True, adjacent_right=3, adjacent_right_same_direction=True), *extra]
+        return LaneletNetwork.create_from_lanelet_list(lls)
+
+    assert _directions(network()) == {1: 0, 2: 0, 3: 1, 4: 1}
+    assert _directions(network(links1=[3], links3=[1])) == {1: 0, 2: 0, 3: 1, 4: 1}  # straight across
+    a = np.linspace(-np.pi / 2, np.pi / 2, 40)  # a half circle from lane 1's end to lane 3's start
+    c = np.stack([200.0 + 3.5 * np.cos(a), 1.75 + 3.5 * np.sin(a)], -1)
+    normal = np.stack([np.cos(a), np.sin(a)], -1)
+    uturn = Lanelet(c - 1.75 * normal, c, c + 1.75 * normal, 5, predecessor=[1], successor=[3])
+    d = _directions(network(uturn, links1=[5], links3=[5]))
+    assert {k: d[k] for k in (1, 2, 3, 4)} == {1: 0, 2: 0, 3: 1, 4: 1}

@@ -5,8 +5,9 @@ the road. Per file:
   * **Rate**: any time step is brought to the tracks' 10 Hz frames by ``tracks.to_frame_grid`` (0.1 s and
     MONA's 0.2 s exactly, 25 Hz by interpolation; slower than 2 Hz is refused).
   * **Directions of travel**: lanelets are joined into carriageways through same-direction adjacency and
-    successor / predecessor links; carriageways whose centre lines run against the largest one are the
-    other direction of travel. Each direction of a file with both (MONA) is its own recording
+    successor / predecessor links that carry on in one direction (``_continues``: not a U-turn);
+    carriageways whose centre lines run against the largest one are the other direction of travel. Each
+    direction of a file with both (MONA) is its own recording
     (``NAME#0`` along the largest carriageway, ``NAME#1`` against it), so vehicles of the other
     carriageway are never neighbours; a vehicle belongs to the carriageway of most of its points.
   * **Road frame** per recording (``road_frame``): ``frenet`` (default) lon = arc length along the centre
@@ -110,6 +111,21 @@ def _road_direction(lanelets: list, disp: np.ndarray) -> tuple[float, float]:
     return float(u[0]), float(u[1])
 
 
+def _heading(line: np.ndarray, end: bool) -> np.ndarray:
+    d = line[-1] - line[-2] if end else line[1] - line[0]
+    return d / max(float(np.linalg.norm(d)), 1e-12)
+
+
+def _continues(a, b) -> bool:
+    """Whether the link a -> b carries on in one direction of travel: b starts the way a ends, and neither
+    turns back on itself (a U-turn connector does: its ends point opposite ways). A link between the two
+    carriageways would otherwise join them into one direction, the oncoming traffic neighbours driving
+    backwards."""
+    ca, cb = a.center_vertices, b.center_vertices
+    turns_back = any(float(_heading(c, False) @ _heading(c, True)) < 0 for c in (ca, cb))
+    return not turns_back and float(_heading(ca, True) @ _heading(cb, False)) > 0
+
+
 def _directions(lanelet_network) -> dict[int, int]:
     """{lanelet id: 0 (along the largest carriageway) or 1 (against it)}."""
     by_id = {ll.lanelet_id: ll for ll in lanelet_network.lanelets}
@@ -129,8 +145,12 @@ def _directions(lanelet_network) -> dict[int, int]:
             join(ll.lanelet_id, ll.adj_left)
         if ll.adj_right is not None and ll.adj_right_same_direction:
             join(ll.lanelet_id, ll.adj_right)
-        for k in list(ll.successor) + list(ll.predecessor):
-            join(ll.lanelet_id, k)
+        for k in ll.successor:  # (every link is some lanelet's successor; predecessor lists say the same)
+            if k in by_id and _continues(ll, by_id[k]):
+                join(ll.lanelet_id, k)
+        for k in ll.predecessor:
+            if k in by_id and _continues(by_id[k], ll):
+                join(ll.lanelet_id, k)
     comps: dict[int, list[int]] = {}
     for k in sorted(by_id):
         comps.setdefault(root(k), []).append(k)
