@@ -142,7 +142,7 @@ def test_every_experiment_writes_its_report(report, name):
         assert "(paper, quoted)" in md
 
 
-def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
+def test_paper_report_index_config_and_reuse(report, smallest_data, tiny_data, capsys):
     idx = (report / "index.md").read_text()
     for name in EXPERIMENTS:
         assert (report / f"{name}.md").read_text().splitlines()[0] in idx
@@ -168,6 +168,46 @@ def test_paper_report_index_config_and_reuse(report, smallest_data, capsys):
     err = capsys.readouterr().err
     assert "trained with other settings" in err and "epochs 1 -> 2" in err
     assert {p: (report / "runs" / p / "done.json").stat().st_mtime for p in runs} == stamp
+    # nor other data (the finished runs were reused and scored on its test scenes): refused before the report's
+    # config.json is rewritten to name it
+    config = (report / "config.json").read_text()
+    _, tiny_npz, _ = tiny_data
+    assert main(["experiment", "modules", "--data", str(tiny_npz), "--out", str(report), "--epochs", "1"]) == 2
+    assert "other scenes than this experiment's data" in capsys.readouterr().err
+    assert (report / "config.json").read_text() == config
+    assert main(["experiment", "modules", "--data", str(npz), "--out", str(report), "--epochs", "0"]) == 2
+    assert "--epochs 0: a count of at least 1" in capsys.readouterr().err
+    done = report / "runs" / "gstcn-s0" / "done.json"
+    kept = done.read_text()
+    done.write_text(kept[:9])  # a marker cut short names itself
+    assert main(["experiment", "modules", "--data", str(npz), "--out", str(report), "--epochs", "1"]) == 2
+    assert f"{done}: unreadable" in capsys.readouterr().err
+    done.write_text(kept)
+
+
+def test_a_report_refuses_another_source_and_resumes_a_run_stopped_between_its_checkpoints(smallest_data, tiny_data,
+                                                                                          tmp_path):
+    """A source --data is prepared into the report folder once: another source there is refused, not scored
+    with the first's models. A run stopped while its checkpoint was being replaced holds only previous.ckpt: it
+    is resumed, not refused as a run the caller did not ask to resume."""
+    import shutil
+
+    from gstcn.errors import ConfigError
+    from gstcn.experiments.runner import Runner
+
+    raw, npz, _ = tiny_data
+    shutil.copyfile(npz, tmp_path / "data.npz")  # as a first call with --data RAW left it
+    (tmp_path / "config.json").write_text(json.dumps({"data_resolved": str(raw.resolve())}))
+    Runner(raw, tmp_path, preset="quick", epochs=1)
+    other, _, _ = smallest_data
+    with pytest.raises(ConfigError, match=r"data\.npz was prepared from .*tiny\.txt, not --data .*"):
+        Runner(other, tmp_path, preset="quick", epochs=1)
+    Runner(npz, tmp_path / "r", preset="quick", epochs=1).model("gstcn", 0)
+    run = tmp_path / "r" / "runs" / "gstcn-s0"
+    (run / "done.json").unlink()
+    (run / "checkpoints" / "last.ckpt").rename(run / "checkpoints" / "previous.ckpt")
+    Runner(npz, tmp_path / "r", preset="quick", epochs=1).model("gstcn", 0)
+    assert (run / "checkpoints" / json.loads((run / "done.json").read_text())["best"]).exists()
 
 
 def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):

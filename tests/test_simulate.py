@@ -189,5 +189,16 @@ def test_the_main_job_runs_end_to_end(tmp_path, capsys):
     assert rep["scenes"] > 0 and {"GSTCN", "CV (Kalman)"} <= set(rep["results"])
     assert all(x > 0 for x in rep["results"]["GSTCN"]["mean"]["rmse"])
     assert summary["minutes_total"] > 0
+    # called again it reuses the finished training (no second budget of epochs); another --seed is refused
+    # before its simulation (a resumed demo: test_training's resume test, the same scenes prepared again)
+    best = out / "run" / "checkpoints" / "best.ckpt"
+    stamp, _ = best.stat().st_mtime_ns, capsys.readouterr()
+    assert main(["demo", "--out", str(out), "--minutes", "2", "--train-minutes", "0.1"]) == 0
+    assert best.stat().st_mtime_ns == stamp and "has finished training" in " ".join(capsys.readouterr().out.split())
+    assert main(["demo", "--out", str(out), "--minutes", "2", "--seed", "1", "--train-minutes", "0.1"]) == 2
+    assert "the scenes of another --minutes / --seed" in capsys.readouterr().err
+    assert not (out / "sumo-2min-seed1.txt").exists()
     assert main(["demo", "--out", str(tmp_path / "short"), "--minutes", "1", "--train-minutes", "0.1"]) == 2
     assert "--minutes 1: the simulation gave no test scenes" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path / "none"), "--train-minutes", "-1"]) == 2
+    assert "both must be more than 0" in capsys.readouterr().err

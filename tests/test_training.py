@@ -632,7 +632,10 @@ def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_
     other.save(own)
     with pytest.raises(ConfigError, match=r"holds other scenes now \(prepared again since\?\)"):
         train(own, run, resume=True, progress=False, train_indices=tr, val_indices=va)
-    (run / "config.json").write_text(before)
+    # the same scenes prepared again differ only in how long preparing took (the demo prepares on every call)
+    cfg = json.loads(before)
+    cfg["data_summary"]["timing"] = {k: v + 1.0 for k, v in cfg["data_summary"]["timing"].items()}
+    (run / "config.json").write_text(json.dumps(cfg))
     capsys.readouterr()
     shutil.copyfile(data, tmp_path / "moved.npz")
     train(tmp_path / "moved.npz", run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=3)

@@ -13,17 +13,26 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
 
     from .console import progress_bar
     from .data.prepare import prepare, summarize
-    from .data.scenes import SplitConfig
+    from .data.scenes import SceneDataset, SplitConfig
     from .data.simulate import SimConfig, simulate
     from .errors import ConfigError
     from .evaluation.evaluate import evaluate_all, format_table, write_report
     from .evaluation.figures import plot_scene
+    from .evaluation.tables import write_json
     from .models.checkpoint import load_model
     from .models.registry import build_model, display, make_config
-    from .training.train import TrainConfig, train
+    from .training.train import TrainConfig, has_run, read_run_config, train
 
+    if not (minutes > 0 and train_minutes > 0):  # (before a minute of simulation is spent)
+        raise ConfigError(f"--minutes {minutes:g} / --train-minutes {train_minutes:g}: both must be more than 0")
     con = Console()
     out.mkdir(parents=True, exist_ok=True)
+    run = out / "run"
+    data = out / f"scenes-{minutes:g}min-seed{seed}.npz"  # one per simulation: another never overwrites it
+    cfg = run / "config.json"
+    if cfg.exists() and Path(read_run_config(cfg).get("data", "")) != data.resolve():
+        raise ConfigError(f"{run} was trained on {read_run_config(cfg).get('data')}, the scenes of another "
+                          f"--minutes / --seed than {data.name}'s; use another --out or remove {run}")
     t_all = time.perf_counter()
     sim = out / f"sumo-{minutes:g}min-seed{seed}.txt"
     if not sim.exists():
@@ -33,11 +42,12 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
             info = simulate(sim, SimConfig(minutes=minutes, seed=seed),
                             progress=lambda s, e: bar.update(task, completed=min(s / e, 1.0)))
         con.print(info)
-    data = out / "scenes.npz"
     con.rule("2/5 prepare scenes")
-    # time blocks of 30 s: train / val / test never share a moment of the recording
-    ds = prepare([sim], data, split_cfg=SplitConfig(method="time", block_seconds=30.0, seed=seed),
-                 log=con.print)
+    if data.exists():  # (prepared from this simulation, which is never rewritten)
+        ds = SceneDataset.load(data)
+    else:  # time blocks of 30 s: train / val / test never share a moment of the recording
+        ds = prepare([sim], data, split_cfg=SplitConfig(method="time", block_seconds=30.0, seed=seed),
+                     log=con.print)
     splits = summarize(ds)["windows_per_split"]
     con.print(splits)
     empty = [k for k in ("train", "val", "test") if not len(ds.indices(k))]
@@ -45,11 +55,15 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
         raise ConfigError(f"--minutes {minutes:g}: the simulation gave no {' / '.join(empty)} scenes (the demo "
                           f"splits it into 30 s blocks); simulate at least 2 minutes")
     con.rule("3/5 train GSTCN")
-    run = out / "run"
-    resume = (run / "checkpoints" / "last.ckpt").exists()
-    budget = int(train_minutes * 60)
-    best = train(data, run, make_config("gstcn"), TrainConfig(epochs=200, patience=12, seed=seed), resume=resume,
-                 max_time=f"00:00:{budget // 60:02d}:{budget % 60:02d}")
+    done = run / "done.json"  # a finished training is reused: a second call would train another budget's epochs
+    if done.exists():
+        best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
+        con.print(f"{run} has finished training: {best}")
+    else:
+        budget = max(1, round(train_minutes * 60))
+        best = train(data, run, make_config("gstcn"), TrainConfig(epochs=200, patience=12, seed=seed),
+                     resume=has_run(run), max_time=f"00:00:{budget // 60:02d}:{budget % 60:02d}")
+        write_json(done, {"best": Path(best).name})
     con.rule("4/5 evaluate against the constant-velocity Kalman filter")
     model = load_model(best)
     rep = evaluate_all({display("gstcn"): model, display("cv"): build_model("cv", spec=ds.spec)}, ds, "test", k=5,
@@ -66,7 +80,7 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     elapsed = time.perf_counter() - t_all
     summary = {"simulation": str(sim), "data": str(data), "checkpoint": str(best), "figure": str(fig),
                "evaluation": str(out / "evaluation.json"), "minutes_total": elapsed / 60}
-    (out / "demo.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "demo.json", summary)
     con.print(summary)
     return summary
 

@@ -20,12 +20,13 @@ import numpy as np
 
 from .. import __version__
 from ..data.scenes import SceneDataset
+from ..errors import ConfigError
 from ..evaluation import tables
 from ..evaluation.evaluate import evaluate_predictor
 from ..models import registry
 from ..models.checkpoint import load_model
 from ..spec import DEFAULT_SPEC
-from ..training.train import PRESET_MODEL_OPTIONS, TrainConfig, train
+from ..training.train import PRESET_MODEL_OPTIONS, TrainConfig, has_run, same_scenes, train
 from ..training.train import PRESETS as TRAIN_PRESETS
 
 
@@ -95,14 +96,27 @@ def summary_of(results: list, mode: str, who: str) -> dict:
             "points_at_horizon": rs[0]["vehicle_points_at_horizon" if who == "all" else "centre_points_at_horizon"]}
 
 
-def _same_training(run: Path, wanted: TrainConfig, model_cfg=None) -> None:
-    """Refuse to reuse (or resume) a model run of this report folder that was trained with another training
-    config (e.g. an older preset or other --epochs) or model config (a preset's model options changed):
-    its results would be reported under the new one."""
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: unreadable ({exc}); remove its folder to train that model again") from None
+
+
+def _same_training(run: Path, wanted: TrainConfig, model_cfg=None, summary: dict | None = None) -> None:
+    """Refuse to reuse (or resume) a model run of this report folder that was trained on other scenes than
+    ``summary``'s (``data.prepare.summarize``: another --data, or its file prepared otherwise), with another
+    training config (e.g. an older preset or other --epochs) or model config (a preset's model options
+    changed): its results would be reported under the new one."""
     cfg = run / "config.json"
     if not cfg.exists():
         return
-    saved_all = json.loads(cfg.read_text())
+    saved_all = _read_json(cfg)
+    if summary is not None and saved_all.get("data_summary") is not None \
+            and not same_scenes(summary, saved_all["data_summary"]):
+        raise ConfigError(f"{run}: trained on {saved_all.get('data')}, other scenes than this experiment's "
+                          f"data; its results would be reported as this data's. Use another --out or remove that "
+                          "folder")
     as_json = lambda c: json.loads(json.dumps(asdict(c)))  # tuples as lists, as config.json holds them
     # a setting the saved config lacks predates it: the run was trained with its default
     saved = {**as_json(TrainConfig()), **saved_all.get("train", {})}
@@ -114,8 +128,6 @@ def _same_training(run: Path, wanted: TrainConfig, model_cfg=None) -> None:
         diff += sorted(k for k in want_m if k in saved_m and saved_m[k] != want_m[k])
         saved, want = {**saved_m, **saved}, {**want_m, **want}
     if diff:
-        from ..errors import ConfigError
-
         raise ConfigError(f"{run}: trained with other settings than this run asks for ("
                           + ", ".join(f"{k} {saved[k]!r} -> {want[k]!r}" for k in diff)
                           + "); use another --out or remove that folder")
@@ -128,11 +140,14 @@ class Runner:
         self.out.mkdir(parents=True, exist_ok=True)
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+        if epochs is not None and not epochs >= 1:
+            raise ConfigError(f"--epochs {epochs!r}: a count of at least 1")
         p = PRESETS[preset]
-        self.preset = replace(p, train=replace(p.train, epochs=epochs)) if epochs else p
+        self.preset = replace(p, train=replace(p.train, epochs=epochs)) if epochs is not None else p
         if extra_data:  # every trained model (GSTCN and the baselines) gets the same extra training scenes
-            self.preset = replace(self.preset, train=replace(self.preset.train,
-                                                             extra_data=tuple(str(x) for x in extra_data)))
+            # (resolved: the runs' configs compare them, and the same file typed from elsewhere is the same)
+            self.preset = replace(self.preset, train=replace(
+                self.preset.train, extra_data=tuple(str(Path(x).resolve()) for x in extra_data)))
         self.progress = progress
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         data = Path(data)
@@ -144,6 +159,11 @@ class Runner:
 
             self.data_path = self.out / "data.npz"
             if self.data_path.exists():
+                before = self.out / "config.json"
+                was = _read_json(before).get("data_resolved") if before.exists() else None
+                if was is not None and was != str(data.resolve()):
+                    raise ConfigError(f"{self.data_path} was prepared from {was}, not --data {data}; its models "
+                                      "and results are of that data. Use another --out or remove that folder")
                 self.ds = SceneDataset.load(self.data_path)
             else:
                 self.log(f"preparing {data} -> {self.data_path}")
@@ -154,18 +174,25 @@ class Runner:
         self.spec = self.ds.spec
         self.horizons = horizon_labels(self.spec)
         self._models: dict = {}
+        from ..data.prepare import summarize
+
+        self.summary = summarize(self.ds)
+        # the report's config says what its tables are of: refuse its runs of other data or training settings
+        # before rewriting it, not when a model of them is first wanted
+        for run in sorted(p for p in (self.out / "runs").glob("*") if (p / "config.json").exists()):
+            seed = _read_json(run / "config.json").get("train", {}).get("seed", self.preset.train.seed)
+            _same_training(run, replace(self.preset.train, seed=seed), summary=self.summary)
         self._write_config(data)
 
     def _write_config(self, data) -> None:
         from ..console import machine
-        from ..data.prepare import summarize
 
         argv = list(sys.argv)
         if argv and Path(argv[0]).name == "gstcn":
             argv[0] = "gstcn"
         cfg = {"gstcn_version": __version__, "preset": asdict(self.preset), "data": str(data),
                "data_resolved": str(Path(data).resolve()), "prepared": str(self.data_path),
-               "data_summary": summarize(self.ds), "test_scenes": int(len(self.test)), "machine": machine(),
+               "data_summary": self.summary, "test_scenes": int(len(self.test)), "machine": machine(),
                "spec": self.spec.to_dict(), "command": " ".join(argv)}
         tables.write_text(self.out / "config.json", json.dumps(cfg, indent=2, default=str))
 
@@ -185,17 +212,16 @@ class Runner:
         run = self.out / "runs" / key
         done = run / "done.json"
         cfg = registry.make_config(arch, self.spec, **{**self.preset.model_options.get(arch, {}), **overrides})
-        _same_training(run, replace(self.preset.train, seed=seed), cfg)
+        _same_training(run, replace(self.preset.train, seed=seed), cfg, self.summary)
         if done.exists():
             # the checkpoint's name, resolved in this run folder (the report folder may have moved)
-            best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
+            best = run / "checkpoints" / Path(_read_json(done)["best"]).name
         else:
             t = time.perf_counter()
             self.log(f"training {key} ({self.preset.train.epochs} epochs)")
-            best = train(self.data_path, run, cfg, replace(self.preset.train, seed=seed),
-                         resume=(run / "checkpoints" / "last.ckpt").exists(), progress=self.progress, arch=arch,
-                         dataset=self.ds)
-            done.write_text(json.dumps({"best": Path(best).name, "seconds": round(time.perf_counter() - t, 1)}))
+            best = train(self.data_path, run, cfg, replace(self.preset.train, seed=seed), resume=has_run(run),
+                         progress=self.progress, arch=arch, dataset=self.ds)
+            tables.write_json(done, {"best": Path(best).name, "seconds": round(time.perf_counter() - t, 1)})
         m = load_model(best)
         self._models[key] = m
         return m

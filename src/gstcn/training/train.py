@@ -271,6 +271,25 @@ def epochs_done(checkpoint: Path) -> int:
     return int(torch.load(checkpoint, map_location="cpu", weights_only=True)["epoch"]) + 1
 
 
+def has_run(run_dir: Path) -> bool:
+    """Whether a run folder holds a run to resume: its last epoch's checkpoint, or the one before it (a run
+    stopped while its checkpoint was being replaced holds only that: AtomicCheckpointIO)."""
+    ckpt_dir = Path(run_dir) / "checkpoints"
+    return (ckpt_dir / LAST).exists() or (ckpt_dir / PREVIOUS).exists()
+
+
+# summary fields that say how long preparing took, not what was prepared: the same scenes prepared again differ there
+_UNCOMPARED_SUMMARY = ("timing",)
+
+
+def same_scenes(now: dict, then: dict) -> bool:
+    """Whether two ``data.prepare.summarize`` summaries (as JSON holds them) are of the same scenes: equal on
+    every field both have (a run saved by another version may summarise with other fields) but the timings."""
+    now, then = json.loads(json.dumps(now, default=str)), json.loads(json.dumps(then, default=str))
+    common = (set(now) & set(then)) - set(_UNCOMPARED_SUMMARY)
+    return bool(common) and all(now[k] == then[k] for k in common)
+
+
 def read_run_config(path: Path) -> dict:
     try:
         return json.loads(path.read_text())
@@ -670,17 +689,17 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     ckpt_dir = run_dir / "checkpoints"
     last = ckpt_dir / LAST
     cfg_path = run_dir / "config.json"
-    has_run = last.exists() or (ckpt_dir / PREVIOUS).exists()
-    if has_run and not resume:
+    has_run_now = has_run(run_dir)
+    if has_run_now and not resume:
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run")
-    if resume and has_run and not cfg_path.exists():
+    if resume and has_run_now and not cfg_path.exists():
         # the optimizer state would come back from the checkpoint and the settings from today's options
         raise ConfigError(f"{run_dir}: holds checkpoints but no config.json, the record of the run's model and "
                           "training settings; it cannot be resumed without it (start a new run, --init-from "
                           "its checkpoint)")
     saved = read_run_config(cfg_path) if resume and cfg_path.exists() else None
     clean_stale_temporaries(ckpt_dir)
-    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run \
+    resume_from = resumable_checkpoint(ckpt_dir, log=lambda m: print(m, file=sys.stderr)) if resume and has_run_now \
         else None
     if saved is not None:
         arch = saved.get("arch", "gstcn")
@@ -714,10 +733,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     if saved is not None and saved.get("data_summary") is not None:
         # a run resumed on other scenes (another file, or its file prepared again) would go on training and
         # selecting its best epoch on them while its config names the first: only the same scenes are taken
-        now, then = json.loads(json.dumps(summarize(ds))), saved["data_summary"]
-        common = set(now) & set(then)  # (a run saved by another version may summarise with other keys)
         moved = str(Path(data).resolve()) != saved.get("data")
-        if not common or any(now[k] != then[k] for k in common):
+        if not same_scenes(summarize(ds), saved["data_summary"]):
             raise ConfigError(f"{run_dir} trained on {saved.get('data')}; --data {data} holds other scenes"
                               + ("" if moved else " now (prepared again since?)") + ". Resume with the run's own "
                               "data, or start a new run (--init-from its checkpoint)")
@@ -732,6 +749,8 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     train_cfg = train_cfg or TrainConfig()
     if train_cfg.select not in SELECT_METRICS:
         raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
+    if not train_cfg.epochs >= 1:  # (Lightning reads -1 as no limit and 0 as nothing to train)
+        raise ConfigError(f"--epochs {train_cfg.epochs!r}: a count of at least 1")
     if not 0.0 <= train_cfg.beta_nll <= 1.0:
         raise ConfigError(f"--beta-nll {train_cfg.beta_nll!r}: a power in [0, 1] (0: the plain NLL)")
     if train_cfg.beta_nll and getattr(model_cfg, "use_maneuvers", False):
