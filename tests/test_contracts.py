@@ -86,10 +86,19 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     # --split all is refused on a file the checkpoint's run trained on (its config.json names it) ...
     for cmd, out in (("evaluate", d / "evall"), ("predict", d / "pall.csv")):
         assert main([cmd, "--checkpoint", str(best), "--data", str(npz), "--split", "all", "--out", str(out)]) == 2
-        assert f"was trained on {npz}" in capsys.readouterr().err
-    # ... and on another file scores every scene, those left out at time-block boundaries (split -1) too
+        assert f"of the windows of {npz} (through {npz})" in capsys.readouterr().err
+    # ... and on a file of the same traffic prepared again (the run's training windows under another name) ...
+    again = d / "again.npz"
+    assert main(["prepare", str(d / "traffic.txt"), "--out", str(again), "--history", "2", "--future", "4",
+                 "--block", "10"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(again), "--split", "all", "--samples", "0",
+                 "--no-cv", "--out", str(d / "evagain")]) == 2
+    assert f"of the windows of {again} (through {npz})" in capsys.readouterr().err
+    # ... and on other traffic scores every scene, those left out at time-block boundaries (split -1) too
+    write_ngsim(weaving_tracks(seconds=40.0, seed=1), d / "other-traffic.txt", layout="txt")
     timed = d / "timed.npz"
-    assert main(["prepare", str(d / "traffic.txt"), "--out", str(timed), "--history", "2", "--future", "4",
+    assert main(["prepare", str(d / "other-traffic.txt"), "--out", str(timed), "--history", "2", "--future", "4",
                  "--block", "10"]) == 0
     ds = SceneDataset.load(timed)
     assert (ds.split == -1).any()
@@ -108,8 +117,8 @@ def test_evaluate_and_predict_follow_the_spec(short_spec_run, capsys):
     from gstcn.cli.model import scoring_checks
 
     by_vehicle = d / "by-vehicle.npz"
-    assert main(["prepare", str(d / "traffic.txt"), "--out", str(by_vehicle), "--history", "2", "--future", "4",
-                 "--split", "vehicle"]) == 0
+    assert main(["prepare", str(d / "other-traffic.txt"), "--out", str(by_vehicle), "--history", "2", "--future",
+                 "4", "--split", "vehicle"]) == 0
     vs = SceneDataset.load(by_vehicle)
     assert vs.trk_split is not None
     before = vs.gather(np.arange(len(vs)))["fut_mask"].sum()

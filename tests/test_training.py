@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 import torch
 
-from conftest import partial_tracks
+from conftest import partial_tracks, weaving_tracks
 from gstcn.cli import main
 from gstcn.data.ngsim import write_ngsim
 from gstcn.data.prepare import prepare
@@ -348,6 +348,26 @@ def test_extra_training_data_joins_the_train_split_without_val_or_test_vehicles(
     assert len(both.indices("train")) == len(ds.indices("train")) + r["added"] + kept["added"]
     with pytest.raises(ConfigError, match="--keep-shared-ids .*elsewhere.npz: not among --extra-data"):
         with_extra_data(ds, [tmp_path / "other.npz"], keep_shared_ids_of=[tmp_path / "elsewhere.npz"])
+
+
+
+def test_a_runs_extra_data_is_recorded_resolved(ngsim_data, tmp_path, monkeypatch):
+    """--extra-data typed relative to the folder training ran in is recorded resolved, so what the run trained
+    on reads back from any folder (``evaluate --split all``'s refusal, the cross-fitted checks)."""
+    from gstcn.models.checkpoint import trained_on
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    write_ngsim(weaving_tracks(seconds=20.0), tmp_path / "extra.txt", layout="txt")
+    prepare([tmp_path / "extra.txt"], tmp_path / "extra.npz", split_cfg=SplitConfig(method="vehicle", seed=1))
+    monkeypatch.chdir(tmp_path)
+    best = train(data, tmp_path / "run", GSTCNConfig(), TrainConfig(epochs=1, batch_size=16, patience=0,
+                 extra_data=("extra.npz",), keep_shared_ids_of=("extra.npz",)), progress=False,
+                 train_indices=tr, val_indices=va)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["train"]
+    assert saved["extra_data"] == saved["keep_shared_ids_of"] == [str(tmp_path.resolve() / "extra.npz")]
+    monkeypatch.chdir(tmp_path.parent)
+    assert tmp_path.resolve() / "extra.npz" in trained_on(best)
 
 
 def test_extra_val_validates_on_the_extra_datasets_unseen_val_blocks(tmp_path):

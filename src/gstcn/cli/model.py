@@ -134,14 +134,25 @@ def scoring_checks(ds, a):
     trained on ``--data`` (its training scenes would be scored), and every vehicle of a vehicle-split file is
     ground truth then (not only those of the scene's own split). A file prepared with ``--centre-future`` is
     scored with a warning: its centres leave the section early, so each horizon averages other vehicles."""
-    from ..models.checkpoint import trained_on
+    import numpy as np
 
-    data = Path(a.data).resolve()
+    from ..evaluation.crossfit import trained_on_windows
+    from ..models.checkpoint import run_config
+
     if a.split == "all":
+        cache: dict = {}
         for c in a.checkpoint:
-            if data in trained_on(c):
-                raise ConfigError(f"--split all: {c} was trained on {a.data}; it would be scored on its own "
-                                  "training scenes (use --split test, or --split train to score them knowingly)")
+            if run_config(c) is None:  # a checkpoint copied on its own: nothing says what it trained on
+                print(f"warning: --split all: {c} has no run config.json beside it, so its training scenes "
+                      f"cannot be checked against {a.data}", file=sys.stderr)
+                continue
+            # every file its run (or its pre-training) trained on, window by window: not only --data by path,
+            # and refused where such a file is not there to check against
+            seen = trained_on_windows(c, ds, np.arange(len(ds)), cache)
+            if seen is not None:
+                raise ConfigError(f"--split all: {c} was trained on {seen[1]} of the windows of {a.data} (through "
+                                  f"{seen[0]}); it would be scored on its own training scenes (use --split test, or "
+                                  "--split train to score them knowingly)")
         print(f"--split all: every scene of {a.data}, those of its train and val splits too; a fair score only "
               "where the models never trained on this file (no checkpoint's run config names it)", file=sys.stderr)
         ds.trk_split = None

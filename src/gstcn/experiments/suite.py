@@ -112,8 +112,8 @@ def size_speed(r: Runner) -> dict:
     md += ["", f"Measured in one run on {m.get('gpu', m['cpu'])} ({res['device']}, {m['threads']} threads, "
                f"torch {m['torch']}), {res['repeats']} timed calls after warm-up; `gstcn bench infer` gives "
                f"the full grid of vehicle counts and batch sizes."]
-    (r.out / "size-speed.md").write_text("\n".join(md) + "\n")
-    (r.out / "size-speed.json").write_text(json.dumps(res, indent=2))
+    tables.write_text(r.out / "size-speed.md", "\n".join(md) + "\n")
+    tables.write_json(r.out / "size-speed.json", res)
     return res
 
 
@@ -263,8 +263,8 @@ def qualitative(r: Runner) -> dict:
             md.append(f"| {row['vehicle']} | {row['id']} | " + " | ".join(
                 f"{row[f'{c}@{ts}s']}" for ts in (1, 2, 3) for c in ("v_h", "v_v")) + " |")
         md.append("")
-    (r.out / "qualitative.md").write_text("\n".join(md) + "\n")
-    (r.out / "qualitative.json").write_text(json.dumps(speeds, indent=2))
+    tables.write_text(r.out / "qualitative.md", "\n".join(md) + "\n")
+    tables.write_json(r.out / "qualitative.json", speeds)
     return speeds
 
 
@@ -319,7 +319,7 @@ def paper(r: Runner) -> dict:
             if name not in ("qualitative", "calibration"):  # (those embed their figures)
                 lines.append(f"![{png.stem}]({png.name})")
         lines.append("")
-    (r.out / "index.md").write_text("\n".join(lines))
+    tables.write_text(r.out / "index.md", "\n".join(lines))
     return out
 
 

@@ -747,6 +747,9 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
+    if saved is None:  # recorded resolved: what a run trained on is read back from any folder (evaluate --split all)
+        train_cfg = replace(train_cfg, extra_data=tuple(str(Path(p).resolve()) for p in train_cfg.extra_data),
+                            keep_shared_ids_of=tuple(str(Path(p).resolve()) for p in train_cfg.keep_shared_ids_of))
     if train_cfg.select not in SELECT_METRICS:
         raise ConfigError(f"--select {train_cfg.select!r}: choose one of {', '.join(SELECT_METRICS)}")
     if not train_cfg.epochs >= 1:  # (Lightning reads -1 as no limit and 0 as nothing to train)
