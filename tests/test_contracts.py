@@ -203,6 +203,44 @@ def test_a_model_refuses_scenes_of_another_spec(short_spec_run, tiny_data):
 
     with pytest.raises(ValueError, match="11 history / 20 future points at 5 Hz"):
         evaluate_all({"short": m}, default_ds, "test", k=0)
+    _, tiny_npz, _ = tiny_data
+    with pytest.raises(ValueError, match=f"{tiny_npz}: the model was trained on scenes of 11"):  # names the file
+        evaluate_all({"short": m}, SceneDataset.load(tiny_npz), "test", k=0)
+
+
+def test_evaluate_options_are_checked_before_the_work_and_its_files_named_from_out(short_spec_run, capsys):
+    """Options out of range, or given without the option they set (ignored before), and an --out that cannot
+    be written (found after the whole evaluation before) are refused first; a dot in --out's name is not a
+    suffix (model.s0 and model.s1 wrote one model.json), r.json names r-calibration.csv, and a report written
+    again has no file of the earlier one (its --bootstrap intervals read as this one's); a model scored on
+    scenes of other neighbourhoods than it learned from is warned about, naming the file."""
+    d, raw, npz, best = short_spec_run
+    ev = ["evaluate", "--checkpoint", str(best), "--data", str(npz), "--no-cv"]
+    capsys.readouterr()
+    for extra, said in ((["--samples", "-1"], "--samples -1: K for best-of-K"),
+                        (["--bootstrap", "1"], "--bootstrap 1: one resample gives no interval"),
+                        (["--bootstrap", "5", "--bootstrap-block", "inf"], "--bootstrap-block inf: a positive"),
+                        (["--bootstrap-block", "30"], "--bootstrap-block sets the blocks of --bootstrap R"),
+                        (["--adapt-window", "10"], "--adapt-window: settings of --adapt-spread"),
+                        (["--adapt-spread", "--adapt-refit-every", "-1"], "--adapt-refit-every -1: a count"),
+                        (["--out", str(d / "a-file" / "sub" / "r")], "cannot make its folder")):
+        if extra[-1].endswith("r"):
+            (d / "a-file").write_text("")
+        assert main(ev + extra) == 2, extra
+        assert said in capsys.readouterr().err, extra
+    for name in ("model.s0", "model.s1"):
+        assert main(ev + ["--samples", "0", "--out", str(d / "dots" / name)]) == 0
+    assert {p.name for p in (d / "dots").glob("*.json")} == {"model.s0.json", "model.s1.json"}
+    assert main(ev + ["--samples", "0", "--bootstrap", "20", "--out", str(d / "dots" / "r.json")]) == 0
+    assert (d / "dots" / "r-calibration.csv").exists() and (d / "dots" / "r-intervals.csv").exists()
+    assert main(ev + ["--samples", "0", "--out", str(d / "dots" / "r")]) == 0
+    assert (d / "dots" / "r.json").exists() and not (d / "dots" / "r-intervals.csv").exists()
+    near = d / "near.npz"
+    assert main(["prepare", str(raw), "--out", str(near), "--history", "2", "--future", "4", "--range", "30",
+                 "--split", "random"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(best), "--data", str(near), "--no-cv", "--samples", "0"]) == 0
+    assert f"warning: {near}: scenes cut with other neighbourhoods" in capsys.readouterr().err
 
 
 def test_the_vehicle_order_is_part_of_the_spec(short_spec_run, capsys):

@@ -1,6 +1,7 @@
 """Predictions in the SOURCE coordinates and units of the input, from a file or from in-memory arrays."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,7 @@ def check_spec(model, ds: SceneDataset, data=None) -> None:
     """A model reads exactly the history its spec names and writes its future: refuse other scenes (``data``:
     the dataset's file, to name in the message)."""
     ms, dsp = spec_of(model), ds.spec
+    data = data if data is not None else getattr(ds, "path", None)
     where = f"{data}: " if data is not None else ""
     if (ms.hz, ms.hist_steps, ms.fut_steps) != (dsp.hz, dsp.hist_steps, dsp.fut_steps):
         raise DataError(f"{where}the model was trained on scenes of {ms.hist_steps} history / {ms.fut_steps} future "
@@ -138,6 +140,12 @@ def check_spec(model, ds: SceneDataset, data=None) -> None:
         raise DataError(f"{where}the model was trained on scenes with their vehicles in {ms.order!r} order, this "
                          f"dataset has them in {dsp.order!r} order (GSTCN reads neighbouring vehicle indices); "
                          f"prepare the data with --order {ms.order}")
+    other = [f"{k} {getattr(ms, k):g} -> {getattr(dsp, k):g}" for k in ("lon_range", "adjacent_lanes", "lateral_range")
+             if getattr(ms, k) != getattr(dsp, k)]
+    if other:  # the model runs, on neighbourhoods other than those it learned from: said, not refused
+        print(f"warning: {where}scenes cut with other neighbourhoods than the model was trained on ("
+              f"{', '.join(other)}: the model's, then the data's; gstcn prepare --range / --adjacent-lanes)",
+              file=sys.stderr)
 
 
 PREDICTION_FORMATS = (".csv", ".parquet")

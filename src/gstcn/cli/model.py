@@ -176,6 +176,49 @@ def cross_fitted_predictors(a, ds) -> dict:
     return {model.name: model} | {registry.display(u): registry.build_model(u, spec=ds.spec) for u in untrained}
 
 
+def evaluate_checks(a) -> None:
+    """Options of ``gstcn evaluate`` refused before any data is read: values out of range, settings given
+    without the option they set (they would be ignored), and an --out that cannot be written (found only after
+    the whole evaluation otherwise)."""
+    import math
+    import os
+
+    from ..evaluation.evaluate import report_stem
+
+    if a.samples < 0:
+        raise ConfigError(f"--samples {a.samples}: K for best-of-K, at least 0 (0: means only)")
+    if a.bootstrap == 1:
+        raise ConfigError("--bootstrap 1: one resample gives no interval; 0 (off) or a number of resamples "
+                          "(1000, e.g.)")
+    if a.bootstrap_block is not None:
+        if not math.isfinite(a.bootstrap_block):
+            raise ConfigError(f"--bootstrap-block {a.bootstrap_block}: a positive number of seconds")
+        if not a.bootstrap:
+            raise ConfigError("--bootstrap-block sets the blocks of --bootstrap R: give --bootstrap too")
+    check_adapt_flags(a)
+    if a.out:
+        folder = report_stem(a.out).parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {a.out}: cannot make its folder {folder} ({exc.strerror})") from None
+        if not os.access(folder, os.W_OK):
+            raise ConfigError(f"--out {a.out}: its folder {folder} is not writable")
+
+
+def check_adapt_flags(a) -> None:
+    """The --adapt-* settings only apply with --adapt-spread: given without it they are refused, not ignored."""
+    from ..evaluation.adaptive import MIN_POINTS, WINDOW
+
+    if a.adapt_refit_every < 0:
+        raise ConfigError(f"--adapt-refit-every {a.adapt_refit_every}: a count of errors, at least 0")
+    given = [f for f, v, d in (("--adapt-window", a.adapt_window, WINDOW), ("--adapt-min", a.adapt_min, MIN_POINTS),
+                               ("--adapt-method", a.adapt_method, "quantiles"),
+                               ("--adapt-refit-every", a.adapt_refit_every, 0)) if v != d]
+    if given and not a.adapt_spread:
+        raise ConfigError(f"{', '.join(given)}: settings of --adapt-spread; give --adapt-spread too")
+
+
 def cmd_evaluate(a) -> int:
     from ..data.scenes import SceneDataset
     from ..evaluation.evaluate import (
@@ -189,6 +232,7 @@ def cmd_evaluate(a) -> int:
     )
     from ..evaluation.intervals import FEW_BLOCKS, Bootstrap
 
+    evaluate_checks(a)
     ds = scoring_checks(SceneDataset.load(a.data), a)
     transform = None
     if a.entering:
@@ -199,14 +243,14 @@ def cmd_evaluate(a) -> int:
     split_meta = ds.meta.get("split", {}) if isinstance(ds.meta.get("split"), dict) else {}
     file_block = split_meta.get("block_seconds") if split_meta.get("method") == "time" else None
     block = a.bootstrap_block if a.bootstrap_block is not None else (file_block or 60.0)
+    try:  # (its own errors before the warning about its length)
+        boot = Bootstrap(a.bootstrap, block, a.seed)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     if a.bootstrap and file_block and block < file_block:
         print(f"warning: --bootstrap-block {block:g} s is shorter than the {file_block:g} s blocks {a.data}'s time "
               "split was cut in: neighbouring blocks share traffic, so the intervals come out too narrow",
               file=sys.stderr)
-    try:
-        boot = Bootstrap(a.bootstrap, block, a.seed)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
     if a.cross_fitted:
         preds = cross_fitted_predictors(a, ds)
     else:
@@ -327,6 +371,8 @@ def cmd_predict(a) -> int:
     from ..predict import check_predictions_path, predict_dataset, write_predictions
 
     check_predictions_path(a.out)  # before the predictions, not after
+    if a.samples < 0:
+        raise ConfigError(f"--samples {a.samples}: sampled trajectories per vehicle, at least 0")
     ds = scoring_checks(SceneDataset.load(a.data), a)
     model = load_model(a.checkpoint[0]) if len(a.checkpoint) == 1 else load_ensemble(a.checkpoint)
     df = predict_dataset(model, ds, a.split, samples=a.samples, sampler=a.sampler, seed=a.seed)
@@ -371,6 +417,7 @@ def adapt_settings(a):
     """The ``AdaptSpread`` the flags of ``add_adapt_flags`` ask for, or None without --adapt-spread."""
     from ..evaluation.adaptive import AdaptSpread
 
+    check_adapt_flags(a)
     return (AdaptSpread(a.adapt_window, a.adapt_min, a.adapt_method, a.adapt_refit_every) if a.adapt_spread
             else None)
 

@@ -335,6 +335,7 @@ class SceneDataset:
             raise
         except (TypeError, ValueError) as exc:  # e.g. text where numbers belong
             raise DataError(f"{path}: inconsistent prepared dataset: {type(exc).__name__}: {exc}") from None
+        ds.path = path  # (not a field: where it was read from, for messages; a subset has none)
         return ds
 
     def member_rows(self, scene_idx) -> np.ndarray:

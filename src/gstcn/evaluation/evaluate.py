@@ -489,17 +489,33 @@ def write_report(report: dict, out: str | Path) -> tuple[Path, ...]:
     (observed against nominal coverage per model and horizon)."""
     from .figures import plot_reliability
 
-    out = Path(out)
-    paths = [tables.write_json(out.with_suffix(".json"), report),
-             tables.write_csv(out.with_suffix(".csv"), table_rows(report))]
+    out = report_stem(out)
+
+    def named(tail: str) -> Path:  # (a dot in the name is not a suffix to replace)
+        return out.with_name(out.name + tail)
+
+    paths = [tables.write_json(named(".json"), report), tables.write_csv(named(".csv"), table_rows(report))]
     iv = interval_rows(report)
     if iv:
-        paths.append(tables.write_csv(out.with_name(out.name + "-intervals.csv"), iv))
+        paths.append(tables.write_csv(named("-intervals.csv"), iv))
     cal = calibration_rows(report)
     if cal:
-        paths.append(tables.write_csv(out.with_name(out.name + "-calibration.csv"), cal))
+        paths.append(tables.write_csv(named("-calibration.csv"), cal))
         axes = axis_calibration_rows(report)
         if axes:
-            paths.append(tables.write_csv(out.with_name(out.name + "-calibration-axes.csv"), axes))
-        paths.append(plot_reliability(report, out.with_name(out.name + "-reliability.png")))
+            paths.append(tables.write_csv(named("-calibration-axes.csv"), axes))
+        paths.append(plot_reliability(report, named("-reliability.png")))
+    for tail in REPORT_TAILS:  # an earlier report's file this one has not (e.g. its --bootstrap intervals) would
+        if named(tail) not in paths:  # read as this report's
+            named(tail).unlink(missing_ok=True)
     return tuple(paths)
+
+
+REPORT_TAILS = ("-intervals.csv", "-calibration.csv", "-calibration-axes.csv", "-reliability.png")
+
+
+def report_stem(out: str | Path) -> Path:
+    """The name a report's files are named from: ``--out`` as given, less a .json / .csv suffix (``r.json``
+    writes ``r.json``, ``r.csv``, ``r-calibration.csv``, ...; ``model.s0`` writes ``model.s0.json``, ...)."""
+    out = Path(out)
+    return out.with_suffix("") if out.suffix.lower() in (".json", ".csv") else out
