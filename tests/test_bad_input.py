@@ -280,3 +280,22 @@ def test_evaluate_tells_two_checkpoints_of_one_run_apart_and_refuses_one_given_t
                  "--out", str(tmp_path / "o")]) == 0
     assert set(json.loads((tmp_path / "o.json").read_text())["results"]) == {"GSTCN (run-a, calibrated)",
                                                                               "GSTCN (run-b, calibrated)"}
+
+
+class _NotWeights:  # an object a weights-only load refuses
+    pass
+
+
+def test_a_file_that_is_not_a_checkpoint_is_named_without_torchs_advice_to_run_it(tmp_path):
+    """A text file, and a pickle holding objects: refused naming the file, and not with torch's advice to load it
+    with weights_only=False (which would run the code the file names)."""
+    import torch
+
+    from gstcn.models.checkpoint import read_checkpoint
+
+    (tmp_path / "a.txt").write_text("hello\n")
+    torch.save({"a": _NotWeights()}, tmp_path / "obj.ckpt")
+    for f, said in (("a.txt", "KeyError"), ("obj.ckpt", "holds objects other than tensors")):
+        with pytest.raises(ValueError, match=f"{f}: not a readable checkpoint") as e:
+            read_checkpoint(tmp_path / f)
+        assert said in str(e.value) and "weights_only" not in str(e.value)

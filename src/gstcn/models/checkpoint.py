@@ -8,6 +8,7 @@ model_cfg, spec, ...} and the weights under ``state_dict`` with the prefix ``mod
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import torch
@@ -26,7 +27,13 @@ def read_checkpoint(checkpoint: str | Path, map_location="cpu") -> dict:
     try:
         ck = torch.load(checkpoint, map_location=map_location, weights_only=True)
     except Exception as exc:
-        raise ValueError(f"{checkpoint}: not a readable checkpoint: {exc}") from exc
+        # torch's own message advises weights_only=False, which would run the file's code: only its first line
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        if isinstance(exc, pickle.UnpicklingError):
+            first = ("it holds objects other than tensors and plain values, which are not loaded (that would run "
+                     "code the file names)")
+        raise ValueError(f"{checkpoint}: not a readable checkpoint (a file torch.save wrote, holding weights "
+                         f"only): {type(exc).__name__}: {first}") from exc
     if not isinstance(ck, dict) or "hyper_parameters" not in ck or "state_dict" not in ck:
         raise ValueError(f"{checkpoint}: not a gstcn checkpoint (no hyper_parameters / state_dict)")
     return ck
