@@ -10,7 +10,8 @@ pytest.importorskip("sumo", reason="the simulator is the optional extra gstcn[si
 from gstcn.cli import main
 from gstcn.data.ngsim import read_ngsim
 from gstcn.data.prepare import prepare, summarize
-from gstcn.data.simulate import SimConfig, sim_config, simulate
+from gstcn.data.simulate import SimConfig, check_simulation, sim_config, simulate
+from gstcn.errors import ConfigError
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +72,29 @@ def test_the_us101_profile_is_slower_and_noisier_than_the_demo(sim_file, tmp_pat
     quiet = simulation_config(parse("--tracker-noise", "0", "0"))
     assert (quiet.noise_lon, quiet.noise_lat, quiet.road_speed) == (0.0, 0.0, 17.0)
     assert (simulation_config(parse()).noise_lon, simulation_config(parse()).noise_lat) == (0.06, 0.03)
-    with pytest.raises(SystemExit, match="--tracker-noise 0.1 -0.5"):
-        simulation_config(parse("--tracker-noise", "0.1", "-0.5"))
+    with pytest.raises(ConfigError, match=r"--tracker-noise \(across\) -0.5: a standard deviation"):
+        check_simulation(simulation_config(parse("--tracker-noise", "0.1", "-0.5")), tmp_path / "x.txt")
+
+
+def test_simulation_settings_and_out_are_checked_before_sumo_runs(tmp_path, capsys):
+    """Values SUMO fails on (in its own words, after the run, or not naming the option) or silently reads
+    (a NaN noise written as no noise, an infinite one as empty fields) are refused first, naming the flag; so
+    are an --out that is a folder (found after the run, leaving its temporary) or not a .txt name (the file
+    prepare would then refuse by its suffix)."""
+    (tmp_path / "folder.txt").mkdir()
+    for extra, said in ((["--tracker-noise", "nan", "nan"], "--tracker-noise (along) nan"),
+                        (["--tracker-noise", "inf", "0"], "--tracker-noise (along) inf"),
+                        (["--lane-wander", "nan"], "--lane-wander nan"),
+                        (["--minutes", "nan"], "--minutes nan: more than 0"),
+                        (["--warmup", "-1"], "--warmup -1.0: at least 0"),
+                        (["--seed", "-1"], "--seed -1: SUMO takes 0 .. 2147483647"),
+                        (["--seed", "3000000000"], "--seed 3000000000"),
+                        (["--out", str(tmp_path / "folder.txt")], "folder.txt: a folder"),
+                        (["--out", str(tmp_path / "sim.npz")], "sim.npz: the simulation is written as an NGSIM text")):
+        args = ["simulate", "--profile", "us101", "--out", str(tmp_path / "sim.txt"), *extra]
+        assert main(args) == 2, extra
+        assert said in capsys.readouterr().err, extra
+    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_lane_wander_moves_quiet_lane_keepers_sideways(tmp_path):
@@ -97,8 +119,8 @@ def test_lane_wander_moves_quiet_lane_keepers_sideways(tmp_path):
     parse = lambda *extra: build_parser().parse_args(["simulate", "--out", "x.txt", *extra])
     assert simulation_config(parse()).lane_wander == 0.0
     assert simulation_config(parse("--lane-wander", "0.35")).lane_wander == 0.35
-    with pytest.raises(SystemExit, match="--lane-wander -1.0"):
-        simulation_config(parse("--lane-wander", "-1"))
+    with pytest.raises(ConfigError, match="--lane-wander -1.0: SUMO's lcSigma"):
+        check_simulation(simulation_config(parse("--lane-wander", "-1")), tmp_path / "x.txt")
 
 
 def test_prepare_simulated_file(sim_file, tmp_path):

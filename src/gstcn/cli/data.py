@@ -17,13 +17,9 @@ def simulation_config(a):
     from ..data.simulate import sim_config
 
     overrides = {} if a.tracker_noise is None else {"noise_lon": a.tracker_noise[0], "noise_lat": a.tracker_noise[1]}
-    if any(v < 0 for v in overrides.values()):
-        raise SystemExit(f"gstcn simulate: --tracker-noise {' '.join(map(str, a.tracker_noise))}: standard "
-                         "deviations in metres, each >= 0")
     if a.lane_wander is not None:
-        if a.lane_wander < 0:
-            raise SystemExit(f"gstcn simulate: --lane-wander {a.lane_wander}: SUMO's lcSigma, >= 0")
         overrides["lane_wander"] = a.lane_wander
+    # (its values are checked with the rest by data.simulate.check_simulation, before SUMO runs)
     return sim_config(a.profile, minutes=a.minutes, warmup_minutes=a.warmup, seed=a.seed, **overrides)
 
 

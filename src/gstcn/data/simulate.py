@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import ConfigError
+
 LANE_W = 3.66  # 12 ft
 STUDY_LEN = 640.0
 APPROACH_LEN = 600.0
@@ -236,14 +238,36 @@ def fcd_to_tracks(fcd: Path) -> pd.DataFrame:
     }).sort_values(["vehicle_id", "frame"], kind="stable")
 
 
+SEED_LIMIT = 2**31  # SUMO's --seed is a C int
+
+
+def check_simulation(cfg: SimConfig, out: Path) -> None:
+    """What SUMO would fail on, or silently read otherwise, refused before it runs, naming the option: durations
+    and noises that are not finite or out of range, a seed SUMO cannot take, and an --out that is a folder or
+    not an NGSIM text file name (``gstcn prepare`` reads a file by its suffix)."""
+    checks = (("--minutes", cfg.minutes, cfg.minutes > 0, "more than 0"),
+              ("--warmup", cfg.warmup_minutes, cfg.warmup_minutes >= 0, "at least 0"),
+              ("--tracker-noise (along)", cfg.noise_lon, cfg.noise_lon >= 0, "a standard deviation in metres, >= 0"),
+              ("--tracker-noise (across)", cfg.noise_lat, cfg.noise_lat >= 0, "a standard deviation in metres, >= 0"),
+              ("--lane-wander", cfg.lane_wander, cfg.lane_wander >= 0, "SUMO's lcSigma, >= 0"))
+    for flag, value, ok, want in checks:
+        if not (np.isfinite(value) and ok):
+            raise ConfigError(f"{flag} {value}: {want}")
+    if not (isinstance(cfg.seed, (int, np.integer)) and 0 <= cfg.seed < SEED_LIMIT):
+        raise ConfigError(f"--seed {cfg.seed}: SUMO takes 0 .. {SEED_LIMIT - 1}")
+    if out.is_dir():
+        raise ConfigError(f"--out {out}: a folder; give the NGSIM text file to write (e.g. {out / 'sim.txt'})")
+    if out.suffix.lower() != ".txt":
+        raise ConfigError(f"--out {out}: the simulation is written as an NGSIM text file: give it a .txt name")
+
+
 def simulate(out: str | Path, cfg: SimConfig | None = None, progress=None, keep_workdir: str | None = None) -> dict:
     """Simulate and write an NGSIM text-layout file to ``out``. Returns a short summary."""
     from .ngsim import write_ngsim
 
     cfg = cfg or SimConfig()
-    if cfg.minutes <= 0:
-        raise ValueError("minutes must be positive")
     out = Path(out)
+    check_simulation(cfg, out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="gstcn-sumo-") as tmp:
         work = Path(keep_workdir) if keep_workdir else Path(tmp)
