@@ -275,3 +275,22 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
     _same_training(run, TrainConfig(), short)
     with pytest.raises(ConfigError, match="hist_steps 11 -> 16"):
         _same_training(run, TrainConfig(), plain)
+
+
+def test_a_runs_extra_data_compares_resolved_whichever_way_it_was_recorded(tmp_path, monkeypatch):
+    """Runs record --extra-data resolved since 2026-12-25, as typed before: the same file either way is the
+    same setting (a report of older runs is not refused for it), another file is not."""
+    from dataclasses import asdict, replace
+
+    from gstcn.errors import ConfigError
+    from gstcn.experiments.runner import _same_training
+    from gstcn.training.train import TrainConfig
+
+    run = tmp_path / "run"
+    run.mkdir()
+    old = replace(TrainConfig(), extra_data=("extra.npz",))
+    (run / "config.json").write_text(json.dumps({"train": asdict(old)}))
+    monkeypatch.chdir(tmp_path)
+    _same_training(run, replace(old, extra_data=(str(tmp_path / "extra.npz"),)))
+    with pytest.raises(ConfigError, match="extra_data"):
+        _same_training(run, replace(old, extra_data=(str(tmp_path / "other.npz"),)))

@@ -121,6 +121,8 @@ def _same_training(run: Path, wanted: TrainConfig, model_cfg=None, summary: dict
     # a setting the saved config lacks predates it: the run was trained with its default
     saved = {**as_json(TrainConfig()), **saved_all.get("train", {})}
     want = as_json(wanted)
+    for k in ("extra_data", "keep_shared_ids_of"):  # paths, compared resolved (older runs recorded them as typed)
+        saved[k], want[k] = ([str(Path(p).resolve()) for p in d[k]] for d in (saved, want))
     diff = sorted(k for k in want if saved[k] != want[k])
     if model_cfg is not None:
         saved_m = {**as_json(type(model_cfg)()), **saved_all.get("model", {})}
