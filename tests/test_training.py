@@ -912,3 +912,25 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
               progress=False)
     with pytest.raises(ConfigError, match="without --smooth"):
         train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth_mode="whole"), progress=False)
+
+
+def test_a_run_folder_is_trained_by_one_process_at_a_time(ngsim_data, tmp_path):
+    """While one process trains a run (it holds <run>/.lock), a second one, resuming or not, is refused before
+    it reads or removes anything of the run (its checkpoints' temporaries were the first's to write); the lock
+    goes with the process that held it."""
+    import fcntl
+
+    _, data, ds = ngsim_data
+    tr, va = _small_indices(ds)
+    run = tmp_path / "run"
+    train(data, run, GSTCNConfig(), TrainConfig(epochs=1, batch_size=16, patience=0), progress=False,
+          train_indices=tr, val_indices=va)
+    held = open(run / ".lock", "a")  # as another process training it would hold it
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    temp = run / "checkpoints" / ".last.ckpt.tmp-12345"
+    temp.write_bytes(b"being written")
+    with pytest.raises(ConfigError, match="another process is training this run"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=2)
+    assert temp.exists()
+    held.close()
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)

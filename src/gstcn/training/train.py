@@ -234,8 +234,8 @@ class RandomState(L.Callback):
 
 
 def clean_stale_temporaries(ckpt_dir: Path) -> list[Path]:
-    """Remove the temporary checkpoint files of killed runs (``.<name>.tmp-<pid>``); one run trains in a
-    folder at a time, so none of them belongs to a live write when a run (re)starts."""
+    """Remove the temporary checkpoint files of killed runs (``.<name>.tmp-<pid>``); one process trains a
+    folder at a time (``RunLock``, taken before), so none of them belongs to a live write when a run (re)starts."""
     stale = sorted(ckpt_dir.glob(".*.tmp-*")) if ckpt_dir.exists() else []
     for p in stale:
         p.unlink(missing_ok=True)
@@ -671,6 +671,38 @@ def _write_json_atomic(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+class RunLock:
+    """One training process per run folder: an exclusive lock on ``<run>/.lock`` (flock: released by the
+    system when the process ends, however it ends). A second process training the same run would write
+    over its checkpoints and delete its temporaries (``clean_stale_temporaries``). Taken by the launching
+    process only: the ranks a DDP run starts (LOCAL_RANK > 0) train under their launcher's lock."""
+
+    def __init__(self):
+        self.file = None
+
+    def take(self, run_dir: Path) -> None:
+        if self.file is not None or os.environ.get("LOCAL_RANK", "0") != "0" or not run_dir.is_dir():
+            return
+        try:
+            import fcntl
+
+            f = open(run_dir / ".lock", "a")
+        except (ImportError, OSError):  # no flock here (Windows), or an unwritable folder (named just after)
+            return
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            raise ConfigError(f"{run_dir}: another process is training this run (it holds {run_dir / '.lock'}); "
+                              "wait for it, or choose another --run") from None
+        self.file = f
+
+    def release(self) -> None:
+        if self.file is not None:
+            self.file.close()  # (closing releases the lock)
+            self.file = None
+
+
 def train(data: str | Path, run_dir: str | Path, model_cfg=None,
           train_cfg: TrainConfig | None = None, resume: bool = False, devices="auto", accelerator: str = "auto",
           strategy: str = "auto", num_nodes: int = 1, progress: bool = True, max_time: str | None = None,
@@ -682,10 +714,24 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
     dataset's scene spec sets the model's history and future lengths and travels with every checkpoint.
 
     ``resume`` continues the run folder's run with its own config (``epochs`` may extend it) from
-    last.ckpt, or from the previous epoch's checkpoint where last.ckpt is damaged."""
+    last.ckpt, or from the previous epoch's checkpoint where last.ckpt is damaged. One process at a time
+    trains a run folder (``RunLock``)."""
+    lock = RunLock()
+    try:
+        return _train(lock, data, run_dir, model_cfg, train_cfg, resume, devices, accelerator, strategy, num_nodes,
+                      progress, max_time, train_indices, val_indices, extra_config, extra_callbacks, arch, dataset,
+                      epochs)
+    finally:
+        lock.release()
+
+
+def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, accelerator, strategy, num_nodes,
+           progress, max_time, train_indices, val_indices, extra_config, extra_callbacks, arch, dataset,
+           epochs) -> Path:
     from ..data.prepare import summarize
 
     run_dir = Path(run_dir)
+    lock.take(run_dir)  # before anything of the run is read (a new run's folder: once it is made, below)
     ckpt_dir = run_dir / "checkpoints"
     last = ckpt_dir / LAST
     cfg_path = run_dir / "config.json"
@@ -791,6 +837,7 @@ def train(data: str | Path, run_dir: str | Path, model_cfg=None,
         extra_config = {**(extra_config or {}), "warnings": [small_val]}
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock.take(run_dir)
     _check_writable(ckpt_dir)  # before an epoch is trained, not when its checkpoint cannot be written
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
     stages = []
