@@ -506,6 +506,30 @@ def test_online_predictor_gives_the_batch_path_predictions(model):
     assert out.latency_ms > 0 and out.model_ms > 0
 
 
+@pytest.mark.parametrize("backend", ["onnx-parallel", "onnx-fused", "fused", "onnx"])
+def test_online_scene_mode_on_a_deployed_path_gives_the_eager_predictions(model, backend):
+    """A deployed path cut into its stages (onnx-parallel) puts each scene's centre alone through its
+    per-vehicle stage, as eager does; the others (onnx: one session; fused, onnx-fused: where that was no
+    faster) run their whole pass. Either way each vehicle gets eager's scene-mode prediction."""
+    from gstcn.deploy.export import available
+    from gstcn.deploy.online import _staged
+
+    ok, why = available(backend)
+    if not ok:
+        pytest.skip(f"{backend}: {why}")
+    fast = optimize(model, backend, threads=2)
+    assert _staged(fast) == (backend == "onnx-parallel")
+    df = weaving_tracks(seconds=12, n_lanes=4, per_lane=6)
+    preds = {"eager": OnlinePredictor(model), backend: OnlinePredictor(fast)}
+    for f in 2 * np.arange(16):
+        g = df[df["frame"] == f]
+        outs = {k: p.update(f * 0.1, g["vehicle_id"].to_numpy(), g[["lon", "lat"]].to_numpy(),
+                            lanes=g["lane"].to_numpy()) for k, p in preds.items()}
+    assert list(outs["eager"].ids) == list(outs[backend].ids) and len(outs["eager"].ids) == 24
+    assert np.abs(outs["eager"].mean - outs[backend].mean).max() < MEAN_TOLERANCE
+    assert np.allclose(outs["eager"].cov, outs[backend].cov, rtol=1e-3, atol=1e-5)
+
+
 def test_online_predictor_predicts_each_vehicle_as_the_centre_of_its_own_scene(model):
     """A frame of a road longer than a scene (4 lanes, vehicles over 150 m): every vehicle is predicted as
     ``gstcn prepare`` made it a scene's centre (members within +-100 m and one lane each side), which is

@@ -236,6 +236,12 @@ class OnnxPredictor:
     def eval(self):
         return self
 
+    @property
+    def staged(self) -> bool:
+        """Whether ``run_scene`` / ``run_vehicles`` run (the online predictor then puts each scene's centre
+        alone through the per-vehicle stage)."""
+        return self.workers > 1 and getattr(self, "vehicle", None) is not None
+
     def __call__(self, hist, hist_mask, veh_mask) -> torch.Tensor:
         feed = {"hist": np.asarray(hist, dtype=np.float32), "hist_mask": np.asarray(hist_mask, dtype=bool),
                 "veh_mask": np.asarray(veh_mask, dtype=bool)}

@@ -78,6 +78,13 @@ def _stages_of(model) -> bool:
         dof is not None and getattr(dof, "per_vehicle", False))
 
 
+def _staged(model) -> bool:
+    """Whether ``model`` is a deployed predictor whose per-vehicle stage runs apart from its scene stage
+    and says it pays to (``staged``: ``OnnxPredictor`` with workers, ``onnx-parallel``; the fused paths run
+    their whole pass: on a replay of USA_US101-24 the split was no faster there, README, Online prediction)."""
+    return bool(getattr(model, "staged", False))
+
+
 @dataclass
 class OnlinePrediction:
     t: float
@@ -230,6 +237,11 @@ class OnlinePredictor:
             elif _stages_of(self.model):  # the per-vehicle stage of each scene's centre only (its GRUs)
                 rows = torch.from_numpy(np.arange(n) * members.shape[1] + centre)
                 p = self.model.vehicle_stage(self.model.scene_stage(*x)[rows], self.model.tail(*x)[rows]).double()
+            elif _staged(self.model):  # a deployed path cut into its stages (onnx-parallel): the same
+                rows = np.arange(n) * members.shape[1] + centre
+                feats, tail = self.model.run_scene(*x)
+                take = lambda a: a[torch.from_numpy(rows)] if torch.is_tensor(a) else a[rows]
+                p = torch.as_tensor(self.model.run_vehicles(take(feats), take(tail))).double()
             else:
                 p = self.model(*x).double()[np.arange(n), centre]  # [n, F, 5]: each vehicle as its scene's centre
         model_ms = (time.perf_counter() - t_model) * 1e3
