@@ -437,3 +437,19 @@ def test_per_vehicle_files_with_jittered_start_times_are_one_recording(tmp_path)
     assert a["recording"].nunique() == 1
     assert b["recording"].nunique() == 1 and len(b) == len(a)
     np.testing.assert_allclose(b[["lon", "lat"]], a[["lon", "lat"]])
+
+
+def test_per_vehicle_files_go_back_to_their_own_metres():
+    """The per-vehicle rows are in metres (local_x(m), local_y(m), front bumper) and read through the feet
+    layouts: their recording's transform takes predictions back to the file's metres, not to feet."""
+    from conftest import PARTIAL_DIR, need
+
+    f = sorted(need(PARTIAL_DIR).glob("*.csv"))[0]
+    t = read_ngsim(f)
+    (rec,) = t.recordings
+    tf = t.transforms[rec]
+    assert tf.units == "m" and tuple(tf.axes) == ("local_x", "local_y")
+    d = t.df.sort_values("frame")
+    raw = pd.read_csv(f).sort_values("Frame_ID")
+    back = tf.road_to_source(d[["lon", "lat"]].to_numpy(), d["length"].to_numpy())
+    np.testing.assert_allclose(back, raw[["local_x(m)", "local_y(m)"]].to_numpy(), atol=1e-6)

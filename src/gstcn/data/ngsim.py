@@ -38,6 +38,13 @@ def ngsim_transform() -> SourceTransform:
                            units="ft", axes=("Local_X", "Local_Y"))
 
 
+def partial_transform() -> SourceTransform:
+    """The per-vehicle files' own frame: ``local_x(m)`` across, ``local_y(m)`` along (the front bumper), in
+    metres: predictions go back in the file's units, not the feet its rows are converted to on reading."""
+    return SourceTransform(np.array([[0.0, 1.0], [1.0, 0.0]]), np.zeros(2), front_bumper=True, units="m",
+                           axes=("local_x", "local_y"))
+
+
 def _open_bytes(path: Path):
     """The file's bytes, gunzipped where it is compressed (NGSIM ships ``.txt.gz`` / ``.csv.gz``)."""
     import gzip
@@ -476,7 +483,8 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     })
     report = {"layout": layout, "rows_read": int(len(raw))}
     df = finalize_tracks(df, str(path), report)
-    transforms = {rec: tf for rec in df["recording"].unique()}
+    out_tf = partial_transform() if layout == "partial" else tf  # (the same road positions: feet x 0.3048 = m)
+    transforms = {rec: out_tf for rec in df["recording"].unique()}
     # the site is the Location (US DOT CSV) or the file name (text files are one site each); recordings are
     # named "<site>" or "<site>@<start time>"
     sites = {rec: str(rec).split("@", 1)[0] for rec in transforms}
