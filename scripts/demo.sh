@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
-.venv/bin/pip install -q torch==2.13.0 2>&1 | grep -v "is ignored" || true
+# TORCH_INDEX_URL (e.g. https://download.pytorch.org/whl/cpu): where to take torch from. Public PyPI's Linux
+# x86_64 torch==2.13.0 is the CUDA build (GBs); the machines this project is built on take a CPU wheel from disk.
+.venv/bin/pip install -q torch==2.13.0 ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} 2>&1 | grep -v "is ignored" || true
 .venv/bin/pip install -q -e ".[sim,export]" 2>&1 | grep -v "is ignored" || true
 .venv/bin/gstcn demo "$@"
