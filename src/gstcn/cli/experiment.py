@@ -23,7 +23,8 @@ def register(sub) -> None:
     s.add_argument("--data", required=True, help="prepared .npz, or a source (NGSIM file, CommonRoad folder, ...)")
     s.add_argument("--out", required=True, help="report folder (re-running continues where it stopped)")
     s.add_argument("--preset", choices=list(PRESETS), default="quick",
-                   help="quick: minutes on a CPU; full: the paper's training recipe and seeds (GPU)")
+                   help="quick: minutes on a CPU, two seeds; recipe: `gstcn train --preset recipe` for every model, "
+                        "one seed (meant with --extra-data); full: the paper's training recipe and seeds (GPU)")
     s.add_argument("--epochs", type=int, help="override the preset's epochs (e.g. 1 for a smoke test)")
     s.add_argument("--progress", action="store_true", help="show Lightning's progress bars")
     s.add_argument("--extra-data", nargs="+", metavar="NPZ",

@@ -430,7 +430,9 @@ def register(sub) -> None:
     s.add_argument("--model", choices=trained, default="gstcn",
                    help="; ".join(f"{n}: {registry.entry(n).about}" for n in trained))
     s.add_argument("--preset", choices=list(PRESETS), default="default",
-                   help="paper: SGD lr 0.1 x0.1/80 epochs, 250 epochs, batch 128; default: Adam, early stopping")
+                   help="paper: SGD lr 0.1 x0.1/80 epochs, 250 epochs, batch 128; default: Adam, early stopping; "
+                        "quick: Adam, 15 epochs, batch 32, no early stopping; recipe: the recipe that generalised "
+                        "best to unseen real scenes, meant with --extra-data (README, \"The recipe\")")
     s.add_argument("--epochs", type=int)
     s.add_argument("--batch-size", type=int)
     s.add_argument("--lr", type=float)
@@ -497,7 +499,8 @@ def register(sub) -> None:
     s.add_argument("--data", required=True)
     s.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
                    help="the scenes scored (all: every scene of --data and every vehicle in them, for a file the "
-                        "models never saw; refused where a checkpoint's run config names --data)")
+                        "models never saw; refused where a checkpoint's run trained on any of its windows, "
+                        "through any file its config.json names)")
     s.add_argument("--samples", type=int, default=5, help="K for best-of-K (0: means only)")
     add_sampler_flag(s)
     s.add_argument("--seed", type=int, default=0, help="sampling seed")
@@ -537,7 +540,9 @@ def register(sub) -> None:
     s.add_argument("--bootstrap-block", type=float, default=None, metavar="S",
                    help="with --bootstrap: seconds per block of a recording's time axis, the unit resampled "
                         "(default: the --block the file's time split was cut in, else 60)")
-    s.add_argument("--out", help="write the table as OUT.json and OUT.csv")
+    s.add_argument("--out", help="write the report as OUT.json, OUT.csv (RMSE table), OUT-calibration.csv, "
+                                 "OUT-calibration-axes.csv, OUT-reliability.png and with --bootstrap "
+                                 "OUT-intervals.csv (a .json / .csv suffix of OUT is dropped first)")
     s.set_defaults(fn=cmd_evaluate)
 
     s = sub.add_parser("calibrate", help="refit a Student-t model's degrees of freedom per step on held-out scenes "
