@@ -286,3 +286,15 @@ def test_reads_lanelets_names_the_commonroad_reader_among_the_sources():
     assert joined_source(["commonroad:/d/a.xml", "ngsim-txt:/d/b.txt", "commonroad:/d/c.xml"]) \
         == "commonroad;ngsim-txt (3 files)"
     assert source_kinds(joined_source(["commonroad:/d/a.xml", "commonroad:/d/c.xml"])) == {"commonroad"}
+
+
+def test_commonroads_notes_on_the_old_intersection_format_are_not_printed(caplog):
+    """commonroad-io logs a warning per intersection link of the 2020a format it maps (25 lines for one
+    MONA-East file, about 750 for the site, printed before the summary): dropped; the file reads as before."""
+    import logging
+
+    f = sorted(need(MONA_EAST).glob("*.xml"))[0]
+    with caplog.at_level(logging.WARNING):
+        t = read_commonroad(f)
+    assert len(t.df) > 0
+    assert not [r for r in caplog.records if "deprecated format" in r.getMessage()]

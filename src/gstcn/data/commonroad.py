@@ -29,6 +29,7 @@ the road. Per file:
 """
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
@@ -178,6 +179,15 @@ def _global_steps(path: Path, steps: np.ndarray) -> tuple[str, str, int]:
     return path.stem, m["site"], 0
 
 
+class _DeprecatedIntersections(logging.Filter):
+    """commonroad-io logs a warning per intersection link of the 2020a format it maps to the new one (about
+    750 lines for MONA-East's 30 files, printed before the summary); the mapping is right and nothing for the
+    user to do, so those lines are dropped (intersections are not read here). Other warnings pass."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "is of deprecated format, thus mapped to" not in record.getMessage()
+
+
 def read_commonroad(path: str | Path, road_frame: str = ROAD_FRAMES[0], lanes: str = LANE_NUMBERINGS[0]) -> Tracks:
     """Read one CommonRoad XML scenario file (see the module docstring)."""
     if road_frame not in ROAD_FRAMES:
@@ -192,10 +202,15 @@ def read_commonroad(path: str | Path, road_frame: str = ROAD_FRAMES[0], lanes: s
     if path.stat().st_size == 0:
         raise DataError(f"{path}: file is empty")
     _check_numbers(path)
+    quiet = _DeprecatedIntersections()
+    reader_log = logging.getLogger("commonroad.common.reader.file_reader_xml")
+    reader_log.addFilter(quiet)
     try:
         scenario, _ = CommonRoadFileReader(str(path)).open()
     except Exception as exc:  # commonroad raises many kinds; name the file
         raise DataError(f"{path}: not a readable CommonRoad scenario: {exc}") from exc
+    finally:
+        reader_log.removeFilter(quiet)
     net = scenario.lanelet_network
     if not net.lanelets:
         raise DataError(f"{path}: the scenario has no lanelets; the road frame and lanes come from them")
