@@ -295,7 +295,9 @@ def test_a_file_that_is_not_a_checkpoint_is_named_without_torchs_advice_to_run_i
 
     (tmp_path / "a.txt").write_text("hello\n")
     torch.save({"a": _NotWeights()}, tmp_path / "obj.ckpt")
-    for f, said in (("a.txt", "KeyError"), ("obj.ckpt", "holds objects other than tensors")):
+    (tmp_path / "config.json").write_text('{"model": {}}')
+    for f, said in (("a.txt", "KeyError"), ("obj.ckpt", "not a pickle of tensors"),
+                    ("config.json", "not a pickle of tensors")):
         with pytest.raises(ValueError, match=f"{f}: not a readable checkpoint") as e:
             read_checkpoint(tmp_path / f)
         assert said in str(e.value) and "weights_only" not in str(e.value)

@@ -439,6 +439,13 @@ def test_per_vehicle_files_with_jittered_start_times_are_one_recording(tmp_path)
     np.testing.assert_allclose(b[["lon", "lat"]], a[["lon", "lat"]])
 
 
+def test_a_file_named_with_an_at_sign_reads(tmp_path):
+    """Recordings are named "<site>@<start>": a site (a file's name) holding an "@" is still one site."""
+    write_ngsim(weaving_tracks(seconds=10), tmp_path / "a@b.txt", layout="txt")
+    t = read_ngsim(tmp_path / "a@b.txt")
+    assert t.recordings == ["a@b"] and len(t.df) > 0
+
+
 def test_per_vehicle_files_go_back_to_their_own_metres():
     """The per-vehicle rows are in metres (local_x(m), local_y(m), front bumper) and read through the feet
     layouts: their recording's transform takes predictions back to the file's metres, not to feet."""

@@ -277,6 +277,30 @@ def test_a_presets_model_options_apply_unless_a_flag_says_otherwise(tmp_path):
         _same_training(run, TrainConfig(), plain)
 
 
+def test_a_report_with_extra_data_reuses_its_runs(smallest_data, tmp_path):
+    """A run trained with --extra-data records the joined scenes' summary (its resume compares those) and its
+    --data's alone, which the report compares with its own --data: a second call reuses the run (it was
+    refused as other scenes than the experiment's, the joined summary being compared)."""
+    from conftest import weaving_tracks
+    from gstcn.data.ngsim import write_ngsim
+    from gstcn.data.prepare import prepare
+    from gstcn.data.scenes import SplitConfig
+    from gstcn.experiments.runner import Runner
+
+    _, npz, _ = smallest_data
+    extra = weaving_tracks(seconds=14.0, seed=2)
+    extra["vehicle_id"] += 1000  # other vehicles (extra scenes sharing an id with a val / test one are dropped)
+    write_ngsim(extra, tmp_path / "extra.txt", layout="txt")
+    prepare([tmp_path / "extra.txt"], tmp_path / "extra.npz", split_cfg=SplitConfig(method="random", seed=0))
+    Runner(npz, tmp_path / "r", preset="quick", epochs=1, extra_data=[tmp_path / "extra.npz"]).model("gstcn", 0)
+    done = tmp_path / "r" / "runs" / "gstcn-s0" / "done.json"
+    stamp = done.stat().st_mtime_ns
+    cfg = json.loads((done.parent / "config.json").read_text())
+    assert cfg["main_data_summary"]["scenes"] < cfg["data_summary"]["scenes"]
+    Runner(npz, tmp_path / "r", preset="quick", epochs=1, extra_data=[tmp_path / "extra.npz"]).model("gstcn", 0)
+    assert done.stat().st_mtime_ns == stamp
+
+
 def test_a_runs_extra_data_compares_resolved_whichever_way_it_was_recorded(tmp_path, monkeypatch):
     """Runs record --extra-data resolved since 2026-12-25, as typed before: the same file either way is the
     same setting (a report of older runs is not refused for it), another file is not."""

@@ -218,7 +218,7 @@ def test_the_main_job_runs_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--minutes", "2", "--train-minutes", "0.1"]) == 0
     assert best.stat().st_mtime_ns == stamp and "has finished training" in " ".join(capsys.readouterr().out.split())
     assert main(["demo", "--out", str(out), "--minutes", "2", "--seed", "1", "--train-minutes", "0.1"]) == 2
-    assert "the scenes of another --minutes / --seed" in capsys.readouterr().err
+    assert "holds the demo of --minutes 2.0 --seed 0" in capsys.readouterr().err
     assert not (out / "sumo-2min-seed1.txt").exists()
     assert main(["demo", "--out", str(tmp_path / "short"), "--minutes", "1", "--train-minutes", "0.1"]) == 2
     assert "--minutes 1: the simulation gave no test scenes" in capsys.readouterr().err

@@ -638,6 +638,8 @@ def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_
     before = (run / "config.json").read_text()
     with pytest.raises(ConfigError, match=r"--epochs 1 on resume, but the run has done 2 epochs"):
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=1)
+    with pytest.raises(ConfigError, match=r"--epochs 0: a count of at least 1"):
+        train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=0)
     other = ds.subset(np.arange(len(ds) // 2))
     other.save(tmp_path / "other.npz")
     with pytest.raises(ConfigError, match=r"--data .*other\.npz holds other scenes"):
@@ -914,7 +916,7 @@ def test_smoothing_keeps_constant_velocity_removes_noise_and_never_reads_the_fut
         train(ngsim_data[1], tmp_path / "run", GSTCNConfig(), replace(TINY, smooth_mode="whole"), progress=False)
 
 
-def test_a_run_folder_is_trained_by_one_process_at_a_time(ngsim_data, tmp_path):
+def test_a_run_folder_is_trained_by_one_process_at_a_time(ngsim_data, tmp_path, monkeypatch):
     """While one process trains a run (it holds <run>/.lock), a second one, resuming or not, is refused before
     it reads or removes anything of the run (its checkpoints' temporaries were the first's to write); the lock
     goes with the process that held it."""
@@ -932,5 +934,9 @@ def test_a_run_folder_is_trained_by_one_process_at_a_time(ngsim_data, tmp_path):
     with pytest.raises(ConfigError, match="another process is training this run"):
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va, epochs=2)
     assert temp.exists()
+    # another process of the launcher's own run (a DDP rank, an srun task) trains under its lock
+    monkeypatch.setenv("SLURM_PROCID", "1")
+    train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    monkeypatch.delenv("SLURM_PROCID")
     held.close()
     train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)

@@ -21,7 +21,7 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     from .evaluation.tables import write_json
     from .models.checkpoint import load_model
     from .models.registry import build_model, display, make_config
-    from .training.train import TrainConfig, has_run, read_run_config, train
+    from .training.train import TrainConfig, has_run, train
 
     if not (minutes > 0 and train_minutes > 0):  # (before a minute of simulation is spent)
         raise ConfigError(f"--minutes {minutes:g} / --train-minutes {train_minutes:g}: both must be more than 0")
@@ -29,10 +29,18 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     out.mkdir(parents=True, exist_ok=True)
     run = out / "run"
     data = out / f"scenes-{minutes:g}min-seed{seed}.npz"  # one per simulation: another never overwrites it
-    cfg = run / "config.json"
-    if cfg.exists() and Path(read_run_config(cfg).get("data", "")) != data.resolve():
-        raise ConfigError(f"{run} was trained on {read_run_config(cfg).get('data')}, the scenes of another "
-                          f"--minutes / --seed than {data.name}'s; use another --out or remove {run}")
+    # what this folder's demo simulates: another --minutes / --seed is refused before a minute is simulated (a
+    # folder of an earlier version has no such record: its run's own resume check compares the scenes)
+    settings, wanted = out / "demo-settings.json", {"minutes": minutes, "seed": seed}
+    if settings.exists():
+        try:
+            had = json.loads(settings.read_text())
+        except ValueError as exc:
+            raise ConfigError(f"{settings}: unreadable ({exc}); remove it, or use another --out") from None
+        if had != wanted and has_run(run):
+            raise ConfigError(f"{out} holds the demo of --minutes {had.get('minutes')} --seed {had.get('seed')} "
+                              f"({run} trained on its scenes); use another --out or remove {run}")
+    write_json(settings, wanted)
     t_all = time.perf_counter()
     sim = out / f"sumo-{minutes:g}min-seed{seed}.txt"
     if not sim.exists():
@@ -57,7 +65,10 @@ def run_demo(out: Path, minutes: float = 6.0, seed: int = 0, train_minutes: floa
     con.rule("3/5 train GSTCN")
     done = run / "done.json"  # a finished training is reused: a second call would train another budget's epochs
     if done.exists():
-        best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
+        try:
+            best = run / "checkpoints" / Path(json.loads(done.read_text())["best"]).name
+        except (ValueError, KeyError) as exc:
+            raise ConfigError(f"{done}: unreadable ({exc!r}); remove it to train the demo's model on") from None
         con.print(f"{run} has finished training: {best}")
     else:
         budget = max(1, round(train_minutes * 60))

@@ -36,12 +36,12 @@ def predict_dataset(model, ds: SceneDataset, split: str | None = "test", batch_s
                     sampler: str = "trajectory", seed: int = 0) -> pd.DataFrame:
     """One row per scene / vehicle / future step: ids, frames, mean and covariance in source coordinates.
 
-    For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet), like the raw file; for
-    CommonRoad the centre (x, y in metres). With ``samples`` K > 0 a ``sample`` column is added: 0 on the
-    rows of the means, 1..K on K sampled trajectories per vehicle (``gaussian.draw`` with ``sampler``,
-    seeded by ``seed``; with the trajectory sampler a model with modes draws from its mixture,
-    ``sampled_trajectories``; with ``sampler='point'`` from its ``forward`` distribution), whose ``mu_*``
-    columns hold the sampled positions and whose covariances are empty.
+    For NGSIM sources the mean is the FRONT bumper (Local_X, Local_Y in feet; the per-vehicle files' local_x,
+    local_y in metres), like the raw file; for CommonRoad the centre (x, y in metres). With ``samples`` K > 0
+    a ``sample`` column is added: 0 on the rows of the means, 1..K on K sampled trajectories per vehicle
+    (``gaussian.draw`` with ``sampler``, seeded by ``seed``; with the trajectory sampler a model with modes
+    draws from its mixture, ``sampled_trajectories``; with ``sampler='point'`` from its ``forward``
+    distribution), whose ``mu_*`` columns hold the sampled positions and whose covariances are empty.
     A Student-t predictor (``distribution='student-t'``) adds a ``dof`` column: the degrees of freedom of
     each step's t, whose mean and covariance are the row's (its samples are drawn from the t; with
     ``'student-t-vehicle'`` each vehicle's own); one with

@@ -488,7 +488,9 @@ def read_ngsim(path: str | Path, location: str | None = None) -> Tracks:
     # the site is the Location (US DOT CSV) or the file name (text files are one site each); recordings are
     # named "<site>" or "<site>@<start time>"
     sites = {rec: str(rec).split("@", 1)[0] for rec in transforms}
-    starts = {rec: int(str(rec).split("@", 1)[1]) for rec in transforms if "@" in str(rec)}
+    # "<site>@<start ms>" (the site itself may hold an "@": a file named so)
+    starts = {rec: int(tail) for rec in transforms if "@" in str(rec)
+              and (tail := str(rec).rsplit("@", 1)[1]).isdigit()}
     return Tracks(df, transforms, source=f"ngsim-{layout}:{path}", report=report, sites=sites,
                   stitchable=layout == "partial", starts=starts)
 

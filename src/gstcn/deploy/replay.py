@@ -2,7 +2,8 @@
 time, and report the latency of every call and the errors against what happened next.
 
 The positions are given to the predictor in the file's own coordinates (NGSIM: Local_X / Local_Y in feet,
-front bumper; CommonRoad: x, y in metres) with the recording's transform, as a vehicle stack would.
+front bumper, the per-vehicle files' local_x / local_y in metres; CommonRoad: x, y in metres) with the
+recording's transform, as a vehicle stack would.
 """
 from __future__ import annotations
 

@@ -112,8 +112,11 @@ def _same_training(run: Path, wanted: TrainConfig, model_cfg=None, summary: dict
     if not cfg.exists():
         return
     saved_all = _read_json(cfg)
-    if summary is not None and saved_all.get("data_summary") is not None \
-            and not same_scenes(summary, saved_all["data_summary"]):
+    # the run's --data alone: its data_summary holds the extra scenes too where it had --extra-data (and a run
+    # of an earlier version with extra data recorded no summary of its --data alone: not compared)
+    theirs = saved_all.get("main_data_summary") or (
+        None if (saved_all.get("train") or {}).get("extra_data") else saved_all.get("data_summary"))
+    if summary is not None and theirs is not None and not same_scenes(summary, theirs):
         raise ConfigError(f"{run}: trained on {saved_all.get('data')}, other scenes than this experiment's "
                           f"data; its results would be reported as this data's. Use another --out or remove that "
                           "folder")

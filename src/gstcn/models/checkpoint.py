@@ -29,9 +29,9 @@ def read_checkpoint(checkpoint: str | Path, map_location="cpu") -> dict:
     except Exception as exc:
         # torch's own message advises weights_only=False, which would run the file's code: only its first line
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        if isinstance(exc, pickle.UnpicklingError):
-            first = ("it holds objects other than tensors and plain values, which are not loaded (that would run "
-                     "code the file names)")
+        if isinstance(exc, pickle.UnpicklingError):  # torch's text here advises weights_only=False
+            first = ("not a pickle of tensors and plain values (another file, e.g. a run's config.json, or one "
+                     "holding objects, which are not loaded: that would run code the file names)")
         raise ValueError(f"{checkpoint}: not a readable checkpoint (a file torch.save wrote, holding weights "
                          f"only): {type(exc).__name__}: {first}") from exc
     if not isinstance(ck, dict) or "hyper_parameters" not in ck or "state_dict" not in ck:

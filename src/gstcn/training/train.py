@@ -13,6 +13,7 @@ early-stopping state, so an interrupted run loses at most the epoch in progress.
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import json
 import os
 import shutil
@@ -675,13 +676,18 @@ class RunLock:
     """One training process per run folder: an exclusive lock on ``<run>/.lock`` (flock: released by the
     system when the process ends, however it ends). A second process training the same run would write
     over its checkpoints and delete its temporaries (``clean_stale_temporaries``). Taken by the launching
-    process only: the ranks a DDP run starts (LOCAL_RANK > 0) train under their launcher's lock."""
+    process only: the other processes of a DDP run (any rank, local rank, node rank or SLURM task id other
+    than 0: torchrun, Lightning's launcher, srun) train under their launcher's lock. Where the file system
+    has no flock (some Lustre / NFS mounts), a run trains unlocked, as before the lock."""
+
+    RANK_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "SLURM_LOCALID", "SLURM_NODEID")
 
     def __init__(self):
         self.file = None
 
     def take(self, run_dir: Path) -> None:
-        if self.file is not None or os.environ.get("LOCAL_RANK", "0") != "0" or not run_dir.is_dir():
+        if self.file is not None or not run_dir.is_dir() or any(
+                os.environ.get(v, "0") not in ("", "0") for v in self.RANK_VARIABLES):
             return
         try:
             import fcntl
@@ -691,8 +697,10 @@ class RunLock:
             return
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except OSError as exc:
             f.close()
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):  # no locks on this file system
+                return
             raise ConfigError(f"{run_dir}: another process is training this run (it holds {run_dir / '.lock'}); "
                               "wait for it, or choose another --run") from None
         self.file = f
@@ -756,6 +764,8 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
             raise ConfigError(f"{cfg_path}: not a config this version of gstcn can resume ({exc})") from None
         print(f"resuming {run_dir} with its own settings ({cfg_path}); options given now other than --epochs "
               "are not applied", file=sys.stderr)
+        if epochs is not None and not epochs >= 1:  # (before the config is rewritten with it)
+            raise ConfigError(f"--epochs {epochs!r}: a count of at least 1")
         if epochs is not None and epochs != train_cfg.epochs:  # extend (or shorten) a run when resuming it
             if train_cfg.cosine:  # the restored scheduler keeps its own length: the rate would restart from 0
                 raise ConfigError(f"{run_dir}: a run with a cosine learning rate cannot change its epochs on "
@@ -771,6 +781,9 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
         print(f"note: {run_dir} holds no run to resume; starting a new one", file=sys.stderr)
     ds = dataset if dataset is not None else SceneDataset.load(data)
     n_main = len(ds)  # with_extra_data appends the extra scenes after --data's
+    # --data's own scenes, recorded apart from the joined ones where extra data joins them (an experiment report
+    # compares its --data with its runs' by this)
+    main_summary = summarize(ds) if train_cfg is not None and train_cfg.extra_data and saved is None else None
     extra_report = {}
     if train_cfg is not None and train_cfg.extra_data:
         ds, extra_report = with_extra_data(ds, train_cfg.extra_data, train_cfg.exclude_shared_ids,
@@ -838,6 +851,8 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock.take(run_dir)
+    if not has_run_now and has_run(run_dir):  # another process made this run since it was looked at above
+        raise ConfigError(f"{run_dir}: another process started a run here meanwhile; choose another --run")
     _check_writable(ckpt_dir)  # before an epoch is trained, not when its checkpoint cannot be written
     module = PredictorModule(asdict(model_cfg), asdict(train_cfg), arch, spec.to_dict())
     stages = []
@@ -861,7 +876,8 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
             "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "spec": spec.to_dict(),
             "model": asdict(model_cfg),
             "train": asdict(train_cfg), "parameters": count_parameters(module.model),
-            "data_summary": summarize(ds), **(extra_config or {})})
+            "data_summary": summarize(ds), **({"main_data_summary": main_summary} if main_summary else {}),
+            **(extra_config or {})})
     callbacks = [
         # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
         # which left the final epoch off the disk and made --resume of a finished run retrain it)
