@@ -669,6 +669,16 @@ def test_resume_refuses_other_data_fewer_epochs_than_done_and_a_run_without_its_
     (run / "config.json").unlink()
     with pytest.raises(ConfigError, match="no config.json"):
         train(data, run, resume=True, progress=False, train_indices=tr, val_indices=va)
+    # --resume of a folder with nothing of a run (a mistyped --run) is refused, not started as a new run; one
+    # killed before its first checkpoint (its config.json only) goes on with its own settings
+    with pytest.raises(ConfigError, match="no run to resume here"):
+        train(data, tmp_path / "mistyped", resume=True, progress=False, train_indices=tr, val_indices=va)
+    assert not (tmp_path / "mistyped").exists()
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "config.json").write_text(before)
+    train(data, early, resume=True, progress=False, train_indices=tr, val_indices=va)
+    assert (early / "checkpoints" / "last.ckpt").exists()
 
 
 def test_resume_passes_over_a_checkpoint_without_training_state(tmp_path):

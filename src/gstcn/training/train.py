@@ -777,8 +777,10 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
                                   f"({resume_from.name}); give at least {done}")
             train_cfg.epochs = epochs
             saved["train"]["epochs"] = epochs
-    elif resume:
-        print(f"note: {run_dir} holds no run to resume; starting a new one", file=sys.stderr)
+    elif resume:  # no config.json, no checkpoint: nothing of a run (a mistyped --run?); one killed before its
+        # first checkpoint has its config.json and goes on above with its own settings
+        raise ConfigError(f"{run_dir}: no run to resume here (no config.json, no checkpoint); check --run, or "
+                          "drop --resume to start a new run")
     ds = dataset if dataset is not None else SceneDataset.load(data)
     n_main = len(ds)  # with_extra_data appends the extra scenes after --data's
     # --data's own scenes, recorded apart from the joined ones where extra data joins them (an experiment report
