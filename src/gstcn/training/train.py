@@ -764,7 +764,7 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
             raise ConfigError(f"{cfg_path}: not a config this version of gstcn can resume ({exc})") from None
         print(f"resuming {run_dir} with its own settings ({cfg_path}); options given now other than --epochs "
               "are not applied", file=sys.stderr)
-        if epochs is not None and not epochs >= 1:  # (before the config is rewritten with it)
+        if epochs is not None and not epochs >= 1:  # (said as a count, before it is weighed against the epochs done)
             raise ConfigError(f"--epochs {epochs!r}: a count of at least 1")
         if epochs is not None and epochs != train_cfg.epochs:  # extend (or shorten) a run when resuming it
             if train_cfg.cosine:  # the restored scheduler keeps its own length: the rate would restart from 0
@@ -803,8 +803,6 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
             print(f"note: {run_dir}: its data {saved.get('data')} read from {data} (the same scenes)",
                   file=sys.stderr)
             saved["data"] = str(Path(data).resolve())
-    if saved is not None:
-        _write_json_atomic(cfg_path, saved)
     spec = ds.spec
     model_cfg = with_spec(model_cfg or make_config(arch), spec)
     train_cfg = train_cfg or TrainConfig()
@@ -868,18 +866,19 @@ def _train(lock: RunLock, data, run_dir, model_cfg, train_cfg, resume, devices, 
             print(f"warning: --init-from {init}: no config.json beside its run folder says what it trained on; "
                   "the run records its pre-training as unknown", file=sys.stderr)
             stages = [{"init_from": str(init), "trained_on": "unknown"}]
-    if train_cfg.init_from and not (resume and cfg_path.exists()):
+    if train_cfg.init_from and saved is None:
         extra_config = {**(extra_config or {}), "stages": stages + [{"data": str(Path(data).resolve()),
                                                                       "init_from": str(train_cfg.init_from)}]}
     if extra_report:
         extra_config = {**(extra_config or {}), "extra_data_added": extra_report}
-    if not (resume and cfg_path.exists()):
-        _write_json_atomic(cfg_path, {
-            "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "spec": spec.to_dict(),
-            "model": asdict(model_cfg),
-            "train": asdict(train_cfg), "parameters": count_parameters(module.model),
-            "data_summary": summarize(ds), **({"main_data_summary": main_summary} if main_summary else {}),
-            **(extra_config or {})})
+    # written once every setting is checked: a resumed run's own config (its --epochs, a moved data path), or a
+    # new run's (a refused call leaves the folder's config as it was)
+    _write_json_atomic(cfg_path, saved if saved is not None else {
+        "gstcn_version": __version__, "data": str(Path(data).resolve()), "arch": arch, "spec": spec.to_dict(),
+        "model": asdict(model_cfg),
+        "train": asdict(train_cfg), "parameters": count_parameters(module.model),
+        "data_summary": summarize(ds), **({"main_data_summary": main_summary} if main_summary else {}),
+        **(extra_config or {})})
     callbacks = [
         # last.ckpt after every epoch (a monitored callback's save_last only writes when the metric improves,
         # which left the final epoch off the disk and made --resume of a finished run retrain it)
