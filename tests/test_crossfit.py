@@ -214,7 +214,8 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     d, files, ckpts = folds
     out = tmp_path / "cal.ckpt"
     pairs = [f"{c}:{f}" for c, f in zip(ckpts, files)]
-    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--out", str(out)]) == 0
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--jitter-tilt", "0",
+                 "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "held-out vehicles of 2 run(s)" in printed and "at 1 / 2 / 3 / 4 / 5 s" in printed
     d2 = []
@@ -231,6 +232,7 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     b = next(iter(scene_loader(ds0, ds0.indices("test"), 16)))
     with torch.no_grad():
         torch.testing.assert_close(after(*b.inputs), before(*b.inputs))
+    assert rec["jitter_tilt"] is None  # --jitter-tilt 0: the dof alone, as before the tilt
     # --not-on: the held-out windows of that file's test traffic (here the one recording of every fold) are
     # left out; another recording's file leaves none out
     capsys.readouterr()
@@ -240,7 +242,7 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--not-on", str(tiny_data[1]),
                  "--out", str(tmp_path / "other.ckpt")]) == 0
     other = read_checkpoint(tmp_path / "other.ckpt")["calibration"]
-    assert other["not_on"]["recordings_left_out"] and other["dof_after"] == rec["dof_after"]
+    assert other["not_on"]["recordings_left_out"] and other["dof_after"][5:] == rec["dof_after"][5:]
     assert not set(other["not_on"]["recordings_left_out"]) & set(SceneDataset.load(files[0]).recordings)
     # run 0 trained on fold 1's windows (its train split is the other fold): not held out from it
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[1]}",
@@ -258,6 +260,65 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{alone}:{files[1]}",
                  "--out", str(tmp_path / "x.ckpt")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_calibrate_on_held_out_fits_the_jitter_tilt_by_default(folds, tmp_path, capsys):
+    """By default (the recipe's, ``--jitter-tilt 1``) a GSTCN also gets its jitter tilt at the steps up to
+    1 s, fitted with the dof there on the pooled held-out windows (``fit_tilt`` on each row's history
+    jitter, by hand here); the dof after 1 s are the dof-alone fit's; the means are unchanged and the sigmas
+    scaled by the fitted factor. A tilt of the pairs' own runs is left out of the distances; --jitter-tilt
+    is refused without --held-out and below 0."""
+    import torch
+
+    from gstcn import gaussian
+    from gstcn.cli import main
+    from gstcn.data.batching import scene_loader
+    from gstcn.data.scenes import SceneDataset
+    from gstcn.models.checkpoint import load_model, read_checkpoint
+    from gstcn.models.common import history_jitter
+    from gstcn.training.calibrate import distances_and_jitter, fit_dof, fit_tilt
+
+    d, files, ckpts = folds
+    out = tmp_path / "tilt.ckpt"
+    pairs = [f"{c}:{f}" for c, f in zip(ckpts, files)]
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--out", str(out)]) == 0
+    assert "jitter tilt at the steps up to 1 s" in capsys.readouterr().out
+    rows = [distances_and_jitter(load_model(c).eval(), ds, ds.indices("test"))
+            for c, ds in ((c, SceneDataset.load(f)) for c, f in zip(ckpts, files))]
+    d2, j = np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
+    dof, slope, log_ref = fit_tilt(d2, j, 5)
+    model = load_model(out).eval()
+    np.testing.assert_allclose(gaussian.fixed_dof(model).numpy(), dof, rtol=1e-4)
+    np.testing.assert_allclose(dof[5:], fit_dof(d2)[5:], rtol=1e-6)
+    np.testing.assert_allclose(model.jitter_tilt.slope.numpy(), slope, atol=1e-6)
+    assert (slope[5:] == 0).all() and (slope[:5] != 0).all()
+    rec = read_checkpoint(out)["calibration"]["jitter_tilt"]
+    assert rec["steps"] == 5 and rec["log_ref"] == pytest.approx(log_ref, abs=1e-5)
+    before = load_model(ckpts[0]).eval()
+    ds0 = SceneDataset.load(files[0])
+    b = next(iter(scene_loader(ds0, ds0.indices("test"), 16)))
+    with torch.no_grad():
+        p0, p1 = before(*b.inputs), model(*b.inputs)
+    torch.testing.assert_close(p1[..., :2], p0[..., :2])
+    jj = history_jitter(b.hist, b.hist_mask)
+    ok = ~torch.isnan(jj) & b.veh_mask
+    factor = torch.exp(torch.as_tensor(slope[:5], dtype=torch.float32)
+                       * (torch.log(jj[ok]) - log_ref)[:, None])
+    torch.testing.assert_close(p1[..., :5, 2][ok] / p0[..., :5, 2][ok], factor, rtol=1e-4, atol=1e-5)
+    # the calibrated model as a pair's run: its own tilt does not enter the distances (the same fit)
+    again = tmp_path / "again.ckpt"
+    tilted_run = ckpts[0].parent / "tilted.ckpt"
+    tilted_run.write_bytes(out.read_bytes())
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{tilted_run}:{files[0]}",
+                 f"{ckpts[1]}:{files[1]}", "--out", str(again)]) == 0
+    np.testing.assert_allclose(load_model(again).jitter_tilt.slope.numpy(), slope, atol=1e-4)
+    capsys.readouterr()
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--data", str(files[0]), "--jitter-tilt", "1",
+                 "--out", str(tmp_path / "x.ckpt")]) == 2
+    assert "--jitter-tilt is fitted with a --held-out fit" in capsys.readouterr().err
+    assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--jitter-tilt", "-1",
+                 "--out", str(tmp_path / "x.ckpt")]) == 2
+    assert "seconds >= 0" in capsys.readouterr().err
 
 
 def test_held_out_reads_a_fine_tuned_runs_stages(folds, tmp_path, capsys):

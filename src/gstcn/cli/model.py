@@ -310,7 +310,7 @@ def cmd_evaluate(a) -> int:
 def cmd_calibrate(a) -> int:
     import numpy as np
 
-    from ..training.calibrate import calibrate_checkpoint, calibrate_on_held_out, largest_miss
+    from ..training.calibrate import TILT_SECONDS, calibrate_checkpoint, calibrate_on_held_out, largest_miss
 
     if (a.data is None) == (a.held_out is None):
         raise ConfigError("calibrate: give --data (fit on its --split with the checkpoint's own predictions) or "
@@ -323,6 +323,10 @@ def cmd_calibrate(a) -> int:
                           "fits on each pair's test split, held out already")
     if a.held_out is None and a.not_on:
         raise ConfigError("calibrate: --not-on leaves windows out of a --held-out fit; give --held-out")
+    if a.held_out is None and a.jitter_tilt is not None:
+        raise ConfigError("calibrate: --jitter-tilt is fitted with a --held-out fit; give --held-out")
+    if a.jitter_tilt is None:
+        a.jitter_tilt = TILT_SECONDS
     if a.held_out is not None:
         pairs = []
         for item in a.held_out:
@@ -331,7 +335,7 @@ def cmd_calibrate(a) -> int:
                 raise ConfigError(f"--held-out {item}: give RUN.ckpt:DATA.npz (a run's checkpoint, a colon, the "
                                   "prepared file whose test split the run did not train on)")
             pairs.append((run, data))
-        rec = calibrate_on_held_out(a.checkpoint, pairs, a.out, a.not_on)
+        rec = calibrate_on_held_out(a.checkpoint, pairs, a.out, a.not_on, a.jitter_tilt)
         at = [s - 1 for s in rec["horizon_steps"]]  # printed at the report's horizons (the record has every step)
         dof = lambda key: " / ".join(f"{rec[key][i]:.2f}" for i in at)
         pct = lambda cov: "; ".join(f"{int(p * 100)}% " + " / ".join(f"{100 * row[i]:.1f}" for i in at)
@@ -346,6 +350,13 @@ def cmd_calibrate(a) -> int:
             print(f"  {r['checkpoint']} on the {r['scenes']} test scenes of {r['data']}: ellipses hold "
                   f"{pct(r['coverage_own'])}% with its own dof, {pct(r['coverage_after'])}% with the fitted ones")
         print(f"  dof before: {dof('dof_before')}\n  dof after:  {dof('dof_after')}")
+        tilt = rec.get("jitter_tilt")
+        if tilt:
+            slopes = " / ".join(f"{v:+.3f}" for v in tilt["slope"][:tilt["steps"]])
+            print(f"  jitter tilt at the steps up to {tilt['seconds']:g} s: sigma x (j / "
+                  f"{1000 * tilt['j_ref_m']:.1f} mm)^slope, slope {slopes}; pooled, the dof "
+                  f"alone: ellipses hold {pct(tilt['coverage_dof_alone'])}%, the tilt lowers the NLL by "
+                  f"{tilt['nll_gain_over_dof_alone']:.4f}")
         print(f"  pooled: ellipses hold {pct(rec['coverage_own'])}% with the runs' own dof, "
               f"{pct(rec['coverage_after'])}% fitted; NLL {rec['nll_gain_over_own']:.4f} lower")
         print(f"wrote {a.out}")
@@ -557,6 +568,11 @@ def register(sub) -> None:
     s.add_argument("--not-on", metavar="DATA.npz",
                    help="with --held-out: leave out the held-out windows of this file's test-split traffic (its "
                         "recording groups), to score the calibrated model on that split without dof fitted on it")
+    s.add_argument("--jitter-tilt", type=float, default=None, metavar="SECONDS",
+                   help="with --held-out (GSTCN): also fit the covariance's tilt by each vehicle's history jitter "
+                        "at the future steps up to SECONDS (default 1, the recipe's; 0: the dof alone). Trackers "
+                        "differ in how much their tracks jitter: a jittery one's near-horizon ellipses widen, a "
+                        "quiet one's narrow (README, Calibration)")
     s.add_argument("--split", default=None, choices=["train", "val", "test"],
                    help="with --data: the scenes to fit on (default val: scenes neither trained on nor tested on)")
     s.add_argument("--folds", type=int, default=0,

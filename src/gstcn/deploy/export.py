@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..gaussian import fixed_dof
-from ..models.common import has_maneuvers
+from ..models.common import apply_tilt, has_maneuvers, tilt_from, tilt_of
 from ..spec import DEFAULT_SPEC, SceneSpec, spec_of
 from .common import MethodModule, carry_dof, cpu_flags, example_inputs
 from .common import trace_onnx as _trace_onnx
@@ -50,6 +50,11 @@ SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
 SPEC_FILE = "gstcn_spec.json"  # the same in a TorchScript file's extra files
 DOF_KEY = "gstcn.dof"  # ONNX metadata: a Student-t model's degrees of freedom per future step (JSON list)
 DOF_FILE = "gstcn_dof.json"  # the same in a TorchScript file's extra files ("" for Gaussian models)
+# ONNX metadata of a model calibrated with a jitter tilt (models.common.JitterTilt), JSON {"slope": [F],
+# "log_ref": x}: the graph gives the network's sigmas; a consumer multiplies both by
+# exp(slope_h * (log j - log_ref)), j the vehicle's history jitter (models.common.history_jitter), as
+# OnnxPredictor does. (A TorchScript file has the tilt in its traced graph.)
+TILT_KEY = "gstcn.jitter_tilt"
 
 
 def _dof_json(model) -> str:
@@ -81,6 +86,11 @@ def export_onnx(model, path: str | Path, opset: int = 17) -> Path:
     props |= {SPEC_KEY: spec.to_json(), "gstcn.arch": getattr(model, "arch", "")}
     if dof:
         props[DOF_KEY] = dof
+    tilt = tilt_of(model)
+    if tilt is not None:
+        if not hasattr(model, "scene_stage"):  # a traced forward has it in its graph already
+            raise ValueError("a jitter tilt is exported with GSTCN's staged graph only")
+        props[TILT_KEY] = json.dumps({"slope": tilt.slope.tolist(), "log_ref": float(tilt.log_ref)})
     helper.set_model_props(proto, props)
     tmp = path.with_name(f".{path.name}.tmp")
     onnx.save(proto, str(tmp))
@@ -198,6 +208,8 @@ class OnnxPredictor:
         self.spec = SceneSpec.from_json(props[SPEC_KEY]) if SPEC_KEY in props else DEFAULT_SPEC
         self.arch = props.get("gstcn.arch", "")
         carry_dof(self, json.loads(props[DOF_KEY]) if DOF_KEY in props else None)
+        tilt = json.loads(props[TILT_KEY]) if TILT_KEY in props else None
+        self.jitter_tilt = None if tilt is None else tilt_from(tilt["slope"], tilt["log_ref"])
 
         def session(proto_or_path, intra, stop_spinning=False):
             so = ort.SessionOptions()
@@ -249,12 +261,13 @@ class OnnxPredictor:
             # onnxruntime would fail inside the graph (or abort in its GRU kernel): say so here
             raise ValueError(f"hist {feed['hist'].shape}: no scenes or no vehicles, nothing to predict")
         if self.workers == 1:
-            return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
+            out = torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
+            return apply_tilt(self, out, feed["hist"], feed["hist_mask"])
         if self.vehicle is None:
             raise ValueError("this predictor holds the scene stage only (vehicle_stage=False): run_scene")
         B, N = feed["hist"].shape[:2]
         out = self.run_vehicles(*self.scene.run(None, feed))
-        return torch.from_numpy(out.reshape(B, N, *out.shape[1:]))
+        return apply_tilt(self, torch.from_numpy(out.reshape(B, N, *out.shape[1:])), feed["hist"], feed["hist_mask"])
 
     def run_scene(self, hist, hist_mask, veh_mask):
         """The scene stage alone (``workers`` > 1): -> (vehicle_features, vehicle_tail) arrays."""
@@ -351,6 +364,10 @@ class Bf16Predictor(torch.nn.Module):
         super().__init__()
         self.model = model
 
+    @property
+    def jitter_tilt(self):
+        return getattr(self.model, "jitter_tilt", None)
+
     def scene_stage(self, hist, hist_mask, veh_mask):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return self.model.scene_stage(hist, hist_mask, veh_mask)
@@ -372,7 +389,7 @@ class Bf16Predictor(torch.nn.Module):
     def forward(self, hist, hist_mask, veh_mask):
         B, N = hist.shape[:2]
         p = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.tail(hist, hist_mask, veh_mask))
-        return p.reshape(B, N, *p.shape[1:])
+        return apply_tilt(self, p.reshape(B, N, *p.shape[1:]), hist, hist_mask)
 
 
 def quantize_onnx(fp32_path: str | Path, out_path: str | Path, calibration) -> Path:

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..models.common import TAIL_STEPS, has_maneuvers
+from ..models.common import TAIL_STEPS, apply_tilt, has_maneuvers
 
 SOURCE = Path(__file__).with_name("kernels") / "fused.cpp"
 MAX_HIDDEN = 128  # the kernels' limits (kernels/fused.cpp)
@@ -440,6 +440,7 @@ class FusedPredictor:
             raise ValueError(f"tde {tde!r}: 'onnx', 'kernel', 'amx' or 'winograd'")
         model = model.eval()
         self.model, self.spec, self.arch = model, spec_of(model), getattr(model, "arch", "gstcn")
+        self.jitter_tilt = getattr(model, "jitter_tilt", None)  # applied to the kernels' output (apply_tilt)
         workers = workers or threads or torch.get_num_threads()
         pool = _pool(workers) if workers > 1 else None
         self.spatial = FusedSpatialStage(model, workers, pool)
@@ -492,7 +493,7 @@ class FusedPredictor:
             out = self._kernels_only(hist, hist_mask, veh_mask)
         else:
             out = self.run_vehicles(*self.run_scene(hist, hist_mask, veh_mask))
-        return out.reshape(B, N, *out.shape[1:])
+        return apply_tilt(self, out.reshape(B, N, *out.shape[1:]), hist, hist_mask)
 
     def stage_times(self, hist, hist_mask, veh_mask) -> tuple[float, float]:
         """(scene stage ms, vehicle stage ms) of one whole pass, timed inside it (``fused`` and ``fused-amx``):

@@ -52,6 +52,7 @@ from ..data.scenes import SceneConfig, canonical_order
 from ..data.tracks import SourceTransform
 from ..errors import ConfigError, DataError
 from ..gaussian import fixed_dof, is_axes, mahalanobis2
+from ..models.common import apply_tilt
 from ..predict import MAX_COORD
 from ..spec import SceneSpec, spec_of
 
@@ -236,12 +237,14 @@ class OnlinePredictor:
                 p, origin = self.model(*x)[0].double(), np.broadcast_to(origin[0], (n, 2))
             elif _stages_of(self.model):  # the per-vehicle stage of each scene's centre only (its GRUs)
                 rows = torch.from_numpy(np.arange(n) * members.shape[1] + centre)
-                p = self.model.vehicle_stage(self.model.scene_stage(*x)[rows], self.model.tail(*x)[rows]).double()
+                p = self.model.vehicle_stage(self.model.scene_stage(*x)[rows], self.model.tail(*x)[rows])
+                p = apply_tilt(self.model, p, *self._centres(x, rows)).double()
             elif _staged(self.model):  # a deployed path cut into its stages (onnx-parallel): the same
                 rows = np.arange(n) * members.shape[1] + centre
                 feats, tail = self.model.run_scene(*x)
                 take = lambda a: a[torch.from_numpy(rows)] if torch.is_tensor(a) else a[rows]
-                p = torch.as_tensor(self.model.run_vehicles(take(feats), take(tail))).double()
+                p = torch.as_tensor(self.model.run_vehicles(take(feats), take(tail)))
+                p = apply_tilt(self.model, p, *self._centres(x, torch.from_numpy(rows))).double()
             else:
                 p = self.model(*x).double()[np.arange(n), centre]  # [n, F, 5]: each vehicle as its scene's centre
         model_ms = (time.perf_counter() - t_model) * 1e3
@@ -256,6 +259,13 @@ class OnlinePredictor:
         latency = (time.perf_counter() - start) * 1e3
         self.latencies.append(latency)
         return OnlinePrediction(t, ids_o, mu, cov, mask, latency, model_ms, dof)
+
+    @staticmethod
+    def _centres(x, rows):
+        """The histories [n, T, 2] and masks [n, T] of the scenes' rows ``rows`` (each scene's centre), for
+        the jitter tilt of a prediction assembled from the stages (``models.common.apply_tilt``)."""
+        hist, hm = x[0], x[1]
+        return hist.reshape(-1, *hist.shape[2:])[rows], hm.reshape(-1, hm.shape[-1])[rows]
 
     def _scenes(self, road: np.ndarray, lane: np.ndarray):
         """Every vehicle's scene, as ``gstcn prepare`` cuts them (``data/scenes.build_scenes``): for vehicles

@@ -87,6 +87,99 @@ class StudentDof(nn.Module):
         return 2.0 + raw.clamp(-3.0, 6.0).exp()
 
 
+JITTER_MIN = 0.005  # m: a history quieter than this (or quantised to 0) is taken as this quiet
+
+
+def history_jitter(hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
+    """[B, N]: each vehicle's history jitter, the median of |p[t+1] - 2 p[t] + p[t-1]| (m) over its history
+    points observed with both neighbours, clipped below at JITTER_MIN; NaN for a vehicle with no such point.
+    The median as a sort and a gather (the lower middle value of an even count, as ``torch.nanmedian``), so
+    that traced and exported graphs have it."""
+    d2 = torch.linalg.norm(hist[:, :, 2:] - 2 * hist[:, :, 1:-1] + hist[:, :, :-2], dim=-1)
+    ok = hist_mask[:, :, 2:] & hist_mask[:, :, 1:-1] & hist_mask[:, :, :-2]
+    srt = torch.where(ok, d2, torch.full_like(d2, float("inf"))).sort(dim=-1).values
+    n = ok.sum(-1)
+    med = srt.gather(-1, ((n - 1).clamp(min=0) // 2).unsqueeze(-1)).squeeze(-1)
+    return torch.where(n > 0, med.clamp(min=JITTER_MIN), torch.full_like(med, float("nan")))
+
+
+def _default_tilt(module, state_dict, prefix, *_):
+    """Checkpoints written before the tilt existed have no tilt: slope 0 (the identity)."""
+    for name, value in (("slope", module.slope), ("log_ref", module.log_ref)):
+        state_dict.setdefault(prefix + name, torch.zeros_like(value))
+
+
+class JitterTilt(nn.Module):
+    """The calibration of the near horizons by each vehicle's history jitter (``history_jitter``, j): at
+    step h the predicted covariance times (j / j_ref)^(2 slope_h), i.e. both sigmas times
+    (j / j_ref)^slope_h; a vehicle without a jitter keeps its covariance. Fitted after training on held-out
+    windows (``gstcn calibrate --held-out``, ``training.calibrate.fit_tilt``), slope 0 (the identity) until
+    then. Why: trackers differ in how much their tracks jitter (NGSIM's US-101 vehicles 0.047 m at the
+    median, MONA's 0.017 m), a jittery track gives the network a noisy velocity whose error grows with the
+    horizon while the drivers' own errors take over later; one set of ellipses fitted to both trackers was
+    too narrow at 1 s on the one and too wide on the other (docs/results/jitter-tilt/)."""
+
+    def __init__(self, steps: int):
+        super().__init__()
+        self.register_buffer("slope", torch.zeros(steps))
+        self.register_buffer("log_ref", torch.zeros(()))
+        self._register_load_state_dict_pre_hook(_default_tilt, with_module=True)
+        self.active = False  # whether any slope is set: a Python bool, so traced and compiled graphs of an
+        # untilted model have no tilt in them (torch.compile would break its graph on a tensor's truth)
+
+    def set(self, slope, log_ref: float) -> JitterTilt:
+        """Give the tilt these values (slope [F]; all 0: the identity)."""
+        with torch.no_grad():
+            self.slope.copy_(torch.as_tensor(slope, dtype=self.slope.dtype))
+            self.log_ref.fill_(float(log_ref))
+        self.active = bool((self.slope != 0).any())
+        return self
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self.active = bool((self.slope != 0).any())
+
+    def log_sigma_factor(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
+        """[B, N, F]: log of the factor on both sigmas (0 where a vehicle has no jitter)."""
+        j = history_jitter(hist, hist_mask)
+        lj = torch.where(torch.isnan(j), self.log_ref.expand_as(j), torch.log(j.nan_to_num(1.0)))
+        return (lj - self.log_ref).unsqueeze(-1) * self.slope.to(lj.dtype)
+
+    def forward(self, params: torch.Tensor, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
+        """params [..., B, N, F, 5] (a leading maneuver axis allowed) -> the same with the sigmas tilted."""
+        if not self.active:
+            return params
+        f = self.log_sigma_factor(hist, hist_mask).to(params.dtype).exp().unsqueeze(-1)
+        return torch.cat([params[..., :2], params[..., 2:4] * f, params[..., 4:]], dim=-1)
+
+
+def tilt_of(model) -> JitterTilt | None:
+    """The model's (or deployed predictor's) jitter tilt where it has one that is set
+    (``JitterTilt.active``), else None."""
+    t = getattr(model, "jitter_tilt", None)
+    return t if isinstance(t, JitterTilt) and t.active else None
+
+
+def tilt_from(slope, log_ref: float) -> JitterTilt:
+    """A ``JitterTilt`` holding the given values (a deployed file's, ``deploy.export.TILT_KEY``)."""
+    return JitterTilt(len(slope)).set(slope, log_ref)
+
+
+def apply_tilt(model, params: torch.Tensor, hist, hist_mask) -> torch.Tensor:
+    """``params`` [..., F, 5] of the vehicles whose histories are ``hist`` [..., T, 2] / ``hist_mask`` [..., T]
+    (scenes [B, N] or a flat [M] of vehicles) with ``model``'s jitter tilt applied where it has one that is set:
+    for the deployed paths that assemble their output outside the model's forward (its stages, onnxruntime,
+    the fused kernels)."""
+    t = tilt_of(model)
+    if t is None:
+        return params
+    hist, hist_mask = torch.as_tensor(hist, dtype=torch.float32), torch.as_tensor(hist_mask, dtype=torch.bool)
+    flat = hist.dim() == 3  # [M, T, 2]: one scene of M vehicles
+    out = t(params.unsqueeze(0) if flat else params, hist.unsqueeze(0) if flat else hist,
+            hist_mask.unsqueeze(0) if flat else hist_mask)
+    return out[0] if flat else out
+
+
 class HasDof:
     """For predictors with the ``distribution`` option: ``dof()`` [F] of a Student-t model ([F, 2] with
     independent axes) (read through

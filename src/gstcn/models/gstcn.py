@@ -30,6 +30,7 @@ from .common import (
     BASE_VELOCITIES,
     TAIL_STEPS,
     HasDof,
+    JitterTilt,
     base_tail,
     base_velocity_option,
     displacements,
@@ -219,6 +220,9 @@ class GSTCN(HasDof, nn.Module):
             self.dof_head = nn.Linear(out_in, 1)
             nn.init.zeros_(self.dof_head.weight)
             nn.init.zeros_(self.dof_head.bias)
+        # the near horizons' covariance tilted by each vehicle's history jitter: the identity until
+        # ``gstcn calibrate --held-out`` sets it (models.common.JitterTilt)
+        self.jitter_tilt = JitterTilt(F)
 
     def features(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
         """hist [B, N, T, 2] relative to the scene origin, hist_mask [B, N, T] -> V [B, C_in, T, N]."""
@@ -249,7 +253,7 @@ class GSTCN(HasDof, nn.Module):
         if self.student_dof is not None and self.student_dof.per_vehicle:
             return self.forward_dof(hist, hist_mask, veh_mask)[0]
         out = self.vehicle_stage(self.scene_stage(hist, hist_mask, veh_mask), self.tail(hist, hist_mask, veh_mask))
-        return out.reshape(B, N, self.cfg.fut_steps, 5)
+        return self.jitter_tilt(out.reshape(B, N, self.cfg.fut_steps, 5), hist, hist_mask)
 
     def forward_dof(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor):
         """A ``student-t-vehicle`` model's prediction: params [B, N, F, 5] as ``forward`` and the degrees of
@@ -260,7 +264,8 @@ class GSTCN(HasDof, nn.Module):
         dec = self._decoded(self.scene_stage(hist, hist_mask, veh_mask))
         params = self._output(dec, self.tail(hist, hist_mask, veh_mask))
         dof = self.student_dof(self.dof_head(self.drop(dec)).squeeze(-1))
-        return params.reshape(B, N, self.cfg.fut_steps, 5), dof.reshape(B, N, self.cfg.fut_steps)
+        params = self.jitter_tilt(params.reshape(B, N, self.cfg.fut_steps, 5), hist, hist_mask)
+        return params, dof.reshape(B, N, self.cfg.fut_steps)
 
     def tail(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """The per-vehicle input of ``vehicle_stage`` besides the features: [B*N, TAIL_STEPS, 2], the last
@@ -362,7 +367,7 @@ class GSTCN(HasDof, nn.Module):
         enc, h, tail = self._encoded(hist, hist_mask, veh_mask)
         p_lat, p_lon = self.maneuver_probs(h[-1])  # per vehicle [B*N, classes]
         params, probs = maneuver_modes(lambda lat, lon: self._decode(enc, h, tail, lat, lon), p_lat, p_lon)
-        return params.reshape(-1, B, N, cfg.fut_steps, 5), probs.reshape(-1, B, N)
+        return self.jitter_tilt(params.reshape(-1, B, N, cfg.fut_steps, 5), hist, hist_mask), probs.reshape(-1, B, N)
 
     def training_loss(self, batch) -> torch.Tensor:
         """CS-LSTM-M's loss, for a GSTCN with maneuvers (``training.loss`` takes it only then; a plain GSTCN

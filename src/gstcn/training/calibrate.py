@@ -23,38 +23,48 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.optimize import minimize_scalar
+from scipy.optimize import minimize, minimize_scalar
 
 from .. import gaussian
 from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
-from ..models.common import PER_VEHICLE_UNSUPPORTED
+from ..models.common import PER_VEHICLE_UNSUPPORTED, history_jitter, tilt_of
 from ..predict import check_spec
 from ..spec import spec_of
 from .train import LAST, PREVIOUS, AtomicCheckpointIO
 
 DOF_KEY = STATE_PREFIX + "student_dof.raw"
+SLOPE_KEY, LOG_REF_KEY = STATE_PREFIX + "jitter_tilt.slope", STATE_PREFIX + "jitter_tilt.log_ref"
+TILT_SECONDS = 1.0  # the recipe's tilt: the steps up to 1 s (docs/results/jitter-tilt/prereg.md)
 RAW_BOUNDS = (-3.0, 6.0)  # StudentDof's clamp of log(dof - 2): dof in 2.05 .. 405
 LEVELS = (0.68, 0.95)
 RESUME_ONLY = ("optimizer_states", "lr_schedulers", "loops", "callbacks", "current_model_state")
 
 
-@torch.no_grad()
 def squared_distances(model, ds: SceneDataset, idx, batch_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
     """d2 [vehicles, F] of the true positions under the predicted covariances (NaN where there is no truth)
     and the position in ``idx`` of each row's scene [vehicles]."""
-    rows, scene = [], []
+    d2, _, scene = distances_and_jitter(model, ds, idx, batch_size)
+    return d2, scene
+
+
+@torch.no_grad()
+def distances_and_jitter(model, ds: SceneDataset, idx, batch_size: int = 128):
+    """``squared_distances`` and each row's history jitter (``models.common.history_jitter``, m; NaN for a
+    vehicle without one): (d2 [vehicles, F], jitter [vehicles], scene position [vehicles])."""
+    rows, jit, scene = [], [], []
     start = 0
     for b in scene_loader(ds, idx, batch_size):
         d2 = gaussian.mahalanobis2(model(*b.inputs).double(), b.fut.double())
         d2 = torch.where(b.fut_mask, d2, torch.full_like(d2, float("nan")))
         keep = b.veh_mask.numpy()
         rows.append(d2.numpy()[keep])
+        jit.append(history_jitter(b.hist, b.hist_mask).double().numpy()[keep])
         scene.append(np.broadcast_to(np.arange(start, start + len(b))[:, None], keep.shape)[keep])
         start += len(b)
-    return np.concatenate(rows), np.concatenate(scene)
+    return np.concatenate(rows), np.concatenate(jit), np.concatenate(scene)
 
 
 def dof_nll(v: float, d2: np.ndarray) -> float:
@@ -81,6 +91,46 @@ def fit_dof(d2: np.ndarray) -> np.ndarray:
                             options={"xatol": 1e-4})
         out.append(2 + math.exp(r.x))
     return np.array(out)
+
+
+def log_factor(jitter: np.ndarray, slope: np.ndarray, log_ref: float) -> np.ndarray:
+    """[vehicles, F]: log of each point's covariance factor (j / j_ref)^(2 slope_h) (``JitterTilt``, whose
+    sigma factor is its square root); 0 for a vehicle without a jitter."""
+    lj = np.where(np.isnan(jitter), log_ref, np.log(np.where(np.isnan(jitter), 1.0, jitter)))
+    return 2 * (lj - log_ref)[:, None] * np.asarray(slope)[None, :]
+
+
+def tilted_nll_points(d2: np.ndarray, dof: np.ndarray, lf: np.ndarray) -> float:
+    """``nll_points`` with each point's covariance times exp(lf): the t's part at d2 / f plus log f (half the
+    log-determinant of f times a 2x2 covariance); differences between fits are those of the full NLL."""
+    pts = ~np.isnan(d2)
+    extra = float(lf[pts].mean()) if pts.any() else 0.0
+    return nll_points(d2 * np.exp(-lf), dof) + extra
+
+
+def fit_tilt(d2: np.ndarray, jitter: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """The jitter tilt's fit (``models.common.JitterTilt``): j_ref = exp(mean log j) over the rows with a
+    jitter; at each step below ``steps`` the slope and the dof jointly by maximum likelihood (the full
+    bivariate-t NLL, the covariance's factor included), at the others the dof alone (``fit_dof``) and slope
+    0. -> (dof [F], slope [F], log_ref)."""
+    has = ~np.isnan(jitter)
+    if not has.any():
+        raise ValueError("no held-out vehicle has a history jitter (three consecutive observed points) to fit "
+                         "the jitter tilt on")
+    log_ref = float(np.mean(np.log(jitter[has])))
+    dof, slope = fit_dof(d2), np.zeros(d2.shape[1])
+    for h in range(min(steps, d2.shape[1])):
+        ok = ~np.isnan(d2[:, h])
+        x, lj = d2[ok, h], log_factor(jitter[ok], np.ones(1), log_ref)[:, 0]  # lj: log f at slope 1
+
+        def nll(p, x=x, lj=lj):
+            v, lf = 2 + math.exp(float(np.clip(p[0], *RAW_BOUNDS))), p[1] * lj
+            return float(np.mean(np.log((v - 2) / v) + (v / 2 + 1) * np.log1p(x * np.exp(-lf) / (v - 2)) + lf))
+
+        r = minimize(nll, [math.log(dof[h] - 2), 0.0], method="Nelder-Mead",
+                     options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-10})
+        dof[h], slope[h] = 2 + math.exp(float(np.clip(r.x[0], *RAW_BOUNDS))), float(r.x[1])
+    return dof, slope, log_ref
 
 
 def inside(d2: np.ndarray, dof: np.ndarray) -> np.ndarray:
@@ -158,9 +208,13 @@ def _check_held_out(checkpoint: Path, data, split: str, ds, idx) -> None:
                           f"(through {f}); calibrate fits on scenes the model has not seen")
 
 
-def _write_calibrated(ck: dict, dof: np.ndarray, rec: dict, out: Path) -> None:
+def _write_calibrated(ck: dict, dof: np.ndarray, rec: dict, out: Path, tilt=None) -> None:
+    """``tilt``: (slope [F], log_ref) to write into a model that has a jitter tilt (None: leave its own)."""
     state = dict(ck["state_dict"])
     state[DOF_KEY] = torch.log(torch.as_tensor(dof, dtype=state[DOF_KEY].dtype) - 2).clamp(*RAW_BOUNDS)
+    if tilt is not None:
+        state[SLOPE_KEY] = torch.as_tensor(tilt[0], dtype=torch.float32)
+        state[LOG_REF_KEY] = torch.tensor(float(tilt[1]), dtype=torch.float32)
     # a model to use, not a run to resume: the optimizer, loop and callback states (EMA's raw weights among
     # them, which hold the old dof) are left out, so nothing can bring the old dof back
     ck = {k: v for k, v in ck.items() if k not in RESUME_ONLY}
@@ -209,9 +263,10 @@ def test_traffic(data) -> set:
 
 
 def held_out_distances(run, data, cache: dict | None = None, leave_out: set = frozenset(),
-                       spec=None, keys: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                       spec=None, keys: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict, np.ndarray]:
     """d2 [vehicles, F] of the true positions of ``data``'s test split under the predictions of the run
-    ``run`` (a checkpoint of a bivariate Student-t with dof per step), that run's own dof, and a record.
+    ``run`` (a checkpoint of a bivariate Student-t with dof per step; a jitter tilt of its own switched off),
+    that run's own dof, a record and each row's history jitter [vehicles].
     Refused by name where the run trained on any of those windows: through its ``--data``'s train or val
     split, or anywhere in its extra data or in what its pre-training stages or ``--init-from`` run trained on
     (read from the runs' config.json, as ``gstcn evaluate --cross-fitted`` reads them); or where its config is
@@ -244,22 +299,33 @@ def held_out_distances(run, data, cache: dict | None = None, leave_out: set = fr
                           f"windows (through {leak[0]}): they are not held out from it")
     rec_names = np.asarray(ds.recordings, dtype=object)[ds.sc_rec[idx]]
     keep = np.array([r not in leave_out for r in rec_names], bool)
-    d2 = squared_distances(model, ds, idx[keep])[0] if keep.any() else np.zeros((0, ds.spec.fut_steps))
+    tilt = tilt_of(model)
+    if tilt is not None:  # the network's own covariances are what a new fit starts from
+        tilt.set(torch.zeros_like(tilt.slope), 0.0)
+    if keep.any():
+        d2, jitter, _ = distances_and_jitter(model, ds, idx[keep])
+    else:
+        d2, jitter = np.zeros((0, ds.spec.fut_steps)), np.zeros(0)
     own = gaussian.fixed_dof(model).numpy()
     rec = {"checkpoint": str(run), "data": str(data), "scenes": int(keep.sum()), "vehicles": int(len(d2)),
            "points": int((~np.isnan(d2)).sum()), "dof_own": own.round(4).tolist()}
+    if tilt is not None:
+        rec["own_jitter_tilt_left_out"] = True
     if not keep.all():
         rec["scenes_left_out"] = int((~keep).sum())
-    return d2, own, rec
+    return d2, own, rec, jitter
 
 
-def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
+def calibrate_on_held_out(checkpoint, pairs, out, not_on=None, tilt_seconds: float = TILT_SECONDS) -> dict:
     """Refit the dof of ``checkpoint`` on the held-out windows of other runs of its recipe: ``pairs`` of
     (run checkpoint, the prepared file whose test split that run did not train on), e.g. cross-validation
     fold runs (``gstcn prepare --folds K --fold k``) of each source the recipe trains on. Every pair's d2 under
     its own run's predictions are pooled (by points) and one set of dof per step fitted to them; ``checkpoint``
-    gets those dof (its network unchanged) in ``out``. The record: each pair's scenes, vehicles and coverage
-    with its run's own dof and with the fitted ones, the pooled coverage and NLL gain over the runs' own dof.
+    gets those dof (its network unchanged) in ``out``. A GSTCN also gets its jitter tilt
+    (``models.common.JitterTilt``) fitted with the dof at the steps up to ``tilt_seconds`` (0: no tilt, as
+    before the tilt; any tilt the checkpoint had is replaced). The record: each pair's scenes, vehicles and
+    coverage with its run's own dof and with the fitted ones, the pooled coverage and NLL gain over the runs'
+    own dof (and, with the tilt, over the dof fitted alone).
 
     ``not_on``: a prepared file the calibrated model is to be scored on; the held-out windows of its test
     split's traffic (``test_traffic``) are left out of the fit, so that score is not of dof fitted on it."""
@@ -267,35 +333,58 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None) -> dict:
     ck = _student_t_checkpoint(checkpoint, out)
     if not pairs:
         raise ConfigError("--held-out: give at least one RUN.ckpt:DATA.npz pair")
+    if not (math.isfinite(tilt_seconds) and tilt_seconds >= 0):
+        raise ConfigError(f"--jitter-tilt {tilt_seconds}: seconds >= 0 (0: no tilt)")
     named = [(str(Path(r).resolve()), str(Path(d).resolve())) for r, d in pairs]
     if len(set(named)) < len(named):
         raise ConfigError("--held-out: a RUN.ckpt:DATA.npz pair is given twice (its windows would count twice)")
     target = load_model(checkpoint)
+    has_tilt = hasattr(target, "jitter_tilt")  # GSTCN; the baselines have the dof only
+    steps = int(round(tilt_seconds / target.spec.dt)) if has_tilt else 0
+    if tilt_seconds > 0 and has_tilt and steps == 0:
+        raise ConfigError(f"--jitter-tilt {tilt_seconds}: shorter than one future step ({target.spec.dt:g} s)")
     cache, keys = {}, {}
     leave_out = test_traffic(not_on) if not_on else set()
     parts = [held_out_distances(run, data, cache, leave_out, target.spec, keys) for run, data in pairs]
-    emptied = [r for d2, _, r in parts if not len(d2)]  # every window of its file's test split left out
+    emptied = [r for d2, _, r, _ in parts if not len(d2)]  # every window of its file's test split left out
     parts = [p for p in parts if len(p[0])]
     if not parts:
         raise ConfigError(f"--held-out: no held-out window is left outside the test traffic of {not_on}")
-    after = fit_dof(np.concatenate([d2 for d2, _, _ in parts]))
-    for d2, own, r in parts:
+    pooled_d2 = np.concatenate([d2 for d2, _, _, _ in parts])
+    pooled_j = np.concatenate([j for _, _, _, j in parts])
+    dof_alone = fit_dof(pooled_d2)
+    after, slope, log_ref = fit_tilt(pooled_d2, pooled_j, steps) if steps else (dof_alone, None, 0.0)
+    lf = [log_factor(j, slope, log_ref) if steps else np.zeros_like(d2) for d2, _, _, j in parts]
+    for (d2, own, r, _), f in zip(parts, lf):
         r["coverage_own"] = coverage(d2, own).round(4).tolist()
-        r["coverage_after"] = coverage(d2, after).round(4).tolist()
-    pts = [r["points"] for _, _, r in parts]
-    nll_own = sum(nll_points(d2, own) * n for (d2, own, _), n in zip(parts, pts)) / sum(pts)
-    nll_after = sum(nll_points(d2, after) * n for (d2, _, _), n in zip(parts, pts)) / sum(pts)
-    hits = lambda dofs: np.concatenate([inside(d2, v) for (d2, _, _), v in zip(parts, dofs)], axis=1)
-    pooled_d2 = np.concatenate([d2 for d2, _, _ in parts])
-    rec = {"held_out": [r for _, _, r in parts], "from": str(checkpoint), "levels": list(LEVELS),
+        r["coverage_after"] = coverage(d2 * np.exp(-f), after).round(4).tolist()
+    pts = [r["points"] for _, _, r, _ in parts]
+    mean = lambda vals: sum(v * n for v, n in zip(vals, pts)) / sum(pts)
+    nll_own = mean([nll_points(d2, own) for d2, own, _, _ in parts])
+    nll_after = mean([tilted_nll_points(d2, after, f) for (d2, _, _, _), f in zip(parts, lf)])
+    hits = lambda dofs, fs: np.concatenate([inside(d2 * np.exp(-f), v) for (d2, _, _, _), v, f in zip(parts, dofs, fs)],
+                                           axis=1)
+    zeros = [np.zeros_like(d2) for d2, _, _, _ in parts]
+    rec = {"held_out": [r for _, _, r, _ in parts], "from": str(checkpoint), "levels": list(LEVELS),
            "horizon_steps": list(target.spec.horizon_steps), "horizons_s": list(target.spec.horizons_s),
            "vehicles": int(len(pooled_d2)), "points": int(sum(pts)),
            "dof_before": gaussian.fixed_dof(target).numpy().round(4).tolist(), "dof_after": after.round(4).tolist(),
-           "coverage_own": share(hits([own for _, own, _ in parts]), pooled_d2).round(4).tolist(),
-           "coverage_after": share(hits([after] * len(parts)), pooled_d2).round(4).tolist(),
+           "coverage_own": share(hits([own for _, own, _, _ in parts], zeros), pooled_d2).round(4).tolist(),
+           "coverage_after": share(hits([after] * len(parts), lf), pooled_d2).round(4).tolist(),
            "nll_gain_over_own": round(nll_own - nll_after, 4)}
+    if steps:
+        nll_alone = mean([nll_points(d2, dof_alone) for d2, _, _, _ in parts])
+        rec["jitter_tilt"] = {
+            "seconds": tilt_seconds, "steps": steps, "slope": slope.round(4).tolist(), "log_ref": round(log_ref, 6),
+            "j_ref_m": round(math.exp(log_ref), 5), "vehicles_without_jitter": int(np.isnan(pooled_j).sum()),
+            "dof_fitted_alone": dof_alone.round(4).tolist(),
+            "coverage_dof_alone": share(hits([dof_alone] * len(parts), zeros), pooled_d2).round(4).tolist(),
+            "nll_gain_over_dof_alone": round(nll_alone - nll_after, 4)}
+    elif has_tilt:
+        rec["jitter_tilt"] = None  # asked for none (--jitter-tilt 0): any the checkpoint had is removed
     if not_on:
         rec["not_on"] = {"data": str(not_on), "recordings_left_out": sorted(leave_out),
                          "pairs_left_out_whole": [f"{r['checkpoint']}:{r['data']}" for r in emptied]}
-    _write_calibrated(ck, after, rec, out)
+    tilt = None if not has_tilt else (slope if steps else np.zeros(target.spec.fut_steps), log_ref)
+    _write_calibrated(ck, after, rec, out, tilt)
     return rec

@@ -1,0 +1,170 @@
+"""The jitter tilt (models.common.JitterTilt): the near horizons' covariance scaled by each vehicle's history
+jitter, fitted by ``gstcn calibrate --held-out`` and applied by every path that predicts."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import weaving_tracks
+from gstcn.deploy.export import (
+    BACKENDS,
+    MEAN_TOLERANCE,
+    REDUCED_TOLERANCE,
+    OnnxPredictor,
+    available,
+    example_inputs,
+    export_onnx,
+    export_torchscript,
+    load_torchscript,
+    optimize,
+)
+from gstcn.deploy.online import OnlinePredictor
+from gstcn.models.common import JITTER_MIN, history_jitter, tilt_of
+from gstcn.models.gstcn import GSTCN
+from gstcn.spec import spec_of
+from gstcn.training.calibrate import fit_tilt
+
+SLOPE = [0.4, 0.3, 0.2, 0.1]  # at the first four steps; 0 after
+LOG_REF = math.log(0.03)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """(a GSTCN, the same network with a jitter tilt set)."""
+    torch.manual_seed(0)
+    plain = GSTCN().eval()
+    tilted = GSTCN().eval()
+    tilted.load_state_dict(plain.state_dict())
+    tilted.jitter_tilt.set(SLOPE + [0.0] * (plain.cfg.fut_steps - len(SLOPE)), LOG_REF)
+    return plain, tilted
+
+
+def test_history_jitter_is_the_median_second_difference_over_observed_triples():
+    hist = torch.zeros(1, 4, 6, 2)
+    hist[0, 0, :, 0] = torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0, 5.0])  # straight at constant speed: 0 -> clipped
+    hist[0, 1, :, 1] = torch.tensor([0.0, 0.1, 0.0, 0.3, 0.0, 0.0])  # |d2|: 0.2, 0.4, 0.6, 0.3
+    mask = torch.ones(1, 4, 6, dtype=torch.bool)
+    mask[0, 2, :] = torch.tensor([True, True, False, True, True, False])  # no three in a row
+    hist[0, 3, :, 0] = torch.tensor([0.0, 0.0, 0.5, 0.0, 0.0, 0.0])
+    mask[0, 3, 4:] = False  # triples centred at 1, 2: |d2| 0.5, 1.0 (the one at 3 needs t=4)
+    j = history_jitter(hist, mask)[0]
+    assert j[0] == pytest.approx(JITTER_MIN)
+    assert j[1] == pytest.approx(0.3)  # the lower middle of 0.2, 0.3, 0.4, 0.6 (as torch.nanmedian)
+    assert torch.isnan(j[2])
+    assert j[3] == pytest.approx(0.5)
+
+
+def test_the_tilt_scales_both_sigmas_at_its_steps_and_nothing_else(pair):
+    plain, tilted = pair
+    hist, hm, vm = example_inputs(12, 2, seed=4)
+    hm[0, 3, :] = False
+    hm[0, 3, -1] = True  # seen at t0 only: no jitter, no tilt
+    with torch.no_grad():
+        a, b = plain(hist, hm, vm), tilted(hist, hm, vm)
+    j = history_jitter(hist, hm)
+    want = torch.stack([(j / math.exp(LOG_REF)) ** s for s in SLOPE], -1)  # [B, N, 4]
+    ok = ~torch.isnan(j)
+    for axis in (2, 3):
+        ratio = b[..., axis] / a[..., axis]
+        torch.testing.assert_close(ratio[..., :4][ok], want[ok].float(), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(ratio[..., 4:], torch.ones_like(ratio[..., 4:]))
+        torch.testing.assert_close(ratio[0, 3], torch.ones_like(ratio[0, 3]))
+    torch.testing.assert_close(b[..., [0, 1, 4]], a[..., [0, 1, 4]])
+    assert (want[ok] != 1).any()  # the case is not trivial
+
+
+def test_a_checkpoint_without_a_tilt_loads_as_none_and_a_set_one_round_trips(pair):
+    plain, tilted = pair
+    old = {k: v for k, v in plain.state_dict().items() if not k.startswith("jitter_tilt.")}
+    m = GSTCN()
+    m.load_state_dict(old)  # written before the tilt existed: strict loading still works
+    assert tilt_of(m) is None and not m.jitter_tilt.active
+    m.load_state_dict(tilted.state_dict())
+    assert tilt_of(m) is not None
+    torch.testing.assert_close(m.jitter_tilt.slope[:4], torch.tensor(SLOPE))
+
+
+def test_fit_tilt_recovers_the_slope_and_dof_of_errors_drawn_with_them():
+    """Errors drawn from bivariate t's (dof 4) whose covariance is (j / j_ref)^(2 c) times the predicted one
+    (the identity here, so d2 = |e|^2): the fit gives back c at the tilted steps and the dof at every step."""
+    rng = np.random.default_rng(0)
+    n, F, c, v = 20000, 3, 0.25, 4.0
+    j = np.exp(rng.normal(math.log(0.03), 0.8, n))
+    j[:50] = np.nan  # vehicles without a jitter: factor 1
+    scale = np.where(np.isnan(j), 1.0, (j / 0.03) ** c)
+    d2 = np.empty((n, F))
+    for h in range(F):
+        z = rng.standard_normal((n, 2)) * np.sqrt((v - 2) / v)  # t with covariance I: normal / sqrt(chi2 / v)
+        e = z / np.sqrt(rng.chisquare(v, n) / v)[:, None] * scale[:, None]
+        d2[:, h] = (e ** 2).sum(1)
+    d2[rng.random((n, F)) < 0.1] = np.nan  # points without truth
+    dof, slope, log_ref = fit_tilt(d2, j, steps=2)
+    assert log_ref == pytest.approx(np.mean(np.log(j[~np.isnan(j)])))
+    assert slope[:2] == pytest.approx([c, c], abs=0.03) and slope[2] == 0
+    # the two steps' slopes are read relative to j_ref = the pool's geometric mean, here about 0.03 already
+    assert dof[:2] == pytest.approx([v, v], rel=0.1)
+    assert dof[2] < v  # the untilted step's dof take the spread of scales as heavier tails
+
+
+def _floats(backend):
+    return backend not in REDUCED_TOLERANCE
+
+
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "eager"])
+def test_every_deployed_path_gives_the_tilted_eager_prediction(pair, backend):
+    """A path that runs the model's forward (torchscript, compile) has the tilt in its graph; those that
+    assemble the output from its stages (onnxruntime, the fused kernels, bf16) apply it after: each gives
+    eager's tilted sigmas (to its stated tolerance for the reduced-precision ones)."""
+    plain, tilted = pair
+    ok, why = available(backend)
+    if not ok:
+        pytest.skip(f"{backend}: {why}")
+    x = example_inputs(20, 2, spec_of(tilted), seed=5)
+    fast = optimize(tilted, backend, threads=2)
+    with torch.no_grad():
+        want, untilted, got = tilted(*x), plain(*x), fast(*x)
+    tol = MEAN_TOLERANCE if _floats(backend) else REDUCED_TOLERANCE[backend]
+    assert (got[..., :2] - want[..., :2]).abs().max() < tol
+    rel = (got[..., 2:4] / want[..., 2:4] - 1).abs().max()
+    assert rel < (1e-4 if _floats(backend) else 0.5)
+    if _floats(backend):  # the tilt is there: the untilted sigmas are farther than the tolerance
+        assert (got[..., 2:4] / untilted[..., 2:4] - 1).abs().max() > 100 * rel
+
+
+def test_exported_files_carry_the_tilt(pair, tmp_path):
+    """An ONNX file holds it in its metadata (OnnxPredictor applies it, whole or cut into stages); a
+    TorchScript file in its traced graph."""
+    _, tilted = pair
+    x = example_inputs(15, 2, spec_of(tilted), seed=6)
+    with torch.no_grad():
+        want = tilted(*x)
+    onnx_file = export_onnx(tilted, tmp_path / "t.onnx")
+    for workers in (1, 2):
+        got = OnnxPredictor(onnx_file, threads=1, workers=workers)(*x)
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=MEAN_TOLERANCE)
+    got = load_torchscript(export_torchscript(tilted, tmp_path / "t.pt"))(*x)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["eager", "onnx-parallel"])
+def test_the_online_scene_mode_applies_the_tilt_to_each_centre(pair, backend):
+    """The online predictor's scene mode puts each centre alone through the per-vehicle stage (eager,
+    onnx-parallel): the tilt is applied there too, so its covariances are those of the same replay through
+    the whole pass of the model (onnx, one session), and not the untilted model's."""
+    plain, tilted = pair
+    ok, why = available(backend)
+    if not ok:
+        pytest.skip(f"{backend}: {why}")
+    preds = {"stages": OnlinePredictor(optimize(tilted, backend, threads=2)),
+             "whole": OnlinePredictor(optimize(tilted, "onnx", threads=1)), "plain": OnlinePredictor(plain)}
+    df = weaving_tracks(seconds=12, n_lanes=4, per_lane=6)
+    for f in 2 * np.arange(16):
+        g = df[df["frame"] == f]
+        outs = {k: p.update(f * 0.1, g["vehicle_id"].to_numpy(), g[["lon", "lat"]].to_numpy(),
+                            lanes=g["lane"].to_numpy()) for k, p in preds.items()}
+    assert np.allclose(outs["stages"].cov, outs["whole"].cov, rtol=1e-3, atol=1e-6)
+    assert not np.allclose(outs["stages"].cov[:, :4], outs["plain"].cov[:, :4], rtol=1e-2)
+    np.testing.assert_allclose(outs["stages"].cov[:, 4:], outs["plain"].cov[:, 4:], rtol=1e-3, atol=1e-6)
