@@ -135,13 +135,19 @@ def test_every_deployed_path_gives_the_tilted_eager_prediction(pair, backend):
 
 
 def test_exported_files_carry_the_tilt(pair, tmp_path):
-    """An ONNX file holds it in its metadata (OnnxPredictor applies it, whole or cut into stages); a
-    TorchScript file in its traced graph."""
+    """An ONNX file has it as its graph's last nodes (a bare onnxruntime session gives the tilted params) and
+    in its metadata (OnnxPredictor applies it to the stages it cuts the file into); a TorchScript file in its
+    traced graph."""
     _, tilted = pair
     x = example_inputs(15, 2, spec_of(tilted), seed=6)
     with torch.no_grad():
         want = tilted(*x)
     onnx_file = export_onnx(tilted, tmp_path / "t.onnx")
+    import onnxruntime as ort  # any ONNX consumer: the graph's own params are the tilted ones
+
+    raw = ort.InferenceSession(str(onnx_file), providers=["CPUExecutionProvider"])
+    got = raw.run(None, {"hist": x[0].numpy(), "hist_mask": x[1].numpy(), "veh_mask": x[2].numpy()})[0]
+    torch.testing.assert_close(torch.from_numpy(got), want, rtol=1e-4, atol=MEAN_TOLERANCE)
     for workers in (1, 2):
         got = OnnxPredictor(onnx_file, threads=1, workers=workers)(*x)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=MEAN_TOLERANCE)
@@ -168,3 +174,35 @@ def test_the_online_scene_mode_applies_the_tilt_to_each_centre(pair, backend):
     assert np.allclose(outs["stages"].cov, outs["whole"].cov, rtol=1e-3, atol=1e-6)
     assert not np.allclose(outs["stages"].cov[:, :4], outs["plain"].cov[:, :4], rtol=1e-2)
     np.testing.assert_allclose(outs["stages"].cov[:, 4:], outs["plain"].cov[:, 4:], rtol=1e-3, atol=1e-6)
+
+
+def test_init_from_a_calibrated_checkpoint_leaves_its_tilt_out(pair, capsys):
+    """``--init-from`` a calibrated checkpoint: the tilt was fitted to that network's errors, so the new run
+    trains and validates without it (and says so)."""
+    from pathlib import Path
+
+    from gstcn.training.train import _load_init_weights
+
+    _, tilted = pair
+    m = GSTCN()
+    _load_init_weights(m, tilted.state_dict(), Path("cal.ckpt"))
+    assert tilt_of(m) is None and (m.jitter_tilt.slope == 0).all()
+    assert "its jitter tilt is left out" in capsys.readouterr().err
+    torch.testing.assert_close(m.head.weight, tilted.head.weight)
+
+
+def test_gstcn_export_checks_the_sigmas_too(pair, tmp_path, capsys, monkeypatch):
+    """``gstcn export`` compares the file's sigmas with eager's as well as its means, so an export that lost
+    the tilt fails (here one whose metadata-less cut is forced by dropping the tilt from the graph)."""
+    from gstcn.cli import main
+    from gstcn.deploy import export
+    from gstcn.models import checkpoint
+
+    _, tilted = pair
+    monkeypatch.setattr(tilted, "spec", spec_of(tilted), raising=False)  # as load_model gives it
+    monkeypatch.setattr(checkpoint, "load_model", lambda c: tilted)
+    assert main(["export", "--checkpoint", "x.ckpt", "--format", "onnx", "--out", str(tmp_path / "a.onnx")]) == 0
+    assert "of the sigmas" in capsys.readouterr().out
+    monkeypatch.setattr(export, "_append_tilt", lambda *a: None)  # a file without the tilt in its graph
+    assert main(["export", "--checkpoint", "x.ckpt", "--format", "onnx", "--out", str(tmp_path / "b.onnx")]) == 1
+    assert "OUTSIDE" in capsys.readouterr().out

@@ -10,11 +10,12 @@ from .model import adapt_settings, add_adapt_flags
 def cmd_export(a) -> int:
     from ..deploy.export import (
         MEAN_TOLERANCE,
+        SIGMA_TOLERANCE,
         OnnxPredictor,
         export_onnx,
         export_torchscript,
         load_torchscript,
-        max_mean_difference,
+        max_differences,
     )
     from ..models.checkpoint import load_model
 
@@ -25,11 +26,12 @@ def cmd_export(a) -> int:
     else:
         out = export_torchscript(model, a.out)
         other = load_torchscript(out)
-    diff = max_mean_difference(model, other)
-    ok = diff <= MEAN_TOLERANCE
+    diff, sigma = max_differences(model, other)
+    ok = diff <= MEAN_TOLERANCE and sigma <= SIGMA_TOLERANCE
     print(f"wrote {out} ({model.spec.hist_steps} history / {model.spec.fut_steps} future points at "
-          f"{model.spec.hz:g} Hz); largest difference of the means from the eager model on scenes of 1-120 "
-          f"vehicles: {diff:.2e} m ({'within' if ok else 'OUTSIDE'} the {MEAN_TOLERANCE:g} m tolerance)")
+          f"{model.spec.hz:g} Hz); largest difference from the eager model on scenes of 1-120 vehicles: of the "
+          f"means {diff:.2e} m, of the sigmas {100 * sigma:.1e}% ({'within' if ok else 'OUTSIDE'} the "
+          f"{MEAN_TOLERANCE:g} m / {100 * SIGMA_TOLERANCE:g}% tolerances)")
     return 0 if ok else 1
 
 

@@ -45,15 +45,16 @@ REDUCED_TOLERANCE = {"eager-bf16": 0.5, "onnx-int8": 5.0, "fused-amx": 1e-3}
 # the kernel paths (deploy/fused.py) and where each runs the TDE
 FUSED_TDE = {"onnx-fused": "onnx", "fused": "kernel", "fused-winograd": "winograd", "fused-amx": "amx"}
 MEAN_TOLERANCE = 1e-4  # m, largest |mu_path - mu_eager| over all vehicles and steps (float32 paths)
+SIGMA_TOLERANCE = 1e-4  # largest |sigma_path / sigma_eager - 1| (float32 paths)
 INPUT_NAMES = ["hist", "hist_mask", "veh_mask"]
 SPEC_KEY = "gstcn.spec"  # ONNX metadata: the model's scene spec as JSON
 SPEC_FILE = "gstcn_spec.json"  # the same in a TorchScript file's extra files
 DOF_KEY = "gstcn.dof"  # ONNX metadata: a Student-t model's degrees of freedom per future step (JSON list)
 DOF_FILE = "gstcn_dof.json"  # the same in a TorchScript file's extra files ("" for Gaussian models)
 # ONNX metadata of a model calibrated with a jitter tilt (models.common.JitterTilt), JSON {"slope": [F],
-# "log_ref": x}: the graph gives the network's sigmas; a consumer multiplies both by
-# exp(slope_h * (log j - log_ref)), j the vehicle's history jitter (models.common.history_jitter), as
-# OnnxPredictor does. (A TorchScript file has the tilt in its traced graph.)
+# "log_ref": x}: the graph's params have it (its last nodes, _append_tilt); what the file is cut into for
+# parallel workers ends before them, and OnnxPredictor applies it from here. (A TorchScript file has the
+# tilt in its traced graph.)
 TILT_KEY = "gstcn.jitter_tilt"
 
 
@@ -139,10 +140,42 @@ def _staged_graph(model, opset: int):
     ])
     del g.output[:]
     g.output.append(helper.make_tensor_value_info("params", TensorProto.FLOAT, ["scenes", "vehicles", fut, 5]))
+    if tilt_of(model) is not None:
+        _append_tilt(g, model, x, opset)
     helper.set_model_props(joined, {STAGED_KEY: f"{','.join(STAGE_OUTPUTS)}->{VEHICLE_OUTPUT}"})
     _one_opset_per_domain(joined)
     onnx.checker.check_model(joined)
     return joined
+
+
+UNTILTED = "params/untilted"  # a tilted model's graph: the reshaped stage output before the jitter tilt
+
+
+class _TiltStage(torch.nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.tilt = model.jitter_tilt
+
+    def forward(self, hist, hist_mask, params):
+        return self.tilt(params, hist, hist_mask)
+
+
+def _append_tilt(g, model, x, opset: int) -> None:
+    """The jitter tilt (``models.common.JitterTilt``) as the graph's last nodes, traced on its own and spliced
+    in after the reshape: so the file's ``params`` are the calibrated model's for any ONNX consumer. The cut
+    into stages (``OnnxPredictor(workers=k)``) ends before it; the predictor applies it from ``TILT_KEY``."""
+    with torch.no_grad():
+        params = model(*x)
+    axes = {"hist": {0: "scenes", 1: "vehicles"}, "hist_mask": {0: "scenes", 1: "vehicles"},
+            UNTILTED: {0: "scenes", 1: "vehicles"}, "params": {0: "scenes", 1: "vehicles"}}
+    traced = _trace_onnx(_TiltStage(model), (x[0], x[1], params), ["hist", "hist_mask", UNTILTED], ["params"],
+                         axes, opset)
+    t = _prefix_internal(traced, "tilt")
+    for n in g.node:
+        n.output[:] = [UNTILTED if o == "params" else o for o in n.output]
+    g.node.extend(t.graph.node)
+    g.initializer.extend(t.graph.initializer)
+    g.value_info.extend(t.graph.value_info)
 
 
 def _one_opset_per_domain(proto) -> None:
@@ -208,6 +241,8 @@ class OnnxPredictor:
         self.spec = SceneSpec.from_json(props[SPEC_KEY]) if SPEC_KEY in props else DEFAULT_SPEC
         self.arch = props.get("gstcn.arch", "")
         carry_dof(self, json.loads(props[DOF_KEY]) if DOF_KEY in props else None)
+        # the graph has the tilt as its last nodes; the stages it is cut into for workers > 1 do not, and the
+        # online scene mode's run_vehicles neither: those apply it from the metadata
         tilt = json.loads(props[TILT_KEY]) if TILT_KEY in props else None
         self.jitter_tilt = None if tilt is None else tilt_from(tilt["slope"], tilt["log_ref"])
 
@@ -260,9 +295,8 @@ class OnnxPredictor:
         if feed["hist"].shape[0] == 0 or feed["hist"].shape[1] == 0:
             # onnxruntime would fail inside the graph (or abort in its GRU kernel): say so here
             raise ValueError(f"hist {feed['hist'].shape}: no scenes or no vehicles, nothing to predict")
-        if self.workers == 1:
-            out = torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
-            return apply_tilt(self, out, feed["hist"], feed["hist_mask"])
+        if self.workers == 1:  # the whole file: a tilt is in its graph (_append_tilt)
+            return torch.from_numpy(self.session.run(None, {k: v for k, v in feed.items() if k in self.inputs})[0])
         if self.vehicle is None:
             raise ValueError("this predictor holds the scene stage only (vehicle_stage=False): run_scene")
         B, N = feed["hist"].shape[:2]
@@ -480,17 +514,23 @@ def _optimized(model, backend: str, onnx_path, threads, calibration):
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
 
 
-@torch.no_grad()
 def max_mean_difference(reference, other, sizes=(1, 12, 60, 120), batch: int = 2, seed: int = 0) -> float:
     """Largest |mu_other - mu_reference| (m) over scenes of the given sizes."""
-    worst = 0.0
+    return max_differences(reference, other, sizes, batch, seed)[0]
+
+
+@torch.no_grad()
+def max_differences(reference, other, sizes=(1, 12, 60, 120), batch: int = 2, seed: int = 0) -> tuple[float, float]:
+    """(largest |mu_other - mu_reference| (m), largest |sigma_other / sigma_reference - 1|) over scenes of the
+    given sizes: the sigmas too, so that a path that lost a calibration of them (the jitter tilt) shows."""
+    worst_mu = worst_sigma = 0.0
     spec = spec_of(reference)
     for k, n in enumerate(sizes):
         x = example_inputs(n, batch, spec, seed=seed + k)
-        a = reference(*x)[..., :2]
-        b = other(*x)[..., :2]
-        worst = max(worst, float((a.double() - b.double()).abs().max()))
-    return worst
+        a, b = reference(*x).double(), other(*x).double()
+        worst_mu = max(worst_mu, float((a[..., :2] - b[..., :2]).abs().max()))
+        worst_sigma = max(worst_sigma, float((b[..., 2:4] / a[..., 2:4] - 1).abs().max()))
+    return worst_mu, worst_sigma
 
 
 def load_torchscript(path: str | Path):

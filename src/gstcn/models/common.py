@@ -117,7 +117,8 @@ class JitterTilt(nn.Module):
     then. Why: trackers differ in how much their tracks jitter (NGSIM's US-101 vehicles 0.047 m at the
     median, MONA's 0.017 m), a jittery track gives the network a noisy velocity whose error grows with the
     horizon while the drivers' own errors take over later; one set of ellipses fitted to both trackers was
-    too narrow at 1 s on the one and too wide on the other (docs/results/jitter-tilt/)."""
+    too narrow at 1 s on the one and too wide on the other (docs/results/jitter-tilt/). Change its values
+    with ``set`` (or ``load_state_dict``), which keep ``active`` right; writing into the buffers does not."""
 
     def __init__(self, steps: int):
         super().__init__()

@@ -102,9 +102,11 @@ def reference_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: f
 
 @torch.no_grad()
 def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
-    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout); the paper's model, so not one
-    with maneuvers."""
+    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout) of an uncalibrated model; the
+    paper's model, so not one with maneuvers nor a jitter tilt (a calibration after training, refused)."""
     cfg = model.cfg
+    if getattr(model, "jitter_tilt", None) is not None and model.jitter_tilt.active:
+        raise ValueError("reference_forward is the paper's network; this model has a jitter tilt (calibrated)")
     if cfg.use_maneuvers:
         raise ValueError("the reference forward is the paper's GSTCN, which has no maneuver classes")
     B, N, T, _ = hist.shape

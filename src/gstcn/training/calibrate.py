@@ -1,5 +1,8 @@
 """Post-hoc calibration of a trained Student-t model: its degrees of freedom per future step refitted by
-maximum likelihood on held-out scenes, its means and covariances (the network) unchanged.
+maximum likelihood on held-out scenes, its means and covariances (the network) unchanged; with
+``calibrate_on_held_out`` a GSTCN also gets its jitter tilt (``models.common.JitterTilt``: the covariances of
+the steps up to 1 s scaled by each vehicle's history jitter), fitted with the dof there (``fit_tilt``), the
+means and the network still unchanged.
 
 Why: the degrees of freedom are learned with the network on the training scenes, and the recipe's training
 scenes are mostly the per-vehicle NGSIM rows, whose neighbours are sparse and whose errors have heavier tails
@@ -246,6 +249,9 @@ def calibrate_checkpoint(checkpoint, data, out, split: str = "val", folds: int =
     for name, dof in (("before", before), ("after", after)):
         rec[f"coverage_{name}"] = coverage(d2, dof).round(4).tolist()
     rec["nll_gain"] = round(nll_points(d2, before) - nll_points(d2, after), 4)
+    tilt = tilt_of(model)
+    if tilt is not None:  # the distances are of the tilted covariances, and the tilt is kept with the new dof
+        rec["jitter_tilt_kept"] = {"slope": tilt.slope.tolist(), "log_ref": float(tilt.log_ref)}
     if folds:
         rec["folds"] = folds
         rec["coverage_cross_fitted"] = cross_fitted_coverage(d2, scene, folds).round(4).tolist()

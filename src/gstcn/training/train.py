@@ -35,7 +35,7 @@ from ..errors import ConfigError
 from ..evaluation.metrics import TrajectoryMetrics
 from ..gaussian import beta_weighted_nll, masked_nll, predict_with_dof
 from ..models.checkpoint import load_model, run_config
-from ..models.common import has_maneuvers
+from ..models.common import has_maneuvers, tilt_of
 from ..models.gstcn import count_parameters
 from ..models.registry import build_model, make_config, with_spec
 from ..spec import LANE_WIDTH, SceneSpec
@@ -585,6 +585,11 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
     if any(k.startswith("dof_head.") for k in fresh):
         print(f"--init-from {init}: a per-step model's weights; the per-vehicle dof offsets start at zero and are "
               "learned in this run", file=sys.stderr)
+    tilt = tilt_of(model)
+    if tilt is not None:  # fitted to that network's errors (gstcn calibrate --held-out), not to what this run makes
+        tilt.set(torch.zeros_like(tilt.slope), 0.0)
+        print(f"--init-from {init}: a calibrated checkpoint; its jitter tilt is left out (this run trains and "
+              "validates without one; calibrate the new run again)", file=sys.stderr)
 
 
 def repeat_main(train_indices, n_main: int, repeat: int) -> np.ndarray:
