@@ -572,7 +572,7 @@ def register(sub) -> None:
                    help="with --held-out (GSTCN): also fit the covariance's tilt by each vehicle's history jitter "
                         "at the future steps up to SECONDS (default 1, the recipe's; 0: the dof alone). Trackers "
                         "differ in how much their tracks jitter: a jittery one's near-horizon ellipses widen, a "
-                        "quiet one's narrow (README, Calibration)")
+                        "quiet one's narrow (README, Training: gstcn calibrate)")
     s.add_argument("--split", default=None, choices=["train", "val", "test"],
                    help="with --data: the scenes to fit on (default val: scenes neither trained on nor tested on)")
     s.add_argument("--folds", type=int, default=0,
