@@ -57,6 +57,20 @@ def test_history_jitter_is_the_median_second_difference_over_observed_triples():
     assert j[3] == pytest.approx(0.5)
 
 
+def test_the_numpy_jitter_of_the_deployed_paths_is_the_models():
+    """``history_jitter_np`` (the deployed paths' post-step, no torch operator) equals ``history_jitter``
+    (the model's, traced into exported graphs), masks and vehicles without a jitter included."""
+    from gstcn.models.common import history_jitter_np
+
+    hist, hm, _ = example_inputs(30, 3, seed=7)
+    g = torch.Generator().manual_seed(0)
+    hm &= torch.rand(hm.shape, generator=g) > 0.3
+    want = history_jitter(hist, hm).numpy()
+    got = history_jitter_np(hist.numpy(), hm.numpy())
+    assert np.isnan(want).any() and not np.isnan(want).all()
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7, equal_nan=True)
+
+
 def test_the_tilt_scales_both_sigmas_at_its_steps_and_nothing_else(pair):
     plain, tilted = pair
     hist, hm, vm = example_inputs(12, 2, seed=4)

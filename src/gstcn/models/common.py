@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import field
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -125,20 +126,29 @@ class JitterTilt(nn.Module):
         self.register_buffer("slope", torch.zeros(steps))
         self.register_buffer("log_ref", torch.zeros(()))
         self._register_load_state_dict_pre_hook(_default_tilt, with_module=True)
-        self.active = False  # whether any slope is set: a Python bool, so traced and compiled graphs of an
-        # untilted model have no tilt in them (torch.compile would break its graph on a tensor's truth)
+        # active: whether any slope is set, a Python bool, so traced and compiled graphs of an untilted model
+        # have no tilt in them (torch.compile would break its graph on a tensor's truth)
+        self._changed()
 
     def set(self, slope, log_ref: float) -> JitterTilt:
         """Give the tilt these values (slope [F]; all 0: the identity)."""
         with torch.no_grad():
             self.slope.copy_(torch.as_tensor(slope, dtype=self.slope.dtype))
             self.log_ref.fill_(float(log_ref))
-        self.active = bool((self.slope != 0).any())
+        self._changed()
         return self
+
+    def _changed(self) -> None:
+        self.active = bool((self.slope != 0).any())
+        self._values = (self.slope.detach().double().numpy().copy(), float(self.log_ref))
+
+    def values(self) -> tuple[np.ndarray, float]:
+        """(slope [F] float64, log_ref) as NumPy, for ``apply_tilt``."""
+        return self._values
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)
-        self.active = bool((self.slope != 0).any())
+        self._changed()
 
     def log_sigma_factor(self, hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
         """[B, N, F]: log of the factor on both sigmas (0 where a vehicle has no jitter)."""
@@ -166,19 +176,34 @@ def tilt_from(slope, log_ref: float) -> JitterTilt:
     return JitterTilt(len(slope)).set(slope, log_ref)
 
 
+def history_jitter_np(hist: np.ndarray, hist_mask: np.ndarray) -> np.ndarray:
+    """``history_jitter`` in NumPy, [..., T, 2] / [..., T] -> [...] (the deployed paths' post-step: no torch
+    operator, whose thread pool would wake beside the fused kernels' own threads)."""
+    a = hist[..., 2:, :] - 2 * hist[..., 1:-1, :] + hist[..., :-2, :]
+    d2 = np.hypot(a[..., 0], a[..., 1])
+    ok = hist_mask[..., 2:] & hist_mask[..., 1:-1] & hist_mask[..., :-2]
+    srt = np.sort(np.where(ok, d2, np.inf), axis=-1)
+    n = ok.sum(-1)
+    med = np.take_along_axis(srt, (np.maximum(n - 1, 0) // 2)[..., None], axis=-1)[..., 0]
+    return np.where(n > 0, np.maximum(med, JITTER_MIN), np.nan)
+
+
 def apply_tilt(model, params: torch.Tensor, hist, hist_mask) -> torch.Tensor:
     """``params`` [..., F, 5] of the vehicles whose histories are ``hist`` [..., T, 2] / ``hist_mask`` [..., T]
     (scenes [B, N] or a flat [M] of vehicles) with ``model``'s jitter tilt applied where it has one that is set:
     for the deployed paths that assemble their output outside the model's forward (its stages, onnxruntime,
-    the fused kernels)."""
+    the fused kernels). In NumPy (``history_jitter_np``): the same factor as ``JitterTilt.forward``."""
     t = tilt_of(model)
     if t is None:
         return params
-    hist, hist_mask = torch.as_tensor(hist, dtype=torch.float32), torch.as_tensor(hist_mask, dtype=torch.bool)
-    flat = hist.dim() == 3  # [M, T, 2]: one scene of M vehicles
-    out = t(params.unsqueeze(0) if flat else params, hist.unsqueeze(0) if flat else hist,
-            hist_mask.unsqueeze(0) if flat else hist_mask)
-    return out[0] if flat else out
+    slope, log_ref = t.values()
+    h = hist.detach().numpy() if torch.is_tensor(hist) else np.asarray(hist)
+    m = hist_mask.detach().numpy() if torch.is_tensor(hist_mask) else np.asarray(hist_mask, dtype=bool)
+    j = history_jitter_np(h, m)
+    lj = np.log(j, where=~np.isnan(j), out=np.full(j.shape, log_ref))  # no jitter: factor 1
+    out = params.detach().numpy().copy()
+    out[..., 2:4] *= np.exp((lj - log_ref)[..., None] * slope)[..., None].astype(out.dtype, copy=False)
+    return torch.from_numpy(out)
 
 
 class HasDof:
