@@ -111,7 +111,7 @@ def test_export_command_checks_the_file_against_eager(tiny_checkpoint, tmp_path,
 
     assert main(["export", "--checkpoint", str(tiny_checkpoint), "--format", "onnx", "--out",
                  str(tmp_path / "m.onnx")]) == 0
-    assert "within the 0.0001 m tolerance" in capsys.readouterr().out
+    assert "(within the 0.0001 m / 0.01% tolerances)" in capsys.readouterr().out
     assert main(["export", "--checkpoint", str(tiny_checkpoint), "--format", "torchscript", "--out",
                  str(tmp_path / "m.pt")]) == 0
     OnnxPredictor(tmp_path / "m.onnx")
