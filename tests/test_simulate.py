@@ -80,12 +80,13 @@ def test_simulation_settings_and_out_are_checked_before_sumo_runs(tmp_path, caps
     """Values SUMO fails on (in its own words, after the run, or not naming the option) or silently reads
     (a NaN noise written as no noise, an infinite one as empty fields) are refused first, naming the flag; so
     are an --out that is a folder (found after the run, leaving its temporary) or not a .txt name (the file
-    prepare would then refuse by its suffix)."""
+    prepare would then refuse by its suffix), and --minutes shorter than one scene (prepare would find none)."""
     (tmp_path / "folder.txt").mkdir()
     for extra, said in ((["--tracker-noise", "nan", "nan"], "--tracker-noise (along) nan"),
                         (["--tracker-noise", "inf", "0"], "--tracker-noise (along) inf"),
                         (["--lane-wander", "nan"], "--lane-wander nan"),
                         (["--minutes", "nan"], "--minutes nan: more than 0"),
+                        (["--minutes", "0.1"], "--minutes 0.1: 6 s of traffic, shorter than one scene (3 s of history"),
                         (["--warmup", "-1"], "--warmup -1.0: at least 0"),
                         (["--seed", "-1"], "--seed -1: SUMO takes 0 .. 2147483647"),
                         (["--seed", "3000000000"], "--seed 3000000000"),

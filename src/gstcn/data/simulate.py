@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import ConfigError
+from ..spec import DEFAULT_SPEC
 
 LANE_W = 3.66  # 12 ft
 STUDY_LEN = 640.0
@@ -253,6 +254,10 @@ def check_simulation(cfg: SimConfig, out: Path) -> None:
     for flag, value, ok, want in checks:
         if not (np.isfinite(value) and ok):
             raise ConfigError(f"{flag} {value}: {want}")
+    history, future = (DEFAULT_SPEC.hist_steps - 1) * DEFAULT_SPEC.dt, DEFAULT_SPEC.fut_steps * DEFAULT_SPEC.dt
+    if cfg.minutes * 60 < history + future:  # a file gstcn prepare finds no scene in
+        raise ConfigError(f"--minutes {cfg.minutes:g}: {cfg.minutes * 60:.3g} s of traffic, shorter than one scene "
+                          f"({history:g} s of history and {future:g} s of future at the default spec)")
     if not (isinstance(cfg.seed, (int, np.integer)) and 0 <= cfg.seed < SEED_LIMIT):
         raise ConfigError(f"--seed {cfg.seed}: SUMO takes 0 .. {SEED_LIMIT - 1}")
     if out.is_dir():
