@@ -18,10 +18,9 @@ import torch
 from scipy.optimize import minimize
 
 from gstcn import gaussian
-from gstcn.data.batching import scene_loader
 from gstcn.data.scenes import SceneDataset
 from gstcn.models.checkpoint import load_model
-from gstcn.training.calibrate import LEVELS, RAW_BOUNDS, fit_dof, nll_points, share
+from gstcn.training.calibrate import LEVELS, RAW_BOUNDS, distances_and_jitter, fit_dof, nll_points, share
 
 _spec = importlib.util.spec_from_file_location(
     "crossfit_dof_rule", Path(__file__).resolve().parents[1] / "crossfit-dof" / "rule.py")
@@ -29,32 +28,16 @@ cd = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(cd)
 HORIZONS, mean_miss, fmt = cd.HORIZONS, cd.mean_miss, cd.fmt
 TILTED = 5  # steps 0..4: 0.2 .. 1.0 s
-J_MIN = 0.005  # m
 
 
-def jitter(hist: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """[B, N]: the median |second difference| of each vehicle's history positions (m) over the points observed
-    with both neighbours, clipped below at J_MIN; NaN where there is no such point."""
-    d2 = torch.linalg.norm(hist[:, :, 2:] - 2 * hist[:, :, 1:-1] + hist[:, :, :-2], dim=-1)
-    ok = mask[:, :, 2:] & mask[:, :, 1:-1] & mask[:, :, :-2]
-    return torch.nanmedian(torch.where(ok, d2, torch.tensor(float("nan"))), dim=-1).values.clamp(min=J_MIN)
-
-
-@torch.no_grad()
 def distances(run: str, data: str, split: str = "test"):
-    """(d2 [vehicles, F], jitter [vehicles], scene index of each row in ``data``) of ``run``'s best.ckpt."""
+    """(d2 [vehicles, F], jitter [vehicles], scene index of each row in ``data``) of ``run``'s best.ckpt (the
+    jitter: ``models.common.history_jitter``, the median |second difference| of a vehicle's history
+    positions over the points observed with both neighbours, clipped below at 0.005 m; NaN without one)."""
     m, ds = load_model(f"runs/{run}/checkpoints/best.ckpt").eval(), SceneDataset.load(data)
     idx = ds.indices(split)
-    D, J, S, start = [], [], [], 0
-    for b in scene_loader(ds, idx, 128):
-        d2 = gaussian.mahalanobis2(m(*b.inputs).double(), b.fut.double())
-        d2 = torch.where(b.fut_mask, d2, torch.full_like(d2, float("nan")))
-        keep = b.veh_mask.numpy()
-        D.append(d2.numpy()[keep])
-        J.append(jitter(b.hist, b.hist_mask).double().numpy()[keep])
-        S.append(np.broadcast_to(np.arange(start, start + len(b))[:, None], keep.shape)[keep])
-        start += len(b)
-    return np.concatenate(D), np.concatenate(J), idx[np.concatenate(S)]
+    d2, jitter, scene = distances_and_jitter(m, ds, idx)
+    return d2, jitter, idx[scene]
 
 
 def log_factor(j: np.ndarray, c: float, log_ref: float) -> np.ndarray:
