@@ -55,6 +55,7 @@ def test_history_jitter_is_the_median_second_difference_over_observed_triples():
     assert j[1] == pytest.approx(0.3)  # the lower middle of 0.2, 0.3, 0.4, 0.6 (as torch.nanmedian)
     assert torch.isnan(j[2])
     assert j[3] == pytest.approx(0.5)
+    assert torch.isnan(history_jitter(hist[:, :, :2], mask[:, :, :2])).all()  # two points: no second difference
 
 
 def test_the_numpy_jitter_of_the_deployed_paths_is_the_models():

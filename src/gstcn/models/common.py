@@ -96,6 +96,8 @@ def history_jitter(hist: torch.Tensor, hist_mask: torch.Tensor) -> torch.Tensor:
     points observed with both neighbours, clipped below at JITTER_MIN; NaN for a vehicle with no such point.
     The median as a sort and a gather (the lower middle value of an even count, as ``torch.nanmedian``), so
     that traced and exported graphs have it."""
+    if hist.shape[2] < 3:  # a history of fewer than three points has no second difference
+        return torch.full(hist.shape[:2], float("nan"), dtype=hist.dtype, device=hist.device)
     d2 = torch.linalg.norm(hist[:, :, 2:] - 2 * hist[:, :, 1:-1] + hist[:, :, :-2], dim=-1)
     ok = hist_mask[:, :, 2:] & hist_mask[:, :, 1:-1] & hist_mask[:, :, :-2]
     srt = torch.where(ok, d2, torch.full_like(d2, float("inf"))).sort(dim=-1).values
@@ -179,6 +181,8 @@ def tilt_from(slope, log_ref: float) -> JitterTilt:
 def history_jitter_np(hist: np.ndarray, hist_mask: np.ndarray) -> np.ndarray:
     """``history_jitter`` in NumPy, [..., T, 2] / [..., T] -> [...] (the deployed paths' post-step: no torch
     operator, whose thread pool would wake beside the fused kernels' own threads)."""
+    if hist.shape[-2] < 3:
+        return np.full(hist.shape[:-2], np.nan)
     a = hist[..., 2:, :] - 2 * hist[..., 1:-1, :] + hist[..., :-2, :]
     d2 = np.hypot(a[..., 0], a[..., 1])
     ok = hist_mask[..., 2:] & hist_mask[..., 1:-1] & hist_mask[..., :-2]
