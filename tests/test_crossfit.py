@@ -240,9 +240,9 @@ def test_calibrate_on_held_out_fits_the_fold_runs_pooled_windows_and_refuses_see
                  "--out", str(tmp_path / "none.ckpt")]) == 2
     assert "no held-out window is left" in capsys.readouterr().err
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", *pairs, "--not-on", str(tiny_data[1]),
-                 "--out", str(tmp_path / "other.ckpt")]) == 0
+                 "--jitter-tilt", "0", "--out", str(tmp_path / "other.ckpt")]) == 0
     other = read_checkpoint(tmp_path / "other.ckpt")["calibration"]
-    assert other["not_on"]["recordings_left_out"] and other["dof_after"][5:] == rec["dof_after"][5:]
+    assert other["not_on"]["recordings_left_out"] and other["dof_after"] == rec["dof_after"]
     assert not set(other["not_on"]["recordings_left_out"]) & set(SceneDataset.load(files[0]).recordings)
     # run 0 trained on fold 1's windows (its train split is the other fold): not held out from it
     assert main(["calibrate", "--checkpoint", str(ckpts[0]), "--held-out", f"{ckpts[0]}:{files[1]}",

@@ -91,6 +91,15 @@ def test_the_tilt_scales_both_sigmas_at_its_steps_and_nothing_else(pair):
     assert (want[ok] != 1).any()  # the case is not trivial
 
 
+def test_the_literal_reference_forward_applies_a_models_tilt(pair):
+    from gstcn.models.reference import reference_forward
+
+    _, tilted = pair
+    x = example_inputs(6, 1, spec_of(tilted), seed=8)
+    with torch.no_grad():
+        torch.testing.assert_close(reference_forward(tilted, *x), tilted(*x), rtol=1e-4, atol=1e-4)
+
+
 def test_a_checkpoint_without_a_tilt_loads_as_none_and_a_set_one_round_trips(pair):
     plain, tilted = pair
     old = {k: v for k, v in plain.state_dict().items() if not k.startswith("jitter_tilt.")}
@@ -143,10 +152,13 @@ def test_every_deployed_path_gives_the_tilted_eager_prediction(pair, backend):
         want, untilted, got = tilted(*x), plain(*x), fast(*x)
     tol = MEAN_TOLERANCE if _floats(backend) else REDUCED_TOLERANCE[backend]
     assert (got[..., :2] - want[..., :2]).abs().max() < tol
-    rel = (got[..., 2:4] / want[..., 2:4] - 1).abs().max()
-    assert rel < (1e-4 if _floats(backend) else 0.5)
-    if _floats(backend):  # the tilt is there: the untilted sigmas are farther than the tolerance
-        assert (got[..., 2:4] / untilted[..., 2:4] - 1).abs().max() > 100 * rel
+    rel = (got[..., 2:4] / want[..., 2:4] - 1).abs()
+    if _floats(backend):
+        assert rel.max() < 1e-4
+        assert (got[..., 2:4] / untilted[..., 2:4] - 1).abs().max() > 100 * rel.max()  # the tilt is there
+    else:  # reduced precision: nearer the tilted sigmas than the untilted ones at the tilted steps
+        off = (untilted[..., :4, 2:4] / want[..., :4, 2:4] - 1).abs()
+        assert rel.max() < 0.5 and rel[..., :4, :].median() < off.median() / 2
 
 
 def test_exported_files_carry_the_tilt(pair, tmp_path):
@@ -176,9 +188,10 @@ def test_the_online_scene_mode_applies_the_tilt_to_each_centre(pair, backend):
     onnx-parallel): the tilt is applied there too, so its covariances are those of the same replay through
     the whole pass of the model (onnx, one session), and not the untilted model's."""
     plain, tilted = pair
-    ok, why = available(backend)
-    if not ok:
-        pytest.skip(f"{backend}: {why}")
+    for b in (backend, "onnx"):
+        ok, why = available(b)
+        if not ok:
+            pytest.skip(f"{b}: {why}")
     preds = {"stages": OnlinePredictor(optimize(tilted, backend, threads=2)),
              "whole": OnlinePredictor(optimize(tilted, "onnx", threads=1)), "plain": OnlinePredictor(plain)}
     df = weaving_tracks(seconds=12, n_lanes=4, per_lane=6)

@@ -80,13 +80,13 @@ def test_simulation_settings_and_out_are_checked_before_sumo_runs(tmp_path, caps
     """Values SUMO fails on (in its own words, after the run, or not naming the option) or silently reads
     (a NaN noise written as no noise, an infinite one as empty fields) are refused first, naming the flag; so
     are an --out that is a folder (found after the run, leaving its temporary) or not a .txt name (the file
-    prepare would then refuse by its suffix), and --minutes shorter than one scene (prepare would find none)."""
+    prepare would then refuse by its suffix). A simulation shorter than one scene of the default spec is
+    warned about (prepare would find none of those; a shorter --history / --future may still find some)."""
     (tmp_path / "folder.txt").mkdir()
     for extra, said in ((["--tracker-noise", "nan", "nan"], "--tracker-noise (along) nan"),
                         (["--tracker-noise", "inf", "0"], "--tracker-noise (along) inf"),
                         (["--lane-wander", "nan"], "--lane-wander nan"),
                         (["--minutes", "nan"], "--minutes nan: more than 0"),
-                        (["--minutes", "0.1"], "--minutes 0.1: 6 s of traffic, shorter than one scene (3 s of history"),
                         (["--warmup", "-1"], "--warmup -1.0: at least 0"),
                         (["--seed", "-1"], "--seed -1: SUMO takes 0 .. 2147483647"),
                         (["--seed", "3000000000"], "--seed 3000000000"),
@@ -96,6 +96,9 @@ def test_simulation_settings_and_out_are_checked_before_sumo_runs(tmp_path, caps
         assert main(args) == 2, extra
         assert said in capsys.readouterr().err, extra
     assert not list(tmp_path.glob("*.tmp"))
+    short = check_simulation(SimConfig(minutes=0.1), tmp_path / "sim.txt")
+    assert len(short) == 1 and "6 s of traffic, shorter than one scene of the default spec (3 s of history" in short[0]
+    assert check_simulation(SimConfig(minutes=8 / 60), tmp_path / "sim.txt") == []
 
 
 def test_lane_wander_moves_quiet_lane_keepers_sideways(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+import sys
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -242,10 +243,11 @@ def fcd_to_tracks(fcd: Path) -> pd.DataFrame:
 SEED_LIMIT = 2**31  # SUMO's --seed is a C int
 
 
-def check_simulation(cfg: SimConfig, out: Path) -> None:
+def check_simulation(cfg: SimConfig, out: Path) -> list[str]:
     """What SUMO would fail on, or silently read otherwise, refused before it runs, naming the option: durations
     and noises that are not finite or out of range, a seed SUMO cannot take, and an --out that is a folder or
-    not an NGSIM text file name (``gstcn prepare`` reads a file by its suffix)."""
+    not an NGSIM text file name (``gstcn prepare`` reads a file by its suffix). Returns warnings: a simulation
+    shorter than one scene of the default spec (a shorter --history / --future may still find scenes)."""
     checks = (("--minutes", cfg.minutes, cfg.minutes > 0, "more than 0"),
               ("--warmup", cfg.warmup_minutes, cfg.warmup_minutes >= 0, "at least 0"),
               ("--tracker-noise (along)", cfg.noise_lon, cfg.noise_lon >= 0, "a standard deviation in metres, >= 0"),
@@ -254,16 +256,18 @@ def check_simulation(cfg: SimConfig, out: Path) -> None:
     for flag, value, ok, want in checks:
         if not (np.isfinite(value) and ok):
             raise ConfigError(f"{flag} {value}: {want}")
-    history, future = (DEFAULT_SPEC.hist_steps - 1) * DEFAULT_SPEC.dt, DEFAULT_SPEC.fut_steps * DEFAULT_SPEC.dt
-    if cfg.minutes * 60 < history + future:  # a file gstcn prepare finds no scene in
-        raise ConfigError(f"--minutes {cfg.minutes:g}: {cfg.minutes * 60:.3g} s of traffic, shorter than one scene "
-                          f"({history:g} s of history and {future:g} s of future at the default spec)")
     if not (isinstance(cfg.seed, (int, np.integer)) and 0 <= cfg.seed < SEED_LIMIT):
         raise ConfigError(f"--seed {cfg.seed}: SUMO takes 0 .. {SEED_LIMIT - 1}")
     if out.is_dir():
         raise ConfigError(f"--out {out}: a folder; give the NGSIM text file to write (e.g. {out / 'sim.txt'})")
     if out.suffix.lower() != ".txt":
         raise ConfigError(f"--out {out}: the simulation is written as an NGSIM text file: give it a .txt name")
+    history, future = (DEFAULT_SPEC.hist_steps - 1) * DEFAULT_SPEC.dt, DEFAULT_SPEC.fut_steps * DEFAULT_SPEC.dt
+    if cfg.minutes * 60 < history + future:  # gstcn prepare finds no scene of the default spec in it
+        return [f"--minutes {cfg.minutes:g}: {cfg.minutes * 60:.3g} s of traffic, shorter than one scene of the "
+                f"default spec ({history:g} s of history and {future:g} s of future): gstcn prepare will find no "
+                "scene in it unless --history and --future are shorter"]
+    return []
 
 
 def simulate(out: str | Path, cfg: SimConfig | None = None, progress=None, keep_workdir: str | None = None) -> dict:
@@ -272,7 +276,8 @@ def simulate(out: str | Path, cfg: SimConfig | None = None, progress=None, keep_
 
     cfg = cfg or SimConfig()
     out = Path(out)
-    check_simulation(cfg, out)
+    for w in check_simulation(cfg, out):
+        print(f"warning: {w}", file=sys.stderr)
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="gstcn-sumo-") as tmp:
         work = Path(keep_workdir) if keep_workdir else Path(tmp)

@@ -118,7 +118,7 @@ class JitterTilt(nn.Module):
     (j / j_ref)^slope_h; a vehicle without a jitter keeps its covariance. Fitted after training on held-out
     windows (``gstcn calibrate --held-out``, ``training.calibrate.fit_tilt``), slope 0 (the identity) until
     then. Why: trackers differ in how much their tracks jitter (NGSIM's US-101 vehicles 0.047 m at the
-    median, MONA's 0.017 m), a jittery track gives the network a noisy velocity whose error grows with the
+    median, MONA-Merge's 0.017 m), a jittery track gives the network a noisy velocity whose error grows with the
     horizon while the drivers' own errors take over later; one set of ellipses fitted to both trackers was
     too narrow at 1 s on the one and too wide on the other (docs/results/jitter-tilt/). Change its values
     with ``set`` (or ``load_state_dict``), which keep ``active`` right; writing into the buffers does not."""
@@ -142,7 +142,7 @@ class JitterTilt(nn.Module):
 
     def _changed(self) -> None:
         self.active = bool((self.slope != 0).any())
-        self._values = (self.slope.detach().double().numpy().copy(), float(self.log_ref))
+        self._values = (self.slope.detach().double().cpu().numpy().copy(), float(self.log_ref))
 
     def values(self) -> tuple[np.ndarray, float]:
         """(slope [F] float64, log_ref) as NumPy, for ``apply_tilt``."""

@@ -102,11 +102,10 @@ def reference_tail(hist, hist_mask, veh_mask, kind: str = "own", min_distance: f
 
 @torch.no_grad()
 def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
-    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout) of an uncalibrated model; the
-    paper's model, so not one with maneuvers nor a jitter tilt (a calibration after training, refused)."""
+    """Same inputs and outputs as ``GSTCN.forward`` (eval mode: no dropout); the paper's model, so not one
+    with maneuvers. A calibrated model's jitter tilt (not the paper's: a calibration after training) is
+    applied to the loops' output as the model applies it (``models.common.JitterTilt``)."""
     cfg = model.cfg
-    if getattr(model, "jitter_tilt", None) is not None and model.jitter_tilt.active:
-        raise ValueError("reference_forward is the paper's network; this model has a jitter tilt (calibrated)")
     if cfg.use_maneuvers:
         raise ValueError("the reference forward is the paper's GSTCN, which has no maneuver classes")
     B, N, T, _ = hist.shape
@@ -140,4 +139,4 @@ def reference_forward(model: GSTCN, hist, hist_mask, veh_mask) -> torch.Tensor:
             raw[0, v] = model.head(seq)[0]
         tail = reference_tail(hist[b], hist_mask[b], veh_mask[b], cfg.base_velocity, cfg.min_distance)[None]
         outs.append(to_params(raw, tail, cfg.output, cfg.pos_scale)[0])
-    return torch.stack(outs)
+    return model.jitter_tilt(torch.stack(outs), hist, hist_mask)
