@@ -346,7 +346,7 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None, tilt_seconds: flo
         raise ConfigError("--held-out: a RUN.ckpt:DATA.npz pair is given twice (its windows would count twice)")
     target = load_model(checkpoint)
     has_tilt = hasattr(target, "jitter_tilt")  # GSTCN; the baselines have the dof only
-    steps = int(round(tilt_seconds / target.spec.dt)) if has_tilt else 0
+    steps = min(int(round(tilt_seconds / target.spec.dt)), target.spec.fut_steps) if has_tilt else 0
     if tilt_seconds > 0 and has_tilt and steps == 0:
         raise ConfigError(f"--jitter-tilt {tilt_seconds}: shorter than one future step ({target.spec.dt:g} s)")
     cache, keys = {}, {}
