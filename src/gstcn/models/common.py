@@ -192,6 +192,14 @@ def history_jitter_np(hist: np.ndarray, hist_mask: np.ndarray) -> np.ndarray:
     return np.where(n > 0, np.maximum(med, JITTER_MIN), np.nan)
 
 
+def log_sigma_factor_np(jitter: np.ndarray, slope: np.ndarray, log_ref: float) -> np.ndarray:
+    """``JitterTilt.log_sigma_factor`` from the jitters [...] in NumPy -> [..., F]: slope_h (log j - log_ref),
+    0 where a vehicle has no jitter (NaN). ``apply_tilt`` and the fit (``training.calibrate``, which doubles it
+    for the covariance) read it from here."""
+    lj = np.log(jitter, where=~np.isnan(jitter), out=np.full(np.shape(jitter), float(log_ref)))
+    return (lj - log_ref)[..., None] * np.asarray(slope)
+
+
 def apply_tilt(model, params: torch.Tensor, hist, hist_mask) -> torch.Tensor:
     """``params`` [..., F, 5] of the vehicles whose histories are ``hist`` [..., T, 2] / ``hist_mask`` [..., T]
     (scenes [B, N] or a flat [M] of vehicles) with ``model``'s jitter tilt applied where it has one that is set:
@@ -200,13 +208,11 @@ def apply_tilt(model, params: torch.Tensor, hist, hist_mask) -> torch.Tensor:
     t = tilt_of(model)
     if t is None:
         return params
-    slope, log_ref = t.values()
     h = hist.detach().numpy() if torch.is_tensor(hist) else np.asarray(hist)
     m = hist_mask.detach().numpy() if torch.is_tensor(hist_mask) else np.asarray(hist_mask, dtype=bool)
-    j = history_jitter_np(h, m)
-    lj = np.log(j, where=~np.isnan(j), out=np.full(j.shape, log_ref))  # no jitter: factor 1
     out = params.detach().numpy().copy()
-    out[..., 2:4] *= np.exp((lj - log_ref)[..., None] * slope)[..., None].astype(out.dtype, copy=False)
+    f = np.exp(log_sigma_factor_np(history_jitter_np(h, m), *t.values()))
+    out[..., 2:4] *= f[..., None].astype(out.dtype, copy=False)
     return torch.from_numpy(out)
 
 

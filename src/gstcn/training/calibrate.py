@@ -33,7 +33,7 @@ from ..data.batching import scene_loader
 from ..data.scenes import SceneDataset
 from ..errors import ConfigError
 from ..models.checkpoint import STATE_PREFIX, load_model, read_checkpoint
-from ..models.common import PER_VEHICLE_UNSUPPORTED, history_jitter, tilt_of
+from ..models.common import PER_VEHICLE_UNSUPPORTED, history_jitter, log_sigma_factor_np, tilt_of
 from ..predict import check_spec
 from ..spec import spec_of
 from .train import LAST, PREVIOUS, AtomicCheckpointIO
@@ -98,9 +98,8 @@ def fit_dof(d2: np.ndarray) -> np.ndarray:
 
 def log_factor(jitter: np.ndarray, slope: np.ndarray, log_ref: float) -> np.ndarray:
     """[vehicles, F]: log of each point's covariance factor (j / j_ref)^(2 slope_h) (``JitterTilt``, whose
-    sigma factor is its square root); 0 for a vehicle without a jitter."""
-    lj = np.where(np.isnan(jitter), log_ref, np.log(np.where(np.isnan(jitter), 1.0, jitter)))
-    return 2 * (lj - log_ref)[:, None] * np.asarray(slope)[None, :]
+    sigma factor is its square root, ``models.common.log_sigma_factor_np``); 0 for a vehicle without a jitter."""
+    return 2 * log_sigma_factor_np(jitter, slope, log_ref)
 
 
 def tilted_nll_points(d2: np.ndarray, dof: np.ndarray, lf: np.ndarray) -> float:
