@@ -359,7 +359,8 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None, tilt_seconds: flo
     pooled_j = np.concatenate([j for _, _, _, j in parts])
     dof_alone = fit_dof(pooled_d2)
     after, slope, log_ref = fit_tilt(pooled_d2, pooled_j, steps) if steps else (dof_alone, None, 0.0)
-    lf = [log_factor(j, slope, log_ref) if steps else np.zeros_like(d2) for d2, _, _, j in parts]
+    zeros = [np.zeros_like(d2) for d2, _, _, _ in parts]
+    lf = [log_factor(j, slope, log_ref) for _, _, _, j in parts] if steps else zeros
     for (d2, own, r, _), f in zip(parts, lf):
         r["coverage_own"] = coverage(d2, own).round(4).tolist()
         r["coverage_after"] = coverage(d2 * np.exp(-f), after).round(4).tolist()
@@ -369,7 +370,6 @@ def calibrate_on_held_out(checkpoint, pairs, out, not_on=None, tilt_seconds: flo
     nll_after = mean([tilted_nll_points(d2, after, f) for (d2, _, _, _), f in zip(parts, lf)])
     hits = lambda dofs, fs: np.concatenate([inside(d2 * np.exp(-f), v) for (d2, _, _, _), v, f in zip(parts, dofs, fs)],
                                            axis=1)
-    zeros = [np.zeros_like(d2) for d2, _, _, _ in parts]
     rec = {"held_out": [r for _, _, r, _ in parts], "from": str(checkpoint), "levels": list(LEVELS),
            "horizon_steps": list(target.spec.horizon_steps), "horizons_s": list(target.spec.horizons_s),
            "vehicles": int(len(pooled_d2)), "points": int(sum(pts)),
