@@ -234,3 +234,25 @@ def test_gstcn_export_checks_the_sigmas_too(pair, tmp_path, capsys, monkeypatch)
     monkeypatch.setattr(export, "_append_tilt", lambda *a: None)  # a file without the tilt in its graph
     assert main(["export", "--checkpoint", "x.ckpt", "--format", "onnx", "--out", str(tmp_path / "b.onnx")]) == 1
     assert "OUTSIDE" in capsys.readouterr().out
+
+
+def test_bench_stage_times_give_a_tilted_models_post_step_a_column_of_its_own(pair):
+    """``gstcn bench infer``'s per-stage table: the two stages do not hold the tilt, so a calibrated model's
+    rows time it apart (eager in torch, a deployed path as its NumPy post-step); an untilted model has none."""
+    from gstcn.bench.infer import compute_floor, format_infer, stage_times
+
+    plain, tilted = pair
+    floor = compute_floor(plain, 120, 1)
+    ok = available("fused")[0]
+    for model, want in ((plain, False), (tilted, True)):
+        paths = [("GSTCN eager", "eager", model)]
+        if ok:
+            paths.append(("GSTCN fused", "fused", optimize(model, "fused", threads=1)))
+        rows = stage_times(model, paths, floor, repeats=3, warmup=1)
+        assert [r["kind"] for r in rows] == [p[1] for p in paths]
+        for r in rows:
+            assert (r["tilt_ms"] is not None) == want
+            if want:
+                assert 0 < r["tilt_ms"] < 1e3
+        table = format_infer({"machine": {}, "device": "cpu", "rows": [], "stages": rows})
+        assert ("jitter tilt ms" in table) == want

@@ -20,6 +20,7 @@ from ..console import machine
 from ..deploy.export import example_inputs, optimize
 from ..errors import ConfigError
 from ..models import registry
+from ..models.common import apply_tilt, tilt_of
 from ..models.gstcn import count_parameters
 from ..models.reference import reference_forward
 from ..spec import spec_of
@@ -184,8 +185,18 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
     at the machine's matrix rate): the scene stage (embedding, graph convolution, TDE) and the vehicle stage
     (GRUs, output layer). Only paths whose stages can be called apart are split (eager, bf16 eager, the
     ONNX file cut into its stages, onnx-fused's stages) or timed inside the pass (fused, fused-amx: clock
-    stamps at the barriers between the stages); the others are timed whole in the main table."""
+    stamps at the barriers between the stages); the others are timed whole in the main table. A calibrated
+    model's jitter tilt (``models.common.JitterTilt``) comes after both stages: its time is a column of its own
+    (``tilt_ms``; None without a tilt), the eager path's in torch inside its forward pass, the others' the
+    deployed NumPy post-step (``apply_tilt``)."""
     x = example_inputs(vehicles, 1, spec_of(model), seed=vehicles)
+    tilt = tilt_of(model)
+    if tilt is not None:
+        with torch.no_grad():
+            params = model(*x)
+        t_tilt = {"torch": time_calls(tilt, (params, x[0], x[1]), repeats, warmup, "cpu")["median_ms"],
+                  "numpy": time_calls(lambda p, h, m: apply_tilt(model, p, h, m), (params, x[0], x[1]), repeats,
+                                      warmup, "cpu")["median_ms"]}
     per = floor["mflops_per_module"]
     scene_mflops = sum(v for k, v in per.items() if k in SCENE_MODULES)
     vehicle_mflops = sum(v for k, v in per.items() if k not in SCENE_MODULES)
@@ -213,6 +224,7 @@ def stage_times(model, paths, floor: dict, repeats: int, warmup: int, vehicles: 
             fs, fv = scene_mflops / rate, vehicle_mflops / rate  # ms (MFLOP / GFLOP/s)
             out.append({"path": label, "kind": kind, "scene_ms": t_s, "scene_floor_ms": fs, "scene_x_floor": t_s / fs,
                         "vehicle_ms": t_v, "vehicle_floor_ms": fv, "vehicle_x_floor": t_v / fv,
+                        "tilt_ms": None if tilt is None else t_tilt["torch" if kind == "eager" else "numpy"],
                         "scene_mflops": scene_mflops, "vehicle_mflops": vehicle_mflops})
     return out
 
@@ -375,12 +387,15 @@ def format_infer(res: dict) -> str:
                          f"{fp['floor_ms_median']:g} ms), at or below the floor in {fp['blocks_at_or_below']} of "
                          f"{fp['blocks']} blocks")
     if res.get("stages"):
-        lines += ["\nper stage, 120 vehicles, batch 1 (floor: the stage's FLOPs at the matrix rate above):",
-                  "| path | scene stage ms (x its floor) | vehicle stage ms (x its floor) |", "|---|---|---|"]
+        tilted = any(r.get("tilt_ms") is not None for r in res["stages"])
+        lines += ["\nper stage, 120 vehicles, batch 1 (floor: the stage's FLOPs at the matrix rate above"
+                  + ("; the jitter tilt after both, without a floor" if tilted else "") + "):",
+                  "| path | scene stage ms (x its floor) | vehicle stage ms (x its floor) |"
+                  + (" jitter tilt ms |" if tilted else ""), "|---|---|---|" + ("---|" if tilted else "")]
         for r in res["stages"]:
             lines.append(f"| {r['path']} | {r['scene_ms']:.3f} ({r['scene_x_floor']:.1f}x of "
                          f"{r['scene_floor_ms']:.3f}) | {r['vehicle_ms']:.3f} ({r['vehicle_x_floor']:.1f}x of "
-                         f"{r['vehicle_floor_ms']:.3f}) |")
+                         f"{r['vehicle_floor_ms']:.3f}) |" + (f" {r['tilt_ms']:.3f} |" if tilted else ""))
     if res.get("accuracy"):
         from .realdata import format_accuracy
 
