@@ -256,3 +256,24 @@ def test_bench_stage_times_give_a_tilted_models_post_step_a_column_of_its_own(pa
                 assert 0 < r["tilt_ms"] < 1e3
         table = format_infer({"machine": {}, "device": "cpu", "rows": [], "stages": rows})
         assert ("jitter tilt ms" in table) == want
+
+
+def test_a_tilt_written_into_its_buffers_in_place_is_applied(pair):
+    """``set`` is the documented way; a write into the buffers (a researcher's ``slope[:4] = ...``) must not
+    leave the model predicting untilted (``active`` read once, at construction, was stale then)."""
+    plain, tilted = pair
+    m = GSTCN().eval()
+    m.load_state_dict(plain.state_dict())
+    x = example_inputs(6, 1, spec_of(m), seed=2)
+    with torch.no_grad():
+        m.jitter_tilt.slope[: len(SLOPE)] = torch.tensor(SLOPE)
+        m.jitter_tilt.log_ref.fill_(LOG_REF)
+        torch.testing.assert_close(m(*x), tilted(*x))
+        assert tilt_of(m) is not None
+        np.testing.assert_allclose(m.jitter_tilt.values()[0][: len(SLOPE)], SLOPE)
+        m.jitter_tilt.log_ref.fill_(LOG_REF + 1)  # the reference alone: j / j_ref smaller by e
+        f = (m(*x)[..., : len(SLOPE), 2:4] / tilted(*x)[..., : len(SLOPE), 2:4]).log()
+        torch.testing.assert_close(f, -torch.tensor(SLOPE)[:, None].expand_as(f), rtol=1e-4, atol=1e-4)
+        m.jitter_tilt.slope.zero_()  # and back: untilted again
+        torch.testing.assert_close(m(*x), plain(*x))
+        assert tilt_of(m) is None

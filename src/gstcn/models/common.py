@@ -112,6 +112,13 @@ def _default_tilt(module, state_dict, prefix, *_):
         state_dict.setdefault(prefix + name, torch.zeros_like(value))
 
 
+def _compiling() -> bool:
+    """Whether torch.compile is tracing (torch.compiler.is_compiling, torch >= 2.3; pyproject allows 2.1, where
+    a compiled graph merely traces the version check)."""
+    f = getattr(getattr(torch, "compiler", None), "is_compiling", None)
+    return bool(f()) if f is not None else False
+
+
 class JitterTilt(nn.Module):
     """The calibration of the near horizons by each vehicle's history jitter (``history_jitter``, j): at
     step h the predicted covariance times (j / j_ref)^(2 slope_h), i.e. both sigmas times
@@ -121,15 +128,15 @@ class JitterTilt(nn.Module):
     median, MONA-Merge's 0.017 m), a jittery track gives the network a noisy velocity whose error grows with the
     horizon while the drivers' own errors take over later; one set of ellipses fitted to both trackers was
     too narrow at 1 s on the one and too wide on the other (docs/results/jitter-tilt/). Change its values
-    with ``set`` (or ``load_state_dict``), which keep ``active`` right; writing into the buffers does not."""
+    with ``set`` (or ``load_state_dict``); a write into the buffers in place is noticed too (by their version
+    counters) at the next eager call, but not through ``.data`` or a NumPy view, nor by a graph already made:
+    a torch.compile'd model may keep the tilt it was compiled with, TorchScript and ONNX files keep theirs."""
 
     def __init__(self, steps: int):
         super().__init__()
         self.register_buffer("slope", torch.zeros(steps))
         self.register_buffer("log_ref", torch.zeros(()))
         self._register_load_state_dict_pre_hook(_default_tilt, with_module=True)
-        # active: whether any slope is set, a Python bool, so traced and compiled graphs of an untilted model
-        # have no tilt in them (torch.compile would break its graph on a tensor's truth)
         self._changed()
 
     def set(self, slope, log_ref: float) -> JitterTilt:
@@ -141,11 +148,35 @@ class JitterTilt(nn.Module):
         return self
 
     def _changed(self) -> None:
-        self.active = bool((self.slope != 0).any())
+        self._active = bool((self.slope != 0).any())
         self._values = (self.slope.detach().double().cpu().numpy().copy(), float(self.log_ref))
+        self._seen = self._versions()
+
+    def _versions(self):
+        try:
+            return self.slope, self.slope._version, self.log_ref, self.log_ref._version
+        except RuntimeError:  # tensors made under torch.inference_mode keep no version counter: use set()
+            return None
+
+    def _refresh(self) -> None:
+        """``_changed`` where a buffer was replaced (``.to()``, a new tensor) or written in place since."""
+        if _compiling():
+            return
+        now = self._versions()
+        if now is not None and (self._seen is None or now[0] is not self._seen[0] or now[2] is not self._seen[2]
+                                or now[1::2] != self._seen[1::2]):
+            self._changed()
+
+    @property
+    def active(self) -> bool:
+        """Whether any slope is set (a Python bool: a traced or compiled graph of an untilted model has no tilt
+        in it; torch.compile would break its graph on a tensor's truth)."""
+        self._refresh()
+        return self._active
 
     def values(self) -> tuple[np.ndarray, float]:
         """(slope [F] float64, log_ref) as NumPy, for ``apply_tilt``."""
+        self._refresh()
         return self._values
 
     def _load_from_state_dict(self, *args, **kwargs):
