@@ -50,8 +50,17 @@ def learned(model, width: int) -> dict:
     return {"dof": gaussian.fixed_dof(model).numpy().astype(float), "c": np.zeros(width), "log_ref": 0.0}
 
 
+def median_jitter(ds: SceneDataset) -> float:
+    """Over every vehicle of every scene (as the pools count them)."""
+    j = [history_jitter(b.hist, b.hist_mask).numpy()[b.veh_mask.numpy()] for b in scene_loader(ds, range(len(ds)), 256)]
+    return float(np.nanmedian(np.concatenate(j)))
+
+
 def main() -> None:
     part = SceneDataset.load("runs/partial.npz")
+    print(f"median history jitter over every scene's vehicles: raw rows (runs/partial.npz) "
+          f"{median_jitter(part):.4f} m, CommonRoad crops (runs/g-us101-lf.npz) "
+          f"{median_jitter(SceneDataset.load('runs/g-us101-lf.npz')):.4f} m")
     us = [jt.distances(f"cf4-{k}", f"runs/g-us101-f4-{k}.npz") for k in range(4)]
     mm = [jt.distances(f"mf2-{k}", f"runs/mf/g-merge-f2-{k}.npz") for k in range(2)]
     rng = np.random.default_rng(0)

@@ -395,7 +395,8 @@ def format_infer(res: dict) -> str:
         for r in res["stages"]:
             lines.append(f"| {r['path']} | {r['scene_ms']:.3f} ({r['scene_x_floor']:.1f}x of "
                          f"{r['scene_floor_ms']:.3f}) | {r['vehicle_ms']:.3f} ({r['vehicle_x_floor']:.1f}x of "
-                         f"{r['vehicle_floor_ms']:.3f}) |" + (f" {r['tilt_ms']:.3f} |" if tilted else ""))
+                         f"{r['vehicle_floor_ms']:.3f}) |"
+                         + ((" - |" if r.get("tilt_ms") is None else f" {r['tilt_ms']:.3f} |") if tilted else ""))
     if res.get("accuracy"):
         from .realdata import format_accuracy
 
