@@ -691,3 +691,26 @@ def test_the_no_gcn_ablation_has_no_graph_layers_and_opens_older_checkpoints():
     hist = torch.randn(2, 5, 16, 2).cumsum(2)
     hm, vm = torch.ones(2, 5, 16, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool)
     torch.testing.assert_close(ablated.eval()(hist, hm, vm), old.eval()(hist, hm, vm))
+
+
+@pytest.mark.parametrize("tde_layers, use_tde", [(5, True), (2, True), (5, False)])
+def test_centre_stage_gives_scene_stages_rows_of_each_centre(tde_layers, use_tde):
+    """Each centre's features through the TDE on the 2L + 1 vehicle indices around it alone (the online
+    scene mode's path) equal the whole scene stage's rows: for centres at either end and inside scenes
+    wider than that window, padded scenes among them, and scenes narrower than it."""
+    from gstcn.models.gstcn import GSTCN, GSTCNConfig
+
+    torch.manual_seed(3)
+    m = GSTCN(GSTCNConfig(tde_layers=tde_layers, use_tde=use_tde)).eval()
+    for n in (20, 7):
+        B = 6
+        hist = torch.cumsum(torch.randn(B, n, 16, 2), dim=2)
+        mask = torch.rand(B, n, 16) > 0.1
+        mask[..., -1] = True
+        veh = torch.ones(B, n, dtype=torch.bool)
+        veh[1, n - 4:] = False  # a padded scene
+        centre = torch.tensor([0, n - 5, n // 2, n - 1, 3, 1])
+        with torch.no_grad():
+            full = m.scene_stage(hist, mask, veh).view(B, n, m.cfg.fut_steps, -1)[torch.arange(B), centre]
+            got = m.centre_stage(hist, mask, veh, centre)
+        torch.testing.assert_close(got, full, rtol=1e-5, atol=1e-5)

@@ -237,7 +237,10 @@ class OnlinePredictor:
                 p, origin = self.model(*x)[0].double(), np.broadcast_to(origin[0], (n, 2))
             elif _stages_of(self.model):  # the per-vehicle stage of each scene's centre only (its GRUs)
                 rows = torch.from_numpy(np.arange(n) * members.shape[1] + centre)
-                p = self.model.vehicle_stage(self.model.scene_stage(*x)[rows], self.model.tail(*x)[rows])
+                # and where the model can, only the vehicles the centre's TDE features reach (centre_stage)
+                feats = (self.model.centre_stage(*x, torch.from_numpy(centre)) if hasattr(self.model, "centre_stage")
+                         else self.model.scene_stage(*x)[rows])
+                p = self.model.vehicle_stage(feats, self.model.tail(*x)[rows])
                 p = apply_tilt(self.model, p, *self._centres(x, rows)).double()
             elif _staged(self.model):  # a deployed path cut into its stages (onnx-parallel): the same
                 rows = np.arange(n) * members.shape[1] + centre

@@ -314,6 +314,26 @@ class GSTCN(HasDof, nn.Module):
                 x = act(conv(aggregate(x))) * keep
         return x.transpose(1, 2)
 
+    def centre_stage(self, hist: torch.Tensor, hist_mask: torch.Tensor, veh_mask: torch.Tensor,
+                     centre: torch.Tensor) -> torch.Tensor:
+        """``scene_stage``'s features of one vehicle per scene, ``centre`` [B] (its index): [B, F, C], the
+        rows ``scene_stage(...).view(B, N, F, C)[arange(B), centre]``. Each of the TDE's L layers reaches one
+        vehicle index further (3x3 kernels over channels and vehicles), so only the 2L + 1 indices around a
+        centre go through it, with zeros beyond the scene as the convolution's own border: for the online
+        predictor's scene mode, which needs every scene's centre alone (the TDE is most of the FLOPs)."""
+        x = self.spatial_stage(hist, hist_mask, veh_mask)  # [B, T, C, N]
+        B, T, C, N = x.shape
+        reach = len(self.tde) if self.cfg.use_tde else 0
+        width = 2 * reach + 1
+        rows = torch.arange(B)
+        if width >= N:
+            return self.temporal_stage(x, veh_mask).view(B, N, self.cfg.fut_steps, C)[rows, centre]
+        pad = nn.functional.pad
+        take = centre.view(B, 1) + torch.arange(width).view(1, width)  # the window, in the padded indices
+        xw = torch.gather(pad(x, (reach, reach)), 3, take.view(B, 1, 1, width).expand(B, T, C, width))
+        vw = torch.gather(pad(veh_mask.to(x.dtype), (reach, reach)), 1, take) > 0
+        return self.temporal_stage(xw, vw).view(B, width, self.cfg.fut_steps, C)[:, reach]
+
     def temporal_stage(self, x: torch.Tensor, veh_mask: torch.Tensor) -> torch.Tensor:
         """The scene stage's second part: the TDE, x [B, T, C, N] -> per vehicle sequences [B*N, F, C]."""
         B, N = veh_mask.shape
