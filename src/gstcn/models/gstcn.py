@@ -325,11 +325,12 @@ class GSTCN(HasDof, nn.Module):
         B, T, C, N = x.shape
         reach = len(self.tde) if self.cfg.use_tde else 0
         width = 2 * reach + 1
-        rows = torch.arange(B)
+        rows = torch.arange(B, device=x.device)
+        centre = centre.to(x.device)
         if width >= N:
             return self.temporal_stage(x, veh_mask).view(B, N, self.cfg.fut_steps, C)[rows, centre]
         pad = nn.functional.pad
-        take = centre.view(B, 1) + torch.arange(width).view(1, width)  # the window, in the padded indices
+        take = centre.view(B, 1) + torch.arange(width, device=x.device).view(1, width)  # the window, padded indices
         xw = torch.gather(pad(x, (reach, reach)), 3, take.view(B, 1, 1, width).expand(B, T, C, width))
         vw = torch.gather(pad(veh_mask.to(x.dtype), (reach, reach)), 1, take) > 0
         return self.temporal_stage(xw, vw).view(B, width, self.cfg.fut_steps, C)[:, reach]
