@@ -1,6 +1,7 @@
 # The recipe's seeds 2-4 trained again on today's data (the five-seed runs of docs/results/lane-geometry/
 # were not kept), the same command as seeds 0 and 1 (docs/results/lane-geometry/prereg.md): two side by
-# side, then the third, each with OMP_NUM_THREADS=1, on the 2-core CPU (about 20 min a pair).
+# side, then the third, each with OMP_NUM_THREADS=1, on the 2-core CPU (15-16 min each, the pair as the
+# third alone).
 set -e
 G=.venv/bin/gstcn
 train() {

@@ -326,7 +326,7 @@ class GSTCN(HasDof, nn.Module):
         reach = len(self.tde) if self.cfg.use_tde else 0
         width = 2 * reach + 1
         rows = torch.arange(B, device=x.device)
-        centre = centre.to(x.device)
+        centre = centre.to(x.device, torch.int64)  # (gather takes int64; numpy gives int32 on some platforms)
         if width >= N:
             return self.temporal_stage(x, veh_mask).view(B, N, self.cfg.fut_steps, C)[rows, centre]
         pad = nn.functional.pad
