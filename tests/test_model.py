@@ -714,3 +714,25 @@ def test_centre_stage_gives_scene_stages_rows_of_each_centre(tde_layers, use_tde
             full = m.scene_stage(hist, mask, veh).view(B, n, m.cfg.fut_steps, -1)[torch.arange(B), centre]
             got = m.centre_stage(hist, mask, veh, centre)
         torch.testing.assert_close(got, full, rtol=1e-5, atol=1e-5)
+
+
+def test_bf16_centre_stage_is_near_the_bf16_scene_stages_rows():
+    """The eager-bf16 path's online scene mode windows the TDE too (``Bf16Predictor.centre_stage``, under the
+    same autocast): near its whole scene stage's rows, to bf16's rounding."""
+    from gstcn.deploy.export import optimize
+    from gstcn.models.gstcn import GSTCN
+
+    torch.manual_seed(4)
+    m = GSTCN().eval()
+    bf = optimize(m, "eager-bf16")
+    B, n = 4, 20
+    hist = torch.cumsum(torch.randn(B, n, 16, 2), dim=2)
+    mask = torch.ones(B, n, 16, dtype=torch.bool)
+    veh = torch.ones(B, n, dtype=torch.bool)
+    centre = torch.tensor([0, 7, 13, n - 1])
+    with torch.no_grad():
+        full = bf.scene_stage(hist, mask, veh).float().view(B, n, m.cfg.fut_steps, -1)[torch.arange(B), centre]
+        got = bf.centre_stage(hist, mask, veh, centre).float()
+        fp32 = m.centre_stage(hist, mask, veh, centre)
+    assert (got - full).abs().max() <= 0.05 * full.abs().max()
+    assert 0 < (got - fp32).abs().max() <= 0.05 * fp32.abs().max()  # rounded as bf16 (not fp32), near it

@@ -406,6 +406,11 @@ class Bf16Predictor(torch.nn.Module):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return self.model.scene_stage(hist, hist_mask, veh_mask)
 
+    def centre_stage(self, hist, hist_mask, veh_mask, centre):
+        """The model's ``centre_stage`` (the online scene mode's TDE window) under the same autocast."""
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return self.model.centre_stage(hist, hist_mask, veh_mask, centre)
+
     def tail(self, hist, hist_mask, veh_mask):
         return self.model.tail(hist, hist_mask, veh_mask)
 
