@@ -147,6 +147,10 @@ class JitterTilt(nn.Module):
         self._changed()
         return self
 
+    def clear(self) -> JitterTilt:
+        """Back to the identity (slope 0): the network's own covariances."""
+        return self.set(torch.zeros_like(self.slope), 0.0)
+
     def _changed(self) -> None:
         self._active = bool((self.slope != 0).any())
         self._values = (self.slope.detach().double().cpu().numpy().copy(), float(self.log_ref))

@@ -125,9 +125,9 @@ def fit_tilt(d2: np.ndarray, jitter: np.ndarray, steps: int) -> tuple[np.ndarray
         ok = ~np.isnan(d2[:, h])
         x, lj = d2[ok, h], log_factor(jitter[ok], np.ones(1), log_ref)[:, 0]  # lj: log f at slope 1
 
-        def nll(p, x=x, lj=lj):
+        def nll(p, x=x, lj=lj):  # the t's part at d2 / f plus log f, as tilted_nll_points
             v, lf = 2 + math.exp(float(np.clip(p[0], *RAW_BOUNDS))), p[1] * lj
-            return float(np.mean(np.log((v - 2) / v) + (v / 2 + 1) * np.log1p(x * np.exp(-lf) / (v - 2)) + lf))
+            return dof_nll(v, x * np.exp(-lf)) + float(lf.mean())
 
         r = minimize(nll, [math.log(dof[h] - 2), 0.0], method="Nelder-Mead",
                      options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-10})
@@ -306,7 +306,7 @@ def held_out_distances(run, data, cache: dict | None = None, leave_out: set = fr
     keep = np.array([r not in leave_out for r in rec_names], bool)
     tilt = tilt_of(model)
     if tilt is not None:  # the network's own covariances are what a new fit starts from
-        tilt.set(torch.zeros_like(tilt.slope), 0.0)
+        tilt.clear()
     if keep.any():
         d2, jitter, _ = distances_and_jitter(model, ds, idx[keep])
     else:

@@ -587,7 +587,7 @@ def _load_init_weights(model, weights: dict, init: Path) -> None:
               "learned in this run", file=sys.stderr)
     tilt = tilt_of(model)
     if tilt is not None:  # fitted to that network's errors (gstcn calibrate --held-out), not to what this run makes
-        tilt.set(torch.zeros_like(tilt.slope), 0.0)
+        tilt.clear()
         print(f"--init-from {init}: a calibrated checkpoint; its jitter tilt is left out (this run trains and "
               "validates without one; calibrate the new run again)", file=sys.stderr)
 
